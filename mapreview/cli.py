@@ -1,0 +1,164 @@
+"""``mapreview simulate|info|process|serve|export`` — the only place errors become exit codes.
+
+Each command is a parser plus a ``_cmd_*`` function that unpacks options into a
+:class:`~mapreview.config.Config` and calls the stage; the stages never print or exit.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+from mapreview.config import Config
+from mapreview.errors import MapReviewError
+
+log = logging.getLogger("mapreview")
+
+
+def _load_config(args: argparse.Namespace) -> Config:
+    config = Config.load(args.config) if getattr(args, "config", None) else Config()
+    if hasattr(args, "scan_topic"):
+        config = config.with_overrides(
+            "logs",
+            scan_topic=args.scan_topic,
+            imu_topic=args.imu_topic,
+            height_topic=args.height_topic,
+            truth_topic=args.truth_topic,
+            echo=args.echo,
+        )
+    return config
+
+
+def _add_log_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("logs", nargs="+", type=Path, help="log file(s) of one flight: .bag, .mcap, .db3 or a ROS2 bag folder")
+    p.add_argument("--config", type=Path, help="YAML or TOML configuration file")
+    p.add_argument("--scan-topic", help="laser topic, when the log has several")
+    p.add_argument("--imu-topic", help="IMU topic, when the log has several")
+    p.add_argument("--height-topic", help="height topic (Range, FluidPressure or pose)")
+    p.add_argument("--truth-topic", help="ground-truth pose topic")
+    p.add_argument("--echo", choices=["first", "strongest", "last"], help="MultiEchoLaserScan echo")
+
+
+def _cmd_info(args: argparse.Namespace) -> int:
+    from mapreview.logs import open_flight
+    from mapreview.logs.report import format_info, info_dict
+
+    config = _load_config(args)
+    flight = open_flight(args.logs, config.logs, progress=not args.json and sys.stderr.isatty())
+    if args.json:
+        print(json.dumps(info_dict(flight), indent=2))
+    else:
+        print(format_info(flight))
+    return 0
+
+
+def _cmd_simulate(args: argparse.Namespace) -> int:
+    from mapreview.sim import simulate
+
+    config = _load_config(args)
+    overrides = {
+        "scenario": args.scenario,
+        "seed": args.seed,
+        "duration_s": args.duration,
+        "format": args.format,
+        "laser_rate_hz": args.laser_rate,
+        "controller_feedback": args.feedback,
+    }
+    config = config.with_overrides("sim", **overrides)
+    result = simulate(config.sim, args.out, report_dir=args.report)
+    print(result.summary())
+    return 0
+
+
+def _cmd_process(args: argparse.Namespace) -> int:
+    from mapreview.pipeline import process
+
+    config = _load_config(args)
+    result = process(args.logs, config, out_dir=args.out, progress=True, use_cache=not args.no_cache)
+    print(result.summary())
+    return 0
+
+
+def _cmd_serve(args: argparse.Namespace) -> int:
+    from mapreview.web.app import serve
+
+    config = _load_config(args)
+    config = config.with_overrides("web", host=args.host, port=args.port)
+    if args.review_db:
+        config = config.with_overrides("review", db_path=str(args.review_db))
+    serve(args.logs, config, out_dir=args.out)
+    return 0
+
+
+def _cmd_export(args: argparse.Namespace) -> int:
+    from mapreview.maps.export import export_review
+
+    written = export_review(args.review, formats=args.format, out_dir=args.out, trajectory=args.trajectory)
+    for path in written:
+        print(path)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="mapreview", description=__doc__.splitlines()[0])
+    parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("info", help="what a flight log holds, and what is wrong with it")
+    _add_log_options(p)
+    p.add_argument("--json", action="store_true", help="print JSON for machines")
+    p.set_defaults(func=_cmd_info)
+
+    p = sub.add_parser("simulate", help="fly the paper's quadrotor through a generated forest and record a log")
+    p.add_argument("--out", type=Path, required=True, help="output log (.mcap or .bag)")
+    p.add_argument("--config", type=Path, help="YAML or TOML configuration file (section sim)")
+    p.add_argument("--scenario", choices=["forest", "indoor"])
+    p.add_argument("--seed", type=int)
+    p.add_argument("--duration", type=float, help="flight duration in seconds")
+    p.add_argument("--format", choices=["mcap", "bag"])
+    p.add_argument("--laser-rate", type=float, help="laser rate in Hz (10 or 40)")
+    p.add_argument("--feedback", choices=["truth", "frontend"], help="what the controller is fed")
+    p.add_argument("--report", type=Path, help="folder for the tracking report (figure + JSON)")
+    p.set_defaults(func=_cmd_simulate)
+
+    p = sub.add_parser("process", help="run the whole pipeline headless and write the output contract")
+    _add_log_options(p)
+    p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument("--no-cache", action="store_true", help="recompute every stage")
+    p.set_defaults(func=_cmd_process)
+
+    p = sub.add_parser("serve", help="review the flight in the browser")
+    _add_log_options(p)
+    p.add_argument("--host", help="interface to bind (default 127.0.0.1)")
+    p.add_argument("--port", type=int, help="port (default 8080)")
+    p.add_argument("--out", type=Path, help="output folder (default: out/<log name>)")
+    p.add_argument("--review-db", type=Path, help="review database (default: review.sqlite in the output folder)")
+    p.set_defaults(func=_cmd_serve)
+
+    p = sub.add_parser("export", help="export the maps of a reviewed flight")
+    p.add_argument("review", type=Path, help="output folder of `process`/`serve` or its review.sqlite")
+    p.add_argument("--format", nargs="+", default=["all"], help="ply pcd las laz pgm trees-csv geojson tum kitti g2o mcap html, or all")
+    p.add_argument("--trajectory", default="reviewed", choices=["frontend", "window", "global", "reviewed"])
+    p.add_argument("--out", type=Path, help="output folder (default: the review's folder)")
+    p.set_defaults(func=_cmd_export)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        return int(args.func(args) or 0)
+    except MapReviewError as exc:
+        print(f"mapreview {args.command}: error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,200 @@
+"""One nested configuration with defaults.
+
+Loaded from YAML or TOML (``Config.load``), overridden by command-line options, dumped next to
+every output (``Config.dump``) and digested for the pipeline's cache (``Config.digest``).
+Each stage owns one section; factories unpack the section so algorithms take plain arguments.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from mapreview.errors import ConfigError
+
+
+@dataclass
+class LogsConfig:
+    """Reading logs (mapreview.logs). Topic names are chosen by type unless set here."""
+
+    scan_topic: str | None = None
+    imu_topic: str | None = None
+    height_topic: str | None = None
+    truth_topic: str | None = None
+    # MultiEchoLaserScan: which echo becomes the range ("first", "strongest" or "last")
+    echo: str = "first"
+    # static offsets used when the log has no /tf_static: [x, y, z, yaw] of the sensor in body
+    laser_in_body: list[float] | None = None
+    imu_in_body: list[float] | None = None
+    body_frame: str = "base_link"
+    # barometer: altitude from pressure, reference pressure taken from the first samples
+    sea_level_pressure_pa: float | None = None
+    # validation thresholds
+    gap_factor: float = 3.0  # a gap is a step longer than gap_factor x the median period
+    clock_mismatch_s: float = 0.5  # header stamp vs log time
+    accel_saturation_mps2: float = 156.0  # 16 g
+    gyro_saturation_radps: float = 34.9  # 2000 deg/s
+    # use header stamps (True) or the log's receive time (False) as the timeline
+    use_header_stamps: bool = True
+
+
+@dataclass
+class SimConfig:
+    """The forest flight simulator (mapreview.sim)."""
+
+    scenario: str = "forest"  # "forest" or "indoor"
+    seed: int = 0
+    duration_s: float = 120.0
+    area_m: list[float] = field(default_factory=lambda: [60.0, 40.0])
+    tree_density_per_ha: float = 400.0
+    tree_radius_m: list[float] = field(default_factory=lambda: [0.05, 0.5])
+    tree_min_spacing_m: float = 2.5
+    clutter: float = 0.3  # 0..1: branch clusters, bushes, ground strikes
+    moving_objects: int = 0
+    flight_height_m: float = 1.5
+    speed_mps: float = 1.0
+    laser_rate_hz: float = 10.0
+    laser_beams: int = 1081
+    laser_fov_deg: float = 270.0
+    laser_range_m: float = 30.0
+    laser_noise_m: float = 0.01
+    imu_rate_hz: float = 50.0
+    truth_rate_hz: float = 50.0
+    height_sensor: str = "range"  # "range" or "pressure"
+    controller_feedback: str = "truth"  # "truth" or "frontend"
+    format: str = "mcap"  # "mcap" (ROS2 CDR), "bag" (ROS1)
+    compression: str = "zstd"  # "zstd", "lz4" or "none"
+
+
+@dataclass
+class FrontendConfig:
+    """The laser-odometry front-end (mapreview.frontend)."""
+
+    use_imu_heading: bool = True
+    keyframe_every: int = 1  # one keyframe per scan by default
+    min_trees_for_features: int = 3
+    dense_fallback: bool = True
+
+
+@dataclass
+class BackendConfig:
+    """GraphSLAM back-end (mapreview.backend)."""
+
+    window_s: float = 10.0
+    loop_search_radius_m: float = 8.0
+    loop_min_separation_s: float = 20.0
+    robust: str = "gnc"  # "gnc", "pcm" or "none"
+    use_landmarks: bool = True
+
+
+@dataclass
+class MapsConfig:
+    """Maps, metrics and exports (mapreview.maps)."""
+
+    voxel_m: float = 0.05
+    grid_resolution_m: float = 0.1
+    outlier_neighbors: int = 16
+    outlier_std: float = 2.0
+    geo_origin_lat_lon: list[float] | None = None
+    geo_heading_deg: float = 0.0
+
+
+@dataclass
+class ReviewConfig:
+    """The review session (mapreview.review)."""
+
+    db_path: str | None = None  # default: review.sqlite beside the outputs
+
+
+@dataclass
+class WebConfig:
+    """The browser app (mapreview.web)."""
+
+    host: str = "127.0.0.1"
+    port: int = 8080
+
+
+@dataclass
+class Config:
+    logs: LogsConfig = field(default_factory=LogsConfig)
+    sim: SimConfig = field(default_factory=SimConfig)
+    frontend: FrontendConfig = field(default_factory=FrontendConfig)
+    backend: BackendConfig = field(default_factory=BackendConfig)
+    maps: MapsConfig = field(default_factory=MapsConfig)
+    review: ReviewConfig = field(default_factory=ReviewConfig)
+    web: WebConfig = field(default_factory=WebConfig)
+
+    # ----------------------------------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any] | None, *, source: str = "config") -> Config:
+        """Build a config from nested mappings; unknown keys are errors that name the key."""
+        return _build(cls, data or {}, source)
+
+    @classmethod
+    def load(cls, path: str | Path) -> Config:
+        """Read a YAML (``.yaml``/``.yml``) or TOML (``.toml``) file."""
+        path = Path(path)
+        try:
+            text = path.read_text()
+        except OSError as exc:
+            raise ConfigError(f"{path}: cannot read configuration ({exc.strerror})") from exc
+        try:
+            if path.suffix == ".toml":
+                import tomllib
+
+                data = tomllib.loads(text)
+            else:
+                data = yaml.safe_load(text)
+        except Exception as exc:  # yaml and tomllib raise their own hierarchies
+            raise ConfigError(f"{path}: not valid {path.suffix[1:] or 'YAML'}: {exc}") from exc
+        if data is not None and not isinstance(data, dict):
+            raise ConfigError(f"{path}: the top level must be a mapping of sections")
+        return cls.from_dict(data, source=str(path))
+
+    def dump(self, path: str | Path) -> None:
+        Path(path).write_text(yaml.safe_dump(self.to_dict(), sort_keys=False))
+
+    def digest(self, *sections: str) -> str:
+        """A short hash of the chosen sections (all when none), for caching results."""
+        data = self.to_dict()
+        if sections:
+            data = {k: data[k] for k in sections}
+        blob = json.dumps(data, sort_keys=True, default=str).encode()
+        return hashlib.sha256(blob).hexdigest()[:16]
+
+    def with_overrides(self, section: str, **values: Any) -> Config:
+        """A copy with some fields of one section replaced; ``None`` values are ignored."""
+        values = {k: v for k, v in values.items() if v is not None}
+        current = getattr(self, section)
+        for key in values:
+            if not hasattr(current, key):
+                raise ConfigError(f"unknown option {section}.{key}")
+        return dataclasses.replace(self, **{section: dataclasses.replace(current, **values)})
+
+
+def _build(cls: type, data: dict[str, Any], where: str) -> Any:
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where}: expected a mapping, got {type(data).__name__}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        raise ConfigError(
+            f"{where}: unknown option(s) {', '.join(unknown)}; known: {', '.join(fields)}"
+        )
+    kwargs = {}
+    for name, value in data.items():
+        default = fields[name].default_factory() if fields[name].default_factory is not dataclasses.MISSING else fields[name].default  # type: ignore[misc]
+        if dataclasses.is_dataclass(default):
+            kwargs[name] = _build(type(default), value, f"{where}.{name}")
+        else:
+            kwargs[name] = value
+    return cls(**kwargs)

@@ -1,0 +1,1 @@
+"""mapreview.sim"""

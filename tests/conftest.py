@@ -1,0 +1,24 @@
+"""Shared fixtures: where the real logs and the sample logs are."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+REAL_DATA = ROOT.parent / "shared" / "data" / "real"
+SAMPLE_LOGS = ROOT / "sample_logs"
+
+
+@pytest.fixture(scope="session")
+def real_data() -> Path:
+    """The folder of real recorded logs (see its README); skips when it is absent."""
+    if not REAL_DATA.is_dir():
+        pytest.skip(f"real logs not found at {REAL_DATA} (they live beside the project, not in it)")
+    return REAL_DATA
+
+
+@pytest.fixture(scope="session")
+def sample_logs() -> Path:
+    return SAMPLE_LOGS
