@@ -411,3 +411,44 @@ class Solution:
     final_error: float = float("nan")
     iterations: int = 0
     time_s: float = 0.0
+
+
+# --------------------------------------------------------------------------------------------
+# Maps (mapreview.maps)
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class MapCloud:
+    """Scan points projected on one trajectory, world frame.
+
+    ``xyz_m`` ``(N, 3)`` float32 (z is the keyframe's height), ``stamp_ns`` ``(N,)`` of the
+    source scan, ``keyframe`` ``(N,)`` int32 index of the source keyframe; ``trajectory`` names
+    the poses used ("frontend", "window", "global", "reviewed", "truth").
+    """
+
+    trajectory: str
+    xyz_m: np.ndarray
+    stamp_ns: np.ndarray
+    keyframe: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.xyz_m.shape[0])
+
+
+@dataclass(frozen=True)
+class TreeInventory:
+    """Per tree landmark, world frame: ``xy_m`` ``(L, 2)``, ``radius_m`` ``(L,)``,
+    ``radius_std_m`` ``(L,)``, ``xy_cov`` ``(L, 2, 2)``, ``n_obs`` ``(L,)``,
+    ``contour_spread_m`` ``(L,)`` RMS distance of its projected points to the fitted circle.
+    The diameter at flight height (DBH proxy) is ``2 * radius_m``."""
+
+    xy_m: np.ndarray
+    radius_m: np.ndarray
+    radius_std_m: np.ndarray
+    xy_cov: np.ndarray
+    n_obs: np.ndarray
+    contour_spread_m: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.xy_m.shape[0])
