@@ -1,0 +1,433 @@
+"""Chain the stages — read → front-end → graph → window → global → maps — with caching.
+
+Every stage's result is cached on disk under a key made of the log's digest and the digests of
+the config sections that stage (and the stages before it) read, so that a second run of the same
+log is near-instant and a re-run with other back-end settings reuses the front-end.
+Progress goes to a callback ``(stage, fraction)``; the CLI shows it as a bar, the web app in
+the page.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import pickle
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mapreview.config import Config
+from mapreview.types import FrontEnd, Flight, PoseGraph, Solution
+
+log = logging.getLogger(__name__)
+
+Progress = Callable[[str, float], None]
+
+#: stage name → the config sections whose values change its result (cumulative)
+STAGES: dict[str, tuple[str, ...]] = {
+    "read": ("logs",),
+    "frontend": ("logs", "frontend"),
+    "graph": ("logs", "frontend", "backend"),
+    "window": ("logs", "frontend", "backend"),
+    "global": ("logs", "frontend", "backend"),
+}
+CACHE_VERSION = "1"
+
+
+@dataclass
+class PipelineResult:
+    """Everything the pipeline produced for one flight.
+
+    ``solutions`` maps "frontend", "window" and "global" to their :class:`Solution`;
+    ``solver`` is the warm :class:`~mapreview.backend.solver.GlobalSolver` that re-optimizes
+    after review decisions.
+    """
+
+    paths: tuple[Path, ...]
+    config: Config
+    flight: Flight
+    frontend: FrontEnd
+    graph: PoseGraph
+    solutions: dict[str, Solution]
+    solver: Any
+    timings_s: dict[str, float] = field(default_factory=dict)
+    cached: dict[str, bool] = field(default_factory=dict)
+    log_digest: str = ""
+
+    _report: dict[str, Any] | None = field(default=None, repr=False)
+
+    @property
+    def report(self) -> dict[str, Any]:
+        """The ``report.json`` content of the pipeline's own solutions (computed once)."""
+        if self._report is None:
+            self._report = build_report(self)
+        return self._report
+
+
+@dataclass
+class ProcessResult:
+    """What ``mapreview process`` wrote."""
+
+    out_dir: Path
+    files: list[Path]
+    report: dict[str, Any]
+
+    def summary(self) -> str:
+        r = self.report
+        lines = [f"wrote {len(self.files)} files to {self.out_dir}"]
+        c = r.get("counts", {})
+        lines.append(
+            f"  keyframes {c.get('keyframes')}, trees {c.get('landmarks')}, loop candidates "
+            f"{c.get('loop_candidates')} (kept {c.get('loops_kept')})"
+        )
+        t = r.get("timings_s", {})
+        lines.append("  timings: " + ", ".join(f"{k} {v:.2f}s" for k, v in t.items()))
+        truth = r.get("truth", {})
+        for name, m in truth.get("trajectory", {}).items():
+            lines.append(f"  {name:9s} ATE {m['ate_rmse_m']:.3f} m, drift/10m {m['rpe_per_10m']:.4f}")
+        if "tree_rmse_m" in truth:
+            lines.append(f"  trees vs truth: RMSE {truth['tree_rmse_m']:.3f} m")
+        return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------------------------
+# digests and the on-disk cache
+
+
+def log_digest(paths: Sequence[Path]) -> str:
+    """Content digest of the log files: size + first and last MiB of each file (whole file when
+    small), so that it is cheap for large logs and changes when a file is rewritten."""
+    h = hashlib.blake2b(digest_size=12)
+    for path in sorted(_expand(paths)):
+        size = path.stat().st_size
+        h.update(f"{path.name}:{size}".encode())
+        with open(path, "rb") as f:
+            h.update(f.read(1 << 20))
+            if size > 2 << 20:
+                f.seek(-(1 << 20), os.SEEK_END)
+                h.update(f.read())
+    return h.hexdigest()
+
+
+def _expand(paths: Sequence[Path]) -> list[Path]:
+    out: list[Path] = []
+    for p in paths:
+        p = Path(p)
+        if p.is_dir():
+            out.extend(sorted(q for q in p.iterdir() if q.is_file()))
+        elif p.exists():
+            out.append(p)
+    return out
+
+
+def default_cache_dir() -> Path:
+    base = os.environ.get("MAPREVIEW_CACHE") or os.path.join(
+        os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "mapreview"
+    )
+    return Path(base)
+
+
+class StageCache:
+    """Pickled stage results under ``root/<log digest>/<stage>-<config digest>.pkl``.
+
+    A damaged or foreign cache entry is ignored (and recomputed), never an error."""
+
+    def __init__(self, root: Path, log_key: str, config: Config, enabled: bool = True) -> None:
+        self.dir = Path(root) / log_key
+        self.config = config
+        self.enabled = enabled
+
+    def _path(self, stage: str) -> Path:
+        return self.dir / f"{stage}-{CACHE_VERSION}-{self.config.digest(*STAGES[stage])}.pkl"
+
+    def load(self, stage: str) -> Any | None:
+        if not self.enabled:
+            return None
+        path = self._path(stage)
+        try:
+            with open(path, "rb") as f:
+                return pickle.load(f)
+        except FileNotFoundError:
+            return None
+        except Exception as exc:  # a damaged cache must never stop a review
+            log.warning("ignoring damaged cache entry %s (%s)", path, exc)
+            return None
+
+    def save(self, stage: str, value: Any) -> None:
+        if not self.enabled:
+            return
+        try:
+            self.dir.mkdir(parents=True, exist_ok=True)
+            path = self._path(stage)
+            tmp = path.with_suffix(".tmp")
+            with open(tmp, "wb") as f:
+                pickle.dump(value, f, protocol=pickle.HIGHEST_PROTOCOL)
+            os.replace(tmp, path)
+        except OSError as exc:
+            log.warning("cannot write cache %s (%s); continuing without it", self.dir, exc)
+
+
+# --------------------------------------------------------------------------------------------
+# the pipeline
+
+
+def run(
+    paths: str | Path | Sequence[str | Path],
+    config: Config | None = None,
+    *,
+    progress: Progress | None = None,
+    use_cache: bool = True,
+    cache_dir: Path | None = None,
+) -> PipelineResult:
+    """Read the log and run every stage; each stage's result comes from the cache when the log
+    and the settings it depends on are unchanged."""
+    from mapreview.backend import build_graph
+    from mapreview.backend.solver import GlobalSolver, frontend_solution, solve_window
+    from mapreview.frontend import run_frontend
+    from mapreview.logs import open_flight
+
+    config = config or Config()
+    path_list = [Path(paths)] if isinstance(paths, (str, Path)) else [Path(p) for p in paths]
+    report = progress or (lambda stage, fraction: None)
+
+    report("read", 0.0)
+    key = log_digest(path_list) if _expand(path_list) else "missing"
+    cache = StageCache(cache_dir or default_cache_dir(), key, config, enabled=use_cache)
+    timings: dict[str, float] = {}
+    cached: dict[str, bool] = {}
+
+    def stage(name: str, compute: Callable[[], Any]) -> Any:
+        report(name, 0.0)
+        t0 = time.perf_counter()
+        value = cache.load(name)
+        cached[name] = value is not None
+        if value is None:
+            value = compute()
+            cache.save(name, value)
+        timings[name] = time.perf_counter() - t0
+        report(name, 1.0)
+        log.info("%s: %.2f s%s", name, timings[name], " (cached)" if cached[name] else "")
+        return value
+
+    flight = stage("read", lambda: open_flight(path_list, config.logs))
+    frontend = stage("frontend", lambda: run_frontend(flight, config.frontend))
+    graph = stage("graph", lambda: build_graph(frontend, config.backend))
+    window = stage("window", lambda: solve_window(graph, config.backend))
+    solver = GlobalSolver(graph, config.backend)
+    global_ = stage("global", lambda: solver.solve())
+    return PipelineResult(
+        paths=tuple(path_list),
+        config=config,
+        flight=flight,
+        frontend=frontend,
+        graph=graph,
+        solutions={"frontend": frontend_solution(graph), "window": window, "global": global_},
+        solver=solver,
+        timings_s=timings,
+        cached=cached,
+        log_digest=key,
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# the report and the output contract
+
+
+def loop_rows(graph: PoseGraph, solution: Solution, decisions: dict[int, Any] | None = None) -> list[dict]:
+    """One row per loop candidate as ``loop_closures.csv`` and the HTML report list them."""
+    decisions = decisions or {}
+    rows = []
+    for c, loop in enumerate(graph.loops):
+        rows.append(
+            {
+                "id": loop.id,
+                "from_t": loop.stamp_i_ns * 1e-9,
+                "to_t": loop.stamp_j_ns * 1e-9,
+                "dx": float(loop.rel_pose[0]),
+                "dy": float(loop.rel_pose[1]),
+                "dyaw": float(loop.rel_pose[2]),
+                "inliers": int(loop.inliers),
+                "rmse": float(loop.rmse_m),
+                "gnc_weight": float(solution.loop_weight[c]) if len(solution.loop_weight) else float("nan"),
+                "status": str(getattr(solution.loop_status[c], "value", solution.loop_status[c]))
+                if len(solution.loop_status)
+                else "",
+                "decision": str(getattr(decisions.get(loop.id), "value", decisions.get(loop.id) or "undecided")),
+                "residual": float(solution.loop_residual[c]) if len(solution.loop_residual) else float("nan"),
+                "odom_disagreement_m": float(np.hypot(*loop.odom_disagreement[:2])),
+            }
+        )
+    return rows
+
+
+def build_report(result: PipelineResult, solution: Solution | None = None) -> dict[str, Any]:
+    from mapreview.maps import map_quality, project_scans, tree_inventory, truth_errors
+
+    flight, fe, graph = result.flight, result.frontend, result.graph
+    sols = dict(result.solutions)
+    if solution is not None:
+        sols["reviewed"] = solution
+    final = sols.get("reviewed", sols["global"])
+    quality = {}
+    for name, sol in sols.items():
+        cloud = project_scans(flight, fe, sol.poses, trajectory=name, config=result.config.maps)
+        inv = tree_inventory(graph, sol, cloud)
+        quality[name] = _jsonable(map_quality(cloud, inv))
+    report: dict[str, Any] = {
+        "logs": [str(p) for p in result.paths],
+        "duration_s": flight.duration_s,
+        "counts": {
+            "scans": len(flight.scan),
+            "keyframes": len(fe),
+            "landmarks": int(graph.landmark_xy.shape[0]),
+            "observations": int(graph.obs_pose.shape[0]),
+            "loop_candidates": len(graph.loops),
+            "loops_kept": int(sum(str(getattr(s, "value", s)) in ("accepted", "undecided-kept") for s in final.loop_status)),
+            "matchers": {str(k): int(v) for k, v in zip(*np.unique(fe.matcher.astype(str), return_counts=True))},
+        },
+        "timings_s": dict(result.timings_s),
+        "cached": dict(result.cached),
+        "optimizer": {
+            name: {"initial_error": sol.initial_error, "final_error": sol.final_error, "iterations": sol.iterations, "time_s": sol.time_s}
+            for name, sol in sols.items()
+        },
+        "quality": quality,
+        "validation": {
+            "ok": flight.report.ok,
+            "skipped_messages": flight.report.skipped_messages,
+            "issues": [
+                {"severity": i.severity.value, "stream": i.stream, "kind": i.kind, "message": i.message, "count": i.count}
+                for i in flight.report.issues
+            ],
+        },
+    }
+    if flight.truth is not None and len(flight.truth):
+        truth = {"trajectory": {}}
+        for name, sol in sols.items():
+            errs = truth_errors(flight, fe, graph, sol)
+            truth["trajectory"][name] = _jsonable(errs.get("trajectory", errs))
+            if name == ("reviewed" if "reviewed" in sols else "global") and "tree_rmse_m" in errs:
+                truth["tree_rmse_m"] = float(errs["tree_rmse_m"])
+        report["truth"] = truth
+    return _jsonable(report)
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, float) and not np.isfinite(value):
+        return None
+    return value
+
+
+CONTRACT_FORMATS = ("ply", "pgm", "trees-csv", "tum")
+
+
+def write_outputs(
+    result: PipelineResult,
+    out_dir: str | Path,
+    *,
+    solution: Solution | None = None,
+    decisions: dict[int, Any] | None = None,
+) -> list[Path]:
+    """Write the output contract of DESIGN.md into ``out_dir``; ``solution`` (e.g. the reviewed
+    state) replaces the global one for the map, trees, loop list and graph."""
+    from mapreview.backend.g2o import write_g2o
+    from mapreview.maps import export_maps
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    final = solution or result.solutions["global"]
+    sols = dict(result.solutions)
+    sols["global"] = final
+    files = export_maps(
+        out,
+        flight=result.flight,
+        frontend=result.frontend,
+        graph=result.graph,
+        solutions=sols,
+        formats=CONTRACT_FORMATS,
+        config=result.config.maps,
+        trajectory="global",
+    )
+    rows = loop_rows(result.graph, final, decisions)
+    files.append(_write_loop_csv(out / "loop_closures.csv", rows))
+    g2o_path = out / "graph.g2o"
+    write_g2o(g2o_path, result.graph, final)
+    files.append(g2o_path)
+    report = build_report(result, solution)
+    (out / "report.json").write_text(json.dumps(report, indent=2))
+    files.append(out / "report.json")
+    result.config.dump(out / "config.yaml")
+    files.append(out / "config.yaml")
+    return files
+
+
+LOOP_COLUMNS = ("id", "from_t", "to_t", "dx", "dy", "dyaw", "inliers", "rmse", "gnc_weight", "status")
+
+
+def _write_loop_csv(path: Path, rows: list[dict]) -> Path:
+    import csv
+
+    extra = [k for k in (rows[0] if rows else {}) if k not in LOOP_COLUMNS]
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=[*LOOP_COLUMNS, *extra])
+        writer.writeheader()
+        writer.writerows(rows)
+    return path
+
+
+def process(
+    paths: str | Path | Sequence[str | Path],
+    config: Config | None = None,
+    *,
+    out_dir: str | Path,
+    progress: bool = False,
+    use_cache: bool = True,
+) -> ProcessResult:
+    """``mapreview process``: run the pipeline and write the output contract."""
+    config = config or Config()
+    out = Path(out_dir)
+    bar = _ProgressBar() if progress else None
+    result = run(paths, config, progress=bar, use_cache=use_cache, cache_dir=out / ".cache")
+    if bar:
+        bar("write", 0.0)
+    t0 = time.perf_counter()
+    files = write_outputs(result, out)
+    result.timings_s["write"] = time.perf_counter() - t0
+    if bar:
+        bar.close()
+    report = json.loads((out / "report.json").read_text())
+    report["timings_s"] = dict(result.timings_s)
+    (out / "report.json").write_text(json.dumps(report, indent=2))
+    return ProcessResult(out_dir=out, files=files, report=report)
+
+
+class _ProgressBar:
+    """A tqdm bar over the stages, on stderr."""
+
+    def __init__(self) -> None:
+        from tqdm import tqdm
+
+        self.names = [*STAGES, "write"]
+        self.bar = tqdm(total=len(self.names), unit="stage", leave=False)
+
+    def __call__(self, stage: str, fraction: float) -> None:
+        self.bar.set_description(stage)
+        if fraction >= 1.0:
+            self.bar.update(1)
+
+    def close(self) -> None:
+        self.bar.close()
