@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from mapreview.config import Config
-from mapreview.types import FrontEnd, Flight, PoseGraph, Solution
+from mapreview.types import Flight, FrontEnd, PoseGraph, Solution
 
 log = logging.getLogger(__name__)
 
@@ -289,7 +289,7 @@ def build_report(result: PipelineResult, solution: Solution | None = None) -> di
             "observations": int(graph.obs_pose.shape[0]),
             "loop_candidates": len(graph.loops),
             "loops_kept": int(sum(str(getattr(s, "value", s)) in ("accepted", "undecided-kept") for s in final.loop_status)),
-            "matchers": {str(k): int(v) for k, v in zip(*np.unique(fe.matcher.astype(str), return_counts=True))},
+            "matchers": {str(k): int(v) for k, v in zip(*np.unique(fe.matcher.astype(str), return_counts=True), strict=False)},
         },
         "timings_s": dict(result.timings_s),
         "cached": dict(result.cached),
