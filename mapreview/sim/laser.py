@@ -1,0 +1,250 @@
+"""Analytic 2D ray casting for the simulated laser scanner.
+
+All functions work in one plane (the world's x-y plane, ENU) and are vectorised over beams and
+objects with NumPy; there is no Python loop per beam. A beam ``b`` leaves ``origin_xy`` in the
+direction ``yaw_rad + angles_rad[b]`` (counter-clockwise from the world x axis, radians).
+Ranges are metres; a beam that hits nothing within ``max_range_m`` reads ``+inf`` (REP-117).
+
+Objects:
+
+* circles (tree stems, poles): ``centres_xy`` ``(K, 2)``, ``radii_m`` ``(K,)``;
+* line segments (walls, sides of square pillars): ``p0`` ``(M, 2)``, ``p1`` ``(M, 2)``;
+* polygons (branch clusters, bushes): a list of ``(V_i, 2)`` vertex rings, closed implicitly.
+
+:class:`Scene` holds a fixed set of objects with a SciPy KD-tree over the circles so that a scan
+only looks at the circles within range.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+# Beams x objects evaluated at once; keeps the temporary arrays to a few tens of MB.
+_CHUNK_ELEMENTS = 2_000_000
+
+
+def _directions(yaw_rad: float, angles_rad: np.ndarray) -> np.ndarray:
+    a = float(yaw_rad) + np.asarray(angles_rad, dtype=np.float64)
+    return np.column_stack([np.cos(a), np.sin(a)])
+
+
+def raycast_circles(
+    origin_xy: np.ndarray,
+    yaw_rad: float,
+    angles_rad: np.ndarray,
+    centres_xy: np.ndarray,
+    radii_m: np.ndarray,
+    max_range_m: float,
+    *,
+    return_index: bool = False,
+) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+    """Range of each beam to the nearest circle.
+
+    ``origin_xy`` ``(2,)`` m, ``yaw_rad`` heading of the scanner's x axis in the world,
+    ``angles_rad`` ``(B,)`` beam angles in the scanner frame, ``centres_xy`` ``(K, 2)`` m,
+    ``radii_m`` ``(K,)`` m. Returns ``(B,)`` float64 ranges, ``+inf`` where no circle is hit
+    within ``max_range_m``; a beam starting inside a circle reads 0. With ``return_index`` also
+    the ``(B,)`` index of the circle hit (-1 for none).
+
+    The ray ``o + t d`` (unit ``d``) meets the circle ``|p - c| = r`` at
+    ``t = d·f ± sqrt((d·f)² - |f|² + r²)`` with ``f = c - o``; the smaller non-negative root wins.
+    """
+    o = np.asarray(origin_xy, dtype=np.float64).reshape(2)
+    d = _directions(yaw_rad, angles_rad)
+    n_beams = d.shape[0]
+    centres = np.asarray(centres_xy, dtype=np.float64).reshape(-1, 2)
+    radii = np.asarray(radii_m, dtype=np.float64).reshape(-1)
+    best = np.full(n_beams, np.inf)
+    best_idx = np.full(n_beams, -1, dtype=np.int64)
+    if centres.shape[0] and n_beams:
+        f = centres - o
+        dist2 = np.einsum("ij,ij->i", f, f)
+        # Bounding test: only circles whose nearest point is within range can be hit.
+        near = np.flatnonzero(np.sqrt(dist2) - radii <= max_range_m)
+        step = max(1, _CHUNK_ELEMENTS // max(n_beams, 1))
+        for start in range(0, near.size, step):
+            idx = near[start : start + step]
+            fk, rk2, c2 = f[idx], radii[idx] ** 2, dist2[idx]
+            b = d @ fk.T  # (B, k): projection of the centre on each beam
+            disc = b * b - c2 + rk2
+            with np.errstate(invalid="ignore"):
+                root = np.sqrt(disc)
+            t = b - root
+            inside = c2 < rk2
+            t = np.where(inside[None, :], 0.0, t)
+            t = np.where((disc >= 0.0) & (t >= 0.0), t, np.inf)
+            j = np.argmin(t, axis=1)
+            tj = t[np.arange(n_beams), j]
+            better = tj < best
+            best[better] = tj[better]
+            best_idx[better] = idx[j[better]]
+    miss = best > max_range_m
+    best[miss] = np.inf
+    best_idx[miss] = -1
+    return (best, best_idx) if return_index else best
+
+
+def raycast_segments(
+    origin_xy: np.ndarray,
+    yaw_rad: float,
+    angles_rad: np.ndarray,
+    p0_xy: np.ndarray,
+    p1_xy: np.ndarray,
+    max_range_m: float,
+    *,
+    return_index: bool = False,
+) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+    """Range of each beam to the nearest line segment ``p0_xy[m]``–``p1_xy[m]`` (``(M, 2)`` m).
+
+    Same conventions as :func:`raycast_circles`. Solves ``o + t d = p0 + u e`` with
+    ``e = p1 - p0``: ``t = (q × e) / (d × e)``, ``u = (q × d) / (d × e)``, ``q = p0 - o``; a hit
+    needs ``t ≥ 0`` and ``0 ≤ u ≤ 1``. Beams parallel to a segment do not hit it.
+    """
+    o = np.asarray(origin_xy, dtype=np.float64).reshape(2)
+    d = _directions(yaw_rad, angles_rad)
+    n_beams = d.shape[0]
+    p0 = np.asarray(p0_xy, dtype=np.float64).reshape(-1, 2)
+    p1 = np.asarray(p1_xy, dtype=np.float64).reshape(-1, 2)
+    best = np.full(n_beams, np.inf)
+    best_idx = np.full(n_beams, -1, dtype=np.int64)
+    if p0.shape[0] and n_beams:
+        e = p1 - p0
+        q = p0 - o
+        # Bounding test: distance from the origin to the segment must be within range.
+        u0 = np.clip(-np.einsum("ij,ij->i", q, e) / np.maximum(np.einsum("ij,ij->i", e, e), 1e-300), 0, 1)
+        nearest = q + u0[:, None] * e
+        near = np.flatnonzero(np.hypot(nearest[:, 0], nearest[:, 1]) <= max_range_m)
+        step = max(1, _CHUNK_ELEMENTS // max(n_beams, 1))
+        for start in range(0, near.size, step):
+            idx = near[start : start + step]
+            ek, qk = e[idx], q[idx]
+            denom = d[:, :1] * ek[None, :, 1] - d[:, 1:] * ek[None, :, 0]  # d × e, (B, k)
+            q_x_e = qk[:, 0] * ek[:, 1] - qk[:, 1] * ek[:, 0]  # (k,)
+            q_x_d = qk[None, :, 0] * d[:, 1:] - qk[None, :, 1] * d[:, :1]  # (B, k)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                t = q_x_e[None, :] / denom
+                u = q_x_d / denom
+            ok = (np.abs(denom) > 1e-12) & (t >= 0.0) & (u >= 0.0) & (u <= 1.0)
+            t = np.where(ok, t, np.inf)
+            j = np.argmin(t, axis=1)
+            tj = t[np.arange(n_beams), j]
+            better = tj < best
+            best[better] = tj[better]
+            best_idx[better] = idx[j[better]]
+    miss = best > max_range_m
+    best[miss] = np.inf
+    best_idx[miss] = -1
+    return (best, best_idx) if return_index else best
+
+
+def polygons_to_segments(polygons: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Edges of closed vertex rings: ``(p0 (M, 2), p1 (M, 2), polygon_index (M,))``."""
+    p0s, p1s, owners = [], [], []
+    for i, ring in enumerate(polygons):
+        ring = np.asarray(ring, dtype=np.float64).reshape(-1, 2)
+        if ring.shape[0] < 2:
+            continue
+        p0s.append(ring)
+        p1s.append(np.roll(ring, -1, axis=0))
+        owners.append(np.full(ring.shape[0], i, dtype=np.int64))
+    if not p0s:
+        empty = np.zeros((0, 2))
+        return empty, empty.copy(), np.zeros(0, dtype=np.int64)
+    return np.concatenate(p0s), np.concatenate(p1s), np.concatenate(owners)
+
+
+def raycast_polygons(
+    origin_xy: np.ndarray,
+    yaw_rad: float,
+    angles_rad: np.ndarray,
+    polygons: Sequence[np.ndarray],
+    max_range_m: float,
+    *,
+    return_index: bool = False,
+) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+    """Range of each beam to the nearest polygon edge; ``polygons`` is a list of ``(V_i, 2)``
+    vertex rings in metres. Same conventions as :func:`raycast_circles`; the index returned is
+    the polygon's."""
+    p0, p1, owner = polygons_to_segments(polygons)
+    ranges, seg = raycast_segments(origin_xy, yaw_rad, angles_rad, p0, p1, max_range_m, return_index=True)
+    if not return_index:
+        return ranges
+    return ranges, np.where(seg >= 0, owner[np.maximum(seg, 0)] if owner.size else -1, -1)
+
+
+class Scene:
+    """A fixed 2D world of circles, segments and polygons, cast against together.
+
+    ``cast`` returns the nearest hit over all objects and an object label per beam:
+    ``("circle", i)`` as ``i``, segments as ``n_circles + m``, polygons as
+    ``n_circles + n_segments + p``; -1 for no hit. A KD-tree over the circle centres limits each
+    scan to the circles within range.
+    """
+
+    def __init__(
+        self,
+        centres_xy: np.ndarray | None = None,
+        radii_m: np.ndarray | None = None,
+        segments: tuple[np.ndarray, np.ndarray] | None = None,
+        polygons: Sequence[np.ndarray] = (),
+    ) -> None:
+        self.centres_xy = np.zeros((0, 2)) if centres_xy is None else np.asarray(centres_xy, float).reshape(-1, 2)
+        self.radii_m = np.zeros(0) if radii_m is None else np.asarray(radii_m, float).reshape(-1)
+        if segments is None:
+            self.seg_p0, self.seg_p1 = np.zeros((0, 2)), np.zeros((0, 2))
+        else:
+            self.seg_p0 = np.asarray(segments[0], float).reshape(-1, 2)
+            self.seg_p1 = np.asarray(segments[1], float).reshape(-1, 2)
+        self.polygons = [np.asarray(p, float).reshape(-1, 2) for p in polygons]
+        self._poly_p0, self._poly_p1, self._poly_owner = polygons_to_segments(self.polygons)
+        self._tree = cKDTree(self.centres_xy) if len(self.centres_xy) else None
+        self._max_radius = float(self.radii_m.max()) if self.radii_m.size else 0.0
+
+    @property
+    def n_circles(self) -> int:
+        return int(self.centres_xy.shape[0])
+
+    @property
+    def n_segments(self) -> int:
+        return int(self.seg_p0.shape[0])
+
+    def cast(
+        self,
+        origin_xy: np.ndarray,
+        yaw_rad: float,
+        angles_rad: np.ndarray,
+        max_range_m: float,
+        *,
+        extra_circles: tuple[np.ndarray, np.ndarray] | None = None,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """``(ranges (B,) m, label (B,))`` for one scan; ``extra_circles`` are moving objects
+        ``(centres (J, 2), radii (J,))`` labelled after every fixed object."""
+        o = np.asarray(origin_xy, float).reshape(2)
+        n_beams = np.asarray(angles_rad).shape[0]
+        best = np.full(n_beams, np.inf)
+        label = np.full(n_beams, -1, dtype=np.int64)
+
+        def merge(r: np.ndarray, i: np.ndarray, offset: int) -> None:
+            better = r < best
+            best[better] = r[better]
+            label[better] = i[better] + offset
+
+        if self._tree is not None:
+            near = np.asarray(self._tree.query_ball_point(o, max_range_m + self._max_radius), dtype=np.int64)
+            near.sort()  # deterministic order, ties resolved the same way every run
+            if near.size:
+                r, i = raycast_circles(o, yaw_rad, angles_rad, self.centres_xy[near], self.radii_m[near], max_range_m, return_index=True)
+                merge(r, np.where(i >= 0, near[np.maximum(i, 0)], -1), 0)
+        if self.n_segments:
+            r, i = raycast_segments(o, yaw_rad, angles_rad, self.seg_p0, self.seg_p1, max_range_m, return_index=True)
+            merge(r, i, self.n_circles)
+        if self._poly_p0.shape[0]:
+            r, i = raycast_segments(o, yaw_rad, angles_rad, self._poly_p0, self._poly_p1, max_range_m, return_index=True)
+            merge(r, np.where(i >= 0, self._poly_owner[np.maximum(i, 0)], -1), self.n_circles + self.n_segments)
+        if extra_circles is not None and len(extra_circles[0]):
+            r, i = raycast_circles(o, yaw_rad, angles_rad, extra_circles[0], extra_circles[1], max_range_m, return_index=True)
+            merge(r, i, self.n_circles + self.n_segments + len(self.polygons))
+        return best, label
