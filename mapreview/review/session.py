@@ -1,0 +1,349 @@
+"""The review session: decisions on loop closures, undo/redo, history and re-optimization.
+
+A :class:`ReviewSession` ties one pose graph and its solver to a :class:`ReviewStore`. Every
+decision is written to the store first (the acknowledgement), then the in-memory state follows
+and the graph is re-optimized with the solver's warm start on a worker thread, so the caller
+(a GUI callback) returns at once. Listeners registered with :meth:`ReviewSession.on_change`
+hear about new decisions and new solutions; the web app redraws from them, so every browser
+shows the same state. All public methods are thread-safe.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from mapreview.errors import MapReviewError, ReviewError
+from mapreview.review.store import ReviewEvent, ReviewStore, StampKey, match_keys
+from mapreview.types import Decision, LoopCandidate, PoseGraph, Solution
+
+log = logging.getLogger(__name__)
+
+Listener = Callable[[str], None]
+
+
+class Solver(Protocol):
+    """What the session needs of a solver: a (warm-started) solve under given decisions,
+    keyed by loop-candidate id. :class:`mapreview.backend.solver.GlobalSolver` is one."""
+
+    def solve(self, decisions: Mapping[int, Decision]) -> Solution: ...
+
+
+@dataclass(frozen=True)
+class Suspicion:
+    """Why a loop closure is worth a look: ``score`` grows with suspicion."""
+
+    loop_id: int
+    score: float
+    weight: float
+    residual: float
+    disagreement_m: float
+    disagreement_rad: float
+
+
+def suspicion(loops: tuple[LoopCandidate, ...], solution: Solution | None) -> list[Suspicion]:
+    """Loop closures sorted most suspicious first.
+
+    The score adds the robust kernel's down-weighting ``1 - w`` (twice: a closure the solver
+    already distrusts comes first), the squashed whitened residual ``r / (1 + r)`` and the
+    squashed disagreement with odometry ``d / (1 + d)`` with ``d = |dxy| + 5 m/rad · |dyaw|``.
+    Without a solution only the odometry disagreement counts."""
+    out = []
+    for idx, loop in enumerate(loops):
+        w = float(solution.loop_weight[idx]) if solution is not None and len(solution.loop_weight) > idx else 1.0
+        r = float(solution.loop_residual[idx]) if solution is not None and len(solution.loop_residual) > idx else 0.0
+        w = w if np.isfinite(w) else 0.0
+        r = r if np.isfinite(r) else 0.0
+        dis = np.asarray(loop.odom_disagreement, float)
+        dm = float(np.hypot(dis[0], dis[1]))
+        dr = float(abs(dis[2]))
+        d = dm + 5.0 * dr
+        score = 2.0 * (1.0 - w) + r / (1.0 + r) + d / (1.0 + d)
+        out.append(Suspicion(loop.id, score, w, r, dm, dr))
+    out.sort(key=lambda s: (-s.score, s.loop_id))
+    return out
+
+
+class ReviewSession:
+    """Review of one pose graph, persisted in ``store``.
+
+    ``graph.loops`` are the candidates under review; ``solver`` re-optimizes under the
+    decisions; ``solution`` is the state to show before the first re-optimization finishes
+    (e.g. the pipeline's global solution). Stored decisions are matched to the candidates by
+    keyframe stamps within ``tolerance_ns`` (a review made on a run with other settings applies
+    here). With ``background=False`` re-optimization runs inside the calling thread (tests,
+    benchmarks, batch use).
+    """
+
+    def __init__(
+        self,
+        graph: PoseGraph,
+        solver: Solver,
+        store: ReviewStore,
+        *,
+        solution: Solution | None = None,
+        tolerance_ns: int = 50_000_000,
+        background: bool = True,
+    ) -> None:
+        self.graph = graph
+        self.loops = tuple(graph.loops)
+        self.store = store
+        self._solver = solver
+        self._tolerance_ns = int(tolerance_ns)
+        self._background = background
+        self._by_id = {loop.id: idx for idx, loop in enumerate(self.loops)}
+        if len(self._by_id) != len(self.loops):
+            raise ReviewError("loop candidates have duplicate ids; the pose graph is malformed")
+        self._lock = threading.RLock()
+        self._solve_lock = threading.Lock()  # one solve at a time; solvers keep warm-start state
+        self._cond = threading.Condition(self._lock)
+        self._listeners: list[Listener] = []
+        self._decisions: dict[int, Decision] = {}
+        self._key_of: dict[int, StampKey] = {}
+        self._loop_of: dict[StampKey, int] = {}
+        self.unmatched: list[StampKey] = []
+        self._decision_version = 0
+        self._solved_version = -1
+        self._solving_version = -1
+        self._solution = solution
+        self._previous: Solution | None = None
+        self.last_error: str | None = None
+        self.last_solve_s: float = float("nan")
+        self._closed = False
+        self._refresh()
+        self._worker: threading.Thread | None = None
+        if background:
+            self._worker = threading.Thread(target=self._run_worker, name="review-reoptimize", daemon=True)
+            self._worker.start()
+        # The restored decisions (possibly none) define the state to show: solve once.
+        self._request()
+
+    # ---------------------------------------------------------------------------- state
+    @property
+    def decisions(self) -> dict[int, Decision]:
+        """``{loop id: decision}`` for the loops with an accepted/rejected decision."""
+        with self._lock:
+            return dict(self._decisions)
+
+    def decision(self, loop_id: int) -> Decision:
+        with self._lock:
+            return self._decisions.get(loop_id, Decision.UNDECIDED)
+
+    @property
+    def solution(self) -> Solution | None:
+        """The latest optimized state (of the newest decisions solved so far)."""
+        with self._lock:
+            return self._solution
+
+    @property
+    def previous_solution(self) -> Solution | None:
+        """The state before the latest re-optimization, to show what a decision changed."""
+        with self._lock:
+            return self._previous
+
+    @property
+    def up_to_date(self) -> bool:
+        """True when :attr:`solution` reflects the current decisions."""
+        with self._lock:
+            return self._solved_version == self._decision_version
+
+    @property
+    def decision_version(self) -> int:
+        with self._lock:
+            return self._decision_version
+
+    def loop(self, loop_id: int) -> LoopCandidate:
+        try:
+            return self.loops[self._by_id[loop_id]]
+        except KeyError:
+            raise ReviewError(f"no loop closure with id {loop_id}; known ids: {sorted(self._by_id)[:20]}") from None
+
+    def index(self, loop_id: int) -> int:
+        """Position of a loop id in ``graph.loops`` (and in the solution's per-loop arrays)."""
+        self.loop(loop_id)
+        return self._by_id[loop_id]
+
+    def suspicion(self) -> list[Suspicion]:
+        return suspicion(self.loops, self.solution)
+
+    def history(self, limit: int | None = None) -> list[ReviewEvent]:
+        return self.store.history(limit)
+
+    def loop_of_event(self, event: ReviewEvent) -> int | None:
+        with self._lock:
+            return self._loop_of.get(event.key)
+
+    def can_undo(self) -> bool:
+        return self.store.can_undo()
+
+    def can_redo(self) -> bool:
+        return self.store.can_redo()
+
+    def on_change(self, listener: Listener) -> None:
+        """Call ``listener(kind)`` after a change: ``"decision"`` (decisions changed, from any
+        client), ``"solution"`` (a new optimized state) or ``"error"`` (see :attr:`last_error`).
+        Listeners run on the thread that caused the change; they must not block."""
+        with self._lock:
+            self._listeners.append(listener)
+
+    # ---------------------------------------------------------------------------- decisions
+    def decide(self, loop_id: int, decision: Decision | str, *, comment: str = "", client: str = "") -> ReviewEvent:
+        """Record ``decision`` on a loop closure; returns once the store has committed it."""
+        decision = Decision(decision)
+        with self._lock:
+            key = self._key_of.get(loop_id)
+            if key is None:
+                loop = self.loop(loop_id)
+                key = (int(loop.stamp_i_ns), int(loop.stamp_j_ns))
+            event = self.store.decide(key, decision, comment=comment, client=client)
+            self._refresh()
+        self._announce()
+        return event
+
+    def accept(self, loop_id: int, **kw: str) -> ReviewEvent:
+        return self.decide(loop_id, Decision.ACCEPTED, **kw)
+
+    def reject(self, loop_id: int, **kw: str) -> ReviewEvent:
+        return self.decide(loop_id, Decision.REJECTED, **kw)
+
+    def reset(self, loop_id: int, **kw: str) -> ReviewEvent:
+        return self.decide(loop_id, Decision.UNDECIDED, **kw)
+
+    def undo(self, *, client: str = "") -> ReviewEvent | None:
+        """Revert the newest decision (of any client); ``None`` when there is nothing to undo."""
+        with self._lock:
+            event = self.store.undo(client=client)
+            if event is not None:
+                self._refresh()
+        if event is not None:
+            self._announce()
+        return event
+
+    def redo(self, *, client: str = "") -> ReviewEvent | None:
+        with self._lock:
+            event = self.store.redo(client=client)
+            if event is not None:
+                self._refresh()
+        if event is not None:
+            self._announce()
+        return event
+
+    def _announce(self) -> None:
+        # Outside the lock: listeners may take GUI locks of their own.
+        self._notify("decision")
+        self._request()
+
+    def _refresh(self) -> None:
+        """Re-read the decisions from the store (another process may share it) and match
+        their stamp keys to this run's candidates."""
+        stored = self.store.decisions()
+        # Each loop is reviewed under the key it matched, so a review carried over from
+        # another run keeps writing the same rows.
+        matched = match_keys(stored, self.loops, tolerance_ns=self._tolerance_ns)
+        decisions = {lid: stored[k].decision for k, lid in matched.items() if stored[k].decision is not Decision.UNDECIDED}
+        with self._lock:
+            changed = decisions != self._decisions
+            self._decisions = decisions
+            self._key_of = {lid: k for k, lid in matched.items()}
+            self._loop_of = dict(matched)
+            for loop in self.loops:
+                self._loop_of.setdefault((int(loop.stamp_i_ns), int(loop.stamp_j_ns)), loop.id)
+            self.unmatched = [k for k in stored if k not in matched]
+            if changed:
+                self._decision_version += 1
+
+    # ---------------------------------------------------------------------------- optimization
+    def _request(self) -> None:
+        if self._background:
+            with self._cond:
+                self._cond.notify_all()
+        else:
+            self._solve_once()
+
+    def reoptimize(self) -> Solution | None:
+        """Solve now, in this thread, if the solution is behind the decisions."""
+        self._solve_once()
+        return self.solution
+
+    def wait_idle(self, timeout_s: float = 30.0) -> bool:
+        """Block until the solution reflects the current decisions (or ``timeout_s``)."""
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while self._solved_version != self._decision_version:
+                left = deadline - time.monotonic()
+                if left <= 0 or self._closed:
+                    return False
+                self._cond.wait(min(left, 0.1))
+        return True
+
+    def _solve_once(self) -> bool:
+        with self._solve_lock:
+            with self._lock:
+                version = self._decision_version
+                if version == self._solved_version:
+                    return False
+                decisions = dict(self._decisions)
+                self._solving_version = version
+            t0 = time.perf_counter()
+            try:
+                solution = self._solver.solve(decisions)
+            except MapReviewError as exc:
+                log.warning("re-optimization failed: %s", exc)
+                with self._cond:
+                    self.last_error = str(exc)
+                    self._solved_version = version  # the failure is this version's answer
+                    self._solving_version = -1
+                    self._cond.notify_all()
+                self._notify("error")
+                return False
+            dt = time.perf_counter() - t0
+            with self._cond:
+                self._previous, self._solution = self._solution, solution
+                self._solved_version = version
+                self._solving_version = -1
+                self.last_solve_s = dt
+                self.last_error = None
+                self._cond.notify_all()
+        log.debug("re-optimized %d decisions in %.3f s", len(decisions), dt)
+        self._notify("solution")
+        return True
+
+    def _run_worker(self) -> None:
+        while True:
+            with self._cond:
+                while not self._closed and self._solved_version == self._decision_version:
+                    self._cond.wait()
+                if self._closed:
+                    return
+            try:
+                self._solve_once()
+            except Exception:  # keep the worker alive: the page shows the error
+                log.exception("re-optimization crashed")
+                with self._cond:
+                    self.last_error = "re-optimization crashed; see the server log"
+                    self._solved_version = self._decision_version
+                    self._cond.notify_all()
+                self._notify("error")
+
+    def _notify(self, kind: str) -> None:
+        with self._lock:
+            listeners = list(self._listeners)
+        for listener in listeners:
+            try:
+                listener(kind)
+            except Exception:  # a broken view must not break the review
+                log.exception("review listener failed on %s", kind)
+
+    def close(self) -> None:
+        """Stop the worker thread (the store stays open; its owner closes it)."""
+        with self._cond:
+            self._closed = True
+            self._cond.notify_all()
+        if self._worker is not None and self._worker is not threading.current_thread():
+            self._worker.join(timeout=10.0)
