@@ -60,3 +60,18 @@ def test_scene_combines_objects_and_matches_direct_cast():
         raycast_segments(np.array([0.3, 0.1]), 0.7, angles, np.array([[-25.0, 25.0]]), np.array([[25.0, 25.0]]), 30.0),
     )
     np.testing.assert_array_equal(r_scene, r_direct)
+
+
+def test_height_bands_let_a_tilted_beam_pass_over_a_bush():
+    # Bush 0..1 m high, 5 m ahead; the beam starts at 1.5 m and descends 0.05 m per metre:
+    # at the bush it is at 1.25 m (passes over), at 12 m (a stem) it is at 0.9 m.
+    square = np.array([[5.0, -0.5], [6.0, -0.5], [6.0, 0.5], [5.0, 0.5]])
+    bands = np.array([[0.0, 1.0]])
+    slope = np.array([-0.05])
+    r = raycast_polygons(np.zeros(2), 0.0, np.zeros(1), [square], 30.0, z_bands_m=bands, beam_z0_m=1.5, beam_dz_per_m=slope)
+    assert np.isinf(r[0])
+    r_steep = raycast_polygons(np.zeros(2), 0.0, np.zeros(1), [square], 30.0, z_bands_m=bands, beam_z0_m=1.5, beam_dz_per_m=np.array([-0.2]))
+    assert r_steep[0] == 5.0
+    scene = Scene(np.array([[12.0, 0.0]]), np.array([0.2]), polygons=[square], polygon_bands_m=bands)
+    rs, label = scene.cast(np.zeros(2), 0.0, np.zeros(1), 30.0, beam_z0_m=1.5, beam_dz_per_m=slope)
+    assert abs(rs[0] - 11.8) < 1e-12 and label[0] == 0

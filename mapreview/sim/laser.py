@@ -31,6 +31,22 @@ def _directions(yaw_rad: float, angles_rad: np.ndarray) -> np.ndarray:
     return np.column_stack([np.cos(a), np.sin(a)])
 
 
+def _in_band(
+    t: np.ndarray,
+    idx: np.ndarray,
+    z_bands_m: np.ndarray,
+    beam_z0_m: float,
+    beam_dz_per_m: np.ndarray | None,
+    n_beams: int,
+) -> np.ndarray:
+    """``(B, k)`` mask: the beam's height at distance ``t`` lies in object ``idx``'s band."""
+    bands = np.asarray(z_bands_m, dtype=np.float64).reshape(-1, 2)[idx]
+    slope = np.zeros(n_beams) if beam_dz_per_m is None else np.asarray(beam_dz_per_m, float).reshape(n_beams)
+    with np.errstate(invalid="ignore"):
+        z = beam_z0_m + np.where(np.isfinite(t), t, 0.0) * slope[:, None]
+    return (z >= bands[None, :, 0]) & (z <= bands[None, :, 1])
+
+
 def raycast_circles(
     origin_xy: np.ndarray,
     yaw_rad: float,
@@ -40,6 +56,9 @@ def raycast_circles(
     max_range_m: float,
     *,
     return_index: bool = False,
+    z_bands_m: np.ndarray | None = None,
+    beam_z0_m: float = 0.0,
+    beam_dz_per_m: np.ndarray | None = None,
 ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
     """Range of each beam to the nearest circle.
 
@@ -48,6 +67,11 @@ def raycast_circles(
     ``radii_m`` ``(K,)`` m. Returns ``(B,)`` float64 ranges, ``+inf`` where no circle is hit
     within ``max_range_m``; a beam starting inside a circle reads 0. With ``return_index`` also
     the ``(B,)`` index of the circle hit (-1 for none).
+
+    Height bands (for objects that do not span every height): with ``z_bands_m`` ``(K, 2)``
+    ``[z_low, z_high]`` m per object, a hit at horizontal distance ``t`` counts only if the beam's
+    height there, ``beam_z0_m + t * beam_dz_per_m[b]``, lies inside the band (a tilted scan plane
+    passes over bushes and under branches).
 
     The ray ``o + t d`` (unit ``d``) meets the circle ``|p - c| = r`` at
     ``t = d·f ± sqrt((d·f)² - |f|² + r²)`` with ``f = c - o``; the smaller non-negative root wins.
@@ -75,7 +99,10 @@ def raycast_circles(
             t = b - root
             inside = c2 < rk2
             t = np.where(inside[None, :], 0.0, t)
-            t = np.where((disc >= 0.0) & (t >= 0.0), t, np.inf)
+            ok = (disc >= 0.0) & (t >= 0.0)
+            if z_bands_m is not None:
+                ok &= _in_band(t, idx, z_bands_m, beam_z0_m, beam_dz_per_m, n_beams)
+            t = np.where(ok, t, np.inf)
             j = np.argmin(t, axis=1)
             tj = t[np.arange(n_beams), j]
             better = tj < best
@@ -96,12 +123,16 @@ def raycast_segments(
     max_range_m: float,
     *,
     return_index: bool = False,
+    z_bands_m: np.ndarray | None = None,
+    beam_z0_m: float = 0.0,
+    beam_dz_per_m: np.ndarray | None = None,
 ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
     """Range of each beam to the nearest line segment ``p0_xy[m]``–``p1_xy[m]`` (``(M, 2)`` m).
 
     Same conventions as :func:`raycast_circles`. Solves ``o + t d = p0 + u e`` with
     ``e = p1 - p0``: ``t = (q × e) / (d × e)``, ``u = (q × d) / (d × e)``, ``q = p0 - o``; a hit
-    needs ``t ≥ 0`` and ``0 ≤ u ≤ 1``. Beams parallel to a segment do not hit it.
+    needs ``t ≥ 0`` and ``0 ≤ u ≤ 1``. Beams parallel to a segment do not hit it. Segments are
+    vertical faces; ``z_bands_m`` ``(M, 2)`` limits their height as in :func:`raycast_circles`.
     """
     o = np.asarray(origin_xy, dtype=np.float64).reshape(2)
     d = _directions(yaw_rad, angles_rad)
@@ -128,6 +159,8 @@ def raycast_segments(
                 t = q_x_e[None, :] / denom
                 u = q_x_d / denom
             ok = (np.abs(denom) > 1e-12) & (t >= 0.0) & (u >= 0.0) & (u <= 1.0)
+            if z_bands_m is not None:
+                ok &= _in_band(t, idx, z_bands_m, beam_z0_m, beam_dz_per_m, n_beams)
             t = np.where(ok, t, np.inf)
             j = np.argmin(t, axis=1)
             tj = t[np.arange(n_beams), j]
@@ -164,24 +197,32 @@ def raycast_polygons(
     max_range_m: float,
     *,
     return_index: bool = False,
+    z_bands_m: np.ndarray | None = None,
+    beam_z0_m: float = 0.0,
+    beam_dz_per_m: np.ndarray | None = None,
 ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
     """Range of each beam to the nearest polygon edge; ``polygons`` is a list of ``(V_i, 2)``
-    vertex rings in metres. Same conventions as :func:`raycast_circles`; the index returned is
-    the polygon's."""
+    vertex rings in metres (vertical prisms, optionally limited to ``z_bands_m`` ``(P, 2)``).
+    Same conventions as :func:`raycast_circles`; the index returned is the polygon's."""
     p0, p1, owner = polygons_to_segments(polygons)
-    ranges, seg = raycast_segments(origin_xy, yaw_rad, angles_rad, p0, p1, max_range_m, return_index=True)
+    bands = None if z_bands_m is None else np.asarray(z_bands_m, float).reshape(-1, 2)[owner]
+    ranges, seg = raycast_segments(
+        origin_xy, yaw_rad, angles_rad, p0, p1, max_range_m, return_index=True,
+        z_bands_m=bands, beam_z0_m=beam_z0_m, beam_dz_per_m=beam_dz_per_m,
+    )
     if not return_index:
         return ranges
-    return ranges, np.where(seg >= 0, owner[np.maximum(seg, 0)] if owner.size else -1, -1)
+    return ranges, np.where(seg >= 0, owner[np.maximum(seg, 0)], -1) if owner.size else seg
 
 
 class Scene:
-    """A fixed 2D world of circles, segments and polygons, cast against together.
+    """A fixed 2D world of circles, segments and polygons (vertical prisms), cast together.
 
-    ``cast`` returns the nearest hit over all objects and an object label per beam:
-    ``("circle", i)`` as ``i``, segments as ``n_circles + m``, polygons as
-    ``n_circles + n_segments + p``; -1 for no hit. A KD-tree over the circle centres limits each
-    scan to the circles within range.
+    ``cast`` returns the nearest hit over all objects and a label per beam: circle ``i`` as
+    ``i``, segment ``m`` as ``n_circles + m``, polygon ``p`` as ``n_circles + n_segments + p``,
+    extra (moving) circle ``j`` after those; -1 for no hit. Each kind may carry height bands
+    ``(n, 2)`` (``None``: every height). A KD-tree over the circle centres limits each scan to
+    the circles within range.
     """
 
     def __init__(
@@ -190,6 +231,10 @@ class Scene:
         radii_m: np.ndarray | None = None,
         segments: tuple[np.ndarray, np.ndarray] | None = None,
         polygons: Sequence[np.ndarray] = (),
+        *,
+        circle_bands_m: np.ndarray | None = None,
+        segment_bands_m: np.ndarray | None = None,
+        polygon_bands_m: np.ndarray | None = None,
     ) -> None:
         self.centres_xy = np.zeros((0, 2)) if centres_xy is None else np.asarray(centres_xy, float).reshape(-1, 2)
         self.radii_m = np.zeros(0) if radii_m is None else np.asarray(radii_m, float).reshape(-1)
@@ -199,7 +244,13 @@ class Scene:
             self.seg_p0 = np.asarray(segments[0], float).reshape(-1, 2)
             self.seg_p1 = np.asarray(segments[1], float).reshape(-1, 2)
         self.polygons = [np.asarray(p, float).reshape(-1, 2) for p in polygons]
+        self.circle_bands_m = circle_bands_m
+        self.segment_bands_m = segment_bands_m
+        self.polygon_bands_m = polygon_bands_m
         self._poly_p0, self._poly_p1, self._poly_owner = polygons_to_segments(self.polygons)
+        self._poly_seg_bands = (
+            None if polygon_bands_m is None else np.asarray(polygon_bands_m, float).reshape(-1, 2)[self._poly_owner]
+        )
         self._tree = cKDTree(self.centres_xy) if len(self.centres_xy) else None
         self._max_radius = float(self.radii_m.max()) if self.radii_m.size else 0.0
 
@@ -211,6 +262,11 @@ class Scene:
     def n_segments(self) -> int:
         return int(self.seg_p0.shape[0])
 
+    @property
+    def n_fixed(self) -> int:
+        """Number of fixed objects; labels at or above this are extra (moving) circles."""
+        return self.n_circles + self.n_segments + len(self.polygons)
+
     def cast(
         self,
         origin_xy: np.ndarray,
@@ -218,14 +274,17 @@ class Scene:
         angles_rad: np.ndarray,
         max_range_m: float,
         *,
+        beam_z0_m: float = 0.0,
+        beam_dz_per_m: np.ndarray | None = None,
         extra_circles: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """``(ranges (B,) m, label (B,))`` for one scan; ``extra_circles`` are moving objects
-        ``(centres (J, 2), radii (J,))`` labelled after every fixed object."""
+        ``(centres (J, 2), radii (J,))`` spanning every height."""
         o = np.asarray(origin_xy, float).reshape(2)
         n_beams = np.asarray(angles_rad).shape[0]
         best = np.full(n_beams, np.inf)
         label = np.full(n_beams, -1, dtype=np.int64)
+        z = {"beam_z0_m": beam_z0_m, "beam_dz_per_m": beam_dz_per_m}
 
         def merge(r: np.ndarray, i: np.ndarray, offset: int) -> None:
             better = r < best
@@ -234,17 +293,27 @@ class Scene:
 
         if self._tree is not None:
             near = np.asarray(self._tree.query_ball_point(o, max_range_m + self._max_radius), dtype=np.int64)
-            near.sort()  # deterministic order, ties resolved the same way every run
+            near.sort()  # deterministic order: ties resolve the same way every run
             if near.size:
-                r, i = raycast_circles(o, yaw_rad, angles_rad, self.centres_xy[near], self.radii_m[near], max_range_m, return_index=True)
+                bands = None if self.circle_bands_m is None else np.asarray(self.circle_bands_m)[near]
+                r, i = raycast_circles(
+                    o, yaw_rad, angles_rad, self.centres_xy[near], self.radii_m[near], max_range_m,
+                    return_index=True, z_bands_m=bands, **z,
+                )
                 merge(r, np.where(i >= 0, near[np.maximum(i, 0)], -1), 0)
         if self.n_segments:
-            r, i = raycast_segments(o, yaw_rad, angles_rad, self.seg_p0, self.seg_p1, max_range_m, return_index=True)
+            r, i = raycast_segments(
+                o, yaw_rad, angles_rad, self.seg_p0, self.seg_p1, max_range_m,
+                return_index=True, z_bands_m=self.segment_bands_m, **z,
+            )
             merge(r, i, self.n_circles)
         if self._poly_p0.shape[0]:
-            r, i = raycast_segments(o, yaw_rad, angles_rad, self._poly_p0, self._poly_p1, max_range_m, return_index=True)
+            r, i = raycast_segments(
+                o, yaw_rad, angles_rad, self._poly_p0, self._poly_p1, max_range_m,
+                return_index=True, z_bands_m=self._poly_seg_bands, **z,
+            )
             merge(r, np.where(i >= 0, self._poly_owner[np.maximum(i, 0)], -1), self.n_circles + self.n_segments)
         if extra_circles is not None and len(extra_circles[0]):
             r, i = raycast_circles(o, yaw_rad, angles_rad, extra_circles[0], extra_circles[1], max_range_m, return_index=True)
-            merge(r, i, self.n_circles + self.n_segments + len(self.polygons))
+            merge(r, i, self.n_fixed)
         return best, label
