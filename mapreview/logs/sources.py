@@ -1,0 +1,359 @@
+"""Open one log file of any supported container and iterate its raw messages.
+
+A :class:`Source` hides the container (ROS1 bag, ROS2 bag folder or lone ``.db3``, bare
+``.mcap``) behind one interface: the list of :class:`Channel` (topic, normalized type, wire
+encoding) and an iterator of ``(channel_id, log_time_ns, raw_bytes)``. Messages stay raw bytes so
+that the reader decodes only what it needs, with its fast paths; :meth:`Source.deserialize`
+builds a full message object (rosbags typestore) when a fast path does not apply.
+
+Every library exception is turned into a :class:`~mapreview.errors.LogError` here, at the
+boundary, and raised ``from`` the cause.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from mapreview.errors import LogError
+
+log = logging.getLogger(__name__)
+
+ROS1_MAGIC = b"#ROSBAG V2.0"
+ROSRECORD_MAGIC = b"#ROSRECORD"
+ROSBAG_MAGIC = b"#ROSBAG V"
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+SQLITE_MAGIC = b"SQLite format 3\x00"
+
+SUPPORTED = "ROS1 .bag (V2.0), ROS2 bag folders (sqlite3 or mcap storage), .db3 or .mcap files"
+
+
+def normalize_type(name: str) -> str:
+    """``sensor_msgs/LaserScan`` (ROS1) and ``sensor_msgs/msg/LaserScan`` (ROS2) -> the latter."""
+    parts = name.strip().split("/")
+    if len(parts) == 2:
+        return f"{parts[0]}/msg/{parts[1]}"
+    return name.strip()
+
+
+@dataclass(frozen=True)
+class Channel:
+    """One topic of one file: ``encoding`` is ``"cdr"`` (ROS2) or ``"ros1"``."""
+
+    id: int
+    topic: str
+    msgtype: str
+    encoding: str
+    count: int  # -1 when the container does not say
+    decodable: bool = True
+
+
+def detect_kind(path: Path) -> str:
+    """``"bag1"``, ``"rosbag2"`` (folder), ``"db3"`` or ``"mcap"``; raises LogError otherwise."""
+    if not path.exists():
+        raise LogError(path, "no such file or folder", "check the path of the log")
+    if path.is_dir():
+        if (path / "metadata.yaml").is_file():
+            return "rosbag2"
+        raise LogError(
+            path,
+            "folder without metadata.yaml, so it is not a ROS2 bag",
+            "pass the bag folder that holds metadata.yaml, or the .db3/.mcap file itself",
+        )
+    try:
+        with path.open("rb") as f:
+            head = f.read(64)
+    except OSError as exc:
+        raise LogError(path, f"cannot read the file ({exc.strerror})", "check its permissions") from exc
+    if not head:
+        raise LogError(path, "the file is empty", "record the flight again or pick another file")
+    if head.startswith(ROS1_MAGIC):
+        return "bag1"
+    if head.startswith(ROSRECORD_MAGIC) or head.startswith(ROSBAG_MAGIC):
+        version = head.split(b"\n", 1)[0].decode("ascii", "replace")
+        raise LogError(
+            path,
+            f"unsupported legacy bag format ({version!r}); only '#ROSBAG V2.0' bags can be read",
+            "convert it with a ROS1 install: `rosbag fix` / `rosbag reindex` into a V2.0 bag",
+        )
+    if head.startswith(MCAP_MAGIC):
+        return "mcap"
+    if head.startswith(SQLITE_MAGIC):
+        return "db3"
+    raise LogError(
+        path,
+        f"not a recognised log format (starts with {head[:16]!r})",
+        f"supported: {SUPPORTED}",
+    )
+
+
+class Source:
+    """Base of the container readers; use as a context manager."""
+
+    path: Path
+    channels: list[Channel]
+    size_bytes: int
+
+    def __enter__(self) -> Source:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:  # pragma: no cover - overridden
+        pass
+
+    def messages(self, channel_ids: set[int] | None = None) -> Iterator[tuple[int, int, bytes]]:
+        raise NotImplementedError
+
+    def deserialize(self, raw: bytes, channel: Channel) -> Any:
+        raise NotImplementedError
+
+    @property
+    def total_count(self) -> int:
+        return sum(max(c.count, 0) for c in self.channels)
+
+    def damaged(self, exc: BaseException, where: str = "while reading") -> LogError:
+        return LogError(
+            self.path,
+            f"the file is truncated or damaged {where} ({type(exc).__name__}: {exc})",
+            "copy the log again from the vehicle; for MCAP try `mcap recover`, for ROS1 `rosbag reindex`",
+        )
+
+
+def _size_of(path: Path) -> int:
+    if path.is_dir():
+        return sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
+    return path.stat().st_size
+
+
+class _Typestore:
+    """A rosbags typestore built from the definitions stored in the log, plus a default store
+    for the types whose definitions are absent. Channels whose definition cannot be parsed are
+    marked undecodable (listed, never fatal)."""
+
+    def __init__(self, ros1: bool, definitions: dict[str, tuple[str, str]]) -> None:
+        from rosbags.typesys import Stores, get_typestore
+        from rosbags.typesys.idl import get_types_from_idl
+        from rosbags.typesys.msg import get_types_from_msg
+
+        self.failed: set[str] = set()
+        parsed: dict[str, Any] = {}
+        for msgtype, (fmt, text) in definitions.items():
+            if not text:
+                continue
+            try:
+                if fmt == "idl":
+                    sep = "=" * 80 + "\n"
+                    if text.startswith(f"{sep}IDL: "):
+                        for part in text.split(sep)[1:]:
+                            parsed.update(get_types_from_idl(part.split("\n", 1)[1]))
+                    else:
+                        parsed.update(get_types_from_idl(text))
+                else:
+                    parsed.update(get_types_from_msg(text, msgtype))
+            except Exception as exc:  # the typesys parser raises several kinds
+                log.warning("cannot parse the stored definition of %s: %s", msgtype, exc)
+                self.failed.add(msgtype)
+        self.store = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
+        new = {k: v for k, v in parsed.items() if k not in self.store.fielddefs}
+        if new:
+            try:
+                self.store.register(new)
+            except Exception as exc:
+                log.warning("cannot register stored definitions: %s", exc)
+                self.failed.update(new)
+
+    def knows(self, msgtype: str) -> bool:
+        return msgtype in self.store.fielddefs and msgtype not in self.failed
+
+
+class RosbagsSource(Source):
+    """ROS1 bags, ROS2 bag folders and lone ``.db3``/``.mcap`` files via rosbags' readers."""
+
+    def __init__(self, path: Path, kind: str) -> None:
+        self.path = path
+        self.size_bytes = _size_of(path)
+        self.ros1 = kind == "bag1"
+        try:
+            if self.ros1:
+                from rosbags.rosbag1 import Reader as Reader1
+
+                self.reader: Any = Reader1(path)
+            else:
+                from rosbags.rosbag2 import Reader as Reader2
+
+                self.reader = Reader2(path)
+            self.reader.open()
+        except LogError:
+            raise
+        except Exception as exc:  # rosbags raises ReaderError, AssertionError, struct.error ...
+            raise LogError(
+                path,
+                f"cannot open the {'ROS1 bag' if self.ros1 else 'ROS2 bag'}: its index or "
+                f"metadata is damaged ({type(exc).__name__}: {str(exc) or 'inconsistent record'})",
+                "copy the log again; for a ROS1 bag `rosbag reindex` can rebuild the index",
+            ) from exc
+        try:
+            conns = list(self.reader.connections)
+            defs: dict[str, tuple[str, str]] = {}
+            for c in conns:
+                fmt = getattr(getattr(c.msgdef, "format", None), "name", "MSG").lower()
+                data = getattr(c.msgdef, "data", "") or ""
+                if data and c.msgtype not in defs:
+                    defs[c.msgtype] = ("idl" if fmt == "idl" else "msg", data)
+            self.types = _Typestore(self.ros1, defs)
+            self._conns = {}
+            self.channels = []
+            for i, c in enumerate(conns):
+                self._conns[i] = c
+                self.channels.append(
+                    Channel(
+                        id=i,
+                        topic=c.topic,
+                        msgtype=normalize_type(c.msgtype),
+                        encoding="ros1" if self.ros1 else "cdr",
+                        count=int(c.msgcount),
+                        decodable=self.types.knows(c.msgtype),
+                    )
+                )
+            self._id_of = {id(c): i for i, c in self._conns.items()}
+        except Exception as exc:
+            self.close()
+            raise self.damaged(exc, "in its connection records") from exc
+
+    def close(self) -> None:
+        try:
+            self.reader.close()
+        except Exception:  # closing a half-opened reader must not hide the real error
+            pass
+
+    def messages(self, channel_ids: set[int] | None = None) -> Iterator[tuple[int, int, bytes]]:
+        conns = [self._conns[i] for i in channel_ids] if channel_ids is not None else []
+        if channel_ids is not None and not conns:
+            return
+        try:
+            for conn, stamp, raw in self.reader.messages(connections=conns):
+                yield self._id_of[id(conn)], int(stamp), raw
+        except LogError:
+            raise
+        except Exception as exc:
+            raise self.damaged(exc) from exc
+
+    def deserialize(self, raw: bytes, channel: Channel) -> Any:
+        name = self._conns[channel.id].msgtype
+        if self.ros1:
+            return self.types.store.deserialize_ros1(raw, name)
+        return self.types.store.deserialize_cdr(raw, name)
+
+
+class McapSource(Source):
+    """A bare ``.mcap`` file (ROS2 CDR or ROS1 message encoding) via ``mcap.reader``."""
+
+    def __init__(self, path: Path) -> None:
+        from mcap.reader import make_reader
+
+        self.path = path
+        self.size_bytes = _size_of(path)
+        self._file = path.open("rb")
+        try:
+            self.reader = make_reader(self._file)
+            summary = self.reader.get_summary()
+        except Exception as exc:
+            self._file.close()
+            raise self.damaged(exc, "in its summary section") from exc
+        if summary is None:
+            # no summary (e.g. a recording that was cut): read channels from a linear scan
+            try:
+                schemas, channels, counts = self._scan()
+            except Exception as exc:
+                self._file.close()
+                raise self.damaged(exc) from exc
+        else:
+            schemas, channels = summary.schemas, summary.channels
+            stats = summary.statistics
+            counts = dict(stats.channel_message_counts) if stats is not None else {}
+        self._build(schemas, channels, counts)
+
+    def _scan(self) -> tuple[dict, dict, dict]:
+        from mcap.records import Channel as McapChannel
+        from mcap.records import Message, Schema
+        from mcap.stream_reader import StreamReader
+
+        self._file.seek(0)
+        schemas: dict = {}
+        channels: dict = {}
+        counts: dict[int, int] = {}
+        for rec in StreamReader(self._file, skip_magic=False).records:
+            if isinstance(rec, Schema):
+                schemas[rec.id] = rec
+            elif isinstance(rec, McapChannel):
+                channels[rec.id] = rec
+            elif isinstance(rec, Message):
+                counts[rec.channel_id] = counts.get(rec.channel_id, 0) + 1
+        return schemas, channels, counts
+
+    def _build(self, schemas: dict, channels: dict, counts: dict) -> None:
+        encodings = {ch.message_encoding for ch in channels.values()}
+        self.ros1 = "ros1" in encodings and "cdr" not in encodings
+        defs: dict[str, tuple[str, str]] = {}
+        for ch in channels.values():
+            sc = schemas.get(ch.schema_id)
+            if sc is None or not sc.data:
+                continue
+            fmt = "idl" if sc.encoding == "ros2idl" else "msg"
+            defs.setdefault(sc.name, (fmt, sc.data.decode("utf-8", "replace")))
+        self.types = _Typestore(self.ros1, defs)
+        self.channels = []
+        self._names: dict[int, str] = {}
+        self._topics: dict[int, str] = {}
+        for cid, ch in sorted(channels.items()):
+            sc = schemas.get(ch.schema_id)
+            name = sc.name if sc is not None else ""
+            enc = "ros1" if ch.message_encoding == "ros1" else "cdr"
+            ok = ch.message_encoding in ("ros1", "cdr") and bool(name) and self.types.knows(name)
+            self._names[cid] = name
+            self._topics[cid] = ch.topic
+            self.channels.append(
+                Channel(cid, ch.topic, normalize_type(name) if name else "", enc, int(counts.get(cid, -1)), ok)
+            )
+        self._by_id = {c.id: c for c in self.channels}
+
+    def close(self) -> None:
+        self._file.close()
+
+    def messages(self, channel_ids: set[int] | None = None) -> Iterator[tuple[int, int, bytes]]:
+        topics = None
+        if channel_ids is not None:
+            topics = sorted({self._topics[i] for i in channel_ids})
+            if not topics:
+                return
+        try:
+            for _schema, channel, message in self.reader.iter_messages(topics=topics, log_time_order=False):
+                if channel_ids is None or channel.id in channel_ids:
+                    yield channel.id, int(message.log_time), message.data
+        except LogError:
+            raise
+        except Exception as exc:
+            raise self.damaged(exc) from exc
+
+    def deserialize(self, raw: bytes, channel: Channel) -> Any:
+        name = self._names[channel.id]
+        if channel.encoding == "ros1":
+            return self.types.store.deserialize_ros1(raw, name)
+        return self.types.store.deserialize_cdr(raw, name)
+
+
+def open_source(path: Path) -> Source:
+    """Open one log file or ROS2 bag folder; raises LogError naming the file when it cannot."""
+    kind = detect_kind(path)
+    if kind == "mcap":
+        return McapSource(path)
+    if kind == "db3" and (path.parent / "metadata.yaml").is_file():
+        # a .db3 inside its bag folder: read the folder, which knows compression and QoS
+        path = path.parent
+        kind = "rosbag2"
+    return RosbagsSource(path, kind)
