@@ -91,6 +91,28 @@ class BackendConfig:
     loop_min_separation_s: float = 20.0
     robust: str = "gnc"  # "gnc", "pcm" or "none"
     use_landmarks: bool = True
+    # fixed-lag smoother of the replay: "incremental" (iSAM2-based) or "batch" (LM)
+    window_smoother: str = "incremental"
+    # landmark association across keyframes (tracking on the front-end's poses)
+    landmark_gate_m: float = 0.5  # a feature joins a track whose last position is this close
+    landmark_track_s: float = 3.0  # a track not seen for longer cannot be continued
+    landmark_min_obs: int = 3  # shorter tracks are dropped (they constrain nothing)
+    landmark_sigma_floor_m: float = 0.01  # lower bound of an observation's std
+    # loop closure verification (RANSAC over pairs of trees, then closed-form refit)
+    loop_every_s: float = 1.0  # at most one query keyframe per this interval of a revisit
+    loop_max_tries: int = 3  # nearest earlier keyframes verified per query keyframe
+    loop_min_inliers: int = 5
+    loop_min_inlier_ratio: float = 0.4  # of the smaller feature set within the overlap
+    loop_inlier_gate_m: float = 0.3
+    loop_max_rmse_m: float = 0.15
+    loop_yaw_gate_deg: float = 45.0  # hypotheses this far from the front-end's yaw are ignored
+    loop_ransac_iters: int = 300
+    loop_seed: int = 0
+    # robust classification of undecided loops
+    gnc_inlier_probability: float = 0.99  # chi-square quantile of the GNC inlier threshold
+    pcm_probability: float = 0.99  # chi-square quantile of PCM's pairwise test
+    max_iterations: int = 100
+    relative_error_tol: float = 1e-7
 
 
 @dataclass

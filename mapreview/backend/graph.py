@@ -1,0 +1,78 @@
+"""Building the pose graph from the front-end's result: pure data, no optimizer.
+
+Nodes are the keyframes (``Pose2`` with the height carried alongside), odometry edges keep the
+front-end's covariances, tree landmarks come from associating the keyframes' tree features
+(:mod:`mapreview.backend.landmarks`) and loop candidates from :func:`detect_loops`.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+from mapreview.backend.covariance import sanitize_covariance
+from mapreview.backend.landmarks import associate_landmarks
+from mapreview.backend.loops import detect_loops
+from mapreview.config import BackendConfig
+from mapreview.errors import SolverError
+from mapreview.types import FrontEnd, PoseGraph
+
+log = logging.getLogger(__name__)
+
+
+def build_graph(frontend: FrontEnd, config: BackendConfig | None = None) -> PoseGraph:
+    """The pose graph of one flight.
+
+    Nodes: one per keyframe, initial pose ``frontend.poses`` (world ENU, ``(K, 3)``) and height
+    ``frontend.z_m``. Odometry: keyframe ``k`` → ``k+1`` with ``frontend.odom_rel`` and its
+    covariance. Landmarks (when ``config.use_landmarks``): trees tracked across keyframes, each
+    observation a body-frame position with its covariance. Loops: verified candidates of
+    :func:`mapreview.backend.loops.detect_loops`, each with its evidence.
+    """
+    config = config or BackendConfig()
+    k = len(frontend)
+    if k == 0:
+        raise SolverError("the front-end produced no keyframes: nothing to optimize")
+    if frontend.odom_rel.shape != (k - 1, 3) or frontend.odom_cov.shape != (k - 1, 3, 3):
+        raise SolverError(
+            f"front-end odometry has shape {frontend.odom_rel.shape}/{frontend.odom_cov.shape} "
+            f"for {k} keyframes; expected ({k - 1}, 3)/({k - 1}, 3, 3)"
+        )
+    idx = np.arange(k - 1)
+    if config.use_landmarks:
+        lm = associate_landmarks(frontend, config)
+    else:
+        lm = None
+    loops = detect_loops(frontend, config)
+    graph = PoseGraph(
+        stamp_ns=np.asarray(frontend.stamp_ns, dtype=np.int64).copy(),
+        initial=np.asarray(frontend.poses, dtype=float).copy(),
+        z_m=np.asarray(frontend.z_m, dtype=float).copy(),
+        odom_from=idx.copy(),
+        odom_to=idx + 1,
+        odom_rel=np.asarray(frontend.odom_rel, dtype=float).copy(),
+        odom_cov=sanitize_covariance(frontend.odom_cov),
+        landmark_xy=lm.xy_m if lm else np.zeros((0, 2)),
+        landmark_radius_m=lm.radius_m if lm else np.zeros(0),
+        obs_pose=lm.obs_pose if lm else np.zeros(0, dtype=np.int64),
+        obs_landmark=lm.obs_landmark if lm else np.zeros(0, dtype=np.int64),
+        obs_xy=lm.obs_xy if lm else np.zeros((0, 2)),
+        obs_cov=lm.obs_cov if lm else np.zeros((0, 2, 2)),
+        loops=loops,
+    )
+    log.info(
+        "graph: %d poses, %d landmarks (%d observations), %d loop candidates",
+        graph.n_poses,
+        len(graph.landmark_xy),
+        len(graph.obs_pose),
+        len(graph.loops),
+    )
+    return graph
+
+
+def with_loops(graph: PoseGraph, loops: tuple) -> PoseGraph:
+    """A copy of ``graph`` with another set of loop candidates (e.g. injected ones)."""
+    from dataclasses import replace
+
+    return replace(graph, loops=tuple(loops))

@@ -1,0 +1,484 @@
+"""GTSAM optimization of a :class:`~mapreview.types.PoseGraph` — the only module that imports
+gtsam.
+
+* :func:`frontend_solution` — the initial poses as a :class:`Solution`, for uniform handling;
+* :func:`solve_window` — replay with a fixed-lag smoother over the last ``window_s`` seconds, as
+  the paper runs on board; each pose keeps the estimate it had when it left the window;
+* :class:`GlobalSolver` — Levenberg–Marquardt over the whole flight with the loop candidates,
+  undecided ones classified robustly (GNC or PCM), reviewer decisions overriding, warm-started
+  from its previous solution; marginal covariances on demand.
+
+Factors: a tight prior on the first pose (the gauge), ``BetweenFactorPose2`` for odometry and
+loops with their covariances, ``BearingRangeFactor2D`` for tree observations (the body-frame
+position and its covariance converted to bearing–range to first order — exact at the measured
+point, so the factor's cost equals the relative-position one there).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Mapping
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import L, X
+from scipy.stats import chi2
+
+from mapreview.backend.pcm import pcm_consistent_set
+from mapreview.config import BackendConfig
+from mapreview.errors import ConfigError, SolverError
+from mapreview.types import Decision, LoopStatus, PoseGraph, Solution
+
+log = logging.getLogger(__name__)
+
+# Gauge: the first pose is held at its initial value.
+PRIOR_SIGMAS = np.array([1e-4, 1e-4, 1e-5])
+# An observation closer than this to the sensor has no defined bearing.
+MIN_RANGE_M = 1e-3
+
+
+# --------------------------------------------------------------------------------------------
+# factors
+
+
+def _pose(p: np.ndarray) -> gtsam.Pose2:
+    return gtsam.Pose2(float(p[0]), float(p[1]), float(p[2]))
+
+
+def _gaussian(cov: np.ndarray) -> gtsam.noiseModel.Base:
+    return gtsam.noiseModel.Gaussian.Covariance(np.asarray(cov, dtype=float))
+
+
+def _between(i: int, j: int, rel: np.ndarray, cov: np.ndarray) -> gtsam.BetweenFactorPose2:
+    return gtsam.BetweenFactorPose2(X(int(i)), X(int(j)), _pose(rel), _gaussian(cov))
+
+
+def _bearing_range(key_pose: int, key_lm: int, xy: np.ndarray, cov: np.ndarray):
+    """A tree observed at ``xy`` (body frame) with covariance ``cov`` ``(2, 2)`` as a
+    bearing–range factor; the covariance is propagated with the Jacobian of (bearing, range)."""
+    x, y = float(xy[0]), float(xy[1])
+    r = float(np.hypot(x, y))
+    if r < MIN_RANGE_M:
+        return None
+    jac = np.array([[-y / r**2, x / r**2], [x / r, y / r]])
+    cov_br = jac @ np.asarray(cov, dtype=float) @ jac.T
+    return gtsam.BearingRangeFactor2D(
+        key_pose, key_lm, gtsam.Rot2(np.arctan2(y, x)), r, _gaussian(cov_br)
+    )
+
+
+class _Factors:
+    """The graph's factors, built once: base (prior, odometry, landmarks) and one per loop."""
+
+    def __init__(self, graph: PoseGraph, use_landmarks: bool = True) -> None:
+        self.graph = graph
+        self.prior = gtsam.PriorFactorPose2(
+            X(0), _pose(graph.initial[0]), gtsam.noiseModel.Diagonal.Sigmas(PRIOR_SIGMAS)
+        )
+        self.odom = [
+            _between(i, j, r, c)
+            for i, j, r, c in zip(
+                graph.odom_from, graph.odom_to, graph.odom_rel, graph.odom_cov, strict=True
+            )
+        ]
+        self.landmarks: list = []
+        observed = np.zeros(len(graph.landmark_xy), dtype=bool)
+        if use_landmarks:
+            for k, lm, xy, cov in zip(
+                graph.obs_pose, graph.obs_landmark, graph.obs_xy, graph.obs_cov, strict=True
+            ):
+                f = _bearing_range(X(int(k)), L(int(lm)), xy, cov)
+                if f is not None:
+                    self.landmarks.append(f)
+                    observed[lm] = True
+        self.observed = observed
+        self.loops = [_between(c.i, c.j, c.rel_pose, c.cov) for c in graph.loops]
+        self.base = gtsam.NonlinearFactorGraph()
+        self.base.add(self.prior)
+        for f in self.odom:
+            self.base.add(f)
+        for f in self.landmarks:
+            self.base.add(f)
+
+    def with_loops(self, loops: list[int]) -> gtsam.NonlinearFactorGraph:
+        g = gtsam.NonlinearFactorGraph()
+        g.push_back(self.base)
+        for c in loops:
+            g.add(self.loops[c])
+        return g
+
+    def values(self, poses: np.ndarray, landmark_xy: np.ndarray) -> gtsam.Values:
+        v = gtsam.Values()
+        for k, p in enumerate(poses):
+            v.insert(X(k), _pose(p))
+        for lm in np.flatnonzero(self.observed):
+            v.insert(L(int(lm)), gtsam.Point2(*map(float, landmark_xy[lm])))
+        return v
+
+    def arrays(
+        self, values: gtsam.Values, landmark_fallback: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """``(K, 3)`` poses and ``(L, 2)`` landmarks out of ``values`` (unobserved landmarks keep
+        ``landmark_fallback``)."""
+        poses = gtsam.utilities.extractPose2(values)
+        # extractPose2 returns poses in key order, which is index order for X(k)
+        lm = np.array(landmark_fallback, dtype=float, copy=True)
+        for i in np.flatnonzero(self.observed):
+            lm[i] = values.atPoint2(L(int(i)))
+        return np.asarray(poses, dtype=float).reshape(-1, 3), lm
+
+    def residuals(self, values: gtsam.Values) -> tuple[np.ndarray, np.ndarray]:
+        """Whitened residual norms ``sqrt(2 error)`` of every loop and odometry factor."""
+        loop = np.array([np.sqrt(2.0 * f.error(values)) for f in self.loops])
+        odom = np.array([np.sqrt(2.0 * f.error(values)) for f in self.odom])
+        return loop, odom
+
+
+def _lm_params(config: BackendConfig) -> gtsam.LevenbergMarquardtParams:
+    p = gtsam.LevenbergMarquardtParams()
+    p.setMaxIterations(int(config.max_iterations))
+    p.setRelativeErrorTol(float(config.relative_error_tol))
+    p.setAbsoluteErrorTol(0.0)
+    return p
+
+
+def _optimize_lm(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, config: BackendConfig):
+    opt = gtsam.LevenbergMarquardtOptimizer(graph, initial, _lm_params(config))
+    try:
+        values = opt.optimize()
+    except RuntimeError as exc:  # gtsam raises IndeterminantLinearSystem etc. as RuntimeError
+        raise SolverError(f"Levenberg–Marquardt failed: {exc}") from exc
+    return values, int(opt.iterations())
+
+
+def _statuses(weights: np.ndarray, decided: dict[int, Decision]) -> np.ndarray:
+    out = []
+    for c, w in enumerate(weights):
+        d = decided.get(c)
+        if d is Decision.ACCEPTED:
+            out.append(LoopStatus.ACCEPTED)
+        elif d is Decision.REJECTED:
+            out.append(LoopStatus.REJECTED)
+        else:
+            out.append(LoopStatus.KEPT if w > 0.5 else LoopStatus.DROPPED)
+    return np.array(out, dtype=object)
+
+
+# --------------------------------------------------------------------------------------------
+# front-end and window
+
+
+def frontend_solution(graph: PoseGraph) -> Solution:
+    """The initial (front-end) poses as a Solution of kind "frontend": no loop is used, so
+    every candidate is "undecided-dropped" with weight 0; residuals are evaluated there."""
+    t0 = time.perf_counter()
+    factors = _Factors(graph)
+    values = factors.values(graph.initial, graph.landmark_xy)
+    loop_res, odom_res = factors.residuals(values)
+    err = float(factors.base.error(values))
+    n = len(graph.loops)
+    return Solution(
+        kind="frontend",
+        poses=np.array(graph.initial, dtype=float, copy=True),
+        landmark_xy=np.array(graph.landmark_xy, dtype=float, copy=True),
+        loop_weight=np.zeros(n),
+        loop_status=np.array([LoopStatus.DROPPED] * n, dtype=object),
+        loop_residual=loop_res,
+        odom_residual=odom_res,
+        initial_error=err,
+        final_error=err,
+        iterations=0,
+        time_s=time.perf_counter() - t0,
+    )
+
+
+def solve_window(graph: PoseGraph, config: BackendConfig | None = None) -> Solution:
+    """Replay the flight through GTSAM's fixed-lag smoother over the last ``window_s`` seconds.
+
+    Each keyframe adds its odometry edge and tree observations (and any loop whose older end is
+    still inside the window — candidates are at least ``loop_min_separation_s`` apart, so with
+    the defaults none is). A pose's "window" estimate is the smoother's estimate when the pose
+    leaves the window (or at the end of the flight), as the on-board estimator would have had
+    it. A landmark that left the window and is seen again re-enters as a new variable, seeded
+    from its last estimate. ``config.window_smoother`` picks "incremental" (iSAM2) or "batch".
+    """
+    config = config or BackendConfig()
+    t_start = time.perf_counter()
+    k_all = graph.n_poses
+    lag = float(config.window_s)
+    if config.window_smoother == "incremental":
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(0.01)
+        smoother = gtsam.IncrementalFixedLagSmoother(lag, params)
+    elif config.window_smoother == "batch":
+        smoother = gtsam.BatchFixedLagSmoother(lag, _lm_params(config))
+    else:
+        raise ConfigError(
+            f"backend.window_smoother: unknown value {config.window_smoother!r}; use 'incremental' or 'batch'"
+        )
+    factors = _Factors(graph, use_landmarks=config.use_landmarks)
+    t_s = (np.asarray(graph.stamp_ns, dtype=np.int64) - int(graph.stamp_ns[0])) * 1e-9
+    obs_by_pose: dict[int, list[int]] = {}
+    if config.use_landmarks:
+        for n, k in enumerate(graph.obs_pose):
+            obs_by_pose.setdefault(int(k), []).append(n)
+    odom_by_to = {int(j): e for e, j in enumerate(graph.odom_to)}
+    loops_by_j: dict[int, list[int]] = {}
+    for c, lp in enumerate(graph.loops):
+        loops_by_j.setdefault(lp.j, []).append(c)
+
+    out_poses = np.array(graph.initial, dtype=float, copy=True)
+    out_lm = np.array(graph.landmark_xy, dtype=float, copy=True)
+    lm_key: dict[int, int] = {}  # graph landmark -> current smoother key
+    lm_last_t: dict[int, float] = {}
+    lm_generation = 0
+    current = np.array(graph.initial, dtype=float, copy=True)  # latest estimates
+    next_to_leave = 0
+    used_loops: set[int] = set()
+    for k in range(k_all):
+        new_f = gtsam.NonlinearFactorGraph()
+        new_v = gtsam.Values()
+        stamps: dict[int, float] = {X(k): float(t_s[k])}
+        if k == 0:
+            new_f.add(factors.prior)
+            guess = graph.initial[0]
+        else:
+            e = odom_by_to.get(k)
+            if e is None:
+                raise SolverError(
+                    f"pose {k} has no odometry edge from pose {k - 1}: the window replay needs a chain"
+                )
+            new_f.add(factors.odom[e])
+            prev = int(graph.odom_from[e])
+            guess = _compose(current[prev], graph.odom_rel[e])
+        current[k] = guess
+        new_v.insert(X(k), _pose(guess))
+        for n in obs_by_pose.get(k, []):
+            lm = int(graph.obs_landmark[n])
+            if lm in lm_key and lm_last_t[lm] < t_s[k] - lag:
+                del lm_key[lm]  # it left the window: start a new variable
+            if lm not in lm_key:
+                lm_key[lm] = gtsam.symbol("m", lm_generation)
+                lm_generation += 1
+                seed = _transform(guess, graph.obs_xy[n]) if lm not in lm_last_t else out_lm[lm]
+                new_v.insert(lm_key[lm], gtsam.Point2(*map(float, seed)))
+            f = _bearing_range(X(k), lm_key[lm], graph.obs_xy[n], graph.obs_cov[n])
+            if f is not None:
+                new_f.add(f)
+            lm_last_t[lm] = float(t_s[k])
+            stamps[lm_key[lm]] = float(t_s[k])
+        for c in loops_by_j.get(k, []):
+            lp = graph.loops[c]
+            if lp.i >= next_to_leave:  # its older end is still inside the window
+                new_f.add(factors.loops[c])
+                used_loops.add(c)
+        try:
+            smoother.update(new_f, new_v, stamps)
+        except RuntimeError as exc:
+            raise SolverError(f"fixed-lag smoother failed at keyframe {k}: {exc}") from exc
+        # record the poses that the next update will marginalize out
+        t_next = t_s[k + 1] if k + 1 < k_all else np.inf
+        while next_to_leave <= k and t_s[next_to_leave] < t_next - lag:
+            out_poses[next_to_leave] = _pose_array(
+                smoother.calculateEstimatePose2(X(next_to_leave))
+            )
+            next_to_leave += 1
+        if k + 1 < k_all:
+            current[k] = _pose_array(smoother.calculateEstimatePose2(X(k)))
+        for lm, key in list(lm_key.items()):
+            if lm_last_t[lm] < t_next - lag or k + 1 == k_all:
+                out_lm[lm] = np.asarray(smoother.calculateEstimatePoint2(key), dtype=float)
+                if k + 1 < k_all:
+                    del lm_key[lm]
+    values = factors.values(out_poses, out_lm)
+    loop_res, odom_res = factors.residuals(values)
+    n = len(graph.loops)
+    weights = np.array([1.0 if c in used_loops else 0.0 for c in range(n)])
+    return Solution(
+        kind="window",
+        poses=out_poses,
+        landmark_xy=out_lm,
+        loop_weight=weights,
+        loop_status=_statuses(weights, {}),
+        loop_residual=loop_res,
+        odom_residual=odom_res,
+        initial_error=float(factors.base.error(factors.values(graph.initial, graph.landmark_xy))),
+        final_error=float(factors.base.error(values)),
+        iterations=k_all,
+        time_s=time.perf_counter() - t_start,
+    )
+
+
+def _pose_array(p: gtsam.Pose2) -> np.ndarray:
+    return np.array([p.x(), p.y(), p.theta()])
+
+
+def _compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return _pose_array(_pose(a).compose(_pose(b)))
+
+
+def _transform(pose: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    return np.asarray(
+        _pose(pose).transformFrom(gtsam.Point2(float(xy[0]), float(xy[1]))), dtype=float
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# global
+
+
+class GlobalSolver:
+    """Global optimization of a pose graph under review decisions.
+
+    ``solve(decisions)`` maps ``LoopCandidate.id`` → :class:`Decision`: accepted loops are
+    always in with full weight, rejected ones never, undecided ones are classified by
+    ``config.robust``: "gnc" (GTSAM's GncLMOptimizer, truncated least squares, odometry,
+    landmarks and accepted loops as known inliers), "pcm" (pairwise consistency, maximum
+    clique) or "none" (all kept). The kept set is then optimized with Levenberg–Marquardt.
+
+    Warm start: a later ``solve`` starts from the previous solution and first keeps the
+    previous classification of the undecided loops; only when a loop's residual then contradicts
+    its class (a kept one beyond, a dropped one within the chi-square threshold) is the robust
+    classification run again, from the warm values.
+    """
+
+    def __init__(self, graph: PoseGraph, config: BackendConfig | None = None) -> None:
+        self.graph = graph
+        self.config = config or BackendConfig()
+        if self.config.robust not in ("gnc", "pcm", "none"):
+            raise ConfigError(
+                f"backend.robust: unknown value {self.config.robust!r}; use 'gnc', 'pcm' or 'none'"
+            )
+        if graph.n_poses == 0:
+            raise SolverError("the pose graph has no poses")
+        self.factors = _Factors(graph, use_landmarks=self.config.use_landmarks)
+        self._index = {lp.id: c for c, lp in enumerate(graph.loops)}
+        self._values: gtsam.Values | None = None
+        self._kept: np.ndarray | None = None  # per loop: kept by the robust classifier
+        self._last_graph: gtsam.NonlinearFactorGraph | None = None
+        self._marginals: gtsam.Marginals | None = None
+        self._threshold = float(chi2.ppf(self.config.gnc_inlier_probability, 3))
+        self.last_solution: Solution | None = None
+
+    # ----------------------------------------------------------------------------------------
+    def solve(self, decisions: Mapping[int, Decision] | None = None) -> Solution:
+        """Optimize under ``decisions`` (keys: loop ids; missing ids are undecided)."""
+        t0 = time.perf_counter()
+        decided = self._decided(decisions or {})
+        n = len(self.graph.loops)
+        accepted = [c for c in range(n) if decided.get(c) is Decision.ACCEPTED]
+        undecided = [c for c in range(n) if c not in decided]
+        initial = (
+            self._values
+            if self._values is not None
+            else self.factors.values(self.graph.initial, self.graph.landmark_xy)
+        )
+        iterations = 0
+        weights = np.zeros(n)
+        weights[accepted] = 1.0
+        kept: list[int]
+        values = None
+        if self.config.robust == "none" or not undecided:
+            kept = list(undecided)
+        elif self._kept is not None and self._values is not None:
+            # warm path: keep the previous classes, check them afterwards
+            kept = [c for c in undecided if self._kept[c]]
+            graph = self.factors.with_loops(accepted + kept)
+            values, iterations = _optimize_lm(graph, initial, self.config)
+            if not self._classes_hold(values, undecided, set(kept)):
+                log.info("warm start: a loop changed class, re-running the robust classifier")
+                kept, initial, it = self._classify(accepted, undecided, values)
+                iterations += it
+                values = None
+        else:
+            kept, initial, iterations = self._classify(accepted, undecided, initial)
+        if values is None:
+            graph = self.factors.with_loops(accepted + kept)
+            values, it = _optimize_lm(graph, initial, self.config)
+            iterations += it
+        weights[kept] = 1.0
+        kept_mask = np.zeros(n, dtype=bool)
+        kept_mask[kept] = True
+        self._kept = kept_mask
+        self._values = values
+        self._last_graph = graph
+        self._marginals = None
+        poses, lm = self.factors.arrays(values, self.graph.landmark_xy)
+        loop_res, odom_res = self.factors.residuals(values)
+        init_vals = self.factors.values(self.graph.initial, self.graph.landmark_xy)
+        sol = Solution(
+            kind="global",
+            poses=poses,
+            landmark_xy=lm,
+            loop_weight=weights,
+            loop_status=_statuses(weights, decided),
+            loop_residual=loop_res,
+            odom_residual=odom_res,
+            initial_error=float(graph.error(init_vals)),
+            final_error=float(graph.error(values)),
+            iterations=iterations,
+            time_s=time.perf_counter() - t0,
+        )
+        self.last_solution = sol
+        return sol
+
+    def marginal_covariance(self, index: int) -> np.ndarray:
+        """``(3, 3)`` marginal covariance of pose ``index`` (x, y, yaw; GTSAM's tangent
+        convention: translation in the pose's own frame) at the last solution."""
+        if self._values is None or self._last_graph is None:
+            self.solve()
+        if not 0 <= index < self.graph.n_poses:
+            raise SolverError(f"pose index {index} out of range 0..{self.graph.n_poses - 1}")
+        if self._marginals is None:
+            try:
+                self._marginals = gtsam.Marginals(self._last_graph, self._values)
+            except RuntimeError as exc:
+                raise SolverError(f"marginal covariances failed: {exc}") from exc
+        return np.asarray(self._marginals.marginalCovariance(X(int(index))), dtype=float)
+
+    # ----------------------------------------------------------------------------------------
+    def _decided(self, decisions: Mapping[int, Decision]) -> dict[int, Decision]:
+        out: dict[int, Decision] = {}
+        for loop_id, d in decisions.items():
+            if loop_id not in self._index:
+                raise SolverError(f"decision for unknown loop closure id {loop_id}")
+            d = Decision(d)
+            if d is not Decision.UNDECIDED:
+                out[self._index[loop_id]] = d
+        return out
+
+    def _classes_hold(self, values: gtsam.Values, undecided: list[int], kept: set[int]) -> bool:
+        for c in undecided:
+            inside = 2.0 * self.factors.loops[c].error(values) <= self._threshold
+            if inside != (c in kept):
+                return False
+        return True
+
+    def _classify(self, accepted: list[int], undecided: list[int], initial: gtsam.Values):
+        """Robust classification of the undecided loops: returns (kept, values, iterations)."""
+        if self.config.robust == "pcm":
+            kept = pcm_consistent_set(
+                self.graph, undecided, self._reference_poses(accepted, initial), self.config
+            )
+            return sorted(kept), initial, 0
+        graph = self.factors.with_loops(accepted + undecided)
+        n_base = self.factors.base.size()
+        known = list(range(n_base + len(accepted)))
+        params = gtsam.GncLMParams(_lm_params(self.config))
+        params.setLossType(gtsam.GncLossType.TLS)
+        params.setKnownInliers(known)
+        opt = gtsam.GncLMOptimizer(graph, initial, params)
+        opt.setInlierCostThresholdsAtProbability(float(self.config.gnc_inlier_probability))
+        try:
+            values = opt.optimize()
+        except RuntimeError as exc:
+            raise SolverError(f"GNC failed: {exc}") from exc
+        w = np.asarray(opt.getWeights(), dtype=float)
+        kept = [c for n, c in enumerate(undecided) if w[n_base + len(accepted) + n] > 0.5]
+        return kept, values, 0
+
+    def _reference_poses(self, accepted: list[int], initial: gtsam.Values) -> np.ndarray:
+        """Poses from odometry, landmarks and accepted loops only — PCM's reference."""
+        values, _ = _optimize_lm(self.factors.with_loops(accepted), initial, self.config)
+        return self.factors.arrays(values, self.graph.landmark_xy)[0]
