@@ -495,7 +495,7 @@ def _build_imu(name: str, acc: _Acc) -> ImuStream | None:
     q = v[:, 0:4].copy()
     q[v[:, 4] == -1.0] = np.nan  # orientation_covariance[0] == -1: no orientation estimate
     return ImuStream(topic=name, stamp_ns=np.asarray(acc.stamp_ns, np.int64)[order], orientation_xyzw=q,
-                     angular_velocity_radps=v[:, 17:20].copy(), specific_force_mps2=v[:, 29:32].copy(),
+                     angular_velocity_radps=v[:, 13:16].copy(), specific_force_mps2=v[:, 25:28].copy(),
                      frame_id=acc.frame_id.lstrip("/"))
 
 

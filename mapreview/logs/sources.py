@@ -159,6 +159,9 @@ class _Typestore:
                 log.warning("cannot parse the stored definition of %s: %s", msgtype, exc)
                 self.failed.add(msgtype)
         self.store = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
+        if "tf2_msgs/msg/TFMessage" not in self.store.fielddefs and "tf2_msgs/msg/TFMessage" not in parsed:
+            # the Noetic store lacks it; same layout in ROS1 and ROS2
+            parsed.update(get_types_from_msg("geometry_msgs/TransformStamped[] transforms", "tf2_msgs/msg/TFMessage"))
         new = {k: v for k, v in parsed.items() if k not in self.store.fielddefs}
         if new:
             try:
@@ -305,20 +308,20 @@ class McapSource(Source):
             if sc is None or not sc.data:
                 continue
             fmt = "idl" if sc.encoding == "ros2idl" else "msg"
-            defs.setdefault(sc.name, (fmt, sc.data.decode("utf-8", "replace")))
+            defs.setdefault(normalize_type(sc.name), (fmt, sc.data.decode("utf-8", "replace")))
         self.types = _Typestore(self.ros1, defs)
         self.channels = []
         self._names: dict[int, str] = {}
         self._topics: dict[int, str] = {}
         for cid, ch in sorted(channels.items()):
             sc = schemas.get(ch.schema_id)
-            name = sc.name if sc is not None else ""
+            name = normalize_type(sc.name) if sc is not None and sc.name else ""
             enc = "ros1" if ch.message_encoding == "ros1" else "cdr"
             ok = ch.message_encoding in ("ros1", "cdr") and bool(name) and self.types.knows(name)
             self._names[cid] = name
             self._topics[cid] = ch.topic
             self.channels.append(
-                Channel(cid, ch.topic, normalize_type(name) if name else "", enc, int(counts.get(cid, -1)), ok)
+                Channel(cid, ch.topic, name, enc, int(counts.get(cid, -1)), ok)
             )
         self._by_id = {c.id: c for c in self.channels}
 
