@@ -69,7 +69,31 @@ class SimConfig:
     height_sensor: str = "range"  # "range" or "pressure"
     controller_feedback: str = "truth"  # "truth" or "frontend"
     format: str = "mcap"  # "mcap" (ROS2 CDR), "bag" (ROS1)
-    compression: str = "zstd"  # "zstd", "lz4" or "none"
+    compression: str = "zstd"  # "zstd", "lz4" or "none" (bag: "lz4", "bz2" or "none")
+    # indoor scenario (paper Fig. 9): room size, cylindrical poles, square pillars
+    room_m: list[float] = field(default_factory=lambda: [18.0, 12.0])
+    indoor_poles: int = 14
+    pole_radius_m: float = 0.08
+    pillar_size_m: float = 0.6
+    # terrain (forest): a constant slope plus smooth undulations; flight follows the terrain
+    ground_slope_deg: float = 3.0
+    ground_amplitude_m: float = 0.4
+    ground_wavelength_m: float = 20.0
+    # path: a figure-eight through the take-off point, flown `laps` times (0: as fits)
+    laps: int = 0
+    yaw_mode: str = "tangent"  # "tangent" (heading along the path) or "fixed"
+    # laser effects (REP-117 dropouts as +inf, mixed pixels at stem edges)
+    laser_dropout_prob: float = 0.002
+    laser_mixed_pixel_prob: float = 0.3
+    laser_offset_m: list[float] = field(default_factory=lambda: [0.10, 0.0, 0.05])  # in base_link
+    height_rate_hz: float = 20.0
+    # vehicle: linear drag, gusts (Ornstein-Uhlenbeck acceleration), integration step
+    drag_per_s: float = 0.35
+    gust_mps2: float = 0.3
+    gust_time_s: float = 3.0
+    physics_rate_hz: float = 200.0
+    control_rate_hz: float = 50.0
+    start_time_ns: int = 1_700_000_000_000_000_000  # log clock at take-off
 
 
 @dataclass
@@ -80,6 +104,37 @@ class FrontendConfig:
     keyframe_every: int = 1  # one keyframe per scan by default
     min_trees_for_features: int = 3
     dense_fallback: bool = True
+    # --- preprocessing (features.py) ---
+    min_range_m: float = 0.1  # closer returns are the airframe or noise
+    max_range_m: float = 30.0  # the paper's usable range; the sensor's own limit also applies
+    ground_margin_m: float = 0.3  # beams within this of their predicted ground hit are masked
+    # --- segmentation: break where consecutive points are farther apart than
+    # jump_base_m + jump_beam_factor * range * angle_increment (grows with range) ---
+    jump_base_m: float = 0.10
+    jump_beam_factor: float = 4.0
+    max_gap_beams: int = 2  # invalid beams bridged inside one cluster
+    # --- validation as tree stems ---
+    min_points: int = 4
+    max_points: int = 400
+    min_radius_m: float = 0.03
+    max_radius_m: float = 0.6
+    max_circle_rms_m: float = 0.03  # circularity: RMS distance of the points to the fitted circle
+    range_sigma_m: float = 0.01  # laser range noise, floor of each feature's covariance
+    # --- scan matching (matching.py) ---
+    gate_m: float = 0.6  # association gate around the predicted position of a tree
+    consistency_m: float = 0.2  # pairwise-distance tolerance for rejecting wrong pairs
+    local_map_scans: int = 30  # a tree of the local map is dropped after this many scans unseen
+    imu_yaw_sigma_rad: float = 0.003  # IMU heading-change noise per scan (0 disables the prior)
+    # --- dense fallback (icp.py) ---
+    icp_max_distance_m: float = 0.5
+    icp_voxel_m: float = 0.05
+    icp_iterations: int = 30
+    # --- Kalman filter (kalman.py) ---
+    accel_sigma_mps2: float = 0.3  # white specific-force noise (process noise with an IMU)
+    cv_accel_sigma_mps2: float = 1.0  # acceleration noise of the constant-velocity model (no IMU)
+    accel_bias_walk_mps2: float = 0.002  # accelerometer bias random walk per sqrt(s); 0 disables
+    height_sigma_m: float = 0.05
+    min_velocity_sigma_mps: float = 0.02  # floor of the scan-matching velocity noise
 
 
 @dataclass
@@ -110,6 +165,9 @@ class BackendConfig:
     loop_seed: int = 0
     # robust classification of undecided loops
     gnc_inlier_probability: float = 0.99  # chi-square quantile of the GNC inlier threshold
+    # GNC loss: "gm" (Geman-McClure) or "tls" (truncated least squares); TLS needs a start
+    # near the answer, GM separates from a drifted front-end start as well
+    gnc_loss: str = "gm"
     pcm_probability: float = 0.99  # chi-square quantile of PCM's pairwise test
     max_iterations: int = 100
     relative_error_tol: float = 1e-7
@@ -121,10 +179,27 @@ class MapsConfig:
 
     voxel_m: float = 0.05
     grid_resolution_m: float = 0.1
+    # outlier removal after downsampling: "statistical", "radius" or "none"
+    outlier_method: str = "statistical"
     outlier_neighbors: int = 16
     outlier_std: float = 2.0
+    outlier_radius_m: float = 0.3  # "radius": a point needs outlier_neighbors within this radius
+    # occupancy grid: log-odds increments per hit / per pass-through, clamp, margin around the map
+    grid_log_odds_hit: float = 0.85
+    grid_log_odds_free: float = -0.4
+    grid_log_odds_clamp: float = 5.0
+    grid_margin_m: float = 2.0
+    # beams with no return (+inf) clear free space up to this range (None: the scanner's max)
+    grid_free_range_m: float | None = None
+    # tree inventory: cloud points within this distance of a landmark's circle support its refit
+    tree_gate_m: float = 0.3
+    tree_min_points: int = 8
+    # map quality: two stems closer than the sum of their radii plus this gap are duplicates
+    duplicate_gap_m: float = 0.2
+    # geo-reference of the map frame for GeoJSON/CSV: [lat, lon] of the map origin (WGS84
+    # degrees) and the compass heading of the map's +x axis (degrees clockwise from true north)
     geo_origin_lat_lon: list[float] | None = None
-    geo_heading_deg: float = 0.0
+    geo_heading_deg: float = 90.0
 
 
 @dataclass

@@ -1,0 +1,197 @@
+"""Map-quality figures without ground truth, and errors against it when the log has it.
+
+Real flights have no ground truth; the paper judged its maps by eye (Fig. 10–13). These figures
+put numbers on what the eye sees, on any trajectory, so the front-end, windowed, global and
+reviewed maps of one flight can be compared side by side (lower is better for all of them):
+
+* ``contour_spread_m`` — median RMS distance of the points near each tree to its circle: a
+  consistent map draws each stem as one thin ring, a drifting one as a smear;
+* ``duplicate_stems`` — pairs of trees closer than the sum of their radii plus a gap, but not
+  the same circle: two real trunks cannot overlap, so this is one stem mapped twice at
+  different places (a missing or wrong loop closure);
+* ``cross_scan_nn_m`` — mean distance from a point to the nearest point of another keyframe:
+  surfaces seen from several keyframes coincide in a sharp map;
+* ``point_entropy_bits`` — entropy of the points' histogram on the occupancy-grid cells: a sharp
+  map puts the same points in fewer cells;
+* ``hit_cells`` (with a grid) — number of occupancy-grid cells any scan hit: the same surfaces
+  cover fewer cells when they are drawn once.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+from scipy.spatial import cKDTree
+
+from mapreview.config import MapsConfig
+from mapreview.geometry import align_se2, interpolate_poses, trajectory_errors, transform_points
+from mapreview.maps.occupancy import OccupancyGrid
+from mapreview.types import Flight, FrontEnd, MapCloud, PoseGraph, Solution, TreeInventory
+
+log = logging.getLogger(__name__)
+
+_NN_SAMPLES = 20_000
+_NN_K = 12
+
+
+def contour_spreads(cloud: MapCloud, inventory: TreeInventory, *, gate_m: float) -> np.ndarray:
+    """``(L,)`` RMS distance (m) of the cloud's points within ``gate_m`` of each tree's circle to
+    that circle (NaN for a tree with fewer than 3 such points). All keyframes count."""
+    n = len(inventory)
+    out = np.full(n, np.nan)
+    if n == 0 or len(cloud) == 0:
+        return out
+    xy = cloud.xyz_m[:, :2].astype(np.float64)
+    near = cKDTree(xy).query_ball_point(inventory.xy_m, r=inventory.radius_m + gate_m)
+    for i, idx in enumerate(near):
+        if len(idx) < 3:
+            continue
+        d = np.hypot(*(xy[idx] - inventory.xy_m[i]).T) - inventory.radius_m[i]
+        d = d[np.abs(d) <= gate_m]
+        if d.size >= 3:
+            out[i] = float(np.sqrt(np.mean(d * d)))
+    return out
+
+
+def duplicate_pairs(inventory: TreeInventory, *, gap_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Pairs ``(P, 2)`` of trees that overlap (centre distance below ``r_i + r_j + gap_m``) but
+    are not the same circle, and pairs ``(Q, 2)`` that coincide (centre distance below half the
+    smaller radius, at least 5 cm): one stem held twice by the graph but mapped consistently."""
+    n = len(inventory)
+    if n < 2:
+        return np.zeros((0, 2), int), np.zeros((0, 2), int)
+    r = inventory.radius_m
+    pairs = cKDTree(inventory.xy_m).query_pairs(r=2 * float(np.max(r)) + gap_m, output_type="ndarray")
+    if pairs.size == 0:
+        return np.zeros((0, 2), int), np.zeros((0, 2), int)
+    i, j = pairs[:, 0], pairs[:, 1]
+    d = np.hypot(*(inventory.xy_m[i] - inventory.xy_m[j]).T)
+    same = d < np.maximum(0.5 * np.minimum(r[i], r[j]), 0.05)
+    overlap = d < r[i] + r[j] + gap_m
+    return pairs[overlap & ~same], pairs[same]
+
+
+def cross_scan_nn(cloud: MapCloud, *, samples: int = _NN_SAMPLES, seed: int = 0) -> float:
+    """Mean distance (m, in the x-y plane) from a sample of points to the nearest point of a
+    different keyframe (points with none among their nearest neighbours are left out)."""
+    if len(cloud) < 2:
+        return float("nan")
+    xy = cloud.xyz_m[:, :2].astype(np.float64)
+    rng = np.random.default_rng(seed)
+    q = rng.choice(len(cloud), size=min(samples, len(cloud)), replace=False)
+    k = min(_NN_K, len(cloud))
+    dist, nbr = cKDTree(xy).query(xy[q], k=k)
+    other = cloud.keyframe[nbr] != cloud.keyframe[q][:, None]
+    first = np.argmax(other, axis=1)
+    has = other.any(axis=1)
+    if not has.any():
+        return float("nan")
+    return float(np.mean(dist[np.arange(q.size), first][has]))
+
+
+def point_entropy(cloud: MapCloud, cell_m: float) -> float:
+    """Entropy (bits) of the distribution of points over ``cell_m`` cells of the x-y plane."""
+    if len(cloud) == 0:
+        return float("nan")
+    cells = np.floor(cloud.xyz_m[:, :2].astype(np.float64) / cell_m).astype(np.int64)
+    _, counts = np.unique(cells, axis=0, return_counts=True)
+    p = counts / counts.sum()
+    return float(-(p * np.log2(p)).sum())
+
+
+def map_quality(
+    cloud: MapCloud,
+    inventory: TreeInventory,
+    *,
+    grid: OccupancyGrid | None = None,
+    config: MapsConfig | None = None,
+) -> dict:
+    """The figures of the module docstring for one map (a JSON-ready dict; lower is better).
+
+    Compare clouds built the same way (all raw, or all cleaned with the same options).
+    """
+    config = config or MapsConfig()
+    spread = contour_spreads(cloud, inventory, gate_m=config.tree_gate_m)
+    dup, same = duplicate_pairs(inventory, gap_m=config.duplicate_gap_m)
+    finite = spread[np.isfinite(spread)]
+    out = {
+        "trajectory": cloud.trajectory,
+        "points": len(cloud),
+        "trees": len(inventory),
+        "trees_measured": int(finite.size),
+        "contour_spread_m": float(np.median(finite)) if finite.size else float("nan"),
+        "contour_spread_p90_m": float(np.percentile(finite, 90)) if finite.size else float("nan"),
+        "duplicate_stems": int(dup.shape[0]),
+        "duplicate_pairs": dup.tolist()[:100],
+        "coincident_landmarks": int(same.shape[0]),
+        "cross_scan_nn_m": cross_scan_nn(cloud),
+        "point_entropy_bits": point_entropy(cloud, config.grid_resolution_m),
+    }
+    if grid is not None:
+        out["hit_cells"] = int(np.count_nonzero(grid.hits))
+    return out
+
+
+def truth_at(flight: Flight, stamp_ns: np.ndarray) -> np.ndarray | None:
+    """``(K, 3)`` ground-truth planar poses interpolated at ``stamp_ns`` (None without truth)."""
+    truth = flight.truth
+    if truth is None or len(truth) < 2:
+        return None
+    q = np.clip(np.asarray(stamp_ns, np.int64), truth.stamp_ns[0], truth.stamp_ns[-1])
+    return interpolate_poses(truth.stamp_ns, truth.poses2d, q)
+
+
+def truth_errors(
+    flight: Flight,
+    frontend: FrontEnd,
+    graph: PoseGraph,
+    solution: Solution,
+    *,
+    inventory: TreeInventory | None = None,
+    gate_m: float = 1.0,
+) -> dict:
+    """Errors of ``solution`` against the log's ground truth; ``{}`` when it has none.
+
+    Trajectory: :func:`mapreview.geometry.trajectory_errors` against the truth interpolated at
+    the keyframe stamps. Trees (when ``flight.truth_trees`` is present): the map is aligned on
+    the truth with the trajectory's SE(2) alignment, then each true tree is paired with one
+    mapped tree (Hungarian assignment on centre distance, pairs farther than ``gate_m``
+    dropped). Positions come from ``inventory`` when given (else the solution's landmarks) and
+    so do radii (else the graph's).
+    """
+    del frontend  # keyframe stamps are the graph's nodes
+    ref = truth_at(flight, graph.stamp_ns)
+    if ref is None:
+        return {}
+    est = np.asarray(solution.poses, float)
+    out: dict = {"trajectory": trajectory_errors(est, ref)}
+    trees = flight.truth_trees
+    if trees is None or len(trees) == 0:
+        return out
+    align = align_se2(est, ref)
+    xy = inventory.xy_m if inventory is not None else np.asarray(solution.landmark_xy, float)
+    radius = inventory.radius_m if inventory is not None else np.asarray(graph.landmark_radius_m, float)
+    if xy.shape[0] == 0:
+        out["trees"] = {"mapped": 0, "true": len(trees), "matched": 0}
+        return out
+    xy_w = transform_points(align, xy)
+    cost = np.hypot(xy_w[:, None, 0] - trees.xy_m[None, :, 0], xy_w[:, None, 1] - trees.xy_m[None, :, 1])
+    rows, cols = linear_sum_assignment(cost)
+    ok = cost[rows, cols] <= gate_m
+    rows, cols = rows[ok], cols[ok]
+    d = cost[rows, cols]
+    dr = radius[rows] - trees.radius_m[cols]
+    out["trees"] = {
+        "mapped": int(xy.shape[0]),
+        "true": len(trees),
+        "matched": int(rows.size),
+        "position_rmse_m": float(np.sqrt(np.mean(d * d))) if d.size else float("nan"),
+        "position_max_m": float(d.max()) if d.size else float("nan"),
+        "diameter_mae_m": float(np.mean(np.abs(2 * dr))) if d.size else float("nan"),
+        "diameter_bias_m": float(np.mean(2 * dr)) if d.size else float("nan"),
+        "gate_m": gate_m,
+    }
+    out["tree_rmse_m"] = out["trees"]["position_rmse_m"]  # the headline figure, flat for report.json
+    return out

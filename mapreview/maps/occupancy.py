@@ -1,0 +1,179 @@
+"""Occupancy grid of a flight on one trajectory: log-odds ray casting, ROS map_server convention.
+
+Each keyframe's scan is rasterised with OpenCV: the polygon "laser origin → beam end points" is
+the space the beams crossed (free), the cells of the returns are occupied. Beams without a
+return (``+inf``) clear space up to the free range; erroneous beams (NaN, too close) clear
+nothing. Each scan counts at most once per cell, then the log-odds of a cell is
+``hits · l_hit + passes · l_free`` (clamped).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from mapreview.config import MapsConfig
+from mapreview.errors import ExportError
+from mapreview.geometry import compose
+from mapreview.maps.project import _check_poses, laser_in_body
+from mapreview.types import Flight, FrontEnd
+
+# map_server's pixel values (negate: 0) and thresholds on the occupancy probability
+OCCUPIED = 0
+FREE = 254
+UNKNOWN = 205
+OCCUPIED_THRESH = 0.65
+FREE_THRESH = 0.196
+
+
+@dataclass(frozen=True)
+class OccupancyGrid:
+    """An occupancy grid in the world frame (ENU), as ROS ``map_server`` reads it.
+
+    ``image`` ``(H, W)`` uint8: 0 occupied, 254 free, 205 unknown; row 0 is the top of the map
+    (largest y), column 0 the left (smallest x). ``resolution_m`` cell edge; ``origin_xy``
+    ``(2,)`` world position of the lower-left corner of the lower-left cell. ``log_odds``
+    ``(H, W)`` float32 in the same layout (0 where never observed); ``hits`` / ``passes``
+    ``(H, W)`` int32 number of scans that hit / crossed each cell.
+    """
+
+    image: np.ndarray
+    resolution_m: float
+    origin_xy: np.ndarray
+    log_odds: np.ndarray
+    hits: np.ndarray
+    passes: np.ndarray
+    trajectory: str = ""
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return tuple(self.image.shape)  # type: ignore[return-value]
+
+    @property
+    def probability(self) -> np.ndarray:
+        """``(H, W)`` occupancy probability (0.5 where never observed)."""
+        return 1.0 / (1.0 + np.exp(-self.log_odds.astype(np.float64)))
+
+    @property
+    def observed(self) -> np.ndarray:
+        return (self.hits + self.passes) > 0
+
+    def world_to_cell(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(row, col)`` int arrays of world points ``(N, 2)`` (may fall outside the image)."""
+        xy = np.asarray(xy, float).reshape(-1, 2)
+        col = np.floor((xy[:, 0] - self.origin_xy[0]) / self.resolution_m).astype(np.int64)
+        row_up = np.floor((xy[:, 1] - self.origin_xy[1]) / self.resolution_m).astype(np.int64)
+        return self.image.shape[0] - 1 - row_up, col
+
+    def cell_centres(self) -> tuple[np.ndarray, np.ndarray]:
+        """World x of every column ``(W,)`` and y of every row ``(H,)`` (cell centres)."""
+        h, w = self.image.shape
+        x = self.origin_xy[0] + (np.arange(w) + 0.5) * self.resolution_m
+        y = self.origin_xy[1] + (h - 1 - np.arange(h) + 0.5) * self.resolution_m
+        return x, y
+
+    def yaml_dict(self, image_name: str) -> dict:
+        """The map_server YAML metadata for this grid saved as ``image_name``."""
+        return {
+            "image": image_name,
+            "mode": "trinary",
+            "resolution": float(self.resolution_m),
+            "origin": [round(float(self.origin_xy[0]), 9), round(float(self.origin_xy[1]), 9), 0.0],
+            "negate": 0,
+            "occupied_thresh": OCCUPIED_THRESH,
+            "free_thresh": FREE_THRESH,
+        }
+
+
+def occupancy_grid(
+    flight: Flight,
+    frontend: FrontEnd,
+    poses: np.ndarray,
+    config: MapsConfig | None = None,
+    *,
+    trajectory: str = "",
+) -> OccupancyGrid:
+    """The occupancy grid of the keyframes' scans on ``poses`` ``(K, 3)``.
+
+    The grid covers the laser origins and all returns plus ``config.grid_margin_m``, at
+    ``config.grid_resolution_m`` per cell.
+    """
+    config = config or MapsConfig()
+    poses = _check_poses(frontend, poses)
+    res = float(config.grid_resolution_m)
+    if res <= 0:
+        raise ExportError(f"maps.grid_resolution_m must be positive, got {res}")
+    geo = flight.scan.geometry
+    free_range = float(config.grid_free_range_m or geo.range_max_m)
+
+    ranges = np.asarray(flight.scan.ranges_m, np.float64)[np.asarray(frontend.scan_index, np.int64)]
+    with np.errstate(invalid="ignore"):
+        hit = np.isfinite(ranges) & (ranges >= geo.range_min_m) & (ranges < geo.range_max_m)
+        no_return = (ranges == np.inf) | (np.isfinite(ranges) & (ranges >= geo.range_max_m))
+    # Free-space extent of each beam: to the return, to the free range, or nothing.
+    reach = np.where(hit, ranges, np.where(no_return, free_range, 0.0))
+
+    T_bl, _ = laser_in_body(flight)
+    laser_pose = compose(poses, T_bl)  # (K, 3) laser in world
+    ang = geo.angles_rad[None, :] + laser_pose[:, 2:3]  # (K, B) world beam directions
+    ends = laser_pose[:, None, :2] + reach[..., None] * np.stack([np.cos(ang), np.sin(ang)], -1)
+
+    hit_xy = ends[hit]
+    extent = np.vstack([laser_pose[:, :2], hit_xy]) if hit_xy.size else laser_pose[:, :2]
+    lo = extent.min(0) - config.grid_margin_m
+    hi = extent.max(0) + config.grid_margin_m
+    w, h = (np.ceil((hi - lo) / res).astype(int) + 1).tolist()
+    if w * h > 200_000_000:
+        raise ExportError(
+            f"occupancy grid of {w}x{h} cells is too large; raise maps.grid_resolution_m "
+            f"(now {res} m)"
+        )
+    lo = np.floor(lo / res) * res  # cells aligned on multiples of the resolution
+
+    # Work in a y-up raster (row 0 at the bottom), flip to the image convention at the end.
+    hits = np.zeros((h, w), np.int32)
+    passes = np.zeros((h, w), np.int32)
+    cells_ends = np.floor((ends - lo) / res).astype(np.int64)  # (K, B, 2) col,row
+    cells_origin = np.floor((laser_pose[:, :2] - lo) / res).astype(np.int64)
+
+    # Hits: each (scan, cell) pair once.
+    k_idx, _ = np.nonzero(hit)
+    hc = cells_ends[hit]
+    flat = np.unique(k_idx * (h * w) + hc[:, 1] * w + hc[:, 0])
+    np.add.at(hits.reshape(-1), flat % (h * w), 1)
+
+    for k in range(poses.shape[0]):
+        poly = np.vstack([cells_origin[k : k + 1], cells_ends[k]])
+        c0, r0 = np.maximum(poly.min(0), 0)
+        c1, r1 = np.minimum(poly.max(0), [w - 1, h - 1])
+        if c1 < c0 or r1 < r0:
+            continue
+        mask = np.zeros((r1 - r0 + 1, c1 - c0 + 1), np.uint8)
+        cv2.fillPoly(mask, [(poly - [c0, r0]).astype(np.int32).reshape(-1, 1, 2)], 1)
+        own = hc[k_idx == k] - [c0, r0]
+        inside = (own[:, 0] >= 0) & (own[:, 1] >= 0) & (own[:, 0] < mask.shape[1]) & (own[:, 1] < mask.shape[0])
+        mask[own[inside, 1], own[inside, 0]] = 0  # a cell hit by this scan is not free in it
+        passes[r0 : r1 + 1, c0 : c1 + 1] += mask
+
+    lodds = np.clip(
+        hits * config.grid_log_odds_hit + passes * config.grid_log_odds_free,
+        -config.grid_log_odds_clamp,
+        config.grid_log_odds_clamp,
+    ).astype(np.float32)
+    p = 1.0 / (1.0 + np.exp(-lodds.astype(np.float64)))
+    observed = (hits + passes) > 0
+    image = np.full((h, w), UNKNOWN, np.uint8)
+    image[observed & (p > OCCUPIED_THRESH)] = OCCUPIED
+    image[observed & (p < FREE_THRESH)] = FREE
+    return OccupancyGrid(
+        image=np.ascontiguousarray(np.flipud(image)),
+        resolution_m=res,
+        origin_xy=lo.astype(float),
+        log_odds=np.ascontiguousarray(np.flipud(lodds)),
+        hits=np.ascontiguousarray(np.flipud(hits)),
+        passes=np.ascontiguousarray(np.flipud(passes)),
+        trajectory=trajectory,
+    )
+

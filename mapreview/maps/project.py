@@ -1,0 +1,171 @@
+"""Scans projected on a trajectory: the map as a point cloud, and its Open3D clean-up.
+
+The map of a flight is every keyframe's scan placed on one trajectory (paper §V-C: "projecting
+all the scan measurement on the post-optimized trajectory"). Whether the map is consistent
+depends only on the trajectory, so the same scans projected on the front-end, windowed, global
+or reviewed poses are directly comparable.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+from mapreview.config import MapsConfig
+from mapreview.errors import ExportError
+from mapreview.geometry import rot2, yaw_from_quat
+from mapreview.types import Flight, FrontEnd, MapCloud
+
+log = logging.getLogger(__name__)
+
+
+def laser_in_body(flight: Flight) -> tuple[np.ndarray, float]:
+    """``(x, y, yaw)`` of the laser in the body frame and its height above the body origin (m).
+
+    Only the planar part of ``T_body_laser`` is used: the scan plane is assumed level with the
+    body's x-y plane (the paper's 2D laser); roll/pitch of the mount are ignored.
+    """
+    tf = flight.T_body_laser
+    if tf is None:
+        return np.zeros(3), 0.0
+    t = np.asarray(tf.translation_m, float).reshape(3)
+    yaw = float(yaw_from_quat(np.asarray(tf.rotation_xyzw, float).reshape(4)))
+    return np.array([t[0], t[1], yaw]), float(t[2])
+
+
+def scan_points_body(flight: Flight, frontend: FrontEnd) -> tuple[np.ndarray, np.ndarray]:
+    """The keyframes' valid scan returns in the body frame (FLU).
+
+    Returns ``points`` ``(K, B, 2)`` metres (NaN where the beam has no valid return) and
+    ``valid`` ``(K, B)`` bool. Valid: finite and within ``[range_min_m, range_max_m)``;
+    REP-117 ``+inf``/``-inf``/NaN and readings at the maximum range are not points.
+    """
+    geo = flight.scan.geometry
+    idx = np.asarray(frontend.scan_index, dtype=np.int64)
+    if idx.size and (idx.min() < 0 or idx.max() >= len(flight.scan)):
+        raise ExportError(
+            f"keyframe scan_index out of range (0..{len(flight.scan) - 1}): the front-end result "
+            "does not belong to this flight — re-run the front-end on it"
+        )
+    ranges = np.asarray(flight.scan.ranges_m, dtype=np.float64)[idx]
+    with np.errstate(invalid="ignore"):
+        valid = np.isfinite(ranges) & (ranges >= geo.range_min_m) & (ranges < geo.range_max_m)
+    ang = geo.angles_rad
+    r = np.where(valid, ranges, np.nan)
+    pts_laser = np.stack([r * np.cos(ang), r * np.sin(ang)], axis=-1)  # (K, B, 2)
+    T_bl, _ = laser_in_body(flight)
+    pts_body = pts_laser @ rot2(T_bl[2]).T + T_bl[:2]
+    return pts_body, valid
+
+
+def _check_poses(frontend: FrontEnd, poses: np.ndarray) -> np.ndarray:
+    poses = np.asarray(poses, dtype=np.float64)
+    if poses.ndim != 2 or poses.shape[1] != 3 or poses.shape[0] != len(frontend):
+        raise ExportError(
+            f"trajectory has shape {poses.shape}, expected ({len(frontend)}, 3): one (x, y, yaw) "
+            "per front-end keyframe — pass the poses of a Solution of this flight's graph"
+        )
+    return poses
+
+
+def project_scans(
+    flight: Flight,
+    frontend: FrontEnd,
+    poses: np.ndarray,
+    *,
+    trajectory: str,
+    config: MapsConfig | None = None,
+) -> MapCloud:
+    """Every keyframe's scan placed on ``poses`` ``(K, 3)`` world ``(x, y, yaw)``.
+
+    Point ``b`` of keyframe ``k`` is ``T_world_body[k] · T_body_laser · (r cos a, r sin a)``;
+    its z is the keyframe's height ``frontend.z_m[k]`` plus the laser's height on the body,
+    its stamp the keyframe's ``stamp_ns`` and its ``keyframe`` the index ``k``.
+    ``config`` is accepted for symmetry with the other map steps (no option applies yet).
+    """
+    del config
+    poses = _check_poses(frontend, poses)
+    pts_body, valid = scan_points_body(flight, frontend)
+    _, z_laser = laser_in_body(flight)
+    R = rot2(poses[:, 2])  # (K, 2, 2)
+    world = np.einsum("kij,kbj->kbi", R, pts_body) + poses[:, None, :2]
+    kf, _ = np.nonzero(valid)
+    xy = world[valid]
+    z = np.asarray(frontend.z_m, dtype=np.float64)[kf] + z_laser
+    xyz = np.column_stack([xy, z]).astype(np.float32)
+    stamp = np.asarray(frontend.stamp_ns, dtype=np.int64)[kf]
+    log.debug("projected %d points from %d keyframes on %s", xyz.shape[0], len(frontend), trajectory)
+    return MapCloud(trajectory=trajectory, xyz_m=xyz, stamp_ns=stamp, keyframe=kf.astype(np.int32))
+
+
+def _subset(cloud: MapCloud, index: np.ndarray) -> MapCloud:
+    index = np.asarray(index, dtype=np.int64)
+    return MapCloud(
+        trajectory=cloud.trajectory,
+        xyz_m=cloud.xyz_m[index],
+        stamp_ns=cloud.stamp_ns[index],
+        keyframe=cloud.keyframe[index],
+    )
+
+
+def _o3d_cloud(cloud: MapCloud):  # -> open3d.geometry.PointCloud
+    import open3d as o3d
+
+    return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud.xyz_m.astype(np.float64)))
+
+
+def downsample(cloud: MapCloud, voxel_m: float) -> MapCloud:
+    """Open3D voxel-grid downsampling; one point per occupied voxel of edge ``voxel_m`` (m).
+
+    The point is the voxel's centroid; its stamp and keyframe are those of the earliest
+    source point in the voxel (Open3D's trace), so the attributes stay real values.
+    """
+    if voxel_m <= 0 or len(cloud) == 0:
+        return cloud
+    pcd = _o3d_cloud(cloud)
+    down, _, traces = pcd.voxel_down_sample_and_trace(
+        float(voxel_m), pcd.get_min_bound(), pcd.get_max_bound(), False
+    )
+    first = np.fromiter((min(t) for t in traces), dtype=np.int64, count=len(traces))
+    return MapCloud(
+        trajectory=cloud.trajectory,
+        xyz_m=np.asarray(down.points, dtype=np.float32),
+        stamp_ns=cloud.stamp_ns[first],
+        keyframe=cloud.keyframe[first],
+    )
+
+
+def remove_outliers(
+    cloud: MapCloud,
+    *,
+    method: str = "statistical",
+    neighbors: int = 16,
+    std_ratio: float = 2.0,
+    radius_m: float = 0.3,
+) -> MapCloud:
+    """Open3D outlier removal: ``"statistical"`` (mean distance to ``neighbors`` nearest points
+    beyond ``std_ratio`` standard deviations), ``"radius"`` (fewer than ``neighbors`` points
+    within ``radius_m``), or ``"none"``."""
+    if method == "none" or len(cloud) <= neighbors:
+        return cloud
+    pcd = _o3d_cloud(cloud)
+    if method == "statistical":
+        _, keep = pcd.remove_statistical_outlier(nb_neighbors=int(neighbors), std_ratio=float(std_ratio))
+    elif method == "radius":
+        _, keep = pcd.remove_radius_outlier(nb_points=int(neighbors), radius=float(radius_m))
+    else:
+        raise ExportError(f"unknown outlier method {method!r}; use 'statistical', 'radius' or 'none'")
+    return _subset(cloud, np.sort(np.asarray(keep, dtype=np.int64)))
+
+
+def clean_cloud(cloud: MapCloud, config: MapsConfig) -> MapCloud:
+    """Downsampling then outlier removal, with the options of ``config``."""
+    out = downsample(cloud, config.voxel_m)
+    return remove_outliers(
+        out,
+        method=config.outlier_method,
+        neighbors=config.outlier_neighbors,
+        std_ratio=config.outlier_std,
+        radius_m=config.outlier_radius_m,
+    )
