@@ -1,0 +1,636 @@
+"""The review app: a viser server that processes a log and serves its review.
+
+``serve(paths, config, out_dir)`` blocks until Ctrl-C; :class:`ReviewApp` is the same app with
+``start()``/``stop()`` for tests and notebooks. The app is thin: the pipeline
+(:func:`mapreview.pipeline.run`) computes, the review session
+(:class:`mapreview.review.session.ReviewSession`) decides, persists and re-optimizes, and this
+module only draws their values and forwards clicks. GUI state lives on the server, so every
+browser connected to one server sees the same review; a decision made in one shows in all.
+
+Threads: processing runs on a worker thread (the page shows each stage), re-optimization on the
+session's worker; GUI callbacks only record a decision (one SQLite commit) and return.
+"""
+
+from __future__ import annotations
+
+import io
+import logging
+import threading
+import time
+import zipfile
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from mapreview.config import Config
+from mapreview.errors import MapReviewError
+from mapreview.geometry import relative
+from mapreview.review.session import ReviewSession
+from mapreview.review.store import ReviewStore
+from mapreview.types import Decision
+from mapreview.web import plots
+from mapreview.web.scene import TRAJECTORY_LABELS, MapScene, fly_to
+
+log = logging.getLogger(__name__)
+
+STAGE_LABELS = {"read": "reading the log", "frontend": "laser odometry (front-end)", "graph": "building the pose graph",
+                "window": "sliding-window GraphSLAM", "global": "global GraphSLAM", "review": "restoring the review"}
+#: extra export formats offered besides the output contract (see mapreview.maps.export_maps)
+EXTRA_FORMATS = ("pcd", "geojson", "kitti", "las")
+
+
+def default_out_dir(paths: Sequence[Path]) -> Path:
+    first = Path(paths[0])
+    return Path("out") / (first.stem if first.suffix else first.name)
+
+
+class ReviewApp:
+    """The review app for one flight (``paths``: its log files).
+
+    ``out_dir`` holds the pipeline cache, the review database (``review.sqlite`` unless
+    ``config.review.db_path``) and the exports. ``start()`` binds ``config.web.host``/``port``
+    (``port=0`` picks a free one, see :attr:`port`) and returns at once; processing runs in
+    the background (see :attr:`state`, :meth:`wait_ready`).
+    """
+
+    def __init__(self, paths: Sequence[str | Path] | str | Path, config: Config | None = None, *, out_dir: str | Path | None = None, use_cache: bool = True) -> None:
+        self.paths = [Path(paths)] if isinstance(paths, (str, Path)) else [Path(p) for p in paths]
+        self.config = config or Config()
+        self.out_dir = Path(out_dir) if out_dir is not None else default_out_dir(self.paths)
+        self.use_cache = use_cache
+        self.state = "idle"  # "processing", "ready" or "error"
+        self.error: str | None = None
+        self.result = None
+        self.session: ReviewSession | None = None
+        self.store: ReviewStore | None = None
+        self.selected: int | None = None  # loop id
+        self.selected_tree: int | None = None
+        self.server = None
+        self.scene: MapScene | None = None
+        self._ready = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._gui: dict[str, object] = {}
+        self._lock = threading.RLock()
+        self._suspicion_order: list[int] = []
+        self._syncing = False
+        self._last_saved = ""
+        self.last_export: Path | None = None
+
+    # ---------------------------------------------------------------------------- lifecycle
+    @property
+    def port(self) -> int:
+        return int(self.server.get_port()) if self.server is not None else int(self.config.web.port)
+
+    @property
+    def url(self) -> str:
+        host = self.config.web.host
+        return f"http://{'127.0.0.1' if host in ('0.0.0.0', '') else host}:{self.port}"
+
+    def start(self) -> ReviewApp:
+        import viser
+
+        port = int(self.config.web.port)
+        if port == 0:
+            import socket
+
+            with socket.socket() as s:
+                s.bind((self.config.web.host, 0))
+                port = s.getsockname()[1]
+        self.server = viser.ViserServer(host=self.config.web.host, port=port, label="mapreview", verbose=False)
+        self.server.scene.set_up_direction("+z")
+        self._build_gui()
+        self.open(self.paths)
+        return self
+
+    def stop(self) -> None:
+        if self.session is not None:
+            self.session.close()
+        if self.store is not None:
+            self.store.close()
+        if self.server is not None:
+            self.server.stop()
+            self.server = None
+
+    def wait_ready(self, timeout_s: float = 300.0) -> bool:
+        """Block until processing finished (ready or error); True when ready."""
+        self._ready.wait(timeout_s)
+        return self.state == "ready"
+
+    def open(self, paths: Sequence[Path]) -> None:
+        """Process a(nother) log on a worker thread; the page shows progress and errors."""
+        with self._lock:
+            if self.state == "processing":
+                return
+            self.paths = [Path(p) for p in paths]
+            self.state = "processing"
+            self.error = None
+            self._ready.clear()
+            self._thread = threading.Thread(target=self._process, name="review-process", daemon=True)
+            self._thread.start()
+
+    # ---------------------------------------------------------------------------- processing
+    def _progress(self, stage: str, fraction: float) -> None:
+        order = list(STAGE_LABELS)
+        k = order.index(stage) if stage in order else 0
+        total = (k + min(max(fraction, 0.0), 1.0)) / len(order)
+        self._gui["progress"].value = 100.0 * total
+        self._gui["progress"].visible = True
+        self._gui["status"].content = f"**Processing** {', '.join(p.name for p in self.paths)}: step {k + 1}/{len(order)}, {STAGE_LABELS.get(stage, stage)}…"
+
+    def _process(self) -> None:
+        from mapreview.pipeline import run
+
+        t0 = time.perf_counter()
+        try:
+            self._teardown_review()
+            result = run(self.paths, self.config, progress=self._progress, use_cache=self.use_cache, cache_dir=self.out_dir / ".cache")
+            self._progress("review", 0.0)
+            db_path = Path(self.config.review.db_path) if self.config.review.db_path else self.out_dir / "review.sqlite"
+            store = ReviewStore(db_path, log_names=[p.name for p in self.paths])
+            session = ReviewSession(result.graph, result.solver, store, solution=result.solutions["global"])
+            session.wait_idle(120.0)
+            with self._lock:
+                self.result, self.store, self.session = result, store, session
+            self._load_scene()
+            session.on_change(self._on_session_change)
+            self.state = "ready"
+            self._gui["progress"].visible = False
+            restored = len(session.decisions)
+            msg = f"{len(result.graph.loops)} loop closures, {restored} decisions restored from {db_path.name}" + (f", {len(session.unmatched)} stored decisions match no loop closure of this run" if session.unmatched else "")
+            self._notify("Review ready", f"{msg} ({time.perf_counter() - t0:.1f} s).", color="green")
+            log.info("review ready: %s", msg)
+        except MapReviewError as exc:
+            self._fail(str(exc))
+        except Exception as exc:  # keep serving: the page shows what happened
+            log.exception("processing failed")
+            self._fail(f"internal error while processing: {type(exc).__name__}: {exc} (see the server log)")
+        finally:
+            self._ready.set()
+
+    def _fail(self, message: str) -> None:
+        self.state = "error"
+        self.error = message
+        self._gui["progress"].visible = False
+        self._gui["status"].content = f"**Cannot review this log.**\n\n{message}\n\nOpen another log below (Log tab); the server keeps running."
+        self._notify("Cannot review this log", message, color="red")
+        log.error("%s", message)
+
+    def _teardown_review(self) -> None:
+        with self._lock:
+            if self.session is not None:
+                self.session.close()
+            if self.store is not None:
+                self.store.close()
+            self.session = self.store = self.result = None
+            self.selected = None
+            if self.scene is not None:
+                self.scene.clear()
+
+    def _notify(self, title: str, body: str, *, color: str = "blue") -> None:
+        if self.server is None:
+            return
+        for client in self.server.get_clients().values():
+            client.add_notification(title, body, auto_close_seconds=6.0, color=color)
+
+    # ---------------------------------------------------------------------------- GUI
+    def _build_gui(self) -> None:
+        gui = self.server.gui
+        g = self._gui
+        gui.configure_theme(control_width="large", dark_mode=False)
+        g["status"] = gui.add_markdown("**Starting…**")
+        g["progress"] = gui.add_progress_bar(0.0, animated=True)
+        tabs = gui.add_tab_group()
+        with tabs.add_tab("Review"):
+            g["summary"] = gui.add_markdown("")
+            g["loop"] = gui.add_dropdown("Loop closure", ["(none)"], hint="sorted most suspicious first")
+            g["nav"] = gui.add_button_group("Go to", ["◀ Previous", "Next ▶"])
+            g["comment"] = gui.add_text("Comment", "")
+            g["accept"] = gui.add_button("Accept", color="teal", hint="keep this loop closure in the graph")
+            g["reject"] = gui.add_button("Reject", color="grape", hint="remove this loop closure from the graph")
+            g["reset"] = gui.add_button("Reset", color="gray", hint="leave the decision to the robust solver")
+            g["undoredo"] = gui.add_button_group("History", ["Undo", "Redo"])
+            g["saved"] = gui.add_markdown("")
+            g["evidence"] = gui.add_markdown("")
+            g["evidence_plot"] = gui.add_plotly(plots.go.Figure(), aspect=1.6, visible=False)
+            g["history"] = gui.add_markdown("")
+        with tabs.add_tab("Layers"):
+            for key, label in TRAJECTORY_LABELS.items():
+                g[f"show_traj/{key}"] = gui.add_checkbox(f"Trajectory {label}", True)
+            for key in ("frontend", "window", "global"):
+                g[f"show_points/{key}"] = gui.add_checkbox(f"Scans on {key}", key == "global")
+            g["show_trees"] = gui.add_checkbox("Tree landmarks", True)
+            g["show_loops"] = gui.add_checkbox("Loop closures", True)
+            g["colour_by"] = gui.add_dropdown("Colour points by", ["trajectory", "time", "height"], initial_value="trajectory")
+            g["point_size"] = gui.add_slider("Point size (m)", min=0.01, max=0.3, step=0.01, initial_value=0.06)
+            g["top_view"] = gui.add_button("Top view")
+            gui.add_markdown("Edges: teal accepted, magenta rejected, orange kept by the solver, grey dropped; yellow: selected.")
+        with tabs.add_tab("Trees"):
+            g["tree"] = gui.add_dropdown("Tree", ["(none)"], hint="or click a tree in the 3D view")
+            g["tree_info"] = gui.add_markdown("Click a tree to compare its contour on the initial and the reviewed trajectory.")
+            g["tree_plot"] = gui.add_plotly(plots.go.Figure(), aspect=1.0, visible=False)
+        with tabs.add_tab("Timeline"):
+            g["time"] = gui.add_slider("Keyframe", min=0, max=1, step=1, initial_value=0)
+            g["time_info"] = gui.add_markdown("")
+        with tabs.add_tab("Plots"):
+            g["plot_diff"] = gui.add_plotly(plots.go.Figure(), aspect=0.7, visible=False)
+            g["plot_loops"] = gui.add_plotly(plots.go.Figure(), aspect=1.4, visible=False)
+            g["plot_odom"] = gui.add_plotly(plots.go.Figure(), aspect=1.6, visible=False)
+            g["validation"] = gui.add_markdown("")
+        with tabs.add_tab("Export"):
+            gui.add_markdown("The map of the **current reviewed state**: PLY point cloud, PGM+YAML occupancy grid, trees CSV, TUM trajectories, loop_closures.csv, g2o graph, report.json, plus:")
+            for fmt in EXTRA_FORMATS:
+                g[f"fmt/{fmt}"] = gui.add_checkbox(fmt.upper() if fmt != "geojson" else "trees GeoJSON", fmt in ("pcd", "geojson"))
+            g["export"] = gui.add_button("Download reviewed map (.zip)", icon=None)
+            g["export_info"] = gui.add_markdown("")
+        with tabs.add_tab("Log"):
+            g["log_path"] = gui.add_text("Log file(s)", ", ".join(str(p) for p in self.paths))
+            g["open"] = gui.add_button("Open log")
+            g["log_info"] = gui.add_markdown("")
+
+        g["loop"].on_update(lambda ev: self._on_loop_dropdown(ev))
+        g["nav"].on_click(lambda ev: self.step_selection(-1 if "Previous" in ev.target.value else 1, client=ev.client))
+        g["accept"].on_click(lambda ev: self._decide_clicked(Decision.ACCEPTED, ev))
+        g["reject"].on_click(lambda ev: self._decide_clicked(Decision.REJECTED, ev))
+        g["reset"].on_click(lambda ev: self._decide_clicked(Decision.UNDECIDED, ev))
+        g["undoredo"].on_click(lambda ev: self.undo(client=str(ev.client.client_id)) if ev.target.value == "Undo" else self.redo(client=str(ev.client.client_id)))
+        for key in TRAJECTORY_LABELS:
+            g[f"show_traj/{key}"].on_update(lambda ev, key=key: self.scene and self.scene.set_visible(f"traj/{key}", ev.target.value))
+        for key in ("frontend", "window", "global"):
+            g[f"show_points/{key}"].on_update(lambda ev, key=key: self.scene and self.scene.set_visible(f"points/{key}", ev.target.value))
+        g["show_trees"].on_update(lambda ev: self.scene and self.scene.set_visible("trees", ev.target.value))
+        g["show_loops"].on_update(lambda ev: self.scene and self.scene.set_loops_visible(ev.target.value))
+        g["colour_by"].on_update(lambda ev: self.scene and self.scene.restyle(colour_by=ev.target.value))
+        g["point_size"].on_update(lambda ev: self.scene and self.scene.restyle(point_size=ev.target.value))
+        g["top_view"].on_click(lambda ev: self._top_view(ev.client))
+        g["tree"].on_update(lambda ev: self._on_tree_dropdown(ev))
+        g["time"].on_update(lambda ev: self.show_time(int(ev.target.value)))
+        g["export"].on_click(lambda ev: threading.Thread(target=self._export_clicked, args=(ev.client,), daemon=True).start())
+        g["open"].on_click(lambda ev: self.open([Path(s.strip()) for s in str(g["log_path"].value).split(",") if s.strip()]))
+        self.server.on_client_connect(self._on_connect)
+
+    def _on_connect(self, client) -> None:
+        if self.state == "ready" and self.result is not None:
+            self._top_view(client)
+        elif self.state == "error":
+            client.add_notification("Cannot review this log", self.error or "", color="red", auto_close_seconds=10.0)
+
+    # ---------------------------------------------------------------------------- scene
+    def _load_scene(self) -> None:
+        from mapreview.maps.metrics import truth_at
+        from mapreview.maps.project import project_scans, scan_points_body
+
+        r = self.result
+        fe = r.frontend
+        self._t_s = (np.asarray(fe.stamp_ns) - int(fe.stamp_ns[0])) * 1e-9
+        self._scans_body, _ = scan_points_body(r.flight, fe)
+        self._truth = truth_at(r.flight, fe.stamp_ns)
+        if self.scene is None:
+            self.scene = MapScene(self.server, fe.stamp_ns, fe.z_m)
+        sc = self.scene
+        for key in TRAJECTORY_LABELS:
+            sc.visible[f"traj/{key}"] = bool(self._gui[f"show_traj/{key}"].value)
+        for key in ("frontend", "window", "global"):
+            sc.visible[f"points/{key}"] = bool(self._gui[f"show_points/{key}"].value)
+        with self.server.atomic():
+            for name in ("frontend", "window"):
+                poses = r.solutions[name].poses
+                sc.trajectory(name, poses)
+                cloud = project_scans(r.flight, fe, poses, trajectory=name, config=self.config.maps)
+                sc.points(name, cloud.xyz_m, cloud.keyframe)
+            if self._truth is not None:
+                sc.trajectory("truth", self._truth)
+        n = len(fe)
+        g = self._gui
+        g["time"].max = max(n - 1, 1)
+        g["tree"].options = [f"tree {k}" for k in range(r.graph.landmark_xy.shape[0])] or ["(none)"]
+        g["validation"].content = plots.validation_table(r.flight.report) + "\n\n" + self._report_md()
+        self._suspicion_order = [s.loop_id for s in self.session.suspicion()]
+        self._draw_solution()
+        self._update_review_panel()
+        for client in self.server.get_clients().values():
+            self._top_view(client)
+
+    def _report_md(self) -> str:
+        r = self.result
+        rows = [f"| {k} | {v:.2f} s |" for k, v in r.timings_s.items()]
+        return "**Processing**\n\n| stage | time |\n| --- | --- |\n" + "\n".join(rows)
+
+    def _draw_solution(self) -> None:
+        """Redraw every layer that depends on the reviewed solution."""
+        from mapreview.maps import tree_inventory
+        from mapreview.maps.project import project_scans
+
+        session, r, sc = self.session, self.result, self.scene
+        if session is None or sc is None:
+            return
+        sol = session.solution
+        cloud = project_scans(r.flight, r.frontend, sol.poses, trajectory="global", config=self.config.maps)
+        inv = tree_inventory(r.graph, sol)
+        pairs = np.array([[lp.i, lp.j] for lp in session.loops], int).reshape(-1, 2)
+        status = [str(getattr(s, "value", s)) for s in sol.loop_status]
+        sel = session.index(self.selected) if self.selected is not None else None
+        with self.server.atomic():
+            sc.trajectory("global", sol.poses)
+            sc.points("global", cloud.xyz_m, cloud.keyframe)
+            sc.trees(inv.xy_m, inv.radius_m, on_click=self.select_tree)
+            sc.loops(sol.poses, pairs, status, sel)
+        self._draw_plots()
+        self.show_time(int(self._gui["time"].value))
+        if self.selected_tree is not None:
+            self.select_tree(self.selected_tree)
+
+    def _draw_plots(self) -> None:
+        r, sol = self.result, self.session.solution
+        trajs = {"frontend": r.solutions["frontend"].poses, "window": r.solutions["window"].poses, "reviewed": sol.poses}
+        if self._truth is not None:
+            fig = plots.trajectory_differences(self._t_s, trajs, self._truth, "ground truth")
+        else:
+            fig = plots.trajectory_differences(self._t_s, {k: v for k, v in trajs.items() if k != "reviewed"}, sol.poses, "reviewed trajectory")
+        g = self._gui
+        g["plot_diff"].figure, g["plot_diff"].visible = fig, True
+        ids = np.array([lp.id for lp in self.session.loops], int)
+        if len(ids):
+            g["plot_loops"].figure = plots.loop_residuals(ids, sol.loop_residual, sol.loop_weight, [str(getattr(s, "value", s)) for s in sol.loop_status])
+            g["plot_loops"].visible = True
+        if len(sol.odom_residual):
+            t_edge = self._t_s[np.asarray(r.graph.odom_to, int)]
+            g["plot_odom"].figure, g["plot_odom"].visible = plots.odometry_residuals(t_edge, sol.odom_residual), True
+
+    def _top_view(self, client) -> None:
+        if self.result is None or self.session is None:
+            return
+        p = self.session.solution.poses
+        lo, hi = p[:, :2].min(0), p[:, :2].max(0)
+        span = float(max(hi - lo)) if len(p) else 10.0
+        fly_to({0: client}, (lo + hi) / 2, float(np.nanmedian(self.result.frontend.z_m)), distance_m=max(1.1 * span, 10.0))
+
+    # ---------------------------------------------------------------------------- review panel
+    def _loop_label(self, loop_id: int) -> str:
+        lp = self.session.loop(loop_id)
+        return f"#{lp.id}  t {self._t_s[lp.i]:.0f}s ↔ {self._t_s[lp.j]:.0f}s"
+
+    def _update_review_panel(self) -> None:
+        s = self.session
+        if s is None:
+            return
+        g = self._gui
+        sol = s.solution
+        ids = self._suspicion_order
+        status = {lp.id: str(getattr(sol.loop_status[k], "value", sol.loop_status[k])) for k, lp in enumerate(s.loops)}
+        counts = {st: sum(v == st for v in status.values()) for st in plots.STATUS_COLOURS}
+        state = "up to date" if s.up_to_date else "re-optimizing…"
+        err = f"\n\n**Re-optimization failed:** {s.last_error}" if s.last_error else ""
+        g["summary"].content = (
+            f"**{len(ids)} loop closures** — accepted {counts['accepted']}, rejected {counts['rejected']}, "
+            f"kept {counts['undecided-kept']}, dropped {counts['undecided-dropped']}. Graph: {state}"
+            + (f" (last solve {s.last_solve_s:.2f} s)" if np.isfinite(s.last_solve_s) else "") + err
+        )
+        self._syncing = True
+        try:
+            labels = [self._loop_label(i) for i in ids] or ["(none)"]
+            g["loop"].options = labels
+            if self.selected is not None:
+                g["loop"].value = self._loop_label(self.selected)
+        finally:
+            self._syncing = False
+        for key in ("accept", "reject", "reset"):
+            g[key].disabled = self.selected is None
+        self._update_evidence()
+        hist = s.history(limit=8)
+        lines = []
+        for ev in reversed(hist):
+            lid = s.loop_of_event(ev)
+            what = {"decide": "", "undo": "undo → ", "redo": "redo → "}[ev.kind]
+            lines.append(f"- {time.strftime('%H:%M:%S', time.localtime(ev.time_s))} loop #{lid if lid is not None else '?'}: {what}{ev.decision.value}" + (f" — {ev.comment}" if ev.comment else ""))
+        g["history"].content = "**History** (newest first)\n\n" + ("\n".join(lines) if lines else "no decisions yet")
+
+    def _update_evidence(self) -> None:
+        s, g = self.session, self._gui
+        if self.selected is None or s is None:
+            g["evidence"].content = "Select a loop closure (Next ▶ starts with the most suspicious)."
+            g["evidence_plot"].visible = False
+            return
+        lp = s.loop(self.selected)
+        k = s.index(self.selected)
+        sol = s.solution
+        sus = {x.loop_id: x for x in s.suspicion()}[lp.id]
+        status = str(getattr(sol.loop_status[k], "value", sol.loop_status[k]))
+        dis = np.asarray(lp.odom_disagreement, float)
+        g["evidence"].content = (
+            f"**Loop #{lp.id}**: keyframes {lp.i} ↔ {lp.j} (t {self._t_s[lp.i]:.1f} s ↔ {self._t_s[lp.j]:.1f} s)\n\n"
+            f"Decision: **{s.decision(lp.id).value}** · solver status: **{status}**\n\n"
+            f"| evidence | value |\n| --- | --- |\n"
+            f"| matched trees (inliers) | {lp.inliers} |\n| alignment RMSE | {lp.rmse_m:.3f} m |\n"
+            f"| robust weight | {sus.weight:.2f} |\n| whitened residual | {sus.residual:.2f} |\n"
+            f"| odometry disagreement | {np.hypot(dis[0], dis[1]):.2f} m, {np.degrees(abs(dis[2])):.1f}° |\n"
+            f"| suspicion score | {sus.score:.2f} |"
+        )
+        r = self.result
+        fe = r.frontend
+        fig = plots.loop_evidence(lp, self._scans_body[lp.i], self._scans_body[lp.j], relative(fe.poses[lp.i], fe.poses[lp.j]), fe.features[lp.i], fe.features[lp.j])
+        g["evidence_plot"].figure, g["evidence_plot"].visible = fig, True
+
+    # ---------------------------------------------------------------------------- actions
+    def select_loop(self, loop_id: int | None, *, client=None) -> None:
+        """Select a loop closure: highlight it, show its evidence, fly the camera to it
+        (``client``'s camera, or every client's when None)."""
+        s = self.session
+        if s is None:
+            return
+        self.selected = loop_id
+        self._update_review_panel()
+        if loop_id is None:
+            return
+        lp = s.loop(loop_id)
+        sol = s.solution
+        pairs = np.array([[x.i, x.j] for x in s.loops], int).reshape(-1, 2)
+        self.scene.loops(sol.poses, pairs, [str(getattr(v, "value", v)) for v in sol.loop_status], s.index(loop_id))
+        mid = (sol.poses[lp.i, :2] + sol.poses[lp.j, :2]) / 2
+        span = float(np.hypot(*(sol.poses[lp.i, :2] - sol.poses[lp.j, :2])))
+        clients = {0: client} if client is not None else self.server.get_clients()
+        fly_to(clients, mid, float(self.result.frontend.z_m[lp.i]), distance_m=max(12.0, 1.5 * span))
+        self._gui["time"].value = int(lp.j)
+
+    def step_selection(self, step: int, *, client=None) -> None:
+        order = self._suspicion_order
+        if not order:
+            return
+        if self.selected not in order:
+            nxt = order[0] if step > 0 else order[-1]
+        else:
+            nxt = order[(order.index(self.selected) + step) % len(order)]
+        self.select_loop(nxt, client=client)
+
+    def _on_loop_dropdown(self, ev) -> None:
+        if self._syncing or self.session is None:
+            return
+        value = str(ev.target.value)
+        if value.startswith("#"):
+            self.select_loop(int(value[1:].split()[0]), client=ev.client)
+
+    def _decide_clicked(self, decision: Decision, ev) -> None:
+        if self.selected is None:
+            return
+        comment = str(self._gui["comment"].value)
+        self.decide(self.selected, decision, comment=comment, client=str(ev.client.client_id))
+        self._gui["comment"].value = ""
+
+    def decide(self, loop_id: int, decision: Decision | str, *, comment: str = "", client: str = "") -> None:
+        """Record a decision (committed when this returns); re-optimization follows in the
+        background and every browser updates."""
+        if self.session is None:
+            raise MapReviewError("no review is loaded yet")
+        ev = self.session.decide(loop_id, decision, comment=comment, client=client)
+        self._last_saved = f"Saved: loop #{loop_id} → **{ev.decision.value}** at {time.strftime('%H:%M:%S', time.localtime(ev.time_s))} (event {ev.seq})"
+
+    def undo(self, *, client: str = "") -> None:
+        ev = self.session.undo(client=client) if self.session else None
+        self._last_saved = f"Undone: loop #{self.session.loop_of_event(ev)} back to **{ev.decision.value}** (event {ev.seq})" if ev else "Nothing to undo."
+        if ev is None:
+            self._gui["saved"].content = self._last_saved
+
+    def redo(self, *, client: str = "") -> None:
+        ev = self.session.redo(client=client) if self.session else None
+        self._last_saved = f"Redone: loop #{self.session.loop_of_event(ev)} → **{ev.decision.value}** (event {ev.seq})" if ev else "Nothing to redo."
+        if ev is None:
+            self._gui["saved"].content = self._last_saved
+
+    def _on_session_change(self, kind: str) -> None:
+        """Session listener (any thread): redraw for every browser."""
+        if self.server is None or self.session is None:
+            return
+        if kind == "solution":
+            self._suspicion_order = [s.loop_id for s in self.session.suspicion()]
+            prev, sol = self.session.previous_solution, self.session.solution
+            moved = float(np.max(np.hypot(*(sol.poses[:, :2] - prev.poses[:, :2]).T))) if prev is not None and prev.poses.shape == sol.poses.shape and len(sol.poses) else 0.0
+            self._draw_solution()
+            self._gui["saved"].content = f"{self._last_saved}\n\nRe-optimized in {self.session.last_solve_s:.2f} s; the reviewed trajectory moved by up to {moved:.2f} m."
+        elif kind == "decision":
+            self._gui["saved"].content = f"{self._last_saved}\n\nRe-optimizing…"
+        self._update_review_panel()
+
+    # ---------------------------------------------------------------------------- trees, time
+    def _on_tree_dropdown(self, ev) -> None:
+        value = str(ev.target.value)
+        if value.startswith("tree "):
+            self.select_tree(int(value.split()[1]))
+
+    def select_tree(self, lm: int) -> None:
+        """Show one tree's contour: its scan points on the initial and the reviewed trajectory."""
+        from mapreview.maps.project import project_scans
+        from mapreview.maps.trees import fit_circle
+
+        r, s = self.result, self.session
+        if r is None or s is None or lm >= r.graph.landmark_xy.shape[0]:
+            return
+        self.selected_tree = lm
+        sol = s.solution
+        centre = np.asarray(sol.landmark_xy[lm], float)
+        radius = float(r.graph.landmark_radius_m[lm])
+        window = radius + 1.0
+        clouds = {}
+        for name, poses in (("frontend", r.solutions["frontend"].poses), ("reviewed", sol.poses)):
+            cloud = project_scans(r.flight, r.frontend, poses, trajectory=name)
+            kfs = np.unique(np.asarray(r.graph.obs_pose)[np.asarray(r.graph.obs_landmark) == lm])
+            xy = cloud.xyz_m[:, :2].astype(float)
+            near = np.isin(cloud.keyframe, kfs) & (np.hypot(*(xy - centre).T) < window)
+            clouds[name] = xy[near]
+        fitted = clouds["reviewed"]
+        info = f"**Tree {lm}**: graph radius {radius:.2f} m, {len(clouds['reviewed'])} contour points"
+        if len(fitted) >= 5:
+            p, _, rms = fit_circle(fitted, centre, radius)
+            if np.hypot(*(p[:2] - centre)) < window and 0 < p[2] < 2 * window:
+                centre, radius = p[:2], float(p[2])
+                info += f"; refit r = {radius:.2f} m, RMS {rms:.3f} m"
+        truth = None
+        tt = r.flight.truth_trees
+        if tt is not None and len(tt):
+            near = np.hypot(*(tt.xy_m - centre).T) < window + 1.0
+            truth = (tt.xy_m[near], tt.radius_m[near])
+        g = self._gui
+        g["tree_info"].content = info
+        g["tree_plot"].figure, g["tree_plot"].visible = plots.tree_contour(lm, centre, radius, clouds, truth), True
+        self._syncing = True
+        try:
+            g["tree"].value = f"tree {lm}"
+        finally:
+            self._syncing = False
+
+    def show_time(self, k: int) -> None:
+        """Move the timeline to keyframe ``k``: pose, live scan, KF state."""
+        r, s = self.result, self.session
+        if r is None or s is None or self.scene is None:
+            return
+        fe = r.frontend
+        k = int(np.clip(k, 0, len(fe) - 1))
+        pose = s.solution.poses[k]
+        self.scene.current(pose, float(fe.z_m[k]), self._scans_body[k])
+        j = int(np.clip(np.searchsorted(fe.state_stamp_ns, fe.stamp_ns[k]), 0, max(len(fe.state_stamp_ns) - 1, 0)))
+        st = fe.state[j] if len(fe.state) else np.full(6, np.nan)
+        self._gui["time_info"].content = (
+            f"**t = {self._t_s[k]:.2f} s**, keyframe {k}/{len(fe) - 1}\n\n"
+            f"| | value |\n| --- | --- |\n| reviewed pose | ({pose[0]:.2f}, {pose[1]:.2f}) m, {np.degrees(pose[2]):.1f}° |\n"
+            f"| front-end pose | ({fe.poses[k, 0]:.2f}, {fe.poses[k, 1]:.2f}) m |\n| height | {fe.z_m[k]:.2f} m |\n"
+            f"| KF position | ({st[0]:.2f}, {st[1]:.2f}, {st[2]:.2f}) m |\n| KF velocity | ({st[3]:.2f}, {st[4]:.2f}, {st[5]:.2f}) m/s |\n"
+            f"| matcher | {fe.matcher[k]} ({int(fe.inliers[k])} inliers, residual {float(fe.residual_m[k]):.3f} m) |\n"
+            f"| trees seen | {len(fe.features[k])} |"
+        )
+
+    # ---------------------------------------------------------------------------- export
+    def export(self, formats: Sequence[str] = ("pcd", "geojson")) -> Path:
+        """Write the maps of the current reviewed state to ``out_dir/reviewed`` and return a
+        zip of them (``out_dir/reviewed.zip``)."""
+        from mapreview.pipeline import write_outputs
+
+        s, r = self.session, self.result
+        if s is None or r is None:
+            raise MapReviewError("nothing to export: no review is loaded")
+        s.wait_idle(60.0)
+        out = self.out_dir / "reviewed"
+        files = write_outputs(r, out, solution=s.solution, decisions=s.decisions)
+        if formats:
+            from mapreview.maps import export_maps
+
+            sols = dict(r.solutions)
+            sols["global"] = s.solution
+            files += export_maps(out, flight=r.flight, frontend=r.frontend, graph=r.graph, solutions=sols, formats=list(formats), config=self.config.maps, trajectory="global")
+        buf = io.BytesIO()
+        with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as zf:
+            for f in sorted(set(files)):
+                if Path(f).is_file():
+                    zf.write(f, Path(f).relative_to(out))
+        zpath = self.out_dir / "reviewed.zip"
+        zpath.write_bytes(buf.getvalue())
+        self.last_export = zpath
+        return zpath
+
+    def _export_clicked(self, client) -> None:
+        g = self._gui
+        g["export"].disabled = True
+        g["export_info"].content = "Writing the reviewed map…"
+        try:
+            fmts = [f for f in EXTRA_FORMATS if g[f"fmt/{f}"].value]
+            zpath = self.export(fmts)
+            client.send_file_download(f"{self.out_dir.name}_reviewed.zip", zpath.read_bytes(), save_immediately=True)
+            g["export_info"].content = f"Written to `{zpath.parent / 'reviewed'}` and sent as {zpath.name} ({zpath.stat().st_size / 1e6:.1f} MB)."
+        except MapReviewError as exc:
+            g["export_info"].content = f"**Export failed:** {exc}"
+        except Exception as exc:  # keep serving
+            log.exception("export failed")
+            g["export_info"].content = f"**Export failed:** {type(exc).__name__}: {exc}"
+        finally:
+            g["export"].disabled = False
+
+
+def serve(paths: Sequence[str | Path], config: Config | None = None, out_dir: str | Path | None = None) -> None:
+    """Run the review app until Ctrl-C; every decision is already saved when it stops."""
+    app = ReviewApp(paths, config, out_dir=out_dir).start()
+    log.info("review app at %s (Ctrl-C to stop)", app.url)
+    try:
+        while True:
+            time.sleep(1.0)
+    except KeyboardInterrupt:
+        log.info("stopping the review app")
+    finally:
+        app.stop()

@@ -1,0 +1,194 @@
+"""The 3D scene of the review app: trajectories, projected scans, trees, loop closures.
+
+:class:`MapScene` owns the scene nodes under stable names (``/map/traj/<name>``,
+``/map/points/<name>``, ``/map/trees/<id>``, ``/map/loops``, ``/timeline/...``) so a redraw
+replaces a node instead of piling up new ones. It holds no review logic; the app tells it what
+to draw. Every method may be called from a worker thread.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Mapping
+
+import numpy as np
+
+from mapreview.geometry import quat_from_yaw, transform_points
+from mapreview.web.plots import STATUS_COLOURS, TRAJ_COLOURS
+
+log = logging.getLogger(__name__)
+
+#: at most this many points per projected-scan layer go to the browser
+MAX_LAYER_POINTS = 200_000
+TRAJECTORY_LABELS = {"frontend": "front-end (green)", "window": "windowed (blue)", "global": "global / reviewed (red)", "truth": "ground truth (black)"}
+
+
+def colormap(values: np.ndarray, name: str = "viridis") -> np.ndarray:
+    """``(N, 3)`` uint8 colours of ``values`` ``(N,)`` scaled to their range."""
+    from matplotlib import colormaps
+
+    v = np.asarray(values, float)
+    lo, hi = (np.nanmin(v), np.nanmax(v)) if v.size else (0.0, 1.0)
+    u = (v - lo) / (hi - lo) if hi > lo else np.zeros_like(v)
+    return (colormaps[name](u)[:, :3] * 255).astype(np.uint8)
+
+
+def _quat_wxyz(yaw: float) -> np.ndarray:
+    x, y, z, w = quat_from_yaw(yaw)
+    return np.array([w, x, y, z])
+
+
+class MapScene:
+    """Scene layers on a viser server. ``z_m`` ``(K,)`` is the keyframes' height (trajectories
+    are drawn at it); ``stamp_ns`` ``(K,)`` for colouring by time."""
+
+    def __init__(self, server, stamp_ns: np.ndarray, z_m: np.ndarray) -> None:
+        self.server = server
+        self.stamp_ns = np.asarray(stamp_ns)
+        self.z_m = np.asarray(z_m, float)
+        self.visible: dict[str, bool] = {}
+        self.point_size = 0.06
+        self.colour_by = "trajectory"
+        self._clouds: dict[str, np.ndarray] = {}
+        self._cloud_kf: dict[str, np.ndarray] = {}
+        self._handles: dict[str, object] = {}
+        self._tree_handles: list = []
+
+    # ---------------------------------------------------------------------------- helpers
+    def _set(self, key: str, handle) -> None:
+        self._handles[key] = handle
+        handle.visible = self.visible.get(key, True)
+
+    def set_visible(self, key: str, visible: bool) -> None:
+        self.visible[key] = visible
+        if key == "trees":
+            for h in self._tree_handles:
+                h.visible = visible
+        elif key in self._handles:
+            self._handles[key].visible = visible
+
+    def clear(self) -> None:
+        for h in list(self._handles.values()) + self._tree_handles:
+            try:
+                h.remove()
+            except Exception:  # already gone with its parent
+                pass
+        self._handles.clear()
+        self._tree_handles = []
+        self._clouds.clear()
+
+    # ---------------------------------------------------------------------------- trajectories
+    def trajectory(self, name: str, poses: np.ndarray, z_m: np.ndarray | None = None) -> None:
+        """A polyline through ``poses`` ``(K, 3)`` in the trajectory's colour."""
+        z = self.z_m if z_m is None else np.asarray(z_m, float)
+        p = np.column_stack([poses[:, 0], poses[:, 1], z[: len(poses)] + 0.02])
+        if len(p) < 2:
+            return
+        seg = np.stack([p[:-1], p[1:]], axis=1)
+        key = f"traj/{name}"
+        self._set(key, self.server.scene.add_line_segments(
+            f"/map/traj/{name}", seg.astype(np.float32), TRAJ_COLOURS.get(name, (90, 90, 90)), thickness=4.0, thickness_units="screen"))
+
+    # ---------------------------------------------------------------------------- points
+    def points(self, name: str, xyz_m: np.ndarray, keyframe: np.ndarray) -> None:
+        """The scans projected on one trajectory, ``xyz_m`` ``(N, 3)``; subsampled by a
+        fixed stride so every layer keeps the same beams and layers stay comparable."""
+        stride = max(1, int(np.ceil(len(xyz_m) / MAX_LAYER_POINTS)))
+        self._clouds[name] = np.asarray(xyz_m[::stride], np.float32)
+        self._cloud_kf[name] = np.asarray(keyframe[::stride])
+        self._draw_points(name)
+
+    def _draw_points(self, name: str) -> None:
+        xyz = self._clouds[name]
+        if self.colour_by == "time":
+            colours = colormap(self.stamp_ns[self._cloud_kf[name]].astype(float))
+        elif self.colour_by == "height":
+            colours = colormap(xyz[:, 2], "plasma")
+        else:
+            colours = np.asarray(TRAJ_COLOURS.get(name, (90, 90, 90)), np.uint8)
+        key = f"points/{name}"
+        self._set(key, self.server.scene.add_point_cloud(
+            f"/map/points/{name}", xyz if len(xyz) else np.zeros((0, 3), np.float32), colours if len(xyz) else (0, 0, 0),
+            point_size=self.point_size, point_shape="circle", precision="float32", point_shading="flat"))
+
+    def restyle(self, *, point_size: float | None = None, colour_by: str | None = None) -> None:
+        if point_size is not None:
+            self.point_size = float(point_size)
+            for name in self._clouds:
+                h = self._handles.get(f"points/{name}")
+                if h is not None and colour_by is None:
+                    h.point_size = self.point_size
+        if colour_by is not None:
+            self.colour_by = colour_by
+            for name in self._clouds:
+                self._draw_points(name)
+
+    # ---------------------------------------------------------------------------- trees
+    def trees(self, xy_m: np.ndarray, radius_m: np.ndarray, on_click: Callable[[int], None] | None = None) -> None:
+        """One cylinder per tree landmark at its fitted radius (clickable)."""
+        for h in self._tree_handles:
+            h.remove()
+        self._tree_handles = []
+        z0 = float(np.nanmedian(self.z_m)) if self.z_m.size else 0.0
+        for k, (c, r) in enumerate(zip(xy_m, radius_m, strict=False)):
+            if not (np.all(np.isfinite(c)) and np.isfinite(r)):
+                continue
+            h = self.server.scene.add_cylinder(
+                f"/map/trees/{k}", radius=float(max(r, 0.03)), height=max(2.0, 2.0 * z0), color=(120, 80, 40),
+                radial_segments=20, opacity=0.55, position=(float(c[0]), float(c[1]), max(1.0, z0)),
+                wxyz=(1.0, 0.0, 0.0, 0.0), visible=self.visible.get("trees", True))
+            if on_click is not None:
+                h.on_click(lambda _event, k=k: on_click(k))
+            self._tree_handles.append(h)
+
+    # ---------------------------------------------------------------------------- loops
+    def loops(self, poses: np.ndarray, pairs: np.ndarray, status: list[str], selected: int | None) -> None:
+        """Loop-closure edges ``pairs`` ``(C, 2)`` keyframe indices between ``poses``,
+        coloured by status, the ``selected`` one (index into pairs) highlighted."""
+        z = self.z_m
+        for st, rgb in STATUS_COLOURS.items():
+            idx = [c for c, s in enumerate(status) if s == st]
+            key = f"loops/{st}"
+            if not idx:
+                if key in self._handles:
+                    self._handles.pop(key).remove()
+                continue
+            a = np.column_stack([poses[pairs[idx, 0], :2], z[pairs[idx, 0]] + 0.05])
+            b = np.column_stack([poses[pairs[idx, 1], :2], z[pairs[idx, 1]] + 0.05])
+            self._set(key, self.server.scene.add_line_segments(
+                f"/map/loops/{st}", np.stack([a, b], 1).astype(np.float32), rgb, thickness=2.5, thickness_units="screen"))
+            self._handles[key].visible = self.visible.get("loops", True)
+        if selected is not None and len(pairs) > selected:
+            i, j = pairs[selected]
+            seg = np.array([[[*poses[i, :2], z[i] + 0.1], [*poses[j, :2], z[j] + 0.1]]], np.float32)
+            self._handles["loops/selected"] = self.server.scene.add_line_segments(
+                "/map/loops/selected", seg, (255, 220, 0), thickness=8.0, thickness_units="screen")
+        elif "loops/selected" in self._handles:
+            self._handles.pop("loops/selected").remove()
+
+    def set_loops_visible(self, visible: bool) -> None:
+        self.visible["loops"] = visible
+        for key, h in self._handles.items():
+            if key.startswith("loops/"):
+                h.visible = visible
+
+    # ---------------------------------------------------------------------------- timeline
+    def current(self, pose: np.ndarray, z: float, scan_body: np.ndarray) -> None:
+        """The pose of the timeline's keyframe and its live scan ``(B, 2)`` body frame."""
+        pos = (float(pose[0]), float(pose[1]), float(z))
+        self._handles["timeline/pose"] = self.server.scene.add_frame(
+            "/timeline/pose", axes_length=1.0, axes_radius=0.05, position=pos, wxyz=_quat_wxyz(float(pose[2])))
+        pts = scan_body[np.isfinite(scan_body).all(1)]
+        world = transform_points(pose, pts) if len(pts) else np.zeros((0, 2))
+        xyz = np.column_stack([world, np.full(len(world), z)]).astype(np.float32)
+        self._handles["timeline/scan"] = self.server.scene.add_point_cloud(
+            "/timeline/scan", xyz if len(xyz) else np.zeros((1, 3), np.float32), (255, 200, 0),
+            point_size=max(self.point_size * 1.5, 0.08), point_shape="circle", precision="float32", point_shading="flat")
+
+
+def fly_to(clients: Mapping[int, object], target_xy: np.ndarray, z: float, *, distance_m: float = 18.0) -> None:
+    """Point every client's camera at ``target_xy`` from above and slightly south."""
+    for client in clients.values():
+        cam = client.camera
+        cam.look_at = (float(target_xy[0]), float(target_xy[1]), float(z))
+        cam.position = (float(target_xy[0]), float(target_xy[1]) - 0.35 * distance_m, float(z) + distance_m)
