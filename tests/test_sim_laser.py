@@ -75,3 +75,41 @@ def test_height_bands_let_a_tilted_beam_pass_over_a_bush():
     scene = Scene(np.array([[12.0, 0.0]]), np.array([0.2]), polygons=[square], polygon_bands_m=bands)
     rs, label = scene.cast(np.zeros(2), 0.0, np.zeros(1), 30.0, beam_z0_m=1.5, beam_dz_per_m=slope)
     assert abs(rs[0] - 11.8) < 1e-12 and label[0] == 0
+
+
+def _brute_force(origin, angles, centres, radii, p0, p1, max_range):
+    """One beam at a time, straight from the geometry (the reference for the vectorised cast)."""
+    out = np.full(angles.size, np.inf)
+    for b, a in enumerate(angles):
+        d = np.array([np.cos(a), np.sin(a)])
+        for c, r in zip(centres, radii, strict=False):
+            f = c - origin
+            proj = d @ f
+            disc = proj**2 - f @ f + r**2
+            if disc >= 0 and proj - np.sqrt(disc) >= 0:
+                out[b] = min(out[b], proj - np.sqrt(disc))
+        for s0, s1 in zip(p0, p1, strict=False):
+            m = np.column_stack([d, s0 - s1])
+            if abs(np.linalg.det(m)) < 1e-12:
+                continue
+            t, u = np.linalg.solve(m, s0 - origin)
+            if t >= 0 and 0 <= u <= 1:
+                out[b] = min(out[b], t)
+    out[out > max_range] = np.inf
+    return out
+
+
+def test_vectorised_cast_matches_brute_force_all_around():
+    rng = np.random.default_rng(11)
+    centres = rng.uniform(-15, 15, size=(40, 2))
+    radii = rng.uniform(0.05, 0.5, size=40)
+    p0 = rng.uniform(-15, 15, size=(10, 2))
+    p1 = p0 + rng.uniform(-3, 3, size=(10, 2))
+    origin = np.array([0.2, -0.4])
+    # Full circle of beams, including the wrap at +-pi.
+    angles = np.linspace(-np.pi, np.pi, 721)
+    r_c = raycast_circles(origin, 2.5, angles, centres, radii, 12.0)
+    r_s = raycast_segments(origin, 2.5, angles, p0, p1, 12.0)
+    expected = _brute_force(origin, angles + 2.5, centres, radii, p0, p1, 12.0)
+    np.testing.assert_allclose(np.minimum(r_c, r_s), expected, atol=1e-9)
+    assert np.isfinite(expected).sum() > 50

@@ -22,29 +22,80 @@ from collections.abc import Sequence
 import numpy as np
 from scipy.spatial import cKDTree
 
-# Beams x objects evaluated at once; keeps the temporary arrays to a few tens of MB.
-_CHUNK_ELEMENTS = 2_000_000
+_TWO_PI = 2.0 * np.pi
+_EDGE_RAD = 1e-9  # widen angular windows a hair so beams exactly on an edge are kept
 
 
-def _directions(yaw_rad: float, angles_rad: np.ndarray) -> np.ndarray:
-    a = float(yaw_rad) + np.asarray(angles_rad, dtype=np.float64)
-    return np.column_stack([np.cos(a), np.sin(a)])
+def _wrap(a: np.ndarray) -> np.ndarray:
+    return (a + np.pi) % _TWO_PI - np.pi
 
 
-def _in_band(
+def _candidate_pairs(beam_angles: np.ndarray, lo: np.ndarray, width: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """All ``(beam, object)`` pairs whose beam angle lies in the object's angular window
+    ``[lo, lo + width]`` (world angles, rad). Sort + binary search: the work grows with the
+    number of pairs, not beams x objects."""
+    wrapped = _wrap(beam_angles)
+    order = np.argsort(wrapped, kind="stable")
+    sa = wrapped[order]
+    lo = _wrap(lo - _EDGE_RAD)
+    hi = lo + width + 2.0 * _EDGE_RAD
+    full = width >= np.pi * 2.0 - 1e-12
+    # A window crossing +pi is split in two: [lo, pi) and [-pi, hi - 2 pi].
+    starts = [np.searchsorted(sa, lo, "left"), np.searchsorted(sa, np.full_like(lo, -np.pi), "left")]
+    ends = [np.searchsorted(sa, np.minimum(hi, np.pi), "right"), np.searchsorted(sa, hi - _TWO_PI, "right")]
+    starts[0] = np.where(full, 0, starts[0])
+    ends[0] = np.where(full, sa.size, ends[0])
+    ends[1] = np.where(full | (hi <= np.pi), starts[1], ends[1])
+    beams, objs = [], []
+    for st, en in zip(starts, ends, strict=False):
+        n = np.maximum(en - st, 0)
+        total = int(n.sum())
+        if not total:
+            continue
+        obj = np.repeat(np.arange(lo.size), n)
+        first = np.repeat(np.cumsum(n) - n, n)
+        pos = np.repeat(st, n) + (np.arange(total) - first)
+        beams.append(order[pos])
+        objs.append(obj)
+    if not beams:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    return np.concatenate(beams), np.concatenate(objs)
+
+
+def _nearest_per_beam(
+    n_beams: int, beam: np.ndarray, obj: np.ndarray, t: np.ndarray, max_range_m: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Reduce pair distances to the nearest per beam: ``(ranges (B,), object index (B,))``."""
+    best = np.full(n_beams, np.inf)
+    idx = np.full(n_beams, -1, dtype=np.int64)
+    keep = np.isfinite(t) & (t <= max_range_m)
+    beam, obj, t = beam[keep], obj[keep], t[keep]
+    if t.size:
+        # lexsort: by beam, then distance, then object index (ties resolve deterministically)
+        order = np.lexsort((obj, t, beam))
+        b_sorted = beam[order]
+        first = np.r_[True, b_sorted[1:] != b_sorted[:-1]]
+        sel = order[first]
+        best[beam[sel]] = t[sel]
+        idx[beam[sel]] = obj[sel]
+    return best, idx
+
+
+def _band_ok(
     t: np.ndarray,
-    idx: np.ndarray,
-    z_bands_m: np.ndarray,
+    beam: np.ndarray,
+    obj: np.ndarray,
+    z_bands_m: np.ndarray | None,
     beam_z0_m: float,
     beam_dz_per_m: np.ndarray | None,
-    n_beams: int,
 ) -> np.ndarray:
-    """``(B, k)`` mask: the beam's height at distance ``t`` lies in object ``idx``'s band."""
-    bands = np.asarray(z_bands_m, dtype=np.float64).reshape(-1, 2)[idx]
-    slope = np.zeros(n_beams) if beam_dz_per_m is None else np.asarray(beam_dz_per_m, float).reshape(n_beams)
-    with np.errstate(invalid="ignore"):
-        z = beam_z0_m + np.where(np.isfinite(t), t, 0.0) * slope[:, None]
-    return (z >= bands[None, :, 0]) & (z <= bands[None, :, 1])
+    """Pairs whose hit height ``beam_z0_m + t * beam_dz_per_m[beam]`` lies in the object's band."""
+    if z_bands_m is None:
+        return np.ones(t.shape, bool)
+    bands = np.asarray(z_bands_m, dtype=np.float64).reshape(-1, 2)[obj]
+    slope = 0.0 if beam_dz_per_m is None else np.asarray(beam_dz_per_m, float)[beam]
+    z = beam_z0_m + np.where(np.isfinite(t), t, 0.0) * slope
+    return (z >= bands[:, 0]) & (z <= bands[:, 1])
 
 
 def raycast_circles(
@@ -68,49 +119,41 @@ def raycast_circles(
     within ``max_range_m``; a beam starting inside a circle reads 0. With ``return_index`` also
     the ``(B,)`` index of the circle hit (-1 for none).
 
+    The ray ``o + t d`` (unit ``d``) meets the circle ``|p - c| = r`` at
+    ``t = d·f ± sqrt((d·f)² - |f|² + r²)`` with ``f = c - o``; the smaller non-negative root wins.
+    Only circles within range (bounding test) and beams inside each circle's angular window
+    ``atan2(f) ± asin(r/|f|)`` are evaluated.
+
     Height bands (for objects that do not span every height): with ``z_bands_m`` ``(K, 2)``
     ``[z_low, z_high]`` m per object, a hit at horizontal distance ``t`` counts only if the beam's
     height there, ``beam_z0_m + t * beam_dz_per_m[b]``, lies inside the band (a tilted scan plane
     passes over bushes and under branches).
-
-    The ray ``o + t d`` (unit ``d``) meets the circle ``|p - c| = r`` at
-    ``t = d·f ± sqrt((d·f)² - |f|² + r²)`` with ``f = c - o``; the smaller non-negative root wins.
     """
     o = np.asarray(origin_xy, dtype=np.float64).reshape(2)
-    d = _directions(yaw_rad, angles_rad)
-    n_beams = d.shape[0]
+    angles = float(yaw_rad) + np.asarray(angles_rad, dtype=np.float64).reshape(-1)
+    n_beams = angles.size
     centres = np.asarray(centres_xy, dtype=np.float64).reshape(-1, 2)
     radii = np.asarray(radii_m, dtype=np.float64).reshape(-1)
-    best = np.full(n_beams, np.inf)
-    best_idx = np.full(n_beams, -1, dtype=np.int64)
+    beam = obj = np.zeros(0, np.int64)
+    t = np.zeros(0)
     if centres.shape[0] and n_beams:
         f = centres - o
-        dist2 = np.einsum("ij,ij->i", f, f)
-        # Bounding test: only circles whose nearest point is within range can be hit.
-        near = np.flatnonzero(np.sqrt(dist2) - radii <= max_range_m)
-        step = max(1, _CHUNK_ELEMENTS // max(n_beams, 1))
-        for start in range(0, near.size, step):
-            idx = near[start : start + step]
-            fk, rk2, c2 = f[idx], radii[idx] ** 2, dist2[idx]
-            b = d @ fk.T  # (B, k): projection of the centre on each beam
-            disc = b * b - c2 + rk2
-            with np.errstate(invalid="ignore"):
-                root = np.sqrt(disc)
-            t = b - root
-            inside = c2 < rk2
-            t = np.where(inside[None, :], 0.0, t)
-            ok = (disc >= 0.0) & (t >= 0.0)
-            if z_bands_m is not None:
-                ok &= _in_band(t, idx, z_bands_m, beam_z0_m, beam_dz_per_m, n_beams)
-            t = np.where(ok, t, np.inf)
-            j = np.argmin(t, axis=1)
-            tj = t[np.arange(n_beams), j]
-            better = tj < best
-            best[better] = tj[better]
-            best_idx[better] = idx[j[better]]
-    miss = best > max_range_m
-    best[miss] = np.inf
-    best_idx[miss] = -1
+        dist = np.hypot(f[:, 0], f[:, 1])
+        near = np.flatnonzero(dist - radii <= max_range_m)  # bounding test
+        inside = dist[near] <= radii[near]
+        half = np.where(inside, np.pi, np.arcsin(np.clip(radii[near] / np.maximum(dist[near], 1e-300), 0.0, 1.0)))
+        lo = np.arctan2(f[near, 1], f[near, 0]) - half
+        beam, k = _candidate_pairs(angles, lo, 2.0 * half)
+        obj = near[k]
+        d = np.column_stack([np.cos(angles[beam]), np.sin(angles[beam])])
+        fk = f[obj]
+        b = np.einsum("ij,ij->i", d, fk)
+        disc = b * b - dist[obj] ** 2 + radii[obj] ** 2
+        t = b - np.sqrt(np.maximum(disc, 0.0))
+        t = np.where(inside[k], 0.0, t)
+        ok = (disc >= 0.0) & (t >= 0.0) & _band_ok(t, beam, obj, z_bands_m, beam_z0_m, beam_dz_per_m)
+        t = np.where(ok, t, np.inf)
+    best, best_idx = _nearest_per_beam(n_beams, beam, obj, t, max_range_m)
     return (best, best_idx) if return_index else best
 
 
@@ -133,14 +176,15 @@ def raycast_segments(
     ``e = p1 - p0``: ``t = (q × e) / (d × e)``, ``u = (q × d) / (d × e)``, ``q = p0 - o``; a hit
     needs ``t ≥ 0`` and ``0 ≤ u ≤ 1``. Beams parallel to a segment do not hit it. Segments are
     vertical faces; ``z_bands_m`` ``(M, 2)`` limits their height as in :func:`raycast_circles`.
+    Only segments within range and beams inside the angle each segment subtends are evaluated.
     """
     o = np.asarray(origin_xy, dtype=np.float64).reshape(2)
-    d = _directions(yaw_rad, angles_rad)
-    n_beams = d.shape[0]
+    angles = float(yaw_rad) + np.asarray(angles_rad, dtype=np.float64).reshape(-1)
+    n_beams = angles.size
     p0 = np.asarray(p0_xy, dtype=np.float64).reshape(-1, 2)
     p1 = np.asarray(p1_xy, dtype=np.float64).reshape(-1, 2)
-    best = np.full(n_beams, np.inf)
-    best_idx = np.full(n_beams, -1, dtype=np.int64)
+    beam = obj = np.zeros(0, np.int64)
+    t = np.zeros(0)
     if p0.shape[0] and n_beams:
         e = p1 - p0
         q = p0 - o
@@ -148,28 +192,25 @@ def raycast_segments(
         u0 = np.clip(-np.einsum("ij,ij->i", q, e) / np.maximum(np.einsum("ij,ij->i", e, e), 1e-300), 0, 1)
         nearest = q + u0[:, None] * e
         near = np.flatnonzero(np.hypot(nearest[:, 0], nearest[:, 1]) <= max_range_m)
-        step = max(1, _CHUNK_ELEMENTS // max(n_beams, 1))
-        for start in range(0, near.size, step):
-            idx = near[start : start + step]
-            ek, qk = e[idx], q[idx]
-            denom = d[:, :1] * ek[None, :, 1] - d[:, 1:] * ek[None, :, 0]  # d × e, (B, k)
-            q_x_e = qk[:, 0] * ek[:, 1] - qk[:, 1] * ek[:, 0]  # (k,)
-            q_x_d = qk[None, :, 0] * d[:, 1:] - qk[None, :, 1] * d[:, :1]  # (B, k)
-            with np.errstate(divide="ignore", invalid="ignore"):
-                t = q_x_e[None, :] / denom
-                u = q_x_d / denom
-            ok = (np.abs(denom) > 1e-12) & (t >= 0.0) & (u >= 0.0) & (u <= 1.0)
-            if z_bands_m is not None:
-                ok &= _in_band(t, idx, z_bands_m, beam_z0_m, beam_dz_per_m, n_beams)
-            t = np.where(ok, t, np.inf)
-            j = np.argmin(t, axis=1)
-            tj = t[np.arange(n_beams), j]
-            better = tj < best
-            best[better] = tj[better]
-            best_idx[better] = idx[j[better]]
-    miss = best > max_range_m
-    best[miss] = np.inf
-    best_idx[miss] = -1
+        a0 = np.arctan2(q[near, 1], q[near, 0])
+        a1 = np.arctan2(q[near, 1] + e[near, 1], q[near, 0] + e[near, 0])
+        span = _wrap(a1 - a0)
+        # A segment seen from outside its line subtends less than pi; through the origin: all.
+        on_line = np.abs(q[near, 0] * e[near, 1] - q[near, 1] * e[near, 0]) < 1e-12
+        lo = np.where(span >= 0.0, a0, a1)
+        width = np.where(on_line, _TWO_PI, np.abs(span))
+        beam, k = _candidate_pairs(angles, lo, width)
+        obj = near[k]
+        d = np.column_stack([np.cos(angles[beam]), np.sin(angles[beam])])
+        ek, qk = e[obj], q[obj]
+        denom = d[:, 0] * ek[:, 1] - d[:, 1] * ek[:, 0]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = (qk[:, 0] * ek[:, 1] - qk[:, 1] * ek[:, 0]) / denom
+            u = (qk[:, 0] * d[:, 1] - qk[:, 1] * d[:, 0]) / denom
+        ok = (np.abs(denom) > 1e-12) & (t >= 0.0) & (u >= -1e-12) & (u <= 1.0 + 1e-12)
+        ok &= _band_ok(t, beam, obj, z_bands_m, beam_z0_m, beam_dz_per_m)
+        t = np.where(ok, t, np.inf)
+    best, best_idx = _nearest_per_beam(n_beams, beam, obj, t, max_range_m)
     return (best, best_idx) if return_index else best
 
 
