@@ -15,11 +15,13 @@ ids are sorted, the first ``EDGE_SE2`` between a pose and the *next* pose is odo
 ``EDGE_SE2`` (non-consecutive poses, or a second edge between neighbours) is a loop candidate,
 reviewable like a detected one. ``i > j`` edges are inverted so candidates always have ``i < j``.
 
-Extras that g2o has no line for go into comment lines, which g2o and GTSAM skip::
+Extras that g2o has no line for go into comment lines at the end of the file (g2o skips them;
+GTSAM's ``readG2o`` stops at the first comment, which is why they come last; it also skips
+``EDGE_SE2_XY``, so GTSAM reads our poses, odometry and loops but not the tree observations)::
 
     # MAPREVIEW_STAMP id stamp_ns z_m
     # MAPREVIEW_LANDMARK id radius_m
-    # MAPREVIEW_LOOP i j inliers rmse_m injected              (evidence, matched to the next EDGE_SE2)
+    # MAPREVIEW_LOOP i j inliers rmse_m injected     (evidence of the loop edges i→j, in order)
 
 Without stamps, keyframes get 0.1 s steps (10 Hz) from 0.
 """
@@ -54,23 +56,24 @@ def write_g2o(path: str | Path, graph: PoseGraph, solution: Solution | None = No
     poses = graph.initial if solution is None else solution.poses
     lms = graph.landmark_xy if solution is None else solution.landmark_xy
     k = graph.n_poses
-    lines = ["# mapreview pose graph (see mapreview.backend.g2o for the conventions)"]
+    lines: list[str] = []
+    extras = ["# mapreview pose graph (see mapreview.backend.g2o for the conventions)"]
     for n in range(k):
         lines.append(f"VERTEX_SE2 {n} {_fmt(poses[n])}")
-        lines.append(f"# MAPREVIEW_STAMP {n} {int(graph.stamp_ns[n])} {float(graph.z_m[n]):.17g}")
+        extras.append(f"# MAPREVIEW_STAMP {n} {int(graph.stamp_ns[n])} {float(graph.z_m[n]):.17g}")
     for n in range(len(lms)):
         lines.append(f"VERTEX_XY {k + n} {_fmt(lms[n])}")
-        lines.append(f"# MAPREVIEW_LANDMARK {k + n} {float(graph.landmark_radius_m[n]):.17g}")
+        extras.append(f"# MAPREVIEW_LANDMARK {k + n} {float(graph.landmark_radius_m[n]):.17g}")
     for i, j, rel, cov in zip(
         graph.odom_from, graph.odom_to, graph.odom_rel, graph.odom_cov, strict=True
     ):
         lines.append(f"EDGE_SE2 {int(i)} {int(j)} {_fmt(rel)} {_fmt(_upper(np.linalg.inv(cov)))}")
     for lp in graph.loops:
         lines.append(
-            f"# MAPREVIEW_LOOP {lp.i} {lp.j} {lp.inliers} {float(lp.rmse_m):.17g} {int(lp.injected)}"
-        )
-        lines.append(
             f"EDGE_SE2 {lp.i} {lp.j} {_fmt(lp.rel_pose)} {_fmt(_upper(np.linalg.inv(lp.cov)))}"
+        )
+        extras.append(
+            f"# MAPREVIEW_LOOP {lp.i} {lp.j} {lp.inliers} {float(lp.rmse_m):.17g} {int(lp.injected)}"
         )
     for p, lm, xy, cov in zip(
         graph.obs_pose, graph.obs_landmark, graph.obs_xy, graph.obs_cov, strict=True
@@ -78,6 +81,8 @@ def write_g2o(path: str | Path, graph: PoseGraph, solution: Solution | None = No
         lines.append(
             f"EDGE_SE2_XY {int(p)} {k + int(lm)} {_fmt(xy)} {_fmt(_upper(np.linalg.inv(cov)))}"
         )
+    # the extras go last: GTSAM's readG2o stops reading edges at the first comment line
+    lines += extras
     try:
         path.write_text("\n".join(lines) + "\n")
     except OSError as exc:
@@ -138,7 +143,7 @@ def read_g2o(path: str | Path) -> PoseGraph:
     radii: dict[int, float] = {}
     edges: list[_Edge] = []
     obs: list[_Edge] = []
-    pending_evidence: tuple | None = None
+    evidence: list[tuple] = []
     for n, raw in enumerate(text.splitlines(), start=1):
         fields = raw.split()
         if not fields:
@@ -151,12 +156,14 @@ def read_g2o(path: str | Path) -> PoseGraph:
                 elif tag == "MAPREVIEW_LANDMARK":
                     radii[int(fields[2])] = float(fields[3])
                 elif tag == "MAPREVIEW_LOOP":
-                    pending_evidence = (
-                        int(fields[2]),
-                        int(fields[3]),
-                        int(fields[4]),
-                        float(fields[5]),
-                        bool(int(fields[6])),
+                    evidence.append(
+                        (
+                            int(fields[2]),
+                            int(fields[3]),
+                            int(fields[4]),
+                            float(fields[5]),
+                            bool(int(fields[6])),
+                        )
                     )
             except (IndexError, ValueError) as exc:
                 raise fail(n, f"malformed {tag} comment") from exc
@@ -185,7 +192,6 @@ def read_g2o(path: str | Path) -> PoseGraph:
             vals = numbers(n, rest[2:], dim + n_info, tag)
             edge = _Edge(n, a, b, vals[:dim], info_to_cov(n, vals[dim:], dim))
             if tag == "EDGE_SE2":
-                edge.evidence, pending_evidence = pending_evidence, None
                 edges.append(edge)
             else:
                 obs.append(edge)
@@ -210,6 +216,7 @@ def read_g2o(path: str | Path) -> PoseGraph:
 
     odom: dict[int, _Edge] = {}
     loop_edges: list[_Edge] = []
+    pending = list(evidence)
     for e in edges:
         for v in (e.a, e.b):
             if v not in index:
@@ -224,6 +231,9 @@ def read_g2o(path: str | Path) -> PoseGraph:
         if b == a + 1 and a not in odom:
             odom[a] = e
         else:
+            # evidence lines are written in loop order with the file's vertex ids
+            if pending and pending[0][:2] == (e.a, e.b):
+                e.evidence = pending.pop(0)
             loop_edges.append(e)
     o_from = np.array(sorted(odom), dtype=np.int64)
     stamp_ns = np.array(

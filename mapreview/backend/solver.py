@@ -335,7 +335,9 @@ class GlobalSolver:
     always in with full weight, rejected ones never, undecided ones are classified by
     ``config.robust``: "gnc" (GTSAM's GncLMOptimizer, truncated least squares, odometry,
     landmarks and accepted loops as known inliers), "pcm" (pairwise consistency, maximum
-    clique) or "none" (all kept). The kept set is then optimized with Levenberg–Marquardt.
+    clique) or "none" (all kept). The kept set is then optimized with Levenberg–Marquardt, and
+    a kept loop whose whitened residual is then beyond the chi-square threshold
+    (``gnc_inlier_probability``, 3 dof) is dropped and the set optimized again.
 
     Warm start: a later ``solve`` starts from the previous solution and first keeps the
     previous classification of the undecided loops; only when a loop's residual then contradicts
@@ -397,6 +399,16 @@ class GlobalSolver:
             graph = self.factors.with_loops(accepted + kept)
             values, it = _optimize_lm(graph, initial, self.config)
             iterations += it
+            if self.config.robust != "none":
+                # the classifier's verdict is checked once at the optimum it leads to
+                bad = [
+                    c for c in kept if 2.0 * self.factors.loops[c].error(values) > self._threshold
+                ]
+                if bad:
+                    kept = [c for c in kept if c not in bad]
+                    graph = self.factors.with_loops(accepted + kept)
+                    values, it = _optimize_lm(graph, values, self.config)
+                    iterations += it
         weights[kept] = 1.0
         kept_mask = np.zeros(n, dtype=bool)
         kept_mask[kept] = True
@@ -466,7 +478,12 @@ class GlobalSolver:
         n_base = self.factors.base.size()
         known = list(range(n_base + len(accepted)))
         params = gtsam.GncLMParams(_lm_params(self.config))
-        params.setLossType(gtsam.GncLossType.TLS)
+        loss = {"gm": gtsam.GncLossType.GM, "tls": gtsam.GncLossType.TLS}.get(self.config.gnc_loss)
+        if loss is None:
+            raise ConfigError(
+                f"backend.gnc_loss: unknown value {self.config.gnc_loss!r}; use 'gm' or 'tls'"
+            )
+        params.setLossType(loss)
         params.setKnownInliers(known)
         opt = gtsam.GncLMOptimizer(graph, initial, params)
         opt.setInlierCostThresholdsAtProbability(float(self.config.gnc_inlier_probability))
