@@ -126,9 +126,13 @@ class FrontendConfig:
     local_map_scans: int = 30  # a tree of the local map is dropped after this many scans unseen
     imu_yaw_sigma_rad: float = 0.003  # IMU heading-change noise per scan (0 disables the prior)
     # --- dense fallback (icp.py) ---
-    icp_max_distance_m: float = 0.5
+    icp_max_distance_m: float = 0.3
     icp_voxel_m: float = 0.05
     icp_iterations: int = 30
+    # ICP registers against a reference scan until the motion since it exceeds these
+    # (0 = always the previous scan, plain scan-to-scan odometry)
+    icp_keyframe_m: float = 1.0
+    icp_keyframe_deg: float = 30.0
     # --- Kalman filter (kalman.py) ---
     accel_sigma_mps2: float = 0.3  # white specific-force noise (process noise with an IMU)
     cv_accel_sigma_mps2: float = 1.0  # acceleration noise of the constant-velocity model (no IMU)

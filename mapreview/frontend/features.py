@@ -1,0 +1,299 @@
+"""Tree stems as features of a planar laser scan (paper §IV-B, "feature extraction").
+
+Three steps, as in the paper, each vectorised over all beams (and over many scans at once):
+
+1. **Preprocessing**: invalid ranges (NaN, ±inf, outside the sensor's and the configured
+   limits) are dropped, isolated spikes (a beam far from both neighbours that agree with each
+   other) are removed, and beams that reach their predicted ground hit are masked.
+2. **Segmentation** by the jump distance between consecutive valid beams; the threshold grows
+   with range (``jump_base_m + jump_beam_factor * range * angle_increment``) because the spacing
+   of neighbouring beams on one surface grows with range.
+3. **Extraction**: clusters are validated as stems by number of points, width (chord), the
+   circularity of a circle fit and occlusion at their ends; the centre and radius come from a
+   geometric circle fit when the arc supports it, otherwise from a constrained fit that uses
+   what the sensor sees of a stem: the silhouette's angular extent gives the radius and the
+   bearing, and the near-side points give the distance of the centre behind them.
+
+All positions here are in the LASER frame (x forward, y left, metres); the driver converts to
+the body frame with ``T_body_laser``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from mapreview.config import FrontendConfig
+from mapreview.types import LaserGeometry, TreeFeatures
+
+_EMPTY_I = np.zeros(0, dtype=np.int64)
+
+
+def preprocess(
+    ranges_m: np.ndarray,
+    geometry: LaserGeometry,
+    config: FrontendConfig,
+    *,
+    ground_range_m: np.ndarray | None = None,
+) -> np.ndarray:
+    """Ranges ``(N, B)`` (or ``(B,)``) → the same shape, float64, NaN where a beam is unusable.
+
+    ``ground_range_m`` ``(N, B)`` or ``(B,)``: range at which each beam would hit the ground
+    (``+inf`` when it points above the horizon); beams at or beyond that range less
+    ``config.ground_margin_m`` are ground strikes and masked.
+    """
+    r = np.array(ranges_m, dtype=np.float64, copy=True)
+    lo = max(geometry.range_min_m, config.min_range_m)
+    hi = min(geometry.range_max_m if geometry.range_max_m > 0 else np.inf, config.max_range_m)
+    with np.errstate(invalid="ignore"):
+        bad = ~np.isfinite(r) | (r < lo) | (r > hi)
+        if ground_range_m is not None:
+            bad |= r >= np.asarray(ground_range_m, float) - config.ground_margin_m
+    r[bad] = np.nan
+    # Isolated outliers: far from both neighbours while the neighbours agree (a spike on a
+    # surface). Comparisons with NaN are false, so edges and gaps are left alone.
+    prev = np.full_like(r, np.nan)
+    nxt = np.full_like(r, np.nan)
+    prev[..., 1:] = r[..., :-1]
+    nxt[..., :-1] = r[..., 1:]
+    tau = _jump_threshold(r, geometry, config)
+    with np.errstate(invalid="ignore"):
+        spike = (np.abs(r - prev) > tau) & (np.abs(r - nxt) > tau) & (np.abs(prev - nxt) < tau)
+    r[spike] = np.nan
+    return r
+
+
+def _jump_threshold(r: np.ndarray, geometry: LaserGeometry, config: FrontendConfig) -> np.ndarray:
+    return config.jump_base_m + config.jump_beam_factor * r * abs(geometry.angle_increment_rad)
+
+
+def extract_trees(
+    ranges_m: np.ndarray,
+    geometry: LaserGeometry,
+    config: FrontendConfig | None = None,
+    *,
+    ground_range_m: np.ndarray | None = None,
+) -> TreeFeatures:
+    """Trees of one scan: ``ranges_m`` ``(B,)`` → :class:`TreeFeatures` in the laser frame."""
+    g = None if ground_range_m is None else np.asarray(ground_range_m, float)[None]
+    return extract_trees_batch(np.asarray(ranges_m)[None, :], geometry, config, ground_range_m=g)[0]
+
+
+def extract_trees_batch(
+    ranges_m: np.ndarray,
+    geometry: LaserGeometry,
+    config: FrontendConfig | None = None,
+    *,
+    ground_range_m: np.ndarray | None = None,
+) -> list[TreeFeatures]:
+    """Trees of many scans at once: ``ranges_m`` ``(N, B)`` → N :class:`TreeFeatures` (laser
+    frame). One pass of array operations over all N·B beams; no loop per beam or per scan."""
+    cfg = config or FrontendConfig()
+    rr = np.atleast_2d(np.asarray(ranges_m))
+    n_scans, n_beams = rr.shape
+    if n_beams != geometry.n_beams:
+        raise ValueError(f"ranges have {n_beams} beams, geometry says {geometry.n_beams}")
+    if ground_range_m is not None:
+        ground_range_m = np.broadcast_to(np.asarray(ground_range_m, float), rr.shape)
+    r2 = preprocess(rr, geometry, cfg, ground_range_m=ground_range_m)
+    return trees_from_clean(r2, geometry, cfg)
+
+
+def trees_from_clean(r2: np.ndarray, geometry: LaserGeometry, config: FrontendConfig) -> list[TreeFeatures]:
+    """Segmentation and extraction on preprocessed ranges ``(N, B)`` (NaN = invalid), as
+    :func:`preprocess` returns them → N :class:`TreeFeatures` (laser frame)."""
+    clusters = _segment(r2, geometry, config)
+    fit = _fit_clusters(clusters, geometry, config)
+    return _split_by_scan(fit, r2.shape[0])
+
+
+# --------------------------------------------------------------------------------------------
+# segmentation
+# --------------------------------------------------------------------------------------------
+
+
+def _segment(r2: np.ndarray, geometry: LaserGeometry, cfg: FrontendConfig) -> dict:
+    """Cluster the valid beams of ``r2`` ``(N, B)`` (NaN = invalid) by jump distance."""
+    angles = geometry.angles_rad
+    scan, beam = np.nonzero(np.isfinite(r2))
+    r = r2[scan, beam]
+    th = angles[beam]
+    x, y = r * np.cos(th), r * np.sin(th)
+    m = r.shape[0]
+    new = np.ones(m, dtype=bool)
+    if m > 1:
+        jump = np.hypot(x[1:] - x[:-1], y[1:] - y[:-1])
+        tau = _jump_threshold(np.minimum(r[1:], r[:-1]), geometry, cfg)
+        gap = beam[1:] - beam[:-1]
+        same = (scan[1:] == scan[:-1]) & (gap <= cfg.max_gap_beams + 1) & (jump <= tau)
+        new[1:] = ~same
+    start = np.flatnonzero(new)
+    end = np.append(start[1:], m) - 1
+    # Occlusion at the ends: the neighbouring valid return, if adjacent in the same scan, is
+    # nearer than the cluster's end point, so part of the stem may be hidden behind it. The edge
+    # of the field of view hides as much.
+    before = start - 1
+    after = end + 1
+    occl_l = beam[start] == 0
+    occl_r = beam[end] == geometry.n_beams - 1
+    ok = before >= 0
+    bi = before[ok]
+    adj = (scan[bi] == scan[start[ok]]) & (beam[start[ok]] - beam[bi] <= cfg.max_gap_beams + 2)
+    occl_l[ok] |= adj & (r[bi] < r[start[ok]])
+    ok = after < m
+    ai = after[ok]
+    adj = (scan[ai] == scan[end[ok]]) & (beam[ai] - beam[end[ok]] <= cfg.max_gap_beams + 2)
+    occl_r[ok] |= adj & (r[ai] < r[end[ok]])
+    return dict(
+        scan=scan, beam=beam, r=r, th=th, x=x, y=y, start=start, end=end, occluded=occl_l | occl_r
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# validation and circle fits
+# --------------------------------------------------------------------------------------------
+
+
+def _fit_clusters(c: dict, geometry: LaserGeometry, cfg: FrontendConfig) -> dict:
+    start, end = c["start"], c["end"]
+    x, y, r, beam = c["x"], c["y"], c["r"], c["beam"]
+    n = end - start + 1
+    width = np.hypot(x[end] - x[start], y[end] - y[start])
+    keep = (n >= cfg.min_points) & (n <= cfg.max_points) & (width <= 2.2 * cfg.max_radius_m)
+    start, end, n, occluded = start[keep], end[keep], n[keep], c["occluded"][keep]
+    if start.size == 0:
+        return _no_fit()
+    # Member indices of the kept clusters, concatenated; reduceat sums over each cluster.
+    off = np.concatenate([[0], np.cumsum(n)[:-1]])
+    idx = np.repeat(start - off, n) + np.arange(n.sum())
+    px, py, pr = x[idx], y[idx], r[idx]
+
+    def csum(v: np.ndarray) -> np.ndarray:
+        return np.add.reduceat(v, off)
+
+    def rep(v: np.ndarray) -> np.ndarray:
+        return np.repeat(v, n)
+
+    # --- Kasa algebraic fit on centred points (initial guess): minimise
+    # sum (u²+v² + D u + E v + F)², with sum u = sum v = 0 after centring.
+    mx, my = csum(px) / n, csum(py) / n
+    u, v = px - rep(mx), py - rep(my)
+    z = u * u + v * v
+    suu, svv, suv = csum(u * u), csum(v * v), csum(u * v)
+    suz, svz = csum(u * z), csum(v * z)
+    det = suu * svv - suv * suv
+    with np.errstate(divide="ignore", invalid="ignore"):
+        d_ = -(svv * suz - suv * svz) / det
+        e_ = -(suu * svz - suv * suz) / det
+        f_ = -csum(z) / n
+        cx, cy = mx - d_ / 2, my - e_ / 2
+        rad = np.sqrt(np.maximum((d_ * d_ + e_ * e_) / 4 - f_, 0.0))
+    finite = np.isfinite(cx) & np.isfinite(cy) & np.isfinite(rad) & (rad < 10 * cfg.max_radius_m)
+    cx, cy = np.where(finite, cx, mx), np.where(finite, cy, my)
+    rad = np.where(finite, rad, cfg.max_radius_m)
+    # --- geometric fit (Gauss-Newton on sum (|p - c| - r)²), a few batched iterations.
+    for _ in range(3):
+        jtj, jtr, res = _gn_system(px, py, cx, cy, rad, csum, rep, n)
+        step = np.linalg.solve(jtj + 1e-9 * np.eye(3), -jtr[..., None])[..., 0]
+        cx, cy, rad = cx + step[:, 0], cy + step[:, 1], np.abs(rad + step[:, 2])
+    jtj, jtr, res = _gn_system(px, py, cx, cy, rad, csum, rep, n)
+    rms_geo = np.sqrt(csum(res * res) / n)
+    sig2 = np.maximum(rms_geo**2 * n / np.maximum(n - 3, 1), cfg.range_sigma_m**2)
+    with np.errstate(invalid="ignore"):
+        cov_geo = sig2[:, None, None] * np.linalg.pinv(jtj)[:, :2, :2]
+    mean_range = csum(pr) / n
+    sd_geo = np.sqrt(np.clip(cov_geo[:, 0, 0] + cov_geo[:, 1, 1], 0, None))
+    geo_ok = (
+        (n >= 8)
+        & np.isfinite(rad)
+        & (rad >= cfg.min_radius_m)
+        & (rad <= cfg.max_radius_m)
+        & (rms_geo <= cfg.max_circle_rms_m)
+        & (np.hypot(cx, cy) > mean_range)  # the centre lies behind the seen near side
+        & (sd_geo < 0.5 * rad)
+    )
+    # --- constrained fit (unoccluded silhouettes): bearing = middle of the angular extent,
+    # radius from the tangent geometry sin(beta) = r / (rho_min + r), distance from the points.
+    dth = abs(geometry.angle_increment_rad)
+    th0 = geometry.angles_rad[beam[start]]
+    th1 = geometry.angles_rad[beam[end]]
+    phi = 0.5 * (th0 + th1)
+    beta = 0.5 * (np.abs(th1 - th0) + dth)
+    rho_min = np.minimum.reduceat(pr, off)
+    sb = np.sin(np.minimum(beta, 1.2))
+    rad_t = np.clip(rho_min * sb / (1.0 - sb), cfg.min_radius_m, cfg.max_radius_m)
+    ux, uy = np.cos(phi), np.sin(phi)
+    along = px * rep(ux) + py * rep(uy)
+    across = -px * rep(uy) + py * rep(ux)
+    dist = csum(along + np.sqrt(np.maximum(rep(rad_t) ** 2 - across**2, 0.0))) / n
+    ccx, ccy = dist * ux, dist * uy
+    res_c = np.hypot(px - rep(ccx), py - rep(ccy)) - rep(rad_t)
+    rms_c = np.sqrt(csum(res_c * res_c) / n)
+    con_ok = ~geo_ok & ~occluded & (rms_c <= max(cfg.max_circle_rms_m, 0.0))
+    # Covariance of the constrained centre: along the bearing the radius uncertainty (beam
+    # quantisation of the silhouette, about rho * dth / 2) and the range noise; across it the
+    # bearing quantisation.
+    s_al2 = (rho_min * dth / 2) ** 2 + np.maximum(rms_c**2, cfg.range_sigma_m**2) / n
+    s_ac2 = (dist * dth) ** 2 / 12 + cfg.range_sigma_m**2 / n
+    cov_c = np.empty((len(n), 2, 2))
+    cov_c[:, 0, 0] = s_al2 * ux * ux + s_ac2 * uy * uy
+    cov_c[:, 1, 1] = s_al2 * uy * uy + s_ac2 * ux * ux
+    cov_c[:, 0, 1] = cov_c[:, 1, 0] = (s_al2 - s_ac2) * ux * uy
+    use = geo_ok | con_ok
+    g = geo_ok[use]
+    floor = (cfg.range_sigma_m**2 / 4) * np.eye(2)
+    return dict(
+        scan=c["scan"][start[use]],
+        xy=np.column_stack([np.where(g, cx[use], ccx[use]), np.where(g, cy[use], ccy[use])]),
+        radius=np.where(g, rad[use], rad_t[use]),
+        cov=np.where(g[:, None, None], cov_geo[use], cov_c[use]) + floor,
+        n_points=n[use].astype(np.int32),
+        span=np.column_stack([beam[start[use]], beam[end[use]]]).astype(np.int32),
+    )
+
+
+def _gn_system(px, py, cx, cy, rad, csum, rep, n):
+    dx, dy = px - rep(cx), py - rep(cy)
+    d = np.maximum(np.hypot(dx, dy), 1e-12)
+    ux, uy = dx / d, dy / d
+    res = d - rep(rad)
+    m = len(n)
+    jtj = np.empty((m, 3, 3))
+    jtj[:, 0, 0] = csum(ux * ux)
+    jtj[:, 1, 1] = csum(uy * uy)
+    jtj[:, 0, 1] = jtj[:, 1, 0] = csum(ux * uy)
+    jtj[:, 0, 2] = jtj[:, 2, 0] = csum(ux)
+    jtj[:, 1, 2] = jtj[:, 2, 1] = csum(uy)
+    jtj[:, 2, 2] = n
+    # J rows are (-ux, -uy, -1): J^T J has the signs cancelled, J^T r carries them.
+    jtr = -np.column_stack([csum(ux * res), csum(uy * res), csum(res)])
+    return jtj, jtr, res
+
+
+def _no_fit() -> dict:
+    return dict(
+        scan=_EMPTY_I,
+        xy=np.zeros((0, 2)),
+        radius=np.zeros(0),
+        cov=np.zeros((0, 2, 2)),
+        n_points=np.zeros(0, np.int32),
+        span=np.zeros((0, 2), np.int32),
+    )
+
+
+def _split_by_scan(fit: dict, n_scans: int) -> list[TreeFeatures]:
+    bounds = np.searchsorted(fit["scan"], np.arange(n_scans + 1))
+    out = []
+    for a, b in zip(bounds[:-1], bounds[1:], strict=True):
+        if a == b:
+            out.append(TreeFeatures.empty())
+            continue
+        out.append(
+            TreeFeatures(
+                xy_m=fit["xy"][a:b],
+                radius_m=fit["radius"][a:b],
+                cov_xy=fit["cov"][a:b],
+                n_points=fit["n_points"][a:b],
+                beam_span=fit["span"][a:b],
+            )
+        )
+    return out

@@ -1,0 +1,108 @@
+"""Dense scan-to-scan registration, the fallback when a scan holds too few trees (walls, rooms).
+
+Open3D's ICP, point-to-line: the 2D points are put in the plane z = 0 with normals estimated
+in 2D from neighbouring beams, so Open3D's point-to-plane objective becomes point-to-line.
+The out-of-plane motions are unobservable there; Open3D's solver leaves them at zero and the
+result is projected back to SE(2) anyway.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from mapreview.frontend.matching import MatchResult
+
+
+@dataclass(frozen=True)
+class ScanCloud:
+    """A scan prepared for registration: ``xy`` ``(N, 2)`` body-frame points and the Open3D
+    cloud built from them (with 2D normals)."""
+
+    xy: np.ndarray
+    cloud: object  # open3d.geometry.PointCloud
+
+    def __len__(self) -> int:
+        return int(self.xy.shape[0])
+
+
+def scan_points(ranges_m: np.ndarray, angles_rad: np.ndarray, laser_pose: np.ndarray) -> np.ndarray:
+    """Valid ranges (NaN = invalid) ``(B,)`` → ``(N, 2)`` points in the frame of ``laser_pose``'s
+    parent (the body), in beam order."""
+    ok = np.isfinite(ranges_m)
+    r = ranges_m[ok]
+    c, s = np.cos(laser_pose[2]), np.sin(laser_pose[2])
+    lx, ly = r * np.cos(angles_rad[ok]), r * np.sin(angles_rad[ok])
+    return np.column_stack([laser_pose[0] + c * lx - s * ly, laser_pose[1] + s * lx + c * ly])
+
+
+def make_cloud(xy: np.ndarray, *, voxel_m: float) -> ScanCloud:
+    """An Open3D cloud of ordered scan points ``(N, 2)`` with normals from the neighbouring
+    beams (the perpendicular of the local tangent)."""
+    import open3d as o3d
+
+    xy = np.asarray(xy, float)
+    if len(xy) >= 3:
+        tangent = np.empty_like(xy)
+        tangent[1:-1] = xy[2:] - xy[:-2]
+        tangent[0], tangent[-1] = xy[1] - xy[0], xy[-1] - xy[-2]
+        norm = np.linalg.norm(tangent, axis=1, keepdims=True)
+        normal = np.column_stack([-tangent[:, 1], tangent[:, 0]]) / np.maximum(norm, 1e-9)
+    else:
+        normal = np.tile([1.0, 0.0], (len(xy), 1))
+    pcd = o3d.geometry.PointCloud()
+    pcd.points = o3d.utility.Vector3dVector(np.column_stack([xy, np.zeros(len(xy))]))
+    pcd.normals = o3d.utility.Vector3dVector(np.column_stack([normal, np.zeros(len(xy))]))
+    if voxel_m > 0 and len(xy):
+        pcd = pcd.voxel_down_sample(voxel_m)
+    pts = np.asarray(pcd.points)[:, :2]
+    return ScanCloud(xy=pts, cloud=pcd)
+
+
+def register(
+    target: ScanCloud,
+    source: ScanCloud,
+    *,
+    prior: np.ndarray,
+    max_distance_m: float,
+    iterations: int,
+    sigma_m: float,
+    point_to_line: bool = True,
+    min_points: int = 20,
+) -> MatchResult:
+    """Pose ``(3,)`` of the source scan's frame in the target's (``x_target = R x_source + t``)
+    by ICP from ``prior``; ``cov`` from Open3D's information matrix of the final
+    correspondences (rows/cols of x, y, yaw), scaled by ``sigma_m²`` and the fit's RMSE."""
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    fail = MatchResult(np.asarray(prior, float).copy(), np.diag([1e6, 1e6, 1e3]), np.zeros((0, 2), int), 0, np.nan, False)
+    if len(target) < min_points or len(source) < min_points:
+        return fail
+    init = _se2_to_mat(prior)
+    est = reg.TransformationEstimationPointToPlane() if point_to_line else reg.TransformationEstimationPointToPoint()
+    crit = reg.ICPConvergenceCriteria(relative_fitness=1e-7, relative_rmse=1e-7, max_iteration=iterations)
+    res = reg.registration_icp(source.cloud, target.cloud, max_distance_m, init, est, crit)
+    corr = np.asarray(res.correspondence_set)
+    if len(corr) < min_points or not np.isfinite(res.inlier_rmse):
+        return fail
+    t = np.asarray(res.transformation)
+    pose = np.array([t[0, 3], t[1, 3], np.arctan2(t[1, 0], t[0, 0])])
+    info6 = np.asarray(
+        reg.get_information_matrix_from_point_clouds(source.cloud, target.cloud, max_distance_m, t)
+    )
+    # Open3D orders the 6 DoF as (rx, ry, rz, tx, ty, tz): take (tx, ty, rz).
+    sel = [3, 4, 2]
+    info = info6[np.ix_(sel, sel)]
+    scale = max(sigma_m, float(res.inlier_rmse)) ** 2
+    cov = np.linalg.pinv(info) * scale
+    return MatchResult(pose, 0.5 * (cov + cov.T), corr.astype(int), int(len(corr)), float(res.inlier_rmse), True)
+
+
+def _se2_to_mat(pose: np.ndarray) -> np.ndarray:
+    c, s = np.cos(pose[2]), np.sin(pose[2])
+    m = np.eye(4)
+    m[:2, :2] = [[c, -s], [s, c]]
+    m[:2, 3] = pose[:2]
+    return m

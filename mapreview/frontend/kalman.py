@@ -1,0 +1,194 @@
+"""The front-end's Kalman filter (paper eqs. 11–12): position and velocity from IMU specific
+force (time update at the IMU rate) and scan-matching velocity plus height (measurement update
+at the laser / height rate).
+
+Frames — the one place where the paper's NED equations become the project's ENU/FLU:
+
+* The paper writes eq. (11) in local NED with the body FRD: ``v̇_n = R_n/b (a_b + w_a)``, where
+  ``a_b`` is the gravity-compensated acceleration, and eq. (12) measures ``y = (P_down, v_north,
+  v_east)``.
+* Here the state is ``x = (p_E, p_N, p_U, v_E, v_N, v_U)`` in ENU (REP-103) and the IMU gives
+  specific force ``f_b`` in FLU, so (11) reads ``v̇ = R_wb (f_b - b_a) + g`` with
+  ``g = (0, 0, -9.80665)``: gravity is removed by adding it back, since an accelerometer at rest
+  reads ``+9.81`` on z. ``b_a`` is an optional accelerometer bias state (body frame, random walk).
+* Eq. (12) measures the height ``p_U`` (= ``-P_down``) and the horizontal velocity
+  ``(v_E, v_N)`` (the paper's ``(v_north, v_east)`` with the axes swapped).
+  :data:`NED_FROM_ENU` converts vectors if NED output is ever needed.
+
+Discretisation is zero-order hold on the input, as the paper says. With no IMU the same filter
+runs as a constant-velocity model whose process noise is a white acceleration.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+GRAVITY_ENU = np.array([0.0, 0.0, -9.80665])
+# x_ned = NED_FROM_ENU @ x_enu for any vector (it is its own inverse)
+NED_FROM_ENU = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+
+
+class VelocityKF:
+    """Linear KF on ``(p, v)`` ENU (6 states), plus an accelerometer bias (3) when
+    ``bias_walk_mps2 > 0``.
+
+    ``accel_sigma_mps2``: white noise of the acceleration input (the IMU's specific force, or
+    the unknown acceleration of the constant-velocity model); ``bias_walk_mps2``: bias random
+    walk in m/s² per sqrt(s).
+    """
+
+    def __init__(
+        self,
+        *,
+        accel_sigma_mps2: float,
+        bias_walk_mps2: float = 0.0,
+        p0: np.ndarray | None = None,
+        v0: np.ndarray | None = None,
+        p_sigma_m: float = 0.01,
+        v_sigma_mps: float = 1.0,
+        bias_sigma_mps2: float = 0.2,
+    ) -> None:
+        self.with_bias = bias_walk_mps2 > 0
+        n = 9 if self.with_bias else 6
+        self.x = np.zeros(n)
+        if p0 is not None:
+            self.x[:3] = p0
+        if v0 is not None:
+            self.x[3:6] = v0
+        sig = [p_sigma_m] * 3 + [v_sigma_mps] * 3 + ([bias_sigma_mps2] * 3 if self.with_bias else [])
+        self.P = np.diag(np.square(sig))
+        self.accel_var = accel_sigma_mps2**2
+        self.bias_var = bias_walk_mps2**2
+        self._eye = np.eye(n)
+
+    @property
+    def position(self) -> np.ndarray:
+        return self.x[:3]
+
+    @property
+    def velocity(self) -> np.ndarray:
+        return self.x[3:6]
+
+    @property
+    def bias(self) -> np.ndarray:
+        return self.x[6:9] if self.with_bias else np.zeros(3)
+
+    def predict(
+        self, dt_s: float, specific_force_b: np.ndarray | None = None, R_wb: np.ndarray | None = None
+    ) -> None:
+        """Time update over ``dt_s`` with the specific force ``(3,)`` (FLU body frame) held
+        constant (ZOH) and ``R_wb`` ``(3, 3)`` the attitude; without them, constant velocity."""
+        if dt_s <= 0:
+            return
+        dt = dt_s
+        x = self.x
+        if specific_force_b is not None and R_wb is not None:
+            f = specific_force_b - x[6:9] if self.with_bias else specific_force_b
+            a = R_wb @ f + GRAVITY_ENU
+        else:
+            a = np.zeros(3)
+        x[:3] += x[3:6] * dt + 0.5 * dt * dt * a
+        x[3:6] += a * dt
+        self._propagate_cov(dt, R_wb)
+
+    def predict_many(
+        self, dt_s: np.ndarray, specific_force_b: np.ndarray, R_wb: np.ndarray
+    ) -> np.ndarray:
+        """Time updates over consecutive IMU intervals at once: ``dt_s`` ``(m,)``, the specific
+        force ``(m, 3)`` of each interval (ZOH) and attitudes ``(m, 3, 3)``. Returns the states
+        ``(m, 6)`` (p, v) at the end of each interval.
+
+        The mean propagates exactly, sample by sample (cumulative sums). The covariance takes
+        one step over the whole span: exact without the bias state (white acceleration noise
+        adds up over sub-intervals) and with the span's mean attitude for the bias coupling.
+        """
+        dt = np.asarray(dt_s, float)
+        keep = dt > 0
+        if not keep.any():
+            return np.tile(self.x[:6], (len(dt), 1))
+        f = np.asarray(specific_force_b, float)
+        if self.with_bias:
+            f = f - self.x[6:9]
+        a = np.einsum("nij,nj->ni", R_wb, f) + GRAVITY_ENU
+        a[~keep] = 0.0
+        dt = np.where(keep, dt, 0.0)
+        v = self.x[3:6] + np.cumsum(a * dt[:, None], axis=0)
+        v_before = np.vstack([self.x[3:6], v[:-1]])
+        p = self.x[:3] + np.cumsum(v_before * dt[:, None] + 0.5 * a * (dt * dt)[:, None], axis=0)
+        total = float(dt.sum())
+        R_mean = np.mean(R_wb[keep], axis=0)
+        self._propagate_cov(total, R_mean)
+        self.x[:3], self.x[3:6] = p[-1], v[-1]
+        return np.hstack([p, v])
+
+    def _propagate_cov(self, dt: float, R_wb: np.ndarray | None) -> None:
+        F = self._eye.copy()
+        F[0:3, 3:6] = dt * np.eye(3)
+        if self.with_bias and R_wb is not None:
+            F[0:3, 6:9] = -0.5 * dt * dt * R_wb
+            F[3:6, 6:9] = -dt * R_wb
+        q = self.accel_var
+        Q = np.zeros_like(self.P)
+        i3 = np.eye(3)
+        Q[0:3, 0:3] = q * dt**3 / 3 * i3
+        Q[0:3, 3:6] = Q[3:6, 0:3] = q * dt**2 / 2 * i3
+        Q[3:6, 3:6] = q * dt * i3
+        if self.with_bias:
+            Q[6:9, 6:9] = self.bias_var * dt * i3
+        self.P = F @ self.P @ F.T + Q
+
+    def update_eq12(self, z_m: float | None, v_xy: np.ndarray | None, cov_v: np.ndarray | None, sigma_z_m: float) -> float:
+        """Eq. (12): measure the height ``p_U`` and/or the horizontal velocity ``(v_E, v_N)``
+        in one update; either may be None. Returns the innovation's squared Mahalanobis norm."""
+        rows, ys, blocks = [], [], []
+        n = len(self.x)
+        if z_m is not None:
+            h = np.zeros(n)
+            h[2] = 1.0
+            rows.append(h[None])
+            ys.append([z_m])
+            blocks.append(np.array([[sigma_z_m**2]]))
+        if v_xy is not None:
+            h = np.zeros((2, n))
+            h[0, 3] = h[1, 4] = 1.0
+            rows.append(h)
+            ys.append(v_xy)
+            blocks.append(np.asarray(cov_v, float))
+        if not rows:
+            return 0.0
+        H = np.vstack(rows)
+        R = np.zeros((len(H), len(H)))
+        i = 0
+        for b in blocks:
+            R[i : i + len(b), i : i + len(b)] = b
+            i += len(b)
+        return self.update(H, np.concatenate([np.ravel(y) for y in ys]), R)
+
+    def update(self, H: np.ndarray, y: np.ndarray, R: np.ndarray) -> float:
+        """Measurement update ``y = H x + v``, ``v ~ N(0, R)``; returns the squared Mahalanobis
+        distance of the innovation (for gating by the caller)."""
+        innov = y - H @ self.x
+        S = H @ self.P @ H.T + R
+        K = np.linalg.solve(S, H @ self.P).T
+        self.x = self.x + K @ innov
+        IKH = self._eye - K @ H
+        self.P = IKH @ self.P @ IKH.T + K @ R @ K.T  # Joseph form: stays symmetric PSD
+        return float(innov @ np.linalg.solve(S, innov))
+
+    def update_velocity_xy(self, v_xy: np.ndarray, cov: np.ndarray) -> float:
+        """Eq. (12), horizontal part: the scan-matching velocity ``(v_E, v_N)`` m/s."""
+        H = np.zeros((2, len(self.x)))
+        H[0, 3] = H[1, 4] = 1.0
+        return self.update(H, np.asarray(v_xy, float), np.asarray(cov, float))
+
+    def update_height(self, z_m: float, sigma_m: float) -> float:
+        """Eq. (12), vertical part: the height ``p_U`` m."""
+        H = np.zeros((1, len(self.x)))
+        H[0, 2] = 1.0
+        return self.update(H, np.array([z_m]), np.array([[sigma_m**2]]))
+
+    def update_velocity_z(self, vz_mps: float, sigma_mps: float) -> float:
+        """A pseudo-measurement of vertical velocity (keeps z bounded without a height sensor)."""
+        H = np.zeros((1, len(self.x)))
+        H[0, 5] = 1.0
+        return self.update(H, np.array([vz_mps]), np.array([[sigma_mps**2]]))

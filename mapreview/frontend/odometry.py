@@ -1,0 +1,434 @@
+"""The front-end driver: a Flight in, a FrontEnd out (paper §IV-B, Fig. 4).
+
+Per scan, in order:
+
+1. predict — the Kalman filter runs through the IMU samples since the last scan (eq. 11); the
+   IMU's heading change is the rotation prior and the filter's velocity the translation prior;
+2. register — the scan's trees are matched against a local map of recent trees and the pose
+   is solved in closed form; with too few trees, dense ICP against the previous scan takes over;
+   with neither, the prediction stands (each step records which :class:`Matcher` produced it);
+3. correct — the scan-matching velocity and the height update the filter (eq. 12);
+4. map — the local tree map takes in the scan's trees.
+
+Tree extraction runs once over all scans (one vectorised pass) before the loop.
+
+Poses are those of the BODY frame (``T_body_laser`` is applied to features and points), in a
+world frame whose origin and heading are the first keyframe's. A keyframe's (x, y, yaw) is the
+scan-matching pose; its z is the filter's height.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from mapreview import geometry as geo
+from mapreview.config import FrontendConfig
+from mapreview.errors import LogError
+from mapreview.frontend import icp
+from mapreview.frontend.features import preprocess, trees_from_clean
+from mapreview.frontend.kalman import VelocityKF
+from mapreview.frontend.matching import LocalTreeMap, MatchResult, match_features
+from mapreview.types import Flight, FrontEnd, ImuStream, Matcher, StaticTransform, TreeFeatures
+
+log = logging.getLogger(__name__)
+
+_FAR = 1e4  # variance used for "unknown" translation in priors
+
+
+@dataclass(frozen=True)
+class ImuTrack:
+    """IMU samples prepared for the filter, body frame.
+
+    ``stamp_ns`` ``(M,)``; ``specific_force_b`` ``(M, 3)`` FLU; ``R_level_body`` ``(M, 3, 3)``
+    the tilt (roll, pitch) as a rotation from body to the heading-aligned level frame;
+    ``heading_rad`` ``(M,)`` unwrapped heading of the body in the IMU's own world frame (from
+    the orientation when the IMU gives one, otherwise integrated gyro).
+    """
+
+    stamp_ns: np.ndarray
+    specific_force_b: np.ndarray
+    R_level_body: np.ndarray
+    heading_rad: np.ndarray
+    from_orientation: bool
+
+    def heading_at(self, stamp_ns: np.ndarray) -> np.ndarray:
+        t = (np.asarray(stamp_ns) - self.stamp_ns[0]).astype(float)
+        return np.interp(t, (self.stamp_ns - self.stamp_ns[0]).astype(float), self.heading_rad)
+
+
+def prepare_imu(imu: ImuStream, T_body_imu: StaticTransform | None) -> ImuTrack | None:
+    """Rotate the IMU into the body frame and split its attitude into heading and tilt."""
+    from scipy.spatial.transform import Rotation
+
+    if imu is None or len(imu) < 2:
+        return None
+    R_bi = _rotation(T_body_imu)
+    f_b = imu.specific_force_mps2 @ R_bi.T
+    w_b = imu.angular_velocity_radps @ R_bi.T
+    q = imu.orientation_xyzw
+    ok_q = np.isfinite(q).all(axis=1) & (np.linalg.norm(np.nan_to_num(q), axis=1) > 0.5)
+    if ok_q.mean() > 0.9:
+        idx = np.flatnonzero(ok_q)
+        # fill the few missing rows with the nearest valid orientation
+        fill = idx[np.clip(np.searchsorted(idx, np.arange(len(q))), 0, len(idx) - 1)]
+        R_wb = Rotation.from_quat(q[fill]).as_matrix() @ R_bi.T
+        from_q = True
+    else:
+        R_wb = _integrate_gyro(imu.stamp_ns, w_b, f_b)
+        from_q = False
+    heading = np.unwrap(np.arctan2(R_wb[:, 1, 0], R_wb[:, 0, 0]))
+    R_lb = np.einsum("nij,njk->nik", _rz(-heading), R_wb)
+    return ImuTrack(imu.stamp_ns.astype(np.int64), f_b, R_lb, heading, from_q)
+
+
+def _integrate_gyro(stamp_ns: np.ndarray, w_b: np.ndarray, f_b: np.ndarray) -> np.ndarray:
+    """Attitude ``(M, 3, 3)`` from gyro integration, levelled at the start by the mean specific
+    force of the first samples and pulled weakly towards the accelerometer's gravity direction
+    (a complementary filter: the gyro for fast motion, gravity against tilt drift)."""
+    from scipy.spatial.transform import Rotation
+
+    n0 = max(1, min(len(f_b), 20))
+    g = f_b[:n0].mean(0)
+    roll, pitch = np.arctan2(g[1], g[2]), np.arctan2(-g[0], np.hypot(g[1], g[2]))
+    R = Rotation.from_euler("ZYX", [0.0, pitch, roll]).as_matrix()
+    dt = np.diff(stamp_ns).astype(float) * 1e-9
+    steps = Rotation.from_rotvec(w_b[:-1] * np.clip(dt, 0, 0.1)[:, None]).as_matrix()
+    out = np.empty((len(stamp_ns), 3, 3))
+    out[0] = R
+    gain = 0.02
+    for i in range(len(dt)):
+        R = R @ steps[i]
+        f = f_b[i + 1]
+        nf = np.linalg.norm(f)
+        if 0.8 * 9.81 < nf < 1.2 * 9.81:
+            # tilt correction: rotate so that the measured up-vector approaches world up
+            up_meas = R @ (f / nf)
+            axis = np.cross(up_meas, [0.0, 0.0, 1.0])
+            R = Rotation.from_rotvec(gain * axis).as_matrix() @ R
+        u, _, vt = np.linalg.svd(R)
+        R = u @ vt
+        out[i + 1] = R
+    return out
+
+
+def _rz(yaw: np.ndarray) -> np.ndarray:
+    yaw = np.asarray(yaw, float)
+    c, s = np.cos(yaw), np.sin(yaw)
+    out = np.zeros(yaw.shape + (3, 3))
+    out[..., 0, 0], out[..., 0, 1], out[..., 1, 0], out[..., 1, 1] = c, -s, s, c
+    out[..., 2, 2] = 1.0
+    return out
+
+
+def _rotation(tf: StaticTransform | None) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    if tf is None:
+        return np.eye(3)
+    return Rotation.from_quat(np.asarray(tf.rotation_xyzw, float)).as_matrix()
+
+
+def laser_pose2d(tf: StaticTransform | None) -> np.ndarray:
+    """``(x, y, yaw)`` of the laser in the body frame (its planar part)."""
+    if tf is None:
+        return np.zeros(3)
+    t = np.asarray(tf.translation_m, float)
+    return np.array([t[0], t[1], float(geo.yaw_from_quat(np.asarray(tf.rotation_xyzw, float)))])
+
+
+def features_to_body(f: TreeFeatures, laser_pose: np.ndarray) -> TreeFeatures:
+    """Laser-frame features → body frame with the laser's planar pose ``(3,)``."""
+    if not len(f) or not np.any(laser_pose):
+        return f
+    R = geo.rot2(laser_pose[2])
+    return TreeFeatures(
+        xy_m=f.xy_m @ R.T + laser_pose[:2],
+        radius_m=f.radius_m,
+        cov_xy=R @ f.cov_xy @ R.T,
+        n_points=f.n_points,
+        beam_span=f.beam_span,
+    )
+
+
+def ground_ranges(
+    angles_rad: np.ndarray,
+    laser_tf: StaticTransform | None,
+    R_level_body: np.ndarray,
+    height_m: np.ndarray,
+) -> np.ndarray:
+    """Range ``(N, B)`` at which each beam meets flat ground, for N scans with tilts
+    ``(N, 3, 3)`` and heights ``(N,)`` of the body above ground; ``+inf`` above the horizon."""
+    R_bl = _rotation(laser_tf)
+    t_bl = np.zeros(3) if laser_tf is None else np.asarray(laser_tf.translation_m, float)
+    M = R_level_body @ R_bl  # laser → level frame; only the vertical component matters
+    dz = M[:, 2, 0, None] * np.cos(angles_rad)[None] + M[:, 2, 1, None] * np.sin(angles_rad)[None]
+    h = height_m + (R_level_body @ t_bl)[:, 2]
+    with np.errstate(divide="ignore"):
+        return np.where(dz < -1e-3, h[:, None] / -dz, np.inf)
+
+
+# --------------------------------------------------------------------------------------------
+
+
+def run_frontend(flight: Flight, config: FrontendConfig | None = None) -> FrontEnd:
+    """The laser-odometry front-end over a whole flight (see the module docstring).
+
+    Returns a :class:`FrontEnd` with one keyframe every ``config.keyframe_every`` scans.
+    Raises :class:`LogError` when the flight has fewer than two scans.
+    """
+    cfg = config or FrontendConfig()
+    t_start = time.perf_counter()
+    timings = {"preprocess_s": 0.0, "features_s": 0.0, "matching_s": 0.0, "icp_s": 0.0, "kalman_s": 0.0}
+    scan = flight.scan
+    path = flight.paths[0] if flight.paths else None
+    if len(scan) < 2:
+        raise LogError(path, f"the scan stream {scan.topic!r} holds {len(scan)} scan(s); the front-end needs at least two", "choose a log (or logs.scan_topic) with a laser stream")
+    geom = scan.geometry
+    stamps = scan.stamp_ns.astype(np.int64)
+    n = len(scan)
+    laser = laser_pose2d(flight.T_body_laser)
+    imu = prepare_imu(flight.imu, flight.T_body_imu) if flight.imu is not None else None
+    heights = _height_at(flight, stamps)
+
+    # ---- features of all scans, one vectorised pass --------------------------------------
+    t0 = time.perf_counter()
+    ground = None
+    if imu is not None and heights is not None:
+        near = np.clip(np.searchsorted(imu.stamp_ns, stamps), 0, len(imu.stamp_ns) - 1)
+        ground = ground_ranges(geom.angles_rad, flight.T_body_laser, imu.R_level_body[near], np.nan_to_num(heights, nan=np.inf))
+    clean = preprocess(scan.ranges_m, geom, cfg, ground_range_m=ground)
+    t1 = time.perf_counter()
+    feats = [features_to_body(f, laser) for f in trees_from_clean(clean, geom, cfg)]
+    timings["preprocess_s"] = t1 - t0
+    timings["features_s"] = time.perf_counter() - t1
+
+    # ---- the filter and the loop over scans ----------------------------------------------
+    use_heading = cfg.use_imu_heading and imu is not None
+    psi = imu.heading_at(stamps) if imu is not None else None
+    z0 = float(heights[0]) if heights is not None and np.isfinite(heights[0]) else 0.0
+    kf = VelocityKF(
+        accel_sigma_mps2=cfg.accel_sigma_mps2 if imu is not None else cfg.cv_accel_sigma_mps2,
+        bias_walk_mps2=cfg.accel_bias_walk_mps2 if imu is not None else 0.0,
+        p0=np.array([0.0, 0.0, z0]),
+        v0=np.zeros(3),
+    )
+    tmap = LocalTreeMap(horizon_scans=cfg.local_map_scans, gate_m=cfg.gate_m)
+    poses = np.zeros((n, 3))
+    rel = np.zeros((n, 3))
+    rel_cov = np.zeros((n, 3, 3))
+    matcher = np.empty(n, dtype=object)
+    inliers = np.zeros(n, dtype=np.int32)
+    resid = np.full(n, np.nan)
+    z = np.zeros(n)
+    z[0] = z0
+    matcher[0] = Matcher.FIRST.value
+    fvar = [0.5 * (f.cov_xy[:, 0, 0] + f.cov_xy[:, 1, 1]) for f in feats]
+    tmap.update(poses[0], feats[0].xy_m, fvar[0], feats[0].radius_m, np.zeros((0, 2), int), 0)
+    state_t = [np.array([stamps[0]])]
+    state_x = [kf.x[None, :6].copy()]
+    clouds: dict[int, icp.ScanCloud] = {}
+    icp_ref: int | None = None
+    last_rel = np.zeros(3)
+    imu_i = 0 if imu is None else int(np.searchsorted(imu.stamp_ns, stamps[0], side="right"))
+
+    for k in range(1, n):
+        dt = (stamps[k] - stamps[k - 1]) * 1e-9
+        prev = poses[k - 1]
+        # 1. predict (eq. 11) through the IMU samples of (t_{k-1}, t_k]
+        tk0 = time.perf_counter()
+        a_mean_xy = np.zeros(2)
+        if imu is not None:
+            # ZOH: sample i's input holds from its stamp to the next one; the interval opens
+            # with the input of the last sample before t_{k-1}
+            j1 = int(np.searchsorted(imu.stamp_ns, stamps[k], side="right"))
+            idx = np.clip(np.arange(imu_i - 1, j1), 0, len(imu.stamp_ns) - 1)
+            edges = np.concatenate([[stamps[k - 1]], imu.stamp_ns[imu_i:j1], [stamps[k]]])
+            dts = np.diff(edges).astype(float) * 1e-9
+            # world attitude: the IMU's tilt under the front-end's heading, which moves with the
+            # IMU's heading change since the last scan
+            yaw_w = prev[2] + imu.heading_rad[idx] - psi[k - 1]
+            R_wb = np.einsum("nij,njk->nik", _rz(yaw_w), imu.R_level_body[idx])
+            xs = kf.predict_many(dts, imu.specific_force_b[idx], R_wb)
+            a_w = np.einsum("nij,nj->ni", R_wb, imu.specific_force_b[idx] - kf.bias)
+            a_mean_xy = (a_w[:, :2] * dts[:, None]).sum(0) / max(dts.sum(), 1e-9)
+            state_t.append(edges[1:])
+            state_x.append(xs)
+            imu_i = j1
+        else:
+            kf.predict(dt)
+            state_t.append(np.array([stamps[k]]))
+            state_x.append(kf.x[None, :6].copy())
+        timings["kalman_s"] += time.perf_counter() - tk0
+
+        # priors: rotation from the IMU heading change, translation from the filter's velocity
+        d_yaw = float(psi[k] - psi[k - 1]) if use_heading else last_rel[2]
+        v_body = geo.rot2(-prev[2]) @ kf.velocity[:2]
+        prior_rel = np.array([v_body[0] * dt, v_body[1] * dt, d_yaw])
+        pred = geo.compose(prev, prior_rel)
+        sig_t = float(np.sqrt(max(kf.P[3, 3], kf.P[4, 4]))) * dt + 0.05
+        gate = max(cfg.gate_m, 3.0 * sig_t)
+
+        # 2. register
+        tm0 = time.perf_counter()
+        res: MatchResult | None = None
+        f = feats[k]
+        if len(f) >= cfg.min_trees_for_features and len(tmap) >= cfg.min_trees_for_features:
+            prior_cov = np.diag([_FAR, _FAR, cfg.imu_yaw_sigma_rad**2]) if use_heading and cfg.imu_yaw_sigma_rad > 0 else None
+            res = match_features(
+                tmap.xy, f.xy_m, prior=pred, prior_cov=prior_cov, a_cov=tmap.var, b_cov=fvar[k],
+                gate_m=gate, consistency_m=cfg.consistency_m, min_inliers=cfg.min_trees_for_features,
+                sigma_m=cfg.range_sigma_m,
+            )
+        timings["matching_s"] += time.perf_counter() - tm0
+        matches = np.zeros((0, 2), int)
+        if res is not None and res.ok:
+            poses[k] = res.rel_pose
+            J = np.eye(3)
+            J[:2, :2] = geo.rot2(-prev[2])
+            rel_cov[k] = J @ res.cov @ J.T
+            matcher[k] = Matcher.FEATURES.value
+            matches = res.matches
+            icp_ref = None
+        else:
+            res = None
+            if cfg.dense_fallback:
+                # ICP against a reference scan kept while the motion since it is small (the
+                # errors of consecutive scan-to-scan steps would add up), else the previous one
+                ti0 = time.perf_counter()
+                for ref in dict.fromkeys([k - 1 if icp_ref is None else icp_ref, k - 1]):
+                    for i in (ref, k):
+                        if i not in clouds:
+                            clouds[i] = icp.make_cloud(icp.scan_points(clean[i], geom.angles_rad, laser), voxel_m=cfg.icp_voxel_m)
+                    res = icp.register(
+                        clouds[ref], clouds[k], prior=geo.relative(poses[ref], pred),
+                        max_distance_m=cfg.icp_max_distance_m, iterations=cfg.icp_iterations, sigma_m=cfg.range_sigma_m,
+                    )
+                    if res.ok:
+                        break
+                timings["icp_s"] += time.perf_counter() - ti0
+                if res.ok:
+                    poses[k] = geo.compose(poses[ref], res.rel_pose)
+                    rel_cov[k] = res.cov
+                    matcher[k] = Matcher.ICP.value
+                    moved = np.hypot(*res.rel_pose[:2]) > cfg.icp_keyframe_m or abs(res.rel_pose[2]) > np.radians(cfg.icp_keyframe_deg)
+                    icp_ref = k if moved or res.inliers < 0.5 * len(clouds[k]) else ref
+                else:
+                    res = None
+                    icp_ref = None
+                for i in [i for i in clouds if i not in (icp_ref, k)]:
+                    del clouds[i]
+            if res is None:
+                poses[k] = pred
+                s_yaw = cfg.imu_yaw_sigma_rad if use_heading else 0.05
+                rel_cov[k] = np.diag([sig_t**2, sig_t**2, max(s_yaw, 1e-3) ** 2])
+                matcher[k] = Matcher.PREDICTION.value
+        rel[k] = geo.relative(prev, poses[k])
+        last_rel = rel[k]
+        if res is not None:
+            inliers[k], resid[k] = res.inliers, res.rmse_m
+
+        # 3. correct (eq. 12): scan-matching velocity (world frame) and height
+        tk0 = time.perf_counter()
+        v_xy = cov_v = None
+        if res is not None and dt > 0:
+            R = geo.rot2(prev[2])
+            # the displacement gives the mean velocity over the interval; the IMU's mean
+            # acceleration moves it to the end of the interval, where the filter stands
+            v_xy = R @ rel[k, :2] / dt + 0.5 * a_mean_xy * dt
+            cov_v = R @ rel_cov[k, :2, :2] @ R.T / dt**2 + cfg.min_velocity_sigma_mps**2 * np.eye(2)
+        zk = None if heights is None or not np.isfinite(heights[k]) else float(heights[k])
+        kf.update_eq12(zk, v_xy, cov_v, cfg.height_sigma_m)
+        if zk is None and imu is not None:
+            kf.update_velocity_z(0.0, 0.3)  # no height sensor: keep the integrated z bounded
+        z[k] = kf.position[2]
+        state_x[-1][-1] = kf.x[:6]
+        timings["kalman_s"] += time.perf_counter() - tk0
+
+        # 4. local map
+        tm0 = time.perf_counter()
+        tmap.update(poses[k], f.xy_m, fvar[k], f.radius_m, matches, k)
+        timings["matching_s"] += time.perf_counter() - tm0
+
+    out = _keyframes(cfg, stamps, poses, rel, rel_cov, matcher, inliers, resid, z, feats)
+    st = np.concatenate(state_t)
+    sx = np.vstack(state_x)
+    timings["total_s"] = time.perf_counter() - t_start
+    counts = {m.value: int(np.sum(matcher == m.value)) for m in Matcher}
+    log.info("front-end: %d scans, %d keyframes, matchers %s, %.3f s", n, len(out[0]), counts, timings["total_s"])
+    kf_idx, kposes, krel, kcov, kmatch, kinl, kres, kz, kfeats = out
+    return FrontEnd(
+        stamp_ns=stamps[kf_idx],
+        scan_index=kf_idx,
+        poses=kposes,
+        z_m=kz,
+        features=kfeats,
+        odom_rel=krel,
+        odom_cov=kcov,
+        matcher=kmatch,
+        inliers=kinl,
+        residual_m=kres,
+        state_stamp_ns=st.astype(np.int64),
+        state=sx,
+        timings_s=timings,
+    )
+
+
+def _height_at(flight: Flight, stamps: np.ndarray) -> np.ndarray | None:
+    """Height ``(N,)`` at the scan stamps, interpolated; NaN where no sample is within 0.5 s."""
+    h = flight.height
+    if h is None or len(h) == 0:
+        return None
+    t = h.stamp_ns.astype(np.int64)
+    out = np.interp((stamps - t[0]).astype(float), (t - t[0]).astype(float), h.height_m.astype(float))
+    i = np.searchsorted(t, stamps)
+    gap = np.minimum(np.abs(stamps - t[np.clip(i, 0, len(t) - 1)]), np.abs(stamps - t[np.clip(i - 1, 0, len(t) - 1)]))
+    out[gap > 500_000_000] = np.nan
+    return out
+
+
+_MATCHER_RANK = {Matcher.FIRST.value: 0, Matcher.FEATURES.value: 1, Matcher.ICP.value: 2, Matcher.PREDICTION.value: 3}
+
+
+def _keyframes(cfg, stamps, poses, rel, rel_cov, matcher, inliers, resid, z, feats):
+    """Keep every ``keyframe_every``-th scan (and the last); compound the edges between them."""
+    n = len(stamps)
+    every = max(int(cfg.keyframe_every), 1)
+    idx = np.arange(0, n, every)
+    if idx[-1] != n - 1:
+        idx = np.append(idx, n - 1)
+    krel, kcov = [], []
+    kmatch = [matcher[idx[0]]]
+    kinl, kres = [inliers[idx[0]]], [resid[idx[0]]]
+    for a, b in zip(idx[:-1], idx[1:], strict=True):
+        r_acc, c_acc = np.zeros(3), np.zeros((3, 3))
+        for s in range(a + 1, b + 1):
+            r_acc, c_acc = compound(r_acc, c_acc, rel[s], rel_cov[s])
+        krel.append(r_acc)
+        kcov.append(c_acc)
+        steps = range(a + 1, b + 1)
+        kmatch.append(max((matcher[s] for s in steps), key=_MATCHER_RANK.__getitem__))
+        kinl.append(min(inliers[s] for s in steps))
+        kres.append(max(resid[s] for s in steps))
+    return (
+        idx.astype(np.int64),
+        poses[idx].copy(),
+        np.array(krel).reshape(-1, 3),
+        np.array(kcov).reshape(-1, 3, 3),
+        np.array(kmatch, dtype=object).astype(str),
+        np.array(kinl, dtype=np.int32),
+        np.array(kres, dtype=float),
+        z[idx].copy(),
+        tuple(feats[i] for i in idx),
+    )
+
+
+def compound(a: np.ndarray, cov_a: np.ndarray, b: np.ndarray, cov_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``a ⊕ b`` with first-order covariance (independent ``a``, ``b``; Pose2 convention)."""
+    c, s = np.cos(a[2]), np.sin(a[2])
+    ja = np.array([[1.0, 0.0, -s * b[0] - c * b[1]], [0.0, 1.0, c * b[0] - s * b[1]], [0.0, 0.0, 1.0]])
+    jb = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return geo.compose(a, b), ja @ cov_a @ ja.T + jb @ cov_b @ jb.T
