@@ -71,6 +71,7 @@ OPTION = {
 # name hints that rank ground-truth candidates (a log often also has estimates or other agents)
 TRUTH_HINTS = (("ground_truth", 3), ("groundtruth", 3), ("truth", 3), ("/gt", 3), ("mocap", 2),
                ("vicon", 2), ("optitrack", 2), ("ego", 2))
+INT64_END = 2**63
 CYLINDER = 3  # visualization_msgs/Marker.CYLINDER
 MARKER_ADD = 0
 G0_STD = 9.80665
@@ -288,6 +289,9 @@ def _read(sources: list[Source], topics: dict[str, _Topic], plan: dict[str, str]
             tick = 0
             for cid, log_ns, raw in src.messages(set(accs_by_id)):
                 acc = accs_by_id[cid]
+                if not 0 <= log_ns < INT64_END:  # a damaged record time (MCAP stores uint64)
+                    acc.skipped += 1
+                    continue
                 acc.log_ns.append(log_ns)
                 acc.file_idx.append(si)
                 if acc.role:

@@ -156,7 +156,7 @@ class _Typestore:
                 else:
                     parsed.update(get_types_from_msg(text, msgtype))
             except Exception as exc:  # the typesys parser raises several kinds
-                log.warning("cannot parse the stored definition of %s: %s", msgtype, exc)
+                log.warning("cannot parse the stored definition of %s: %.200s", msgtype, exc)
                 self.failed.add(msgtype)
         self.store = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
         if "tf2_msgs/msg/TFMessage" not in self.store.fielddefs and "tf2_msgs/msg/TFMessage" not in parsed:
@@ -166,12 +166,31 @@ class _Typestore:
         if new:
             try:
                 self.store.register(new)
-            except Exception as exc:
-                log.warning("cannot register stored definitions: %s", exc)
-                self.failed.update(new)
+            except Exception:
+                # register one by one so that one bad definition does not hide the others
+                for name, desc in new.items():
+                    try:
+                        self.store.register({name: desc})
+                    except Exception as exc:
+                        log.warning("cannot register the stored definition of %s: %.200s", name, exc)
+                        self.failed.add(name)
 
     def knows(self, msgtype: str) -> bool:
-        return msgtype in self.store.fielddefs and msgtype not in self.failed
+        """True when ``msgtype`` and every type it uses are defined."""
+        todo, seen = [msgtype], set()
+        while todo:
+            name = todo.pop()
+            if name in seen:
+                continue
+            seen.add(name)
+            if name in self.failed or name not in self.store.fielddefs:
+                return False
+            for _fname, (nodetype, desc) in self.store.fielddefs[name][1]:
+                if nodetype == 2:  # a nested message
+                    todo.append(desc)
+                elif nodetype in (3, 4) and desc[0][0] == 2:  # array / sequence of messages
+                    todo.append(desc[0][1])
+        return True
 
 
 class RosbagsSource(Source):
