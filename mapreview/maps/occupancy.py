@@ -1,9 +1,9 @@
 """Occupancy grid of a flight on one trajectory: log-odds ray casting, ROS map_server convention.
 
-Each keyframe's scan is rasterised with OpenCV: the polygon "laser origin → beam end points" is
-the space the beams crossed (free), the cells of the returns are occupied. Beams without a
-return (``+inf``) clear space up to the free range; erroneous beams (NaN, too close) clear
-nothing. Each scan counts at most once per cell, then the log-odds of a cell is
+Each keyframe's scan is rasterised with OpenCV: every beam is a line from the laser to one cell
+short of its return (all beams of a scan in one ``cv2.polylines`` call); the cells it crosses
+are free, the cell of the return occupied. Beams without a return (``+inf``) clear space up to
+the free range; erroneous beams (NaN, too close) clear nothing. Each scan counts at most once per cell, then the log-odds of a cell is
 ``hits · l_hit + passes · l_free`` (clamped).
 """
 
@@ -112,15 +112,16 @@ def occupancy_grid(
     with np.errstate(invalid="ignore"):
         hit = np.isfinite(ranges) & (ranges >= geo.range_min_m) & (ranges < geo.range_max_m)
         no_return = (ranges == np.inf) | (np.isfinite(ranges) & (ranges >= geo.range_max_m))
-    # Free-space extent of each beam: to the return, to the free range, or nothing.
-    reach = np.where(hit, ranges, np.where(no_return, free_range, 0.0))
+    # Free-space extent of each beam: to one cell short of the return (a ray grazing the
+    # surface cell must not clear it), to the free range, or nothing.
+    reach = np.where(hit, np.maximum(ranges - res, 0.0), np.where(no_return, free_range, 0.0))
 
     T_bl, _ = laser_in_body(flight)
     laser_pose = compose(poses, T_bl)  # (K, 3) laser in world
     ang = geo.angles_rad[None, :] + laser_pose[:, 2:3]  # (K, B) world beam directions
-    ends = laser_pose[:, None, :2] + reach[..., None] * np.stack([np.cos(ang), np.sin(ang)], -1)
-
-    hit_xy = ends[hit]
+    direction = np.stack([np.cos(ang), np.sin(ang)], -1)
+    ends = laser_pose[:, None, :2] + reach[..., None] * direction
+    hit_xy = (laser_pose[:, None, :2] + np.where(hit, ranges, 0.0)[..., None] * direction)[hit]
     extent = np.vstack([laser_pose[:, :2], hit_xy]) if hit_xy.size else laser_pose[:, :2]
     lo = extent.min(0) - config.grid_margin_m
     hi = extent.max(0) + config.grid_margin_m
@@ -140,18 +141,24 @@ def occupancy_grid(
 
     # Hits: each (scan, cell) pair once.
     k_idx, _ = np.nonzero(hit)
-    hc = cells_ends[hit]
+    hc = np.floor((hit_xy - lo) / res).astype(np.int64)
     flat = np.unique(k_idx * (h * w) + hc[:, 1] * w + hc[:, 0])
     np.add.at(hits.reshape(-1), flat % (h * w), 1)
 
+    reaches = reach > 0
     for k in range(poses.shape[0]):
-        poly = np.vstack([cells_origin[k : k + 1], cells_ends[k]])
-        c0, r0 = np.maximum(poly.min(0), 0)
-        c1, r1 = np.minimum(poly.max(0), [w - 1, h - 1])
+        ends_k = cells_ends[k][reaches[k]]
+        if ends_k.size == 0:
+            continue
+        box = np.vstack([cells_origin[k : k + 1], ends_k])
+        c0, r0 = np.maximum(box.min(0), 0)
+        c1, r1 = np.minimum(box.max(0), [w - 1, h - 1])
         if c1 < c0 or r1 < r0:
             continue
         mask = np.zeros((r1 - r0 + 1, c1 - c0 + 1), np.uint8)
-        cv2.fillPoly(mask, [(poly - [c0, r0]).astype(np.int32).reshape(-1, 1, 2)], 1)
+        # one straight ray per beam (OpenCV rasterises all of them in one call)
+        rays = np.stack([np.broadcast_to(cells_origin[k], ends_k.shape), ends_k], axis=1) - [c0, r0]
+        cv2.polylines(mask, rays.astype(np.int32), False, 1)
         own = hc[k_idx == k] - [c0, r0]
         inside = (own[:, 0] >= 0) & (own[:, 1] >= 0) & (own[:, 0] < mask.shape[1]) & (own[:, 1] < mask.shape[0])
         mask[own[inside, 1], own[inside, 0]] = 0  # a cell hit by this scan is not free in it
