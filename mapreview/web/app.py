@@ -25,7 +25,7 @@ import numpy as np
 
 from mapreview.config import Config
 from mapreview.errors import MapReviewError
-from mapreview.geometry import relative
+from mapreview.geometry import compose, inverse, relative, transform_points
 from mapreview.review.session import ReviewSession
 from mapreview.review.store import ReviewStore
 from mapreview.types import Decision
@@ -86,6 +86,11 @@ class ReviewApp:
     def url(self) -> str:
         host = self.config.web.host
         return f"http://{'127.0.0.1' if host in ('0.0.0.0', '') else host}:{self.port}"
+
+    @property
+    def status_text(self) -> str:
+        """The status line the page shows (markdown)."""
+        return str(self._gui["status"].content) if "status" in self._gui else ""
 
     def start(self) -> ReviewApp:
         import viser
@@ -156,6 +161,7 @@ class ReviewApp:
             session.on_change(self._on_session_change)
             self.state = "ready"
             self._gui["progress"].visible = False
+            self._gui["status"].content = f"**Reviewing** {', '.join(p.name for p in self.paths)} — {len(result.frontend)} keyframes, {result.flight.duration_s:.0f} s; decisions are saved to `{db_path}`."
             restored = len(session.decisions)
             msg = f"{len(result.graph.loops)} loop closures, {restored} decisions restored from {db_path.name}" + (f", {len(session.unmatched)} stored decisions match no loop closure of this run" if session.unmatched else "")
             self._notify("Review ready", f"{msg} ({time.perf_counter() - t0:.1f} s).", color="green")
@@ -285,6 +291,12 @@ class ReviewApp:
         self._t_s = (np.asarray(fe.stamp_ns) - int(fe.stamp_ns[0])) * 1e-9
         self._scans_body, _ = scan_points_body(r.flight, fe)
         self._truth = truth_at(r.flight, fe.stamp_ns)
+        self._T_map_truth = np.zeros(3)
+        if self._truth is not None and len(self._truth):
+            # Ground truth lives in its own frame (motion capture, simulator world): anchor it
+            # at the first keyframe, as the estimates are, so drift shows as divergence.
+            self._T_map_truth = compose(fe.poses[0], inverse(self._truth[0]))
+            self._truth = compose(self._T_map_truth, self._truth)
         if self.scene is None:
             self.scene = MapScene(self.server, fe.stamp_ns, fe.z_m)
         sc = self.scene
@@ -363,7 +375,12 @@ class ReviewApp:
         p = self.session.solution.poses
         lo, hi = p[:, :2].min(0), p[:, :2].max(0)
         span = float(max(hi - lo)) if len(p) else 10.0
-        fly_to({0: client}, (lo + hi) / 2, float(np.nanmedian(self.result.frontend.z_m)), distance_m=max(1.1 * span, 10.0))
+        centre, z, dist = (lo + hi) / 2, float(np.nanmedian(self.result.frontend.z_m)), max(1.3 * span, 10.0)
+        # Browsers that connect later start from the same view.
+        self.server.initial_camera.position = (float(centre[0]), float(centre[1] - 0.35 * dist), z + dist)
+        self.server.initial_camera.look_at = (float(centre[0]), float(centre[1]), z)
+        if client is not None:
+            fly_to({0: client}, centre, z, distance_m=dist)
 
     # ---------------------------------------------------------------------------- review panel
     def _loop_label(self, loop_id: int) -> str:
@@ -546,8 +563,9 @@ class ReviewApp:
         truth = None
         tt = r.flight.truth_trees
         if tt is not None and len(tt):
-            near = np.hypot(*(tt.xy_m - centre).T) < window + 1.0
-            truth = (tt.xy_m[near], tt.radius_m[near])
+            xy_true = transform_points(self._T_map_truth, tt.xy_m)
+            near = np.hypot(*(xy_true - centre).T) < window + 1.0
+            truth = (xy_true[near], tt.radius_m[near])
         g = self._gui
         g["tree_info"].content = info
         g["tree_plot"].figure, g["tree_plot"].visible = plots.tree_contour(lm, centre, radius, clouds, truth), True

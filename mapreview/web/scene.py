@@ -81,7 +81,8 @@ class MapScene:
     def trajectory(self, name: str, poses: np.ndarray, z_m: np.ndarray | None = None) -> None:
         """A polyline through ``poses`` ``(K, 3)`` in the trajectory's colour."""
         z = self.z_m if z_m is None else np.asarray(z_m, float)
-        p = np.column_stack([poses[:, 0], poses[:, 1], z[: len(poses)] + 0.02])
+        # drawn a little above the scan plane so the top view shows them over the points
+        p = np.column_stack([poses[:, 0], poses[:, 1], z[: len(poses)] + 0.3])
         if len(p) < 2:
             return
         seg = np.stack([p[:-1], p[1:]], axis=1)
@@ -136,7 +137,8 @@ class MapScene:
             h = self.server.scene.add_cylinder(
                 f"/map/trees/{k}", radius=float(max(r, 0.03)), height=max(2.0, 2.0 * z0), color=(120, 80, 40),
                 radial_segments=20, opacity=0.55, position=(float(c[0]), float(c[1]), max(1.0, z0)),
-                wxyz=(1.0, 0.0, 0.0, 0.0), visible=self.visible.get("trees", True))
+                # viser's cylinder axis is its local y; turn it upright (+90° about x)
+                wxyz=(np.sqrt(0.5), np.sqrt(0.5), 0.0, 0.0), visible=self.visible.get("trees", True))
             if on_click is not None:
                 h.on_click(lambda _event, k=k: on_click(k))
             self._tree_handles.append(h)
@@ -190,5 +192,6 @@ def fly_to(clients: Mapping[int, object], target_xy: np.ndarray, z: float, *, di
     """Point every client's camera at ``target_xy`` from above and slightly south."""
     for client in clients.values():
         cam = client.camera
-        cam.look_at = (float(target_xy[0]), float(target_xy[1]), float(z))
+        # position first: viser's position setter drags look_at along by the same offset
         cam.position = (float(target_xy[0]), float(target_xy[1]) - 0.35 * distance_m, float(z) + distance_m)
+        cam.look_at = (float(target_xy[0]), float(target_xy[1]), float(z))

@@ -1,0 +1,139 @@
+"""The review app in headless Chromium: process a sample log, reject a loop closure, see the
+trajectory change in two browsers, restart and find the decision restored, download an export.
+
+Bounded: one server run per phase, explicit timeouts; skipped when Chromium or the sample log
+is missing.
+"""
+
+from __future__ import annotations
+
+import io
+import re
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mapreview.config import Config
+from mapreview.types import Decision, LoopStatus
+
+CHROMIUM = Path("/usr/bin/chromium")
+CHROMIUM_ARGS = [
+    "--headless=new", "--no-sandbox", "--enable-unsafe-swiftshader", "--use-angle=swiftshader",
+    "--disable-background-networking", "--disable-component-update", "--disable-sync", "--no-first-run",
+]
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "bench" / "results"
+
+pytestmark = [
+    pytest.mark.browser,
+    pytest.mark.skipif(not CHROMIUM.exists(), reason="Debian's Chromium is not installed at /usr/bin/chromium (apt-get install chromium)"),
+]
+
+
+@pytest.fixture(scope="module")
+def forest_log(sample_logs: Path) -> Path:
+    log = sample_logs / "forest_loop.mcap"
+    if not log.exists():
+        pytest.skip(f"sample log {log} is missing (make it with `mapreview simulate --out {log}`)")
+    return log
+
+
+@pytest.fixture(scope="module")
+def browser():
+    sync_api = pytest.importorskip("playwright.sync_api")
+    with sync_api.sync_playwright() as p:
+        b = p.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS, headless=True, timeout=60_000)
+        yield b
+        b.close()
+
+
+def _app(log: Path, out: Path):
+    from mapreview.web.app import ReviewApp
+
+    return ReviewApp([log], Config().with_overrides("web", port=0), out_dir=out).start()
+
+
+def _open(browser, app):
+    page = browser.new_page(viewport={"width": 1400, "height": 900}, accept_downloads=True)
+    page.set_default_timeout(30_000)
+    page.goto(app.url)
+    return page
+
+
+def _status(app, loop_id: int) -> str:
+    s = app.session
+    return str(s.solution.loop_status[s.index(loop_id)].value)
+
+
+def test_review_in_the_browser(forest_log, browser, tmp_path):
+    out = tmp_path / "review"
+    app = _app(forest_log, out)
+    try:
+        page = _open(browser, app)
+        assert app.wait_ready(300), app.error
+        page.get_by_text("Reviewing").first.wait_for(timeout=60_000)
+        assert len(app.session.loops) > 0, "the sample log should have loop closures to review"
+        other = _open(browser, app)  # a second reviewer on the same server
+        other.get_by_text("Reviewing").first.wait_for(timeout=60_000)
+
+        # Walk the suspicion list until a closure the solver keeps is selected.
+        for _ in range(len(app.session.loops)):
+            page.get_by_role("button", name="Next ▶").click()
+            page.wait_for_function("1", timeout=1000)
+            if app.selected is not None and _status(app, app.selected) == LoopStatus.KEPT.value:
+                break
+        loop_id = app.selected
+        assert loop_id is not None and _status(app, loop_id) == LoopStatus.KEPT.value
+        page.get_by_text(f"Loop #{loop_id}").first.wait_for()
+        before = app.session.solution.poses.copy()
+
+        page.get_by_role("button", name="Reject").click()
+        page.get_by_text(re.compile(rf"Saved: loop #{loop_id} → rejected")).first.wait_for()
+        page.get_by_text("Re-optimized in").first.wait_for(timeout=60_000)
+        assert app.session.wait_idle(60)
+        assert app.session.decision(loop_id) is Decision.REJECTED
+        assert _status(app, loop_id) == LoopStatus.REJECTED.value
+        moved = float(np.max(np.hypot(*(app.session.solution.poses[:, :2] - before[:, :2]).T)))
+        assert moved > 1e-3
+        shown = re.search(r"moved by up to ([0-9.]+) m", page.inner_text("body"))
+        assert shown and float(shown.group(1)) > 0
+        # The other browser shows the decision too.
+        other.get_by_text(re.compile(rf"loop #{loop_id}: rejected")).first.wait_for()
+        assert "rejected 1" in other.inner_text("body").replace("\n", " ")
+
+        RESULTS.mkdir(parents=True, exist_ok=True)
+        page.screenshot(path=str(RESULTS / "review_main.png"))
+        reviewed = app.session.solution.poses.copy()
+    finally:
+        app.stop()
+
+    # Restart on the same log and output folder: the decision and the state come back.
+    app = _app(forest_log, out)
+    try:
+        page = _open(browser, app)
+        assert app.wait_ready(300), app.error
+        assert app.session.decision(loop_id) is Decision.REJECTED
+        assert np.abs(app.session.solution.poses - reviewed).max() < 0.05
+        page.get_by_text(re.compile(rf"loop #{loop_id}: rejected")).first.wait_for(timeout=60_000)
+
+        # Export of the reviewed state, downloaded through the page and read back.
+        page.get_by_role("tab", name="Export").click()
+        with page.expect_download(timeout=120_000) as dl:
+            page.get_by_role("button", name="Download reviewed map (.zip)").click()
+        data = Path(dl.value.path()).read_bytes()
+        with zipfile.ZipFile(io.BytesIO(data)) as zf:
+            names = set(zf.namelist())
+            assert {"trees.csv", "loop_closures.csv", "trajectory_global.tum", "map.ply", "map.pgm", "map.yaml", "graph.g2o"} <= names
+            tum = np.loadtxt(io.StringIO(zf.read("trajectory_global.tum").decode()), comments="#")
+            loops_csv = zf.read("loop_closures.csv").decode().splitlines()
+            assert zf.read("trees.csv").decode().splitlines()[0].startswith("id,x,y,radius,n_obs")
+        poses = app.session.solution.poses
+        assert tum.shape == (len(poses), 8)
+        np.testing.assert_allclose(tum[:, 1:3], poses[:, :2], atol=1e-3)
+        header = loops_csv[0].split(",")
+        row = next(r.split(",") for r in loops_csv[1:] if r.split(",")[0] == str(loop_id))
+        assert row[header.index("status")] == "rejected"
+    finally:
+        app.stop()
