@@ -3,8 +3,8 @@ counted; a fuzzed log either reads or raises LogError, never anything else."""
 
 from __future__ import annotations
 
-import signal
 import shutil
+import signal
 from pathlib import Path
 
 import numpy as np
