@@ -83,14 +83,16 @@ class _Factors:
             )
         ]
         self.landmarks: list = []
+        self.landmark_obs: list[int] = []  # observation index of each landmark factor
         observed = np.zeros(len(graph.landmark_xy), dtype=bool)
         if use_landmarks:
-            for k, lm, xy, cov in zip(
-                graph.obs_pose, graph.obs_landmark, graph.obs_xy, graph.obs_cov, strict=True
+            for n, (k, lm, xy, cov) in enumerate(
+                zip(graph.obs_pose, graph.obs_landmark, graph.obs_xy, graph.obs_cov, strict=True)
             ):
                 f = _bearing_range(X(int(k)), L(int(lm)), xy, cov)
                 if f is not None:
                     self.landmarks.append(f)
+                    self.landmark_obs.append(n)
                     observed[lm] = True
         self.observed = observed
         self.loops = [_between(c.i, c.j, c.rel_pose, c.cov) for c in graph.loops]
@@ -371,12 +373,18 @@ class GlobalSolver:
         n = len(self.graph.loops)
         accepted = [c for c in range(n) if decided.get(c) is Decision.ACCEPTED]
         undecided = [c for c in range(n) if c not in decided]
-        initial = (
-            self._values
-            if self._values is not None
-            else self.factors.values(self.graph.initial, self.graph.landmark_xy)
-        )
         iterations = 0
+        if self._values is not None:
+            initial = self._values
+        elif self.config.global_init == "sequential":
+            initial, iterations = self._sequential_values(accepted)
+        elif self.config.global_init == "frontend":
+            initial = self.factors.values(self.graph.initial, self.graph.landmark_xy)
+        else:
+            raise ConfigError(
+                f"backend.global_init: unknown value {self.config.global_init!r}; "
+                "use 'frontend' or 'sequential'"
+            )
         weights = np.zeros(n)
         weights[accepted] = 1.0
         kept: list[int]
@@ -494,6 +502,59 @@ class GlobalSolver:
         w = np.asarray(opt.getWeights(), dtype=float)
         kept = [c for n, c in enumerate(undecided) if w[n_base + len(accepted) + n] > 0.5]
         return kept, values, 0
+
+    def _sequential_values(self, accepted: list[int]) -> tuple[gtsam.Values, int]:
+        """An initial estimate built in time order (see ``BackendConfig.global_init``): each
+        new pose from the optimized previous one and its odometry, each new landmark from its
+        first observation, a few LM iterations on the graph so far after each chunk — the
+        batch counterpart of an incremental smoother's estimate, at a fraction of its cost."""
+        g, f = self.graph, self.factors
+        odom_by_to = {int(j): e for e, j in enumerate(g.odom_to)}
+        by_pose: dict[int, list[int]] = {}
+        for m, n in enumerate(f.landmark_obs):
+            by_pose.setdefault(int(g.obs_pose[n]), []).append(m)
+        loops_by_j: dict[int, list[int]] = {}
+        for c in accepted:
+            loops_by_j.setdefault(g.loops[c].j, []).append(c)
+        params = _lm_params(self.config)
+        params.setMaxIterations(int(self.config.sequential_iterations))
+        graph = gtsam.NonlinearFactorGraph()
+        graph.add(f.prior)
+        values = gtsam.Values()
+        iterations = 0
+        chunk = max(int(self.config.sequential_chunk), 1)
+        for start in range(0, g.n_poses, chunk):
+            for k in range(start, min(start + chunk, g.n_poses)):
+                e = odom_by_to.get(k)
+                if k == 0:
+                    pose = _pose(g.initial[0])
+                elif e is not None:
+                    pose = values.atPose2(X(int(g.odom_from[e]))).compose(_pose(g.odom_rel[e]))
+                    graph.add(f.odom[e])
+                else:  # no odometry into k: keep the initial relative placement
+                    rel = _pose(g.initial[k - 1]).between(_pose(g.initial[k]))
+                    pose = values.atPose2(X(k - 1)).compose(rel)
+                values.insert(X(k), pose)
+                for m in by_pose.get(k, []):
+                    n = f.landmark_obs[m]
+                    key = L(int(g.obs_landmark[n]))
+                    if not values.exists(key):
+                        xy = g.obs_xy[n]
+                        values.insert(
+                            key, pose.transformFrom(gtsam.Point2(float(xy[0]), float(xy[1])))
+                        )
+                    graph.add(f.landmarks[m])
+                for c in loops_by_j.get(k, []):
+                    graph.add(f.loops[c])
+            opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
+            try:
+                values = opt.optimize()
+            except RuntimeError as exc:
+                raise SolverError(
+                    f"sequential initialisation failed near pose {start}: {exc}"
+                ) from exc
+            iterations += int(opt.iterations())
+        return values, iterations
 
     def _reference_poses(self, accepted: list[int], initial: gtsam.Values) -> np.ndarray:
         """Poses from odometry, landmarks and accepted loops only — PCM's reference."""
