@@ -89,6 +89,13 @@ class LogWriter:
         self.chunk_size = chunk_size
         self.ros_version = 2 if self.format == "mcap" else 1
         self.typestore = get_typestore(Stores.ROS2_HUMBLE if self.ros_version == 2 else Stores.ROS1_NOETIC)
+        if "tf2_msgs/msg/TFMessage" not in self.typestore.types:
+            # rosbags' Noetic store lacks tf2_msgs; its definition is one line.
+            from rosbags.typesys import get_types_from_msg
+
+            self.typestore.register(
+                get_types_from_msg("geometry_msgs/TransformStamped[] transforms", "tf2_msgs/msg/TFMessage")
+            )
         self._channels: dict[str, Any] = {}
         self._schemas: dict[str, int] = {}
         self._writer: Any = None

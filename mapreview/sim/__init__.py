@@ -1,1 +1,6 @@
-"""mapreview.sim"""
+"""mapreview.sim — forest and indoor flight simulator recording real-format logs with ground
+truth (paper §III and §V-A). Entry point: :func:`simulate`."""
+
+from mapreview.sim.simulate import SimResult, simulate
+
+__all__ = ["SimResult", "simulate"]
