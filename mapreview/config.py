@@ -102,7 +102,7 @@ class FrontendConfig:
 
     use_imu_heading: bool = True
     keyframe_every: int = 1  # one keyframe per scan by default
-    min_trees_for_features: int = 3
+    min_trees_for_features: int = 4
     dense_fallback: bool = True
     # --- preprocessing (features.py) ---
     min_range_m: float = 0.1  # closer returns are the airframe or noise
@@ -123,6 +123,7 @@ class FrontendConfig:
     # --- scan matching (matching.py) ---
     gate_m: float = 0.6  # association gate around the predicted position of a tree
     consistency_m: float = 0.2  # pairwise-distance tolerance for rejecting wrong pairs
+    max_match_rmse_m: float = 0.04  # a feature match fitting worse than this is not trusted
     local_map_scans: int = 30  # a tree of the local map is dropped after this many scans unseen
     imu_yaw_sigma_rad: float = 0.003  # IMU heading-change noise per scan (0 disables the prior)
     # --- dense fallback (icp.py) ---
@@ -175,6 +176,13 @@ class BackendConfig:
     pcm_probability: float = 0.99  # chi-square quantile of PCM's pairwise test
     max_iterations: int = 100
     relative_error_tol: float = 1e-7
+    # start of the first global solve: "frontend" (the initial poses) or "sequential" (poses
+    # added in time order, sequential_chunk at a time, each from the optimized previous one by
+    # its odometry, with sequential_iterations of LM after each chunk — for graphs whose dead
+    # reckoning is poor, e.g. imported ones)
+    global_init: str = "frontend"
+    sequential_chunk: int = 250
+    sequential_iterations: int = 3
 
 
 @dataclass

@@ -127,7 +127,9 @@ def _segment(r2: np.ndarray, geometry: LaserGeometry, cfg: FrontendConfig) -> di
         same = (scan[1:] == scan[:-1]) & (gap <= cfg.max_gap_beams + 1) & (jump <= tau)
         new[1:] = ~same
     start = np.flatnonzero(new)
-    end = np.append(start[1:], m) - 1
+    end = np.append(start[1:], m) - 1 if m else start.copy()
+    if m == 0:
+        return dict(scan=scan, beam=beam, r=r, th=th, x=x, y=y, start=start, end=end, occluded=np.zeros(0, bool))
     # Occlusion at the ends: the neighbouring valid return, if adjacent in the same scan, is
     # nearer than the cluster's end point, so part of the stem may be hidden behind it. The edge
     # of the field of view hides as much.

@@ -285,7 +285,7 @@ def run_frontend(flight: Flight, config: FrontendConfig | None = None) -> FrontE
             )
         timings["matching_s"] += time.perf_counter() - tm0
         matches = np.zeros((0, 2), int)
-        if res is not None and res.ok:
+        if res is not None and res.ok and res.rmse_m <= cfg.max_match_rmse_m:
             poses[k] = res.rel_pose
             J = np.eye(3)
             J[:2, :2] = geo.rot2(-prev[2])
