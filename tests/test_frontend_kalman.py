@@ -7,7 +7,7 @@ import numpy as np
 from mapreview.frontend.kalman import GRAVITY_ENU, NED_FROM_ENU, VelocityKF
 
 
-def _const_accel_run(kf, *, accel_w, bias_b=np.zeros(3), imu_hz=50, scan_hz=10, duration=20.0, seed=0, yaw_rate=0.0):
+def _const_accel_run(kf, *, accel_w, bias_b=(0.0, 0.0, 0.0), imu_hz=50, scan_hz=10, duration=20.0, seed=0, yaw_rate=0.0):
     rng = np.random.default_rng(seed)
     dt = 1.0 / imu_hz
     p, v = np.zeros(3), np.zeros(3)
@@ -17,7 +17,7 @@ def _const_accel_run(kf, *, accel_w, bias_b=np.zeros(3), imu_hz=50, scan_hz=10, 
         yaw = yaw_rate * i * dt
         c, s = np.cos(yaw), np.sin(yaw)
         R = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
-        f_b = R.T @ (accel_w - GRAVITY_ENU) + bias_b + rng.normal(0, 0.02, 3)
+        f_b = R.T @ (accel_w - GRAVITY_ENU) + np.asarray(bias_b) + rng.normal(0, 0.02, 3)
         kf.predict(dt, f_b, R)
         p = p + v * dt + 0.5 * accel_w * dt * dt
         v = v + accel_w * dt
