@@ -59,11 +59,13 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     from mapreview.sim import simulate
 
     config = _load_config(args)
+    # The output's suffix chooses the container unless --format says otherwise.
+    fmt = args.format or {".bag": "bag", ".mcap": "mcap"}.get(Path(args.out).suffix)
     overrides = {
         "scenario": args.scenario,
         "seed": args.seed,
         "duration_s": args.duration,
-        "format": args.format,
+        "format": fmt,
         "laser_rate_hz": args.laser_rate,
         "controller_feedback": args.feedback,
     }

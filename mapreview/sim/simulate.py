@@ -172,6 +172,12 @@ def simulate(config: SimConfig, out: str | Path, *, report_dir: Path | None = No
     cfg = config
     _check(cfg)
     out = Path(out)
+    implied = {".bag": "bag", ".mcap": "mcap"}.get(out.suffix)
+    if implied is not None and implied != cfg.format:
+        raise ConfigError(
+            f"{out}: the file name says {implied} but sim.format is {cfg.format!r}; "
+            f"name the file .{cfg.format} or set the format to {implied} (--format {implied})"
+        )
     seeds = np.random.SeedSequence(int(cfg.seed)).spawn(8)
     rng_world, rng_gust, rng_est, rng_laser, rng_imu, rng_height, rng_ground = (
         np.random.default_rng(s) for s in seeds[:7]
