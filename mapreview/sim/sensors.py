@@ -120,7 +120,8 @@ class LaserModel:
         near_is_right = nb[0] < nb[1]  # beam i+1 is the near one
         near_idx = np.where(near_is_right, np.arange(1, r.size), np.arange(r.size - 1))
         far_idx = np.where(near_is_right, np.arange(r.size - 1), np.arange(1, r.size))
-        edge = jump & (label[near_idx] >= 0) & (label[near_idx] < n_circles)
+        # ...only where the two beams see different objects (not a grazing view of one stem).
+        edge = jump & (label[near_idx] >= 0) & (label[near_idx] < n_circles) & (label[near_idx] != label[far_idx])
         draw = rng.random(edge.size)
         w = rng.uniform(0.15, 0.85, edge.size)
         sel = edge & (draw < self.mixed_pixel_prob)
