@@ -191,3 +191,37 @@ def test_fuzz_copy_is_readable(real_data: Path, tmp_path: Path) -> None:
     # the fuzz harness itself: an untouched copy reads as a Flight
     shutil.copy(real_data / "scan_tools_demo.bag", tmp_path / "copy.bag")
     assert len(open_flight(tmp_path / "copy.bag").scan) == 360
+
+
+def test_damaged_chunk_costs_only_its_messages(tmp_path: Path) -> None:
+    from rosbags.rosbag1 import Reader, Writer
+    from test_logs_synth import _obj, _store
+
+    rows, exp = make_messages(n_scans=30, beams=361)
+    store = _store(True)
+    p = tmp_path / "chunks.bag"
+    w = Writer(p)
+    w.set_compression(Writer.CompressionFormat.BZ2)  # bz2 has a CRC: damage is always detected
+    w.chunk_threshold = 20_000  # many small chunks
+    with w:
+        conns = {}
+        for topic, ty, d, t in rows:
+            if topic not in conns:
+                conns[topic] = w.add_connection(topic, ty, typestore=store)
+            w.write(conns[topic], t, store.serialize_ros1(_obj(store, ty, d), ty))
+    with Reader(p) as r:
+        chunks = sorted(r.chunks.items())
+        assert len(chunks) > 5
+        pos, head = chunks[len(chunks) // 2]
+    data = bytearray(p.read_bytes())
+    data[head.datapos + head.datasize // 2] ^= 0xFF
+    p.write_bytes(bytes(data))
+
+    f = open_flight(p)
+    assert 0 < f.report.skipped_messages < len(rows) // 3
+    assert any(i.kind == "damaged_chunk" for i in f.report.issues)
+    lost = 30 - len(f.scan)
+    assert lost <= 5
+    # the scans that remain are exactly the written ones
+    keep = np.isin(exp["scan_stamps"], f.scan.stamp_ns)
+    np.testing.assert_array_equal(f.scan.ranges_m, exp["ranges"][keep])

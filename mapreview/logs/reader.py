@@ -288,8 +288,10 @@ def _read(sources: list[Source], topics: dict[str, _Topic], plan: dict[str, str]
                           and any(ch is c for _, ch in topics[c.topic].channels)}
             tick = 0
             for cid, log_ns, raw in src.messages(set(accs_by_id)):
-                acc = accs_by_id[cid]
-                if not 0 <= log_ns < INT64_END:  # a damaged record time (MCAP stores uint64)
+                acc = accs_by_id.get(cid)
+                if acc is None:
+                    continue
+                if raw is None or not 0 <= log_ns < INT64_END:  # lost in a damaged chunk, or a damaged time
                     acc.skipped += 1
                     continue
                 acc.log_ns.append(log_ns)
@@ -603,7 +605,17 @@ def _build(paths: list[Path], sources: list[Source], topics: dict[str, _Topic], 
     records = [_record(n, topics[n].msgtype, accs[n]) for n, r in plan.items()
                if r in ("scan", "imu", "height", "height_pose", "truth", "truth_tf")]
     fast_fail = {n: accs[n].fast_fail for n in plan if accs[n].fast_fail}
-    report = validate(records, scan, imu, cfg, issues, fast_fail)
+    in_records = {r.topic for r in records}
+    other_skipped = 0
+    for name, acc in accs.items():
+        if acc.skipped and name not in in_records:
+            other_skipped += acc.skipped
+            issues.append(ValidationIssue(Severity.WARNING, name, "damaged",
+                                          f"{acc.skipped} damaged message(s) skipped", acc.skipped))
+    for src in sources:
+        for kind, text in src.notes:
+            issues.append(ValidationIssue(Severity.WARNING, src.path.name, kind, text))
+    report = validate(records, scan, imu, cfg, issues, fast_fail, extra_skipped=other_skipped)
     size = sum(s.size_bytes for s in sources)
     return Flight(
         paths=tuple(paths), scan=scan, imu=imu, height=height, truth=truth, truth_trees=trees,

@@ -91,11 +91,14 @@ def detect_kind(path: Path) -> str:
 
 
 class Source:
-    """Base of the container readers; use as a context manager."""
+    """Base of the container readers; use as a context manager.
+
+    ``notes`` collects ``(kind, message)`` findings made while reading (for the report)."""
 
     path: Path
     channels: list[Channel]
     size_bytes: int
+    notes: list[tuple[str, str]]
 
     def __enter__(self) -> Source:
         return self
@@ -199,6 +202,7 @@ class RosbagsSource(Source):
     def __init__(self, path: Path, kind: str) -> None:
         self.path = path
         self.size_bytes = _size_of(path)
+        self.notes = []
         self.ros1 = kind == "bag1"
         try:
             if self.ros1:
@@ -253,10 +257,14 @@ class RosbagsSource(Source):
         except Exception:  # closing a half-opened reader must not hide the real error
             pass
 
-    def messages(self, channel_ids: set[int] | None = None) -> Iterator[tuple[int, int, bytes]]:
-        conns = [self._conns[i] for i in channel_ids] if channel_ids is not None else []
-        if channel_ids is not None and not conns:
+    def messages(self, channel_ids: set[int] | None = None) -> Iterator[tuple[int, int, bytes | None]]:
+        ids = sorted(self._conns) if channel_ids is None else sorted(channel_ids)
+        if not ids:
             return
+        if self.ros1 and hasattr(self.reader, "indexes") and hasattr(self.reader, "chunks"):
+            yield from self._bag1_messages(ids)
+            return
+        conns = [self._conns[i] for i in ids]
         try:
             for conn, stamp, raw in self.reader.messages(connections=conns):
                 yield self._id_of[id(conn)], int(stamp), raw
@@ -264,6 +272,52 @@ class RosbagsSource(Source):
             raise
         except Exception as exc:
             raise self.damaged(exc) from exc
+
+    def _bag1_messages(self, ids: list[int]) -> Iterator[tuple[int, int, bytes | None]]:
+        """ROS1 messages in file order, one chunk at a time, so that a damaged chunk or record
+        costs only its own messages: those are yielded with ``raw=None`` (counted as skipped)."""
+        from io import BytesIO
+
+        from rosbags.rosbag1.reader import Header, RecordType, read_bytes, read_uint32
+
+        r = self.reader
+        by_conn = {self._conns[i].id: i for i in ids}
+        entries = sorted(
+            (e.chunk_pos, e.offset, e.time, cid) for conn_id, cid in by_conn.items() for e in r.indexes.get(conn_id, [])
+        )
+        i = 0
+        while i < len(entries):
+            pos = entries[i][0]
+            j = i
+            while j < len(entries) and entries[j][0] == pos:
+                j += 1
+            try:
+                head = r.chunks[pos]
+                r.bio.seek(head.datapos)
+                chunk = BytesIO(head.decompressor(read_bytes(r.bio, head.datasize)))
+            except Exception as exc:  # a damaged chunk: all of its messages are lost
+                log.warning("%s: damaged chunk at byte %d (%s); %d message(s) skipped", self.path, pos, exc, j - i)
+                self.notes.append(("damaged_chunk", f"chunk at byte {pos} is damaged ({exc}); {j - i} message(s) lost"))
+                for _pos, _off, t, cid in entries[i:j]:
+                    yield cid, int(t), None
+                i = j
+                continue
+            for _pos, off, t, cid in entries[i:j]:
+                try:
+                    chunk.seek(off)
+                    while True:
+                        header = Header.read(chunk)
+                        op = header.get_uint8("op")
+                        if op != RecordType.CONNECTION:
+                            break
+                        chunk.seek(read_uint32(chunk), 1)
+                    if op != RecordType.MSGDATA:
+                        raise ValueError("not a message record")
+                    raw = read_bytes(chunk, read_uint32(chunk))
+                except Exception:
+                    raw = None
+                yield cid, int(t), raw
+            i = j
 
     def deserialize(self, raw: bytes, channel: Channel) -> Any:
         name = self._conns[channel.id].msgtype
@@ -280,6 +334,7 @@ class McapSource(Source):
 
         self.path = path
         self.size_bytes = _size_of(path)
+        self.notes = []
         self._file = path.open("rb")
         try:
             self.reader = make_reader(self._file)
@@ -287,6 +342,7 @@ class McapSource(Source):
         except Exception as exc:
             self._file.close()
             raise self.damaged(exc, "in its summary section") from exc
+        self._summary = None
         if summary is None:
             # no summary (e.g. a recording that was cut): read channels from a linear scan
             try:
@@ -296,6 +352,7 @@ class McapSource(Source):
                 raise self.damaged(exc) from exc
         else:
             schemas, channels = summary.schemas, summary.channels
+            self._summary = summary
             stats = summary.statistics
             counts = dict(stats.channel_message_counts) if stats is not None else {}
         self._build(schemas, channels, counts)
@@ -347,12 +404,15 @@ class McapSource(Source):
     def close(self) -> None:
         self._file.close()
 
-    def messages(self, channel_ids: set[int] | None = None) -> Iterator[tuple[int, int, bytes]]:
+    def messages(self, channel_ids: set[int] | None = None) -> Iterator[tuple[int, int, bytes | None]]:
         topics = None
         if channel_ids is not None:
             topics = sorted({self._topics[i] for i in channel_ids})
             if not topics:
                 return
+        if self._summary is not None and self._summary.chunk_indexes:
+            yield from self._chunked(channel_ids)
+            return
         try:
             for _schema, channel, message in self.reader.iter_messages(topics=topics, log_time_order=False):
                 if channel_ids is None or channel.id in channel_ids:
@@ -361,6 +421,62 @@ class McapSource(Source):
             raise
         except Exception as exc:
             raise self.damaged(exc) from exc
+
+    def _chunked(self, channel_ids: set[int] | None) -> Iterator[tuple[int, int, bytes | None]]:
+        """Messages chunk by chunk (file order, CRCs checked): a damaged chunk costs only its own
+        messages, yielded with ``raw=None`` per its message index (counted as skipped)."""
+        from mcap.data_stream import ReadDataStream
+        from mcap.records import Chunk, Message
+        from mcap.stream_reader import breakup_chunk
+
+        assert self._summary is not None
+        for ci in sorted(self._summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
+            listed = set(ci.message_index_offsets)
+            if channel_ids is not None and listed and not listed & channel_ids:
+                continue
+            try:
+                self._file.seek(ci.chunk_start_offset + 1 + 8)
+                chunk = Chunk.read(ReadDataStream(self._file))
+                try:
+                    records = breakup_chunk(chunk, validate_crc=True)
+                except Exception as crc_exc:
+                    if "crc" not in str(crc_exc).lower():
+                        raise
+                    # the chunk still parses: keep its messages (each is checked when decoded)
+                    # but say that their values may be damaged
+                    records = breakup_chunk(chunk, validate_crc=False)
+                    self.notes.append(("crc_mismatch", f"chunk at byte {ci.chunk_start_offset} fails its CRC; "
+                                       f"its messages were read but may carry damaged values"))
+            except Exception as exc:
+                lost = self._index_counts(ci)
+                log.warning("%s: damaged chunk at byte %d (%s); %d message(s) skipped", self.path,
+                            ci.chunk_start_offset, exc, sum(lost.values()))
+                self.notes.append(("damaged_chunk", f"chunk at byte {ci.chunk_start_offset} is damaged ({exc}); "
+                                   f"{sum(lost.values())} message(s) lost"))
+                for cid, n in lost.items():
+                    if channel_ids is None or cid in channel_ids:
+                        for _ in range(n):
+                            yield cid, 0, None
+                continue
+            for rec in records:
+                if isinstance(rec, Message) and (channel_ids is None or rec.channel_id in channel_ids):
+                    if rec.channel_id in self._topics:
+                        yield rec.channel_id, int(rec.log_time), rec.data
+
+    def _index_counts(self, ci: Any) -> dict[int, int]:
+        """Messages per channel of a chunk, from its message index records (16 bytes per entry)."""
+        import struct
+
+        out: dict[int, int] = {}
+        for cid, off in ci.message_index_offsets.items():
+            try:
+                self._file.seek(off)
+                head = self._file.read(1 + 8 + 2 + 4)
+                _op, _len, _cid, nbytes = struct.unpack("<BQHI", head)
+                out[cid] = nbytes // 16
+            except Exception:
+                out[cid] = 1  # the index is damaged too: count at least one lost message
+        return out
 
     def deserialize(self, raw: bytes, channel: Channel) -> Any:
         name = self._names[channel.id]

@@ -120,8 +120,10 @@ def _saturation(imu: ImuStream, cfg: LogsConfig, issues: list[ValidationIssue], 
 
 
 def validate(records: list[StreamRecord], scan: ScanStream, imu: ImuStream | None, cfg: LogsConfig,
-             issues: list[ValidationIssue] | None = None, fast_fail: dict[str, int] | None = None) -> ValidationReport:
-    """Check the role streams of a flight; ``issues`` found while building are kept first."""
+             issues: list[ValidationIssue] | None = None, fast_fail: dict[str, int] | None = None,
+             extra_skipped: int = 0) -> ValidationReport:
+    """Check the role streams of a flight; ``issues`` found while building are kept first;
+    ``extra_skipped`` counts damaged messages of the other topics."""
     out = list(issues or [])
     stats: dict = {"streams": {}}
     for rec in records:
@@ -131,5 +133,5 @@ def validate(records: list[StreamRecord], scan: ScanStream, imu: ImuStream | Non
         _saturation(imu, cfg, out, stats)
     if fast_fail:
         stats["slow_path_messages"] = dict(fast_fail)
-    skipped = sum(r.skipped for r in records)
+    skipped = sum(r.skipped for r in records) + extra_skipped
     return ValidationReport(issues=tuple(out), stats=stats, skipped_messages=int(skipped))
