@@ -418,3 +418,31 @@ def test_config_offsets_when_no_tf_static(tmp_path: Path) -> None:
     g = open_flight(path, LogsConfig(laser_in_body=[0.1, 0.0, 0.05, 0.0]))
     np.testing.assert_allclose(g.T_body_laser.translation_m, [0.1, 0.0, 0.05])
     assert g.T_body_laser.child == "laser_front"
+
+
+@pytest.mark.parametrize("kind", ["tf", "transform", "posecov"])
+def test_truth_from_tf_and_other_pose_types(tmp_path: Path, kind: str) -> None:
+    rows, _ = make_messages(seed=12, n_scans=5)
+    rows = [r for r in rows if r[0] != TOPICS["truth"]]
+    t0 = rows[0][3]
+    for k in range(20):
+        t = t0 + k * 50_000_000
+        tr = {"header": _hdr(t, "map"), "child_frame_id": "base_link",
+              "transform": {"translation": {"x": 0.2 * k, "y": 1.0, "z": 2.0}, "rotation": {"w": 1.0}}}
+        if kind == "tf":
+            # a /tf with the body pose and another frame that is not the body
+            other = {"header": _hdr(t, "base_link"), "child_frame_id": "rotor",
+                     "transform": {"translation": {"x": 9.0}, "rotation": {"w": 1.0}}}
+            rows.append(("/tf", "tf2_msgs/msg/TFMessage", {"transforms": [other, tr]}, t))
+        elif kind == "transform":
+            rows.append(("/vicon/drone", "geometry_msgs/msg/TransformStamped", tr, t))
+        else:
+            rows.append(("/gt/pose", "geometry_msgs/msg/PoseWithCovarianceStamped", {
+                "header": _hdr(t, "map"),
+                "pose": {"pose": {"position": {"x": 0.2 * k, "y": 1.0, "z": 2.0}, "orientation": {"w": 1.0}}},
+            }, t))
+    rows.sort(key=lambda r: r[3])
+    f = open_flight(write_log(tmp_path / "t.bag", "bag", rows))
+    assert f.truth is not None and len(f.truth) == 20 and f.truth.frame_id == "map"
+    np.testing.assert_allclose(f.truth.position_m[:, 0], 0.2 * np.arange(20))
+    np.testing.assert_allclose(f.truth.poses2d[:, 2], 0.0)
