@@ -99,7 +99,8 @@ def test_truth_errors(world: World) -> None:
     _, good = assess(world, world.truth_poses, "truth")
     _, bad = assess(world, corrupt(world.truth_poses, seed=7), "drift")
     assert good["trajectory"]["ate_rmse_m"] < 1e-9
-    assert good["trees"]["matched"] == len(world.tree_xy)
+    assert good["trees"]["detected"] == len(world.tree_xy)
+    assert good["trees"]["matched"] == len(world.graph.landmark_xy) and good["trees"]["not_trees"] == 0
     assert good["trees"]["position_rmse_m"] < 0.01 and good["trees"]["diameter_mae_m"] < 0.01
     assert bad["trajectory"]["ate_rmse_m"] > 0.1
     assert bad["trees"]["position_rmse_m"] > 10 * good["trees"]["position_rmse_m"]

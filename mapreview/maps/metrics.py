@@ -150,16 +150,19 @@ def truth_errors(
     solution: Solution,
     *,
     inventory: TreeInventory | None = None,
-    gate_m: float = 1.0,
+    gate_m: float = 0.1,
 ) -> dict:
     """Errors of ``solution`` against the log's ground truth; ``{}`` when it has none.
 
     Trajectory: :func:`mapreview.geometry.trajectory_errors` against the truth interpolated at
     the keyframe stamps. Trees (when ``flight.truth_trees`` is present): the map is aligned on
-    the truth with the trajectory's SE(2) alignment, then each true tree is paired with one
-    mapped tree (Hungarian assignment on centre distance, pairs farther than ``gate_m``
-    dropped). Positions come from ``inventory`` when given (else the solution's landmarks) and
-    so do radii (else the graph's).
+    the truth with the trajectory's SE(2) alignment, then every mapped tree is associated with
+    the nearest true tree when its centre lies inside that stem (or within ``gate_m`` of the
+    centre of a thinner one). Several landmarks may hold one stem (e.g. one per pass before a
+    loop is closed); a landmark inside no stem is ``not_trees`` (branches, bushes). Positions
+    come from ``inventory`` when given (else the solution's landmarks), and so do radii (else
+    the graph's). ``detected`` counts the true trees with at least one mapped tree, and
+    ``one_to_one_rmse_m`` is the RMSE of the Hungarian assignment (one landmark per tree).
     """
     del frontend  # keyframe stamps are the graph's nodes
     ref = truth_at(flight, graph.stamp_ns)
@@ -173,24 +176,33 @@ def truth_errors(
     align = align_se2(est, ref)
     xy = inventory.xy_m if inventory is not None else np.asarray(solution.landmark_xy, float)
     radius = inventory.radius_m if inventory is not None else np.asarray(graph.landmark_radius_m, float)
+    nan = float("nan")
     if xy.shape[0] == 0:
-        out["trees"] = {"mapped": 0, "true": len(trees), "matched": 0}
+        out["trees"] = {"mapped": 0, "true": len(trees), "matched": 0, "detected": 0}
         return out
     xy_w = transform_points(align, xy)
     cost = np.hypot(xy_w[:, None, 0] - trees.xy_m[None, :, 0], xy_w[:, None, 1] - trees.xy_m[None, :, 1])
+    nearest = np.argmin(cost, axis=1)
+    d = cost[np.arange(xy.shape[0]), nearest]
+    ok = d <= np.maximum(trees.radius_m[nearest], gate_m)
+    d, which = d[ok], nearest[ok]
+    dr = radius[ok] - trees.radius_m[which]
     rows, cols = linear_sum_assignment(cost)
-    ok = cost[rows, cols] <= gate_m
-    rows, cols = rows[ok], cols[ok]
-    d = cost[rows, cols]
-    dr = radius[rows] - trees.radius_m[cols]
+    one = cost[rows, cols]
+    one = one[one <= np.maximum(trees.radius_m[cols], gate_m)]
     out["trees"] = {
         "mapped": int(xy.shape[0]),
         "true": len(trees),
-        "matched": int(rows.size),
-        "position_rmse_m": float(np.sqrt(np.mean(d * d))) if d.size else float("nan"),
-        "position_max_m": float(d.max()) if d.size else float("nan"),
-        "diameter_mae_m": float(np.mean(np.abs(2 * dr))) if d.size else float("nan"),
-        "diameter_bias_m": float(np.mean(2 * dr)) if d.size else float("nan"),
+        "matched": int(ok.sum()),
+        "not_trees": int((~ok).sum()),
+        "detected": int(np.unique(which).size),
+        "position_rmse_m": float(np.sqrt(np.mean(d * d))) if d.size else nan,
+        "position_median_m": float(np.median(d)) if d.size else nan,
+        "position_max_m": float(d.max()) if d.size else nan,
+        "diameter_mae_m": float(np.mean(np.abs(2 * dr))) if d.size else nan,
+        "diameter_median_abs_m": float(np.median(np.abs(2 * dr))) if d.size else nan,
+        "diameter_bias_m": float(np.mean(2 * dr)) if d.size else nan,
+        "one_to_one_rmse_m": float(np.sqrt(np.mean(one * one))) if one.size else nan,
         "gate_m": gate_m,
     }
     out["tree_rmse_m"] = out["trees"]["position_rmse_m"]  # the headline figure, flat for report.json

@@ -146,6 +146,7 @@ def occupancy_grid(
     np.add.at(hits.reshape(-1), flat % (h * w), 1)
 
     reaches = reach > 0
+    hit_bounds = np.searchsorted(k_idx, np.arange(poses.shape[0] + 1))  # k_idx is sorted
     for k in range(poses.shape[0]):
         ends_k = cells_ends[k][reaches[k]]
         if ends_k.size == 0:
@@ -159,7 +160,7 @@ def occupancy_grid(
         # one straight ray per beam (OpenCV rasterises all of them in one call)
         rays = np.stack([np.broadcast_to(cells_origin[k], ends_k.shape), ends_k], axis=1) - [c0, r0]
         cv2.polylines(mask, rays.astype(np.int32), False, 1)
-        own = hc[k_idx == k] - [c0, r0]
+        own = hc[hit_bounds[k] : hit_bounds[k + 1]] - [c0, r0]
         inside = (own[:, 0] >= 0) & (own[:, 1] >= 0) & (own[:, 0] < mask.shape[1]) & (own[:, 1] < mask.shape[0])
         mask[own[inside, 1], own[inside, 0]] = 0  # a cell hit by this scan is not free in it
         passes[r0 : r1 + 1, c0 : c1 + 1] += mask

@@ -176,7 +176,11 @@ def truth_table(truth: Mapping[str, Mapping]) -> str:
     if not kinds:
         return _empty("the log carries no ground truth")
     traj_keys = [("ate_rmse_m", "ATE RMSE (m)"), ("yaw_rmse_deg", "yaw RMSE (deg)"), ("rpe_per_10m", "drift per 10 m"), ("final_drift_m", "final position error (m)")]
-    tree_keys = [("position_rmse_m", "tree position RMSE (m)"), ("diameter_mae_m", "diameter MAE (m)"), ("diameter_bias_m", "diameter bias (m)"), ("matched", "trees matched")]
+    tree_keys = [
+        ("position_rmse_m", "tree position RMSE (m)"), ("position_median_m", "tree position median error (m)"),
+        ("diameter_mae_m", "diameter MAE (m)"), ("diameter_bias_m", "diameter bias (m)"),
+        ("detected", "true trees detected"), ("true", "true trees"), ("not_trees", "landmarks inside no true stem"),
+    ]
     rows = [[name, *[truth[k].get("trajectory", {}).get(key, float("nan")) for k in kinds]] for key, name in traj_keys]
     if any("trees" in truth[k] for k in kinds):
         rows += [[name, *[truth[k].get("trees", {}).get(key, float("nan")) for k in kinds]] for key, name in tree_keys]

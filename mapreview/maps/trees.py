@@ -3,7 +3,8 @@
 A landmark's supporting contour points are the projected scan points that (a) come from a
 keyframe that observed the landmark and (b) lie within ``tree_gate_m`` of its circle. The circle
 ``|p - c| = r`` is refitted to them by geometric least squares (SciPy); the covariance of
-``(cx, cy, r)`` is ``s² (JᵀJ)⁻¹`` with ``s²`` the residual variance. The diameter at flight
+``(cx, cy, r)`` is ``s² (JᵀJ)⁻¹`` with ``s²`` the residual variance (see :func:`fit_circle`
+for the robust loss). The diameter at flight
 height (the forester's DBH proxy) is ``2 r``.
 """
 
@@ -63,25 +64,33 @@ def support_points(
     return out
 
 
-def fit_circle(xy: np.ndarray, centre0: np.ndarray, radius0: float) -> tuple[np.ndarray, np.ndarray, float]:
-    """Geometric least-squares circle through points ``(N, 2)``.
+def fit_circle(
+    xy: np.ndarray, centre0: np.ndarray, radius0: float, *, scale_m: float = 0.02
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """Robust geometric circle through points ``(N, 2)``: Cauchy loss of scale ``scale_m`` on
+    the distances to the circle (branches, mixed pixels and a neighbour's returns inside the
+    gate must not pull it), then the covariance from the points within 3 robust sigmas.
 
-    Returns ``(cx, cy, r)``, its ``(3, 3)`` covariance and the RMS residual (m).
+    Returns ``(cx, cy, r)``, its ``(3, 3)`` covariance and the RMS residual of those points (m).
     """
     xy = np.asarray(xy, float)
 
     def residual(p: np.ndarray) -> np.ndarray:
         return np.hypot(xy[:, 0] - p[0], xy[:, 1] - p[1]) - p[2]
 
-    sol = least_squares(residual, np.array([centre0[0], centre0[1], max(radius0, 1e-3)]), method="lm")
+    start = np.array([centre0[0], centre0[1], max(radius0, 1e-3)])
+    sol = least_squares(residual, start, loss="cauchy", f_scale=scale_m, method="trf")
     res = sol.fun
-    dof = max(xy.shape[0] - 3, 1)
-    s2 = float(res @ res) / dof
+    sigma = max(1.4826 * float(np.median(np.abs(res - np.median(res)))), 1e-3)
+    inl = np.abs(res) <= 3 * sigma
+    J, r_in = sol.jac[inl], res[inl]
+    dof = max(int(inl.sum()) - 3, 1)
+    s2 = float(r_in @ r_in) / dof
     try:
-        cov = s2 * np.linalg.inv(sol.jac.T @ sol.jac)
+        cov = s2 * np.linalg.inv(J.T @ J)
     except np.linalg.LinAlgError:
         cov = np.full((3, 3), np.nan)
-    return sol.x, cov, float(np.sqrt(np.mean(res * res)))
+    return sol.x, cov, float(np.sqrt(np.mean(r_in * r_in))) if r_in.size else float("nan")
 
 
 def tree_inventory(
