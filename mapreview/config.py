@@ -89,7 +89,7 @@ class SimConfig:
     height_rate_hz: float = 20.0
     # vehicle: linear drag, gusts (Ornstein-Uhlenbeck acceleration), integration step
     drag_per_s: float = 0.35
-    gust_mps2: float = 0.3
+    gust_mps2: float = 0.2
     gust_time_s: float = 3.0
     physics_rate_hz: float = 200.0
     control_rate_hz: float = 50.0
