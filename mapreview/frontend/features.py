@@ -195,13 +195,13 @@ def _fit_clusters(c: dict, geometry: LaserGeometry, cfg: FrontendConfig) -> dict
     # --- geometric fit (Gauss-Newton on sum (|p - c| - r)²), a few batched iterations.
     for _ in range(3):
         jtj, jtr, res = _gn_system(px, py, cx, cy, rad, csum, rep, n)
-        step = np.linalg.solve(jtj + 1e-9 * np.eye(3), -jtr[..., None])[..., 0]
+        step = -np.einsum("nij,nj->ni", _inv_sym3(jtj), jtr)
         cx, cy, rad = cx + step[:, 0], cy + step[:, 1], np.abs(rad + step[:, 2])
     jtj, jtr, res = _gn_system(px, py, cx, cy, rad, csum, rep, n)
     rms_geo = np.sqrt(csum(res * res) / n)
     sig2 = np.maximum(rms_geo**2 * n / np.maximum(n - 3, 1), cfg.range_sigma_m**2)
     with np.errstate(invalid="ignore"):
-        cov_geo = sig2[:, None, None] * np.linalg.pinv(jtj)[:, :2, :2]
+        cov_geo = sig2[:, None, None] * _inv_sym3(jtj)[:, :2, :2]
     mean_range = csum(pr) / n
     sd_geo = np.sqrt(np.clip(cov_geo[:, 0, 0] + cov_geo[:, 1, 1], 0, None))
     geo_ok = (
@@ -269,6 +269,22 @@ def _gn_system(px, py, cx, cy, rad, csum, rep, n):
     # J rows are (-ux, -uy, -1): J^T J has the signs cancelled, J^T r carries them.
     jtr = -np.column_stack([csum(ux * res), csum(uy * res), csum(res)])
     return jtj, jtr, res
+
+
+def _inv_sym3(m: np.ndarray) -> np.ndarray:
+    """Inverses of symmetric 3x3 matrices ``(n, 3, 3)`` by the adjugate (much faster than
+    ``np.linalg`` on many tiny matrices); singular ones give non-finite entries."""
+    a, b, c = m[:, 0, 0], m[:, 0, 1], m[:, 0, 2]
+    d, e, f = m[:, 1, 1], m[:, 1, 2], m[:, 2, 2]
+    A, B, C = d * f - e * e, c * e - b * f, b * e - c * d
+    D, E, F = a * f - c * c, b * c - a * e, a * d - b * b
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv_det = 1.0 / (a * A + b * B + c * C)
+    out = np.empty_like(m)
+    out[:, 0, 0], out[:, 0, 1], out[:, 0, 2] = A, B, C
+    out[:, 1, 0], out[:, 1, 1], out[:, 1, 2] = B, D, E
+    out[:, 2, 0], out[:, 2, 1], out[:, 2, 2] = C, E, F
+    return out * inv_det[:, None, None]
 
 
 def _no_fit() -> dict:

@@ -122,20 +122,23 @@ class VelocityKF:
         return np.hstack([p, v])
 
     def _propagate_cov(self, dt: float, R_wb: np.ndarray | None) -> None:
+        # F = [[I, dt I, -dt²/2 R], [0, I, -dt R], [0, 0, I]]; Q from a white acceleration
+        # (variance rate q): [[dt³/3, dt²/2], [dt²/2, dt]] q per axis, plus the bias walk.
         F = self._eye.copy()
-        F[0:3, 3:6] = dt * np.eye(3)
+        F[0, 3] = F[1, 4] = F[2, 5] = dt
         if self.with_bias and R_wb is not None:
             F[0:3, 6:9] = -0.5 * dt * dt * R_wb
             F[3:6, 6:9] = -dt * R_wb
         q = self.accel_var
-        Q = np.zeros_like(self.P)
-        i3 = np.eye(3)
-        Q[0:3, 0:3] = q * dt**3 / 3 * i3
-        Q[0:3, 3:6] = Q[3:6, 0:3] = q * dt**2 / 2 * i3
-        Q[3:6, 3:6] = q * dt * i3
+        P = F @ self.P @ F.T
+        i = np.arange(3)
+        P[i, i] += q * dt**3 / 3
+        P[i, i + 3] += q * dt**2 / 2
+        P[i + 3, i] += q * dt**2 / 2
+        P[i + 3, i + 3] += q * dt
         if self.with_bias:
-            Q[6:9, 6:9] = self.bias_var * dt * i3
-        self.P = F @ self.P @ F.T + Q
+            P[i + 6, i + 6] += self.bias_var * dt
+        self.P = P
 
     def update_eq12(self, z_m: float | None, v_xy: np.ndarray | None, cov_v: np.ndarray | None, sigma_z_m: float) -> float:
         """Eq. (12): measure the height ``p_U`` and/or the horizontal velocity ``(v_E, v_N)``
@@ -168,12 +171,13 @@ class VelocityKF:
         """Measurement update ``y = H x + v``, ``v ~ N(0, R)``; returns the squared Mahalanobis
         distance of the innovation (for gating by the caller)."""
         innov = y - H @ self.x
-        S = H @ self.P @ H.T + R
-        K = np.linalg.solve(S, H @ self.P).T
+        PHt = self.P @ H.T
+        S_inv = np.linalg.inv(H @ PHt + R)
+        K = PHt @ S_inv
         self.x = self.x + K @ innov
         IKH = self._eye - K @ H
         self.P = IKH @ self.P @ IKH.T + K @ R @ K.T  # Joseph form: stays symmetric PSD
-        return float(innov @ np.linalg.solve(S, innov))
+        return float(innov @ S_inv @ innov)
 
     def update_velocity_xy(self, v_xy: np.ndarray, cov: np.ndarray) -> float:
         """Eq. (12), horizontal part: the scan-matching velocity ``(v_E, v_N)`` m/s."""

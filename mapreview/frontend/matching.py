@@ -69,11 +69,12 @@ def match_features(
 
     1. **Gated association** under ``prior`` ``(3,)`` (pose of B in A; identity when None):
        each predicted ``b`` takes its nearest ``a`` within ``gate_m``, mutually nearest only.
-    2. **Rejection of wrong pairs**: a rigid motion keeps distances, so pairs whose distances
-       to the other pairs disagree between A and B by more than ``consistency_m`` are dropped
-       (greedy maximum consistent set).
-    3. **Closed-form solve** (:func:`rigid_transform_2d`, each pair weighted by the inverse of
-       its variance), then ``iterations`` rounds of re-association and re-solve.
+    2. **Closed-form solve** (:func:`rigid_transform_2d`, each pair weighted by the inverse of
+       its variance).
+    3. **Rejection of wrong pairs** when a pair's residual exceeds ``consistency_m``: a rigid
+       motion keeps distances, so pairs whose distances to the other pairs disagree between A
+       and B by more than ``consistency_m`` are dropped (greedy maximum consistent set) and the
+       rest solved again; then ``iterations`` rounds of re-association under the solution.
     4. **Covariance**: the inverse of the Gauss-Newton information ``sum J^T J / s_i`` with
        ``J = [I | dR/dyaw b]`` and ``s_i`` the pair's variance (``a_cov`` and ``b_cov`` as
        ``(N, 2, 2)`` covariances, reduced to their mean eigenvalue, or ``(N,)`` variances;
@@ -92,20 +93,25 @@ def match_features(
         return fail
     var_a = _variances(a_cov, len(a_xy), sigma_m)
     var_b = _variances(b_cov, len(b_xy), 0.0 if a_cov is not None else sigma_m)
-    pairs = _associate(a_xy, b_xy, pose, gate_m)
-    pairs = pairs[_consistent(a_xy[pairs[:, 0]], b_xy[pairs[:, 1]], consistency_m)]
-    if len(pairs) < need:
-        return fail
-    for it in range(iterations + 1):
-        w = 1.0 / (var_a[pairs[:, 0]] + var_b[pairs[:, 1]])
-        pose = rigid_transform_2d(b_xy[pairs[:, 1]], a_xy[pairs[:, 0]], w)
-        if it == iterations:
-            break
+    pairs = None
+    for _ in range(iterations + 1):
         new = _associate(a_xy, b_xy, pose, gate_m)
-        new = new[_consistent(a_xy[new[:, 0]], b_xy[new[:, 1]], consistency_m)]
-        if len(new) < need or np.array_equal(new, pairs):
+        if len(new) < need:
             break
-        pairs = new
+        if pairs is not None and np.array_equal(new, pairs):
+            break
+        w = 1.0 / (var_a[new[:, 0]] + var_b[new[:, 1]])
+        trial = rigid_transform_2d(b_xy[new[:, 1]], a_xy[new[:, 0]], w)
+        if _max_residual(a_xy[new[:, 0]], b_xy[new[:, 1]], trial) > consistency_m:
+            # some pair disagrees with the others: keep the largest mutually consistent set
+            new = new[_consistent(a_xy[new[:, 0]], b_xy[new[:, 1]], consistency_m)]
+            if len(new) < need:
+                break
+            w = 1.0 / (var_a[new[:, 0]] + var_b[new[:, 1]])
+            trial = rigid_transform_2d(b_xy[new[:, 1]], a_xy[new[:, 0]], w)
+        pairs, pose = new, trial
+    if pairs is None:
+        return fail
     w = 1.0 / (var_a[pairs[:, 0]] + var_b[pairs[:, 1]])
     a_in, b_in = a_xy[pairs[:, 0]], b_xy[pairs[:, 1]]
     c, s = np.cos(pose[2]), np.sin(pose[2])
@@ -133,6 +139,13 @@ def match_features(
         cov = _inv3(info)
     rmse = float(np.sqrt(np.mean(ex * ex + ey * ey)))
     return MatchResult(pose, cov, pairs, len(pairs), rmse, True)
+
+
+def _max_residual(a: np.ndarray, b: np.ndarray, pose: np.ndarray) -> float:
+    c, s = np.cos(pose[2]), np.sin(pose[2])
+    ex = c * b[:, 0] - s * b[:, 1] + pose[0] - a[:, 0]
+    ey = s * b[:, 0] + c * b[:, 1] + pose[1] - a[:, 1]
+    return float(np.sqrt((ex * ex + ey * ey).max()))
 
 
 def _inv3(m: np.ndarray) -> np.ndarray:

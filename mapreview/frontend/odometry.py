@@ -20,6 +20,7 @@ scan-matching pose; its z is the filter's height.
 from __future__ import annotations
 
 import logging
+import math
 import time
 from dataclasses import dataclass
 
@@ -266,9 +267,10 @@ def run_frontend(flight: Flight, config: FrontendConfig | None = None) -> FrontE
 
         # priors: rotation from the IMU heading change, translation from the filter's velocity
         d_yaw = float(psi[k] - psi[k - 1]) if use_heading else last_rel[2]
-        v_body = geo.rot2(-prev[2]) @ kf.velocity[:2]
+        R_prev = _rot(prev[2])
+        v_body = R_prev.T @ kf.velocity[:2]
         prior_rel = np.array([v_body[0] * dt, v_body[1] * dt, d_yaw])
-        pred = geo.compose(prev, prior_rel)
+        pred = _compose(prev, prior_rel)
         sig_t = float(np.sqrt(max(kf.P[3, 3], kf.P[4, 4]))) * dt + 0.05
         gate = max(cfg.gate_m, 3.0 * sig_t)
 
@@ -288,7 +290,7 @@ def run_frontend(flight: Flight, config: FrontendConfig | None = None) -> FrontE
         if res is not None and res.ok and res.rmse_m <= cfg.max_match_rmse_m:
             poses[k] = res.rel_pose
             J = np.eye(3)
-            J[:2, :2] = geo.rot2(-prev[2])
+            J[:2, :2] = R_prev.T
             rel_cov[k] = J @ res.cov @ J.T
             matcher[k] = Matcher.FEATURES.value
             matches = res.matches
@@ -304,14 +306,14 @@ def run_frontend(flight: Flight, config: FrontendConfig | None = None) -> FrontE
                         if i not in clouds:
                             clouds[i] = icp.make_cloud(icp.scan_points(clean[i], geom.angles_rad, laser), voxel_m=cfg.icp_voxel_m)
                     res = icp.register(
-                        clouds[ref], clouds[k], prior=geo.relative(poses[ref], pred),
+                        clouds[ref], clouds[k], prior=_relative(poses[ref], pred),
                         max_distance_m=cfg.icp_max_distance_m, iterations=cfg.icp_iterations, sigma_m=cfg.range_sigma_m,
                     )
                     if res.ok:
                         break
                 timings["icp_s"] += time.perf_counter() - ti0
                 if res.ok:
-                    poses[k] = geo.compose(poses[ref], res.rel_pose)
+                    poses[k] = _compose(poses[ref], res.rel_pose)
                     rel_cov[k] = res.cov
                     matcher[k] = Matcher.ICP.value
                     moved = np.hypot(*res.rel_pose[:2]) > cfg.icp_keyframe_m or abs(res.rel_pose[2]) > np.radians(cfg.icp_keyframe_deg)
@@ -326,7 +328,7 @@ def run_frontend(flight: Flight, config: FrontendConfig | None = None) -> FrontE
                 s_yaw = cfg.imu_yaw_sigma_rad if use_heading else 0.05
                 rel_cov[k] = np.diag([sig_t**2, sig_t**2, max(s_yaw, 1e-3) ** 2])
                 matcher[k] = Matcher.PREDICTION.value
-        rel[k] = geo.relative(prev, poses[k])
+        rel[k] = _relative(prev, poses[k])
         last_rel = rel[k]
         if res is not None:
             inliers[k], resid[k] = res.inliers, res.rmse_m
@@ -335,7 +337,7 @@ def run_frontend(flight: Flight, config: FrontendConfig | None = None) -> FrontE
         tk0 = time.perf_counter()
         v_xy = cov_v = None
         if res is not None and dt > 0:
-            R = geo.rot2(prev[2])
+            R = R_prev
             # the displacement gives the mean velocity over the interval; the IMU's mean
             # acceleration moves it to the end of the interval, where the filter stands
             v_xy = R @ rel[k, :2] / dt + 0.5 * a_mean_xy * dt
@@ -431,4 +433,24 @@ def compound(a: np.ndarray, cov_a: np.ndarray, b: np.ndarray, cov_b: np.ndarray)
     c, s = np.cos(a[2]), np.sin(a[2])
     ja = np.array([[1.0, 0.0, -s * b[0] - c * b[1]], [0.0, 1.0, c * b[0] - s * b[1]], [0.0, 0.0, 1.0]])
     jb = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-    return geo.compose(a, b), ja @ cov_a @ ja.T + jb @ cov_b @ jb.T
+    return _compose(a, b), ja @ cov_a @ ja.T + jb @ cov_b @ jb.T
+
+
+# Scalar SE(2) helpers for the per-scan loop: the same maths as mapreview.geometry on one pose,
+# without the array machinery that dominates the cost at this size.
+def _rot(yaw: float) -> np.ndarray:
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array([[c, -s], [s, c]])
+
+
+def _compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    c, s = math.cos(a[2]), math.sin(a[2])
+    yaw = (a[2] + b[2] + math.pi) % (2 * math.pi) - math.pi
+    return np.array([a[0] + c * b[0] - s * b[1], a[1] + s * b[0] + c * b[1], yaw])
+
+
+def _relative(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    c, s = math.cos(a[2]), math.sin(a[2])
+    dx, dy = b[0] - a[0], b[1] - a[1]
+    yaw = (b[2] - a[2] + math.pi) % (2 * math.pi) - math.pi
+    return np.array([c * dx + s * dy, -s * dx + c * dy, yaw])

@@ -1,0 +1,183 @@
+"""Front-end accuracy and speed against three baselines run in the same script.
+
+Logs: simulated forest flights (``mapreview.sim.simulate``, 1081 beams at 10 Hz, IMU 50 Hz,
+ground truth) and the real log with motion-capture ground truth (datmo_parallel.bag).
+
+Methods:
+* ``frontend``           — the front-end as configured by default;
+* ``frontend-no-imu-yaw``— the same without the IMU heading prior (``use_imu_heading=False``);
+* ``icp-scan-to-scan``   — Open3D point-to-line ICP between consecutive scans (all points,
+                           0.5 m correspondence distance), no IMU, no trees
+                           (the front-end's dense path forced on every scan, reference = previous
+                           scan, constant-velocity prior);
+* ``imu-dead-reckoning`` — the IMU alone: heading from its orientation, specific force rotated
+                           and gravity removed, integrated twice from the true initial velocity.
+
+Errors (``mapreview.geometry.trajectory_errors``, keyframe stamps): ATE = SE(2)-aligned
+position RMSE; RPE = mean translation error over 10 m of path as % of 10 m; final drift as % of
+the distance travelled. Throughput: log duration / processing time of ``run_frontend`` (wall
+clock, best of ``--repeat``; CPU time of the process beside it).
+
+Run: ``.venv/bin/python bench/bench_frontend.py [--seeds 0 1] [--duration 120] [--repeat 3]``.
+Writes ``bench/results/bench_frontend.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from mapreview import geometry as geo
+from mapreview.config import FrontendConfig, LogsConfig, SimConfig
+from mapreview.frontend import run_frontend
+from mapreview.frontend.kalman import GRAVITY_ENU
+from mapreview.frontend.odometry import prepare_imu
+from mapreview.logs import open_flight
+from mapreview.types import Flight
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "bench" / "results"
+REAL = ROOT.parent / "shared" / "data" / "real"
+
+
+def imu_dead_reckoning(flight: Flight, query_ns: np.ndarray) -> np.ndarray:
+    """Poses ``(N, 3)`` at ``query_ns`` from the IMU alone (the truth gives only the start)."""
+    imu = prepare_imu(flight.imu, flight.T_body_imu)
+    t = (imu.stamp_ns - imu.stamp_ns[0]) * 1e-9
+    truth0 = geo.interpolate_poses(flight.truth.stamp_ns, flight.truth.poses2d, imu.stamp_ns[:2])
+    yaw = imu.heading_rad - imu.heading_rad[0] + truth0[0, 2]
+    c, s = np.cos(yaw), np.sin(yaw)
+    rz = np.zeros((len(t), 3, 3))
+    rz[:, 0, 0], rz[:, 0, 1], rz[:, 1, 0], rz[:, 1, 1], rz[:, 2, 2] = c, -s, s, c, 1.0
+    a = np.einsum("nij,njk,nk->ni", rz, imu.R_level_body, imu.specific_force_b) + GRAVITY_ENU
+    tt = (flight.truth.stamp_ns - imu.stamp_ns[0]) * 1e-9
+    v0 = np.array(
+        [np.interp(t[0], tt, np.gradient(flight.truth.position_m[:, i], tt)) for i in range(2)]
+    )
+    dt = np.diff(t, prepend=t[0])
+    v = v0 + np.cumsum(a[:, :2] * dt[:, None], axis=0)
+    p = truth0[0, :2] + np.cumsum(v * dt[:, None], axis=0)
+    poses = np.column_stack([p, yaw])
+    return geo.interpolate_poses(imu.stamp_ns, poses, query_ns)
+
+
+def methods(flight: Flight) -> dict:
+    icp_only = FrontendConfig(
+        min_trees_for_features=10**6,
+        icp_keyframe_m=0.0,
+        icp_keyframe_deg=0.0,
+        use_imu_heading=False,
+        icp_max_distance_m=0.5,
+        icp_voxel_m=0.0,
+    )
+    return {
+        "frontend": lambda: run_frontend(flight, FrontendConfig()),
+        "frontend-no-imu-yaw": lambda: run_frontend(flight, FrontendConfig(use_imu_heading=False)),
+        "icp-scan-to-scan": lambda: run_frontend(dataclasses.replace(flight, imu=None), icp_only),
+        "imu-dead-reckoning": None,
+    }
+
+
+def evaluate(name: str, flight: Flight, repeat: int) -> list[dict]:
+    rows = []
+    for method, fn in methods(flight).items():
+        if fn is None:
+            if flight.imu is None:
+                continue
+            t0, c0 = time.perf_counter(), time.process_time()
+            stamps = flight.scan.stamp_ns
+            poses = imu_dead_reckoning(flight, stamps)
+            wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+            matchers = {}
+        else:
+            wall = cpu = np.inf
+            for _ in range(repeat if method == "frontend" else 1):
+                t0, c0 = time.perf_counter(), time.process_time()
+                fe = fn()
+                wall = min(wall, time.perf_counter() - t0)
+                cpu = min(cpu, time.process_time() - c0)
+            stamps, poses = fe.stamp_ns, fe.poses
+            matchers = {m: int(np.sum(fe.matcher == m)) for m in sorted(set(fe.matcher))}
+        ref = geo.interpolate_poses(flight.truth.stamp_ns, flight.truth.poses2d, stamps)
+        err = geo.trajectory_errors(poses, ref)
+        rows.append(
+            dict(
+                log=name,
+                method=method,
+                ate_m=err["ate_rmse_m"],
+                rpe_pct=100 * err["rpe_per_10m"],
+                drift_pct=100 * err["final_drift_m"] / err["path_length_m"],
+                yaw_deg=err["yaw_rmse_deg"],
+                path_m=err["path_length_m"],
+                duration_s=flight.duration_s,
+                realtime_x=flight.duration_s / wall,
+                realtime_cpu_x=flight.duration_s / cpu,
+                matchers=matchers,
+            )
+        )
+    return rows
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0])
+    ap.add_argument("--duration", type=float, default=120.0)
+    ap.add_argument("--repeat", type=int, default=3)
+    args = ap.parse_args()
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    import open3d  # noqa: F401  (import once, outside the timings)
+
+    logs: list[tuple[str, Flight]] = []
+    for seed in args.seeds:
+        from mapreview.sim.simulate import simulate
+
+        path = RESULTS / f"frontend_forest_seed{seed}_{int(args.duration)}s.mcap"
+        if not path.exists():
+            simulate(SimConfig(seed=seed, duration_s=args.duration), path)
+        logs.append((f"sim forest seed {seed}", open_flight(path)))
+    datmo = REAL / "datmo_parallel.bag"
+    if datmo.exists():
+        # the laser sits 0.12 m behind the tracked ego point (the data's README)
+        logs.append(
+            (
+                "datmo_parallel (real)",
+                open_flight(datmo, LogsConfig(laser_in_body=[-0.12, 0.0, 0.0, 0.0])),
+            )
+        )
+    rows = []
+    for name, flight in logs:
+        rows += evaluate(name, flight, args.repeat)
+    print(
+        "| log | method | ATE m | RPE % per 10 m | final drift % | yaw RMSE ° | × real time (wall / CPU) | steps by matcher |"
+    )
+    print("| --- | --- | ---: | ---: | ---: | ---: | ---: | --- |")
+    for r in rows:
+        speed = (
+            "—"
+            if r["method"] == "imu-dead-reckoning"
+            else f"{r['realtime_x']:.0f} / {r['realtime_cpu_x']:.0f}"
+        )
+        m = ", ".join(f"{k} {v}" for k, v in r["matchers"].items())
+        print(
+            f"| {r['log']} | {r['method']} | {r['ate_m']:.3f} | {r['rpe_pct']:.2f} | {r['drift_pct']:.2f} | "
+            f"{r['yaw_deg']:.2f} | {speed} | {m} |"
+        )
+    print()
+    for name, _ in logs:
+        sub = {r["method"]: r for r in rows if r["log"] == name}
+        fe = sub["frontend"]
+        ratios = {k: v["ate_m"] / fe["ate_m"] for k, v in sub.items() if k != "frontend"}
+        print(
+            f"{name}: baseline ATE / front-end ATE: "
+            + ", ".join(f"{k} {v:.1f}x" for k, v in ratios.items())
+        )
+    (RESULTS / "bench_frontend.json").write_text(json.dumps(rows, indent=1))
+
+
+if __name__ == "__main__":
+    main()
