@@ -337,9 +337,10 @@ class GlobalSolver:
     always in with full weight, rejected ones never, undecided ones are classified by
     ``config.robust``: "gnc" (GTSAM's GncLMOptimizer, truncated least squares, odometry,
     landmarks and accepted loops as known inliers), "pcm" (pairwise consistency, maximum
-    clique) or "none" (all kept). The kept set is then optimized with Levenberg–Marquardt, and
-    a kept loop whose whitened residual is then beyond the chi-square threshold
-    (``gnc_inlier_probability``, 3 dof) is dropped and the set optimized again.
+    clique) or "none" (all kept). The kept set is then optimized with Levenberg–Marquardt and
+    the verdict checked once there: kept loops whose whitened residual is beyond the
+    chi-square threshold (``gnc_inlier_probability``, 3 dof) are dropped and the rest optimized
+    again.
 
     Warm start: a later ``solve`` starts from the previous solution and first keeps the
     previous classification of the undecided loops; only when a loop's residual then contradicts
@@ -408,15 +409,8 @@ class GlobalSolver:
             values, it = _optimize_lm(graph, initial, self.config)
             iterations += it
             if self.config.robust != "none":
-                # the classifier's verdict is checked once at the optimum it leads to
-                bad = [
-                    c for c in kept if 2.0 * self.factors.loops[c].error(values) > self._threshold
-                ]
-                if bad:
-                    kept = [c for c in kept if c not in bad]
-                    graph = self.factors.with_loops(accepted + kept)
-                    values, it = _optimize_lm(graph, values, self.config)
-                    iterations += it
+                kept, values, graph, it = self._settle(accepted, undecided, kept, values, graph)
+                iterations += it
         weights[kept] = 1.0
         kept_mask = np.zeros(n, dtype=bool)
         kept_mask[kept] = True
@@ -467,6 +461,19 @@ class GlobalSolver:
             if d is not Decision.UNDECIDED:
                 out[self._index[loop_id]] = d
         return out
+
+    def _settle(self, accepted, undecided, kept, values, graph):
+        """Check the classifier's verdict once at the optimum it leads to: kept loops beyond
+        the chi-square threshold are dropped and the rest optimized again. (Taking dropped loops
+        back when they fit is not done: with optimistic odometry covariances that walks towards
+        a worse set.)"""
+        bad = {c for c in kept if 2.0 * self.factors.loops[c].error(values) > self._threshold}
+        if not bad:
+            return kept, values, graph, 0
+        kept = [c for c in kept if c not in bad]
+        graph = self.factors.with_loops(accepted + kept)
+        values, it = _optimize_lm(graph, values, self.config)
+        return kept, values, graph, it
 
     def _classes_hold(self, values: gtsam.Values, undecided: list[int], kept: set[int]) -> bool:
         for c in undecided:
