@@ -89,6 +89,7 @@ class _Topic:
     msgtype: str
     count: int
     channels: list[tuple[int, Channel]] = field(default_factory=list)  # (source index, channel)
+    count_unknown: bool = False
 
     @property
     def decodable(self) -> bool:
@@ -140,7 +141,7 @@ def open_flight(
         for p in plist:
             sources.append(open_source(p))
         topics = _inventory(sources)
-        if not any(t.count != 0 for t in topics.values()):
+        if not any(t.count != 0 or t.count_unknown for t in topics.values()):
             raise LogError(plist[0] if len(plist) == 1 else None,
                            "the log holds no messages", "record the flight again or pick another file")
         plan = _plan(topics, cfg, plist)
@@ -168,7 +169,10 @@ def _inventory(sources: list[Source]) -> dict[str, _Topic]:
                             src.path, ch.topic, ch.msgtype, t.msgtype)
                 continue
             t.channels.append((si, ch))
-            t.count += max(ch.count, 0) if ch.count >= 0 else 0
+            if ch.count >= 0:
+                t.count += ch.count
+            else:
+                t.count_unknown = True  # e.g. an MCAP without statistics
     return topics
 
 
@@ -453,8 +457,9 @@ def _record(name: str, ty: str, acc: _Acc) -> StreamRecord:
 
 def _build_scan(name: str, ty: str, acc: _Acc, issues: list[ValidationIssue]) -> ScanStream:
     if not acc.items:
-        raise LogError(None, f"the laser topic {name} has {acc.skipped} damaged message(s) and none readable",
-                       "check the recording; pick another laser topic with --scan-topic")
+        what = f"has {acc.skipped} damaged message(s) and none readable" if acc.skipped else "has no messages"
+        raise LogError(None, f"the laser topic {name} {what}",
+                       "check the recording, or pick another laser topic with --scan-topic")
     order = _order(acc)
     first = acc.items[order[0]]
     n0 = first.ranges.size
