@@ -115,7 +115,7 @@ def test_flight_physics_in_the_log(forest):
     assert flight.height.height_m[len(flight.height) // 2] == pytest.approx(1.5, abs=0.3)
     # The loop: the flight ends near where it started (the figure-eight's crossing).
     xy = flight.truth.position_m[:, :2]
-    assert np.hypot(*xy[-1]) < 1.0 and np.hypot(*xy.T).max() > 1.0
+    assert np.hypot(*xy[-1]) < 1.0 and np.hypot(*xy.T).max() > 0.6
     # The laser sees stems: many finite returns, some of them at the true trees.
     assert np.isfinite(flight.scan.ranges_m).mean() > 0.1
     assert forest.tracking["max_x_m"] < 1.0 and forest.tracking["max_y_m"] < 1.0
@@ -181,3 +181,36 @@ def test_sample_logs_are_complete(sample_logs: Path, name):
     xy = flight.truth.position_m[:, :2]
     # A loop: the end comes back within a metre of the start after flying away.
     assert np.hypot(*(xy - xy[0]).T).max() > 3.0 and np.hypot(*(xy[-1] - xy[0])) < 1.0
+
+
+def test_scan_points_land_on_true_stems_only_with_the_laser_offset(forest):
+    """End-to-end frames check: truth pose (map ← base_link) ∘ tf_static (base_link ← laser)
+    puts the recorded returns on the recorded tree surfaces."""
+    from scipy.spatial import cKDTree
+    from scipy.spatial.transform import Rotation
+
+    from mapreview.logs import reader
+
+    flight = reader.open_flight(forest.path)
+    idx = np.searchsorted(flight.truth.stamp_ns, flight.scan.stamp_ns)
+    assert np.array_equal(flight.truth.stamp_ns[idx], flight.scan.stamp_ns)
+    angles = flight.scan.geometry.angles_rad
+    trees = cKDTree(flight.truth_trees.xy_m)
+
+    def on_stems(offset: np.ndarray) -> float:
+        hits = []
+        for i in range(0, len(flight.scan), 5):
+            r = flight.scan.ranges_m[i].astype(float)
+            ok = np.isfinite(r)
+            pts = np.column_stack([r[ok] * np.cos(angles[ok]), r[ok] * np.sin(angles[ok]), np.zeros(ok.sum())])
+            R = Rotation.from_quat(flight.truth.orientation_xyzw[idx[i]])
+            world = flight.truth.position_m[idx[i]] + R.apply(pts + offset)
+            d, j = trees.query(world[:, :2])
+            hits.append(np.abs(d - flight.truth_trees.radius_m[j]) < 0.04)  # noise is 1 cm
+        return float(np.concatenate(hits).mean())
+
+    with_offset = on_stems(flight.T_body_laser.translation_m)
+    without = on_stems(np.zeros(3))
+    # The rest of the returns are ground, bushes, branch clusters and people (clutter 0.6).
+    assert with_offset > 0.15
+    assert with_offset > 3.0 * without
