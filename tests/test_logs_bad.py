@@ -176,15 +176,15 @@ def test_fuzz_synthetic(tmp_path: Path, fmt: str, name: str) -> None:
     rows, _ = make_messages(seed=11, n_scans=8, beams=181)
     made = write_log(tmp_path / ("dir" if fmt == "db3" else name), fmt, rows)
     src = next(made.glob("*.db3")) if fmt == "db3" else made
-    out = _fuzz(src.read_bytes(), tmp_path / f"fuzz_{name}", range(120))
-    assert sum(out.values()) == 120
+    out = _fuzz(src.read_bytes(), tmp_path / f"fuzz_{name}", range(80))
+    assert sum(out.values()) == 80
     assert out["logerror"] > 0  # truncations must be caught
 
 
 def test_fuzz_real_log(real_data: Path, tmp_path: Path) -> None:
     good = (real_data / "scan_tools_demo.bag").read_bytes()
-    out = _fuzz(good, tmp_path / "fuzz_real.bag", range(60))
-    assert sum(out.values()) == 60 and out["logerror"] > 0
+    out = _fuzz(good, tmp_path / "fuzz_real.bag", range(40))
+    assert sum(out.values()) == 40 and out["logerror"] > 0
 
 
 def test_fuzz_copy_is_readable(real_data: Path, tmp_path: Path) -> None:

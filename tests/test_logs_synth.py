@@ -446,3 +446,21 @@ def test_truth_from_tf_and_other_pose_types(tmp_path: Path, kind: str) -> None:
     assert f.truth is not None and len(f.truth) == 20 and f.truth.frame_id == "map"
     np.testing.assert_allclose(f.truth.position_m[:, 0], 0.2 * np.arange(20))
     np.testing.assert_allclose(f.truth.poses2d[:, 2], 0.0)
+
+
+def test_beam_count_change_is_resampled_and_reported(tmp_path: Path) -> None:
+    rows, exp = make_messages(seed=13, n_scans=6, beams=181)
+    out, k = [], 0
+    for topic, ty, d, t in rows:
+        if topic == TOPICS["scan"]:
+            if k == 3:  # one scan with twice the angular resolution
+                d = dict(d, ranges=np.repeat(d["ranges"], 2)[:361], intensities=np.zeros(361, np.float32),
+                         angle_increment=d["angle_increment"] / 2)
+            k += 1
+        out.append((topic, ty, d, t))
+    f = open_flight(write_log(tmp_path / "b.mcap", "mcap", out))
+    assert f.scan.ranges_m.shape == (6, 181)
+    issue = [i for i in f.report.issues if i.kind == "beam_count_change"]
+    assert issue and issue[0].count == 1
+    # nearest-beam resampling of the doubled scan gives back the original beams
+    np.testing.assert_array_equal(f.scan.ranges_m[3], exp["ranges"][3])
