@@ -66,6 +66,32 @@ def imu_dead_reckoning(flight: Flight, query_ns: np.ndarray) -> np.ndarray:
     return geo.interpolate_poses(imu.stamp_ns, poses, query_ns)
 
 
+def tree_errors(fe, ref: np.ndarray, flight: Flight) -> dict:
+    """Feature quality against the simulator's true trees: every feature of every keyframe is
+    put in the world with the TRUE pose and compared with the nearest true stem."""
+    if flight.truth_trees is None or not len(flight.truth_trees):
+        return {}
+    trees, radii = flight.truth_trees.xy_m, flight.truth_trees.radius_m
+    d_all, r_all = [], []
+    for k, f in enumerate(fe.features):
+        if not len(f):
+            continue
+        w = geo.transform_points(ref[k], f.xy_m)
+        d = np.linalg.norm(w[:, None] - trees[None], axis=-1)
+        j = d.argmin(1)
+        d_all.append(d[np.arange(len(w)), j])
+        r_all.append(f.radius_m - radii[j])
+    d, r = np.concatenate(d_all), np.concatenate(r_all)
+    true = d < 0.3
+    return dict(
+        features_per_scan=float(np.mean([len(f) for f in fe.features])),
+        tree_false_share=float(1 - true.mean()),
+        tree_centre_err_median_m=float(np.median(d[true])),
+        tree_centre_err_p95_m=float(np.percentile(d[true], 95)),
+        tree_radius_err_median_m=float(np.median(np.abs(r[true]))),
+    )
+
+
 def methods(flight: Flight) -> dict:
     icp_only = FrontendConfig(
         min_trees_for_features=10**6,
@@ -105,6 +131,7 @@ def evaluate(name: str, flight: Flight, repeat: int) -> list[dict]:
             matchers = {m: int(np.sum(fe.matcher == m)) for m in sorted(set(fe.matcher))}
         ref = geo.interpolate_poses(flight.truth.stamp_ns, flight.truth.poses2d, stamps)
         err = geo.trajectory_errors(poses, ref)
+        tree_err = tree_errors(fe, ref, flight) if fn is not None and method == "frontend" else {}
         rows.append(
             dict(
                 log=name,
@@ -118,6 +145,7 @@ def evaluate(name: str, flight: Flight, repeat: int) -> list[dict]:
                 realtime_x=flight.duration_s / wall,
                 realtime_cpu_x=flight.duration_s / cpu,
                 matchers=matchers,
+                **tree_err,
             )
         )
     return rows
@@ -168,6 +196,13 @@ def main() -> None:
             f"{r['yaw_deg']:.2f} | {speed} | {m} |"
         )
     print()
+    for r in rows:
+        if "tree_centre_err_median_m" in r:
+            print(
+                f"{r['log']}: {r['features_per_scan']:.1f} trees per scan, {100 * r['tree_false_share']:.1f} % not on a "
+                f"true stem; centre error median {100 * r['tree_centre_err_median_m']:.1f} cm, 95th percentile "
+                f"{100 * r['tree_centre_err_p95_m']:.1f} cm; radius error median {100 * r['tree_radius_err_median_m']:.1f} cm"
+            )
     for name, _ in logs:
         sub = {r["method"]: r for r in rows if r["log"] == name}
         fe = sub["frontend"]

@@ -69,6 +69,24 @@ def test_without_imu_and_without_heading_prior(forest):
     assert _errors(fe2, forest)[0]["final_drift_m"] < 0.01 * err["path_length_m"]
 
 
+def test_imu_dropout_is_bridged(forest):
+    imu = forest.imu
+    half = len(imu) // 2
+    cut = dataclasses.replace(
+        imu,
+        stamp_ns=imu.stamp_ns[:half],
+        orientation_xyzw=imu.orientation_xyzw[:half],
+        angular_velocity_radps=imu.angular_velocity_radps[:half],
+        specific_force_mps2=imu.specific_force_mps2[:half],
+    )
+    fl = dataclasses.replace(forest, imu=cut)
+    fe = run_frontend(fl)
+    err, _ = _errors(fe, fl)
+    assert err["final_drift_m"] < 0.01 * err["path_length_m"]
+    # no stale acceleration integrated over the gap: the filter's speed stays sensible
+    assert np.all(np.linalg.norm(fe.state[:, 3:5], axis=1) < 3.0)
+
+
 def test_keyframe_policy_compounds_edges(forest):
     fe = run_frontend(forest, FrontendConfig(keyframe_every=4))
     n = len(forest.scan)

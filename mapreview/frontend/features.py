@@ -155,6 +155,25 @@ def _segment(r2: np.ndarray, geometry: LaserGeometry, cfg: FrontendConfig) -> di
 # --------------------------------------------------------------------------------------------
 
 
+class _Members:
+    """The points of a set of clusters, concatenated cluster after cluster, with per-cluster
+    sums (``np.add.reduceat``) and per-point broadcasts (``np.repeat``)."""
+
+    def __init__(self, px: np.ndarray, py: np.ndarray, pr: np.ndarray, n: np.ndarray) -> None:
+        self.px, self.py, self.pr, self.n = px, py, pr, n
+        self.off = np.concatenate([[0], np.cumsum(n)[:-1]]).astype(np.int64)
+
+    def sum(self, v: np.ndarray) -> np.ndarray:
+        return np.add.reduceat(v, self.off)
+
+    def rep(self, v: np.ndarray) -> np.ndarray:
+        return np.repeat(v, self.n)
+
+    def subset(self, mask: np.ndarray) -> _Members:
+        pm = np.repeat(mask, self.n)
+        return _Members(self.px[pm], self.py[pm], self.pr[pm], self.n[mask])
+
+
 def _fit_clusters(c: dict, geometry: LaserGeometry, cfg: FrontendConfig) -> dict:
     start, end = c["start"], c["end"]
     x, y, r, beam = c["x"], c["y"], c["r"], c["beam"]
@@ -164,83 +183,92 @@ def _fit_clusters(c: dict, geometry: LaserGeometry, cfg: FrontendConfig) -> dict
     start, end, n, occluded = start[keep], end[keep], n[keep], c["occluded"][keep]
     if start.size == 0:
         return _no_fit()
-    # Member indices of the kept clusters, concatenated; reduceat sums over each cluster.
     off = np.concatenate([[0], np.cumsum(n)[:-1]])
     idx = np.repeat(start - off, n) + np.arange(n.sum())
-    px, py, pr = x[idx], y[idx], r[idx]
+    pts = _Members(x[idx], y[idx], r[idx], n)
+    m = len(n)
 
-    def csum(v: np.ndarray) -> np.ndarray:
-        return np.add.reduceat(v, off)
-
-    def rep(v: np.ndarray) -> np.ndarray:
-        return np.repeat(v, n)
-
-    # --- Kasa algebraic fit on centred points (initial guess): minimise
+    # --- Kasa algebraic fit on centred points, for all clusters (cheap): minimise
     # sum (u²+v² + D u + E v + F)², with sum u = sum v = 0 after centring.
-    mx, my = csum(px) / n, csum(py) / n
-    u, v = px - rep(mx), py - rep(my)
+    mx, my = pts.sum(pts.px) / n, pts.sum(pts.py) / n
+    u, v = pts.px - pts.rep(mx), pts.py - pts.rep(my)
     z = u * u + v * v
-    suu, svv, suv = csum(u * u), csum(v * v), csum(u * v)
-    suz, svz = csum(u * z), csum(v * z)
+    suu, svv, suv = pts.sum(u * u), pts.sum(v * v), pts.sum(u * v)
+    suz, svz = pts.sum(u * z), pts.sum(v * z)
     det = suu * svv - suv * suv
     with np.errstate(divide="ignore", invalid="ignore"):
         d_ = -(svv * suz - suv * svz) / det
         e_ = -(suu * svz - suv * suz) / det
-        f_ = -csum(z) / n
-        cx, cy = mx - d_ / 2, my - e_ / 2
-        rad = np.sqrt(np.maximum((d_ * d_ + e_ * e_) / 4 - f_, 0.0))
-    finite = np.isfinite(cx) & np.isfinite(cy) & np.isfinite(rad) & (rad < 10 * cfg.max_radius_m)
-    cx, cy = np.where(finite, cx, mx), np.where(finite, cy, my)
-    rad = np.where(finite, rad, cfg.max_radius_m)
-    # --- geometric fit (Gauss-Newton on sum (|p - c| - r)²), a few batched iterations.
-    for _ in range(3):
-        jtj, jtr, res = _gn_system(px, py, cx, cy, rad, csum, rep, n)
-        step = -np.einsum("nij,nj->ni", _inv_sym3(jtj), jtr)
-        cx, cy, rad = cx + step[:, 0], cy + step[:, 1], np.abs(rad + step[:, 2])
-    jtj, jtr, res = _gn_system(px, py, cx, cy, rad, csum, rep, n)
-    rms_geo = np.sqrt(csum(res * res) / n)
-    sig2 = np.maximum(rms_geo**2 * n / np.maximum(n - 3, 1), cfg.range_sigma_m**2)
-    with np.errstate(invalid="ignore"):
-        cov_geo = sig2[:, None, None] * _inv_sym3(jtj)[:, :2, :2]
-    mean_range = csum(pr) / n
-    sd_geo = np.sqrt(np.clip(cov_geo[:, 0, 0] + cov_geo[:, 1, 1], 0, None))
-    geo_ok = (
-        (n >= 8)
-        & np.isfinite(rad)
-        & (rad >= cfg.min_radius_m)
-        & (rad <= cfg.max_radius_m)
-        & (rms_geo <= cfg.max_circle_rms_m)
-        & (np.hypot(cx, cy) > mean_range)  # the centre lies behind the seen near side
-        & (sd_geo < 0.5 * rad)
-    )
-    # --- constrained fit (unoccluded silhouettes): bearing = middle of the angular extent,
-    # radius from the tangent geometry sin(beta) = r / (rho_min + r), distance from the points.
-    dth = abs(geometry.angle_increment_rad)
-    th0 = geometry.angles_rad[beam[start]]
-    th1 = geometry.angles_rad[beam[end]]
-    phi = 0.5 * (th0 + th1)
-    beta = 0.5 * (np.abs(th1 - th0) + dth)
-    rho_min = np.minimum.reduceat(pr, off)
-    sb = np.sin(np.minimum(beta, 1.2))
-    rad_t = np.clip(rho_min * sb / (1.0 - sb), cfg.min_radius_m, cfg.max_radius_m)
-    ux, uy = np.cos(phi), np.sin(phi)
-    along = px * rep(ux) + py * rep(uy)
-    across = -px * rep(uy) + py * rep(ux)
-    dist = csum(along + np.sqrt(np.maximum(rep(rad_t) ** 2 - across**2, 0.0))) / n
-    ccx, ccy = dist * ux, dist * uy
-    res_c = np.hypot(px - rep(ccx), py - rep(ccy)) - rep(rad_t)
-    rms_c = np.sqrt(csum(res_c * res_c) / n)
-    con_ok = ~geo_ok & ~occluded & (rms_c <= max(cfg.max_circle_rms_m, 0.0))
-    # Covariance of the constrained centre: along the bearing the radius uncertainty (beam
-    # quantisation of the silhouette, about rho * dth / 2) and the range noise; across it the
-    # bearing quantisation.
-    s_al2 = (rho_min * dth / 2) ** 2 + np.maximum(rms_c**2, cfg.range_sigma_m**2) / n
-    s_ac2 = (dist * dth) ** 2 / 12 + cfg.range_sigma_m**2 / n
-    cov_c = np.empty((len(n), 2, 2))
-    cov_c[:, 0, 0] = s_al2 * ux * ux + s_ac2 * uy * uy
-    cov_c[:, 1, 1] = s_al2 * uy * uy + s_ac2 * ux * ux
-    cov_c[:, 0, 1] = cov_c[:, 1, 0] = (s_al2 - s_ac2) * ux * uy
-    use = geo_ok | con_ok
+        f_ = -pts.sum(z) / n
+        kx, ky = mx - d_ / 2, my - e_ / 2
+        krad = np.sqrt(np.maximum((d_ * d_ + e_ * e_) / 4 - f_, 0.0))
+        plausible = np.isfinite(kx) & np.isfinite(ky) & (krad <= 1.5 * cfg.max_radius_m)
+
+    # --- geometric fit (Gauss-Newton on sum (|p - c| - r)²) on the clusters with enough points
+    # whose algebraic circle is plausible; walls (huge radius) never get here.
+    geo_ok = np.zeros(m, bool)
+    cx, cy, rad = kx.copy(), ky.copy(), krad.copy()
+    cov_geo = np.zeros((m, 2, 2))
+    sel = np.flatnonzero((n >= 8) & plausible)
+    if sel.size:
+        g = pts.subset(np.isin(np.arange(m), sel))
+        gx, gy, gr = kx[sel], ky[sel], np.maximum(krad[sel], 1e-3)
+        for _ in range(2):
+            jtj, jtr, res = _gn_system(g.px, g.py, gx, gy, gr, g.sum, g.rep, g.n)
+            step = -np.einsum("nij,nj->ni", _inv_sym3(jtj), jtr)
+            gx, gy, gr = gx + step[:, 0], gy + step[:, 1], np.abs(gr + step[:, 2])
+        jtj, _, res = _gn_system(g.px, g.py, gx, gy, gr, g.sum, g.rep, g.n)
+        rms_geo = np.sqrt(g.sum(res * res) / g.n)
+        sig2 = np.maximum(rms_geo**2 * g.n / np.maximum(g.n - 3, 1), cfg.range_sigma_m**2)
+        with np.errstate(invalid="ignore"):
+            cg = sig2[:, None, None] * _inv_sym3(jtj)[:, :2, :2]
+            sd = np.sqrt(np.clip(cg[:, 0, 0] + cg[:, 1, 1], 0, None))
+            ok = (
+                np.isfinite(gr)
+                & (gr >= cfg.min_radius_m)
+                & (gr <= cfg.max_radius_m)
+                & (rms_geo <= cfg.max_circle_rms_m)
+                & (np.hypot(gx, gy) > g.sum(g.pr) / g.n)  # the centre lies behind the near side
+                & (sd < 0.5 * gr)
+            )
+        geo_ok[sel] = ok
+        cx[sel], cy[sel], rad[sel], cov_geo[sel] = gx, gy, gr, cg
+
+    # --- constrained fit for the other, unoccluded silhouettes: bearing = middle of the
+    # angular extent, radius from the tangent geometry sin(beta) = r / (rho_min + r), distance
+    # of the centre from the near-side points.
+    con = np.flatnonzero(~geo_ok & ~occluded)
+    use_c = np.zeros(m, bool)
+    ccx, ccy, rad_t = np.zeros(m), np.zeros(m), np.zeros(m)
+    cov_c = np.zeros((m, 2, 2))
+    if con.size:
+        h = pts.subset(np.isin(np.arange(m), con))
+        dth = abs(geometry.angle_increment_rad)
+        th0 = geometry.angles_rad[beam[start[con]]]
+        th1 = geometry.angles_rad[beam[end[con]]]
+        phi = 0.5 * (th0 + th1)
+        beta = 0.5 * (np.abs(th1 - th0) + dth)
+        rho_min = np.minimum.reduceat(h.pr, h.off)
+        sb = np.sin(np.minimum(beta, 1.2))
+        rt = np.clip(rho_min * sb / (1.0 - sb), cfg.min_radius_m, cfg.max_radius_m)
+        ux, uy = np.cos(phi), np.sin(phi)
+        along = h.px * h.rep(ux) + h.py * h.rep(uy)
+        across = -h.px * h.rep(uy) + h.py * h.rep(ux)
+        dist = h.sum(along + np.sqrt(np.maximum(h.rep(rt) ** 2 - across**2, 0.0))) / h.n
+        qx, qy = dist * ux, dist * uy
+        res_c = np.hypot(h.px - h.rep(qx), h.py - h.rep(qy)) - h.rep(rt)
+        rms_c = np.sqrt(h.sum(res_c * res_c) / h.n)
+        use_c[con] = rms_c <= cfg.max_circle_rms_m
+        # Covariance: along the bearing the radius uncertainty (beam quantisation of the
+        # silhouette, about rho * dth / 2) and the range noise; across it the bearing's.
+        s_al2 = (rho_min * dth / 2) ** 2 + np.maximum(rms_c**2, cfg.range_sigma_m**2) / h.n
+        s_ac2 = (dist * dth) ** 2 / 12 + cfg.range_sigma_m**2 / h.n
+        cc = np.empty((con.size, 2, 2))
+        cc[:, 0, 0] = s_al2 * ux * ux + s_ac2 * uy * uy
+        cc[:, 1, 1] = s_al2 * uy * uy + s_ac2 * ux * ux
+        cc[:, 0, 1] = cc[:, 1, 0] = (s_al2 - s_ac2) * ux * uy
+        ccx[con], ccy[con], rad_t[con], cov_c[con] = qx, qy, rt, cc
+    use = geo_ok | use_c
     g = geo_ok[use]
     floor = (cfg.range_sigma_m**2 / 4) * np.eye(2)
     return dict(

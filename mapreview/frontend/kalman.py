@@ -57,6 +57,7 @@ class VelocityKF:
             self.x[3:6] = v0
         sig = [p_sigma_m] * 3 + [v_sigma_mps] * 3 + ([bias_sigma_mps2] * 3 if self.with_bias else [])
         self.P = np.diag(np.square(sig))
+        self.last_accel_w = np.zeros((0, 3))
         self.accel_var = accel_sigma_mps2**2
         self.bias_var = bias_walk_mps2**2
         self._eye = np.eye(n)
@@ -109,8 +110,9 @@ class VelocityKF:
         f = np.asarray(specific_force_b, float)
         if self.with_bias:
             f = f - self.x[6:9]
-        a = np.einsum("nij,nj->ni", R_wb, f) + GRAVITY_ENU
+        a = np.matmul(R_wb, f[:, :, None])[:, :, 0] + GRAVITY_ENU
         a[~keep] = 0.0
+        self.last_accel_w = a  # world acceleration of each interval, for the caller
         dt = np.where(keep, dt, 0.0)
         v = self.x[3:6] + np.cumsum(a * dt[:, None], axis=0)
         v_before = np.vstack([self.x[3:6], v[:-1]])

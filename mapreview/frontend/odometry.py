@@ -242,20 +242,25 @@ def run_frontend(flight: Flight, config: FrontendConfig | None = None) -> FrontE
         # 1. predict (eq. 11) through the IMU samples of (t_{k-1}, t_k]
         tk0 = time.perf_counter()
         a_mean_xy = np.zeros(2)
-        if imu is not None:
+        j1 = imu_i if imu is None else int(np.searchsorted(imu.stamp_ns, stamps[k], side="right"))
+        # an IMU gap (dropout, or the IMU stream ended): no stale input is held over it, the
+        # constant-velocity model bridges it
+        imu_here = imu is not None and (j1 > imu_i or (imu_i > 0 and stamps[k] - imu.stamp_ns[imu_i - 1] < 200_000_000))
+        if imu_here:
             # ZOH: sample i's input holds from its stamp to the next one; the interval opens
             # with the input of the last sample before t_{k-1}
-            j1 = int(np.searchsorted(imu.stamp_ns, stamps[k], side="right"))
             idx = np.clip(np.arange(imu_i - 1, j1), 0, len(imu.stamp_ns) - 1)
             edges = np.concatenate([[stamps[k - 1]], imu.stamp_ns[imu_i:j1], [stamps[k]]])
             dts = np.diff(edges).astype(float) * 1e-9
             # world attitude: the IMU's tilt under the front-end's heading, which moves with the
             # IMU's heading change since the last scan
             yaw_w = prev[2] + imu.heading_rad[idx] - psi[k - 1]
-            R_wb = np.einsum("nij,njk->nik", _rz(yaw_w), imu.R_level_body[idx])
+            c, s = np.cos(yaw_w)[:, None], np.sin(yaw_w)[:, None]
+            R_lb = imu.R_level_body[idx]
+            R_wb = np.empty_like(R_lb)
+            R_wb[:, 0], R_wb[:, 1], R_wb[:, 2] = c * R_lb[:, 0] - s * R_lb[:, 1], s * R_lb[:, 0] + c * R_lb[:, 1], R_lb[:, 2]
             xs = kf.predict_many(dts, imu.specific_force_b[idx], R_wb)
-            a_w = np.einsum("nij,nj->ni", R_wb, imu.specific_force_b[idx] - kf.bias)
-            a_mean_xy = (a_w[:, :2] * dts[:, None]).sum(0) / max(dts.sum(), 1e-9)
+            a_mean_xy = dts @ kf.last_accel_w[:, :2] / max(dts.sum(), 1e-9)
             state_t.append(edges[1:])
             state_x.append(xs)
             imu_i = j1
