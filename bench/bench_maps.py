@@ -105,8 +105,9 @@ def main() -> None:
     for k, lay in layers.items():
         tr, trees = lay.truth.get("trajectory", {}), lay.truth.get("trees", {})
         print(
-            f"{k:9s} ATE {tr.get('ate_rmse_m', np.nan):.3f} m | trees matched {trees.get('matched')}/{trees.get('true')} "
-            f"of {trees.get('mapped')} mapped, position RMSE {trees.get('position_rmse_m', np.nan):.3f} m, "
+            f"{k:9s} ATE {tr.get('ate_rmse_m', np.nan):.3f} m | true trees detected {trees.get('detected')}/{trees.get('true')}, "
+            f"{trees.get('matched')} of {trees.get('mapped')} landmarks inside a true stem, "
+            f"position RMSE {trees.get('position_rmse_m', np.nan):.3f} m (median {trees.get('position_median_m', np.nan):.3f}), "
             f"diameter MAE {100 * trees.get('diameter_mae_m', np.nan):.1f} cm, bias {100 * trees.get('diameter_bias_m', np.nan):+.1f} cm"
         )
 

@@ -266,6 +266,10 @@ def _write_g2o(path: Path, graph: PoseGraph, solution: Solution) -> Path | None:
 
 
 # --------------------------------------------------------------------------------------------
+def _value(v: object) -> str:
+    return str(getattr(v, "value", v))
+
+
 def loop_rows_from_graph(graph: PoseGraph, solution: Solution | None = None) -> list[dict]:
     """The loop-closure table rows (``loop_closures.csv``'s columns) from a graph and solution."""
     rows = []
@@ -275,7 +279,7 @@ def loop_rows_from_graph(graph: PoseGraph, solution: Solution | None = None) -> 
             "dx": float(loop.rel_pose[0]), "dy": float(loop.rel_pose[1]), "dyaw": float(loop.rel_pose[2]),
             "inliers": int(loop.inliers), "rmse": float(loop.rmse_m),
             "gnc_weight": float(solution.loop_weight[c]) if solution is not None and c < len(solution.loop_weight) else float("nan"),
-            "status": str(solution.loop_status[c]) if solution is not None and c < len(solution.loop_status) else "",
+            "status": _value(solution.loop_status[c]) if solution is not None and c < len(solution.loop_status) else "",
         })
     return rows
 

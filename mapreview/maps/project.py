@@ -118,16 +118,19 @@ def _o3d_cloud(cloud: MapCloud):  # -> open3d.geometry.PointCloud
 def downsample(cloud: MapCloud, voxel_m: float) -> MapCloud:
     """Open3D voxel-grid downsampling; one point per occupied voxel of edge ``voxel_m`` (m).
 
-    The point is the voxel's centroid; its stamp and keyframe are those of the earliest
-    source point in the voxel (Open3D's trace), so the attributes stay real values.
+    The point is the voxel's centroid; its stamp and keyframe are those of one source point of
+    the voxel (from Open3D's trace), so the attributes stay real values.
     """
     if voxel_m <= 0 or len(cloud) == 0:
         return cloud
     pcd = _o3d_cloud(cloud)
-    down, _, traces = pcd.voxel_down_sample_and_trace(
+    down, cubic_id, traces = pcd.voxel_down_sample_and_trace(
         float(voxel_m), pcd.get_min_bound(), pcd.get_max_bound(), False
     )
-    first = np.fromiter((min(t) for t in traces), dtype=np.int64, count=len(traces))
+    # cubic_id (M, 8) holds source indices of each voxel, -1 padded: any valid one will do
+    first = np.asarray(cubic_id).max(axis=1).astype(np.int64)
+    for v in np.flatnonzero(first < 0):  # not expected; the full trace always has one
+        first[v] = min(traces[v])
     return MapCloud(
         trajectory=cloud.trajectory,
         xyz_m=np.asarray(down.points, dtype=np.float32),

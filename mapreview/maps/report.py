@@ -80,10 +80,16 @@ def render_top_view(
         r = int(round(view.height - 1 - (y - view.lo[1]) * view.px_per_m))
         cv2.line(img, (0, r), (view.width - 1, r), (235, 235, 235), 1)
     if cloud is not None and len(cloud):
+        # Density, not dots: a surface that many scans see (a stem) is drawn dark, a return seen
+        # once (a ground strike, a moving object) faint, so consistency shows at a glance.
         px = view.to_px(cloud.xyz_m[:, :2])
         ok = (px[:, 0] >= 0) & (px[:, 1] >= 0) & (px[:, 0] < view.width) & (px[:, 1] < view.height)
-        dark = tuple(int(0.55 * c) for c in colour)
-        img[px[ok, 1], px[ok, 0]] = dark
+        count = np.bincount(px[ok, 1] * view.width + px[ok, 0], minlength=view.width * view.height)
+        count = count.reshape(view.height, view.width).astype(float)
+        top = max(float(np.percentile(count[count > 0], 99)), 2.0) if (count > 0).any() else 2.0
+        alpha = np.where(count > 0, 0.2 + 0.8 * np.clip(np.log1p(count) / np.log1p(top), 0, 1), 0.0)[..., None]
+        dark = np.array([0.55 * c for c in colour])
+        img[:] = (img * (1 - alpha) + dark * alpha).astype(np.uint8)
     if inventory is not None and len(inventory):
         centres = view.to_px(inventory.xy_m)
         for (c, r), rad in zip(centres, inventory.radius_m, strict=True):
@@ -225,10 +231,11 @@ def validation_section(flight: Flight) -> str:
     parts.append(f'<p class="note">The log {verdict}: {len(rep.issues)} finding(s), {rep.skipped_messages} message(s) skipped.</p>')
     if rep.issues:
         rows = [[i.severity.value, i.stream, i.kind, i.message, i.count] for i in rep.issues]
-        classes = [[f"sev-{i.severity.value}", "", "", "", ""] for i in rep.issues]
+        classes = [[f"sev-{i.severity.value}", "", "", "text", ""] for i in rep.issues]
         parts.append(_table(["severity", "stream", "kind", "message", "count"], rows, classes=classes))
-    if rep.stats:
-        parts.append(_table(["statistic", "value"], [[k, v] for k, v in rep.stats.items()]))
+    flat = {k: v for k, v in rep.stats.items() if not isinstance(v, (dict, list, tuple))}
+    if flat:  # nested statistics (per-stream figures) are in the streams table below
+        parts.append(_table(["statistic", "value"], [[k, v] for k, v in flat.items()]))
     streams = [[s.topic, s.msg_type, s.count, s.rate_hz, s.role] for s in flight.streams]
     if streams:
         parts.append(_table(["topic", "type", "messages", "rate (Hz)", "role"], streams))

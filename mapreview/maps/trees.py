@@ -78,8 +78,12 @@ def fit_circle(
     def residual(p: np.ndarray) -> np.ndarray:
         return np.hypot(xy[:, 0] - p[0], xy[:, 1] - p[1]) - p[2]
 
+    def jacobian(p: np.ndarray) -> np.ndarray:
+        d = np.maximum(np.hypot(xy[:, 0] - p[0], xy[:, 1] - p[1]), 1e-9)
+        return np.column_stack([(p[0] - xy[:, 0]) / d, (p[1] - xy[:, 1]) / d, -np.ones(len(xy))])
+
     start = np.array([centre0[0], centre0[1], max(radius0, 1e-3)])
-    sol = least_squares(residual, start, loss="cauchy", f_scale=scale_m, method="trf")
+    sol = least_squares(residual, start, jac=jacobian, loss="cauchy", f_scale=scale_m, method="trf")
     res = sol.fun
     sigma = max(1.4826 * float(np.median(np.abs(res - np.median(res)))), 1e-3)
     inl = np.abs(res) <= 3 * sigma
