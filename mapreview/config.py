@@ -89,6 +89,7 @@ class SimConfig:
     height_rate_hz: float = 20.0
     # vehicle: linear drag, gusts (Ornstein-Uhlenbeck acceleration), integration step
     drag_per_s: float = 0.35
+    gear_height_m: float = 0.2  # base_link above the ground when landed (take-off height)
     gust_mps2: float = 0.2
     gust_time_s: float = 3.0
     physics_rate_hz: float = 200.0
@@ -140,6 +141,7 @@ class FrontendConfig:
     accel_bias_walk_mps2: float = 0.002  # accelerometer bias random walk per sqrt(s); 0 disables
     height_sigma_m: float = 0.05
     min_velocity_sigma_mps: float = 0.02  # floor of the scan-matching velocity noise
+    velocity_gate_chi2: float = 30.0  # innovation gate of the velocity update (0 = off)
 
 
 @dataclass
@@ -173,6 +175,11 @@ class BackendConfig:
     # GNC loss: "gm" (Geman-McClure) or "tls" (truncated least squares); TLS needs a start
     # near the answer, GM separates from a drifted front-end start as well
     gnc_loss: str = "gm"
+    # Huber threshold (in sigmas) on the odometry edges of the global solve; 0: Gaussian. A
+    # front-end whose odometry has rare large errors (scan-matching failures) needs it, or
+    # true loops that disagree with such a step are dropped as outliers.
+    odom_huber_k: float = 0.0
+    landmark_huber_k: float = 0.0  # the same for tree observations (wrong associations)
     pcm_probability: float = 0.99  # chi-square quantile of PCM's pairwise test
     max_iterations: int = 100
     relative_error_tol: float = 1e-7

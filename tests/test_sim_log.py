@@ -111,7 +111,7 @@ def test_flight_physics_in_the_log(forest):
     assert f[2] == pytest.approx(9.81, abs=0.25) and np.hypot(f[0], f[1]) < 0.25
     # It takes off to the flight height above the terrain, and the range finder agrees.
     z = flight.truth.position_m[:, 2]
-    assert z[0] == pytest.approx(0.0, abs=1e-9)
+    assert z[0] == pytest.approx(forest.config.gear_height_m, abs=1e-9)  # on its landing gear
     assert flight.height.height_m[len(flight.height) // 2] == pytest.approx(1.5, abs=0.3)
     # The loop: the flight ends near where it started (the figure-eight's crossing).
     xy = flight.truth.position_m[:, :2]
@@ -150,9 +150,20 @@ def test_indoor_bag_pressure_is_deterministic_and_readable(tmp_path):
     assert np.isfinite(flight.scan.ranges_m).mean() > 0.9
 
 
-def test_frontend_feedback_flies_on_a_drifting_estimate(tmp_path):
-    cfg = SimConfig(duration_s=SHORT, controller_feedback="frontend", laser_beams=181, laser_fov_deg=270.0)
+def test_frontend_feedback_flies_on_the_front_end_estimate(forest, tmp_path):
+    cfg = dataclasses.replace(forest.config, controller_feedback="frontend")
     r = simulate(cfg, tmp_path / "fb.mcap")
+    # Two passes: the front-end estimates a truth-fed flight, its errors feed the second one.
+    assert "front-end's estimate" in r.feedback_note
+    assert r.world.n_trees == forest.world.n_trees  # same world, other flight
+    assert not np.allclose(r.position_m, forest.position_m)
+    assert r.topics == forest.topics
+
+
+def test_model_feedback_flies_on_a_drifting_estimate(tmp_path):
+    cfg = SimConfig(duration_s=SHORT, controller_feedback="model", laser_beams=181)
+    r = simulate(cfg, tmp_path / "model.mcap")
+    assert "model" in r.feedback_note
     assert r.tracking["max_x_m"] < 2.0  # still flies the loop
     assert r.topics["/scan"] == int(SHORT * 10) + 1
 

@@ -10,15 +10,18 @@ static gain of H1; the yaw law gives a yaw rate divided by the gain of H2; the h
 a heave velocity w (NED, down) divided by the static gain of H3 (negative: more collective
 climbs).
 
-Controller feedback is the true state (``"truth"``) or ``"frontend"``: a model of an onboard
-laser-odometry/Kalman estimate — position drifting as a random walk of a correlated velocity
-error, white noise on position and velocity, and a slowly drifting heading. (It is a stochastic
-stand-in, not the project's front-end run online.)
+Controller feedback (``feedback``): the true state (``"truth"``); ``"model"``, a stochastic
+model of an onboard estimate — position drifting as a random walk of a correlated velocity error,
+white noise on position and velocity, a slowly drifting heading; or any callable
+``(k, p_ned, v_ned, psi) -> (p, v, psi)`` giving what the controller sees at physics step ``k``
+(the simulator passes the project's front-end errors this way, see
+:func:`mapreview.sim.simulate.simulate`).
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -98,11 +101,13 @@ def fly(
     gust_mps2: float = 0.3,
     gust_time_s: float = 3.0,
     max_tilt_deg: float = 25.0,
-    feedback: str = "truth",
+    gear_height_m: float = 0.0,
+    feedback: str | Callable[[int, np.ndarray, np.ndarray, float], tuple[np.ndarray, np.ndarray, float]] = "truth",
 ) -> Trajectory:
-    """Fly ``reference`` from rest on the ground at its start; return the trajectory (ENU)."""
-    if feedback not in ("truth", "frontend"):
-        raise ValueError(f"feedback must be 'truth' or 'frontend', not {feedback!r}")
+    """Fly ``reference`` from rest on the ground at its start (base_link ``gear_height_m``
+    above the ground on its landing gear); return the trajectory (ENU)."""
+    if not callable(feedback) and feedback not in ("truth", "model"):
+        raise ValueError(f"feedback must be 'truth', 'model' or a callable, not {feedback!r}")
     dt = 1.0 / physics_rate_hz
     div = max(1, int(round(physics_rate_hz / control_rate_hz)))
     dtc = dt * div
@@ -120,12 +125,20 @@ def fly(
     ctl_n, ctl_e = RptXY(**XY_PARAMS), RptXY(**XY_PARAMS)
     ctl_h = RptHY(**HEIGHT_PARAMS)
     ctl_yaw = RptHY(**YAW_PARAMS, angular=True)
-    estimate = _EstimateModel(rng, dtc) if feedback == "frontend" else None
+    if callable(feedback):
+        estimate = feedback
+    elif feedback == "model":
+        model = _EstimateModel(rng, dtc)
+
+        def estimate(k, p, v, psi):
+            return model(p, v, psi)
+    else:
+        estimate = None
 
     inner = InnerLoop(dt)
     inner.set_yaw(float(r_psi[0]))
     p = r_p[0].copy()
-    p[2] = -float(ground.height(p[1], p[0]))  # resting on the ground (NED z down)
+    p[2] = -float(ground.height(p[1], p[0])) - gear_height_m  # resting on the ground (NED z down)
     v_h = np.zeros(2)
     gust = np.zeros(2)
     g_decay = math.exp(-dt / gust_time_s)
@@ -149,7 +162,7 @@ def fly(
             if estimate is None:
                 p_fb, v_fb, psi_fb = p, v, psi
             else:
-                p_fb, v_fb, psi_fb = estimate(p, v, psi)
+                p_fb, v_fb, psi_fb = estimate(k, p, v, psi)
             a_n = ctl_n.update(dtc, r_p[k, 0], r_v[k, 0], r_a[k, 0], p_fb[0], v_fb[0]) + drag_per_s * v_fb[0]
             a_e = ctl_e.update(dtc, r_p[k, 1], r_v[k, 1], r_a[k, 1], p_fb[1], v_fb[1]) + drag_per_s * v_fb[1]
             w_cmd = ctl_h.update(dtc, r_p[k, 2], r_v[k, 2], p_fb[2])
@@ -170,7 +183,7 @@ def fly(
         v_h_next = v_h + a[:2] * dt
         p = p + np.array([*(0.5 * (v_h + v_h_next) * dt), 0.5 * (w + w_next) * dt])
         v_h = v_h_next
-        z_ground = -float(ground.height(p[1], p[0]))
+        z_ground = -float(ground.height(p[1], p[0])) - gear_height_m
         if p[2] >= z_ground:  # standing on the ground: no sliding, no descent
             p[2] = z_ground
             p[:2] -= 0.5 * (v_h + v_h_next) * dt

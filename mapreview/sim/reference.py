@@ -80,12 +80,14 @@ def build_reference(
     yaw_mode: str = "tangent",
     rate_hz: float = 50.0,
     ground_fn: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
+    start_height_m: float = 0.0,
 ) -> Reference:
     """Fly ``laps`` times along the waypoints (``(W, 2)`` m, ENU) at up to ``speed_mps``.
 
     The cruise speed is what fits the path into ``duration_s`` after take-off, ramps and hover,
     capped at ``speed_mps`` (then the flight ends early and hovers to ``duration_s``). With
-    ``ground_fn(x, y) -> z`` the height reference follows the terrain at ``height_m`` above it.
+    ``ground_fn(x, y) -> z`` the height reference follows the terrain at ``height_m`` above it;
+    the take-off starts at ``start_height_m`` (where base_link rests on the landing gear).
     """
     wp = np.asarray(waypoints_xy, dtype=np.float64)
     if closed:
@@ -120,7 +122,7 @@ def build_reference(
     s_lap[s >= total_len] = lap_len if not closed else 0.0
     u_of_s = np.interp(s_lap, arc, u)
     xy = shape(u_of_s)
-    z = height_m * _smoothstep(t / takeoff_s)
+    z = start_height_m + (height_m - start_height_m) * _smoothstep(t / takeoff_s)
     if ground_fn is not None:
         z = z + ground_fn(xy[:, 0], xy[:, 1])
     pos = np.column_stack([xy, z])

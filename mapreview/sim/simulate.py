@@ -69,6 +69,7 @@ class SimResult:
     tracking: dict[str, float]
     topics: dict[str, int]
     size_bytes: int
+    feedback_note: str = ""
     report_files: list[Path] = field(default_factory=list)
 
     @property
@@ -85,7 +86,8 @@ class SimResult:
         w = self.world.counts()
         lines = [
             f"{self.path} ({self.size_bytes / 1e6:.2f} MB, {format_for(self.path, c.format)}, {c.compression}): "
-            f"{c.scenario}, seed {c.seed}, {c.duration_s:.0f} s, controller fed by {c.controller_feedback}",
+            f"{c.scenario}, seed {c.seed}, {c.duration_s:.0f} s",
+            f"controller fed by {self.feedback_note or c.controller_feedback}",
             "world: " + ", ".join(f"{v} {k.replace('_', ' ')}" for k, v in w.items() if v),
             f"path: {self.reference.path_length_m:.1f} m at {self.reference.cruise_speed_mps:.2f} m/s "
             f"(figure-eight through the take-off point)",
@@ -138,6 +140,7 @@ def plan_reference(cfg: SimConfig, ground_fn=None) -> Reference:
         yaw_mode=cfg.yaw_mode,
         rate_hz=50.0,
         ground_fn=ground_fn,
+        start_height_m=cfg.gear_height_m,
     )
 
 
@@ -146,8 +149,10 @@ def _check(cfg: SimConfig) -> None:
         raise ConfigError(f"sim.scenario must be 'forest' or 'indoor', not {cfg.scenario!r}")
     if cfg.height_sensor not in ("range", "pressure"):
         raise ConfigError(f"sim.height_sensor must be 'range' or 'pressure', not {cfg.height_sensor!r}")
-    if cfg.controller_feedback not in ("truth", "frontend"):
-        raise ConfigError(f"sim.controller_feedback must be 'truth' or 'frontend', not {cfg.controller_feedback!r}")
+    if cfg.controller_feedback not in ("truth", "frontend", "model"):
+        raise ConfigError(
+            f"sim.controller_feedback must be 'truth', 'frontend' or 'model', not {cfg.controller_feedback!r}"
+        )
     if cfg.yaw_mode not in ("tangent", "fixed"):
         raise ConfigError(f"sim.yaw_mode must be 'tangent' or 'fixed', not {cfg.yaw_mode!r}")
     if cfg.duration_s < 2.0 * RAMP_S + TAKEOFF_S + HOVER_S + 1.0:
@@ -193,17 +198,31 @@ def simulate(config: SimConfig, out: str | Path, *, report_dir: Path | None = No
         world = make_indoor(cfg, rng_world, path_xy)
     log.info("world: %s", world.counts())
 
-    traj = fly(
-        reference,
-        world.ground,
-        rng=rng_gust if cfg.controller_feedback == "truth" else rng_est,
-        physics_rate_hz=cfg.physics_rate_hz,
-        control_rate_hz=cfg.control_rate_hz,
-        drag_per_s=cfg.drag_per_s,
-        gust_mps2=cfg.gust_mps2,
-        gust_time_s=cfg.gust_time_s,
-        feedback=cfg.controller_feedback,
-    )
+    def flight(feedback, rng):
+        return fly(
+            reference,
+            world.ground,
+            rng=rng,
+            gear_height_m=cfg.gear_height_m,
+            physics_rate_hz=cfg.physics_rate_hz,
+            control_rate_hz=cfg.control_rate_hz,
+            drag_per_s=cfg.drag_per_s,
+            gust_mps2=cfg.gust_mps2,
+            gust_time_s=cfg.gust_time_s,
+            feedback=feedback,
+        )
+
+    note = "the true state"
+    if cfg.controller_feedback == "frontend":
+        # Pass 1 on truth, the project's front-end on its log, pass 2 fed by truth + its errors.
+        first = flight("truth", np.random.default_rng(seeds[7]))
+        feedback, note = _frontend_feedback(cfg, out, world, reference, first, seeds[7])
+        traj = flight(feedback, np.random.default_rng(seeds[7]))
+    elif cfg.controller_feedback == "model":
+        note = "a noise-and-drift model of an onboard estimate"
+        traj = flight("model", rng_est)
+    else:
+        traj = flight("truth", rng_gust)
     topics = _record(cfg, out, world, reference, traj, rng_laser, rng_imu, rng_height)
 
     every = int(round(cfg.physics_rate_hz / cfg.truth_rate_hz))
@@ -232,6 +251,7 @@ def simulate(config: SimConfig, out: str | Path, *, report_dir: Path | None = No
         tracking=tracking,
         topics=topics,
         size_bytes=out.stat().st_size,
+        feedback_note=note,
     )
     if report_dir is not None:
         from mapreview.sim.report import write_report
@@ -239,6 +259,75 @@ def simulate(config: SimConfig, out: str | Path, *, report_dir: Path | None = No
         files = write_report(result, Path(report_dir))
         result = SimResult(**{**result.__dict__, "report_files": files})
     return result
+
+
+# ------------------------------------------------------------------------------------------------
+def _frontend_feedback(cfg: SimConfig, out: Path, world: World, reference: Reference, first: Trajectory, seed):
+    """What the controller sees when fed by the project's front-end (paper §V-B closed loop).
+
+    The front-end runs offline, so the closed loop is approximated in two passes: the flight
+    ``first`` (fed by truth) is recorded, :func:`mapreview.frontend.odometry.run_frontend`
+    estimates it, and its errors (Kalman-filter position and velocity, keyframe heading; the
+    estimate placed in the map by the true pose at its first keyframe, as an initialised system
+    would be, not fitted) are added to the true state of the second pass. Falls back to the
+    noise-and-drift model when the front-end is unavailable or fails.
+    """
+    import tempfile
+
+    from mapreview.errors import MapReviewError
+    from mapreview.geometry import (
+        compose,
+        interpolate_poses,
+        inverse,
+        rot2,
+        transform_points,
+        wrap_angle,
+    )
+
+    rngs = [np.random.default_rng(s) for s in seed.spawn(3)]
+    try:
+        from mapreview.frontend.odometry import run_frontend
+        from mapreview.logs.reader import open_flight
+
+        with tempfile.TemporaryDirectory() as tmp:
+            path = Path(tmp) / f"first_pass{out.suffix or '.mcap'}"
+            _record(cfg, path, world, reference, first, *rngs)
+            fe = run_frontend(open_flight(path))
+    except (ImportError, MapReviewError) as exc:
+        log.warning("front-end feedback unavailable (%s); using the estimate model instead", exc)
+        model = "model"
+        return model, "a noise-and-drift model of an onboard estimate (the front-end failed)"
+
+    t0 = int(cfg.start_time_ns)
+    truth_ns = t0 + np.round(first.t_s * 1e9).astype(np.int64)
+    truth_pose = np.column_stack([first.position_m[:, :2], first.yaw_rad])
+    T_map_fe = compose(interpolate_poses(truth_ns, truth_pose, fe.stamp_ns[:1])[0], inverse(fe.poses[0]))
+    est_xy = transform_points(T_map_fe, fe.state[:, :2])
+    est_v = fe.state[:, 3:5] @ rot2(T_map_fe[2]).T
+    t_state = (fe.state_stamp_ns - t0) * 1e-9
+    t_key = (fe.stamp_ns - t0) * 1e-9
+    est_yaw = np.unwrap(fe.poses[:, 2] + T_map_fe[2])
+    t = first.t_s
+    # Errors on the physics grid (ENU): position, velocity, heading.
+    e = np.column_stack([
+        np.interp(t, t_state, est_xy[:, 0]) - first.position_m[:, 0],
+        np.interp(t, t_state, est_xy[:, 1]) - first.position_m[:, 1],
+        np.interp(t, t_state, est_v[:, 0]) - first.velocity_mps[:, 0],
+        np.interp(t, t_state, est_v[:, 1]) - first.velocity_mps[:, 1],
+        wrap_angle(np.interp(t, t_key, est_yaw) - first.yaw_rad),
+    ])
+
+    def feedback(k: int, p: np.ndarray, v: np.ndarray, psi: float):
+        ek = e[min(k, len(e) - 1)]
+        # ENU errors into the controllers' NED: (east, north) -> (north, east), yaw sign flips.
+        return p + np.array([ek[1], ek[0], 0.0]), v + np.array([ek[3], ek[2], 0.0]), psi - ek[4]
+
+    ate = float(np.sqrt(np.mean(e[:, 0] ** 2 + e[:, 1] ** 2)))
+    drift = float(np.hypot(e[-1, 0], e[-1, 1]))
+    return feedback, (
+        f"the front-end's estimate (its errors on a first, truth-fed pass: position rms {ate:.2f} m, "
+        f"final {drift:.2f} m)"
+    )
 
 
 # ------------------------------------------------------------------------------------------------
