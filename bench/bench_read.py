@@ -9,7 +9,7 @@ Logs: the real logs of ``../shared/data/real`` plus a synthetic 120 s flight (10
 10 Hz, IMU at 100 Hz, height and truth at 20 Hz) written as ROS1 bag, ROS2 sqlite3 and bare
 MCAP. Usage::
 
-    .venv/bin/python bench/bench_read.py [--repeat 3] [--scans 1200] [--json bench/results/read.json]
+    .venv/bin/python bench/bench_read.py [--repeat 5] [--scans 1200] [--json bench/results/read.json]
 """
 
 from __future__ import annotations
@@ -89,7 +89,7 @@ def synthetic(folder: Path, scans: int) -> list[Path]:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--scans", type=int, default=1200, help="scans of the synthetic flight (10 Hz)")
     ap.add_argument("--json", type=Path, help="write the figures here")
     args = ap.parse_args(argv)
@@ -107,8 +107,13 @@ def main(argv: list[str] | None = None) -> int:
         print("-" * len(header))
         for path in logs:
             size = _size(path)
-            t_raw, n = _best(lambda p=path: raw_rosbags(p), args.repeat)
-            t_read, flight = _best(lambda p=path: open_flight(p), args.repeat)
+            # interleaved, best of each: the machine is shared, so both see the same load
+            t_raw = t_read = float("inf")
+            for _ in range(args.repeat):
+                t, n = _best(lambda p=path: raw_rosbags(p), 1)
+                t_raw = min(t_raw, t)
+                t, flight = _best(lambda p=path: open_flight(p), 1)
+                t_read = min(t_read, t)
             row = {
                 "log": path.name,
                 "size_mb": size / 1e6,

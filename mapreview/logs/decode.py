@@ -217,16 +217,40 @@ def _argmax_segments(values: np.ndarray, counts: np.ndarray, starts: np.ndarray)
 @dataclass
 class ImuMsg:
     header: Header
-    values: np.ndarray  # (37,) float64: q(4) cov(9) gyro(3) cov(9) accel(3) cov(9)
+    values: tuple[float, ...] | np.ndarray  # 37 float64: q(4) cov(9) gyro(3) cov(9) accel(3) cov(9)
+
+
+_IMU_LE = struct.Struct("<37d")
+_IMU_BE = struct.Struct(">37d")
 
 
 def imu(raw: bytes | memoryview, encoding: str) -> ImuMsg:
-    """Decode ``sensor_msgs/Imu`` bytes into its 37 float64."""
-    w = _Wire(raw, encoding)
-    header = w.header()
-    values = w.array("f8", 8, count=37)
-    w.finish()
-    return ImuMsg(header, values.astype(np.float64))
+    """Decode ``sensor_msgs/Imu`` bytes into its 37 float64.
+
+    The most frequent message of a log, so its fixed layout is read with two ``struct`` calls
+    rather than the generic cursor."""
+    n_raw = len(raw)
+    try:
+        if encoding == "cdr":
+            be = not raw[1] & 1
+            sec, nsec, n = struct.unpack_from(">iII" if be else "<iII", raw, 4)
+            end = 16 + n
+            off = 4 + ((end - 4 + 7) // 8) * 8  # doubles align to 8 after the 4-byte CDR header
+            frame = bytes(raw[16:end]).rstrip(b"\x00")
+            rest = n_raw - off - 296
+            if not 0 <= rest <= 7:
+                raise FastPathError("Imu of unexpected size")
+            values = (_IMU_BE if be else _IMU_LE).unpack_from(raw, off)
+        else:
+            _seq, sec, nsec, n = struct.unpack_from("<IIII", raw, 0)
+            off = 16 + n
+            frame = bytes(raw[16:off])
+            if n_raw != off + 296:
+                raise FastPathError("Imu of unexpected size")
+            values = _IMU_LE.unpack_from(raw, off)
+    except struct.error as exc:
+        raise FastPathError(str(exc)) from None
+    return ImuMsg(Header(int(sec) * 1_000_000_000 + int(nsec), frame.decode("utf-8", "replace")), values)
 
 
 def header_of(msg: object) -> Header:
@@ -261,3 +285,45 @@ def scan_from_object(msg: object, multi: bool, echo: str) -> ScanMsg:
     if intens is not None:
         intens[counts == 0] = np.nan
     return ScanMsg(header_of(m), *geo, ranges, intens)
+
+
+# pose-carrying messages: (has a child_frame_id string, bytes after the 7 pose doubles)
+POSE_LAYOUTS = {
+    "geometry_msgs/msg/PoseStamped": (False, 0),
+    "geometry_msgs/msg/PoseWithCovarianceStamped": (False, 36 * 8),
+    "geometry_msgs/msg/TransformStamped": (True, 0),
+    "nav_msgs/msg/Odometry": (True, (36 + 6 + 36) * 8),  # pose covariance, twist, its covariance
+}
+
+
+def pose(raw: bytes | memoryview, encoding: str, msgtype: str) -> tuple[Header, tuple[float, ...]]:
+    """Header and the 7 doubles ``(x, y, z, qx, qy, qz, qw)`` of a pose-carrying message."""
+    has_child, tail = POSE_LAYOUTS[msgtype]
+    w = _Wire(raw, encoding)
+    header = w.header()
+    if has_child:
+        w.string()
+    values = w.unpack("7d", 56, 8)
+    w.align(8)
+    w.pos += tail  # only doubles follow, so no padding inside
+    w.finish()
+    return header, values
+
+
+def range_(raw: bytes | memoryview, encoding: str) -> tuple[Header, float, float, float]:
+    """``sensor_msgs/Range``: header, ``(min_range, max_range, range)``."""
+    w = _Wire(raw, encoding)
+    header = w.header()
+    w.unpack("B", 1, 1)  # radiation_type
+    _fov, rmin, rmax, r = w.unpack("4f", 16, 4)
+    w.finish()
+    return header, rmin, rmax, r
+
+
+def fluid_pressure(raw: bytes | memoryview, encoding: str) -> tuple[Header, float]:
+    """``sensor_msgs/FluidPressure``: header and the pressure in Pa."""
+    w = _Wire(raw, encoding)
+    header = w.header()
+    p, _var = w.unpack("2d", 16, 8)
+    w.finish()
+    return header, p

@@ -356,22 +356,34 @@ def _handle(acc: _Acc, src: Source, ch: Channel, log_ns: int, raw: bytes, cfg: L
         acc.items.append(v)
         acc.frame_id = acc.frame_id or h.frame_id
     elif role == "height":
-        o = src.deserialize(raw, ch)
-        h = decode.header_of(o)
-        if ty == RANGE:
-            r = float(o.range)
-            value = r if o.min_range <= r <= o.max_range else np.nan
-        else:
-            value = float(o.fluid_pressure)
+        try:
+            if ty == RANGE:
+                h, rmin, rmax, r = decode.range_(raw, ch.encoding)
+            else:
+                h, p = decode.fluid_pressure(raw, ch.encoding)
+        except decode.FastPathError:
+            acc.fast_fail += 1
+            o = src.deserialize(raw, ch)
+            h = decode.header_of(o)
+            if ty == RANGE:
+                rmin, rmax, r = float(o.min_range), float(o.max_range), float(o.range)
+            else:
+                p = float(o.fluid_pressure)
+        value = (r if rmin <= r <= rmax else np.nan) if ty == RANGE else p
         acc.stamp_ns.append(_stamp(h, log_ns, cfg))
         acc.items.append(value)
         acc.frame_id = acc.frame_id or h.frame_id
     elif role in ("truth", "height_pose"):
-        o = src.deserialize(raw, ch)
-        h = decode.header_of(o)
-        pos, q = _pose_of(o, ty)
+        try:
+            h, values = decode.pose(raw, ch.encoding, ty)
+        except decode.FastPathError:
+            acc.fast_fail += 1
+            o = src.deserialize(raw, ch)
+            h = decode.header_of(o)
+            pos, q = _pose_of(o, ty)
+            values = (*pos, *q)
         acc.stamp_ns.append(_stamp(h, log_ns, cfg))
-        acc.items.append(np.concatenate([pos, q]))
+        acc.items.append(values)
         acc.frame_id = acc.frame_id or h.frame_id
     elif role == "truth_tf":
         o = src.deserialize(raw, ch)
@@ -381,7 +393,7 @@ def _handle(acc: _Acc, src: Source, ch: Channel, log_ns: int, raw: bytes, cfg: L
                 h = decode.header_of(tr)
                 pos, q = _pose_of(tr, TRANSFORM)
                 acc.stamp_ns.append(_stamp(h, log_ns, cfg))
-                acc.items.append(np.concatenate([pos, q]))
+                acc.items.append((*pos, *q))
                 acc.frame_id = acc.frame_id or h.frame_id
                 found = True
                 break

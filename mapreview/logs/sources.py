@@ -144,10 +144,11 @@ class _Typestore:
         from rosbags.typesys.msg import get_types_from_msg
 
         self.failed: set[str] = set()
+        self.store = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
         parsed: dict[str, Any] = {}
         for msgtype, (fmt, text) in definitions.items():
-            if not text:
-                continue
+            if not text or msgtype in self.store.fielddefs:
+                continue  # standard types keep the store's definition; parsing them is the slow part
             try:
                 if fmt == "idl":
                     sep = "=" * 80 + "\n"
@@ -161,7 +162,6 @@ class _Typestore:
             except Exception as exc:  # the typesys parser raises several kinds
                 log.warning("cannot parse the stored definition of %s: %.200s", msgtype, exc)
                 self.failed.add(msgtype)
-        self.store = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
         if "tf2_msgs/msg/TFMessage" not in self.store.fielddefs and "tf2_msgs/msg/TFMessage" not in parsed:
             # the Noetic store lacks it; same layout in ROS1 and ROS2
             parsed.update(get_types_from_msg("geometry_msgs/TransformStamped[] transforms", "tf2_msgs/msg/TFMessage"))
