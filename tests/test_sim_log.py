@@ -161,11 +161,16 @@ def test_frontend_feedback_flies_on_the_front_end_estimate(forest, tmp_path):
 
 
 def test_model_feedback_flies_on_a_drifting_estimate(tmp_path):
-    cfg = SimConfig(duration_s=SHORT, controller_feedback="model", laser_beams=181)
+    from mcap.reader import make_reader
+
+    cfg = SimConfig(duration_s=SHORT, controller_feedback="model", laser_beams=181, laser_rate_hz=40.0, compression="lz4")
     r = simulate(cfg, tmp_path / "model.mcap")
     assert "model" in r.feedback_note
     assert r.tracking["max_x_m"] < 2.0  # still flies the loop
-    assert r.topics["/scan"] == int(SHORT * 10) + 1
+    assert r.topics["/scan"] == int(SHORT * 40) + 1
+    with open(r.path, "rb") as f:
+        stats = make_reader(f).get_summary()
+    assert {c.compression for c in stats.chunk_indexes} == {"lz4"}
 
 
 def test_bad_options_are_clear_errors(tmp_path):

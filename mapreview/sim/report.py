@@ -61,7 +61,8 @@ def write_report(result: SimResult, out_dir: Path) -> list[Path]:
     ax.set_aspect("equal")
     ax.set_xlim(w.bounds[0] - 0.5, w.bounds[2] + 0.5)
     ax.set_ylim(w.bounds[1] - 0.5, w.bounds[3] + 0.5)
-    ax.set_title(f"{w.scenario}: {w.n_trees} trees, top view")
+    what = f"{w.n_trees} poles, {len(w.pillars_xy)} pillars" if w.scenario == "indoor" else f"{w.n_trees} trees"
+    ax.set_title(f"{w.scenario}: {what}, top view")
     fig.tight_layout()
     fig.savefig(png)
     plt.close(fig)

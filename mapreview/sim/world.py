@@ -254,8 +254,8 @@ def make_indoor(cfg, rng: np.random.Generator, path_xy: np.ndarray) -> World:
     walls_p0, walls_p1 = corners, np.roll(corners, -1, axis=0)
     # Pillars on a regular structural grid, where the path leaves room for them.
     half = cfg.pillar_size_m / 2.0
-    grid = np.array([[x, y] for x in (-w / 3, 0.0, w / 3) for y in (-h / 4, h / 4)])
-    pillars = [c for c in grid if path_tree.query(c)[0] > half * math.sqrt(2.0) + 1.0]
+    grid = np.array([[x, y] for x in np.linspace(-w / 2, w / 2, 7)[1:-1] for y in np.linspace(-h / 2, h / 2, 5)[1:-1]])
+    pillars = [c for c in grid if path_tree.query(c)[0] > half * math.sqrt(2.0) + 0.8]
     pillars_xy = np.asarray(pillars).reshape(-1, 2)
     sq = np.array([[-half, -half], [half, -half], [half, half], [-half, half]])
     p0 = [walls_p0] + [c + sq for c in pillars_xy]
