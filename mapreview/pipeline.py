@@ -60,6 +60,7 @@ class PipelineResult:
     cached: dict[str, bool] = field(default_factory=dict)
     log_digest: str = ""
 
+    _layers: dict[str, tuple[Solution, Any]] = field(default_factory=dict, repr=False)
     _report: dict[str, Any] | None = field(default=None, repr=False)
 
     @property
@@ -68,6 +69,20 @@ class PipelineResult:
         if self._report is None:
             self._report = build_report(self)
         return self._report
+
+    def layers(self, solutions: dict[str, Solution] | None = None) -> dict[str, Any]:
+        """:class:`~mapreview.maps.MapLayers` per trajectory, computed once per solution."""
+        from mapreview.maps import build_layers
+
+        out = {}
+        for kind, sol in (solutions or self.solutions).items():
+            # one entry per kind: a new reviewed solution replaces the previous one's maps
+            held = self._layers.get(kind)
+            if held is None or held[0] is not sol:
+                layers = build_layers(self.flight, self.frontend, self.graph, sol, self.config.maps, trajectory=kind)
+                self._layers[kind] = (sol, layers)
+            out[kind] = self._layers[kind][1]
+        return out
 
 
 @dataclass
@@ -88,11 +103,13 @@ class ProcessResult:
         )
         t = r.get("timings_s", {})
         lines.append("  timings: " + ", ".join(f"{k} {v:.2f}s" for k, v in t.items()))
-        truth = r.get("truth", {})
-        for name, m in truth.get("trajectory", {}).items():
-            lines.append(f"  {name:9s} ATE {m['ate_rmse_m']:.3f} m, drift/10m {m['rpe_per_10m']:.4f}")
-        if "tree_rmse_m" in truth:
-            lines.append(f"  trees vs truth: RMSE {truth['tree_rmse_m']:.3f} m")
+        for name, truth in r.get("truth", {}).items():
+            m = truth.get("trajectory", {})
+            if m:
+                line = f"  {name:9s} vs truth: ATE {m['ate_rmse_m']:.3f} m, drift {100 * m['rpe_per_10m']:.2f}% of distance"
+                if truth.get("tree_rmse_m") is not None:
+                    line += f", trees RMSE {truth['tree_rmse_m']:.3f} m"
+                lines.append(line)
         return "\n".join(lines)
 
 
@@ -240,45 +257,31 @@ def run(
 
 
 def loop_rows(graph: PoseGraph, solution: Solution, decisions: dict[int, Any] | None = None) -> list[dict]:
-    """One row per loop candidate as ``loop_closures.csv`` and the HTML report list them."""
+    """One row per loop candidate: the columns of ``loop_closures.csv`` then the reviewer's
+    decision, the solver's residual and the disagreement with odometry."""
+    from mapreview.maps.export import loop_rows_from_graph
+
     decisions = decisions or {}
-    rows = []
-    for c, loop in enumerate(graph.loops):
-        rows.append(
-            {
-                "id": loop.id,
-                "from_t": loop.stamp_i_ns * 1e-9,
-                "to_t": loop.stamp_j_ns * 1e-9,
-                "dx": float(loop.rel_pose[0]),
-                "dy": float(loop.rel_pose[1]),
-                "dyaw": float(loop.rel_pose[2]),
-                "inliers": int(loop.inliers),
-                "rmse": float(loop.rmse_m),
-                "gnc_weight": float(solution.loop_weight[c]) if len(solution.loop_weight) else float("nan"),
-                "status": str(getattr(solution.loop_status[c], "value", solution.loop_status[c]))
-                if len(solution.loop_status)
-                else "",
-                "decision": str(getattr(decisions.get(loop.id), "value", decisions.get(loop.id) or "undecided")),
-                "residual": float(solution.loop_residual[c]) if len(solution.loop_residual) else float("nan"),
-                "odom_disagreement_m": float(np.hypot(*loop.odom_disagreement[:2])),
-            }
-        )
+    rows = loop_rows_from_graph(graph, solution)
+    for c, (row, loop) in enumerate(zip(rows, graph.loops, strict=True)):
+        decision = decisions.get(loop.id)
+        row["decision"] = str(getattr(decision, "value", decision or "undecided"))
+        row["residual"] = float(solution.loop_residual[c]) if c < len(solution.loop_residual) else float("nan")
+        row["odom_disagreement_m"] = float(np.hypot(*loop.odom_disagreement[:2]))
     return rows
 
 
-def build_report(result: PipelineResult, solution: Solution | None = None) -> dict[str, Any]:
-    from mapreview.maps import map_quality, project_scans, tree_inventory, truth_errors
-
+def build_report(
+    result: PipelineResult,
+    solution: Solution | None = None,
+    layers: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Counts, timings, optimizer figures, map quality of every trajectory side by side, the
+    validation report, and errors against ground truth when the log carries it."""
     flight, fe, graph = result.flight, result.frontend, result.graph
-    sols = dict(result.solutions)
-    if solution is not None:
-        sols["reviewed"] = solution
+    sols = solutions_with(result, solution)
     final = sols.get("reviewed", sols["global"])
-    quality = {}
-    for name, sol in sols.items():
-        cloud = project_scans(flight, fe, sol.poses, trajectory=name, config=result.config.maps)
-        inv = tree_inventory(graph, sol, cloud)
-        quality[name] = _jsonable(map_quality(cloud, inv))
+    layers = layers if layers is not None else result.layers(sols)
     report: dict[str, Any] = {
         "logs": [str(p) for p in result.paths],
         "duration_s": flight.duration_s,
@@ -289,7 +292,7 @@ def build_report(result: PipelineResult, solution: Solution | None = None) -> di
             "observations": int(graph.obs_pose.shape[0]),
             "loop_candidates": len(graph.loops),
             "loops_kept": int(sum(str(getattr(s, "value", s)) in ("accepted", "undecided-kept") for s in final.loop_status)),
-            "matchers": {str(k): int(v) for k, v in zip(*np.unique(fe.matcher.astype(str), return_counts=True), strict=False)},
+            "matchers": {str(k): int(v) for k, v in zip(*np.unique(fe.matcher.astype(str), return_counts=True), strict=True)},
         },
         "timings_s": dict(result.timings_s),
         "cached": dict(result.cached),
@@ -297,7 +300,7 @@ def build_report(result: PipelineResult, solution: Solution | None = None) -> di
             name: {"initial_error": sol.initial_error, "final_error": sol.final_error, "iterations": sol.iterations, "time_s": sol.time_s}
             for name, sol in sols.items()
         },
-        "quality": quality,
+        "quality": {name: layers[name].quality for name in sols},
         "validation": {
             "ok": flight.report.ok,
             "skipped_messages": flight.report.skipped_messages,
@@ -307,15 +310,17 @@ def build_report(result: PipelineResult, solution: Solution | None = None) -> di
             ],
         },
     }
-    if flight.truth is not None and len(flight.truth):
-        truth = {"trajectory": {}}
-        for name, sol in sols.items():
-            errs = truth_errors(flight, fe, graph, sol)
-            truth["trajectory"][name] = _jsonable(errs.get("trajectory", errs))
-            if name == ("reviewed" if "reviewed" in sols else "global") and "tree_rmse_m" in errs:
-                truth["tree_rmse_m"] = float(errs["tree_rmse_m"])
-        report["truth"] = truth
+    if any(layers[name].truth for name in sols):
+        report["truth"] = {name: layers[name].truth for name in sols}
     return _jsonable(report)
+
+
+def solutions_with(result: PipelineResult, solution: Solution | None) -> dict[str, Solution]:
+    """The pipeline's solutions, plus ``solution`` as "reviewed" when given."""
+    sols = dict(result.solutions)
+    if solution is not None:
+        sols["reviewed"] = solution
+    return sols
 
 
 def _jsonable(value: Any) -> Any:
@@ -332,7 +337,7 @@ def _jsonable(value: Any) -> Any:
     return value
 
 
-CONTRACT_FORMATS = ("ply", "pgm", "trees-csv", "tum")
+CONTRACT_FORMATS = ("ply", "pgm", "trees-csv", "tum", "g2o")
 
 
 def write_outputs(
@@ -341,33 +346,33 @@ def write_outputs(
     *,
     solution: Solution | None = None,
     decisions: dict[int, Any] | None = None,
+    formats: Sequence[str] = CONTRACT_FORMATS,
 ) -> list[Path]:
-    """Write the output contract of DESIGN.md into ``out_dir``; ``solution`` (e.g. the reviewed
-    state) replaces the global one for the map, trees, loop list and graph."""
-    from mapreview.backend.g2o import write_g2o
+    """Write the output contract of DESIGN.md into ``out_dir``. With ``solution`` (the reviewed
+    state) the map, trees, loop list and graph are those of the review, and the trajectory
+    files gain ``trajectory_reviewed.tum``. ``formats`` may add any of ``mapreview.maps.FORMATS``."""
     from mapreview.maps import export_maps
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    final = solution or result.solutions["global"]
-    sols = dict(result.solutions)
-    sols["global"] = final
+    sols = solutions_with(result, solution)
+    final_kind = "reviewed" if solution is not None else "global"
+    layers = result.layers(sols)
+    rows = loop_rows(result.graph, sols[final_kind], decisions)
     files = export_maps(
         out,
         flight=result.flight,
         frontend=result.frontend,
         graph=result.graph,
         solutions=sols,
-        formats=CONTRACT_FORMATS,
+        formats=formats,
         config=result.config.maps,
-        trajectory="global",
+        loop_rows=rows,
+        trajectory=final_kind,
+        layers=layers,
     )
-    rows = loop_rows(result.graph, final, decisions)
     files.append(_write_loop_csv(out / "loop_closures.csv", rows))
-    g2o_path = out / "graph.g2o"
-    write_g2o(g2o_path, result.graph, final)
-    files.append(g2o_path)
-    report = build_report(result, solution)
+    report = build_report(result, solution, layers)
     (out / "report.json").write_text(json.dumps(report, indent=2))
     files.append(out / "report.json")
     result.config.dump(out / "config.yaml")
