@@ -67,7 +67,7 @@ class SimConfig:
     imu_rate_hz: float = 50.0
     truth_rate_hz: float = 50.0
     height_sensor: str = "range"  # "range" or "pressure"
-    controller_feedback: str = "truth"  # "truth" or "frontend"
+    controller_feedback: str = "truth"  # "truth", "frontend" (the front-end's errors) or "model"
     format: str = "mcap"  # "mcap" (ROS2 CDR), "bag" (ROS1)
     compression: str = "zstd"  # "zstd", "lz4" or "none" (bag: "lz4", "bz2" or "none")
     # indoor scenario (paper Fig. 9): room size, cylindrical poles, square pillars
