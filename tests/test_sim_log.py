@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from mapreview.config import SimConfig
-from mapreview.errors import ConfigError
+from mapreview.errors import ConfigError, LogError
 from mapreview.sim import simulate
 
 SHORT = 16.0  # s: take-off, a short figure-eight, hover
@@ -180,6 +180,9 @@ def test_bad_options_are_clear_errors(tmp_path):
         simulate(SimConfig(duration_s=SHORT), tmp_path / "x.bag")
     with pytest.raises(ConfigError, match="laser_rate_hz"):
         simulate(SimConfig(duration_s=SHORT, laser_rate_hz=7.0), tmp_path / "x.mcap")
+    (tmp_path / "a_file").write_text("")
+    with pytest.raises(LogError, match="a_file"):
+        simulate(SimConfig(duration_s=SHORT), tmp_path / "a_file" / "x.mcap")
 
 
 @pytest.mark.parametrize("name", ["forest_loop.mcap", "indoor.mcap"])

@@ -24,7 +24,7 @@ Topics (REP-103; header stamps equal log times):
 
 from __future__ import annotations
 
-import json
+import dataclasses
 import logging
 import math
 from dataclasses import dataclass, field
@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from mapreview.config import SimConfig
-from mapreview.errors import ConfigError
+from mapreview.errors import ConfigError, LogError
 from mapreview.logs.writer import LogWriter, format_for
 from mapreview.sim.flight import Trajectory, fly
 from mapreview.sim.reference import Reference, build_reference, figure_eight
@@ -177,6 +177,10 @@ def simulate(config: SimConfig, out: str | Path, *, report_dir: Path | None = No
     cfg = config
     _check(cfg)
     out = Path(out)
+    try:  # fail before flying, not after
+        out.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise LogError(out, f"cannot create the output folder ({exc.strerror})", "choose a writable --out path") from exc
     implied = {".bag": "bag", ".mcap": "mcap"}.get(out.suffix)
     if implied is not None and implied != cfg.format:
         raise ConfigError(
@@ -256,8 +260,7 @@ def simulate(config: SimConfig, out: str | Path, *, report_dir: Path | None = No
     if report_dir is not None:
         from mapreview.sim.report import write_report
 
-        files = write_report(result, Path(report_dir))
-        result = SimResult(**{**result.__dict__, "report_files": files})
+        result = dataclasses.replace(result, report_files=write_report(result, Path(report_dir)))
     return result
 
 
@@ -508,6 +511,3 @@ def _quats(R: np.ndarray) -> np.ndarray:
     q = Rotation.from_matrix(R).as_quat()
     return np.where(q[:, 3:4] < 0.0, -q, q)
 
-
-def write_json(path: Path, data: dict) -> None:
-    path.write_text(json.dumps(data, indent=2, sort_keys=True, default=float))
