@@ -175,11 +175,11 @@ class BackendConfig:
     # GNC loss: "gm" (Geman-McClure) or "tls" (truncated least squares); TLS needs a start
     # near the answer, GM separates from a drifted front-end start as well
     gnc_loss: str = "gm"
-    # Huber threshold (in sigmas) on the odometry edges of the global solve; 0: Gaussian. A
-    # front-end whose odometry has rare large errors (scan-matching failures) needs it, or
+    # Huber threshold (in sigmas) on the odometry edges of the solves; 0: Gaussian. A
+    # front-end whose odometry has rare large errors (scan-matching failures) needs it, or the
     # true loops that disagree with such a step are dropped as outliers.
-    odom_huber_k: float = 0.0
-    landmark_huber_k: float = 0.0  # the same for tree observations (wrong associations)
+    odom_huber_k: float = 3.0
+    landmark_huber_k: float = 3.0  # the same for tree observations (wrong associations)
     pcm_probability: float = 0.99  # chi-square quantile of PCM's pairwise test
     max_iterations: int = 100
     relative_error_tol: float = 1e-7
@@ -188,7 +188,7 @@ class BackendConfig:
     # its odometry, with sequential_iterations of LM after each chunk — for graphs whose dead
     # reckoning is poor, e.g. imported ones)
     global_init: str = "frontend"
-    sequential_chunk: int = 250
+    sequential_chunk: int = 500
     sequential_iterations: int = 3
 
 

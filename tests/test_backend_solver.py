@@ -178,7 +178,9 @@ def test_decisions_override_the_robust_classifier(graph_with_false):
     # rejected means absent: the same as a graph without it
     without = with_loops(g, tuple(lp for lp in g.loops if lp.id != true_id))
     ref = GlobalSolver(without).solve()
-    assert np.abs(ref.poses - out.poses).max() < 1e-4
+    d = ref.poses - out.poses
+    d[:, 2] = wrap_angle(d[:, 2])
+    assert np.abs(d).max() < 1e-4
 
 
 def test_warm_start_after_a_decision_equals_cold_solve(graph_with_false):

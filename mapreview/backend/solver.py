@@ -50,11 +50,20 @@ def _gaussian(cov: np.ndarray) -> gtsam.noiseModel.Base:
     return gtsam.noiseModel.Gaussian.Covariance(np.asarray(cov, dtype=float))
 
 
-def _between(i: int, j: int, rel: np.ndarray, cov: np.ndarray) -> gtsam.BetweenFactorPose2:
-    return gtsam.BetweenFactorPose2(X(int(i)), X(int(j)), _pose(rel), _gaussian(cov))
+def _between(
+    i: int, j: int, rel: np.ndarray, cov: np.ndarray, huber_k: float = 0.0
+) -> gtsam.BetweenFactorPose2:
+    noise = _gaussian(cov)
+    if huber_k > 0:
+        noise = gtsam.noiseModel.Robust.Create(
+            gtsam.noiseModel.mEstimator.Huber.Create(huber_k), noise
+        )
+    return gtsam.BetweenFactorPose2(X(int(i)), X(int(j)), _pose(rel), noise)
 
 
-def _bearing_range(key_pose: int, key_lm: int, xy: np.ndarray, cov: np.ndarray):
+def _bearing_range(
+    key_pose: int, key_lm: int, xy: np.ndarray, cov: np.ndarray, huber_k: float = 0.0
+):
     """A tree observed at ``xy`` (body frame) with covariance ``cov`` ``(2, 2)`` as a
     bearing–range factor; the covariance is propagated with the Jacobian of (bearing, range)."""
     x, y = float(xy[0]), float(xy[1])
@@ -62,22 +71,30 @@ def _bearing_range(key_pose: int, key_lm: int, xy: np.ndarray, cov: np.ndarray):
     if r < MIN_RANGE_M:
         return None
     jac = np.array([[-y / r**2, x / r**2], [x / r, y / r]])
-    cov_br = jac @ np.asarray(cov, dtype=float) @ jac.T
-    return gtsam.BearingRangeFactor2D(
-        key_pose, key_lm, gtsam.Rot2(np.arctan2(y, x)), r, _gaussian(cov_br)
-    )
+    noise = _gaussian(jac @ np.asarray(cov, dtype=float) @ jac.T)
+    if huber_k > 0:
+        noise = gtsam.noiseModel.Robust.Create(
+            gtsam.noiseModel.mEstimator.Huber.Create(huber_k), noise
+        )
+    return gtsam.BearingRangeFactor2D(key_pose, key_lm, gtsam.Rot2(np.arctan2(y, x)), r, noise)
 
 
 class _Factors:
     """The graph's factors, built once: base (prior, odometry, landmarks) and one per loop."""
 
-    def __init__(self, graph: PoseGraph, use_landmarks: bool = True) -> None:
+    def __init__(
+        self,
+        graph: PoseGraph,
+        use_landmarks: bool = True,
+        odom_huber_k: float = 0.0,
+        landmark_huber_k: float = 0.0,
+    ) -> None:
         self.graph = graph
         self.prior = gtsam.PriorFactorPose2(
             X(0), _pose(graph.initial[0]), gtsam.noiseModel.Diagonal.Sigmas(PRIOR_SIGMAS)
         )
         self.odom = [
-            _between(i, j, r, c)
+            _between(i, j, r, c, odom_huber_k)
             for i, j, r, c in zip(
                 graph.odom_from, graph.odom_to, graph.odom_rel, graph.odom_cov, strict=True
             )
@@ -89,7 +106,7 @@ class _Factors:
             for n, (k, lm, xy, cov) in enumerate(
                 zip(graph.obs_pose, graph.obs_landmark, graph.obs_xy, graph.obs_cov, strict=True)
             ):
-                f = _bearing_range(X(int(k)), L(int(lm)), xy, cov)
+                f = _bearing_range(X(int(k)), L(int(lm)), xy, cov, landmark_huber_k)
                 if f is not None:
                     self.landmarks.append(f)
                     self.landmark_obs.append(n)
@@ -131,9 +148,14 @@ class _Factors:
         return np.asarray(poses, dtype=float).reshape(-1, 3), lm
 
     def residuals(self, values: gtsam.Values) -> tuple[np.ndarray, np.ndarray]:
-        """Whitened residual norms ``sqrt(2 error)`` of every loop and odometry factor."""
+        """Whitened residual norms ``sqrt(e^T cov^-1 e)`` of every loop and odometry edge (with
+        the Gaussian covariance, also where a Huber loss is applied)."""
         loop = np.array([np.sqrt(2.0 * f.error(values)) for f in self.loops])
-        odom = np.array([np.sqrt(2.0 * f.error(values)) for f in self.odom])
+        if not self.odom:
+            return loop, np.zeros(0)
+        e = np.array([f.unwhitenedError(values) for f in self.odom])
+        info = np.linalg.inv(self.graph.odom_cov)
+        odom = np.sqrt(np.maximum(np.einsum("ni,nij,nj->n", e, info, e), 0.0))
         return loop, odom
 
 
@@ -219,7 +241,12 @@ def solve_window(graph: PoseGraph, config: BackendConfig | None = None) -> Solut
         raise ConfigError(
             f"backend.window_smoother: unknown value {config.window_smoother!r}; use 'incremental' or 'batch'"
         )
-    factors = _Factors(graph, use_landmarks=config.use_landmarks)
+    factors = _Factors(
+        graph,
+        use_landmarks=config.use_landmarks,
+        odom_huber_k=float(config.odom_huber_k),
+        landmark_huber_k=float(config.landmark_huber_k),
+    )
     t_s = (np.asarray(graph.stamp_ns, dtype=np.int64) - int(graph.stamp_ns[0])) * 1e-9
     obs_by_pose: dict[int, list[int]] = {}
     if config.use_landmarks:
@@ -265,7 +292,9 @@ def solve_window(graph: PoseGraph, config: BackendConfig | None = None) -> Solut
                 lm_generation += 1
                 seed = _transform(guess, graph.obs_xy[n]) if lm not in lm_last_t else out_lm[lm]
                 new_v.insert(lm_key[lm], gtsam.Point2(*map(float, seed)))
-            f = _bearing_range(X(k), lm_key[lm], graph.obs_xy[n], graph.obs_cov[n])
+            f = _bearing_range(
+                X(k), lm_key[lm], graph.obs_xy[n], graph.obs_cov[n], float(config.landmark_huber_k)
+            )
             if f is not None:
                 new_f.add(f)
             lm_last_t[lm] = float(t_s[k])
@@ -342,10 +371,10 @@ class GlobalSolver:
     chi-square threshold (``gnc_inlier_probability``, 3 dof) are dropped and the rest optimized
     again.
 
-    Warm start: a later ``solve`` starts from the previous solution and first keeps the
-    previous classification of the undecided loops; only when a loop's residual then contradicts
-    its class (a kept one beyond, a dropped one within the chi-square threshold) is the robust
-    classification run again, from the warm values.
+    Warm start: a later ``solve`` starts from the previous solution and keeps the previous
+    classification of the undecided loops; only when a kept loop's residual then falls beyond the
+    chi-square threshold is the robust classification run again, from the warm values. When a
+    decided loop becomes undecided again (undo), the classifier runs too, from the warm values.
     """
 
     def __init__(self, graph: PoseGraph, config: BackendConfig | None = None) -> None:
@@ -357,10 +386,17 @@ class GlobalSolver:
             )
         if graph.n_poses == 0:
             raise SolverError("the pose graph has no poses")
-        self.factors = _Factors(graph, use_landmarks=self.config.use_landmarks)
+        self.factors = _Factors(
+            graph,
+            use_landmarks=self.config.use_landmarks,
+            odom_huber_k=float(self.config.odom_huber_k),
+            landmark_huber_k=float(self.config.landmark_huber_k),
+        )
         self._index = {lp.id: c for c, lp in enumerate(graph.loops)}
         self._values: gtsam.Values | None = None
         self._kept: np.ndarray | None = None  # per loop: kept by the robust classifier
+        self._prev_undecided: set[int] = set()
+        self._initial_values: gtsam.Values | None = None
         self._last_graph: gtsam.NonlinearFactorGraph | None = None
         self._marginals: gtsam.Marginals | None = None
         self._threshold = float(chi2.ppf(self.config.gnc_inlier_probability, 3))
@@ -392,13 +428,17 @@ class GlobalSolver:
         values = None
         if self.config.robust == "none" or not undecided:
             kept = list(undecided)
-        elif self._kept is not None and self._values is not None:
+        elif (
+            self._kept is not None
+            and self._values is not None
+            and set(undecided) <= self._prev_undecided
+        ):
             # warm path: keep the previous classes, check them afterwards
             kept = [c for c in undecided if self._kept[c]]
             graph = self.factors.with_loops(accepted + kept)
             values, iterations = _optimize_lm(graph, initial, self.config)
             if not self._classes_hold(values, undecided, set(kept)):
-                log.info("warm start: a loop changed class, re-running the robust classifier")
+                log.info("warm start: a kept loop no longer fits, re-running the robust classifier")
                 kept, initial, it = self._classify(accepted, undecided, values)
                 iterations += it
                 values = None
@@ -415,12 +455,15 @@ class GlobalSolver:
         kept_mask = np.zeros(n, dtype=bool)
         kept_mask[kept] = True
         self._kept = kept_mask
+        self._prev_undecided = set(undecided)
         self._values = values
         self._last_graph = graph
         self._marginals = None
         poses, lm = self.factors.arrays(values, self.graph.landmark_xy)
         loop_res, odom_res = self.factors.residuals(values)
-        init_vals = self.factors.values(self.graph.initial, self.graph.landmark_xy)
+        if self._initial_values is None:
+            self._initial_values = self.factors.values(self.graph.initial, self.graph.landmark_xy)
+        init_vals = self._initial_values
         sol = Solution(
             kind="global",
             poses=poses,
@@ -476,11 +519,13 @@ class GlobalSolver:
         return kept, values, graph, it
 
     def _classes_hold(self, values: gtsam.Values, undecided: list[int], kept: set[int]) -> bool:
-        for c in undecided:
-            inside = 2.0 * self.factors.loops[c].error(values) <= self._threshold
-            if inside != (c in kept):
-                return False
-        return True
+        """The previous verdict still holds when every kept loop is within the chi-square
+        threshold at the new optimum — the same test the cold path ends with."""
+        return all(
+            2.0 * self.factors.loops[c].error(values) <= self._threshold
+            for c in undecided
+            if c in kept
+        )
 
     def _classify(self, accepted: list[int], undecided: list[int], initial: gtsam.Values):
         """Robust classification of the undecided loops: returns (kept, values, iterations)."""
@@ -506,8 +551,11 @@ class GlobalSolver:
             values = opt.optimize()
         except RuntimeError as exc:
             raise SolverError(f"GNC failed: {exc}") from exc
-        w = np.asarray(opt.getWeights(), dtype=float)
-        kept = [c for n, c in enumerate(undecided) if w[n_base + len(accepted) + n] > 0.5]
+        # GM's weights are soft (a loop at the threshold keeps only a quarter of its weight),
+        # so the verdict is the chi-square test at the robust estimate, not weight > 0.5
+        kept = [
+            c for c in undecided if 2.0 * self.factors.loops[c].error(values) <= self._threshold
+        ]
         return kept, values, 0
 
     def _sequential_values(self, accepted: list[int]) -> tuple[gtsam.Values, int]:
