@@ -126,3 +126,21 @@ def test_cli_bad_log_exit_code_without_traceback(real_data: Path) -> None:
     assert proc.returncode == 1
     assert "Traceback" not in proc.stderr
     assert str(bad) in proc.stderr and "unsupported" in proc.stderr
+
+
+@pytest.mark.parametrize("echo", ["first", "strongest", "last"])
+def test_multiecho_fast_path_matches_full_deserialization(real_data: Path, echo: str) -> None:
+    from rosbags.highlevel import AnyReader
+
+    from mapreview.logs import decode
+
+    with AnyReader([real_data / "cartographer_backpack_2d_tiny.bag"]) as reader:
+        conns = [c for c in reader.connections if c.topic == "horizontal_laser_2d"]
+        for k, (conn, _t, raw) in enumerate(reader.messages(conns)):
+            if k % 20:
+                continue
+            fast = decode.multiecho(raw, "ros1", echo)
+            slow = decode.scan_from_object(reader.deserialize(raw, conn.msgtype), True, echo)
+            np.testing.assert_array_equal(fast.ranges, slow.ranges)
+            np.testing.assert_array_equal(fast.intensities, slow.intensities)
+            assert fast.header == slow.header and fast.angle_min == pytest.approx(slow.angle_min)

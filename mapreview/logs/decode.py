@@ -128,6 +128,8 @@ def _echo_lists(words: np.ndarray, pos: int) -> tuple[np.ndarray, np.ndarray, in
         raise FastPathError("echo list past the end")
     n = int(words[pos])
     pos += 1
+    if n > words.size - pos:  # every beam takes at least one word
+        raise FastPathError("echo list longer than the message")
     if n == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64), pos
     if pos >= words.size:
@@ -138,20 +140,24 @@ def _echo_lists(words: np.ndarray, pos: int) -> tuple[np.ndarray, np.ndarray, in
     if pos + n * stride <= words.size and np.all(words[pos : pos + n * stride : stride] == k):
         starts = pos + 1 + stride * np.arange(n, dtype=np.int64)
         return np.full(n, k, np.int64), starts, pos + n * stride
-    counts = np.empty(n, np.int64)
-    starts = np.empty(n, np.int64)
+    # beams of varying echo counts: beam i+1 starts at p + 1 + words[p] (p: start of beam i).
+    # Follow that chain for n beams by pointer doubling (log2(n) numpy gathers, no Python loop
+    # per beam); index ``size`` is a sentinel for "past the end".
     size = words.size
-    wl = words.tolist()  # ints only; the walk is inherently sequential (each count gives the next offset)
-    for i in range(n):
-        if pos >= size:
-            raise FastPathError("echo list past the end")
-        c = wl[pos]
-        counts[i] = c
-        starts[i] = pos + 1
-        pos += 1 + c
-    if pos > size:
+    nxt = np.minimum(np.arange(1, size + 2, dtype=np.int64) + np.append(words, 0).astype(np.int64), size)
+    heads = np.array([pos], np.int64)
+    jump = nxt
+    while heads.size < n:
+        heads = np.concatenate([heads, jump[heads]])
+        jump = jump[jump]
+    heads = heads[:n]
+    if heads[-1] >= size:
         raise FastPathError("echo list past the end")
-    return counts, starts, pos
+    counts = words[heads].astype(np.int64)
+    end = int(heads[-1] + 1 + counts[-1])
+    if end > size:
+        raise FastPathError("echo list past the end")
+    return counts, heads + 1, end
 
 
 def _pick(values: np.ndarray, counts: np.ndarray, starts: np.ndarray, idx: np.ndarray) -> np.ndarray:
