@@ -8,6 +8,7 @@ is missing.
 from __future__ import annotations
 
 import io
+import os
 import re
 import zipfile
 from pathlib import Path
@@ -34,7 +35,7 @@ pytestmark = [
 
 @pytest.fixture(scope="module")
 def forest_log(sample_logs: Path) -> Path:
-    log = sample_logs / "forest_loop.mcap"
+    log = Path(os.environ.get("MAPREVIEW_FOREST_LOG", sample_logs / "forest_loop.mcap"))
     if not log.exists():
         pytest.skip(f"sample log {log} is missing (make it with `mapreview simulate --out {log}`)")
     return log
@@ -55,9 +56,11 @@ def _app(log: Path, out: Path):
     return ReviewApp([log], Config().with_overrides("web", port=0), out_dir=out).start()
 
 
-def _open(browser, app):
-    page = browser.new_page(viewport={"width": 1400, "height": 900}, accept_downloads=True)
-    page.set_default_timeout(30_000)
+def _open(browser, app, *, small: bool = False):
+    # The second reviewer gets a small window: software WebGL renders every frame on the CPU.
+    size = {"width": 800, "height": 600} if small else {"width": 1280, "height": 800}
+    page = browser.new_page(viewport=size, accept_downloads=True)
+    page.set_default_timeout(120_000)
     page.goto(app.url)
     return page
 
@@ -73,10 +76,10 @@ def test_review_in_the_browser(forest_log, browser, tmp_path):
     try:
         page = _open(browser, app)
         assert app.wait_ready(300), app.error
-        page.get_by_text("Reviewing").first.wait_for(timeout=60_000)
+        page.get_by_text("Reviewing").first.wait_for(timeout=180_000)
         assert len(app.session.loops) > 0, "the sample log should have loop closures to review"
-        other = _open(browser, app)  # a second reviewer on the same server
-        other.get_by_text("Reviewing").first.wait_for(timeout=60_000)
+        other = _open(browser, app, small=True)  # a second reviewer on the same server
+        other.get_by_text("Reviewing").first.wait_for(timeout=180_000)
 
         # Walk the suspicion list until a closure the solver keeps is selected.
         for _ in range(len(app.session.loops)):
@@ -91,11 +94,12 @@ def test_review_in_the_browser(forest_log, browser, tmp_path):
 
         page.get_by_role("button", name="Reject").click()
         page.get_by_text(re.compile(rf"Saved: loop #{loop_id} → rejected")).first.wait_for()
-        page.get_by_text("Re-optimized in").first.wait_for(timeout=60_000)
+        page.get_by_text("Re-optimized in").first.wait_for(timeout=180_000)
         assert app.session.wait_idle(60)
         assert app.session.decision(loop_id) is Decision.REJECTED
         assert _status(app, loop_id) == LoopStatus.REJECTED.value
         moved = float(np.max(np.hypot(*(app.session.solution.poses[:, :2] - before[:, :2]).T)))
+        print(f"rejecting loop #{loop_id} moved the trajectory by up to {moved:.4f} m")
         assert moved > 1e-3
         shown = re.search(r"moved by up to ([0-9.]+) m", page.inner_text("body"))
         assert shown and float(shown.group(1)) > 0
@@ -116,7 +120,7 @@ def test_review_in_the_browser(forest_log, browser, tmp_path):
         assert app.wait_ready(300), app.error
         assert app.session.decision(loop_id) is Decision.REJECTED
         assert np.abs(app.session.solution.poses - reviewed).max() < 0.05
-        page.get_by_text(re.compile(rf"loop #{loop_id}: rejected")).first.wait_for(timeout=60_000)
+        page.get_by_text(re.compile(rf"loop #{loop_id}: rejected")).first.wait_for(timeout=180_000)
 
         # Export of the reviewed state, downloaded through the page and read back.
         page.get_by_role("tab", name="Export").click()

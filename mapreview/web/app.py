@@ -75,6 +75,7 @@ class ReviewApp:
         self._suspicion_order: list[int] = []
         self._syncing = False
         self._last_saved = ""
+        self._clouds: dict = {}  # full-resolution MapClouds: frontend, window, reviewed
         self.last_export: Path | None = None
 
     # ---------------------------------------------------------------------------- lifecycle
@@ -309,13 +310,18 @@ class ReviewApp:
                 poses = r.solutions[name].poses
                 sc.trajectory(name, poses)
                 cloud = project_scans(r.flight, fe, poses, trajectory=name, config=self.config.maps)
+                self._clouds[name] = cloud
                 sc.points(name, cloud.xyz_m, cloud.keyframe)
             if self._truth is not None:
                 sc.trajectory("truth", self._truth)
         n = len(fe)
         g = self._gui
         g["time"].max = max(n - 1, 1)
-        g["tree"].options = [f"tree {k}" for k in range(r.graph.landmark_xy.shape[0])] or ["(none)"]
+        self._syncing = True  # setting options resets the value, which fires on_update
+        try:
+            g["tree"].options = [f"tree {k}" for k in range(r.graph.landmark_xy.shape[0])] or ["(none)"]
+        finally:
+            self._syncing = False
         g["validation"].content = plots.validation_table(r.flight.report) + "\n\n" + self._report_md()
         self._suspicion_order = [s.loop_id for s in self.session.suspicion()]
         self._draw_solution()
@@ -338,6 +344,7 @@ class ReviewApp:
             return
         sol = session.solution
         cloud = project_scans(r.flight, r.frontend, sol.poses, trajectory="global", config=self.config.maps)
+        self._clouds["reviewed"] = cloud
         inv = tree_inventory(r.graph, sol)
         pairs = np.array([[lp.i, lp.j] for lp in session.loops], int).reshape(-1, 2)
         status = [str(getattr(s, "value", s)) for s in sol.loop_status]
@@ -522,20 +529,21 @@ class ReviewApp:
             prev, sol = self.session.previous_solution, self.session.solution
             moved = float(np.max(np.hypot(*(sol.poses[:, :2] - prev.poses[:, :2]).T))) if prev is not None and prev.poses.shape == sol.poses.shape and len(sol.poses) else 0.0
             self._draw_solution()
-            self._gui["saved"].content = f"{self._last_saved}\n\nRe-optimized in {self.session.last_solve_s:.2f} s; the reviewed trajectory moved by up to {moved:.2f} m."
+            self._gui["saved"].content = f"{self._last_saved}\n\nRe-optimized in {self.session.last_solve_s:.2f} s; the reviewed trajectory moved by up to {moved:.3f} m."
         elif kind == "decision":
             self._gui["saved"].content = f"{self._last_saved}\n\nRe-optimizing…"
         self._update_review_panel()
 
     # ---------------------------------------------------------------------------- trees, time
     def _on_tree_dropdown(self, ev) -> None:
+        if self._syncing:
+            return
         value = str(ev.target.value)
         if value.startswith("tree "):
             self.select_tree(int(value.split()[1]))
 
     def select_tree(self, lm: int) -> None:
         """Show one tree's contour: its scan points on the initial and the reviewed trajectory."""
-        from mapreview.maps.project import project_scans
         from mapreview.maps.trees import fit_circle
 
         r, s = self.result, self.session
@@ -547,8 +555,8 @@ class ReviewApp:
         radius = float(r.graph.landmark_radius_m[lm])
         window = radius + 1.0
         clouds = {}
-        for name, poses in (("frontend", r.solutions["frontend"].poses), ("reviewed", sol.poses)):
-            cloud = project_scans(r.flight, r.frontend, poses, trajectory=name)
+        for name in ("frontend", "reviewed"):
+            cloud = self._clouds[name]
             kfs = np.unique(np.asarray(r.graph.obs_pose)[np.asarray(r.graph.obs_landmark) == lm])
             xy = cloud.xyz_m[:, :2].astype(float)
             near = np.isin(cloud.keyframe, kfs) & (np.hypot(*(xy - centre).T) < window)

@@ -57,12 +57,15 @@ def trajectory_differences(
     from plotly.subplots import make_subplots
 
     fig = make_subplots(rows=3, cols=1, shared_xaxes=True, vertical_spacing=0.05)
+    # SVG traces (no WebGL context per plot); a few hundred samples show the shape.
+    step = max(1, len(t_s) // 600)
+    t_s, reference = np.asarray(t_s)[::step], np.asarray(reference)[::step]
     for name, poses in trajectories.items():
-        d = np.asarray(poses, float) - reference
+        d = np.asarray(poses, float)[::step] - reference
         d[:, 2] = np.degrees(wrap_angle(d[:, 2]))
         for row in range(3):
             fig.add_trace(
-                go.Scattergl(x=t_s, y=d[:, row], mode="lines", name=name, legendgroup=name, showlegend=row == 0,
+                go.Scatter(x=t_s, y=d[:, row], mode="lines", name=name, legendgroup=name, showlegend=row == 0,
                              line={"color": css(TRAJ_COLOURS.get(name, (90, 90, 90))), "width": 1.5}),
                 row=row + 1, col=1,
             )
@@ -84,7 +87,9 @@ def loop_residuals(loop_ids: np.ndarray, residual: np.ndarray, weight: np.ndarra
 
 
 def odometry_residuals(t_s: np.ndarray, residual: np.ndarray) -> go.Figure:
-    fig = go.Figure(go.Scattergl(x=t_s, y=residual, mode="lines", line={"color": css(TRAJ_COLOURS["global"]), "width": 1}))
+    step = max(1, len(t_s) // 600)
+    t_s, residual = np.asarray(t_s)[::step], np.asarray(residual)[::step]
+    fig = go.Figure(go.Scatter(x=t_s, y=residual, mode="lines", line={"color": css(TRAJ_COLOURS["global"]), "width": 1}))
     fig.update_layout(xaxis={"title": "time (s)"}, yaxis={"title": "whitened residual"})
     return _layout(fig, "odometry edges: residual")
 
@@ -103,14 +108,14 @@ def loop_evidence(
     from plotly.subplots import make_subplots
 
     fig = make_subplots(rows=1, cols=2, subplot_titles=("before: odometry", "after: loop alignment"), horizontal_spacing=0.06)
-    si = scan_i[np.isfinite(scan_i).all(1)]
-    sj = scan_j[np.isfinite(scan_j).all(1)]
+    si = scan_i[np.isfinite(scan_i).all(1)][::2]
+    sj = scan_j[np.isfinite(scan_j).all(1)][::2]
     matches = np.asarray(loop.matches, int).reshape(-1, 2)
     for col, pose in ((1, np.asarray(odom_rel, float)), (2, np.asarray(loop.rel_pose, float))):
         pj = transform_points(pose, sj)
-        fig.add_trace(go.Scattergl(x=si[:, 0], y=si[:, 1], mode="markers", marker={"size": 2, "color": "rgb(30,90,230)"},
+        fig.add_trace(go.Scatter(x=si[:, 0], y=si[:, 1], mode="markers", marker={"size": 2, "color": "rgb(30,90,230)"},
                                    name=f"scan i (kf {loop.i})", showlegend=col == 1), row=1, col=col)
-        fig.add_trace(go.Scattergl(x=pj[:, 0], y=pj[:, 1], mode="markers", marker={"size": 2, "color": "rgb(220,30,30)"},
+        fig.add_trace(go.Scatter(x=pj[:, 0], y=pj[:, 1], mode="markers", marker={"size": 2, "color": "rgb(220,30,30)"},
                                    name=f"scan j (kf {loop.j})", showlegend=col == 1), row=1, col=col)
         if matches.size and len(features_i) and len(features_j):
             ok = (matches[:, 0] < len(features_i)) & (matches[:, 1] < len(features_j))
@@ -138,7 +143,7 @@ def tree_contour(
     fig = go.Figure()
     symbols = {"frontend": "triangle-up", "window": "square", "reviewed": "circle", "global": "circle"}
     for name, xy in clouds.items():
-        fig.add_trace(go.Scattergl(x=xy[:, 0], y=xy[:, 1], mode="markers", name=f"on {name}",
+        fig.add_trace(go.Scatter(x=xy[:, 0], y=xy[:, 1], mode="markers", name=f"on {name}",
                                    marker={"size": 4, "color": css(TRAJ_COLOURS.get(name, (90, 90, 90))), "symbol": symbols.get(name, "circle")}))
     a = np.linspace(0, 2 * np.pi, 73)
     fig.add_trace(go.Scatter(x=centre_xy[0] + radius_m * np.cos(a), y=centre_xy[1] + radius_m * np.sin(a), mode="lines",

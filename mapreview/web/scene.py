@@ -19,7 +19,7 @@ from mapreview.web.plots import STATUS_COLOURS, TRAJ_COLOURS
 log = logging.getLogger(__name__)
 
 #: at most this many points per projected-scan layer go to the browser
-MAX_LAYER_POINTS = 200_000
+MAX_LAYER_POINTS = 50_000
 TRAJECTORY_LABELS = {"frontend": "front-end (green)", "window": "windowed (blue)", "global": "global / reviewed (red)", "truth": "ground truth (black)"}
 
 
@@ -63,12 +63,13 @@ class MapScene:
         self.visible[key] = visible
         if key == "trees":
             for h in self._tree_handles:
-                h.visible = visible
+                if h is not None:
+                    h.visible = visible
         elif key in self._handles:
             self._handles[key].visible = visible
 
     def clear(self) -> None:
-        for h in list(self._handles.values()) + self._tree_handles:
+        for h in list(self._handles.values()) + [h for h in self._tree_handles if h is not None]:
             try:
                 h.remove()
             except Exception:  # already gone with its parent
@@ -126,17 +127,27 @@ class MapScene:
 
     # ---------------------------------------------------------------------------- trees
     def trees(self, xy_m: np.ndarray, radius_m: np.ndarray, on_click: Callable[[int], None] | None = None) -> None:
-        """One cylinder per tree landmark at its fitted radius (clickable)."""
-        for h in self._tree_handles:
-            h.remove()
-        self._tree_handles = []
+        """One cylinder per tree landmark at its fitted radius (clickable). When the landmark
+        set is unchanged (a re-optimization), the cylinders are moved, not re-created."""
         z0 = float(np.nanmedian(self.z_m)) if self.z_m.size else 0.0
+        ok = np.isfinite(xy_m).all(1) & np.isfinite(radius_m)
+        if len(self._tree_handles) == len(xy_m) and getattr(self, "_tree_radius", None) is not None and np.allclose(self._tree_radius, radius_m, equal_nan=True):
+            for k, h in enumerate(self._tree_handles):
+                if h is not None and ok[k]:
+                    h.position = (float(xy_m[k, 0]), float(xy_m[k, 1]), max(1.0, z0))
+            return
+        for h in self._tree_handles:
+            if h is not None:
+                h.remove()
+        self._tree_handles = []
+        self._tree_radius = np.asarray(radius_m, float).copy()
         for k, (c, r) in enumerate(zip(xy_m, radius_m, strict=False)):
-            if not (np.all(np.isfinite(c)) and np.isfinite(r)):
+            if not ok[k]:
+                self._tree_handles.append(None)
                 continue
             h = self.server.scene.add_cylinder(
                 f"/map/trees/{k}", radius=float(max(r, 0.03)), height=max(2.0, 2.0 * z0), color=(120, 80, 40),
-                radial_segments=20, opacity=0.55, position=(float(c[0]), float(c[1]), max(1.0, z0)),
+                radial_segments=12, position=(float(c[0]), float(c[1]), max(1.0, z0)),
                 # viser's cylinder axis is its local y; turn it upright (+90° about x)
                 wxyz=(np.sqrt(0.5), np.sqrt(0.5), 0.0, 0.0), visible=self.visible.get("trees", True))
             if on_click is not None:
