@@ -30,7 +30,7 @@ FIGURES = [
     "contour_spread_m",
     "contour_spread_p90_m",
     "duplicate_stems",
-    "cross_scan_nn_m",
+    "revisit_nn_m",
     "point_entropy_bits",
     "hit_cells",
 ]

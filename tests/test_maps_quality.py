@@ -19,7 +19,7 @@ from mapreview.maps import (
 )
 
 CFG = MapsConfig()
-FIGURES = ["contour_spread_m", "duplicate_stems", "cross_scan_nn_m", "point_entropy_bits", "hit_cells"]
+FIGURES = ["contour_spread_m", "duplicate_stems", "revisit_nn_m", "point_entropy_bits", "hit_cells"]
 
 
 @pytest.fixture(scope="module")
@@ -91,7 +91,7 @@ def test_every_quality_figure_gets_worse_when_the_trajectory_drifts(world: World
 def test_figures_grow_with_the_drift(world: World) -> None:
     small, _ = assess(world, corrupt(world.truth_poses, seed=7, trans_m=0.01, yaw_rad=0.001), "small")
     large, _ = assess(world, corrupt(world.truth_poses, seed=7, trans_m=0.05, yaw_rad=0.006), "large")
-    for key in ["contour_spread_m", "cross_scan_nn_m", "point_entropy_bits", "hit_cells"]:
+    for key in ["contour_spread_m", "revisit_nn_m", "point_entropy_bits", "hit_cells"]:
         assert large[key] > small[key], key
 
 

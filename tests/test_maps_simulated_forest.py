@@ -27,9 +27,11 @@ def layers(tmp_path_factory) -> dict:
 
 def test_global_map_beats_the_frontend_map(layers: dict) -> None:
     front, glob = layers["frontend"].quality, layers["global"].quality
-    for key in ("contour_spread_m", "duplicate_stems", "point_entropy_bits"):
+    for key in ("contour_spread_m", "revisit_nn_m", "point_entropy_bits"):
         assert glob[key] < front[key], key
-    for key in ("cross_scan_nn_m", "hit_cells"):  # small margins on a well-tracked flight
+    # a well-tracked flight has few ghost stems to remove (the rest are branch clusters that
+    # touch their stem) and a small margin in grid cells
+    for key in ("duplicate_stems", "hit_cells"):
         assert glob[key] <= front[key], key
     assert glob["trees_measured"] >= 0.9 * glob["trees"]
 

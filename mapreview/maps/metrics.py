@@ -9,8 +9,8 @@ reviewed maps of one flight can be compared side by side (lower is better for al
 * ``duplicate_stems`` — pairs of trees closer than the sum of their radii plus a gap, but not
   the same circle: two real trunks cannot overlap, so this is one stem mapped twice at
   different places (a missing or wrong loop closure);
-* ``cross_scan_nn_m`` — mean distance from a point to the nearest point of another keyframe:
-  surfaces seen from several keyframes coincide in a sharp map;
+* ``revisit_nn_m`` — mean distance from a point to the nearest point of a scan taken at least
+  10 s apart: surfaces seen again on a later pass coincide in a consistent map;
 * ``point_entropy_bits`` — entropy of the points' histogram on the occupancy-grid cells: a sharp
   map puts the same points in fewer cells;
 * ``hit_cells`` (with a grid) — number of occupancy-grid cells any scan hit: the same surfaces
@@ -33,7 +33,7 @@ from mapreview.types import Flight, FrontEnd, MapCloud, PoseGraph, Solution, Tre
 log = logging.getLogger(__name__)
 
 _NN_SAMPLES = 20_000
-_NN_K = 12
+_NN_K = 48
 
 
 def contour_spreads(cloud: MapCloud, inventory: TreeInventory, *, gate_m: float) -> np.ndarray:
@@ -73,9 +73,16 @@ def duplicate_pairs(inventory: TreeInventory, *, gap_m: float) -> tuple[np.ndarr
     return pairs[overlap & ~same], pairs[same]
 
 
-def cross_scan_nn(cloud: MapCloud, *, samples: int = _NN_SAMPLES, seed: int = 0) -> float:
+def revisit_nn(
+    cloud: MapCloud, *, min_gap_s: float = 10.0, samples: int = _NN_SAMPLES, seed: int = 0
+) -> float:
     """Mean distance (m, in the x-y plane) from a sample of points to the nearest point of a
-    different keyframe (points with none among their nearest neighbours are left out)."""
+    scan taken at least ``min_gap_s`` earlier or later (points with none among their
+    ``_NN_K`` nearest neighbours are left out).
+
+    Consecutive scans sit on nearly the same poses on any trajectory, so only returns of the
+    same surface seen again later (a revisit, a loop) tell a consistent map from a drifting one.
+    """
     if len(cloud) < 2:
         return float("nan")
     xy = cloud.xyz_m[:, :2].astype(np.float64)
@@ -83,7 +90,8 @@ def cross_scan_nn(cloud: MapCloud, *, samples: int = _NN_SAMPLES, seed: int = 0)
     q = rng.choice(len(cloud), size=min(samples, len(cloud)), replace=False)
     k = min(_NN_K, len(cloud))
     dist, nbr = cKDTree(xy).query(xy[q], k=k)
-    other = cloud.keyframe[nbr] != cloud.keyframe[q][:, None]
+    gap_ns = np.abs(cloud.stamp_ns[nbr] - cloud.stamp_ns[q][:, None])
+    other = gap_ns >= int(min_gap_s * 1e9)
     first = np.argmax(other, axis=1)
     has = other.any(axis=1)
     if not has.any():
@@ -126,7 +134,7 @@ def map_quality(
         "duplicate_stems": int(dup.shape[0]),
         "duplicate_pairs": dup.tolist()[:100],
         "coincident_landmarks": int(same.shape[0]),
-        "cross_scan_nn_m": cross_scan_nn(cloud),
+        "revisit_nn_m": revisit_nn(cloud),
         "point_entropy_bits": point_entropy(cloud, config.grid_resolution_m),
     }
     if grid is not None:

@@ -87,7 +87,7 @@ def render_top_view(
         count = np.bincount(px[ok, 1] * view.width + px[ok, 0], minlength=view.width * view.height)
         count = count.reshape(view.height, view.width).astype(float)
         top = max(float(np.percentile(count[count > 0], 99)), 2.0) if (count > 0).any() else 2.0
-        alpha = np.where(count > 0, 0.2 + 0.8 * np.clip(np.log1p(count) / np.log1p(top), 0, 1), 0.0)[..., None]
+        alpha = np.where(count > 0, 0.3 + 0.7 * np.clip(np.log1p(count) / np.log1p(top), 0, 1), 0.0)[..., None]
         dark = np.array([0.55 * c for c in colour])
         img[:] = (img * (1 - alpha) + dark * alpha).astype(np.uint8)
     if inventory is not None and len(inventory):
@@ -152,7 +152,7 @@ QUALITY_ROWS = [
     ("contour_spread_m", "contour spread (m)"),
     ("contour_spread_p90_m", "contour spread, 90th percentile (m)"),
     ("duplicate_stems", "duplicate stems"),
-    ("cross_scan_nn_m", "cross-scan nearest neighbour (m)"),
+    ("revisit_nn_m", "revisit nearest neighbour (m)"),
     ("point_entropy_bits", "point entropy (bits)"),
     ("hit_cells", "grid cells hit"),
 ]
