@@ -51,6 +51,7 @@ def info_dict(flight: Flight) -> dict:
     """The content of :func:`format_info` as a JSON-serialisable dict."""
     g = flight.scan.geometry
     streams = sorted(flight.streams, key=lambda s: (ROLE_ORDER.get(s.role, 9), s.topic))
+    per_stream = flight.report.stats.get("streams", {})
     out = {
         "paths": [str(p) for p in flight.paths],
         "size_bytes": flight.size_bytes,
@@ -59,6 +60,7 @@ def info_dict(flight: Flight) -> dict:
         "end_ns": flight.end_ns,
         "streams": [
             {"topic": s.topic, "type": s.msg_type, "count": s.count, "rate_hz": s.rate_hz,
+             "median_rate_hz": per_stream.get(s.topic, {}).get("rate_hz"),
              "first_ns": s.first_ns, "last_ns": s.last_ns, "role": s.role}
             for s in streams
         ],
@@ -113,12 +115,16 @@ def format_info(flight: Flight) -> str:
     lines.append(f"Scans:      {len(flight.scan)}")
     lines.append("")
     lines.append("Streams:")
-    rows = [("topic", "type", "count", "rate", "role")]
+    # rate: count over the stream's span; median: 1 / median period of the header stamps
+    rows = [("topic", "type", "count", "rate", "median", "role")]
     for s in d["streams"]:
-        rows.append((s["topic"], s["type"], str(s["count"]), f"{s['rate_hz']:.2f} Hz", s["role"] or "-"))
-    widths = [max(len(r[i]) for r in rows) for i in range(5)]
+        med = s["median_rate_hz"]
+        rows.append((s["topic"], s["type"], str(s["count"]), f"{s['rate_hz']:.2f} Hz",
+                     f"{med:.2f} Hz" if med else "-", s["role"] or "-"))
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     for r in rows:
-        lines.append("  " + "  ".join(c.ljust(w) if i != 2 else c.rjust(w) for i, (c, w) in enumerate(zip(r, widths, strict=True))).rstrip())
+        cells = (c.rjust(w) if i in (2, 3, 4) else c.ljust(w) for i, (c, w) in enumerate(zip(r, widths, strict=True)))
+        lines.append("  " + "  ".join(cells).rstrip())
     g = d["laser"]
     lines.append("")
     lines.append(f"Laser ({g['topic']}, frame {g['frame_id'] or '?'}):")
