@@ -131,6 +131,9 @@ class FrontendConfig:
     icp_max_distance_m: float = 0.3
     icp_voxel_m: float = 0.05
     icp_iterations: int = 30
+    icp_gate_chi2: float = 100.0  # with an IMU, ICP steps this far (Mahalanobis²) from the prediction are rejected
+    icp_gate_max_scans: int = 20  # ... for at most this many scans in a row
+    icp_effective_points: int = 20  # ICP covariance as if the scan held this many independent points
     # ICP registers against a reference scan until the motion since it exceeds these
     # (0 = always the previous scan, plain scan-to-scan odometry)
     icp_keyframe_m: float = 1.0

@@ -70,10 +70,14 @@ def register(
     sigma_m: float,
     point_to_line: bool = True,
     min_points: int = 20,
+    effective_points: int = 0,
 ) -> MatchResult:
     """Pose ``(3,)`` of the source scan's frame in the target's (``x_target = R x_source + t``)
     by ICP from ``prior``; ``cov`` from Open3D's information matrix of the final
-    correspondences (rows/cols of x, y, yaw), scaled by ``sigma_m²`` and the fit's RMSE."""
+    correspondences (rows/cols of x, y, yaw), scaled by ``sigma_m²`` and the fit's RMSE, and
+    by ``correspondences / effective_points`` when positive: neighbouring points' errors are
+    correlated (surface texture, beam footprint), so a scan is worth fewer independent points
+    than it holds."""
     import open3d as o3d
 
     reg = o3d.pipelines.registration
@@ -97,6 +101,8 @@ def register(
     info = info6[np.ix_(sel, sel)]
     scale = max(sigma_m, float(res.inlier_rmse)) ** 2
     cov = np.linalg.pinv(info) * scale
+    if effective_points > 0:
+        cov = cov * max(1.0, len(corr) / effective_points)
     return MatchResult(pose, 0.5 * (cov + cov.T), corr.astype(int), int(len(corr)), float(res.inlier_rmse), True)
 
 

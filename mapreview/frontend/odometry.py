@@ -233,6 +233,8 @@ def run_frontend(flight: Flight, config: FrontendConfig | None = None) -> FrontE
     state_x = [kf.x[None, :6].copy()]
     clouds: dict[int, icp.ScanCloud] = {}
     icp_ref: int | None = None
+    gated = 0
+    icp_rejected = 0
     last_rel = np.zeros(3)
     imu_i = 0 if imu is None else int(np.searchsorted(imu.stamp_ns, stamps[0], side="right"))
 
@@ -292,7 +294,13 @@ def run_frontend(flight: Flight, config: FrontendConfig | None = None) -> FrontE
             )
         timings["matching_s"] += time.perf_counter() - tm0
         matches = np.zeros((0, 2), int)
-        if res is not None and res.ok and res.rmse_m <= cfg.max_match_rmse_m:
+        # trust a feature match that fits well, or fits fairly with many trees (a large
+        # mutually consistent set is hard to get by chance)
+        good = res is not None and res.ok and (
+            res.rmse_m <= cfg.max_match_rmse_m
+            or (res.inliers >= 2 * cfg.min_trees_for_features and res.rmse_m <= 2.5 * cfg.max_match_rmse_m)
+        )
+        if good:
             poses[k] = res.rel_pose
             J = np.eye(3)
             J[:2, :2] = R_prev.T
@@ -313,17 +321,38 @@ def run_frontend(flight: Flight, config: FrontendConfig | None = None) -> FrontE
                     res = icp.register(
                         clouds[ref], clouds[k], prior=_relative(poses[ref], pred),
                         max_distance_m=cfg.icp_max_distance_m, iterations=cfg.icp_iterations, sigma_m=cfg.range_sigma_m,
+                        effective_points=cfg.icp_effective_points,
                     )
                     if res.ok:
                         break
                 timings["icp_s"] += time.perf_counter() - ti0
                 if res.ok:
-                    poses[k] = _compose(poses[ref], res.rel_pose)
+                    step = _relative(prev, _compose(poses[ref], res.rel_pose))
+                    if imu_here:
+                        # how far ICP lands from the inertial prediction, in its uncertainty
+                        s_yaw2 = cfg.imu_yaw_sigma_rad**2 if use_heading else 0.05**2
+                        p_cov = np.zeros((3, 3))
+                        p_cov[:2, :2] = R_prev.T @ kf.P[3:5, 3:5] @ R_prev * dt * dt + 1e-4 * np.eye(2)
+                        p_cov[2, 2] = max(s_yaw2, 1e-8)
+                        d = step - prior_rel
+                        d[2] = (d[2] + math.pi) % (2 * math.pi) - math.pi
+                        d2 = float(d @ np.linalg.solve(res.cov + p_cov, d))
+                    else:
+                        d2 = 0.0
+                if res.ok and cfg.icp_gate_chi2 > 0 and d2 > cfg.icp_gate_chi2 and icp_rejected < cfg.icp_gate_max_scans:
+                    # ICP contradicts the inertial prediction (a local minimum among sparse
+                    # stems, ground strikes): the prediction bridges, for a bounded time
+                    res = None
+                    icp_rejected += 1
+                    icp_ref = None
+                elif res.ok:
+                    icp_rejected = 0
+                    poses[k] = _compose(prev, step)
                     rel_cov[k] = res.cov
                     matcher[k] = Matcher.ICP.value
                     moved = np.hypot(*res.rel_pose[:2]) > cfg.icp_keyframe_m or abs(res.rel_pose[2]) > np.radians(cfg.icp_keyframe_deg)
                     icp_ref = k if moved or res.inliers < 0.5 * len(clouds[k]) else ref
-                else:
+                elif not res.ok:
                     res = None
                     icp_ref = None
                 for i in [i for i in clouds if i not in (icp_ref, k)]:
@@ -347,6 +376,17 @@ def run_frontend(flight: Flight, config: FrontendConfig | None = None) -> FrontE
             # acceleration moves it to the end of the interval, where the filter stands
             v_xy = R @ rel[k, :2] / dt + 0.5 * a_mean_xy * dt
             cov_v = R @ rel_cov[k, :2, :2] @ R.T / dt**2 + cfg.min_velocity_sigma_mps**2 * np.eye(2)
+            # innovation gate (with an IMU the prediction is informed): a registration that
+            # disagrees grossly with the inertial prediction is kept out of the filter, for a
+            # few scans at most so that a diverged filter is still pulled back
+            innov = v_xy - kf.velocity[:2]
+            S = kf.P[3:5, 3:5] + cov_v
+            d2 = float(innov @ np.linalg.solve(S, innov))
+            if imu_here and cfg.velocity_gate_chi2 > 0 and d2 > cfg.velocity_gate_chi2 and gated < 3:
+                v_xy = cov_v = None
+                gated += 1
+            else:
+                gated = 0
         zk = None if heights is None or not np.isfinite(heights[k]) else float(heights[k])
         kf.update_eq12(zk, v_xy, cov_v, cfg.height_sigma_m)
         if zk is None and imu is not None:
