@@ -243,3 +243,17 @@ def test_g2o_is_delegated_to_the_backend(world: World, solutions, tmp_path: Path
     text = files[0].read_text()
     assert files[0].name == "graph.g2o"
     assert text.count("VERTEX_SE2") == len(world.graph.stamp_ns)
+
+
+def test_a_flight_without_returns_exports_what_exists(world: World, solutions, tmp_path: Path) -> None:
+    from dataclasses import replace
+
+    fe, sols = solutions
+    empty_scan = replace(world.flight.scan, ranges_m=np.full_like(world.flight.scan.ranges_m, np.inf))
+    flight = replace(world.flight, scan=empty_scan)
+    files = export_maps(tmp_path, flight=flight, frontend=fe, graph=world.graph, solutions=sols, formats=["pgm", "trees-csv", "html"])
+    assert {p.name for p in files} == {"map.pgm", "map.yaml", "trees.csv", "report.html"}
+    img = cv2.imread(str(tmp_path / "map.pgm"), cv2.IMREAD_UNCHANGED)
+    assert not (img == OCCUPIED).any() and (img == FREE).any()  # no return: free space only
+    with pytest.raises(ExportError, match="no points"):
+        export_maps(tmp_path, flight=flight, frontend=fe, graph=world.graph, solutions=sols, formats=["las"])
