@@ -464,3 +464,18 @@ def test_beam_count_change_is_resampled_and_reported(tmp_path: Path) -> None:
     assert issue and issue[0].count == 1
     # nearest-beam resampling of the doubled scan gives back the original beams
     np.testing.assert_array_equal(f.scan.ranges_m[3], exp["ranges"][3])
+
+
+def test_log_time_timeline_and_multi_file_errors(tmp_path: Path) -> None:
+    rows, exp = make_messages(seed=14, n_scans=5)
+    path = write_log(tmp_path / "h.bag", "bag", rows)
+    f = open_flight(path, LogsConfig(use_header_stamps=False))
+    # the synthetic scans are logged 2 ms after their header stamp
+    np.testing.assert_array_equal(f.scan.stamp_ns, exp["scan_stamps"] + 2_000_000)
+    other = write_log(tmp_path / "imu_only.mcap", "mcap", [r for r in rows if r[0] == TOPICS["imu"]])
+    with pytest.raises(LogError) as err:
+        open_flight([other, other.with_name("missing.bag")])
+    assert "missing.bag" in str(err.value)
+    with pytest.raises(LogError) as err:
+        open_flight([other, other])
+    assert str(other) in str(err.value) and "no laser stream" in str(err.value)

@@ -142,8 +142,7 @@ def open_flight(
             sources.append(open_source(p))
         topics = _inventory(sources)
         if not any(t.count != 0 or t.count_unknown for t in topics.values()):
-            raise LogError(plist[0] if len(plist) == 1 else None,
-                           "the log holds no messages", "record the flight again or pick another file")
+            raise _flight_error(plist, "the log holds no messages", "record the flight again or pick another file")
         plan = _plan(topics, cfg, plist)
         accs = _read(sources, topics, plan, cfg, progress)
     finally:
@@ -180,8 +179,11 @@ def _choices(cands: list[_Topic]) -> str:
     return ", ".join(f"{t.name} ({t.msgtype.split('/')[-1]}, {t.count} msgs)" for t in cands)
 
 
-def _where(paths: list[Path]) -> Path | None:
-    return paths[0] if len(paths) == 1 else None
+def _flight_error(paths: list[Path], problem: str, remedy: str) -> LogError:
+    """A LogError about the whole flight: names its file, or all of its files."""
+    if len(paths) == 1:
+        return LogError(paths[0], problem, remedy)
+    return LogError(None, f"{', '.join(str(p) for p in paths)}: {problem}", remedy)
 
 
 def _plan(topics: dict[str, _Topic], cfg: LogsConfig, paths: list[Path]) -> dict[str, str]:
@@ -202,10 +204,10 @@ def _plan(topics: dict[str, _Topic], cfg: LogsConfig, paths: list[Path]) -> dict
         flag, key = OPTION[role]
         if t is None:
             listed = _choices(cands(role)) or "none"
-            raise LogError(_where(paths), f"the {role} topic {name!r} given by {flag} / {key} is not in the log",
+            raise _flight_error(paths, f"the {role} topic {name!r} given by {flag} / {key} is not in the log",
                            f"pick one of: {listed}")
         if t.msgtype not in allowed:
-            raise LogError(_where(paths), f"topic {name!r} is a {t.msgtype}, not a {role} type ({', '.join(allowed)})",
+            raise _flight_error(paths, f"topic {name!r} is a {t.msgtype}, not a {role} type ({', '.join(allowed)})",
                            f"pick another topic with {flag} / {key}")
         return t
 
@@ -217,14 +219,14 @@ def _plan(topics: dict[str, _Topic], cfg: LogsConfig, paths: list[Path]) -> dict
         c = cands(role)
         if len(c) > 1:
             flag, key = OPTION[role]
-            raise LogError(_where(paths), f"several {role} topics: {_choices(c)}",
+            raise _flight_error(paths, f"several {role} topics: {_choices(c)}",
                            f"choose one with {flag} TOPIC (or `{key}` in the config file)")
         return c[0] if c else None
 
     scan = single("scan", cfg.scan_topic)
     if scan is None:
         listed = ", ".join(f"{t.name} ({t.msgtype})" for t in topics.values()) or "no topics"
-        raise LogError(_where(paths), f"no laser stream (LaserScan or MultiEchoLaserScan) in the log; it holds {listed}",
+        raise _flight_error(paths, f"no laser stream (LaserScan or MultiEchoLaserScan) in the log; it holds {listed}",
                        "record the laser, or give the file that holds it together with this one")
     plan[scan.name] = "scan"
     for role in ("imu", "height"):
@@ -243,7 +245,7 @@ def _plan(topics: dict[str, _Topic], cfg: LogsConfig, paths: list[Path]) -> dict
             best = max(score(t) for t in c)
             top = [t for t in c if score(t) == best]
             if best == 0 or len(top) > 1:
-                raise LogError(_where(paths), f"several ground-truth pose topics: {_choices(c)}",
+                raise _flight_error(paths, f"several ground-truth pose topics: {_choices(c)}",
                                "choose one with --truth-topic TOPIC (or `logs.truth_topic` in the config file)")
             truth = top[0]
         elif c:
@@ -577,7 +579,7 @@ def _build(paths: list[Path], sources: list[Source], topics: dict[str, _Topic], 
     try:
         scan = _build_scan(scan_name, topics[scan_name].msgtype, accs[scan_name], issues)
     except LogError as exc:
-        raise LogError(_where(paths), exc.problem, exc.remedy) from None
+        raise _flight_error(paths, exc.problem, exc.remedy) from None
     imu = _build_imu(by_role["imu"], accs[by_role["imu"]]) if "imu" in by_role else None
     hname = by_role.get("height") or by_role.get("height_pose")
     height = _build_height(hname, topics[hname].msgtype, accs[hname], cfg) if hname else None
