@@ -434,6 +434,7 @@ def test_truth_from_tf_and_other_pose_types(tmp_path: Path, kind: str) -> None:
             other = {"header": _hdr(t, "base_link"), "child_frame_id": "rotor",
                      "transform": {"translation": {"x": 9.0}, "rotation": {"w": 1.0}}}
             rows.append(("/tf", "tf2_msgs/msg/TFMessage", {"transforms": [other, tr]}, t))
+            rows.append(("/tf", "tf2_msgs/msg/TFMessage", {"transforms": [other]}, t + 1000))
         elif kind == "transform":
             rows.append(("/vicon/drone", "geometry_msgs/msg/TransformStamped", tr, t))
         else:
@@ -446,6 +447,8 @@ def test_truth_from_tf_and_other_pose_types(tmp_path: Path, kind: str) -> None:
     assert f.truth is not None and len(f.truth) == 20 and f.truth.frame_id == "map"
     np.testing.assert_allclose(f.truth.position_m[:, 0], 0.2 * np.arange(20))
     np.testing.assert_allclose(f.truth.poses2d[:, 2], 0.0)
+    counts = {s.topic: s.count for s in f.streams}
+    assert counts.get("/tf", 40) == 40  # every /tf message is listed, not only the body samples
 
 
 def test_beam_count_change_is_resampled_and_reported(tmp_path: Path) -> None:

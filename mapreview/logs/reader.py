@@ -109,6 +109,8 @@ class _Acc:
     fast_fail: int = 0
     frame_id: str = ""
     last: Any = None
+    sample_log_ns: list[int] = field(default_factory=list)  # truth from /tf: log time per sample
+    sample_file_idx: list[int] = field(default_factory=list)
 
 
 def _as_paths(paths: str | Path | Sequence[str | Path]) -> list[Path]:
@@ -389,7 +391,6 @@ def _handle(acc: _Acc, src: Source, ch: Channel, log_ns: int, raw: bytes, cfg: L
         acc.frame_id = acc.frame_id or h.frame_id
     elif role == "truth_tf":
         o = src.deserialize(raw, ch)
-        found = False
         for tr in o.transforms:
             if tr.child_frame_id.lstrip("/") in _body_names(cfg):
                 h = decode.header_of(tr)
@@ -397,11 +398,10 @@ def _handle(acc: _Acc, src: Source, ch: Channel, log_ns: int, raw: bytes, cfg: L
                 acc.stamp_ns.append(_stamp(h, log_ns, cfg))
                 acc.items.append((*pos, *q))
                 acc.frame_id = acc.frame_id or h.frame_id
-                found = True
+                # /tf also carries other frames: keep the log time of the body samples apart
+                acc.sample_log_ns.append(log_ns)
+                acc.sample_file_idx.append(acc.file_idx[-1])
                 break
-        if not found:  # a /tf message about other frames: not a sample of this stream
-            acc.log_ns.pop()
-            acc.file_idx.pop()
     elif role == "tf_static":
         o = src.deserialize(raw, ch)
         acc.items.extend(
@@ -463,8 +463,8 @@ def _record(name: str, ty: str, acc: _Acc) -> StreamRecord:
         msg_type=ty,
         role=acc.role,
         stamp_ns=np.asarray(acc.stamp_ns, np.int64),
-        log_ns=np.asarray(acc.log_ns, np.int64),
-        file_idx=np.asarray(acc.file_idx, np.int64),
+        log_ns=np.asarray(acc.sample_log_ns if acc.role == "truth_tf" else acc.log_ns, np.int64),
+        file_idx=np.asarray(acc.sample_file_idx if acc.role == "truth_tf" else acc.file_idx, np.int64),
         skipped=acc.skipped,
     )
 
