@@ -19,7 +19,7 @@ Topics (REP-103; header stamps equal log times):
 | ``/ground_truth/odom`` | nav_msgs/Odometry ``map`` → ``base_link`` | ``truth_rate_hz`` |
 | ``/ground_truth/trees`` | visualization_msgs/MarkerArray, one CYLINDER per tree | once |
 | ``/reference/path`` | nav_msgs/Path, the reference trajectory (5 Hz poses) | once |
-| ``/tf_static`` | tf2_msgs/TFMessage: base_link → laser, imu_link, range_link | once |
+| ``/tf_static`` | tf2_msgs/TFMessage: base_link → laser, imu_link, range_link or pressure_link | once |
 """
 
 from __future__ import annotations
@@ -382,6 +382,8 @@ def _record(
         tfs = [tf("laser", tuple(offset)), tf("imu_link", (0.0, 0.0, 0.0))]
         if cfg.height_sensor == "range":
             tfs.append(tf("range_link", (0.0, 0.0, RANGE_LINK_Z_M), _QUAT_DOWN))
+        else:
+            tfs.append(tf("pressure_link", (0.0, 0.0, 0.0)))
         events.append((t0, 0, "/tf_static", "tf2_msgs/msg/TFMessage", m("tf2_msgs/msg/TFMessage", transforms=tfs)))
 
         stem_h = 3.0 if world.scenario == "indoor" else 10.0
