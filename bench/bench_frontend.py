@@ -18,7 +18,8 @@ position RMSE; RPE = mean translation error over 10 m of path as % of 10 m; fina
 the distance travelled. Throughput: log duration / processing time of ``run_frontend`` (wall
 clock, best of ``--repeat``; CPU time of the process beside it).
 
-Run: ``.venv/bin/python bench/bench_frontend.py [--seeds 0 1] [--duration 120] [--repeat 3]``.
+Run: ``.venv/bin/python bench/bench_frontend.py [--seeds 0 1] [--duration 120] [--repeat 3]
+[--no-stress]`` (stress flights: 2.5 m/s, and a sparse forest of 80 stems/ha).
 Writes ``bench/results/bench_frontend.json``.
 """
 
@@ -153,21 +154,29 @@ def evaluate(name: str, flight: Flight, repeat: int) -> list[dict]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seeds", type=int, nargs="+", default=[0])
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
     ap.add_argument("--duration", type=float, default=120.0)
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--no-stress", action="store_true", help="skip the fast and the sparse flights")
     args = ap.parse_args()
     RESULTS.mkdir(parents=True, exist_ok=True)
     import open3d  # noqa: F401  (import once, outside the timings)
 
-    logs: list[tuple[str, Flight]] = []
-    for seed in args.seeds:
-        from mapreview.sim.simulate import simulate
+    from mapreview.sim.simulate import simulate
 
-        path = RESULTS / f"frontend_forest_seed{seed}_{int(args.duration)}s.mcap"
+    logs: list[tuple[str, Flight]] = []
+    variants = [(f"sim forest seed {seed}", SimConfig(seed=seed, duration_s=args.duration)) for seed in args.seeds]
+    if not args.no_stress:
+        # harder flights: 2.5 m/s, and a sparse forest (80 stems/ha, ~5 trees in view)
+        variants += [
+            ("sim forest fast 2.5 m/s", SimConfig(seed=3, duration_s=90.0, speed_mps=2.5)),
+            ("sim sparse 80/ha", SimConfig(seed=3, duration_s=90.0, tree_density_per_ha=80.0)),
+        ]
+    for name, sc in variants:
+        path = RESULTS / f"frontend_{sc.seed}_{int(sc.duration_s)}s_{sc.speed_mps}mps_{int(sc.tree_density_per_ha)}ha.mcap"
         if not path.exists():
-            simulate(SimConfig(seed=seed, duration_s=args.duration), path)
-        logs.append((f"sim forest seed {seed}", open_flight(path)))
+            simulate(sc, path)
+        logs.append((name, open_flight(path)))
     datmo = REAL / "datmo_parallel.bag"
     if datmo.exists():
         # the laser sits 0.12 m behind the tracked ego point (the data's README)

@@ -5,9 +5,14 @@ Per scan, in order:
 1. predict — the Kalman filter runs through the IMU samples since the last scan (eq. 11); the
    IMU's heading change is the rotation prior and the filter's velocity the translation prior;
 2. register — the scan's trees are matched against a local map of recent trees and the pose
-   is solved in closed form; with too few trees, dense ICP against the previous scan takes over;
-   with neither, the prediction stands (each step records which :class:`Matcher` produced it);
-3. correct — the scan-matching velocity and the height update the filter (eq. 12);
+   is solved in closed form; the match is trusted when it fits within ``max_match_rmse_m`` (or
+   2.5 times that with at least twice ``min_trees_for_features`` consistent trees). Otherwise
+   dense ICP takes over, against a reference scan kept while the motion since it is small;
+   with an IMU, an ICP step far outside the inertial prediction (``icp_gate_chi2``) is refused
+   for a bounded number of scans. With neither, the prediction stands. Each step records which
+   :class:`Matcher` produced it;
+3. correct — the scan-matching velocity and the height update the filter (eq. 12), behind an
+   innovation gate when the IMU informs the prediction;
 4. map — the local tree map takes in the scan's trees.
 
 Tree extraction runs once over all scans (one vectorised pass) before the loop.
