@@ -141,3 +141,24 @@ def test_other_real_logs_run_with_a_plausible_path(real_data, name):
     dt = np.diff(fe.stamp_ns) * 1e-9
     assert np.percentile(step / dt, 99) < 3.0  # a walking robot or a backpack, not a jumping one
     assert np.mean(fe.matcher[1:] == Matcher.PREDICTION.value) < 0.05
+
+
+def test_simulated_forest_log_through_the_reader(tmp_path_factory):
+    """The project's simulator (clutter, ground strikes, gusts, real sensor models) written to
+    MCAP and read back: the front-end stays under 1 % drift and finds the true stems."""
+    from mapreview.config import SimConfig
+    from mapreview.logs import open_flight
+    from mapreview.sim.simulate import simulate
+
+    path = tmp_path_factory.mktemp("sim") / "forest.mcap"
+    simulate(SimConfig(seed=5, duration_s=40.0), path)
+    fl = open_flight(path)
+    fe = run_frontend(fl)
+    err, ref = _errors(fe, fl)
+    assert err["path_length_m"] > 20.0
+    assert err["rpe_per_10m"] < 0.01 and err["final_drift_m"] < 0.01 * err["path_length_m"]
+    assert np.mean(fe.matcher[1:] == Matcher.FEATURES.value) > 0.9
+    k = len(fe) // 2
+    world = geo.transform_points(ref[k], fe.features[k].xy_m)
+    d = np.linalg.norm(world[:, None] - fl.truth_trees.xy_m[None], axis=-1).min(1)
+    assert np.median(d) < 0.05
