@@ -98,7 +98,7 @@ def _ranges(scan: ScanStream, issues: list[ValidationIssue], stats: dict) -> Non
         sev = Severity.WARNING if share > INVALID_WARN_SHARE else Severity.INFO
         issues.append(ValidationIssue(
             sev, scan.topic, "invalid_ranges",
-            f"{100 * share:.1f}% of ranges invalid (NaN {n_nan}, inf {n_inf}, outside "
+            f"{100 * share:.1f}% of ranges invalid (NaN {n_nan}, ±inf i.e. no return {n_inf}, outside "
             f"[{g.range_min_m:g}, {g.range_max_m:g}] m {n_out})", n_nan + n_inf + n_out))
 
 
