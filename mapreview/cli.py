@@ -160,6 +160,10 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        # the reader of our output went away (`mapreview info LOG | head`): not an error
+        sys.stderr.close()
+        return 0
 
 
 if __name__ == "__main__":
