@@ -98,11 +98,19 @@ def extract_trees_batch(
     return trees_from_clean(r2, geometry, cfg)
 
 
-def trees_from_clean(r2: np.ndarray, geometry: LaserGeometry, config: FrontendConfig) -> list[TreeFeatures]:
+def trees_from_clean(
+    r2: np.ndarray, geometry: LaserGeometry, config: FrontendConfig, *, laser_pose: np.ndarray | None = None
+) -> list[TreeFeatures]:
     """Segmentation and extraction on preprocessed ranges ``(N, B)`` (NaN = invalid), as
-    :func:`preprocess` returns them → N :class:`TreeFeatures` (laser frame)."""
+    :func:`preprocess` returns them → N :class:`TreeFeatures`, in the laser frame or, with
+    ``laser_pose`` ``(3,)`` (the laser's planar pose in the body), in the body frame."""
     clusters = _segment(r2, geometry, config)
     fit = _fit_clusters(clusters, geometry, config)
+    if laser_pose is not None and np.any(laser_pose):
+        c, s = np.cos(laser_pose[2]), np.sin(laser_pose[2])
+        rot = np.array([[c, -s], [s, c]])
+        fit["xy"] = fit["xy"] @ rot.T + np.asarray(laser_pose[:2], float)
+        fit["cov"] = rot @ fit["cov"] @ rot.T
     return _split_by_scan(fit, r2.shape[0])
 
 

@@ -145,29 +145,25 @@ class VelocityKF:
     def update_eq12(self, z_m: float | None, v_xy: np.ndarray | None, cov_v: np.ndarray | None, sigma_z_m: float) -> float:
         """Eq. (12): measure the height ``p_U`` and/or the horizontal velocity ``(v_E, v_N)``
         in one update; either may be None. Returns the innovation's squared Mahalanobis norm."""
-        rows, ys, blocks = [], [], []
         n = len(self.x)
-        if z_m is not None:
-            h = np.zeros(n)
-            h[2] = 1.0
-            rows.append(h[None])
-            ys.append([z_m])
-            blocks.append(np.array([[sigma_z_m**2]]))
-        if v_xy is not None:
-            h = np.zeros((2, n))
-            h[0, 3] = h[1, 4] = 1.0
-            rows.append(h)
-            ys.append(v_xy)
-            blocks.append(np.asarray(cov_v, float))
-        if not rows:
+        if z_m is not None and v_xy is not None:
+            H = np.zeros((3, n))
+            H[0, 2] = H[1, 3] = H[2, 4] = 1.0
+            R = np.zeros((3, 3))
+            R[0, 0] = sigma_z_m**2
+            R[1:, 1:] = cov_v
+            y = np.array([z_m, v_xy[0], v_xy[1]])
+        elif v_xy is not None:
+            H = np.zeros((2, n))
+            H[0, 3] = H[1, 4] = 1.0
+            R, y = np.asarray(cov_v, float), np.asarray(v_xy, float)
+        elif z_m is not None:
+            H = np.zeros((1, n))
+            H[0, 2] = 1.0
+            R, y = np.array([[sigma_z_m**2]]), np.array([z_m])
+        else:
             return 0.0
-        H = np.vstack(rows)
-        R = np.zeros((len(H), len(H)))
-        i = 0
-        for b in blocks:
-            R[i : i + len(b), i : i + len(b)] = b
-            i += len(b)
-        return self.update(H, np.concatenate([np.ravel(y) for y in ys]), R)
+        return self.update(H, y, R)
 
     def update(self, H: np.ndarray, y: np.ndarray, R: np.ndarray) -> float:
         """Measurement update ``y = H x + v``, ``v ~ N(0, R)``; returns the squared Mahalanobis

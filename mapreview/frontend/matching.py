@@ -88,9 +88,8 @@ def match_features(
     b_xy = np.asarray(b_xy, float).reshape(-1, 2)
     pose = np.zeros(3) if prior is None else np.asarray(prior, float).copy()
     need = max(min_inliers, 2)
-    fail = MatchResult(pose.copy(), np.diag([1e6, 1e6, 1e3]), np.zeros((0, 2), int), 0, np.nan, False)
     if len(a_xy) < need or len(b_xy) < need:
-        return fail
+        return _failed(pose)
     var_a = _variances(a_cov, len(a_xy), sigma_m)
     var_b = _variances(b_cov, len(b_xy), 0.0 if a_cov is not None else sigma_m)
     pairs = None
@@ -111,7 +110,7 @@ def match_features(
             trial = rigid_transform_2d(b_xy[new[:, 1]], a_xy[new[:, 0]], w)
         pairs, pose = new, trial
     if pairs is None:
-        return fail
+        return _failed(pose)
     w = 1.0 / (var_a[pairs[:, 0]] + var_b[pairs[:, 1]])
     a_in, b_in = a_xy[pairs[:, 0]], b_xy[pairs[:, 1]]
     c, s = np.cos(pose[2]), np.sin(pose[2])
@@ -139,6 +138,10 @@ def match_features(
         cov = _inv3(info)
     rmse = float(np.sqrt(np.mean(ex * ex + ey * ey)))
     return MatchResult(pose, cov, pairs, len(pairs), rmse, True)
+
+
+def _failed(pose: np.ndarray) -> MatchResult:
+    return MatchResult(pose.copy(), np.diag([1e6, 1e6, 1e3]), np.zeros((0, 2), int), 0, np.nan, False)
 
 
 def _max_residual(a: np.ndarray, b: np.ndarray, pose: np.ndarray) -> float:
@@ -234,9 +237,7 @@ class LocalTreeMap:
         ``matches`` ``(P, 2)`` pairs (map index, feature index) are fused into their trees, the
         others become new trees unless one already lies within the gate."""
         c, s = np.cos(pose[2]), np.sin(pose[2])
-        world = np.column_stack(
-            [c * xy_body[:, 0] - s * xy_body[:, 1] + pose[0], s * xy_body[:, 0] + c * xy_body[:, 1] + pose[1]]
-        )
+        world = xy_body @ np.array([[c, s], [-s, c]]) + pose[:2]
         fresh = np.ones(len(world), bool)
         if len(matches):
             im, jf = matches[:, 0], matches[:, 1]
@@ -260,7 +261,7 @@ class LocalTreeMap:
             self.radius = np.concatenate([self.radius, radius[fresh]])
             self.n_obs = np.concatenate([self.n_obs, np.ones(k, int)])
             self.last_seen = np.concatenate([self.last_seen, np.full(k, scan_index)])
-        keep = self.last_seen >= scan_index - self.horizon
-        if not keep.all():
+        if len(self) and self.last_seen.min() < scan_index - self.horizon:
+            keep = self.last_seen >= scan_index - self.horizon
             self.xy, self.var, self.radius = self.xy[keep], self.var[keep], self.radius[keep]
             self.n_obs, self.last_seen = self.n_obs[keep], self.last_seen[keep]

@@ -208,7 +208,7 @@ def run_frontend(flight: Flight, config: FrontendConfig | None = None) -> FrontE
         ground = ground_ranges(geom.angles_rad, flight.T_body_laser, imu.R_level_body[near], np.nan_to_num(heights, nan=np.inf))
     clean = preprocess(scan.ranges_m, geom, cfg, ground_range_m=ground)
     t1 = time.perf_counter()
-    feats = [features_to_body(f, laser) for f in trees_from_clean(clean, geom, cfg)]
+    feats = trees_from_clean(clean, geom, cfg, laser_pose=laser)
     timings["preprocess_s"] = t1 - t0
     timings["features_s"] = time.perf_counter() - t1
 
