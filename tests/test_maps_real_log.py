@@ -76,3 +76,19 @@ def test_every_format_from_a_real_log_reads_back(exported) -> None:
 
     text = (out / "report.html").read_text(encoding="utf-8")
     assert "datmo_parallel.bag" in text and text.count("data:image/png;base64,") == 1
+
+
+@pytest.mark.slow
+def test_export_review_of_a_processed_real_log(real_data: Path, tmp_path: Path) -> None:
+    from mapreview.cli import main
+
+    out = tmp_path / "proc"
+    assert main(["process", str(real_data / "datmo_parallel.bag"), "--out", str(out)]) == 0
+    assert main(["export", str(out), "--format", "tum", "trees-csv", "--out", str(out / "exp")]) == 0
+    reviewed = np.loadtxt(out / "exp" / "trajectory_reviewed.tum", ndmin=2)
+    contract = np.loadtxt(out / "trajectory_global.tum", ndmin=2)
+    # no review database yet: the reviewed trajectory is the global one of `process`
+    np.testing.assert_allclose(reviewed, contract, atol=1e-6)
+    assert (out / "exp" / "trees.csv").read_text().startswith("id,x,y,radius,n_obs")
+    # a folder that is not a processed flight is a clear error (exit code 1)
+    assert main(["export", str(tmp_path), "--format", "ply"]) == 1

@@ -362,3 +362,61 @@ def export_maps(
             written.append(path)
     log.info("exported %d file(s) to %s", len(written), out)
     return written
+
+
+def export_review(
+    review: str | Path,
+    *,
+    formats: Sequence[str] | str,
+    out_dir: str | Path | None = None,
+    trajectory: str = "reviewed",
+) -> list[Path]:
+    """``mapreview export``: the maps of a processed (and possibly reviewed) flight.
+
+    ``review`` is the output folder of ``mapreview process``/``serve`` (it holds
+    ``report.json``, ``config.yaml`` and the pipeline cache) or its ``review.sqlite``. The
+    pipeline is re-run from its cache; the reviewer's stored decisions are replayed onto the
+    global solve to give the ``"reviewed"`` trajectory (the global one when there is no review
+    database). Writes into ``out_dir`` (default: the review's folder).
+    """
+    from mapreview.pipeline import loop_rows, run
+    from mapreview.review.session import ReviewSession
+    from mapreview.review.store import ReviewStore
+
+    review = Path(review)
+    folder = review.parent if review.suffix == ".sqlite" else review
+    report_path = folder / "report.json"
+    if not report_path.is_file():
+        raise ExportError(
+            f"{folder}: no report.json here — pass the output folder of `mapreview process` "
+            "(or of the app's export) or the review.sqlite inside it"
+        )
+    try:
+        logs = json.loads(report_path.read_text())["logs"]
+    except (ValueError, KeyError) as exc:
+        raise ExportError(f"{report_path}: not a mapreview report (no 'logs' entry) — re-run `mapreview process`") from exc
+    config = Config.load(folder / "config.yaml") if (folder / "config.yaml").is_file() else Config()
+    result = run([Path(p) for p in logs], config, cache_dir=folder / ".cache")
+    solutions = dict(result.solutions)
+    decisions: dict = {}
+    db = review if review.suffix == ".sqlite" else Path(config.review.db_path or folder / "review.sqlite")
+    if db.is_file():
+        store = ReviewStore(db, log_names=[Path(p).name for p in logs])
+        try:
+            session = ReviewSession(result.graph, result.solver, store, solution=result.solutions["global"], background=False)
+            decisions = dict(session.decisions)
+            solutions["reviewed"] = session.solution or result.solutions["global"]
+            session.close()
+        finally:
+            store.close()
+    else:
+        log.warning("%s: no review database; the reviewed trajectory is the global one", db)
+        solutions["reviewed"] = result.solutions["global"]
+    if trajectory not in solutions:
+        raise ExportError(f"no {trajectory!r} trajectory; choose one of {', '.join(solutions)}")
+    return export_maps(
+        Path(out_dir) if out_dir is not None else folder,
+        flight=result.flight, frontend=result.frontend, graph=result.graph, solutions=solutions,
+        formats=formats, config=config, loop_rows=loop_rows(result.graph, solutions[trajectory], decisions),
+        trajectory=trajectory,
+    )
