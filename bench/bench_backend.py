@@ -395,6 +395,15 @@ def section_c(results: dict):
 # (d) scaling, one size per process so that peak RSS belongs to that size
 
 
+def _vm_hwm_mb() -> float:
+    """Peak resident set of this process (VmHWM; unlike ru_maxrss it starts afresh at exec,
+    so it is not the parent's peak)."""
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
 def _scale_one(n: int, decision: bool) -> dict:
     import tracemalloc
 
@@ -404,7 +413,7 @@ def _scale_one(n: int, decision: bool) -> dict:
     from mapreview.geometry import trajectory_errors
     from mapreview.types import Decision
 
-    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    rss0 = _vm_hwm_mb()
     graph, truth = synthetic_pose_graph(n, odom_sigma=(0.01, 0.01, 0.0005))
     out = {"keyframes": n, "loops": len(graph.loops)}
     tracemalloc.start()
@@ -416,8 +425,8 @@ def _scale_one(n: int, decision: bool) -> dict:
     out["solve_s"] = time.perf_counter() - t0
     out["python_peak_mb"] = tracemalloc.get_traced_memory()[1] / 2**20
     tracemalloc.stop()
-    out["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    out["rss_before_mb"] = rss0 / 1024
+    out["peak_rss_mb"] = _vm_hwm_mb()
+    out["rss_before_mb"] = rss0
     out["ate_m"] = trajectory_errors(sol.poses, truth)["ate_rmse_m"]
     out["ate_dead_reckoning_m"] = trajectory_errors(graph.initial, truth)["ate_rmse_m"]
     out["kept_share"] = float(np.mean(sol.loop_weight)) if len(sol.loop_weight) else float("nan")
@@ -460,6 +469,7 @@ def section_d(results: dict, max_scale: int):
         line = (
             f"  {n:6d} keyframes, {r['loops']} loops: build {r['build_s']:.2f} s, GNC solve {r['solve_s']:.2f} s "
             f"(plain LM {r['plain_lm_s']:.2f} s), peak RSS {r['peak_rss_mb']:.0f} MB "
+            f"({r['peak_rss_mb'] - r['rss_before_mb']:.0f} MB above the imports) "
             f"(python heap peak {r['python_peak_mb']:.0f} MB); ATE {r['ate_m'] * 100:.1f} cm "
             f"vs dead reckoning {r['ate_dead_reckoning_m']:.2f} m"
         )

@@ -178,6 +178,11 @@ class BackendConfig:
     # GNC loss: "gm" (Geman-McClure) or "tls" (truncated least squares); TLS needs a start
     # near the answer, GM separates from a drifted front-end start as well
     gnc_loss: str = "gm"
+    gnc_inner_iterations: int = 10  # LM iterations per GNC step
+    # start GNC from PCM's consistent set; candidates whose squared residual exceeds
+    # gnc_seed_margin x the threshold there are left out of GNC (dropped)
+    gnc_seed_pcm: bool = True
+    gnc_seed_margin: float = 100.0
     # Huber threshold (in sigmas) on the odometry edges of the solves; 0: Gaussian. A
     # front-end whose odometry has rare large errors (scan-matching failures) needs it, or the
     # true loops that disagree with such a step are dropped as outliers.

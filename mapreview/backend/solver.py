@@ -364,8 +364,10 @@ class GlobalSolver:
 
     ``solve(decisions)`` maps ``LoopCandidate.id`` → :class:`Decision`: accepted loops are
     always in with full weight, rejected ones never, undecided ones are classified by
-    ``config.robust``: "gnc" (GTSAM's GncLMOptimizer, truncated least squares, odometry,
-    landmarks and accepted loops as known inliers), "pcm" (pairwise consistency, maximum
+    ``config.robust``: "gnc" (GTSAM's GncLMOptimizer, Geman–McClure by default, odometry,
+    landmarks and accepted loops as known inliers; seeded by PCM's set when
+    ``gnc_seed_pcm``: started at its optimum, loops beyond ``gnc_seed_margin`` times the
+    threshold there left out), "pcm" (pairwise consistency, maximum
     clique) or "none" (all kept). The kept set is then optimized with Levenberg–Marquardt and
     the verdict checked once there: kept loops whose whitened residual is beyond the
     chi-square threshold (``gnc_inlier_probability``, 3 dof) are dropped and the rest optimized
@@ -534,10 +536,32 @@ class GlobalSolver:
                 self.graph, undecided, self._reference_poses(accepted, initial), self.config
             )
             return sorted(kept), initial, 0
+        iterations = 0
+        if self.config.gnc_seed_pcm and len(undecided) > 1:
+            # seed GNC with PCM's consistent set: start at its optimum and leave out the loops
+            # that are hopeless there, so that GNC's continuation starts at a small scale
+            seed = sorted(
+                pcm_consistent_set(
+                    self.graph, undecided, self._reference_poses(accepted, initial), self.config
+                )
+            )
+            initial, it = _optimize_lm(
+                self.factors.with_loops(accepted + seed), initial, self.config
+            )
+            iterations += it
+            limit = self._threshold * float(self.config.gnc_seed_margin)
+            undecided = [
+                c for c in undecided if 2.0 * self.factors.loops[c].error(initial) <= limit
+            ]
         graph = self.factors.with_loops(accepted + undecided)
         n_base = self.factors.base.size()
         known = list(range(n_base + len(accepted)))
-        params = gtsam.GncLMParams(_lm_params(self.config))
+        # the inner LM runs once per step of GNC's continuation: a loose tolerance suffices
+        # there, the LM polish on the kept set converges fully afterwards
+        inner = _lm_params(self.config)
+        inner.setMaxIterations(int(self.config.gnc_inner_iterations))
+        inner.setRelativeErrorTol(1e-4)
+        params = gtsam.GncLMParams(inner)
         loss = {"gm": gtsam.GncLossType.GM, "tls": gtsam.GncLossType.TLS}.get(self.config.gnc_loss)
         if loss is None:
             raise ConfigError(
@@ -556,7 +580,7 @@ class GlobalSolver:
         kept = [
             c for c in undecided if 2.0 * self.factors.loops[c].error(values) <= self._threshold
         ]
-        return kept, values, 0
+        return kept, values, iterations
 
     def _sequential_values(self, accepted: list[int]) -> tuple[gtsam.Values, int]:
         """An initial estimate built in time order (see ``BackendConfig.global_init``): each
