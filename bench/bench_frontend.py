@@ -165,7 +165,10 @@ def main() -> None:
     from mapreview.sim.simulate import simulate
 
     logs: list[tuple[str, Flight]] = []
-    variants = [(f"sim forest seed {seed}", SimConfig(seed=seed, duration_s=args.duration)) for seed in args.seeds]
+    variants = [
+        (f"sim forest seed {seed}", SimConfig(seed=seed, duration_s=args.duration))
+        for seed in args.seeds
+    ]
     if not args.no_stress:
         # harder flights: 2.5 m/s, and a sparse forest (80 stems/ha, ~5 trees in view)
         variants += [
@@ -173,7 +176,10 @@ def main() -> None:
             ("sim sparse 80/ha", SimConfig(seed=3, duration_s=90.0, tree_density_per_ha=80.0)),
         ]
     for name, sc in variants:
-        path = RESULTS / f"frontend_{sc.seed}_{int(sc.duration_s)}s_{sc.speed_mps}mps_{int(sc.tree_density_per_ha)}ha.mcap"
+        path = (
+            RESULTS
+            / f"frontend_{sc.seed}_{int(sc.duration_s)}s_{sc.speed_mps}mps_{int(sc.tree_density_per_ha)}ha.mcap"
+        )
         if not path.exists():
             simulate(sc, path)
         logs.append((name, open_flight(path)))
