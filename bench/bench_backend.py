@@ -37,17 +37,28 @@ def say(text: str) -> None:
 # (a) simulated forest flight with a loop, through the real pipeline
 
 
-def _tree_errors(landmarks: np.ndarray, trees: np.ndarray, gate_m: float = 0.5) -> dict:
+def _tree_errors(
+    landmarks: np.ndarray,
+    trees: np.ndarray,
+    n_obs: np.ndarray,
+    gate_m: float = 0.5,
+    well_seen: int = 30,
+) -> dict:
     """Landmarks (already in the truth frame) against the true stems: RMSE of those within
     ``gate_m`` of a stem (the rest are clutter the front-end took for trees: branch clusters,
-    bushes), and how many of each."""
+    bushes), the same for landmarks with at least ``well_seen`` observations, and counts."""
     d = np.linalg.norm(landmarks[:, None] - trees[None], axis=2)
     nearest = d.min(1)
     tree_of = d.argmin(1)
     ok = nearest <= gate_m
+    well = ok & (n_obs >= well_seen)
     return {
         "rmse_m": float(np.sqrt(np.mean(nearest[ok] ** 2))) if ok.any() else float("nan"),
         "median_m": float(np.median(nearest[ok])) if ok.any() else float("nan"),
+        "rmse_well_seen_m": float(np.sqrt(np.mean(nearest[well] ** 2)))
+        if well.any()
+        else float("nan"),
+        "landmarks_well_seen": int(well.sum()),
         "landmarks_on_trees": int(ok.sum()),
         "landmarks_off_trees": int((~ok).sum()),
         "distinct_trees": int(len(np.unique(tree_of[ok]))),
@@ -137,8 +148,10 @@ def _evaluate(name: str, fe, truth: np.ndarray, trees: np.ndarray, figure: Path 
         tr = o["trees"]
         say(
             f"    {kind:8s} ATE {o['ate_rmse_m'] * 100:7.2f} cm  yaw {o['yaw_rmse_deg']:.3f} deg  "
-            f"trees RMSE {tr.get('rmse_m', float('nan')) * 100:6.2f} cm "
-            f"({tr.get('landmarks_on_trees', 0)} on stems, {tr.get('landmarks_off_trees', 0)} clutter)"
+            f"trees RMSE {tr.get('rmse_m', float('nan')) * 100:6.2f} cm, median "
+            f"{tr.get('median_m', float('nan')) * 100:5.2f} cm ({tr.get('landmarks_on_trees', 0)} on stems, "
+            f"{tr.get('landmarks_off_trees', 0)} clutter); seen >= 30 times: "
+            f"{tr.get('rmse_well_seen_m', float('nan')) * 100:5.2f} cm ({tr.get('landmarks_well_seen', 0)})"
         )
     say(
         f"    front-end ATE / global ATE = {ratio:.2f}x (target >= 5x)   "
