@@ -110,13 +110,14 @@ class ReviewApp:
         return self
 
     def stop(self) -> None:
+        # The server first, so no GUI callback reaches a closed session.
+        if self.server is not None:
+            self.server.stop()
+            self.server = None
         if self.session is not None:
             self.session.close()
         if self.store is not None:
             self.store.close()
-        if self.server is not None:
-            self.server.stop()
-            self.server = None
 
     def wait_ready(self, timeout_s: float = 300.0) -> bool:
         """Block until processing finished (ready or error); True when ready."""
@@ -522,14 +523,15 @@ class ReviewApp:
 
     def _on_session_change(self, kind: str) -> None:
         """Session listener (any thread): redraw for every browser."""
-        if self.server is None or self.session is None:
+        if self.server is None or self.session is None or self.state != "ready":
             return
         if kind == "solution":
             self._suspicion_order = [s.loop_id for s in self.session.suspicion()]
             prev, sol = self.session.previous_solution, self.session.solution
             moved = float(np.max(np.hypot(*(sol.poses[:, :2] - prev.poses[:, :2]).T))) if prev is not None and prev.poses.shape == sol.poses.shape and len(sol.poses) else 0.0
             self._draw_solution()
-            self._gui["saved"].content = f"{self._last_saved}\n\nRe-optimized in {self.session.last_solve_s:.2f} s; the reviewed trajectory moved by up to {moved:.3f} m."
+            amount = f"{moved * 1000:.1f} mm" if moved < 0.01 else f"{moved:.3f} m"
+            self._gui["saved"].content = f"{self._last_saved}\n\nRe-optimized in {self.session.last_solve_s:.2f} s; the reviewed trajectory moved by up to {amount}."
         elif kind == "decision":
             self._gui["saved"].content = f"{self._last_saved}\n\nRe-optimizing…"
         self._update_review_panel()
