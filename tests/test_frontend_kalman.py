@@ -74,3 +74,25 @@ def test_ned_conversion_is_an_involution():
     v = np.array([1.0, 2.0, 3.0])
     assert np.allclose(NED_FROM_ENU @ v, [2.0, 1.0, -3.0])
     assert np.allclose(NED_FROM_ENU @ NED_FROM_ENU, np.eye(3))
+
+
+def test_predict_span_equals_predict_many_with_bias():
+    # the closed-form step over a span (sums prepared upfront) gives the same mean and
+    # covariance as integrating the intervals one after another
+    rng = np.random.default_rng(5)
+    kw = dict(accel_sigma_mps2=0.2, bias_walk_mps2=0.01, v0=np.array([0.5, 0.1, 0.0]))
+    a, b = VelocityKF(**kw), VelocityKF(**kw)
+    a.x[6:9] = b.x[6:9] = [0.05, -0.03, 0.02]
+    dts = rng.uniform(0.01, 0.03, 6)
+    f = rng.normal(0, 0.5, (6, 3)) + [0, 0, 9.80665]
+    yaw = rng.uniform(-0.2, 0.2, 6)
+    R = np.zeros((6, 3, 3))
+    R[:, 0, 0], R[:, 0, 1], R[:, 1, 0], R[:, 1, 1], R[:, 2, 2] = np.cos(yaw), -np.sin(yaw), np.sin(yaw), np.cos(yaw), 1
+    a.predict_many(dts, f, R)
+    T = dts.sum()
+    e = np.cumsum(dts)
+    w = dts * (T - e + 0.5 * dts)
+    Rf = np.einsum("nij,nj->ni", R, f)
+    b.predict_span(T, dts @ Rf, np.einsum("n,nij->ij", dts, R), w @ Rf, np.einsum("n,nij->ij", w, R), R.mean(0))
+    assert np.allclose(a.x, b.x, atol=1e-12)
+    assert np.allclose(a.P, b.P, atol=1e-12)

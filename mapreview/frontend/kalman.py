@@ -26,6 +26,9 @@ import numpy as np
 GRAVITY_ENU = np.array([0.0, 0.0, -9.80665])
 # x_ned = NED_FROM_ENU @ x_enu for any vector (it is its own inverse)
 NED_FROM_ENU = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+_I3 = np.arange(3)
+# state entries measured by eq. (12) and the pseudo-measurement of v_U
+_ZVXY, _VXY, _Z, _VZ = np.array([2, 3, 4]), np.array([3, 4]), np.array([2]), np.array([5])
 
 
 class VelocityKF:
@@ -123,47 +126,70 @@ class VelocityKF:
         self.x[:3], self.x[3:6] = p[-1], v[-1]
         return np.hstack([p, v])
 
+    def predict_span(
+        self,
+        total_s: float,
+        sum_dt_a: np.ndarray,
+        sum_dt_R: np.ndarray,
+        sum_w_a: np.ndarray,
+        sum_w_R: np.ndarray,
+        R_mean: np.ndarray,
+    ) -> None:
+        """Time update over a span of consecutive ZOH intervals ``i`` (durations ``dt_i``,
+        total ``total_s``), given sums prepared for the whole span in world ENU:
+        ``sum_dt_a = Σ dt_i R_i f_i`` ``(3,)`` and ``sum_dt_R = Σ dt_i R_i`` ``(3, 3)`` (f_i the
+        specific force, R_i the attitude), ``sum_w_a = Σ w_i R_i f_i`` and ``sum_w_R = Σ w_i R_i``
+        with ``w_i = dt_i (total_s - e_i + dt_i / 2)`` (``e_i`` the time at the end of interval
+        i since the span's start); ``R_mean`` ``(3, 3)`` the mean attitude for the bias coupling.
+
+        The same mean as :meth:`predict_many` (the process is linear in the input, so the
+        double integral over the span is a weighted sum), without per-sample arrays; the
+        covariance takes the same single step over the span."""
+        if total_s <= 0:
+            return
+        x = self.x
+        if self.with_bias:
+            b = x[6:9]
+            dv = sum_dt_a - sum_dt_R @ b
+            dp = sum_w_a - sum_w_R @ b
+        else:
+            dv, dp = sum_dt_a, sum_w_a
+        T = total_s
+        x[:3] += x[3:6] * T + dp + (0.5 * T * T) * GRAVITY_ENU
+        x[3:6] += dv + T * GRAVITY_ENU
+        self._propagate_cov(T, R_mean)
+
     def _propagate_cov(self, dt: float, R_wb: np.ndarray | None) -> None:
         # F = [[I, dt I, -dt²/2 R], [0, I, -dt R], [0, 0, I]]; Q from a white acceleration
         # (variance rate q): [[dt³/3, dt²/2], [dt²/2, dt]] q per axis, plus the bias walk.
         F = self._eye.copy()
-        F[0, 3] = F[1, 4] = F[2, 5] = dt
+        F[_I3, _I3 + 3] = dt
         if self.with_bias and R_wb is not None:
-            F[0:3, 6:9] = -0.5 * dt * dt * R_wb
+            F[0:3, 6:9] = (-0.5 * dt * dt) * R_wb
             F[3:6, 6:9] = -dt * R_wb
         q = self.accel_var
         P = F @ self.P @ F.T
-        i = np.arange(3)
-        P[i, i] += q * dt**3 / 3
-        P[i, i + 3] += q * dt**2 / 2
-        P[i + 3, i] += q * dt**2 / 2
-        P[i + 3, i + 3] += q * dt
+        P[_I3, _I3] += q * dt**3 / 3
+        P[_I3, _I3 + 3] += q * dt**2 / 2
+        P[_I3 + 3, _I3] += q * dt**2 / 2
+        P[_I3 + 3, _I3 + 3] += q * dt
         if self.with_bias:
-            P[i + 6, i + 6] += self.bias_var * dt
+            P[_I3 + 6, _I3 + 6] += self.bias_var * dt
         self.P = P
 
     def update_eq12(self, z_m: float | None, v_xy: np.ndarray | None, cov_v: np.ndarray | None, sigma_z_m: float) -> float:
         """Eq. (12): measure the height ``p_U`` and/or the horizontal velocity ``(v_E, v_N)``
         in one update; either may be None. Returns the innovation's squared Mahalanobis norm."""
-        n = len(self.x)
         if z_m is not None and v_xy is not None:
-            H = np.zeros((3, n))
-            H[0, 2] = H[1, 3] = H[2, 4] = 1.0
             R = np.zeros((3, 3))
             R[0, 0] = sigma_z_m**2
             R[1:, 1:] = cov_v
-            y = np.array([z_m, v_xy[0], v_xy[1]])
-        elif v_xy is not None:
-            H = np.zeros((2, n))
-            H[0, 3] = H[1, 4] = 1.0
-            R, y = np.asarray(cov_v, float), np.asarray(v_xy, float)
-        elif z_m is not None:
-            H = np.zeros((1, n))
-            H[0, 2] = 1.0
-            R, y = np.array([[sigma_z_m**2]]), np.array([z_m])
-        else:
-            return 0.0
-        return self.update(H, y, R)
+            return self._update_rows(_ZVXY, np.array([z_m, v_xy[0], v_xy[1]]), R)
+        if v_xy is not None:
+            return self._update_rows(_VXY, np.asarray(v_xy, float), np.asarray(cov_v, float))
+        if z_m is not None:
+            return self._update_rows(_Z, np.array([z_m]), np.array([[sigma_z_m**2]]))
+        return 0.0
 
     def update(self, H: np.ndarray, y: np.ndarray, R: np.ndarray) -> float:
         """Measurement update ``y = H x + v``, ``v ~ N(0, R)``; returns the squared Mahalanobis
@@ -174,6 +200,19 @@ class VelocityKF:
         K = PHt @ S_inv
         self.x = self.x + K @ innov
         IKH = self._eye - K @ H
+        self.P = IKH @ self.P @ IKH.T + K @ R @ K.T  # Joseph form: stays symmetric PSD
+        return float(innov @ S_inv @ innov)
+
+    def _update_rows(self, rows: np.ndarray, y: np.ndarray, R: np.ndarray) -> float:
+        """:meth:`update` for an ``H`` that selects the state entries ``rows`` (each row of H a
+        unit vector): the same maths with the products by H done as indexing."""
+        innov = y - self.x[rows]
+        PHt = self.P[:, rows]
+        S_inv = np.linalg.inv(PHt[rows] + R)
+        K = PHt @ S_inv
+        self.x = self.x + K @ innov
+        IKH = self._eye.copy()
+        IKH[:, rows] -= K
         self.P = IKH @ self.P @ IKH.T + K @ R @ K.T  # Joseph form: stays symmetric PSD
         return float(innov @ S_inv @ innov)
 
@@ -191,6 +230,4 @@ class VelocityKF:
 
     def update_velocity_z(self, vz_mps: float, sigma_mps: float) -> float:
         """A pseudo-measurement of vertical velocity (keeps z bounded without a height sensor)."""
-        H = np.zeros((1, len(self.x)))
-        H[0, 5] = 1.0
-        return self.update(H, np.array([vz_mps]), np.array([[sigma_mps**2]]))
+        return self._update_rows(_VZ, np.array([vz_mps]), np.array([[sigma_mps**2]]))

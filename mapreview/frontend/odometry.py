@@ -36,7 +36,7 @@ from mapreview.config import FrontendConfig
 from mapreview.errors import LogError
 from mapreview.frontend import icp
 from mapreview.frontend.features import preprocess, trees_from_clean
-from mapreview.frontend.kalman import VelocityKF
+from mapreview.frontend.kalman import GRAVITY_ENU, VelocityKF
 from mapreview.frontend.matching import LocalTreeMap, MatchResult, match_features
 from mapreview.types import Flight, FrontEnd, ImuStream, Matcher, StaticTransform, TreeFeatures
 
@@ -177,6 +177,113 @@ def ground_ranges(
         return np.where(dz < -1e-3, h[:, None] / -dz, np.inf)
 
 
+@dataclass(frozen=True)
+class ImuSpans:
+    """The IMU samples between consecutive scans, prepared for the whole log at once.
+
+    Scan k (k ≥ 1) owns the segments ``off[k-1]:off[k]``: with an IMU input in (t_{k-1}, t_k]
+    (``here[k-1]``) these are the ZOH intervals ``[t_{k-1}, s_j], [s_j, s_{j+1}], …, [s_m, t_k]``
+    (``s`` the IMU stamps inside), each holding the input of the last sample at or before its
+    start; otherwise one empty segment ending at t_k. Per segment: ``t_end_ns`` ``(S,)``,
+    ``dt_s`` ``(S,)`` (0 where the interval is empty or reversed), ``G`` ``(S, 3, 3)`` the IMU's
+    own attitude (its heading and tilt) and ``Gf`` ``(S, 3)`` its specific force rotated by it.
+    Per scan interval (index k-1): the sums of :meth:`VelocityKF.predict_span` in the IMU's
+    world frame (``sum_dt_a``, ``sum_dt_R``, ``sum_w_a``, ``sum_w_R``), the mean attitude
+    ``R_mean`` and the total ``total_s``; the front-end's world differs from the IMU's by a
+    rotation about z, applied per scan.
+    """
+
+    here: np.ndarray
+    off: np.ndarray
+    scan_of: np.ndarray
+    t_end_ns: np.ndarray
+    dt_s: np.ndarray
+    G: np.ndarray
+    Gf: np.ndarray
+    total_s: np.ndarray
+    sum_dt_a: np.ndarray
+    sum_dt_R: np.ndarray
+    sum_w_a: np.ndarray
+    sum_w_R: np.ndarray
+    R_mean: np.ndarray
+
+
+def imu_spans(imu: ImuTrack, stamps: np.ndarray) -> ImuSpans:
+    """Segments and per-interval sums for scan stamps ``(N,)`` int64 ns (see :class:`ImuSpans`)."""
+    ts = imu.stamp_ns
+    m = len(ts)
+    j = np.searchsorted(ts, stamps, side="right")
+    j0, j1 = j[:-1], j[1:]
+    # an IMU gap (dropout, or the IMU stream ended): no stale input is held over it, the
+    # constant-velocity model bridges it
+    here = (j1 > j0) | ((j0 > 0) & (stamps[1:] - ts[np.maximum(j0 - 1, 0)] < 200_000_000))
+    nseg = np.where(here, j1 - j0 + 1, 1)
+    off = np.concatenate([[0], np.cumsum(nseg)])
+    first = off[:-1]
+    scan_of = np.repeat(np.arange(1, len(stamps)), nseg)
+    pos = np.arange(off[-1]) - np.repeat(first, nseg)
+    src = np.repeat(j0 - 1, nseg) + pos
+    idx = np.clip(src, 0, m - 1)
+    last = pos == np.repeat(nseg - 1, nseg)
+    t_end = np.where(last, stamps[scan_of], ts[np.clip(src + 1, 0, m - 1)])
+    t_begin = np.empty_like(t_end)
+    t_begin[1:] = t_end[:-1]
+    t_begin[first] = stamps[:-1]
+    dt = (t_end - t_begin).astype(float) * 1e-9
+    keep = (dt > 0) & here[scan_of - 1]
+    dt = np.where(keep, dt, 0.0)
+    R_imu = np.einsum("nij,njk->nik", _rz(imu.heading_rad), imu.R_level_body)
+    G = R_imu[idx]
+    Gf = np.einsum("nij,nj->ni", G, imu.specific_force_b[idx])
+    total = np.add.reduceat(dt, first)
+    # time at the end of each segment since its interval's start, for the double integral
+    ce = np.cumsum(dt)
+    e = ce - np.repeat(ce[first] - dt[first], nseg)
+    w = dt * (np.repeat(total, nseg) - e + 0.5 * dt)
+    n_keep = np.add.reduceat(keep.astype(float), first)
+    R_mean = np.add.reduceat(G * keep[:, None, None], first) / np.maximum(n_keep, 1.0)[:, None, None]
+    return ImuSpans(
+        here=here,
+        off=off,
+        scan_of=scan_of,
+        t_end_ns=t_end.astype(np.int64),
+        dt_s=dt,
+        G=G,
+        Gf=Gf,
+        total_s=total,
+        sum_dt_a=np.add.reduceat(Gf * dt[:, None], first),
+        sum_dt_R=np.add.reduceat(G * dt[:, None, None], first),
+        sum_w_a=np.add.reduceat(Gf * w[:, None], first),
+        sum_w_R=np.add.reduceat(G * w[:, None, None], first),
+        R_mean=R_mean,
+    )
+
+
+def _states_from_spans(sp: ImuSpans, delta: np.ndarray, x_start: np.ndarray, x_post: np.ndarray) -> np.ndarray:
+    """The filter's (p, v) ``(S, 6)`` at the end of every segment, after the loop: each
+    interval's mean integrated sample by sample from its start state ``x_start[k-1]`` (p, v and
+    the bias) under the heading offset ``delta[k-1]``; the last row of each interval is the
+    filter's corrected state ``x_post[k-1]``."""
+    k = sp.scan_of - 1
+    f = sp.Gf
+    if x_start.shape[1] > 6:
+        f = f - np.einsum("nij,nj->ni", sp.G, x_start[k, 6:9])
+    c, s = np.cos(delta[k]), np.sin(delta[k])
+    a = np.column_stack([c * f[:, 0] - s * f[:, 1], s * f[:, 0] + c * f[:, 1], f[:, 2]]) + GRAVITY_ENU
+    dt = sp.dt_s[:, None]
+    a = np.where(dt > 0, a, 0.0)
+    first, nseg = sp.off[:-1], np.diff(sp.off)
+    av = a * dt
+    cv = np.cumsum(av, axis=0)
+    v = x_start[k, 3:6] + cv - np.repeat(cv[first] - av[first], nseg, axis=0)
+    dp = (v - av) * dt + 0.5 * a * dt * dt
+    cp = np.cumsum(dp, axis=0)
+    p = x_start[k, :3] + cp - np.repeat(cp[first] - dp[first], nseg, axis=0)
+    out = np.hstack([p, v])
+    out[sp.off[1:] - 1] = x_post
+    return out
+
+
 # --------------------------------------------------------------------------------------------
 
 
@@ -234,47 +341,45 @@ def run_frontend(flight: Flight, config: FrontendConfig | None = None) -> FrontE
     matcher[0] = Matcher.FIRST.value
     fvar = [0.5 * (f.cov_xy[:, 0, 0] + f.cov_xy[:, 1, 1]) for f in feats]
     tmap.update(poses[0], feats[0].xy_m, fvar[0], feats[0].radius_m, np.zeros((0, 2), int), 0)
-    state_t = [np.array([stamps[0]])]
-    state_x = [kf.x[None, :6].copy()]
+    x0 = kf.x[:6].copy()
+    spans = imu_spans(imu, stamps) if imu is not None else None
+    delta = np.zeros(n - 1)  # heading of the front-end's world minus the IMU's, per interval
+    x_start = np.zeros((n - 1, len(kf.x)))  # filter state at the start of each interval
+    x_post = np.zeros((n - 1, 6))  # (p, v) after the correction at each scan
     clouds: dict[int, icp.ScanCloud] = {}
     icp_ref: int | None = None
     gated = 0
     icp_rejected = 0
     last_rel = np.zeros(3)
-    imu_i = 0 if imu is None else int(np.searchsorted(imu.stamp_ns, stamps[0], side="right"))
 
     for k in range(1, n):
         dt = (stamps[k] - stamps[k - 1]) * 1e-9
         prev = poses[k - 1]
-        # 1. predict (eq. 11) through the IMU samples of (t_{k-1}, t_k]
+        # 1. predict (eq. 11) through the IMU samples of (t_{k-1}, t_k], one closed-form step
+        # over the interval's sums prepared for the whole log (see ImuSpans)
         tk0 = time.perf_counter()
-        a_mean_xy = np.zeros(2)
-        j1 = imu_i if imu is None else int(np.searchsorted(imu.stamp_ns, stamps[k], side="right"))
-        # an IMU gap (dropout, or the IMU stream ended): no stale input is held over it, the
-        # constant-velocity model bridges it
-        imu_here = imu is not None and (j1 > imu_i or (imu_i > 0 and stamps[k] - imu.stamp_ns[imu_i - 1] < 200_000_000))
+        a_mean_xy = (0.0, 0.0)
+        imu_here = spans is not None and bool(spans.here[k - 1])
         if imu_here:
-            # ZOH: sample i's input holds from its stamp to the next one; the interval opens
-            # with the input of the last sample before t_{k-1}
-            idx = np.clip(np.arange(imu_i - 1, j1), 0, len(imu.stamp_ns) - 1)
-            edges = np.concatenate([[stamps[k - 1]], imu.stamp_ns[imu_i:j1], [stamps[k]]])
-            dts = np.diff(edges).astype(float) * 1e-9
             # world attitude: the IMU's tilt under the front-end's heading, which moves with the
-            # IMU's heading change since the last scan
-            yaw_w = prev[2] + imu.heading_rad[idx] - psi[k - 1]
-            c, s = np.cos(yaw_w)[:, None], np.sin(yaw_w)[:, None]
-            R_lb = imu.R_level_body[idx]
-            R_wb = np.empty_like(R_lb)
-            R_wb[:, 0], R_wb[:, 1], R_wb[:, 2] = c * R_lb[:, 0] - s * R_lb[:, 1], s * R_lb[:, 0] + c * R_lb[:, 1], R_lb[:, 2]
-            xs = kf.predict_many(dts, imu.specific_force_b[idx], R_wb)
-            a_mean_xy = dts @ kf.last_accel_w[:, :2] / max(dts.sum(), 1e-9)
-            state_t.append(edges[1:])
-            state_x.append(xs)
-            imu_i = j1
+            # IMU's heading change since the last scan: R_wb = Rz(delta) R_imu
+            d = prev[2] - psi[k - 1]
+            delta[k - 1] = d
+            x_start[k - 1] = kf.x
+            c, s = math.cos(d), math.sin(d)
+            Rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+            j = k - 1
+            kf.predict_span(
+                float(spans.total_s[j]), Rz @ spans.sum_dt_a[j], Rz @ spans.sum_dt_R[j],
+                Rz @ spans.sum_w_a[j], Rz @ spans.sum_w_R[j], Rz @ spans.R_mean[j],
+            )
+            if dt > 0:
+                # the interval's mean world acceleration (gravity removed): its velocity change
+                dv = kf.x[3:5] - x_start[k - 1, 3:5]
+                a_mean_xy = (dv[0] / dt, dv[1] / dt)
         else:
+            x_start[k - 1] = kf.x
             kf.predict(dt)
-            state_t.append(np.array([stamps[k]]))
-            state_x.append(kf.x[None, :6].copy())
         timings["kalman_s"] += time.perf_counter() - tk0
 
         # priors: rotation from the IMU heading change, translation from the filter's velocity
@@ -379,7 +484,7 @@ def run_frontend(flight: Flight, config: FrontendConfig | None = None) -> FrontE
             R = R_prev
             # the displacement gives the mean velocity over the interval; the IMU's mean
             # acceleration moves it to the end of the interval, where the filter stands
-            v_xy = R @ rel[k, :2] / dt + 0.5 * a_mean_xy * dt
+            v_xy = R @ rel[k, :2] / dt + 0.5 * dt * np.asarray(a_mean_xy)
             cov_v = R @ rel_cov[k, :2, :2] @ R.T / dt**2 + cfg.min_velocity_sigma_mps**2 * np.eye(2)
             # innovation gate (with an IMU the prediction is informed): a registration that
             # disagrees grossly with the inertial prediction is kept out of the filter, for a
@@ -397,7 +502,7 @@ def run_frontend(flight: Flight, config: FrontendConfig | None = None) -> FrontE
         if zk is None and imu is not None:
             kf.update_velocity_z(0.0, 0.3)  # no height sensor: keep the integrated z bounded
         z[k] = kf.position[2]
-        state_x[-1][-1] = kf.x[:6]
+        x_post[k - 1] = kf.x[:6]
         timings["kalman_s"] += time.perf_counter() - tk0
 
         # 4. local map
@@ -406,8 +511,11 @@ def run_frontend(flight: Flight, config: FrontendConfig | None = None) -> FrontE
         timings["matching_s"] += time.perf_counter() - tm0
 
     out = _keyframes(cfg, stamps, poses, rel, rel_cov, matcher, inliers, resid, z, feats)
-    st = np.concatenate(state_t)
-    sx = np.vstack(state_x)
+    if spans is not None:
+        st = np.concatenate([stamps[:1], spans.t_end_ns])
+        sx = np.vstack([x0, _states_from_spans(spans, delta, x_start, x_post)])
+    else:
+        st, sx = stamps.copy(), np.vstack([x0, x_post])
     timings["total_s"] = time.perf_counter() - t_start
     counts = {m.value: int(np.sum(matcher == m.value)) for m in Matcher}
     log.info("front-end: %d scans, %d keyframes, matchers %s, %.3f s", n, len(out[0]), counts, timings["total_s"])
