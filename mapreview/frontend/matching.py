@@ -6,6 +6,7 @@ rotation and translation have an exact solution; we use its weighted SVD-free 2D
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -84,79 +85,128 @@ def match_features(
     ``prior_cov`` ``(3, 3)``: when given, the prior is also a measurement (e.g. the IMU's heading
     change, tight on yaw and loose on x, y), fused with the match by information weighting.
     """
-    a_xy = np.asarray(a_xy, float).reshape(-1, 2)
-    b_xy = np.asarray(b_xy, float).reshape(-1, 2)
-    pose = np.zeros(3) if prior is None else np.asarray(prior, float).copy()
+    # Points as complex numbers x + iy: a rotation is one multiplication, a distance one abs,
+    # so a scan costs a few dozen array operations on these small sets.
+    az = _as_complex(a_xy)
+    bz = _as_complex(b_xy)
+    pose = (0.0, 0.0, 0.0) if prior is None else tuple(float(v) for v in np.asarray(prior, float))
     need = max(min_inliers, 2)
-    if len(a_xy) < need or len(b_xy) < need:
-        return _failed(pose)
-    var_a = _variances(a_cov, len(a_xy), sigma_m)
-    var_b = _variances(b_cov, len(b_xy), 0.0 if a_cov is not None else sigma_m)
+    if len(az) < need or len(bz) < need:
+        return _failed(np.array(pose))
+    var_a = _variances(a_cov, len(az), sigma_m)
+    var_b = _variances(b_cov, len(bz), 0.0 if a_cov is not None else sigma_m)
     pairs = None
     for _ in range(iterations + 1):
-        new = _associate(a_xy, b_xy, pose, gate_m)
-        if len(new) < need:
+        ia, ib = _associate_c(az, bz, pose, gate_m)
+        if len(ia) < need:
             break
-        if pairs is not None and np.array_equal(new, pairs):
+        if pairs is not None and np.array_equal(ia, pairs[0]) and np.array_equal(ib, pairs[1]):
             break
-        w = 1.0 / (var_a[new[:, 0]] + var_b[new[:, 1]])
-        trial = rigid_transform_2d(b_xy[new[:, 1]], a_xy[new[:, 0]], w)
-        if _max_residual(a_xy[new[:, 0]], b_xy[new[:, 1]], trial) > consistency_m:
+        w = 1.0 / (var_a[ia] + var_b[ib])
+        pa, pb = az[ia], bz[ib]
+        trial, resid = _rigid_c(pb, pa, w)
+        if resid > consistency_m:
             # some pair disagrees with the others: keep the largest mutually consistent set
-            new = new[_consistent(a_xy[new[:, 0]], b_xy[new[:, 1]], consistency_m)]
-            if len(new) < need:
+            keep = _consistent_c(pa, pb, consistency_m)
+            ia, ib = ia[keep], ib[keep]
+            if len(ia) < need:
                 break
-            w = 1.0 / (var_a[new[:, 0]] + var_b[new[:, 1]])
-            trial = rigid_transform_2d(b_xy[new[:, 1]], a_xy[new[:, 0]], w)
-        pairs, pose = new, trial
+            w = 1.0 / (var_a[ia] + var_b[ib])
+            trial, _ = _rigid_c(bz[ib], az[ia], w)
+        pairs, pose = (ia, ib), trial
     if pairs is None:
-        return _failed(pose)
-    w = 1.0 / (var_a[pairs[:, 0]] + var_b[pairs[:, 1]])
-    a_in, b_in = a_xy[pairs[:, 0]], b_xy[pairs[:, 1]]
-    c, s = np.cos(pose[2]), np.sin(pose[2])
-    rbx, rby = c * b_in[:, 0] - s * b_in[:, 1], s * b_in[:, 0] + c * b_in[:, 1]
-    ex, ey = rbx + pose[0] - a_in[:, 0], rby + pose[1] - a_in[:, 1]
+        return _failed(np.array(pose))
+    ia, ib = pairs
+    w = 1.0 / (var_a[ia] + var_b[ib])
+    a_in, b_in = az[ia], bz[ib]
+    rb = b_in * complex(math.cos(pose[2]), math.sin(pose[2]))
+    err = rb + complex(pose[0], pose[1]) - a_in
+    rbx, rby = rb.real, rb.imag
     # information of (x, y, yaw): J_i = [[1, 0, -rby], [0, 1, rbx]] weighted by w_i
-    sw, swx, swy = w.sum(), (w * rbx).sum(), (w * rby).sum()
-    info = np.array([[sw, 0.0, -swy], [0.0, sw, swx], [-swy, swx, (w * (rbx * rbx + rby * rby)).sum()]])
-    chi2 = float((w * (ex * ex + ey * ey)).sum())
-    dof = max(2 * len(pairs) - 3, 1)
-    info = info / max(1.0, chi2 / dof)
+    sw, swx, swy = float(w.sum()), float(w @ rbx), float(w @ rby)
+    swr = float(w @ (rbx * rbx + rby * rby))
+    chi2 = float(w @ (err.real * err.real + err.imag * err.imag))
+    dof = max(2 * len(ia) - 3, 1)
+    scale = 1.0 / max(1.0, chi2 / dof)
+    info = [[sw * scale, 0.0, -swy * scale], [0.0, sw * scale, swx * scale], [-swy * scale, swx * scale, swr * scale]]
     if prior_cov is not None and prior is not None:
         # Information-weighted fusion of the match with the prior (one Gauss-Newton step of
         # the joint problem; it is nearly linear at this scale).
-        p_info = np.linalg.inv(np.asarray(prior_cov, float))
-        d_prior = np.asarray(prior, float) - pose
-        d_prior[2] = (d_prior[2] + np.pi) % (2 * np.pi) - np.pi
-        info = info + p_info
-        cov = _inv3(info)
-        pose = pose + cov @ (p_info @ d_prior)
-        c, s = np.cos(pose[2]), np.sin(pose[2])
-        ex = c * b_in[:, 0] - s * b_in[:, 1] + pose[0] - a_in[:, 0]
-        ey = s * b_in[:, 0] + c * b_in[:, 1] + pose[1] - a_in[:, 1]
+        p_info = _inv3_list(np.asarray(prior_cov, float).tolist())
+        pr = [float(v) for v in np.asarray(prior, float)]
+        d_prior = [pr[0] - pose[0], pr[1] - pose[1], (pr[2] - pose[2] + math.pi) % (2 * math.pi) - math.pi]
+        info = [[info[i][j] + p_info[i][j] for j in range(3)] for i in range(3)]
+        cov = _inv3_list(info)
+        g = [sum(p_info[i][j] * d_prior[j] for j in range(3)) for i in range(3)]
+        pose = tuple(pose[i] + sum(cov[i][j] * g[j] for j in range(3)) for i in range(3))
+        err = b_in * complex(math.cos(pose[2]), math.sin(pose[2])) + complex(pose[0], pose[1]) - a_in
     else:
-        cov = _inv3(info)
-    rmse = float(np.sqrt(np.mean(ex * ex + ey * ey)))
-    return MatchResult(pose, cov, pairs, len(pairs), rmse, True)
+        cov = _inv3_list(info)
+    cov = np.array(cov)
+    cov = 0.5 * (cov + cov.T)
+    rmse = math.sqrt(float(np.mean(err.real * err.real + err.imag * err.imag)))
+    return MatchResult(np.array(pose), cov, np.column_stack([ia, ib]), len(ia), rmse, True)
+
+
+def _as_complex(xy: np.ndarray) -> np.ndarray:
+    """``(N, 2)`` points → ``(N,)`` complex ``x + iy`` (a view when the array allows it)."""
+    xy = np.ascontiguousarray(xy, dtype=float).reshape(-1, 2)
+    return xy.view(np.complex128).reshape(-1)
+
+
+def _rigid_c(src: np.ndarray, dst: np.ndarray, w: np.ndarray) -> tuple[tuple[float, float, float], float]:
+    """:func:`rigid_transform_2d` on complex points (``len ≥ 2``), and the largest residual
+    of the pairs under the solution."""
+    wn = w / w.sum()
+    ms, md = complex(wn @ src), complex(wn @ dst)
+    # sum w conj(a) b = sum w (a · b) + i sum w (a × b)
+    cd = complex(wn @ (np.conj(src - ms) * (dst - md)))
+    yaw = math.atan2(cd.imag, cd.real)
+    rot = complex(math.cos(yaw), math.sin(yaw))
+    t = md - rot * ms
+    resid = float(np.abs(src * rot + t - dst).max())
+    return (t.real, t.imag, yaw), resid
+
+
+def _associate_c(az: np.ndarray, bz: np.ndarray, pose: tuple[float, float, float], gate: float) -> tuple[np.ndarray, np.ndarray]:
+    """Mutually nearest pairs (a indices, b indices) within ``gate`` after moving b by ``pose``.
+    Brute force: feature sets are small (tens), so a distance matrix beats a tree."""
+    pz = bz * complex(math.cos(pose[2]), math.sin(pose[2])) + complex(pose[0], pose[1])
+    d = np.abs(pz[:, None] - az[None, :])
+    ia = d.argmin(1)
+    ib = d.argmin(0)
+    b_idx = np.arange(len(bz))
+    ok = (d[b_idx, ia] <= gate) & (ib[ia] == b_idx)
+    return ia[ok], b_idx[ok]
+
+
+def _consistent_c(a: np.ndarray, b: np.ndarray, tol: float) -> np.ndarray:
+    """Mask of the largest (greedy) set of pairs whose mutual distances agree within ``tol``
+    (complex points ``(n,)``)."""
+    n = len(a)
+    if n <= 1:
+        return np.ones(n, bool)
+    ok = np.abs(np.abs(a[:, None] - a[None]) - np.abs(b[:, None] - b[None])) <= tol
+    return _greedy_consistent(ok)
+
+
+def _inv3_list(m: list) -> list:
+    """Inverse of a 3x3 matrix given as nested lists (adjugate; pseudo-inverse when singular)."""
+    (a, b, c), (d, e, f), (g, h, i) = m
+    A, B, C = e * i - f * h, f * g - d * i, d * h - e * g
+    det = a * A + b * B + c * C
+    if det == 0.0 or not math.isfinite(det):
+        return np.linalg.pinv(np.array(m, float)).tolist()
+    r = 1.0 / det
+    return [
+        [A * r, (c * h - b * i) * r, (b * f - c * e) * r],
+        [B * r, (a * i - c * g) * r, (c * d - a * f) * r],
+        [C * r, (b * g - a * h) * r, (a * e - b * d) * r],
+    ]
 
 
 def _failed(pose: np.ndarray) -> MatchResult:
     return MatchResult(pose.copy(), np.diag([1e6, 1e6, 1e3]), np.zeros((0, 2), int), 0, np.nan, False)
-
-
-def _max_residual(a: np.ndarray, b: np.ndarray, pose: np.ndarray) -> float:
-    c, s = np.cos(pose[2]), np.sin(pose[2])
-    ex = c * b[:, 0] - s * b[:, 1] + pose[0] - a[:, 0]
-    ey = s * b[:, 0] + c * b[:, 1] + pose[1] - a[:, 1]
-    return float(np.sqrt((ex * ex + ey * ey).max()))
-
-
-def _inv3(m: np.ndarray) -> np.ndarray:
-    try:
-        out = np.linalg.inv(m)
-    except np.linalg.LinAlgError:
-        out = np.linalg.pinv(m)
-    return 0.5 * (out + out.T)
 
 
 def _variances(cov, n: int, sigma_m: float) -> np.ndarray:
@@ -169,36 +219,23 @@ def _variances(cov, n: int, sigma_m: float) -> np.ndarray:
     return cov.reshape(n)
 
 
-def _associate(a_xy: np.ndarray, b_xy: np.ndarray, pose: np.ndarray, gate: float) -> np.ndarray:
-    """Mutually nearest pairs ``(P, 2)`` (a index, b index) within ``gate`` after moving b by
-    ``pose``. Brute force: feature sets are small (tens), so a distance matrix beats a tree."""
-    c, s = np.cos(pose[2]), np.sin(pose[2])
-    px = c * b_xy[:, 0] - s * b_xy[:, 1] + pose[0]
-    py = s * b_xy[:, 0] + c * b_xy[:, 1] + pose[1]
-    d2 = (px[:, None] - a_xy[None, :, 0]) ** 2 + (py[:, None] - a_xy[None, :, 1]) ** 2
-    ia = d2.argmin(1)
-    ib = d2.argmin(0)
-    b_idx = np.arange(len(b_xy))
-    ok = (d2[b_idx, ia] <= gate * gate) & (ib[ia] == b_idx)
-    return np.column_stack([ia[ok], b_idx[ok]])
-
-
-def _consistent(a: np.ndarray, b: np.ndarray, tol: float) -> np.ndarray:
-    """Mask of the largest (greedy) set of pairs whose mutual distances agree within ``tol``."""
-    n = len(a)
-    if n <= 1:
-        return np.ones(n, bool)
-    da = np.sqrt(((a[:, None] - a[None]) ** 2).sum(-1))
-    db = np.sqrt(((b[:, None] - b[None]) ** 2).sum(-1))
-    ok = np.abs(da - db) <= tol
+def _greedy_consistent(ok: np.ndarray) -> np.ndarray:
+    """Greedy maximum consistent set from the pairwise agreement matrix ``ok`` ``(n, n)``:
+    pairs in order of decreasing degree, each kept when it agrees with all kept so far. The
+    sets are Python integers used as bitsets (the loop runs over pairs, tens of them)."""
+    n = len(ok)
     if ok.all():
         return np.ones(n, bool)
-    degree = ok.sum(1)
-    chosen = np.zeros(n, bool)
-    for i in np.argsort(-degree, kind="stable"):
-        if ok[i, chosen].all():
-            chosen[i] = True
-    return chosen
+    order = np.argsort(-ok.sum(1), kind="stable").tolist()
+    # bit j of bad[i]: pair i disagrees with pair j
+    packed = np.packbits(~ok, axis=1, bitorder="little")
+    raw, wb = packed.tobytes(), packed.shape[1]
+    bad = [int.from_bytes(raw[i * wb : (i + 1) * wb], "little") for i in range(n)]
+    chosen = 0
+    for i in order:
+        if not bad[i] & chosen:
+            chosen |= 1 << i
+    return np.array([(chosen >> i) & 1 for i in range(n)], dtype=bool)
 
 
 class LocalTreeMap:
