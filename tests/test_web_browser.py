@@ -88,6 +88,15 @@ def _shown(page, loop_id: int, decision: str) -> re.Match:
     return found[-1]
 
 
+def _dismiss_notifications(page) -> None:
+    """Close the toasts (e.g. viser's software-WebGL warning) before a screenshot."""
+    for button in page.locator("[class*='Notification'] button").all():
+        try:
+            button.click(timeout=2_000)
+        except Exception:  # gone already
+            pass
+
+
 def _status(app, loop_id: int) -> str:
     s = app.session
     return str(s.solution.loop_status[s.index(loop_id)].value)
@@ -101,6 +110,9 @@ def test_review_in_the_browser(forest_log, browser, tmp_path):
         assert app.wait_ready(300), app.error
         page.get_by_text("Reviewing").first.wait_for(timeout=180_000)
         assert len(app.session.loops) > 0, "the sample log should have loop closures to review"
+        _dismiss_notifications(page)
+        RESULTS.mkdir(parents=True, exist_ok=True)
+        page.screenshot(path=str(RESULTS / "review_main.png"))
         other = _open(browser, app, small=True)  # a second reviewer on the same server
         other.get_by_text("Reviewing").first.wait_for(timeout=180_000)
 
@@ -129,8 +141,8 @@ def test_review_in_the_browser(forest_log, browser, tmp_path):
         other.get_by_text(re.compile(rf"loop #{loop_id}: rejected")).first.wait_for()
         _until(lambda: "rejected 1" in other.inner_text("body").replace("\n", " "))
 
-        RESULTS.mkdir(parents=True, exist_ok=True)
-        page.screenshot(path=str(RESULTS / "review_main.png"))
+        _dismiss_notifications(page)
+        page.screenshot(path=str(RESULTS / "review_loop.png"))
         reviewed = app.session.solution.poses.copy()
     finally:
         app.stop()

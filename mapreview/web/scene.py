@@ -83,7 +83,8 @@ class MapScene:
         """A polyline through ``poses`` ``(K, 3)`` in the trajectory's colour."""
         z = self.z_m if z_m is None else np.asarray(z_m, float)
         # drawn a little above the scan plane so the top view shows them over the points
-        p = np.column_stack([poses[:, 0], poses[:, 1], z[: len(poses)] + 0.3])
+        lift = {"frontend": 0.30, "truth": 0.31, "window": 0.32}.get(name, 0.34)  # reviewed on top
+        p = np.column_stack([poses[:, 0], poses[:, 1], z[: len(poses)] + lift])
         if len(p) < 2:
             return
         seg = np.stack([p[:-1], p[1:]], axis=1)
@@ -134,7 +135,7 @@ class MapScene:
         if len(self._tree_handles) == len(xy_m) and getattr(self, "_tree_radius", None) is not None and np.allclose(self._tree_radius, radius_m, equal_nan=True):
             for k, h in enumerate(self._tree_handles):
                 if h is not None and ok[k]:
-                    h.position = (float(xy_m[k, 0]), float(xy_m[k, 1]), max(1.0, z0))
+                    h.position = (float(xy_m[k, 0]), float(xy_m[k, 1]), z0)
             return
         for h in self._tree_handles:
             if h is not None:
@@ -146,8 +147,9 @@ class MapScene:
                 self._tree_handles.append(None)
                 continue
             h = self.server.scene.add_cylinder(
-                f"/map/trees/{k}", radius=float(max(r, 0.03)), height=max(2.0, 2.0 * z0), color=(120, 80, 40),
-                radial_segments=12, position=(float(c[0]), float(c[1]), max(1.0, z0)),
+                # a short disc at scan height: reads as the fitted circle from above
+                f"/map/trees/{k}", radius=float(max(r, 0.03)), height=0.25, color=(150, 100, 50),
+                radial_segments=16, position=(float(c[0]), float(c[1]), z0),
                 # viser's cylinder axis is its local y; turn it upright (+90° about x)
                 wxyz=(np.sqrt(0.5), np.sqrt(0.5), 0.0, 0.0), visible=self.visible.get("trees", True))
             if on_click is not None:
