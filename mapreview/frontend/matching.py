@@ -246,20 +246,57 @@ class LocalTreeMap:
     ``xy`` ``(L, 2)``, ``var`` ``(L,)`` isotropic variance of the centre (m²), ``radius``
     ``(L,)``, ``n_obs`` ``(L,)``, ``last_seen`` ``(L,)`` scan index. Trees unseen for
     ``horizon_scans`` are forgotten.
+
+    Storage: arrays with spare capacity (the map changes by a few trees per scan, so it is
+    updated in place instead of re-allocated), centres as complex numbers ``x + iy``; the
+    attributes above are views of the ``L`` trees in use.
     """
 
     def __init__(self, *, horizon_scans: int, gate_m: float, var_floor_m2: float = 1e-4) -> None:
         self.horizon = horizon_scans
         self.gate = gate_m
         self.floor = var_floor_m2
-        self.xy = np.zeros((0, 2))
-        self.var = np.zeros(0)
-        self.radius = np.zeros(0)
-        self.n_obs = np.zeros(0, int)
-        self.last_seen = np.zeros(0, int)
+        self._n = 0
+        self._alloc(64)
+
+    def _alloc(self, cap: int) -> None:
+        n = self._n
+        old = None if n == 0 else (self._z[:n], self._var[:n], self._radius[:n], self._n_obs[:n], self._last[:n])
+        self._z = np.zeros(cap, complex)
+        self._var = np.zeros(cap)
+        self._radius = np.zeros(cap)
+        self._n_obs = np.zeros(cap, int)
+        self._last = np.zeros(cap, int)
+        if old is not None:
+            self._z[:n], self._var[:n], self._radius[:n], self._n_obs[:n], self._last[:n] = old
 
     def __len__(self) -> int:
-        return int(self.xy.shape[0])
+        return self._n
+
+    @property
+    def z(self) -> np.ndarray:
+        """Centres ``(L,)`` as complex ``x + iy`` (world, m)."""
+        return self._z[: self._n]
+
+    @property
+    def xy(self) -> np.ndarray:
+        return self._z[: self._n].view(float).reshape(-1, 2)
+
+    @property
+    def var(self) -> np.ndarray:
+        return self._var[: self._n]
+
+    @property
+    def radius(self) -> np.ndarray:
+        return self._radius[: self._n]
+
+    @property
+    def n_obs(self) -> np.ndarray:
+        return self._n_obs[: self._n]
+
+    @property
+    def last_seen(self) -> np.ndarray:
+        return self._last[: self._n]
 
     def update(
         self,
@@ -273,32 +310,38 @@ class LocalTreeMap:
         """Add the features ``(F, 2)`` (variances ``(F,)``) seen from world ``pose`` ``(3,)``;
         ``matches`` ``(P, 2)`` pairs (map index, feature index) are fused into their trees, the
         others become new trees unless one already lies within the gate."""
-        c, s = np.cos(pose[2]), np.sin(pose[2])
-        world = xy_body @ np.array([[c, s], [-s, c]]) + pose[:2]
+        n = self._n
+        yaw = float(pose[2])
+        world = _as_complex(xy_body) * complex(math.cos(yaw), math.sin(yaw)) + complex(float(pose[0]), float(pose[1]))
         fresh = np.ones(len(world), bool)
         if len(matches):
             im, jf = matches[:, 0], matches[:, 1]
             # inverse-variance fusion; the floor keeps the map able to follow (pose errors are
             # correlated between scans, so the map must not become over-confident)
-            wm, wf = 1.0 / self.var[im], 1.0 / var[jf]
-            self.xy[im] = (wm[:, None] * self.xy[im] + wf[:, None] * world[jf]) / (wm + wf)[:, None]
-            self.var[im] = 1.0 / (wm + wf) + self.floor
-            self.radius[im] += (radius[jf] - self.radius[im]) / (np.minimum(self.n_obs[im], 50) + 1)
-            self.n_obs[im] += 1
-            self.last_seen[im] = scan_index
+            wm, wf = 1.0 / self._var[im], 1.0 / var[jf]
+            self._z[im] = (wm * self._z[im] + wf * world[jf]) / (wm + wf)
+            self._var[im] = 1.0 / (wm + wf) + self.floor
+            self._radius[im] += (radius[jf] - self._radius[im]) / (np.minimum(self._n_obs[im], 50) + 1)
+            self._n_obs[im] += 1
+            self._last[im] = scan_index
             fresh[jf] = False
-        if fresh.any() and len(self):
+        if n and fresh.any():
             idx = np.flatnonzero(fresh)
-            d2 = ((world[idx, None] - self.xy[None]) ** 2).sum(-1).min(1)
-            fresh[idx[d2 < self.gate**2]] = False
-        if fresh.any():
-            k = int(fresh.sum())
-            self.xy = np.vstack([self.xy, world[fresh]])
-            self.var = np.concatenate([self.var, var[fresh] + self.floor])
-            self.radius = np.concatenate([self.radius, radius[fresh]])
-            self.n_obs = np.concatenate([self.n_obs, np.ones(k, int)])
-            self.last_seen = np.concatenate([self.last_seen, np.full(k, scan_index)])
-        if len(self) and self.last_seen.min() < scan_index - self.horizon:
-            keep = self.last_seen >= scan_index - self.horizon
-            self.xy, self.var, self.radius = self.xy[keep], self.var[keep], self.radius[keep]
-            self.n_obs, self.last_seen = self.n_obs[keep], self.last_seen[keep]
+            d = np.abs(world[idx, None] - self._z[None, :n]).min(1)
+            fresh[idx[d < self.gate]] = False
+        k = int(np.count_nonzero(fresh))
+        if k:
+            if n + k > len(self._z):
+                self._alloc(2 * (n + k))
+            self._z[n : n + k] = world[fresh]
+            self._var[n : n + k] = var[fresh] + self.floor
+            self._radius[n : n + k] = radius[fresh]
+            self._n_obs[n : n + k] = 1
+            self._last[n : n + k] = scan_index
+            n = self._n = n + k
+        if n and self._last[:n].min() < scan_index - self.horizon:
+            keep = np.flatnonzero(self._last[:n] >= scan_index - self.horizon)
+            m = len(keep)
+            for arr in (self._z, self._var, self._radius, self._n_obs, self._last):
+                arr[:m] = arr[keep]
+            self._n = m

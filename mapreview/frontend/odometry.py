@@ -352,51 +352,61 @@ def run_frontend(flight: Flight, config: FrontendConfig | None = None) -> FrontE
     icp_rejected = 0
     last_rel = np.zeros(3)
 
+    # per-scan invariants as Python scalars (element access on arrays costs more than the maths)
+    dt_all = (np.diff(stamps) * 1e-9).tolist()
+    here = [False] * (n - 1) if spans is None else spans.here.tolist()
+    if spans is not None:
+        span_total = spans.total_s.tolist()
+        span_sums = np.concatenate(
+            [spans.sum_dt_a[:, :, None], spans.sum_dt_R, spans.sum_w_a[:, :, None], spans.sum_w_R, spans.R_mean], axis=2
+        )
+    psi_l = psi.tolist() if psi is not None else None
+    h_l = heights.tolist() if heights is not None else None
+    prior_cov = np.diag([_FAR, _FAR, cfg.imu_yaw_sigma_rad**2]) if use_heading and cfg.imu_yaw_sigma_rad > 0 else None
+    min_trees = cfg.min_trees_for_features
+    eye2_v = cfg.min_velocity_sigma_mps**2 * np.eye(2)
     for k in range(1, n):
-        dt = (stamps[k] - stamps[k - 1]) * 1e-9
+        dt = dt_all[k - 1]
         prev = poses[k - 1]
+        prev_yaw = float(prev[2])
         # 1. predict (eq. 11) through the IMU samples of (t_{k-1}, t_k], one closed-form step
         # over the interval's sums prepared for the whole log (see ImuSpans)
         tk0 = time.perf_counter()
         a_mean_xy = (0.0, 0.0)
-        imu_here = spans is not None and bool(spans.here[k - 1])
+        imu_here = here[k - 1]
         if imu_here:
             # world attitude: the IMU's tilt under the front-end's heading, which moves with the
             # IMU's heading change since the last scan: R_wb = Rz(delta) R_imu
-            d = prev[2] - psi[k - 1]
+            d = prev_yaw - psi_l[k - 1]
             delta[k - 1] = d
             x_start[k - 1] = kf.x
             c, s = math.cos(d), math.sin(d)
-            Rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-            j = k - 1
-            kf.predict_span(
-                float(spans.total_s[j]), Rz @ spans.sum_dt_a[j], Rz @ spans.sum_dt_R[j],
-                Rz @ spans.sum_w_a[j], Rz @ spans.sum_w_R[j], Rz @ spans.R_mean[j],
-            )
+            # all of the interval's sums rotated at once: (3, 11) = [Σdt a | Σdt R | Σw a | Σw R | R̄]
+            m = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ span_sums[k - 1]
+            kf.predict_span(span_total[k - 1], m[:, 0], m[:, 1:4], m[:, 4], m[:, 5:8], m[:, 8:11])
             if dt > 0:
                 # the interval's mean world acceleration (gravity removed): its velocity change
-                dv = kf.x[3:5] - x_start[k - 1, 3:5]
-                a_mean_xy = (dv[0] / dt, dv[1] / dt)
+                a_mean_xy = ((kf.x[3] - x_start[k - 1, 3]) / dt, (kf.x[4] - x_start[k - 1, 4]) / dt)
         else:
             x_start[k - 1] = kf.x
             kf.predict(dt)
         timings["kalman_s"] += time.perf_counter() - tk0
 
         # priors: rotation from the IMU heading change, translation from the filter's velocity
-        d_yaw = float(psi[k] - psi[k - 1]) if use_heading else last_rel[2]
-        R_prev = _rot(prev[2])
-        v_body = R_prev.T @ kf.velocity[:2]
-        prior_rel = np.array([v_body[0] * dt, v_body[1] * dt, d_yaw])
+        d_yaw = psi_l[k] - psi_l[k - 1] if use_heading else float(last_rel[2])
+        cy, sy = math.cos(prev_yaw), math.sin(prev_yaw)
+        R_prev = np.array([[cy, -sy], [sy, cy]])
+        vx, vy = float(kf.x[3]), float(kf.x[4])
+        prior_rel = np.array([(cy * vx + sy * vy) * dt, (-sy * vx + cy * vy) * dt, d_yaw])
         pred = _compose(prev, prior_rel)
-        sig_t = float(np.sqrt(max(kf.P[3, 3], kf.P[4, 4]))) * dt + 0.05
+        sig_t = math.sqrt(max(float(kf.P[3, 3]), float(kf.P[4, 4]))) * dt + 0.05
         gate = max(cfg.gate_m, 3.0 * sig_t)
 
         # 2. register
         tm0 = time.perf_counter()
         res: MatchResult | None = None
         f = feats[k]
-        if len(f) >= cfg.min_trees_for_features and len(tmap) >= cfg.min_trees_for_features:
-            prior_cov = np.diag([_FAR, _FAR, cfg.imu_yaw_sigma_rad**2]) if use_heading and cfg.imu_yaw_sigma_rad > 0 else None
+        if len(f) >= min_trees and len(tmap) >= min_trees:
             res = match_features(
                 tmap.xy, f.xy_m, prior=pred, prior_cov=prior_cov, a_cov=tmap.var, b_cov=fvar[k],
                 gate_m=gate, consistency_m=cfg.consistency_m, min_inliers=cfg.min_trees_for_features,
@@ -412,8 +422,7 @@ def run_frontend(flight: Flight, config: FrontendConfig | None = None) -> FrontE
         )
         if good:
             poses[k] = res.rel_pose
-            J = np.eye(3)
-            J[:2, :2] = R_prev.T
+            J = np.array([[cy, sy, 0.0], [-sy, cy, 0.0], [0.0, 0.0, 1.0]])  # world → previous body
             rel_cov[k] = J @ res.cov @ J.T
             matcher[k] = Matcher.FEATURES.value
             matches = res.matches
@@ -481,23 +490,27 @@ def run_frontend(flight: Flight, config: FrontendConfig | None = None) -> FrontE
         tk0 = time.perf_counter()
         v_xy = cov_v = None
         if res is not None and dt > 0:
-            R = R_prev
             # the displacement gives the mean velocity over the interval; the IMU's mean
             # acceleration moves it to the end of the interval, where the filter stands
-            v_xy = R @ rel[k, :2] / dt + 0.5 * dt * np.asarray(a_mean_xy)
-            cov_v = R @ rel_cov[k, :2, :2] @ R.T / dt**2 + cfg.min_velocity_sigma_mps**2 * np.eye(2)
+            rx, ry = float(rel[k, 0]), float(rel[k, 1])
+            v_xy = np.array([
+                (cy * rx - sy * ry) / dt + 0.5 * dt * a_mean_xy[0],
+                (sy * rx + cy * ry) / dt + 0.5 * dt * a_mean_xy[1],
+            ])
+            cov_v = R_prev @ rel_cov[k, :2, :2] @ R_prev.T / dt**2 + eye2_v
             # innovation gate (with an IMU the prediction is informed): a registration that
             # disagrees grossly with the inertial prediction is kept out of the filter, for a
             # few scans at most so that a diverged filter is still pulled back
-            innov = v_xy - kf.velocity[:2]
-            S = kf.P[3:5, 3:5] + cov_v
-            d2 = float(innov @ np.linalg.solve(S, innov))
+            ix, iy = float(v_xy[0] - kf.x[3]), float(v_xy[1] - kf.x[4])
+            (s00, s01), (s10, s11) = (kf.P[3:5, 3:5] + cov_v).tolist()
+            det = s00 * s11 - s01 * s10
+            d2 = (s11 * ix * ix - (s01 + s10) * ix * iy + s00 * iy * iy) / det if det != 0.0 else math.inf
             if imu_here and cfg.velocity_gate_chi2 > 0 and d2 > cfg.velocity_gate_chi2 and gated < 3:
                 v_xy = cov_v = None
                 gated += 1
             else:
                 gated = 0
-        zk = None if heights is None or not np.isfinite(heights[k]) else float(heights[k])
+        zk = None if h_l is None or not math.isfinite(h_l[k]) else h_l[k]
         kf.update_eq12(zk, v_xy, cov_v, cfg.height_sigma_m)
         if zk is None and imu is not None:
             kf.update_velocity_z(0.0, 0.3)  # no height sensor: keep the integrated z bounded
@@ -560,6 +573,21 @@ def _keyframes(cfg, stamps, poses, rel, rel_cov, matcher, inliers, resid, z, fea
     idx = np.arange(0, n, every)
     if idx[-1] != n - 1:
         idx = np.append(idx, n - 1)
+    if every == 1:
+        # one keyframe per scan: the edges are the steps themselves (a ⊕ b with a = 0)
+        krel = rel[1:].copy()
+        krel[:, 2] = np.mod(krel[:, 2] + math.pi, 2 * math.pi) - math.pi
+        return (
+            idx.astype(np.int64),
+            poses.copy(),
+            krel,
+            rel_cov[1:].copy(),
+            np.asarray(matcher, dtype=object).astype(str),
+            inliers.astype(np.int32),
+            resid.astype(float),
+            z.copy(),
+            tuple(feats),
+        )
     krel, kcov = [], []
     kmatch = [matcher[idx[0]]]
     kinl, kres = [inliers[idx[0]]], [resid[idx[0]]]
