@@ -126,8 +126,9 @@ def _evaluate(name: str, fe, truth: np.ndarray, trees: np.ndarray, figure: Path 
     for kind, sol in sols.items():
         err = trajectory_errors(sol.poses, truth)
         T = align_se2(sol.poses, truth)
+        n_obs = np.bincount(graph.obs_landmark, minlength=len(graph.landmark_xy))
         trees_err = (
-            _tree_errors(transform_points(T, sol.landmark_xy), trees)
+            _tree_errors(transform_points(T, sol.landmark_xy), trees, n_obs)
             if len(sol.landmark_xy)
             else {}
         )

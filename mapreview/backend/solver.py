@@ -17,6 +17,7 @@ point, so the factor's cost equals the relative-position one there).
 from __future__ import annotations
 
 import logging
+import threading
 import time
 from collections.abc import Mapping
 
@@ -167,10 +168,47 @@ def _lm_params(config: BackendConfig) -> gtsam.LevenbergMarquardtParams:
     return p
 
 
-def _optimize_lm(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, config: BackendConfig):
-    opt = gtsam.LevenbergMarquardtOptimizer(graph, initial, _lm_params(config))
+# GTSAM eliminates recursively along its elimination tree; a long chain of poses with few loops
+# makes that tree deep enough to overflow the main thread's stack (a segfault near 100k poses
+# of pure odometry). Large problems therefore run in a thread with a big stack.
+BIG_STACK_BYTES = 1 << 30
+BIG_PROBLEM_KEYS = 20_000
+
+
+def _run(fn, n_keys: int):
+    """``fn()`` — in a thread with a 1 GiB stack when the problem has many variables."""
+    if n_keys < BIG_PROBLEM_KEYS:
+        return fn()
+    box: dict = {}
+
+    def target() -> None:
+        try:
+            box["value"] = fn()
+        except BaseException as exc:  # re-raised in the caller's thread
+            box["error"] = exc
+
+    old = threading.stack_size()
+    threading.stack_size(BIG_STACK_BYTES)
     try:
-        values = opt.optimize()
+        worker = threading.Thread(target=target, name="gtsam-solve")
+        worker.start()
+    finally:
+        threading.stack_size(old)
+    worker.join()
+    if "error" in box:
+        raise box["error"]
+    return box["value"]
+
+
+def _optimize_lm(
+    graph: gtsam.NonlinearFactorGraph,
+    initial: gtsam.Values,
+    config: BackendConfig,
+    params: gtsam.LevenbergMarquardtParams | None = None,
+):
+    opt = gtsam.LevenbergMarquardtOptimizer(graph, initial, params or _lm_params(config))
+    try:
+        values = _run(opt.optimize, initial.size())
     except RuntimeError as exc:  # gtsam raises IndeterminantLinearSystem etc. as RuntimeError
         raise SolverError(f"Levenberg–Marquardt failed: {exc}") from exc
     return values, int(opt.iterations())
@@ -491,10 +529,13 @@ class GlobalSolver:
             raise SolverError(f"pose index {index} out of range 0..{self.graph.n_poses - 1}")
         if self._marginals is None:
             try:
-                self._marginals = gtsam.Marginals(self._last_graph, self._values)
+                self._marginals = _run(
+                    lambda: gtsam.Marginals(self._last_graph, self._values), self._values.size()
+                )
             except RuntimeError as exc:
                 raise SolverError(f"marginal covariances failed: {exc}") from exc
-        return np.asarray(self._marginals.marginalCovariance(X(int(index))), dtype=float)
+        cov = _run(lambda: self._marginals.marginalCovariance(X(int(index))), self._values.size())
+        return np.asarray(cov, dtype=float)
 
     # ----------------------------------------------------------------------------------------
     def _decided(self, decisions: Mapping[int, Decision]) -> dict[int, Decision]:
@@ -572,7 +613,7 @@ class GlobalSolver:
         opt = gtsam.GncLMOptimizer(graph, initial, params)
         opt.setInlierCostThresholdsAtProbability(float(self.config.gnc_inlier_probability))
         try:
-            values = opt.optimize()
+            values = _run(opt.optimize, initial.size())
         except RuntimeError as exc:
             raise SolverError(f"GNC failed: {exc}") from exc
         # GM's weights are soft (a loop at the threshold keeps only a quarter of its weight),
@@ -625,14 +666,13 @@ class GlobalSolver:
                     graph.add(f.landmarks[m])
                 for c in loops_by_j.get(k, []):
                     graph.add(f.loops[c])
-            opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
             try:
-                values = opt.optimize()
-            except RuntimeError as exc:
+                values, it = _optimize_lm(graph, values, self.config, params)
+            except SolverError as exc:
                 raise SolverError(
                     f"sequential initialisation failed near pose {start}: {exc}"
                 ) from exc
-            iterations += int(opt.iterations())
+            iterations += it
         return values, iterations
 
     def _reference_poses(self, accepted: list[int], initial: gtsam.Values) -> np.ndarray:
