@@ -199,7 +199,7 @@ def _fig6(path: Path, stamp_ns, truth, sols, title: str) -> None:
         ax.set_title(f"({sub})", loc="left", fontsize=9)
     axes[0].legend(fontsize=8)
     axes[-1].set_xlabel("time (s)")
-    fig.suptitle(f"Position and heading difference to ground truth — {title}")
+    fig.suptitle(f"Position and heading difference to ground truth\n{title}", fontsize=10)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
