@@ -1,7 +1,7 @@
 """Re-optimization after one review decision vs a cold solve, on the sample forest log.
 
-Runs the pipeline (cached), then for a few single decisions (reject the most suspicious kept
-closure, accept the most suspicious dropped one, reset) measures
+Runs the pipeline (cached), then for single decisions on the most suspicious closure (accept or
+reject it, then the opposite, then reset) measures
 
 * warm: ``ReviewSession.decide`` → solution ready (SQLite commit + warm-started GTSAM solve),
 * cold: a fresh ``GlobalSolver`` solving the same decisions from the initial estimate,
@@ -39,7 +39,9 @@ def main(argv: list[str]) -> int:
     config = Config()
     result = run([log], config, cache_dir=ROOT / "bench" / "results" / ".cache")
     graph = result.graph
-    print(f"{log.name}: {graph.n_poses} poses, {graph.landmark_xy.shape[0]} landmarks, {len(graph.loops)} loop candidates")
+    print(
+        f"{log.name}: {graph.n_poses} poses, {graph.landmark_xy.shape[0]} landmarks, {len(graph.loops)} loop candidates"
+    )
     if not graph.loops:
         print("no loop closures to review", file=sys.stderr)
         return 1
@@ -50,15 +52,13 @@ def main(argv: list[str]) -> int:
         assert session.wait_idle(600)
         order = session.suspicion()
         status = {lp.id: session.solution.loop_status[k] for k, lp in enumerate(session.loops)}
-        kept = [s.loop_id for s in order if status[s.loop_id] == LoopStatus.KEPT]
-        dropped = [s.loop_id for s in order if status[s.loop_id] == LoopStatus.DROPPED]
-        steps = []
-        if kept:
-            steps.append(("reject most suspicious kept", kept[0], Decision.REJECTED))
-        if dropped:
-            steps.append(("accept most suspicious dropped", dropped[0], Decision.ACCEPTED))
-        if kept:
-            steps.append(("reset it", kept[0], Decision.UNDECIDED))
+        # The most suspicious closure: decide it one way, the other way, then reset it.
+        first = order[0].loop_id
+        if status[first] == LoopStatus.DROPPED:
+            steps = [("accept most suspicious (dropped)", first, Decision.ACCEPTED), ("then reject it", first, Decision.REJECTED)]
+        else:
+            steps = [("reject most suspicious (kept)", first, Decision.REJECTED), ("then accept it", first, Decision.ACCEPTED)]
+        steps.append(("then reset it", first, Decision.UNDECIDED))
         rows = []
         for label, loop_id, decision in steps:
             t0 = time.perf_counter()
@@ -71,17 +71,35 @@ def main(argv: list[str]) -> int:
             cold = GlobalSolver(graph, config.backend).solve(decisions)
             t_cold = time.perf_counter() - t1
             diff = float(np.max(np.hypot(*(cold.poses[:, :2] - session.solution.poses[:, :2]).T)))
-            rows.append({"step": label, "loop": loop_id, "ack_s": t_ack, "warm_s": t_warm, "cold_s": t_cold,
-                         "speedup": t_cold / t_warm, "warm_vs_cold_max_m": diff})
-            print(f"{label:32s} loop #{loop_id:<4d} saved {t_ack * 1e3:6.1f} ms  warm {t_warm:6.3f} s  cold {t_cold:6.3f} s  "
-                  f"cold/warm {t_cold / t_warm:5.1f}x  |warm-cold| {diff:.3f} m")
+            rows.append(
+                {
+                    "step": label,
+                    "loop": loop_id,
+                    "ack_s": t_ack,
+                    "warm_s": t_warm,
+                    "cold_s": t_cold,
+                    "speedup": t_cold / t_warm,
+                    "warm_vs_cold_max_m": diff,
+                }
+            )
+            print(
+                f"{label:32s} loop #{loop_id:<4d} saved {t_ack * 1e3:6.1f} ms  warm {t_warm:6.3f} s  cold {t_cold:6.3f} s  "
+                f"cold/warm {t_cold / t_warm:5.1f}x  |warm-cold| {diff:.3f} m"
+            )
         session.close()
         store.close()
     out = ROOT / "bench" / "results" / "bench_review.json"
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"log": str(log), "poses": graph.n_poses, "loops": len(graph.loops), "steps": rows}, indent=2))
+    out.write_text(
+        json.dumps(
+            {"log": str(log), "poses": graph.n_poses, "loops": len(graph.loops), "steps": rows},
+            indent=2,
+        )
+    )
     worst = max(r["warm_s"] for r in rows)
-    print(f"worst warm re-optimization {worst:.3f} s (target < 1 s): {'OK' if worst < 1.0 else 'ABOVE TARGET'}")
+    print(
+        f"worst warm re-optimization {worst:.3f} s (target < 1 s): {'OK' if worst < 1.0 else 'ABOVE TARGET'}"
+    )
     return 0
 
 
