@@ -122,22 +122,27 @@ def trees_from_clean(
 def _segment(r2: np.ndarray, geometry: LaserGeometry, cfg: FrontendConfig) -> dict:
     """Cluster the valid beams of ``r2`` ``(N, B)`` (NaN = invalid) by jump distance."""
     angles = geometry.angles_rad
-    scan, beam = np.nonzero(np.isfinite(r2))
-    r = r2[scan, beam]
-    th = angles[beam]
-    x, y = r * np.cos(th), r * np.sin(th)
+    n_scans, n_beams = r2.shape
+    # boolean compress of flat arrays (cheaper than 2-D fancy indexing); the beam's sine and
+    # cosine come from the geometry instead of being evaluated per point
+    valid = np.isfinite(r2).ravel()
+    r = r2.ravel()[valid]
+    beam = np.tile(np.arange(n_beams, dtype=np.int64), n_scans)[valid]
+    scan = np.repeat(np.arange(n_scans, dtype=np.int64), n_beams)[valid]
+    x, y = r * np.cos(angles)[beam], r * np.sin(angles)[beam]
     m = r.shape[0]
     new = np.ones(m, dtype=bool)
     if m > 1:
-        jump = np.hypot(x[1:] - x[:-1], y[1:] - y[:-1])
+        dx, dy = x[1:] - x[:-1], y[1:] - y[:-1]
         tau = _jump_threshold(np.minimum(r[1:], r[:-1]), geometry, cfg)
         gap = beam[1:] - beam[:-1]
-        same = (scan[1:] == scan[:-1]) & (gap <= cfg.max_gap_beams + 1) & (jump <= tau)
+        # jump distance within the threshold (compared squared: tau > 0)
+        same = (scan[1:] == scan[:-1]) & (gap <= cfg.max_gap_beams + 1) & (dx * dx + dy * dy <= tau * tau)
         new[1:] = ~same
     start = np.flatnonzero(new)
     end = np.append(start[1:], m) - 1 if m else start.copy()
     if m == 0:
-        return dict(scan=scan, beam=beam, r=r, th=th, x=x, y=y, start=start, end=end, occluded=np.zeros(0, bool))
+        return dict(scan=scan, beam=beam, r=r, x=x, y=y, start=start, end=end, occluded=np.zeros(0, bool))
     # Occlusion at the ends: the neighbouring valid return, if adjacent in the same scan, is
     # nearer than the cluster's end point, so part of the stem may be hidden behind it. The edge
     # of the field of view hides as much.
@@ -154,7 +159,7 @@ def _segment(r2: np.ndarray, geometry: LaserGeometry, cfg: FrontendConfig) -> di
     adj = (scan[ai] == scan[end[ok]]) & (beam[ai] - beam[end[ok]] <= cfg.max_gap_beams + 2)
     occl_r[ok] |= adj & (r[ai] < r[end[ok]])
     return dict(
-        scan=scan, beam=beam, r=r, th=th, x=x, y=y, start=start, end=end, occluded=occl_l | occl_r
+        scan=scan, beam=beam, r=r, x=x, y=y, start=start, end=end, occluded=occl_l | occl_r
     )
 
 

@@ -64,6 +64,18 @@ class VelocityKF:
         self.accel_var = accel_sigma_mps2**2
         self.bias_var = bias_walk_mps2**2
         self._eye = np.eye(n)
+        self._H: dict[int, np.ndarray] = {}  # selection matrices of the measured entries
+        # F = I + dt E_pv (+ bias blocks); Q = dt³/3 Q3 + dt²/2 Q2 + dt Q1
+        self._E_pv = np.zeros((n, n))
+        self._E_pv[_I3, _I3 + 3] = 1.0
+        Q3, Q2, Q1 = np.zeros((n, n)), np.zeros((n, n)), np.zeros((n, n))
+        q = self.accel_var
+        Q3[_I3, _I3] = q
+        Q2[_I3, _I3 + 3] = Q2[_I3 + 3, _I3] = q
+        Q1[_I3 + 3, _I3 + 3] = q
+        if self.with_bias:
+            Q1[_I3 + 6, _I3 + 6] = self.bias_var
+        self._Q = (Q3, Q2, Q1)
 
     @property
     def position(self) -> np.ndarray:
@@ -162,20 +174,12 @@ class VelocityKF:
     def _propagate_cov(self, dt: float, R_wb: np.ndarray | None) -> None:
         # F = [[I, dt I, -dt²/2 R], [0, I, -dt R], [0, 0, I]]; Q from a white acceleration
         # (variance rate q): [[dt³/3, dt²/2], [dt²/2, dt]] q per axis, plus the bias walk.
-        F = self._eye.copy()
-        F[_I3, _I3 + 3] = dt
+        F = self._eye + dt * self._E_pv
         if self.with_bias and R_wb is not None:
             F[0:3, 6:9] = (-0.5 * dt * dt) * R_wb
             F[3:6, 6:9] = -dt * R_wb
-        q = self.accel_var
-        P = F @ self.P @ F.T
-        P[_I3, _I3] += q * dt**3 / 3
-        P[_I3, _I3 + 3] += q * dt**2 / 2
-        P[_I3 + 3, _I3] += q * dt**2 / 2
-        P[_I3 + 3, _I3 + 3] += q * dt
-        if self.with_bias:
-            P[_I3 + 6, _I3 + 6] += self.bias_var * dt
-        self.P = P
+        Q3, Q2, Q1 = self._Q
+        self.P = F @ self.P @ F.T + (dt**3 / 3) * Q3 + (dt**2 / 2) * Q2 + dt * Q1
 
     def update_eq12(self, z_m: float | None, v_xy: np.ndarray | None, cov_v: np.ndarray | None, sigma_z_m: float) -> float:
         """Eq. (12): measure the height ``p_U`` and/or the horizontal velocity ``(v_E, v_N)``
@@ -208,11 +212,14 @@ class VelocityKF:
         unit vector): the same maths with the products by H done as indexing."""
         innov = y - self.x[rows]
         PHt = self.P[:, rows]
-        S_inv = np.linalg.inv(PHt[rows] + R)
+        S = PHt[rows] + R
+        S_inv = _inv_small(S)
         K = PHt @ S_inv
         self.x = self.x + K @ innov
-        IKH = self._eye.copy()
-        IKH[:, rows] -= K
+        H = self._H.get(id(rows))
+        if H is None:
+            H = self._H[id(rows)] = self._eye[rows]
+        IKH = self._eye - K @ H
         self.P = IKH @ self.P @ IKH.T + K @ R @ K.T  # Joseph form: stays symmetric PSD
         return float(innov @ S_inv @ innov)
 
@@ -231,3 +238,25 @@ class VelocityKF:
     def update_velocity_z(self, vz_mps: float, sigma_mps: float) -> float:
         """A pseudo-measurement of vertical velocity (keeps z bounded without a height sensor)."""
         return self._update_rows(_VZ, np.array([vz_mps]), np.array([[sigma_mps**2]]))
+
+
+def _inv_small(S: np.ndarray) -> np.ndarray:
+    """Inverse of a 1x1, 2x2 or 3x3 innovation covariance by the adjugate (``np.linalg.inv``
+    costs more than the arithmetic at this size); LAPACK for anything else or singular."""
+    n = S.shape[0]
+    if n == 1:
+        return 1.0 / S
+    if n == 2:
+        (a, b), (c, d) = S.tolist()
+        det = a * d - b * c
+        if det != 0.0:
+            return np.array([[d, -b], [-c, a]]) / det
+    elif n == 3:
+        (a, b, c), (d, e, f), (g, h, i) = S.tolist()
+        A, B, C = e * i - f * h, f * g - d * i, d * h - e * g
+        det = a * A + b * B + c * C
+        if det != 0.0:
+            return np.array(
+                [[A, c * h - b * i, b * f - c * e], [B, a * i - c * g, c * d - a * f], [C, b * g - a * h, a * e - b * d]]
+            ) / det
+    return np.linalg.inv(S)

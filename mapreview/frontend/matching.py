@@ -125,7 +125,7 @@ def match_features(
     # information of (x, y, yaw): J_i = [[1, 0, -rby], [0, 1, rbx]] weighted by w_i
     sw, swx, swy = float(w.sum()), float(w @ rbx), float(w @ rby)
     swr = float(w @ (rbx * rbx + rby * rby))
-    chi2 = float(w @ (err.real * err.real + err.imag * err.imag))
+    chi2 = float(w @ (err.real**2 + err.imag**2))
     dof = max(2 * len(ia) - 3, 1)
     scale = 1.0 / max(1.0, chi2 / dof)
     info = [[sw * scale, 0.0, -swy * scale], [0.0, sw * scale, swx * scale], [-swy * scale, swx * scale, swr * scale]]
@@ -144,7 +144,7 @@ def match_features(
         cov = _inv3_list(info)
     cov = np.array(cov)
     cov = 0.5 * (cov + cov.T)
-    rmse = math.sqrt(float(np.mean(err.real * err.real + err.imag * err.imag)))
+    rmse = math.sqrt(np.vdot(err, err).real / len(err))
     return MatchResult(np.array(pose), cov, np.column_stack([ia, ib]), len(ia), rmse, True)
 
 
@@ -172,11 +172,10 @@ def _associate_c(az: np.ndarray, bz: np.ndarray, pose: tuple[float, float, float
     """Mutually nearest pairs (a indices, b indices) within ``gate`` after moving b by ``pose``.
     Brute force: feature sets are small (tens), so a distance matrix beats a tree."""
     pz = bz * complex(math.cos(pose[2]), math.sin(pose[2])) + complex(pose[0], pose[1])
-    d = np.abs(pz[:, None] - az[None, :])
+    d = np.abs(pz[:, None] - az)
     ia = d.argmin(1)
-    ib = d.argmin(0)
     b_idx = np.arange(len(bz))
-    ok = (d[b_idx, ia] <= gate) & (ib[ia] == b_idx)
+    ok = (d.min(1) <= gate) & (d.argmin(0)[ia] == b_idx)
     return ia[ok], b_idx[ok]
 
 
