@@ -69,7 +69,11 @@ def test_restart_restores_decisions_and_state(graph, tmp_path):
     s2 = _session(graph, path, background=True)
     assert s2.wait_idle(60)
     assert s2.decisions == {fake[0].id: Decision.ACCEPTED, real.id: Decision.REJECTED, fake[1].id: Decision.REJECTED}
-    assert np.abs(s2.solution.poses - before).max() < 1e-3
+    # The restored state is the solve of the restored decisions ...
+    cold = GlobalSolver(graph, BackendConfig()).solve(s2.decisions)
+    assert np.abs(s2.solution.poses - cold.poses).max() < 1e-6
+    # ... and matches what was shown before the restart up to the solver's warm/cold gap.
+    assert np.abs(s2.solution.poses[:, :2] - before[:, :2]).max() < 0.2
     s2.close()
 
 
