@@ -15,11 +15,17 @@ Methods:
 
 Errors (``mapreview.geometry.trajectory_errors``, keyframe stamps): ATE = SE(2)-aligned
 position RMSE; RPE = mean translation error over 10 m of path as % of 10 m; final drift as % of
-the distance travelled. Throughput: log duration / processing time of ``run_frontend`` (wall
-clock, best of ``--repeat``; CPU time of the process beside it).
+the distance travelled.
+
+Throughput: log duration / processing time of ``run_frontend``, best of ``--repeat``. The
+process is pinned to ONE core (``--core``, default 0; ``os.sched_setaffinity``) and the
+primary figure is the ratio on CPU time (``time.process_time()``: the machine is shared, so
+wall time also counts time spent waiting for the core); the wall-clock ratio is printed beside
+it. Target (issue 4): at least 500x on CPU time on a 1081-beam, 10 Hz log.
 
 Run: ``.venv/bin/python bench/bench_frontend.py [--seeds 0 1] [--duration 120] [--repeat 3]
-[--no-stress]`` (stress flights: 2.5 m/s, and a sparse forest of 80 stems/ha).
+[--core 0] [--no-stress] [--speed-only]`` (stress flights: 2.5 m/s, and a sparse forest of
+80 stems/ha; ``--speed-only``: the front-end's throughput on the logs, no baselines).
 Writes ``bench/results/bench_frontend.json``.
 """
 
@@ -28,6 +34,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import time
 from pathlib import Path
 
@@ -110,9 +117,11 @@ def methods(flight: Flight) -> dict:
     }
 
 
-def evaluate(name: str, flight: Flight, repeat: int) -> list[dict]:
+def evaluate(name: str, flight: Flight, repeat: int, speed_only: bool = False) -> list[dict]:
     rows = []
     for method, fn in methods(flight).items():
+        if speed_only and method != "frontend":
+            continue
         if fn is None:
             if flight.imu is None:
                 continue
@@ -143,6 +152,8 @@ def evaluate(name: str, flight: Flight, repeat: int) -> list[dict]:
                 yaw_deg=err["yaw_rmse_deg"],
                 path_m=err["path_length_m"],
                 duration_s=flight.duration_s,
+                n_beams=int(flight.scan.geometry.n_beams),
+                scan_rate_hz=float((len(flight.scan) - 1) / max(flight.duration_s, 1e-9)),
                 realtime_x=flight.duration_s / wall,
                 realtime_cpu_x=flight.duration_s / cpu,
                 matchers=matchers,
@@ -158,7 +169,11 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=120.0)
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--no-stress", action="store_true", help="skip the fast and the sparse flights")
+    ap.add_argument("--core", type=int, default=0, help="the one CPU core to run on (-1: no pinning)")
+    ap.add_argument("--speed-only", action="store_true", help="only the front-end's throughput")
     args = ap.parse_args()
+    if args.core >= 0:
+        os.sched_setaffinity(0, {args.core})
     RESULTS.mkdir(parents=True, exist_ok=True)
     import open3d  # noqa: F401  (import once, outside the timings)
 
@@ -183,6 +198,9 @@ def main() -> None:
         if not path.exists():
             simulate(sc, path)
         logs.append((name, open_flight(path)))
+    sample = ROOT / "sample_logs" / "forest_loop.mcap"
+    if sample.exists():
+        logs.append(("sample forest_loop.mcap", open_flight(sample)))
     datmo = REAL / "datmo_parallel.bag"
     if datmo.exists():
         # the laser sits 0.12 m behind the tracked ego point (the data's README)
@@ -194,16 +212,18 @@ def main() -> None:
         )
     rows = []
     for name, flight in logs:
-        rows += evaluate(name, flight, args.repeat)
+        rows += evaluate(name, flight, args.repeat, args.speed_only)
+    core = f"core {args.core}" if args.core >= 0 else "unpinned"
+    print(f"throughput = log duration / processing time, best of {args.repeat}, one process on {core}")
     print(
-        "| log | method | ATE m | RPE % per 10 m | final drift % | yaw RMSE ° | × real time (wall / CPU) | steps by matcher |"
+        "| log | method | ATE m | RPE % per 10 m | final drift % | yaw RMSE ° | × real time, CPU time (one core) | × real time, wall | steps by matcher |"
     )
-    print("| --- | --- | ---: | ---: | ---: | ---: | ---: | --- |")
+    print("| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | --- |")
     for r in rows:
         speed = (
-            "—"
+            "— | —"
             if r["method"] == "imu-dead-reckoning"
-            else f"{r['realtime_x']:.0f} / {r['realtime_cpu_x']:.0f}"
+            else f"{r['realtime_cpu_x']:.0f} | {r['realtime_x']:.0f}"
         )
         m = ", ".join(f"{k} {v}" for k, v in r["matchers"].items())
         print(
@@ -218,7 +238,20 @@ def main() -> None:
                 f"true stem; centre error median {100 * r['tree_centre_err_median_m']:.1f} cm, 95th percentile "
                 f"{100 * r['tree_centre_err_p95_m']:.1f} cm; radius error median {100 * r['tree_radius_err_median_m']:.1f} cm"
             )
-    for name, _ in logs:
+    # the target is stated for 1081-beam, 10 Hz logs
+    fe_rows = [
+        r
+        for r in rows
+        if r["method"] == "frontend" and r["n_beams"] >= 1081 and 9.0 <= r["scan_rate_hz"] <= 11.0
+    ]
+    if fe_rows:
+        worst = min(fe_rows, key=lambda r: r["realtime_cpu_x"])
+        print(
+            f"front-end throughput on 1081-beam 10 Hz logs, CPU time on one core: "
+            f"{worst['realtime_cpu_x']:.0f}x to {max(r['realtime_cpu_x'] for r in fe_rows):.0f}x real time "
+            f"(target 500x: {'met' if worst['realtime_cpu_x'] >= 500 else 'NOT met'}; slowest: {worst['log']})"
+        )
+    for name, _ in logs if not args.speed_only else []:
         sub = {r["method"]: r for r in rows if r["log"] == name}
         fe = sub["frontend"]
         ratios = {k: v["ate_m"] / fe["ate_m"] for k, v in sub.items() if k != "frontend"}

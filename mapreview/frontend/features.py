@@ -51,14 +51,14 @@ def preprocess(
     r[bad] = np.nan
     # Isolated outliers: far from both neighbours while the neighbours agree (a spike on a
     # surface). Comparisons with NaN are false, so edges and gaps are left alone.
-    prev = np.full_like(r, np.nan)
-    nxt = np.full_like(r, np.nan)
-    prev[..., 1:] = r[..., :-1]
-    nxt[..., :-1] = r[..., 1:]
-    tau = _jump_threshold(r, geometry, config)
+    # The first and last beam have one neighbour only and are never spikes.
+    if r.shape[-1] < 3:
+        return r
+    tau = _jump_threshold(r[..., 1:-1], geometry, config)
+    d = np.abs(np.diff(r, axis=-1))  # |r_b+1 - r_b|
     with np.errstate(invalid="ignore"):
-        spike = (np.abs(r - prev) > tau) & (np.abs(r - nxt) > tau) & (np.abs(prev - nxt) < tau)
-    r[spike] = np.nan
+        spike = (d[..., :-1] > tau) & (d[..., 1:] > tau) & (np.abs(r[..., 2:] - r[..., :-2]) < tau)
+    r[..., 1:-1][spike] = np.nan
     return r
 
 
