@@ -89,19 +89,21 @@ def match_features(
     # so a scan costs a few dozen array operations on these small sets.
     az = _as_complex(a_xy)
     bz = _as_complex(b_xy)
-    pose = (0.0, 0.0, 0.0) if prior is None else tuple(float(v) for v in np.asarray(prior, float))
+    pose = (0.0, 0.0, 0.0) if prior is None else tuple(np.asarray(prior, float).tolist())
     need = max(min_inliers, 2)
     if len(az) < need or len(bz) < need:
         return _failed(np.array(pose))
     var_a = _variances(a_cov, len(az), sigma_m)
     var_b = _variances(b_cov, len(bz), 0.0 if a_cov is not None else sigma_m)
-    pairs = None
+    pairs = pairs_key = None
     for _ in range(iterations + 1):
         ia, ib = _associate_c(az, bz, pose, gate_m)
         if len(ia) < need:
             break
-        if pairs is not None and np.array_equal(ia, pairs[0]) and np.array_equal(ib, pairs[1]):
+        key = ia.tobytes() + ib.tobytes()  # the pairs, to see whether re-association changed them
+        if pairs is not None and key == pairs_key:
             break
+        pairs_key = key
         w = 1.0 / (var_a[ia] + var_b[ib])
         pa, pb = az[ia], bz[ib]
         trial, resid = _rigid_c(pb, pa, w)
@@ -133,7 +135,7 @@ def match_features(
         # Information-weighted fusion of the match with the prior (one Gauss-Newton step of
         # the joint problem; it is nearly linear at this scale).
         p_info = _inv3_list(np.asarray(prior_cov, float).tolist())
-        pr = [float(v) for v in np.asarray(prior, float)]
+        pr = np.asarray(prior, float).tolist()
         d_prior = [pr[0] - pose[0], pr[1] - pose[1], (pr[2] - pose[2] + math.pi) % (2 * math.pi) - math.pi]
         info = [[info[i][j] + p_info[i][j] for j in range(3)] for i in range(3)]
         cov = _inv3_list(info)
@@ -158,7 +160,10 @@ def _rigid_c(src: np.ndarray, dst: np.ndarray, w: np.ndarray) -> tuple[tuple[flo
     """:func:`rigid_transform_2d` on complex points (``len ≥ 2``), and the largest residual
     of the pairs under the solution."""
     wn = w / w.sum()
-    ms, md = complex(wn @ src), complex(wn @ dst)
+    # weighted means on the (n, 2) real views (a real @ complex product would cast wn)
+    msx, msy = (wn @ src.view(float).reshape(-1, 2)).tolist()
+    mdx, mdy = (wn @ dst.view(float).reshape(-1, 2)).tolist()
+    ms, md = complex(msx, msy), complex(mdx, mdy)
     # sum w conj(a) b = sum w (a · b) + i sum w (a × b)
     cd = complex(wn @ (np.conj(src - ms) * (dst - md)))
     yaw = math.atan2(cd.imag, cd.real)
