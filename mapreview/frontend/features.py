@@ -222,9 +222,10 @@ def _fit_clusters(c: dict, geometry: LaserGeometry, cfg: FrontendConfig) -> dict
     geo_ok = np.zeros(m, bool)
     cx, cy, rad = kx.copy(), ky.copy(), krad.copy()
     cov_geo = np.zeros((m, 2, 2))
-    sel = np.flatnonzero((n >= 8) & plausible)
+    sel_mask = (n >= 8) & plausible
+    sel = np.flatnonzero(sel_mask)
     if sel.size:
-        g = pts.subset(np.isin(np.arange(m), sel))
+        g = pts.subset(sel_mask)
         gx, gy, gr = kx[sel], ky[sel], np.maximum(krad[sel], 1e-3)
         for _ in range(2):
             jtj, jtr, res = _gn_system(g.px, g.py, gx, gy, gr, g.sum, g.rep, g.n)
@@ -250,12 +251,13 @@ def _fit_clusters(c: dict, geometry: LaserGeometry, cfg: FrontendConfig) -> dict
     # --- constrained fit for the other, unoccluded silhouettes: bearing = middle of the
     # angular extent, radius from the tangent geometry sin(beta) = r / (rho_min + r), distance
     # of the centre from the near-side points.
-    con = np.flatnonzero(~geo_ok & ~occluded)
+    con_mask = ~geo_ok & ~occluded
+    con = np.flatnonzero(con_mask)
     use_c = np.zeros(m, bool)
     ccx, ccy, rad_t = np.zeros(m), np.zeros(m), np.zeros(m)
     cov_c = np.zeros((m, 2, 2))
     if con.size:
-        h = pts.subset(np.isin(np.arange(m), con))
+        h = pts.subset(con_mask)
         dth = abs(geometry.angle_increment_rad)
         th0 = geometry.angles_rad[beam[start[con]]]
         th1 = geometry.angles_rad[beam[end[con]]]
@@ -296,7 +298,8 @@ def _fit_clusters(c: dict, geometry: LaserGeometry, cfg: FrontendConfig) -> dict
 
 def _gn_system(px, py, cx, cy, rad, csum, rep, n):
     dx, dy = px - rep(cx), py - rep(cy)
-    d = np.maximum(np.hypot(dx, dy), 1e-12)
+    # sqrt of the sum of squares: np.hypot's overflow care is not needed at these ranges
+    d = np.maximum(np.sqrt(dx * dx + dy * dy), 1e-12)
     ux, uy = dx / d, dy / d
     res = d - rep(rad)
     m = len(n)
