@@ -413,10 +413,8 @@ class ReviewApp:
         )
         self._syncing = True
         try:
-            labels = [self._loop_label(i) for i in ids] or ["(none)"]
-            g["loop"].options = labels
-            if self.selected is not None:
-                g["loop"].value = self._loop_label(self.selected)
+            g["loop"].options = ["(select a loop closure)"] + [self._loop_label(i) for i in ids]
+            g["loop"].value = self._loop_label(self.selected) if self.selected is not None else "(select a loop closure)"
         finally:
             self._syncing = False
         for key in ("accept", "reject", "reset"):
