@@ -165,7 +165,7 @@ class ReviewApp:
             self._gui["progress"].visible = False
             self._gui["status"].content = f"**Reviewing** {', '.join(p.name for p in self.paths)} — {len(result.frontend)} keyframes, {result.flight.duration_s:.0f} s; decisions are saved to `{db_path}`."
             restored = len(session.decisions)
-            msg = f"{len(result.graph.loops)} loop closures, {restored} decisions restored from {db_path.name}" + (f", {len(session.unmatched)} stored decisions match no loop closure of this run" if session.unmatched else "")
+            msg = f"{len(result.graph.loops)} loop closures, {restored} decision(s) restored from {db_path.name}" + (f", {len(session.unmatched)} stored decisions match no loop closure of this run" if session.unmatched else "")
             self._notify("Review ready", f"{msg} ({time.perf_counter() - t0:.1f} s).", color="green")
             log.info("review ready: %s", msg)
         except MapReviewError as exc:

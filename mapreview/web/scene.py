@@ -33,6 +33,23 @@ def colormap(values: np.ndarray, name: str = "viridis") -> np.ndarray:
     return (colormaps[name](u)[:, :3] * 255).astype(np.uint8)
 
 
+def _disc_mesh(height_m: float, segments: int = 16) -> tuple[np.ndarray, np.ndarray]:
+    """A unit-radius closed cylinder along z, ``height_m`` tall, centred on the origin:
+    ``vertices`` ``(2S + 2, 3)``, ``faces`` ``(4S, 3)``."""
+    a = np.linspace(0.0, 2 * np.pi, segments, endpoint=False)
+    ring = np.column_stack([np.cos(a), np.sin(a)])
+    h = height_m / 2
+    vertices = np.vstack([np.column_stack([ring, np.full(segments, -h)]), np.column_stack([ring, np.full(segments, h)]), [[0, 0, -h], [0, 0, h]]])
+    k = np.arange(segments)
+    n = (k + 1) % segments
+    bottom_c, top_c = 2 * segments, 2 * segments + 1
+    faces = np.vstack([
+        np.column_stack([k, n, segments + n]), np.column_stack([k, segments + n, segments + k]),  # side
+        np.column_stack([np.full(segments, bottom_c), n, k]), np.column_stack([np.full(segments, top_c), segments + k, segments + n]),  # caps
+    ])
+    return vertices.astype(np.float32), faces.astype(np.int32)
+
+
 def _quat_wxyz(yaw: float) -> np.ndarray:
     x, y, z, w = quat_from_yaw(yaw)
     return np.array([w, x, y, z])
@@ -63,13 +80,12 @@ class MapScene:
         self.visible[key] = visible
         if key == "trees":
             for h in self._tree_handles:
-                if h is not None:
-                    h.visible = visible
+                h.visible = visible
         elif key in self._handles:
             self._handles[key].visible = visible
 
     def clear(self) -> None:
-        for h in list(self._handles.values()) + [h for h in self._tree_handles if h is not None]:
+        for h in list(self._handles.values()) + self._tree_handles:
             try:
                 h.remove()
             except Exception:  # already gone with its parent
@@ -128,33 +144,40 @@ class MapScene:
 
     # ---------------------------------------------------------------------------- trees
     def trees(self, xy_m: np.ndarray, radius_m: np.ndarray, on_click: Callable[[int], None] | None = None) -> None:
-        """One cylinder per tree landmark at its fitted radius (clickable). When the landmark
-        set is unchanged (a re-optimization), the cylinders are moved, not re-created."""
+        """Tree landmarks as discs at their fitted radius, one batched mesh (one draw call for
+        hundreds of trees). A click picks the tree: viser's instance index, or else the tree
+        nearest to where the click ray meets the scan plane."""
         z0 = float(np.nanmedian(self.z_m)) if self.z_m.size else 0.0
         ok = np.isfinite(xy_m).all(1) & np.isfinite(radius_m)
-        if len(self._tree_handles) == len(xy_m) and getattr(self, "_tree_radius", None) is not None and np.allclose(self._tree_radius, radius_m, equal_nan=True):
-            for k, h in enumerate(self._tree_handles):
-                if h is not None and ok[k]:
-                    h.position = (float(xy_m[k, 0]), float(xy_m[k, 1]), z0)
-            return
+        idx = np.flatnonzero(ok)
+        self._tree_ids = idx
+        self._tree_xy = np.asarray(xy_m, float)[idx]
         for h in self._tree_handles:
-            if h is not None:
-                h.remove()
+            h.remove()
         self._tree_handles = []
-        self._tree_radius = np.asarray(radius_m, float).copy()
-        for k, (c, r) in enumerate(zip(xy_m, radius_m, strict=False)):
-            if not ok[k]:
-                self._tree_handles.append(None)
-                continue
-            h = self.server.scene.add_cylinder(
-                # a short disc at scan height: reads as the fitted circle from above
-                f"/map/trees/{k}", radius=float(max(r, 0.03)), height=0.25, color=(150, 100, 50),
-                radial_segments=16, position=(float(c[0]), float(c[1]), z0),
-                # viser's cylinder axis is its local y; turn it upright (+90° about x)
-                wxyz=(np.sqrt(0.5), np.sqrt(0.5), 0.0, 0.0), visible=self.visible.get("trees", True))
-            if on_click is not None:
-                h.on_click(lambda _event, k=k: on_click(k))
-            self._tree_handles.append(h)
+        if not len(idx):
+            return
+        vertices, faces = _disc_mesh(0.25)
+        pos = np.column_stack([self._tree_xy, np.full(len(idx), z0)]).astype(np.float32)
+        r = np.maximum(np.asarray(radius_m, float)[idx], 0.03)
+        scales = np.column_stack([r, r, np.ones_like(r)]).astype(np.float32)
+        h = self.server.scene.add_batched_meshes_simple(
+            "/map/trees", vertices, faces, np.tile([1.0, 0.0, 0.0, 0.0], (len(idx), 1)), pos,
+            batched_scales=scales, batched_colors=(150, 100, 50), flat_shading=True, cast_shadow=False, receive_shadow=False)
+        h.visible = self.visible.get("trees", True)
+        if on_click is not None:
+            h.on_click(lambda event: self._tree_clicked(event, z0, on_click))
+        self._tree_handles.append(h)
+
+    def _tree_clicked(self, event, z0: float, on_click: Callable[[int], None]) -> None:
+        k = getattr(event, "instance_index", None)
+        if k is None or not 0 <= int(k) < len(self._tree_ids):
+            o, d = np.asarray(event.ray_origin, float), np.asarray(event.ray_direction, float)
+            if abs(d[2]) < 1e-9:
+                return
+            hit = o + d * ((z0 - o[2]) / d[2])
+            k = int(np.argmin(np.hypot(*(self._tree_xy - hit[:2]).T)))
+        on_click(int(self._tree_ids[int(k)]))
 
     # ---------------------------------------------------------------------------- loops
     def loops(self, poses: np.ndarray, pairs: np.ndarray, status: list[str], selected: int | None) -> None:
