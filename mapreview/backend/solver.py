@@ -590,6 +590,13 @@ class GlobalSolver:
                 self.factors.with_loops(accepted + seed), initial, self.config
             )
             iterations += it
+            if seed and all(
+                2.0 * self.factors.loops[c].error(initial) <= self._threshold for c in seed
+            ):
+                # PCM's set passes the chi-square test jointly at its own optimum: that is the
+                # verdict. (GNC from here, with its loose inner LM, can end far from this
+                # optimum and then fail every loop's test.)
+                return seed, initial, iterations
             limit = self._threshold * float(self.config.gnc_seed_margin)
             undecided = [
                 c for c in undecided if 2.0 * self.factors.loops[c].error(initial) <= limit
