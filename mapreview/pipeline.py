@@ -9,6 +9,7 @@ the page.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import logging
@@ -38,6 +39,18 @@ STAGES: dict[str, tuple[str, ...]] = {
     "global": ("logs", "frontend", "backend"),
 }
 CACHE_VERSION = "1"
+
+
+@functools.cache
+def code_digest() -> str:
+    """Digest of the package's own source, so that a cache never outlives the code that made
+    it (an upgrade, or a fix during development, recomputes)."""
+    h = hashlib.blake2b(digest_size=6)
+    root = Path(__file__).resolve().parent
+    for path in sorted(root.rglob("*.py")):
+        h.update(path.relative_to(root).as_posix().encode())
+        h.update(path.read_bytes())
+    return h.hexdigest()
 
 
 @dataclass
@@ -161,7 +174,7 @@ class StageCache:
         self.enabled = enabled
 
     def _path(self, stage: str) -> Path:
-        return self.dir / f"{stage}-{CACHE_VERSION}-{self.config.digest(*STAGES[stage])}.pkl"
+        return self.dir / f"{stage}-{CACHE_VERSION}-{code_digest()}-{self.config.digest(*STAGES[stage])}.pkl"
 
     def load(self, stage: str) -> Any | None:
         if not self.enabled:
