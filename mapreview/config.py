@@ -173,6 +173,10 @@ class BackendConfig:
     loop_yaw_gate_deg: float = 45.0  # hypotheses this far from the front-end's yaw are ignored
     loop_ransac_iters: int = 300
     loop_seed: int = 0
+    # a loop's matched trees tie the landmarks of the two passes together (zero-offset
+    # Point2 between factors, Huber at landmark_huber_k), in the solve exactly when the loop is
+    loop_landmark_ties: bool = True
+    loop_tie_sigma_m: float = 0.005
     # robust classification of undecided loops
     gnc_inlier_probability: float = 0.99  # chi-square quantile of the GNC inlier threshold
     # GNC loss: "gm" (Geman-McClure) or "tls" (truncated least squares); TLS needs a start

@@ -367,7 +367,10 @@ class PoseGraph:
     Landmarks: ``landmark_xy`` ``(L, 2)`` initial world positions, ``landmark_radius_m``
     ``(L,)``; observations ``obs_pose`` ``(O,)``, ``obs_landmark`` ``(O,)``, ``obs_xy`` ``(O, 2)``
     body-frame position, ``obs_cov`` ``(O, 2, 2)``.
-    Loop closures: ``loops``, each with evidence.
+    Loop closures: ``loops``, each with evidence. ``loop_landmark_ties`` ``(T, 4)`` int rows
+    ``(i, j, landmark a, landmark b)``: the loop between keyframes ``i`` and ``j`` matched a tree
+    observed as landmark ``a`` with one observed as ``b`` (the same stem on two passes); the
+    solver holds them together exactly when that loop is in.
     """
 
     stamp_ns: np.ndarray
@@ -384,6 +387,7 @@ class PoseGraph:
     obs_xy: np.ndarray
     obs_cov: np.ndarray
     loops: tuple[LoopCandidate, ...] = ()
+    loop_landmark_ties: np.ndarray = field(default_factory=lambda: np.zeros((0, 4), dtype=np.int64))
 
     @property
     def n_poses(self) -> int:

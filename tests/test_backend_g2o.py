@@ -37,6 +37,7 @@ def test_round_trip(graph, tmp_path):
         "obs_pose",
         "obs_landmark",
         "obs_xy",
+        "loop_landmark_ties",
     ):
         np.testing.assert_allclose(
             getattr(back, name), getattr(graph, name), rtol=1e-12, atol=1e-12, err_msg=name

@@ -22,6 +22,7 @@ GTSAM's ``readG2o`` stops at the first comment, which is why they come last; it 
     # MAPREVIEW_STAMP id stamp_ns z_m
     # MAPREVIEW_LANDMARK id radius_m
     # MAPREVIEW_LOOP i j inliers rmse_m injected     (evidence of the loop edges i→j, in order)
+    # MAPREVIEW_TIE i j a b      (loop i→j matched landmark vertices a and b: one stem twice)
 
 Without stamps, keyframes get 0.1 s steps (10 Hz) from 0.
 """
@@ -75,6 +76,8 @@ def write_g2o(path: str | Path, graph: PoseGraph, solution: Solution | None = No
         extras.append(
             f"# MAPREVIEW_LOOP {lp.i} {lp.j} {lp.inliers} {float(lp.rmse_m):.17g} {int(lp.injected)}"
         )
+    for i, j, a, b in np.asarray(graph.loop_landmark_ties, dtype=np.int64).reshape(-1, 4):
+        extras.append(f"# MAPREVIEW_TIE {int(i)} {int(j)} {k + int(a)} {k + int(b)}")
     for p, lm, xy, cov in zip(
         graph.obs_pose, graph.obs_landmark, graph.obs_xy, graph.obs_cov, strict=True
     ):
@@ -144,6 +147,7 @@ def read_g2o(path: str | Path) -> PoseGraph:
     edges: list[_Edge] = []
     obs: list[_Edge] = []
     evidence: list[tuple] = []
+    ties: list[tuple[int, int, int, int, int]] = []  # (line, i, j, a, b) in file ids
     for n, raw in enumerate(text.splitlines(), start=1):
         fields = raw.split()
         if not fields:
@@ -155,6 +159,10 @@ def read_g2o(path: str | Path) -> PoseGraph:
                     stamps[int(fields[2])] = (int(fields[3]), float(fields[4]))
                 elif tag == "MAPREVIEW_LANDMARK":
                     radii[int(fields[2])] = float(fields[3])
+                elif tag == "MAPREVIEW_TIE":
+                    ties.append((n, *(int(x) for x in fields[2:6])))
+                    if len(fields) < 6:
+                        raise IndexError(tag)
                 elif tag == "MAPREVIEW_LOOP":
                     evidence.append(
                         (
@@ -271,6 +279,11 @@ def read_g2o(path: str | Path) -> PoseGraph:
             )
         obs_pose.append(index[e.a])
         obs_lm.append(lm_index[e.b])
+    tie_rows = []
+    for line, i, j, a, b in ties:
+        if i not in index or j not in index or a not in lm_index or b not in lm_index:
+            raise fail(line, "MAPREVIEW_TIE refers to a vertex that is not defined")
+        tie_rows.append((index[i], index[j], lm_index[a], lm_index[b]))
     return PoseGraph(
         stamp_ns=stamp_ns,
         initial=initial,
@@ -286,6 +299,7 @@ def read_g2o(path: str | Path) -> PoseGraph:
         obs_xy=np.array([e.meas for e in obs]).reshape(-1, 2),
         obs_cov=np.array([e.cov for e in obs]).reshape(-1, 2, 2),
         loops=tuple(loops),
+        loop_landmark_ties=np.array(tie_rows, dtype=np.int64).reshape(-1, 4),
     )
 
 

@@ -12,11 +12,11 @@ import logging
 import numpy as np
 
 from mapreview.backend.covariance import sanitize_covariance
-from mapreview.backend.landmarks import associate_landmarks
+from mapreview.backend.landmarks import LandmarkTracks, associate_landmarks
 from mapreview.backend.loops import detect_loops
 from mapreview.config import BackendConfig
 from mapreview.errors import SolverError
-from mapreview.types import FrontEnd, PoseGraph
+from mapreview.types import FrontEnd, LoopCandidate, PoseGraph
 
 log = logging.getLogger(__name__)
 
@@ -60,15 +60,38 @@ def build_graph(frontend: FrontEnd, config: BackendConfig | None = None) -> Pose
         obs_xy=lm.obs_xy if lm else np.zeros((0, 2)),
         obs_cov=lm.obs_cov if lm else np.zeros((0, 2, 2)),
         loops=loops,
+        loop_landmark_ties=loop_landmark_ties(lm, loops) if lm and config.loop_landmark_ties
+        else np.zeros((0, 4), dtype=np.int64),
     )
     log.info(
-        "graph: %d poses, %d landmarks (%d observations), %d loop candidates",
+        "graph: %d poses, %d landmarks (%d observations), %d loop candidates, %d landmark ties",
         graph.n_poses,
         len(graph.landmark_xy),
         len(graph.obs_pose),
         len(graph.loops),
+        len(graph.loop_landmark_ties),
     )
     return graph
+
+
+def loop_landmark_ties(lm: LandmarkTracks, loops: tuple[LoopCandidate, ...]) -> np.ndarray:
+    """``(T, 4)`` rows ``(i, j, a, b)``: loop ``i``–``j`` matched feature ``fi`` of keyframe
+    ``i`` with ``fj`` of ``j`` (``LoopCandidate.matches``), and those observations belong to
+    landmarks ``a != b`` — one stem that the tracker made into two landmarks on two passes.
+    Matches whose feature joined no landmark (a track too short) tie nothing."""
+    owner = {
+        (int(k), int(f)): int(m)
+        for k, f, m in zip(lm.obs_pose, lm.obs_feature, lm.obs_landmark, strict=True)
+    }
+    rows: set[tuple[int, int, int, int]] = set()
+    for lp in loops:
+        for fi, fj in np.asarray(lp.matches, dtype=np.int64).reshape(-1, 2):
+            a, b = owner.get((lp.i, int(fi))), owner.get((lp.j, int(fj)))
+            if a is not None and b is not None and a != b:
+                rows.add((lp.i, lp.j, a, b))
+    if not rows:
+        return np.zeros((0, 4), dtype=np.int64)
+    return np.array(sorted(rows), dtype=np.int64)
 
 
 def with_loops(graph: PoseGraph, loops: tuple) -> PoseGraph:

@@ -89,6 +89,7 @@ class _Factors:
         use_landmarks: bool = True,
         odom_huber_k: float = 0.0,
         landmark_huber_k: float = 0.0,
+        tie_sigma_m: float = 0.0,
     ) -> None:
         self.graph = graph
         self.prior = gtsam.PriorFactorPose2(
@@ -114,6 +115,31 @@ class _Factors:
                     observed[lm] = True
         self.observed = observed
         self.loops = [_between(c.i, c.j, c.rel_pose, c.cov) for c in graph.loops]
+        # landmark ties of each loop: (a, b) pairs with a < b, one factor per pair however many
+        # loops matched it (in the solve when any of them is)
+        self.tie_factors: dict[tuple[int, int], gtsam.NonlinearFactor] = {}
+        self.loop_ties: list[list[tuple[int, int]]] = [[] for _ in graph.loops]
+        ties = np.asarray(graph.loop_landmark_ties, dtype=np.int64).reshape(-1, 4)
+        if use_landmarks and tie_sigma_m > 0 and len(ties):
+            by_ij: dict[tuple[int, int], list[tuple[int, int]]] = {}
+            for i, j, a, b in ties.tolist():
+                if a != b and 0 <= min(a, b) and max(a, b) < len(observed):
+                    if observed[a] and observed[b]:
+                        by_ij.setdefault((i, j), []).append((min(a, b), max(a, b)))
+            noise = gtsam.noiseModel.Isotropic.Sigma(2, float(tie_sigma_m))
+            if landmark_huber_k > 0:
+                noise = gtsam.noiseModel.Robust.Create(
+                    gtsam.noiseModel.mEstimator.Huber.Create(landmark_huber_k), noise
+                )
+            for c, lp in enumerate(graph.loops):
+                pairs = sorted(set(by_ij.get((lp.i, lp.j), [])))
+                self.loop_ties[c] = pairs
+                for a, b in pairs:
+                    if (a, b) not in self.tie_factors:
+                        self.tie_factors[(a, b)] = gtsam.BetweenFactorPoint2(
+                            L(a), L(b), gtsam.Point2(0.0, 0.0), noise
+                        )
+        self.n_odom_factors = 1 + len(self.odom)  # prior and odometry come first in base
         self.base = gtsam.NonlinearFactorGraph()
         self.base.add(self.prior)
         for f in self.odom:
@@ -121,11 +147,42 @@ class _Factors:
         for f in self.landmarks:
             self.base.add(f)
 
-    def with_loops(self, loops: list[int]) -> gtsam.NonlinearFactorGraph:
+    def ties_of(self, loops) -> list[tuple[int, int]]:
+        """The landmark pairs tied by any of ``loops`` (sorted, each once)."""
+        return sorted({t for c in loops for t in self.loop_ties[c]})
+
+    def with_loops(
+        self, loops: list[int], untied: list[int] = (), base: gtsam.NonlinearFactorGraph | None = None
+    ) -> gtsam.NonlinearFactorGraph:
+        """Base factors, then the loops with their landmark ties, then ``untied`` loops alone
+        (the robust classifier's candidates, whose ties wait for its verdict)."""
         g = gtsam.NonlinearFactorGraph()
-        g.push_back(self.base)
+        g.push_back(self.base if base is None else base)
         for c in loops:
             g.add(self.loops[c])
+        for t in self.ties_of(loops):
+            g.add(self.tie_factors[t])
+        for c in untied:
+            g.add(self.loops[c])
+        return g
+
+    def frozen_base(self, values: gtsam.Values) -> gtsam.NonlinearFactorGraph:
+        """The base factors with the tree observations' Huber losses frozen at ``values`` as
+        Gaussians of the equivalent weight (one IRLS step). GTSAM's GNC replaces robust noise
+        models by their Gaussian part, which hands a wrong association its full quadratic cost
+        and makes the true loops look like outliers against it (on the 120 s sample forest log
+        every true loop was dropped). The odometry keeps GNC's Gaussian: freezing it at an
+        optimum bent by an accepted wrong loop would keep that bend."""
+        g = gtsam.NonlinearFactorGraph()
+        for n in range(self.base.size()):
+            f = self.base.at(n)
+            model = f.noiseModel()
+            if n >= self.n_odom_factors and isinstance(model, gtsam.noiseModel.Robust):
+                gauss = model.noise()
+                r = float(np.linalg.norm(gauss.whiten(f.unwhitenedError(values))))
+                w = max(float(model.robust().weight(r)), 1e-6)  # Huber: min(1, k / r)
+                f = f.cloneWithNewNoiseModel(gtsam.noiseModel.Gaussian.Covariance(gauss.covariance() / w))
+            g.add(f)
         return g
 
     def values(self, poses: np.ndarray, landmark_xy: np.ndarray) -> gtsam.Values:
@@ -431,6 +488,7 @@ class GlobalSolver:
             use_landmarks=self.config.use_landmarks,
             odom_huber_k=float(self.config.odom_huber_k),
             landmark_huber_k=float(self.config.landmark_huber_k),
+            tie_sigma_m=float(self.config.loop_tie_sigma_m) if self.config.loop_landmark_ties else 0.0,
         )
         self._index = {lp.id: c for c, lp in enumerate(graph.loops)}
         self._values: gtsam.Values | None = None
@@ -601,9 +659,11 @@ class GlobalSolver:
             undecided = [
                 c for c in undecided if 2.0 * self.factors.loops[c].error(initial) <= limit
             ]
-        graph = self.factors.with_loops(accepted + undecided)
+        graph = self.factors.with_loops(
+            accepted, untied=undecided, base=self.factors.frozen_base(initial)
+        )
         n_base = self.factors.base.size()
-        known = list(range(n_base + len(accepted)))
+        known = list(range(n_base + len(accepted) + len(self.factors.ties_of(accepted))))
         # the inner LM runs once per step of GNC's continuation: a loose tolerance suffices
         # there, the LM polish on the kept set converges fully afterwards
         inner = _lm_params(self.config)
@@ -649,6 +709,7 @@ class GlobalSolver:
         graph.add(f.prior)
         values = gtsam.Values()
         iterations = 0
+        tied: set[tuple[int, int]] = set()
         chunk = max(int(self.config.sequential_chunk), 1)
         for start in range(0, g.n_poses, chunk):
             for k in range(start, min(start + chunk, g.n_poses)):
@@ -673,6 +734,10 @@ class GlobalSolver:
                     graph.add(f.landmarks[m])
                 for c in loops_by_j.get(k, []):
                     graph.add(f.loops[c])
+                    for t in f.loop_ties[c]:
+                        if t not in tied and all(values.exists(L(m)) for m in t):
+                            graph.add(f.tie_factors[t])
+                            tied.add(t)
             try:
                 values, it = _optimize_lm(graph, values, self.config, params)
             except SolverError as exc:
