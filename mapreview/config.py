@@ -158,6 +158,10 @@ class BackendConfig:
     use_landmarks: bool = True
     # fixed-lag smoother of the replay: "incremental" (iSAM2-based) or "batch" (LM)
     window_smoother: str = "incremental"
+    # keyframes per smoother update (1: every keyframe); a pose's window estimate is taken
+    # when the next update would marginalize it, so it has seen at least window_s minus
+    # (window_batch - 1) keyframe intervals of the future
+    window_batch: int = 5
     # landmark association across keyframes (tracking on the front-end's poses)
     landmark_gate_m: float = 0.5  # a feature joins a track whose last position is this close
     landmark_track_s: float = 3.0  # a track not seen for longer cannot be continued

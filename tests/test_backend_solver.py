@@ -242,3 +242,15 @@ def test_frontend_solution_is_the_initial_guess(graph):
     np.testing.assert_array_equal(sol.poses, graph.initial)
     assert sol.kind == "frontend" and len(sol.loop_residual) == len(graph.loops)
     assert all(s is LoopStatus.DROPPED for s in sol.loop_status)
+
+
+def test_window_in_batches_matches_one_update_per_keyframe(flight, graph):
+    one = solve_window(graph, BackendConfig(window_batch=1))
+    five = solve_window(graph, BackendConfig(window_batch=5))
+    fe = trajectory_errors(graph.initial, flight.truth)["ate_rmse_m"]
+    a = trajectory_errors(one.poses, flight.truth)["ate_rmse_m"]
+    b = trajectory_errors(five.poses, flight.truth)["ate_rmse_m"]
+    assert b < fe and a < fe
+    # the same estimator: a pose leaves the window with at most 4 keyframes less of the future
+    assert abs(a - b) < 0.1 * a
+    assert np.abs(one.poses[:, :2] - five.poses[:, :2]).max() < 0.05

@@ -329,6 +329,11 @@ def solve_window(graph: PoseGraph, config: BackendConfig | None = None) -> Solut
     if config.window_smoother == "incremental":
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(0.01)
+        # relinearize as often per keyframe as with one update per keyframe (GTSAM's default
+        # is every 10th update)
+        params.relinearizeSkip = max(1, 10 // max(int(config.window_batch), 1))
+        # reuse the slots of marginalized factors: the smoother's graph stays the window's size
+        params.findUnusedFactorSlots = True
         smoother = gtsam.IncrementalFixedLagSmoother(lag, params)
     elif config.window_smoother == "batch":
         smoother = gtsam.BatchFixedLagSmoother(lag, _lm_params(config))
@@ -351,6 +356,10 @@ def solve_window(graph: PoseGraph, config: BackendConfig | None = None) -> Solut
     loops_by_j: dict[int, list[int]] = {}
     for c, lp in enumerate(graph.loops):
         loops_by_j.setdefault(lp.j, []).append(c)
+    factor_of_obs = {n: m for m, n in enumerate(factors.landmark_obs)}
+    bearings = [f.measured().bearing() for f in factors.landmarks]
+    ranges = [f.measured().range() for f in factors.landmarks]
+    noises = [f.noiseModel() for f in factors.landmarks]
 
     out_poses = np.array(graph.initial, dtype=float, copy=True)
     out_lm = np.array(graph.landmark_xy, dtype=float, copy=True)
@@ -360,10 +369,12 @@ def solve_window(graph: PoseGraph, config: BackendConfig | None = None) -> Solut
     current = np.array(graph.initial, dtype=float, copy=True)  # latest estimates
     next_to_leave = 0
     used_loops: set[int] = set()
+    batch = max(int(config.window_batch), 1)
+    new_f = gtsam.NonlinearFactorGraph()
+    new_v = gtsam.Values()
+    stamps: dict[int, float] = {}
     for k in range(k_all):
-        new_f = gtsam.NonlinearFactorGraph()
-        new_v = gtsam.Values()
-        stamps: dict[int, float] = {X(k): float(t_s[k])}
+        stamps[X(k)] = float(t_s[k])
         if k == 0:
             new_f.add(factors.prior)
             guess = graph.initial[0]
@@ -387,11 +398,13 @@ def solve_window(graph: PoseGraph, config: BackendConfig | None = None) -> Solut
                 lm_generation += 1
                 seed = _transform(guess, graph.obs_xy[n]) if lm not in lm_last_t else out_lm[lm]
                 new_v.insert(lm_key[lm], gtsam.Point2(*map(float, seed)))
-            f = _bearing_range(
-                X(k), lm_key[lm], graph.obs_xy[n], graph.obs_cov[n], float(config.landmark_huber_k)
-            )
-            if f is not None:
-                new_f.add(f)
+            m = factor_of_obs.get(n)
+            if m is not None:  # the global factor's measurement and noise, on the window's key
+                new_f.add(
+                    gtsam.BearingRangeFactor2D(
+                        X(k), lm_key[lm], bearings[m], float(ranges[m]), noises[m]
+                    )
+                )
             lm_last_t[lm] = float(t_s[k])
             stamps[lm_key[lm]] = float(t_s[k])
         for c in loops_by_j.get(k, []):
@@ -399,12 +412,18 @@ def solve_window(graph: PoseGraph, config: BackendConfig | None = None) -> Solut
             if lp.i >= next_to_leave:  # its older end is still inside the window
                 new_f.add(factors.loops[c])
                 used_loops.add(c)
+        if (k + 1) % batch and k + 1 < k_all:
+            continue  # the batch goes to the smoother at its last keyframe
         try:
             smoother.update(new_f, new_v, stamps)
         except RuntimeError as exc:
             raise SolverError(f"fixed-lag smoother failed at keyframe {k}: {exc}") from exc
-        # record the poses that the next update will marginalize out
-        t_next = t_s[k + 1] if k + 1 < k_all else np.inf
+        new_f = gtsam.NonlinearFactorGraph()
+        new_v = gtsam.Values()
+        stamps = {}
+        # record the poses that the next update (at the end of the next batch) will
+        # marginalize out
+        t_next = t_s[min(k + batch, k_all - 1)] if k + 1 < k_all else np.inf
         while next_to_leave <= k and t_s[next_to_leave] < t_next - lag:
             out_poses[next_to_leave] = _pose_array(
                 smoother.calculateEstimatePose2(X(next_to_leave))
