@@ -43,16 +43,27 @@ def _tree_errors(
     n_obs: np.ndarray,
     gate_m: float = 0.5,
     well_seen: int = 30,
+    radius_m: np.ndarray | None = None,
 ) -> dict:
     """Landmarks (already in the truth frame) against the true stems: RMSE of those within
     ``gate_m`` of a stem (the rest are clutter the front-end took for trees: branch clusters,
-    bushes), the same for landmarks with at least ``well_seen`` observations, and counts."""
+    bushes), the same for landmarks with at least ``well_seen`` observations, and counts.
+    ``rmse_in_stem_m`` uses the maps' rule instead (``mapreview.maps.metrics.truth_errors``):
+    a landmark counts when its centre lies inside the stem (or within 0.1 m of a thinner one's
+    centre) — a branch cluster 0.4 m beside a thin stem is within 0.5 m but not the stem."""
     d = np.linalg.norm(landmarks[:, None] - trees[None], axis=2)
     nearest = d.min(1)
     tree_of = d.argmin(1)
     ok = nearest <= gate_m
     well = ok & (n_obs >= well_seen)
+    inside = (
+        nearest <= np.maximum(radius_m[tree_of], 0.1) if radius_m is not None else ok
+    )
     return {
+        "rmse_in_stem_m": float(np.sqrt(np.mean(nearest[inside] ** 2)))
+        if inside.any()
+        else float("nan"),
+        "landmarks_in_stems": int(inside.sum()),
         "rmse_m": float(np.sqrt(np.mean(nearest[ok] ** 2))) if ok.any() else float("nan"),
         "median_m": float(np.median(nearest[ok])) if ok.any() else float("nan"),
         "rmse_well_seen_m": float(np.sqrt(np.mean(nearest[well] ** 2)))
@@ -87,7 +98,14 @@ def _simulated_flight(sim_overrides: dict, frontend_overrides: dict, tmp: Path):
     return flight, fe, t_sim, time.perf_counter() - t0
 
 
-def _evaluate(name: str, fe, truth: np.ndarray, trees: np.ndarray, figure: Path | None) -> dict:
+def _evaluate(
+    name: str,
+    fe,
+    truth: np.ndarray,
+    trees: np.ndarray,
+    figure: Path | None,
+    tree_radius_m: np.ndarray | None = None,
+) -> dict:
     from mapreview.backend import build_graph
     from mapreview.backend.solver import GlobalSolver, frontend_solution, solve_window
     from mapreview.config import BackendConfig
@@ -110,6 +128,8 @@ def _evaluate(name: str, fe, truth: np.ndarray, trees: np.ndarray, figure: Path 
     t0 = time.perf_counter()
     sols["global"] = GlobalSolver(graph, cfg).solve()
     t_global = time.perf_counter() - t0
+    # baseline of the same run: loops constrain poses only (no landmark ties)
+    sols["no ties"] = GlobalSolver(graph, dataclasses.replace(cfg, loop_landmark_ties=False)).solve()
     out = {
         "keyframes": graph.n_poses,
         "landmarks": len(graph.landmark_xy),
@@ -128,7 +148,7 @@ def _evaluate(name: str, fe, truth: np.ndarray, trees: np.ndarray, figure: Path 
         T = align_se2(sol.poses, truth)
         n_obs = np.bincount(graph.obs_landmark, minlength=len(graph.landmark_xy))
         trees_err = (
-            _tree_errors(transform_points(T, sol.landmark_xy), trees, n_obs)
+            _tree_errors(transform_points(T, sol.landmark_xy), trees, n_obs, radius_m=tree_radius_m)
             if len(sol.landmark_xy)
             else {}
         )
@@ -152,14 +172,15 @@ def _evaluate(name: str, fe, truth: np.ndarray, trees: np.ndarray, figure: Path 
             f"trees RMSE {tr.get('rmse_m', float('nan')) * 100:6.2f} cm, median "
             f"{tr.get('median_m', float('nan')) * 100:5.2f} cm ({tr.get('landmarks_on_trees', 0)} on stems, "
             f"{tr.get('landmarks_off_trees', 0)} clutter); seen >= 30 times: "
-            f"{tr.get('rmse_well_seen_m', float('nan')) * 100:5.2f} cm ({tr.get('landmarks_well_seen', 0)})"
+            f"{tr.get('rmse_well_seen_m', float('nan')) * 100:5.2f} cm ({tr.get('landmarks_well_seen', 0)}); "
+            f"inside a stem: {tr.get('rmse_in_stem_m', float('nan')) * 100:5.2f} cm ({tr.get('landmarks_in_stems', 0)})"
         )
     say(
         f"    front-end ATE / global ATE = {ratio:.2f}x (target >= 5x)   "
         f"times: graph {t_graph:.2f} s, window {t_window:.2f} s, global {t_global:.2f} s"
     )
     if figure is not None:
-        _fig6(figure, graph.stamp_ns, truth, sols, title=name)
+        _fig6(figure, graph.stamp_ns, truth, {k: v for k, v in sols.items() if k != "no ties"}, title=name)
         say(f"    figure: {figure}")
     return out
 
@@ -243,15 +264,16 @@ def section_a(results: dict, tmp: Path):
         flight, fe, t_sim, t_fe = _simulated_flight(sim_o, fe_o, tmp)
         truth = interpolate_poses(flight.truth.stamp_ns, flight.truth.poses2d, fe.stamp_ns)
         trees = flight.truth_trees.xy_m
+        radii = flight.truth_trees.radius_m
         say(f"  simulated in {t_sim:.1f} s, front-end {t_fe:.1f} s")
         fig = RESULTS / ("backend_fig6.png" if not runs else "backend_fig6_hard.png")
-        runs[name] = _evaluate(name, fe, truth, trees, fig)
+        runs[name] = _evaluate(name, fe, truth, trees, fig, radii)
         if keep is None:
-            keep = (fe, truth, trees)
-    fe, truth, trees = keep
+            keep = (fe, truth, trees, radii)
+    fe, truth, trees, radii = keep
     name = "paper V-A: real features, Gaussian-noise initial trajectory"
     pfe = _paper_style_frontend(fe, truth, np.random.default_rng(0))
-    runs[name] = _evaluate(name, pfe, truth, trees, RESULTS / "backend_fig6_paper.png")
+    runs[name] = _evaluate(name, pfe, truth, trees, RESULTS / "backend_fig6_paper.png", radii)
     results["a"] = runs
     return pfe, truth
 

@@ -110,6 +110,34 @@ def run_variant(name: str, flight, fe, backend, config, with_maps: bool) -> dict
     return out
 
 
+def window_batches(fe, config, batches: list[int], flight) -> int:
+    """solve_window per ``window_batch`` (the first is the baseline): time, ATE and the largest
+    pose difference to the baseline."""
+    from mapreview.backend import build_graph
+    from mapreview.backend.solver import solve_window
+    from mapreview.geometry import interpolate_poses, trajectory_errors
+
+    graph = build_graph(fe, config.backend)
+    truth = interpolate_poses(flight.truth.stamp_ns, flight.truth.poses2d, graph.stamp_ns)
+    base = None
+    out = {}
+    for b in batches:
+        cfg = dataclasses.replace(config.backend, window_batch=b)
+        t0 = time.perf_counter()
+        sol = solve_window(graph, cfg)
+        dt = time.perf_counter() - t0
+        ate = trajectory_errors(sol.poses, truth)["ate_rmse_m"]
+        if base is None:
+            base = (sol, dt)
+        diff = float(abs(sol.poses[:, :2] - base[0].poses[:, :2]).max())
+        out[b] = {"time_s": dt, "ate_rmse_m": ate, "max_xy_diff_m": diff}
+        say(f"  window_batch {b:3d}: {dt:6.2f} s ({base[1] / dt:4.1f}x), ATE {ate * 100:.3f} cm, "
+            f"max xy difference to batch {batches[0]}: {diff * 100:.2f} cm")
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    (RESULTS / "bench_backend_window.json").write_text(json.dumps(out, indent=2))
+    return 0
+
+
 def main() -> int:
     from mapreview.config import Config
 
@@ -117,10 +145,15 @@ def main() -> int:
     ap.add_argument("log", nargs="?", default=str(ROOT / "sample_logs" / "forest_loop.mcap"))
     ap.add_argument("--no-maps", action="store_true", help="timings only")
     ap.add_argument("--only", default="baseline,ties")
+    ap.add_argument(
+        "--window-batches", default="", help="e.g. 1,5: time solve_window per batch size only"
+    )
     args = ap.parse_args()
     config = Config()
     say(f"log {args.log}")
     flight, fe = _frontend(Path(args.log), config)
+    if args.window_batches:
+        return window_batches(fe, config, [int(b) for b in args.window_batches.split(",")], flight)
     fields = {f.name for f in dataclasses.fields(config.backend)}
     variants = {}
     if "loop_landmark_ties" in fields:
