@@ -11,7 +11,9 @@ gtsam.
 Factors: a tight prior on the first pose (the gauge), ``BetweenFactorPose2`` for odometry and
 loops with their covariances, ``BearingRangeFactor2D`` for tree observations (the body-frame
 position and its covariance converted to bearing–range to first order — exact at the measured
-point, so the factor's cost equals the relative-position one there).
+point, so the factor's cost equals the relative-position one there), and for each loop in the
+solve its landmark ties (``PoseGraph.loop_landmark_ties``): zero-offset ``BetweenFactorPoint2``
+of ``loop_tie_sigma_m`` (Huber) between the two landmarks of one stem seen on two passes.
 """
 
 from __future__ import annotations
@@ -321,6 +323,11 @@ def solve_window(graph: PoseGraph, config: BackendConfig | None = None) -> Solut
     leaves the window (or at the end of the flight), as the on-board estimator would have had
     it. A landmark that left the window and is seen again re-enters as a new variable, seeded
     from its last estimate. ``config.window_smoother`` picks "incremental" (iSAM2) or "batch".
+    The smoother is updated once per ``config.window_batch`` keyframes (iSAM2 relinearizing at
+    the same keyframe cadence as with one update per keyframe); a pose's estimate is then taken
+    when the next update would marginalize it, i.e. with up to ``window_batch - 1`` keyframes
+    less of its future than with single updates (on the sample forest log: ATE 1.137 cm vs
+    1.135 cm, 2.8x faster at 5).
     """
     config = config or BackendConfig()
     t_start = time.perf_counter()
@@ -485,7 +492,9 @@ class GlobalSolver:
     clique) or "none" (all kept). The kept set is then optimized with Levenberg–Marquardt and
     the verdict checked once there: kept loops whose whitened residual is beyond the
     chi-square threshold (``gnc_inlier_probability``, 3 dof) are dropped and the rest optimized
-    again.
+    again. A loop's landmark ties are in the solve exactly when the loop is (accepted, or
+    undecided and kept); GNC classifies the undecided loops on their pose evidence alone, with
+    the ties of the accepted loops among the known inliers.
 
     Warm start: a later ``solve`` starts from the previous solution and keeps the previous
     classification of the undecided loops; only when a kept loop's residual then falls beyond the
