@@ -83,13 +83,16 @@ def run_variant(name: str, flight, fe, backend, config, with_maps: bool) -> dict
     t0 = time.perf_counter()
     rejected = solver.solve({lp.id: Decision.REJECTED for lp in graph.loops})
     t_reject = time.perf_counter() - t0
-    pairs = getattr(graph, "loop_landmark_ties", ())
+    from mapreview.backend.graph import landmark_groups
+
+    pairs = graph.loop_landmark_ties
     out = {
         "keyframes": graph.n_poses,
         "landmarks": len(graph.landmark_xy),
         "loops": len(graph.loops),
         "kept_loops": int(sum(w > 0.5 for w in glob.loop_weight)),
         "tie_pairs": int(len(pairs)),
+        "stems_after_grouping": int(len(set(landmark_groups(graph, glob.loop_weight).tolist()))),
         "time_s": {"graph": t_graph, "window": t_window, "global": t_global, "reject_all": t_reject},
     }
     if with_maps:
@@ -98,7 +101,8 @@ def run_variant(name: str, flight, fe, backend, config, with_maps: bool) -> dict
         out["window"] = _maps(flight, fe, graph, window, cfg)
         out["all_rejected"] = _maps(flight, fe, graph, rejected, cfg)
     say(f"  [{name}] {graph.n_poses} keyframes, {len(graph.landmark_xy)} landmarks, "
-        f"{len(graph.loops)} loops ({out['kept_loops']} kept), {out['tie_pairs']} tied pairs")
+        f"{len(graph.loops)} loops ({out['kept_loops']} kept), {out['tie_pairs']} tied pairs, "
+        f"{out['stems_after_grouping']} landmark groups")
     t = out["time_s"]
     say(f"    times: graph {t['graph']:.2f} s, window {t['window']:.2f} s, global {t['global']:.2f} s, "
         f"re-solve with all loops rejected {t['reject_all']:.2f} s")

@@ -80,3 +80,23 @@ def test_ties_off_builds_none(graph) -> None:
     f = synthetic_flight(1, n_keyframes=200, duration_s=150.0, odom_bias=(0.0, 0.01, 0.003))
     g = build_graph(f.frontend, dataclasses.replace(BackendConfig(), loop_landmark_ties=False))
     assert len(g.loop_landmark_ties) == 0 and len(g.loops) == len(graph.loops)
+
+
+def test_landmark_groups_follow_the_loops_in_the_solution(graph) -> None:
+    from mapreview.backend.graph import landmark_groups
+
+    n = len(graph.landmark_xy)
+    solver = GlobalSolver(graph, BackendConfig())
+    kept = solver.solve()
+    groups = landmark_groups(graph, kept.loop_weight)
+    assert groups.shape == (n,) and (groups <= np.arange(n)).all()
+    t = graph.loop_landmark_ties
+    assert (groups[t[:, 2]] == groups[t[:, 3]]).all()
+    assert len(np.unique(groups)) < n
+    # members of a group are one stem in the solution
+    for g in np.unique(groups):
+        xy = kept.landmark_xy[groups == g]
+        assert np.linalg.norm(xy - xy.mean(0), axis=1).max() < 0.02
+    # no loop in: every landmark is its own group
+    none = landmark_groups(graph, np.zeros(len(graph.loops)))
+    np.testing.assert_array_equal(none, np.arange(n))

@@ -99,3 +99,30 @@ def with_loops(graph: PoseGraph, loops: tuple) -> PoseGraph:
     from dataclasses import replace
 
     return replace(graph, loops=tuple(loops))
+
+
+def landmark_groups(graph: PoseGraph, loop_weight: np.ndarray) -> np.ndarray:
+    """``(L,)`` group of each landmark: landmarks tied by a loop that is in the solution
+    (``loop_weight`` ``(C,)`` > 0.5, in ``graph.loops`` order, e.g. ``Solution.loop_weight``)
+    share a group, numbered by their smallest landmark index; untied landmarks are their own.
+    This is one stem per group, for inventories that should list a tree once."""
+    n = len(graph.landmark_xy)
+    ties = np.asarray(graph.loop_landmark_ties, dtype=np.int64).reshape(-1, 4)
+    weight = np.asarray(loop_weight, dtype=float).reshape(-1)
+    if weight.shape[0] != len(graph.loops):
+        raise SolverError(
+            f"{weight.shape[0]} loop weights for {len(graph.loops)} loop candidates"
+        )
+    active = {(lp.i, lp.j) for lp, w in zip(graph.loops, weight, strict=True) if w > 0.5}
+    keep = np.array([(int(i), int(j)) in active for i, j in ties[:, :2]], dtype=bool)
+    ties = ties[keep] if len(ties) else ties
+    if n == 0:
+        return np.zeros(0, dtype=np.int64)
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    adj = coo_matrix((np.ones(len(ties)), (ties[:, 2], ties[:, 3])), shape=(n, n))
+    _, label = connected_components(adj, directed=False)
+    first = np.full(label.max() + 1, n, dtype=np.int64)
+    np.minimum.at(first, label, np.arange(n))
+    return first[label]
