@@ -59,7 +59,12 @@ def bench_raycast(n_trees: int, repeats: int) -> dict:
         r_sparse, _ = scene.cast(np.zeros(2), 0.0, angles, 30.0)
     sparse = (time.perf_counter() - t) / repeats
     assert np.allclose(r_dense, r_sparse, equal_nan=True)
-    return {"trees": n_trees, "dense_ms": dense * 1e3, "sparse_ms": sparse * 1e3, "speedup": dense / sparse}
+    return {
+        "trees": n_trees,
+        "dense_ms": dense * 1e3,
+        "sparse_ms": sparse * 1e3,
+        "speedup": dense / sparse,
+    }
 
 
 def bench_flight(scenario: str, duration: float) -> dict:
@@ -88,7 +93,9 @@ def main() -> None:
     for n in (100, 1000, 5000):
         r = bench_raycast(n, 5 if args.quick else 20)
         results["raycast"].append(r)
-        print(f"  {n:5d} trees: dense {r['dense_ms']:7.2f}  sparse {r['sparse_ms']:6.2f}  x{r['speedup']:.1f}")
+        print(
+            f"  {n:5d} trees: dense {r['dense_ms']:7.2f}  sparse {r['sparse_ms']:6.2f}  x{r['speedup']:.1f}"
+        )
     dur = 40.0 if args.quick else 120.0
     print("flights:")
     for scenario in ("forest", "indoor"):
