@@ -293,10 +293,10 @@ def build_report(
     validation report, and errors against ground truth when the log carries it."""
     flight, fe, graph = result.flight, result.frontend, result.graph
     sols = solutions_with(result, solution)
-    final = sols.get("reviewed", sols["global"])
+    final = sols["global"]
     layers = layers if layers is not None else result.layers(sols)
     report: dict[str, Any] = {
-        "logs": [str(p) for p in result.paths],
+        "logs": [str(p.resolve()) for p in result.paths],
         "duration_s": flight.duration_s,
         "counts": {
             "scans": len(flight.scan),
@@ -329,10 +329,11 @@ def build_report(
 
 
 def solutions_with(result: PipelineResult, solution: Solution | None) -> dict[str, Solution]:
-    """The pipeline's solutions, plus ``solution`` as "reviewed" when given."""
+    """The pipeline's solutions, with ``solution`` (the global optimum under a review's
+    decisions) in place of the unreviewed global one when given."""
     sols = dict(result.solutions)
     if solution is not None:
-        sols["reviewed"] = solution
+        sols["global"] = solution
     return sols
 
 
@@ -362,16 +363,15 @@ def write_outputs(
     formats: Sequence[str] = CONTRACT_FORMATS,
 ) -> list[Path]:
     """Write the output contract of DESIGN.md into ``out_dir``. With ``solution`` (the reviewed
-    state) the map, trees, loop list and graph are those of the review, and the trajectory
-    files gain ``trajectory_reviewed.tum``. ``formats`` may add any of ``mapreview.maps.FORMATS``."""
+    state) every "global" product — ``trajectory_global.tum``, map, trees, loop list, graph,
+    report — is that of the review. ``formats`` may add any of ``mapreview.maps.FORMATS``."""
     from mapreview.maps import export_maps
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     sols = solutions_with(result, solution)
-    final_kind = "reviewed" if solution is not None else "global"
     layers = result.layers(sols)
-    rows = loop_rows(result.graph, sols[final_kind], decisions)
+    rows = loop_rows(result.graph, sols["global"], decisions)
     files = export_maps(
         out,
         flight=result.flight,
@@ -381,7 +381,7 @@ def write_outputs(
         formats=formats,
         config=result.config.maps,
         loop_rows=rows,
-        trajectory=final_kind,
+        trajectory="global",
         layers=layers,
     )
     files.append(_write_loop_csv(out / "loop_closures.csv", rows))
