@@ -130,7 +130,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("process", help="run the whole pipeline headless and write the output contract")
     _add_log_options(p)
     p.add_argument("--out", type=Path, required=True, help="output folder")
-    p.add_argument("--no-cache", action="store_true", help="recompute every stage")
+    p.add_argument("--no-cache", action="store_true", help="recompute every stage (and refresh the cache)")
     p.set_defaults(func=_cmd_process)
 
     p = sub.add_parser("serve", help="review the flight in the browser")

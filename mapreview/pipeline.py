@@ -37,6 +37,7 @@ STAGES: dict[str, tuple[str, ...]] = {
     "graph": ("logs", "frontend", "backend"),
     "window": ("logs", "frontend", "backend"),
     "global": ("logs", "frontend", "backend"),
+    "maps": ("logs", "frontend", "backend", "maps"),
 }
 CACHE_VERSION = "1"
 
@@ -73,6 +74,7 @@ class PipelineResult:
     cached: dict[str, bool] = field(default_factory=dict)
     log_digest: str = ""
 
+    cache: StageCache | None = field(default=None, repr=False)
     _layers: dict[str, tuple[Solution, Any]] = field(default_factory=dict, repr=False)
     _report: dict[str, Any] | None = field(default=None, repr=False)
 
@@ -92,7 +94,13 @@ class PipelineResult:
             # one entry per kind: a new reviewed solution replaces the previous one's maps
             held = self._layers.get(kind)
             if held is None or held[0] is not sol:
-                layers = build_layers(self.flight, self.frontend, self.graph, sol, self.config.maps, trajectory=kind)
+                # the maps of the pipeline's own solutions are cached like a stage
+                own = self.cache is not None and self.solutions.get(kind) is sol
+                layers = self.cache.load(f"maps-{kind}") if own else None
+                if layers is None:
+                    layers = build_layers(self.flight, self.frontend, self.graph, sol, self.config.maps, trajectory=kind)
+                    if own:
+                        self.cache.save(f"maps-{kind}", layers)
                 self._layers[kind] = (sol, layers)
             out[kind] = self._layers[kind][1]
         return out
@@ -166,7 +174,8 @@ def default_cache_dir() -> Path:
 class StageCache:
     """Pickled stage results under ``root/<log digest>/<stage>-<config digest>.pkl``.
 
-    A damaged or foreign cache entry is ignored (and recomputed), never an error."""
+    A damaged or foreign cache entry is ignored (and recomputed), never an error. With
+    ``enabled`` false nothing is read, but fresh results are still saved for the next run."""
 
     def __init__(self, root: Path, log_key: str, config: Config, enabled: bool = True) -> None:
         self.dir = Path(root) / log_key
@@ -174,7 +183,8 @@ class StageCache:
         self.enabled = enabled
 
     def _path(self, stage: str) -> Path:
-        return self.dir / f"{stage}-{CACHE_VERSION}-{code_digest()}-{self.config.digest(*STAGES[stage])}.pkl"
+        sections = STAGES[stage.split("-")[0]]  # "maps-global" keys like "maps"
+        return self.dir / f"{stage}-{CACHE_VERSION}-{code_digest()}-{self.config.digest(*sections)}.pkl"
 
     def load(self, stage: str) -> Any | None:
         if not self.enabled:
@@ -190,8 +200,6 @@ class StageCache:
             return None
 
     def save(self, stage: str, value: Any) -> None:
-        if not self.enabled:
-            return
         try:
             self.dir.mkdir(parents=True, exist_ok=True)
             path = self._path(stage)
@@ -262,6 +270,7 @@ def run(
         timings_s=timings,
         cached=cached,
         log_digest=key,
+        cache=cache,
     )
 
 
