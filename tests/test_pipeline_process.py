@@ -95,3 +95,13 @@ def test_cli_process_bad_log_is_one_clear_error(real_data, tmp_path, capsys):
     err = capsys.readouterr().err
     assert code == 1
     assert "bad_scan_tools_sparsifier_rosrecord_v1.2.bag" in err and "Traceback" not in err
+
+
+def test_maps_of_the_pipeline_solutions_are_cached(real_data, tmp_path):
+    out = tmp_path / "out"
+    process(real_data / "scan_tools_demo.bag", Config(), out_dir=out)
+    cached_maps = sorted(p.name.split("-")[1] for p in (out / ".cache").rglob("maps-*.pkl"))
+    assert cached_maps == ["frontend", "global", "window"]
+    first = (out / "trees.csv").read_text()
+    process(real_data / "scan_tools_demo.bag", Config(), out_dir=out)
+    assert (out / "trees.csv").read_text() == first
