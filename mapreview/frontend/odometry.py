@@ -624,10 +624,6 @@ def compound(a: np.ndarray, cov_a: np.ndarray, b: np.ndarray, cov_b: np.ndarray)
 
 # Scalar SE(2) helpers for the per-scan loop: the same maths as mapreview.geometry on one pose,
 # without the array machinery that dominates the cost at this size.
-def _rot(yaw: float) -> np.ndarray:
-    c, s = math.cos(yaw), math.sin(yaw)
-    return np.array([[c, -s], [s, c]])
-
 
 def _compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     c, s = math.cos(a[2]), math.sin(a[2])

@@ -23,7 +23,6 @@ source ``keyframe``; z is the flight height. Everything is in the map frame (wor
 from __future__ import annotations
 
 import csv
-import inspect
 import json
 import logging
 from collections.abc import Mapping, Sequence
@@ -252,16 +251,10 @@ def write_kitti(path: str | Path, poses: np.ndarray, z_m: np.ndarray) -> Path:
     return path
 
 
-def _write_g2o(path: Path, graph: PoseGraph, solution: Solution) -> Path | None:
-    try:
-        from mapreview.backend.g2o import write_g2o  # type: ignore[import-not-found]
-    except ImportError:
-        log.warning("g2o export skipped: mapreview.backend.g2o.write_g2o is not available")
-        return None
-    # Pass what the back-end's writer asks for, by parameter name.
-    offer = {"graph": graph, "solution": solution, "path": path, "out": path, "out_path": path, "poses": solution.poses}
-    params = inspect.signature(write_g2o).parameters
-    write_g2o(**{k: v for k, v in offer.items() if k in params})
+def _write_g2o(path: Path, graph: PoseGraph, solution: Solution) -> Path:
+    from mapreview.backend.g2o import write_g2o
+
+    write_g2o(path, graph, solution)
     return path
 
 
@@ -336,9 +329,7 @@ def export_maps(
         elif fmt == "kitti":
             written.extend(write_kitti(out / f"trajectory_{k}.kitti", s.poses, graph.z_m) for k, s in solutions.items())
         elif fmt == "g2o":
-            p = _write_g2o(out / "graph.g2o", graph, sol)
-            if p is not None:
-                written.append(p)
+            written.append(_write_g2o(out / "graph.g2o", graph, sol))
         elif fmt == "mcap":
             from mapreview.maps.mcap_export import write_mcap
 
