@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-REAL_DATA = ROOT.parent / "shared" / "data" / "real"
+# the real logs live beside the project (../shared/data/real), or where MAPREVIEW_REAL_DATA says
+REAL_DATA = Path(os.environ.get("MAPREVIEW_REAL_DATA") or ROOT.parent / "shared" / "data" / "real")
 SAMPLE_LOGS = ROOT / "sample_logs"
 
 
