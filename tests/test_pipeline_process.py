@@ -105,3 +105,18 @@ def test_maps_of_the_pipeline_solutions_are_cached(real_data, tmp_path):
     first = (out / "trees.csv").read_text()
     process(real_data / "scan_tools_demo.bag", Config(), out_dir=out)
     assert (out / "trees.csv").read_text() == first
+
+
+@pytest.mark.parametrize("name", ["forest_loop.mcap", "indoor.mcap"])
+def test_process_sample_logs_corrects_the_frontend(sample_logs, tmp_path, name):
+    """The bundled simulated flights carry ground truth: the report states the errors, and the
+    global optimization (loop closures kept) beats the front-end's trajectory and tree map."""
+    result = process(sample_logs / name, Config(), out_dir=tmp_path / "out")
+    report = _check_contract(tmp_path / "out", result.report["counts"]["keyframes"])
+    counts = report["counts"]
+    assert counts["loop_candidates"] > 0 and counts["loops_kept"] >= 0.9 * counts["loop_candidates"]
+    truth = report["truth"]
+    ate = {k: truth[k]["trajectory"]["ate_rmse_m"] for k in ("frontend", "window", "global")}
+    assert ate["global"] < ate["frontend"] and ate["global"] < 0.05
+    assert truth["global"]["tree_rmse_m"] < truth["frontend"]["tree_rmse_m"]
+    assert truth["global"]["tree_rmse_m"] < 0.05
