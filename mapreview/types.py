@@ -445,7 +445,9 @@ class TreeInventory:
     """Per tree landmark, world frame: ``xy_m`` ``(L, 2)``, ``radius_m`` ``(L,)``,
     ``radius_std_m`` ``(L,)``, ``xy_cov`` ``(L, 2, 2)``, ``n_obs`` ``(L,)``,
     ``contour_spread_m`` ``(L,)`` RMS distance of its projected points to the fitted circle.
-    The diameter at flight height (DBH proxy) is ``2 * radius_m``."""
+    The diameter at flight height (DBH proxy) is ``2 * radius_m``.
+    ``landmark_ids``: per row, the ``int64`` array of the graph's landmark indices merged into
+    that stem (one stem seen on two passes); empty tuple: row ``i`` is landmark ``i``."""
 
     xy_m: np.ndarray
     radius_m: np.ndarray
@@ -453,6 +455,7 @@ class TreeInventory:
     xy_cov: np.ndarray
     n_obs: np.ndarray
     contour_spread_m: np.ndarray
+    landmark_ids: tuple[np.ndarray, ...] = ()
 
     def __len__(self) -> int:
         return int(self.xy_m.shape[0])

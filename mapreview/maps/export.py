@@ -146,17 +146,19 @@ def write_occupancy(grid: OccupancyGrid, pgm_path: str | Path) -> tuple[Path, Pa
 
 # --------------------------------------------------------------------------------------------
 # trees
-TREE_COLUMNS = ["id", "x", "y", "radius", "n_obs", "diameter_m", "radius_std_m", "x_std_m", "y_std_m", "contour_spread_m"]
+TREE_COLUMNS = ["id", "x", "y", "radius", "n_obs", "diameter_m", "radius_std_m", "x_std_m", "y_std_m", "contour_spread_m", "landmarks"]
 
 
 def _tree_rows(inventory: TreeInventory) -> list[list[object]]:
     rows = []
     for i in range(len(inventory)):
         cov = inventory.xy_cov[i]
+        # the graph's landmarks merged into this stem, space-separated (one stem, two passes)
+        ids = inventory.landmark_ids[i] if inventory.landmark_ids else [i]
         rows.append([
             i, inventory.xy_m[i, 0], inventory.xy_m[i, 1], inventory.radius_m[i], int(inventory.n_obs[i]),
             2 * inventory.radius_m[i], inventory.radius_std_m[i], np.sqrt(cov[0, 0]), np.sqrt(cov[1, 1]),
-            inventory.contour_spread_m[i],
+            inventory.contour_spread_m[i], " ".join(str(int(v)) for v in ids),
         ])
     return rows
 
@@ -168,8 +170,8 @@ def _num(v: object) -> object:
 
 
 def write_trees_csv(inventory: TreeInventory, path: str | Path, config: MapsConfig | None = None) -> Path:
-    """``trees.csv``: ``id,x,y,radius,n_obs`` (metres, map frame) then diameter, uncertainties
-    and contour spread; with a geo-reference also ``lat,lon`` (WGS84 degrees). Empty cells are
+    """``trees.csv``: ``id,x,y,radius,n_obs`` (metres, map frame) then diameter, uncertainties,
+    contour spread and ``landmarks`` (the graph's landmark ids merged into the stem); with a geo-reference also ``lat,lon`` (WGS84 degrees). Empty cells are
     unknown values."""
     config = config or MapsConfig()
     path = _prepare(path)
@@ -199,7 +201,8 @@ def write_trees_geojson(
     coords = local_to_wgs84(inventory.xy_m, config.geo_origin_lat_lon, config.geo_heading_deg) if geo and len(inventory) else inventory.xy_m
     features = []
     for i, row in enumerate(_tree_rows(inventory)):
-        props = {k: (None if isinstance(v, float) and not np.isfinite(v) else (float(v) if isinstance(v, (float, np.floating)) else int(v))) for k, v in zip(TREE_COLUMNS, row, strict=True)}
+        props = {k: (None if isinstance(v, float) and not np.isfinite(v) else (float(v) if isinstance(v, (float, np.floating)) else int(v))) for k, v in zip(TREE_COLUMNS[:-1], row[:-1], strict=True)}
+        props["landmarks"] = [int(v) for v in row[-1].split()]
         props["diameter_cm"] = None if props["diameter_m"] is None else round(100 * props["diameter_m"], 1)
         if geo:
             props["x_local_m"], props["y_local_m"] = float(inventory.xy_m[i, 0]), float(inventory.xy_m[i, 1])

@@ -1,4 +1,8 @@
-"""Tree inventory: per landmark the stem circle at flight height, refitted to the map's points.
+"""Tree inventory: per stem the circle at flight height, refitted to the map's points.
+
+A stem is one landmark, or the landmarks of one tree seen on two passes and tied by a loop
+closure the solution keeps (:func:`mapreview.backend.graph.landmark_groups`); they are merged
+into one row, so an inventory lists each tree once.
 
 A landmark's supporting contour points are the projected scan points that (a) come from a
 keyframe that observed the landmark and (b) lie within ``tree_gate_m`` of its circle. The circle
@@ -16,6 +20,7 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial import cKDTree
 
+from mapreview.backend.graph import landmark_groups
 from mapreview.config import MapsConfig
 from mapreview.geometry import rot2
 from mapreview.types import MapCloud, PoseGraph, Solution, TreeInventory
@@ -97,6 +102,17 @@ def fit_circle(
     return sol.x, cov, float(np.sqrt(np.mean(r_in * r_in))) if r_in.size else float("nan")
 
 
+def stem_groups(graph: PoseGraph, solution: Solution) -> np.ndarray:
+    """``(L,)`` stem of each landmark (see :func:`mapreview.backend.graph.landmark_groups`):
+    landmarks tied by a loop that ``solution`` keeps share one. Without usable loop weights
+    (none, or not one per loop candidate) every landmark is its own stem."""
+    n = np.asarray(graph.landmark_xy).reshape(-1, 2).shape[0]
+    weight = np.asarray(solution.loop_weight, float).reshape(-1)
+    if len(graph.loop_landmark_ties) == 0 or weight.shape[0] != len(graph.loops):
+        return np.arange(n, dtype=np.int64)
+    return landmark_groups(graph, weight)
+
+
 def tree_inventory(
     graph: PoseGraph,
     solution: Solution,
@@ -104,43 +120,57 @@ def tree_inventory(
     *,
     config: MapsConfig | None = None,
 ) -> TreeInventory:
-    """One row per landmark of ``graph``, in the world frame of ``solution``.
+    """One row per stem, in the world frame of ``solution``; ``landmark_ids`` maps each row to
+    the graph's landmarks it merges (landmarks tied by a loop the solution keeps, see
+    :func:`stem_groups`), rows ordered by their smallest landmark index.
 
     With ``cloud`` (projected on ``solution``'s poses), centre and radius are refitted to the
-    landmark's supporting contour points; a landmark with fewer than ``tree_min_points`` of them,
-    or whose refit leaves the gate, keeps the solution's centre and the graph's radius. Without
-    a cloud, the centre is the solution's, the radius the graph's, ``radius_std_m`` and
-    ``contour_spread_m`` are NaN, and ``xy_cov`` is the standard error of the observations.
+    pooled supporting contour points of the stem's landmarks; a stem with fewer than
+    ``tree_min_points`` of them, or whose refit leaves the gate, keeps the ``n_obs``-weighted
+    mean of its landmarks' solution centres and graph radii. Without a cloud, centre and radius
+    are those means, ``radius_std_m`` and ``contour_spread_m`` are NaN, and ``xy_cov`` is the
+    standard error of the stem's pooled observations. ``n_obs`` is summed over the landmarks.
     """
     config = config or MapsConfig()
     centres = np.asarray(solution.landmark_xy, float).reshape(-1, 2)
     radii = np.asarray(graph.landmark_radius_m, float).reshape(-1)
     n = centres.shape[0]
-    n_obs = np.bincount(np.asarray(graph.obs_landmark, np.int64), minlength=n)[:n].astype(np.int32)
+    lm_obs = np.bincount(np.asarray(graph.obs_landmark, np.int64), minlength=n)[:n]
 
-    xy = centres.copy()
-    radius = radii.copy()
-    radius_std = np.full(n, np.nan)
-    spread = np.full(n, np.nan)
-    xy_cov = _observation_cov(graph, solution, n)
+    stems, row_of = np.unique(stem_groups(graph, solution)[:n], return_inverse=True)
+    m = stems.shape[0]
+    members = [np.flatnonzero(row_of == k).astype(np.int64) for k in range(m)]
+    n_obs = np.bincount(row_of, lm_obs, minlength=m).astype(np.int32)
+    # a landmark never observed still counts once, so its own centre is kept
+    w = np.maximum(lm_obs, 1).astype(float)
+    wsum = np.bincount(row_of, w, minlength=m)
+    xy = np.stack([np.bincount(row_of, w * centres[:, i], minlength=m) for i in range(2)], -1)
+    xy = xy / wsum[:, None] if m else np.zeros((0, 2))
+    radius = np.bincount(row_of, w * radii, minlength=m) / wsum if m else np.zeros(0)
+    start_xy, start_r = xy.copy(), radius.copy()
+    radius_std = np.full(m, np.nan)
+    spread = np.full(m, np.nan)
+    xy_cov = _observation_cov(graph, solution, m, row_of)
 
     if cloud is not None and len(cloud):
         support = support_points(cloud, graph, centres, radii, gate_m=config.tree_gate_m)
         pts_all = cloud.xyz_m[:, :2].astype(np.float64)
         refitted = 0
-        for lm, idx in enumerate(support):
+        for k, lms in enumerate(members):
+            idx = np.unique(np.concatenate([support[lm] for lm in lms]))
             if idx.size < config.tree_min_points:
                 continue
-            p, cov, rms = fit_circle(pts_all[idx], centres[lm], radii[lm])
-            moved = np.hypot(*(p[:2] - centres[lm]))
-            if not (0 < p[2] <= radii[lm] + config.tree_gate_m and moved <= radii[lm] + config.tree_gate_m):
+            p, cov, rms = fit_circle(pts_all[idx], start_xy[k], start_r[k])
+            moved = np.hypot(*(p[:2] - start_xy[k]))
+            limit = float(np.max(radii[lms])) + config.tree_gate_m
+            if not (0 < p[2] <= limit and moved <= limit):
                 continue  # the arc is too short to pin the circle down: keep the graph's
-            xy[lm], radius[lm] = p[:2], p[2]
-            xy_cov[lm] = cov[:2, :2]
-            radius_std[lm] = np.sqrt(max(cov[2, 2], 0.0))
-            spread[lm] = rms
+            xy[k], radius[k] = p[:2], p[2]
+            xy_cov[k] = cov[:2, :2]
+            radius_std[k] = np.sqrt(max(cov[2, 2], 0.0))
+            spread[k] = rms
             refitted += 1
-        log.debug("refitted %d of %d tree circles to the %s map", refitted, n, cloud.trajectory)
+        log.debug("refitted %d of %d tree circles (%d landmarks) to the %s map", refitted, m, n, cloud.trajectory)
 
     return TreeInventory(
         xy_m=xy,
@@ -149,16 +179,18 @@ def tree_inventory(
         xy_cov=xy_cov,
         n_obs=n_obs,
         contour_spread_m=spread,
+        landmark_ids=tuple(members),
     )
 
 
-def _observation_cov(graph: PoseGraph, solution: Solution, n: int) -> np.ndarray:
-    """``(L, 2, 2)`` standard error of each landmark's mean observed position (NaN if < 2)."""
+def _observation_cov(graph: PoseGraph, solution: Solution, n: int, row_of: np.ndarray) -> np.ndarray:
+    """``(n, 2, 2)`` standard error of each row's mean observed position (NaN if < 2), the
+    observations of landmark ``l`` pooled into row ``row_of[l]``."""
     cov = np.full((n, 2, 2), np.nan)
     if graph.obs_pose.size == 0:
         return cov
     world = observations_world(graph, solution)
-    lm = np.asarray(graph.obs_landmark, np.int64)
+    lm = np.asarray(row_of, np.int64)[np.asarray(graph.obs_landmark, np.int64)]
     cnt = np.bincount(lm, minlength=n)[:n].astype(float)
     mean = np.stack([np.bincount(lm, world[:, i], minlength=n)[:n] for i in range(2)], -1)
     mean = mean / np.maximum(cnt, 1)[:, None]

@@ -353,7 +353,9 @@ class ReviewApp:
         with self.server.atomic():
             sc.trajectory("global", sol.poses)
             sc.points("global", cloud.xyz_m, cloud.keyframe)
-            sc.trees(inv.xy_m, inv.radius_m, on_click=self.select_tree)
+            # a row is one stem; a click shows the contour of its first landmark
+            ids = inv.landmark_ids or tuple(np.arange(len(inv))[:, None])
+            sc.trees(inv.xy_m, inv.radius_m, on_click=lambda row: self.select_tree(int(ids[row][0])))
             sc.loops(sol.poses, pairs, status, sel)
         self._draw_plots()
         self.show_time(int(self._gui["time"].value))
