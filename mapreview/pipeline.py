@@ -119,7 +119,7 @@ class ProcessResult:
         lines = [f"wrote {len(self.files)} files to {self.out_dir}"]
         c = r.get("counts", {})
         lines.append(
-            f"  keyframes {c.get('keyframes')}, trees {c.get('landmarks')}, loop candidates "
+            f"  keyframes {c.get('keyframes')}, tree landmarks {c.get('landmarks')}, loop candidates "
             f"{c.get('loop_candidates')} (kept {c.get('loops_kept')})"
         )
         t = r.get("timings_s", {})
