@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from mapreview.config import Config
+from mapreview.jsonable import jsonable
 from mapreview.types import Flight, FrontEnd, PoseGraph, Solution
 
 log = logging.getLogger(__name__)
@@ -334,7 +335,7 @@ def build_report(
     }
     if any(layers[name].truth for name in sols):
         report["truth"] = {name: layers[name].truth for name in sols}
-    return _jsonable(report)
+    return jsonable(report)
 
 
 def solutions_with(result: PipelineResult, solution: Solution | None) -> dict[str, Solution]:
@@ -344,20 +345,6 @@ def solutions_with(result: PipelineResult, solution: Solution | None) -> dict[st
     if solution is not None:
         sols["global"] = solution
     return sols
-
-
-def _jsonable(value: Any) -> Any:
-    if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, float) and not np.isfinite(value):
-        return None
-    return value
 
 
 CONTRACT_FORMATS = ("ply", "pgm", "trees-csv", "tum", "g2o")

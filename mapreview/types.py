@@ -21,6 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
+from mapreview.geometry import yaw_from_quat
+
 # --------------------------------------------------------------------------------------------
 # Flight: what a log holds (mapreview.logs)
 # --------------------------------------------------------------------------------------------
@@ -128,8 +130,7 @@ class PoseStream:
 
     @property
     def yaw_rad(self) -> np.ndarray:
-        x, y, z, w = self.orientation_xyzw.T
-        return np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+        return yaw_from_quat(self.orientation_xyzw)
 
     @property
     def poses2d(self) -> np.ndarray:

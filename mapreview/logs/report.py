@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 
+from mapreview.jsonable import jsonable
 from mapreview.types import Flight, PoseStream
 
 ROLE_ORDER = {"scan": 0, "imu": 1, "height": 2, "truth": 3, "truth_trees": 4, "reference": 5, "tf": 6, "": 7}
@@ -13,19 +14,6 @@ ROLE_ORDER = {"scan": 0, "imu": 1, "height": 2, "truth": 3, "truth_trees": 4, "r
 
 def _mb(n: int) -> str:
     return f"{n / 1e6:.2f} MB"
-
-
-def _clean(value: object) -> object:
-    """JSON-safe: numpy scalars to Python, NaN/inf to None."""
-    if isinstance(value, dict):
-        return {str(k): _clean(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_clean(v) for v in value]
-    if isinstance(value, np.generic):
-        value = value.item()
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
 
 
 def _pose_summary(p: PoseStream | None) -> dict | None:
@@ -101,7 +89,7 @@ def info_dict(flight: Flight) -> dict:
             "stats": flight.report.stats,
         },
     }
-    return _clean(out)  # type: ignore[return-value]
+    return jsonable(out)  # type: ignore[return-value]
 
 
 def format_info(flight: Flight) -> str:

@@ -22,22 +22,20 @@ from collections.abc import Sequence
 import numpy as np
 from scipy.spatial import cKDTree
 
+from mapreview.geometry import wrap_angle
+
 _TWO_PI = 2.0 * np.pi
 _EDGE_RAD = 1e-9  # widen angular windows a hair so beams exactly on an edge are kept
-
-
-def _wrap(a: np.ndarray) -> np.ndarray:
-    return (a + np.pi) % _TWO_PI - np.pi
 
 
 def _candidate_pairs(beam_angles: np.ndarray, lo: np.ndarray, width: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """All ``(beam, object)`` pairs whose beam angle lies in the object's angular window
     ``[lo, lo + width]`` (world angles, rad). Sort + binary search: the work grows with the
     number of pairs, not beams x objects."""
-    wrapped = _wrap(beam_angles)
+    wrapped = wrap_angle(beam_angles)
     order = np.argsort(wrapped, kind="stable")
     sa = wrapped[order]
-    lo = _wrap(lo - _EDGE_RAD)
+    lo = wrap_angle(lo - _EDGE_RAD)
     hi = lo + width + 2.0 * _EDGE_RAD
     full = width >= np.pi * 2.0 - 1e-12
     # A window crossing +pi is split in two: [lo, pi) and [-pi, hi - 2 pi].
@@ -194,7 +192,7 @@ def raycast_segments(
         near = np.flatnonzero(np.hypot(nearest[:, 0], nearest[:, 1]) <= max_range_m)
         a0 = np.arctan2(q[near, 1], q[near, 0])
         a1 = np.arctan2(q[near, 1] + e[near, 1], q[near, 0] + e[near, 0])
-        span = _wrap(a1 - a0)
+        span = wrap_angle(a1 - a0)
         # A segment seen from outside its line subtends less than pi; through the origin: all.
         on_line = np.abs(q[near, 0] * e[near, 1] - q[near, 1] * e[near, 0]) < 1e-12
         lo = np.where(span >= 0.0, a0, a1)
