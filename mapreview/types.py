@@ -372,6 +372,9 @@ class PoseGraph:
     ``(i, j, landmark a, landmark b)``: the loop between keyframes ``i`` and ``j`` matched a tree
     observed as landmark ``a`` with one observed as ``b`` (the same stem on two passes); the
     solver holds them together exactly when that loop is in.
+    ``notes``: remarks on how the graph was obtained that a reader should see (e.g. a g2o file
+    without vertices, whose initial estimate was composed from its edges); empty for graphs
+    built from a flight.
     """
 
     stamp_ns: np.ndarray
@@ -389,6 +392,7 @@ class PoseGraph:
     obs_cov: np.ndarray
     loops: tuple[LoopCandidate, ...] = ()
     loop_landmark_ties: np.ndarray = field(default_factory=lambda: np.zeros((0, 4), dtype=np.int64))
+    notes: tuple[str, ...] = ()
 
     @property
     def n_poses(self) -> int:
