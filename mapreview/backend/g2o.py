@@ -10,6 +10,25 @@ Lines written and read::
 
 Pose vertices are numbered ``0..K-1`` and landmarks ``K..K+L-1`` (g2o has one id space).
 
+Also read: TORO's older lines (``VERTEX2`` as ``VERTEX_SE2``; ``EDGE2 i j dx dy dtheta I11 I12
+I22 I33 I13 I23``, TORO's information order — GTSAM's ``load2D`` with ``NoiseFormatTORO`` reads
+them the same way; files whose ``EDGE2`` information is singular in TORO's order but positive
+definite in g2o's, such as GTSAM's ``w20000.txt``, are read in g2o's order and the graph's
+``notes`` say so). ``EQUIV``, ``BR``, ``LANDMARK`` and ``LANDMARK2`` lines are skipped with a
+note; ``FIX`` and ``PARAMS_SE2OFFSET`` silently.
+
+**Files with edges only** (SE-Sync's and Vertigo's data are published that way): the poses are
+the ids the edges name, and the initial estimate is composed from pose 0 (at the origin) along
+the odometry chain when every pose has its edge to the next, else along a spanning tree of the
+edges that takes every odometry edge and as few loop edges as bridge the gaps (each
+unconnected part starting at the origin). Landmarks without ``VERTEX_XY`` lines start where their
+first ``EDGE_SE2_XY`` puts them. ``PoseGraph.notes`` says which was done (it is also logged).
+GTSAM's ``readG2o`` composes such files edge by edge in file order; on a whole chain both give
+the same poses.
+
+**Speed.** Each tag's lines are parsed in one NumPy call; only when that fails are the lines
+checked one by one, so the error still names the line (``bench/bench_g2o.py``).
+
 **Odometry or loop.** g2o does not mark loop closures, so the rule is positional: after pose
 ids are sorted, the first ``EDGE_SE2`` between a pose and the *next* pose is odometry; every other
 ``EDGE_SE2`` (non-consecutive poses, or a second edge between neighbours) is a loop candidate,
@@ -440,7 +459,7 @@ def read_g2o(path: str | Path) -> PoseGraph:
                     int(o_rows[r]),
                     f"EDGE_SE2_XY refers to landmark vertex {int(o_ids[r, 1])}, which is a pose",
                 )
-            lm_ids, ol, first = np.unique(o_ids[:, 1], return_inverse=True, return_index=True)
+            lm_ids, first, ol = np.unique(o_ids[:, 1], return_index=True, return_inverse=True)
             lm_xy = _to_world(initial[op[first]], o_nums[first, :2])
             rd.note(
                 f"the file has no VERTEX_XY lines: the {len(lm_ids)} landmarks start where "
