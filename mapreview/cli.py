@@ -48,7 +48,8 @@ def _cmd_info(args: argparse.Namespace) -> int:
     from mapreview.logs.report import format_info, info_dict
 
     config = _load_config(args)
-    flight = open_flight(args.logs, config.logs, progress=not args.json and sys.stderr.isatty())
+    # info describes a log whatever it holds: a role with several candidates is reported, not refused
+    flight = open_flight(args.logs, config.logs, progress=not args.json and sys.stderr.isatty(), lenient=True)
     if args.json:
         print(json.dumps(info_dict(flight), indent=2))
     else:

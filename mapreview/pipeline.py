@@ -118,6 +118,8 @@ class ProcessResult:
     def summary(self) -> str:
         r = self.report
         lines = [f"wrote {len(self.files)} files to {self.out_dir}"]
+        if r.get("scan_choice"):
+            lines.append(f"  laser: {r['scan_choice']['reason']}")
         c = r.get("counts", {})
         lines.append(
             f"  keyframes {c.get('keyframes')}, tree landmarks {c.get('landmarks')}, loop candidates "
@@ -316,6 +318,10 @@ def build_report(
             "loop_candidates": len(graph.loops),
             "loops_kept": int(sum(str(getattr(s, "value", s)) in ("accepted", "undecided-kept") for s in final.loop_status)),
             "matchers": {str(k): int(v) for k, v in zip(*np.unique(fe.matcher.astype(str), return_counts=True), strict=True)},
+        },
+        "scan_choice": None if flight.scan_choice is None else {
+            "topic": flight.scan_choice.topic, "rule": flight.scan_choice.rule,
+            "reason": flight.scan_choice.reason, "candidates": list(flight.scan_choice.candidates),
         },
         "timings_s": dict(result.timings_s),
         "cached": dict(result.cached),

@@ -174,6 +174,23 @@ class StreamInfo:
     role: str = ""  # "scan", "imu", "height", "truth", "truth_trees", "reference", "tf" or ""
 
 
+@dataclass(frozen=True)
+class ScanChoice:
+    """Which laser topic was used when the log holds several (``Flight.scan_choice``).
+
+    ``rule`` is the step of the rule that decided — "configured" (``--scan-topic`` /
+    ``logs.scan_topic``), "name" (a horizontal/front-looking name over a vertical/rear one),
+    "mounting" (``/tf_static`` puts the other scan planes far from level), "messages" (the most
+    messages), "order" (alphabetical, when nothing else tells them apart); ``reason`` says it in
+    a sentence; ``candidates`` are every laser topic of the log, the used one first.
+    """
+
+    topic: str
+    rule: str
+    reason: str
+    candidates: tuple[str, ...]
+
+
 class Severity(str, enum.Enum):
     INFO = "info"
     WARNING = "warning"
@@ -225,6 +242,7 @@ class Flight:
     streams: tuple[StreamInfo, ...] = ()
     report: ValidationReport = field(default_factory=ValidationReport)
     size_bytes: int = 0
+    scan_choice: ScanChoice | None = None  # set when the log has several laser topics
 
     @property
     def start_ns(self) -> int:

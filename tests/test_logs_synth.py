@@ -336,15 +336,13 @@ def test_two_files_of_one_flight_are_merged(tmp_path: Path) -> None:
     assert not [i for i in f.report.issues if i.kind in ("out_of_order", "duplicate", "gap")]
 
 
-def test_ambiguous_scan_topic_lists_choices(tmp_path: Path) -> None:
+def test_several_scan_topics_default_and_choice(tmp_path: Path) -> None:
+    # the rule itself is tested in test_logs_lasers.py
     rows, _ = make_messages(seed=2, n_scans=5)
     extra = [("/lidar/rear_2d", ty, d, t) for topic, ty, d, t in rows if topic == TOPICS["scan"]]
     path = write_log(tmp_path / "two.bag", "bag", rows + extra)
-    with pytest.raises(LogError) as err:
-        open_flight(path)
-    text = str(err.value)
-    assert "/lidar/rear_2d" in text and TOPICS["scan"] in text and "--scan-topic" in text
-    assert err.value.path == path
+    f = open_flight(path)
+    assert f.scan.topic == TOPICS["scan"] and "--scan-topic /lidar/rear_2d" in f.scan_choice.reason
     f = open_flight(path, LogsConfig(scan_topic="/lidar/rear_2d"))
     assert f.scan.topic == "/lidar/rear_2d" and len(f.scan) == 5
     with pytest.raises(LogError, match="not in the log"):

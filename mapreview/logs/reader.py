@@ -10,6 +10,8 @@ container that cannot be opened or read is a :class:`LogError`.
 from __future__ import annotations
 
 import logging
+import math
+import re
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -30,6 +32,7 @@ from mapreview.types import (
     ImuStream,
     LaserGeometry,
     PoseStream,
+    ScanChoice,
     ScanStream,
     Severity,
     StaticTransform,
@@ -71,6 +74,12 @@ OPTION = {
 # name hints that rank ground-truth candidates (a log often also has estimates or other agents)
 TRUTH_HINTS = (("ground_truth", 3), ("groundtruth", 3), ("truth", 3), ("/gt", 3), ("mocap", 2),
                ("vicon", 2), ("optitrack", 2), ("ego", 2))
+# the default laser when a log has several (README "Reading a flight log"): words of the topic
+# name that say horizontal/front against vertical/rear/tilted, then the mounting from
+# /tf_static (a scan plane tilted more than LEVEL_TILT_DEG from level loses), then the count
+LEVEL_WORDS = frozenset({"horizontal", "horiz", "front", "scan", "base"})
+TILTED_WORDS = frozenset({"vertical", "vert", "rear", "back", "tilt", "tilted", "up", "down"})
+LEVEL_TILT_DEG = 45.0
 INT64_END = 2**63
 CYLINDER = 3  # visualization_msgs/Marker.CYLINDER
 MARKER_ADD = 0
@@ -127,12 +136,19 @@ def open_flight(
     config: LogsConfig | None = None,
     *,
     progress: bool = False,
+    lenient: bool = False,
 ) -> Flight:
     """Read the log file(s) of one flight into a :class:`Flight` on one timeline.
 
     ``paths``: one path or several files of the same flight (their streams are merged and
     sorted by time). ``progress`` shows a tqdm bar on stderr. Raises :class:`LogError` (naming
     the file, the problem and what to do) for anything that cannot be read.
+
+    A log with several laser topics gets one by the rule of :func:`_choose_scan`
+    (``Flight.scan_choice`` says which and why). Several IMU, height or ground-truth topics that
+    no rule settles are an error naming the option to choose one, unless ``lenient`` (for
+    describing a log, ``mapreview info``): then the role is left empty and the report says
+    which option to pass.
     """
     cfg = config or LogsConfig()
     if cfg.echo not in ("first", "strongest", "last"):
@@ -145,12 +161,12 @@ def open_flight(
         topics = _inventory(sources)
         if not any(t.count != 0 or t.count_unknown for t in topics.values()):
             raise _flight_error(plist, "the log holds no messages", "record the flight again or pick another file")
-        plan = _plan(topics, cfg, plist)
+        plan, scan_choice, plan_issues = _plan(topics, cfg, plist, sources, lenient)
         accs = _read(sources, topics, plan, cfg, progress)
     finally:
         for s in sources:
             s.close()
-    return _build(plist, sources, topics, plan, accs, cfg)
+    return _build(plist, sources, topics, plan, accs, cfg, scan_choice, plan_issues)
 
 
 # ------------------------------------------------------------------------------------------
@@ -188,10 +204,13 @@ def _flight_error(paths: list[Path], problem: str, remedy: str) -> LogError:
     return LogError(None, f"{', '.join(str(p) for p in paths)}: {problem}", remedy)
 
 
-def _plan(topics: dict[str, _Topic], cfg: LogsConfig, paths: list[Path]) -> dict[str, str]:
+def _plan(topics: dict[str, _Topic], cfg: LogsConfig, paths: list[Path], sources: list[Source] | None = None,
+          lenient: bool = False) -> tuple[dict[str, str], ScanChoice | None, list[ValidationIssue]]:
     """topic name -> role ("scan", "imu", "height", "height_pose", "truth", "truth_tf",
-    "truth_trees", "reference", "tf_static")."""
+    "truth_trees", "reference", "tf_static"); how the laser was chosen when there are several;
+    the roles left empty because ``lenient`` (as issues)."""
     plan: dict[str, str] = {}
+    issues: list[ValidationIssue] = []
     by_type: dict[str, list[_Topic]] = {}
     for t in topics.values():
         by_type.setdefault(t.msgtype, []).append(t)
@@ -221,11 +240,23 @@ def _plan(topics: dict[str, _Topic], cfg: LogsConfig, paths: list[Path]) -> dict
         c = cands(role)
         if len(c) > 1:
             flag, key = OPTION[role]
+            if lenient:
+                issues.append(ValidationIssue(Severity.WARNING, role, "several_topics",
+                                              f"several {role} topics, none used: {_choices(c)}; "
+                                              f"choose one with {flag} TOPIC"))
+                return None
             raise _flight_error(paths, f"several {role} topics: {_choices(c)}",
                            f"choose one with {flag} TOPIC (or `{key}` in the config file)")
         return c[0] if c else None
 
-    scan = single("scan", cfg.scan_topic)
+    lasers = cands("scan")
+    scan = configured("scan", cfg.scan_topic, ROLE_TYPES["scan"])
+    scan_choice = None
+    if len(lasers) > 1:
+        scan, scan_choice = _choose_scan(lasers, scan, cfg, sources or [])
+        log.info("%s", scan_choice.reason)
+    elif scan is None and lasers:
+        scan = lasers[0]
     if scan is None:
         listed = ", ".join(f"{t.name} ({t.msgtype})" for t in topics.values()) or "no topics"
         raise _flight_error(paths, f"no laser stream (LaserScan or MultiEchoLaserScan) in the log; it holds {listed}",
@@ -247,9 +278,14 @@ def _plan(topics: dict[str, _Topic], cfg: LogsConfig, paths: list[Path]) -> dict
             best = max(score(t) for t in c)
             top = [t for t in c if score(t) == best]
             if best == 0 or len(top) > 1:
-                raise _flight_error(paths, f"several ground-truth pose topics: {_choices(c)}",
-                               "choose one with --truth-topic TOPIC (or `logs.truth_topic` in the config file)")
-            truth = top[0]
+                if not lenient:
+                    raise _flight_error(paths, f"several ground-truth pose topics: {_choices(c)}",
+                                   "choose one with --truth-topic TOPIC (or `logs.truth_topic` in the config file)")
+                issues.append(ValidationIssue(Severity.WARNING, "truth", "several_topics",
+                                              f"several ground-truth pose topics, none used: {_choices(c)}; "
+                                              "choose one with --truth-topic TOPIC"))
+            else:
+                truth = top[0]
         elif c:
             truth = c[0]
     if truth is not None:
@@ -269,7 +305,134 @@ def _plan(topics: dict[str, _Topic], cfg: LogsConfig, paths: list[Path]) -> dict
             plan[pick[0].name] = role
         elif len(pick) > 1:
             log.info("several %s candidates (%s); none used", role, _choices(pick))
-    return plan
+    return plan, scan_choice, issues
+
+
+def _name_rank(name: str) -> int:
+    """+1 for a topic name that looks like a level or front laser, -1 for one that looks
+    vertical, rear or tilted (this wins when both appear, as in ``/scan_rear``), 0 else."""
+    words = set(re.split(r"[^a-z]+", name.lower()))
+    if words & TILTED_WORDS:
+        return -1
+    return 1 if words & LEVEL_WORDS else 0
+
+
+def _choose_scan(lasers: list[_Topic], configured: _Topic | None, cfg: LogsConfig,
+                 sources: list[Source]) -> tuple[_Topic, ScanChoice]:
+    """The laser of a log with several, by this rule: the configured topic (``--scan-topic``);
+    else a name that looks horizontal/front (``horizontal``, ``front``, ``scan``,
+    ``base_scan``) over one that looks vertical/rear/tilted (``vertical``, ``rear``, ``back``,
+    ``tilt``, ``up``, ``down``); else the mounting from ``/tf_static``: a scan plane within
+    ``LEVEL_TILT_DEG`` of level over an unknown one over a tilted one; else the most messages;
+    else the first name in alphabetical order."""
+    names = sorted(t.name for t in lasers)
+    if configured is not None:
+        chosen, rule, why = configured, "configured", "given by --scan-topic / logs.scan_topic"
+    else:
+        pool = sorted(lasers, key=lambda t: t.name)
+        chosen = rule = why = None
+        ranks = {t.name: _name_rank(t.name) for t in pool}
+        best = max(ranks.values())
+        top = [t for t in pool if ranks[t.name] == best]
+        if len(top) == 1:
+            looks = {1: "looks horizontal/front", 0: "says neither horizontal nor vertical",
+                     -1: "looks vertical/rear/tilted"}
+            others = "; ".join(f"{t.name} {looks[ranks[t.name]]}" for t in pool if t is not top[0])
+            chosen, rule, why = top[0], "name", f"its name {looks[best]} ({others})"
+        else:
+            pool = top
+            tilts = _laser_tilts(pool, cfg, sources)
+
+            def level(t: _Topic) -> int:
+                tilt = tilts.get(t.name)
+                return 1 if tilt is None else (0 if tilt <= LEVEL_TILT_DEG else 2)
+
+            def said(t: _Topic) -> str:
+                tilt = tilts.get(t.name)
+                return "no mounting known" if tilt is None else f"{tilt:.0f}° from level"
+
+            best = min(level(t) for t in pool)
+            top = [t for t in pool if level(t) == best]
+            if len(top) == 1 and len(pool) > 1:
+                others = "; ".join(f"{t.name} {said(t)}" for t in pool if t is not top[0])
+                chosen, rule = top[0], "mounting"
+                why = f"/tf_static puts its scan plane {said(top[0])} ({others}; above {LEVEL_TILT_DEG:.0f}° loses)"
+            else:
+                pool = top
+                most = max(t.count for t in pool)
+                top = [t for t in pool if t.count == most]
+                if len(top) == 1:
+                    others = "; ".join(f"{t.name} {t.count}" for t in pool if t is not top[0])
+                    chosen, rule, why = top[0], "messages", f"it has the most messages ({most}; {others})"
+                else:
+                    chosen, rule = top[0], "order"
+                    why = "names, mounting and message counts do not tell them apart: the first name is used"
+    others = [n for n in names if n != chosen.name]
+    reason = (f"{len(lasers)} laser topics ({', '.join(names)}): {chosen.name} is used, {why}; "
+              f"pass --scan-topic {others[0] if others else 'TOPIC'} to use another")
+    return chosen, ScanChoice(chosen.name, rule, reason, (chosen.name, *others))
+
+
+def _statics_of(o: Any) -> list[StaticTransform]:
+    """The transforms of a deserialized ``tf2_msgs/TFMessage``."""
+    return [
+        StaticTransform(tr.header.frame_id.lstrip("/"), tr.child_frame_id.lstrip("/"),
+                        np.array([tr.transform.translation.x, tr.transform.translation.y, tr.transform.translation.z]),
+                        np.array([tr.transform.rotation.x, tr.transform.rotation.y, tr.transform.rotation.z,
+                                  tr.transform.rotation.w]))
+        for tr in o.transforms
+    ]
+
+
+def _laser_tilts(pool: list[_Topic], cfg: LogsConfig, sources: list[Source]) -> dict[str, float | None]:
+    """Per laser topic: the angle (degrees) between its scan plane and the body's level plane, from
+    ``/tf_static`` and the frame of its first message; ``None`` when unknown. Reads the first
+    message of each laser and the ``/tf_static`` messages only."""
+    frame_of: dict[str, str] = {}
+    statics: list[StaticTransform] = []
+    for si, src in enumerate(sources):
+        want = {ch.id: (t, ch) for t in pool for s_i, ch in t.channels if s_i == si and ch.decodable}
+        static = {c.id: c for c in src.channels if c.msgtype == TFMESSAGE and "tf_static" in c.topic and c.decodable}
+        for ids in (want, static):
+            if not ids:
+                continue
+            gen = src.messages(set(ids))
+            try:
+                for cid, _log_ns, raw in gen:
+                    if raw is None:
+                        continue
+                    try:
+                        if ids is static:
+                            statics.extend(_statics_of(src.deserialize(raw, static[cid])))
+                        elif want[cid][0].name not in frame_of:
+                            t, ch = want[cid]
+                            frame_of[t.name] = _scan_frame(src, ch, raw, cfg)
+                    except Exception as exc:  # a damaged message: the main pass counts it
+                        log.debug("%s: skipped a damaged message while choosing the laser: %s", src.path, exc)
+                    if ids is want and len(frame_of) == len(pool):
+                        break
+            finally:
+                gen.close()
+    tree = frames.TfTree(statics) if statics else None
+    out: dict[str, float | None] = {}
+    for t in pool:
+        frame = frame_of.get(t.name, "")
+        tr = tree.lookup(tree.body_frame(cfg.body_frame, frame), frame) if tree is not None and frame else None
+        if tr is None:
+            out[t.name] = None
+            continue
+        x, y, _, _ = (float(v) for v in tr.rotation_xyzw)
+        r22 = 1.0 - 2.0 * (x * x + y * y)  # z of the laser's axis in the body frame
+        out[t.name] = math.degrees(math.acos(min(1.0, abs(r22))))
+    return out
+
+
+def _scan_frame(src: Source, ch: Channel, raw: bytes, cfg: LogsConfig) -> str:
+    try:
+        m = decode.multiecho(raw, ch.encoding, cfg.echo) if ch.msgtype == MULTIECHO else decode.laserscan(raw, ch.encoding)
+    except decode.FastPathError:
+        m = decode.scan_from_object(src.deserialize(raw, ch), ch.msgtype == MULTIECHO, cfg.echo)
+    return m.header.frame_id.lstrip("/")
 
 
 # ------------------------------------------------------------------------------------------
@@ -403,14 +566,7 @@ def _handle(acc: _Acc, src: Source, ch: Channel, log_ns: int, raw: bytes, cfg: L
                 acc.sample_file_idx.append(acc.file_idx[-1])
                 break
     elif role == "tf_static":
-        o = src.deserialize(raw, ch)
-        acc.items.extend(
-            StaticTransform(tr.header.frame_id.lstrip("/"), tr.child_frame_id.lstrip("/"),
-                            np.array([tr.transform.translation.x, tr.transform.translation.y, tr.transform.translation.z]),
-                            np.array([tr.transform.rotation.x, tr.transform.rotation.y, tr.transform.rotation.z,
-                                      tr.transform.rotation.w]))
-            for tr in o.transforms
-        )
+        acc.items.extend(_statics_of(src.deserialize(raw, ch)))
     elif role == "truth_trees":
         o = src.deserialize(raw, ch)
         acc.last = [(m.pose.position.x, m.pose.position.y, m.scale.x / 2.0) for m in o.markers
@@ -570,8 +726,11 @@ def _sensor_transform(tree: frames.TfTree | None, cfg: LogsConfig, sensor_frame:
 
 
 def _build(paths: list[Path], sources: list[Source], topics: dict[str, _Topic], plan: dict[str, str],
-           accs: dict[str, _Acc], cfg: LogsConfig) -> Flight:
-    issues: list[ValidationIssue] = []
+           accs: dict[str, _Acc], cfg: LogsConfig, scan_choice: ScanChoice | None = None,
+           plan_issues: Sequence[ValidationIssue] = ()) -> Flight:
+    issues: list[ValidationIssue] = list(plan_issues)
+    if scan_choice is not None:
+        issues.append(ValidationIssue(Severity.INFO, scan_choice.topic, "scan_choice", scan_choice.reason))
     by_role: dict[str, str] = {}
     for name, role in plan.items():
         by_role.setdefault(role, name)
@@ -639,5 +798,5 @@ def _build(paths: list[Path], sources: list[Source], topics: dict[str, _Topic], 
     return Flight(
         paths=tuple(paths), scan=scan, imu=imu, height=height, truth=truth, truth_trees=trees,
         reference=reference, T_body_laser=T_laser, T_body_imu=T_imu, streams=tuple(streams),
-        report=report, size_bytes=int(size),
+        report=report, size_bytes=int(size), scan_choice=scan_choice,
     )

@@ -40,6 +40,8 @@ def info_dict(flight: Flight) -> dict:
     g = flight.scan.geometry
     streams = sorted(flight.streams, key=lambda s: (ROLE_ORDER.get(s.role, 9), s.topic))
     per_stream = flight.report.stats.get("streams", {})
+    choice = flight.scan_choice
+    unused_lasers = set(choice.candidates[1:]) if choice is not None else set()
     out = {
         "paths": [str(p) for p in flight.paths],
         "size_bytes": flight.size_bytes,
@@ -49,9 +51,15 @@ def info_dict(flight: Flight) -> dict:
         "streams": [
             {"topic": s.topic, "type": s.msg_type, "count": s.count, "rate_hz": s.rate_hz,
              "median_rate_hz": per_stream.get(s.topic, {}).get("rate_hz"),
-             "first_ns": s.first_ns, "last_ns": s.last_ns, "role": s.role}
+             "first_ns": s.first_ns, "last_ns": s.last_ns, "role": s.role,
+             "unused_laser": s.topic in unused_lasers}
             for s in streams
         ],
+        "scan_choice": None if choice is None else {
+            "topic": choice.topic, "rule": choice.rule, "reason": choice.reason,
+            "candidates": list(choice.candidates),
+            "options": [f"--scan-topic {t}" for t in choice.candidates[1:]],
+        },
         "laser": {
             "topic": flight.scan.topic,
             "type": flight.scan.msg_type,
@@ -107,14 +115,22 @@ def format_info(flight: Flight) -> str:
     rows = [("topic", "type", "count", "rate", "median", "role")]
     for s in d["streams"]:
         med = s["median_rate_hz"]
+        role = s["role"] or ("laser, not used" if s["unused_laser"] else "-")
+        if s["role"] == "scan" and d["scan_choice"]:
+            role = "scan (used)"
         rows.append((s["topic"], s["type"], str(s["count"]), f"{s['rate_hz']:.2f} Hz",
-                     f"{med:.2f} Hz" if med else "-", s["role"] or "-"))
+                     f"{med:.2f} Hz" if med else "-", role))
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     for r in rows:
         cells = (c.rjust(w) if i in (2, 3, 4) else c.ljust(w) for i, (c, w) in enumerate(zip(r, widths, strict=True)))
         lines.append("  " + "  ".join(cells).rstrip())
     g = d["laser"]
     lines.append("")
+    if d["scan_choice"]:
+        c = d["scan_choice"]
+        lines.append(f"Lasers:     {c['reason']}")
+        lines.append(f"            (rule: --scan-topic, then names, then /tf_static mounting, then most messages; "
+                     f"decided by: {c['rule']})")
     lines.append(f"Laser ({g['topic']}, frame {g['frame_id'] or '?'}):")
     lines.append(f"  beams {g['beams']}, field of view {g['fov_deg']:.1f} deg, resolution {g['resolution_deg']:.3f} deg, "
                  f"range {g['range_min_m']:g}-{g['range_max_m']:g} m"
