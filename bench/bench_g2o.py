@@ -1,6 +1,6 @@
 """g2o reading speed: ``mapreview.backend.g2o.read_g2o`` against GTSAM's ``readG2o`` (C++) on the
 same file, in the same run. Target: at least one third of GTSAM's speed (ratio = GTSAM's time /
-ours; best of ``--repeat`` runs each).
+ours; best CPU time of ``--repeat`` runs or more each).
 
 Files: GTSAM's shipped 2D graphs (``gtsam.findExampleDataFile``) and generated ones (a random
 walk with loop closures, with and without its vertices). GTSAM reads TORO's ``EDGE2`` lines in
@@ -39,13 +39,14 @@ TARGET = 1.0 / 3.0
 
 
 def best(fn, repeat: int, min_total_s: float = 0.5) -> float:
-    """Best time of at least ``repeat`` runs, repeated until ``min_total_s`` has passed (so that
-    the small files are timed often enough on a loaded machine)."""
+    """Best CPU time (this process, all threads) of at least ``repeat`` runs, repeated until
+    ``min_total_s`` has passed: on a shared machine CPU time is steadier than wall time, and
+    the small files get timed often enough."""
     times: list[float] = []
     while len(times) < repeat or sum(times) < min_total_s:
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         fn()
-        times.append(time.perf_counter() - t0)
+        times.append(time.process_time() - t0)
     return min(times)
 
 

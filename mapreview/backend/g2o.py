@@ -269,11 +269,25 @@ def _positive_definite(upper: np.ndarray, dim: int) -> np.ndarray:
 
 
 def _covariances(upper: np.ndarray, dim: int) -> np.ndarray:
-    info = np.zeros((len(upper), dim, dim))
-    r, c = np.triu_indices(dim)
-    info[:, r, c] = upper
-    info[:, c, r] = upper
-    return np.linalg.inv(info)
+    """``(N, dim, dim)`` inverses of the positive definite information matrices given by their
+    upper triangles (closed form by the adjugate: several times faster than ``np.linalg.inv``
+    on a stack of small matrices)."""
+    out = np.empty((len(upper), dim, dim))
+    if dim == 2:
+        a, b, d = upper.T
+        det = a * d - b * b
+        out[:, 0, 0], out[:, 1, 1] = d / det, a / det
+        out[:, 0, 1] = out[:, 1, 0] = -b / det
+        return out
+    a, b, c, d, e, f = upper.T
+    m00, m01, m02 = d * f - e * e, c * e - b * f, b * e - c * d
+    m11, m12, m22 = a * f - c * c, b * c - a * e, a * d - b * b
+    det = a * m00 + b * m01 + c * m02
+    for (i, j), m in zip(
+        ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)), (m00, m01, m02, m11, m12, m22), strict=True
+    ):
+        out[:, i, j] = out[:, j, i] = m / det
+    return out
 
 
 def read_g2o(path: str | Path) -> PoseGraph:
@@ -500,15 +514,21 @@ def read_g2o(path: str | Path) -> PoseGraph:
     disagreement[:, 2] = wrap_angle(disagreement[:, 2])
     st = stamp_ns.tolist()
     nan = float("nan")
-    ev = [ev_of.get(e, (0, 0, 0, nan, False)) for e in loop_e.tolist()]
     # one comprehension over row views made in bulk: files such as w10000 have 54k loops
-    loops = tuple(
-        LoopCandidate(cid, i, j, st[i], st[j], rel, c, _NO_MATCHES, v[2], v[3], dis, v[4])
-        for cid, (i, j, rel, c, dis, v) in enumerate(
-            zip(li.tolist(), lj.tolist(), list(meas[loop_e]), list(cov[loop_e]),
-                list(disagreement), ev, strict=True)
-        )
-    )  # fmt: skip
+    rows = zip(li.tolist(), lj.tolist(), list(meas[loop_e]), list(cov[loop_e]), list(disagreement),
+               strict=True)  # fmt: skip
+    if ev_of:
+        none = (0, 0, 0, nan, False)
+        evs = [ev_of.get(e, none) for e in loop_e.tolist()]
+        loops = tuple(
+            LoopCandidate(cid, i, j, st[i], st[j], rel, c, _NO_MATCHES, v[2], v[3], dis, v[4])
+            for cid, ((i, j, rel, c, dis), v) in enumerate(zip(rows, evs, strict=True))
+        )  # fmt: skip
+    else:
+        loops = tuple(
+            LoopCandidate(cid, i, j, st[i], st[j], rel, c, _NO_MATCHES, 0, nan, dis, False)
+            for cid, (i, j, rel, c, dis) in enumerate(rows)
+        )  # fmt: skip
     tie_rows = []
     for line, i, j, a, b in ties:
         (ki, kj), fp = lookup(np.array([i, j]), pose_ids)
