@@ -152,6 +152,23 @@ class TreeMap:
 
 
 @dataclass(frozen=True)
+class ScanChoice:
+    """Which laser topic was used when the log holds several (``Flight.scan_choice``).
+
+    ``rule`` is the step of the rule that decided — "configured" (``--scan-topic`` /
+    ``logs.scan_topic``), "name" (a horizontal/front-looking name over a vertical/rear one),
+    "mounting" (``/tf_static`` puts the other scan planes far from level), "messages" (the most
+    messages), "order" (alphabetical, when nothing else tells them apart); ``reason`` says it in
+    a sentence; ``candidates`` are every laser topic of the log, the used one first.
+    """
+
+    topic: str
+    rule: str
+    reason: str
+    candidates: tuple[str, ...]
+
+
+@dataclass(frozen=True)
 class StaticTransform:
     """A fixed transform ``T_parent_child`` (from ``/tf_static`` or configuration)."""
 
@@ -172,23 +189,6 @@ class StreamInfo:
     first_ns: int
     last_ns: int
     role: str = ""  # "scan", "imu", "height", "truth", "truth_trees", "reference", "tf" or ""
-
-
-@dataclass(frozen=True)
-class ScanChoice:
-    """Which laser topic was used when the log holds several (``Flight.scan_choice``).
-
-    ``rule`` is the step of the rule that decided — "configured" (``--scan-topic`` /
-    ``logs.scan_topic``), "name" (a horizontal/front-looking name over a vertical/rear one),
-    "mounting" (``/tf_static`` puts the other scan planes far from level), "messages" (the most
-    messages), "order" (alphabetical, when nothing else tells them apart); ``reason`` says it in
-    a sentence; ``candidates`` are every laser topic of the log, the used one first.
-    """
-
-    topic: str
-    rule: str
-    reason: str
-    candidates: tuple[str, ...]
 
 
 class Severity(str, enum.Enum):

@@ -9,6 +9,7 @@ container that cannot be opened or read is a :class:`LogError`.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import re
@@ -166,7 +167,8 @@ def open_flight(
     finally:
         for s in sources:
             s.close()
-    return _build(plist, sources, topics, plan, accs, cfg, scan_choice, plan_issues)
+    flight = _build(plist, sources, topics, plan, accs, cfg, scan_choice, plan_issues)
+    return dataclasses.replace(flight, scan_choice=scan_choice) if scan_choice is not None else flight
 
 
 # ------------------------------------------------------------------------------------------
@@ -798,5 +800,5 @@ def _build(paths: list[Path], sources: list[Source], topics: dict[str, _Topic], 
     return Flight(
         paths=tuple(paths), scan=scan, imu=imu, height=height, truth=truth, truth_trees=trees,
         reference=reference, T_body_laser=T_laser, T_body_imu=T_imu, streams=tuple(streams),
-        report=report, size_bytes=int(size), scan_choice=scan_choice,
+        report=report, size_bytes=int(size),
     )
