@@ -361,3 +361,27 @@ def test_gtsam_shipped_graphs_without_their_vertices(tmp_path, name):
         return  # GTSAM adds the bearing-range lines as factors; mapreview skips them
     graph, values = gtsam.load2D(str(src), noiseFormat=fmt)
     np.testing.assert_allclose(_gtsam_objective(graph, values), e_full, rtol=1e-5, atol=1e-12)
+
+
+def test_gtsam_w100_with_a_broken_chain_and_no_vertices(tmp_path):
+    src = GTSAM_DATA / "w100.graph"
+    if not src.exists():
+        pytest.skip("GTSAM ships no w100.graph here")
+    keep = []
+    for line in src.read_text().splitlines():  # drop every odometry edge k -> k+1 with k % 20 == 19
+        f = line.split()
+        if (
+            f[0] == "EDGE2"
+            and abs(int(f[1]) - int(f[2])) == 1
+            and min(int(f[1]), int(f[2])) % 20 == 19
+        ):
+            continue
+        keep.append(line)
+    full = tmp_path / "broken.graph"
+    full.write_text("\n".join(keep) + "\n")
+    edges = tmp_path / "broken_edges.graph"
+    _strip_vertices(full, edges)
+    g = read_g2o(edges)
+    assert any("4 gaps" in n and "spanning tree" in n for n in g.notes)
+    e_full = GlobalSolver(read_g2o(full), PLAIN).solve().final_error
+    np.testing.assert_allclose(GlobalSolver(g, PLAIN).solve().final_error, e_full, rtol=1e-6)
