@@ -1,257 +1,312 @@
-"""One nested configuration with defaults.
+"""One nested configuration with defaults, typed and range-checked when it is loaded.
 
 Loaded from YAML or TOML (``Config.load``), overridden by command-line options, dumped next to
 every output (``Config.dump``) and digested for the pipeline's cache (``Config.digest``).
 Each stage owns one section; factories unpack the section so algorithms take plain arguments.
+
+Every field's annotation says what it accepts (the aliases below: ``Pos`` is a finite number
+> 0, ``Count`` an integer >= 1, a ``Literal`` lists the choices); pydantic checks them, strictly
+(``"four"`` is not an integer, ``"no"`` not a boolean, NaN and infinity are not numbers), in
+``from_dict``/``load``/``with_overrides``/``checked``. Errors are one ``ConfigError`` line that
+names the key (``backend.window_s``), the problem and the accepted values. The sections stay
+plain dataclasses, so building one in code (``MapsConfig(voxel_m=0.1)``) checks nothing until
+``Config.checked`` (which ``process`` calls) or the stage's own checks see it.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import hashlib
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, Literal
 
 import yaml
+from pydantic import (
+    ConfigDict,
+    Field,
+    StrictBool,
+    StrictFloat,
+    StrictInt,
+    StrictStr,
+    TypeAdapter,
+    ValidationError,
+    with_config,
+)
 
 from mapreview.errors import ConfigError
 
+# ---- what a field accepts ------------------------------------------------------------------
+# Numbers are finite (allow_inf_nan=False below); integers are never floats or booleans; an
+# upper bound keeps values inside what the stages can represent (times in ns as int64, counts
+# as C ints).
+_BIG = 1e9
+Num = Annotated[StrictFloat, Field(ge=-_BIG, le=_BIG)]  # any finite number
+Pos = Annotated[StrictFloat, Field(gt=0, le=_BIG)]  # > 0
+NonNeg = Annotated[StrictFloat, Field(ge=0, le=_BIG)]  # >= 0
+Prob = Annotated[StrictFloat, Field(ge=0, le=1)]  # 0..1
+OpenProb = Annotated[StrictFloat, Field(gt=0, lt=1)]  # strictly between 0 and 1
+Seconds = Annotated[StrictFloat, Field(gt=0, le=1e6)]  # a positive duration
+NonNegSeconds = Annotated[StrictFloat, Field(ge=0, le=1e6)]
+Hz = Annotated[StrictFloat, Field(gt=0, le=1e5)]
+Deg = Annotated[StrictFloat, Field(ge=-360, le=360)]
+Count = Annotated[StrictInt, Field(ge=1, le=1_000_000_000)]  # >= 1
+NonNegInt = Annotated[StrictInt, Field(ge=0, le=1_000_000_000)]  # >= 0
+Seed = Annotated[StrictInt, Field(ge=0, le=2**63 - 1)]
+Flag = StrictBool
+Name = Annotated[StrictStr, Field(min_length=1)]  # a non-empty string
+Pair = Annotated[list[Num], Field(min_length=2, max_length=2)]  # [a, b]
+PosPair = Annotated[list[Pos], Field(min_length=2, max_length=2)]
+XYZ = Annotated[list[Num], Field(min_length=3, max_length=3)]  # [x, y, z]
+XYZYaw = Annotated[list[Num], Field(min_length=4, max_length=4)]  # [x, y, z, yaw]
 
+_STRICT = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+
+@with_config(_STRICT)
 @dataclass
 class LogsConfig:
     """Reading logs (mapreview.logs). Topic names are chosen by type unless set here."""
 
-    scan_topic: str | None = None
-    imu_topic: str | None = None
-    height_topic: str | None = None
-    truth_topic: str | None = None
+    scan_topic: Name | None = None
+    imu_topic: Name | None = None
+    height_topic: Name | None = None
+    truth_topic: Name | None = None
     # MultiEchoLaserScan: which echo becomes the range ("first", "strongest" or "last")
-    echo: str = "first"
+    echo: Literal["first", "strongest", "last"] = "first"
     # static offsets used when the log has no /tf_static: [x, y, z, yaw] of the sensor in body
-    laser_in_body: list[float] | None = None
-    imu_in_body: list[float] | None = None
-    body_frame: str = "base_link"
+    laser_in_body: XYZYaw | None = None
+    imu_in_body: XYZYaw | None = None
+    body_frame: Name = "base_link"
     # barometer: altitude from pressure, reference pressure taken from the first samples
-    sea_level_pressure_pa: float | None = None
+    sea_level_pressure_pa: Pos | None = None
     # validation thresholds
-    gap_factor: float = 3.0  # a gap is a step longer than gap_factor x the median period
-    clock_mismatch_s: float = 0.5  # header stamp vs log time
-    accel_saturation_mps2: float = 156.0  # 16 g
-    gyro_saturation_radps: float = 34.9  # 2000 deg/s
+    gap_factor: Annotated[StrictFloat, Field(gt=1, le=_BIG)] = 3.0  # a gap is a step longer than gap_factor x the median period
+    clock_mismatch_s: Seconds = 0.5  # header stamp vs log time
+    accel_saturation_mps2: Pos = 156.0  # 16 g
+    gyro_saturation_radps: Pos = 34.9  # 2000 deg/s
     # use header stamps (True) or the log's receive time (False) as the timeline
-    use_header_stamps: bool = True
+    use_header_stamps: Flag = True
 
 
+@with_config(_STRICT)
 @dataclass
 class SimConfig:
     """The forest flight simulator (mapreview.sim)."""
 
-    scenario: str = "forest"  # "forest" or "indoor"
-    seed: int = 0
-    duration_s: float = 120.0
-    area_m: list[float] = field(default_factory=lambda: [60.0, 40.0])
-    tree_density_per_ha: float = 400.0
-    tree_radius_m: list[float] = field(default_factory=lambda: [0.05, 0.5])
-    tree_min_spacing_m: float = 2.5
-    clutter: float = 0.3  # 0..1: branch clusters, bushes, ground strikes
-    moving_objects: int = 0
-    flight_height_m: float = 1.5
-    speed_mps: float = 1.0
-    laser_rate_hz: float = 10.0
-    laser_beams: int = 1081
-    laser_fov_deg: float = 270.0
-    laser_range_m: float = 30.0
-    laser_noise_m: float = 0.01
-    imu_rate_hz: float = 50.0
-    truth_rate_hz: float = 50.0
-    height_sensor: str = "range"  # "range" or "pressure"
-    controller_feedback: str = "truth"  # "truth", "frontend" (the front-end's errors) or "model"
-    format: str = "mcap"  # "mcap" (ROS2 CDR), "bag" (ROS1)
-    compression: str = "zstd"  # "zstd", "lz4" or "none" (bag: "lz4", "bz2" or "none")
+    scenario: Literal["forest", "indoor"] = "forest"
+    seed: Seed = 0
+    duration_s: Seconds = 120.0
+    area_m: PosPair = field(default_factory=lambda: [60.0, 40.0])  # each side > 16 m
+    tree_density_per_ha: NonNeg = 400.0
+    tree_radius_m: PosPair = field(default_factory=lambda: [0.05, 0.5])  # [min, max]
+    tree_min_spacing_m: NonNeg = 2.5
+    clutter: Prob = 0.3  # 0..1: branch clusters, bushes, ground strikes
+    moving_objects: NonNegInt = 0
+    flight_height_m: Pos = 1.5
+    speed_mps: Pos = 1.0
+    laser_rate_hz: Hz = 10.0
+    laser_beams: Annotated[StrictInt, Field(ge=2, le=100_000)] = 1081
+    laser_fov_deg: Annotated[StrictFloat, Field(gt=0, le=360)] = 270.0
+    laser_range_m: Pos = 30.0
+    laser_noise_m: NonNeg = 0.01
+    imu_rate_hz: Hz = 50.0
+    truth_rate_hz: Hz = 50.0
+    height_sensor: Literal["range", "pressure"] = "range"
+    controller_feedback: Literal["truth", "frontend", "model"] = "truth"  # "frontend": the front-end's errors
+    format: Literal["mcap", "bag"] = "mcap"  # "mcap" (ROS2 CDR), "bag" (ROS1)
+    compression: Literal["zstd", "lz4", "bz2", "none"] = "zstd"  # mcap: zstd/lz4/none, bag: lz4/bz2/none
     # indoor scenario (paper Fig. 9): room size, cylindrical poles, square pillars
-    room_m: list[float] = field(default_factory=lambda: [18.0, 12.0])
-    indoor_poles: int = 14
-    pole_radius_m: float = 0.08
-    pillar_size_m: float = 0.6
+    room_m: PosPair = field(default_factory=lambda: [18.0, 12.0])  # each side > 5 m
+    indoor_poles: NonNegInt = 14
+    pole_radius_m: Pos = 0.08
+    pillar_size_m: Pos = 0.6
     # terrain (forest): a constant slope plus smooth undulations; flight follows the terrain
-    ground_slope_deg: float = 3.0
-    ground_amplitude_m: float = 0.4
-    ground_wavelength_m: float = 20.0
+    ground_slope_deg: Annotated[StrictFloat, Field(gt=-45, lt=45)] = 3.0
+    ground_amplitude_m: NonNeg = 0.4
+    ground_wavelength_m: Pos = 20.0
     # path: a figure-eight through the take-off point, flown `laps` times (0: as fits)
-    laps: int = 0
-    yaw_mode: str = "tangent"  # "tangent" (heading along the path) or "fixed"
+    laps: NonNegInt = 0
+    yaw_mode: Literal["tangent", "fixed"] = "tangent"  # heading along the path, or fixed
     # laser effects (REP-117 dropouts as +inf, mixed pixels at stem edges)
-    laser_dropout_prob: float = 0.002
-    laser_mixed_pixel_prob: float = 0.3
-    laser_offset_m: list[float] = field(default_factory=lambda: [0.10, 0.0, 0.05])  # in base_link
-    height_rate_hz: float = 20.0
+    laser_dropout_prob: Prob = 0.002
+    laser_mixed_pixel_prob: Prob = 0.3
+    laser_offset_m: XYZ = field(default_factory=lambda: [0.10, 0.0, 0.05])  # in base_link
+    height_rate_hz: Hz = 20.0
     # vehicle: linear drag, gusts (Ornstein-Uhlenbeck acceleration), integration step
-    drag_per_s: float = 0.35
-    gear_height_m: float = 0.2  # base_link above the ground when landed (take-off height)
-    gust_mps2: float = 0.2
-    gust_time_s: float = 3.0
-    physics_rate_hz: float = 200.0
-    control_rate_hz: float = 50.0
-    start_time_ns: int = 1_700_000_000_000_000_000  # log clock at take-off
+    drag_per_s: NonNeg = 0.35
+    gear_height_m: NonNeg = 0.2  # base_link above the ground when landed (take-off height)
+    gust_mps2: NonNeg = 0.2
+    gust_time_s: Seconds = 3.0
+    physics_rate_hz: Hz = 200.0
+    control_rate_hz: Hz = 50.0
+    start_time_ns: Seed = 1_700_000_000_000_000_000  # log clock at take-off
 
 
+@with_config(_STRICT)
 @dataclass
 class FrontendConfig:
     """The laser-odometry front-end (mapreview.frontend)."""
 
-    use_imu_heading: bool = True
-    keyframe_every: int = 1  # one keyframe per scan by default
-    min_trees_for_features: int = 4
-    dense_fallback: bool = True
+    use_imu_heading: Flag = True
+    keyframe_every: Count = 1  # one keyframe per scan by default
+    min_trees_for_features: Annotated[StrictInt, Field(ge=2, le=10_000)] = 4  # a 2D rigid fit needs 2
+    dense_fallback: Flag = True
     # --- preprocessing (features.py) ---
-    min_range_m: float = 0.1  # closer returns are the airframe or noise
-    max_range_m: float = 30.0  # the paper's usable range; the sensor's own limit also applies
-    ground_margin_m: float = 0.3  # beams within this of their predicted ground hit are masked
+    min_range_m: NonNeg = 0.1  # closer returns are the airframe or noise
+    max_range_m: Pos = 30.0  # the paper's usable range; the sensor's own limit also applies (> min_range_m)
+    ground_margin_m: NonNeg = 0.3  # beams within this of their predicted ground hit are masked
     # --- segmentation: break where consecutive points are farther apart than
     # jump_base_m + jump_beam_factor * range * angle_increment (grows with range) ---
-    jump_base_m: float = 0.10
-    jump_beam_factor: float = 4.0
-    max_gap_beams: int = 2  # invalid beams bridged inside one cluster
+    jump_base_m: NonNeg = 0.10
+    jump_beam_factor: NonNeg = 4.0
+    max_gap_beams: NonNegInt = 2  # invalid beams bridged inside one cluster
     # --- validation as tree stems ---
-    min_points: int = 4
-    max_points: int = 400
-    min_radius_m: float = 0.03
-    max_radius_m: float = 0.6
-    max_circle_rms_m: float = 0.03  # circularity: RMS distance of the points to the fitted circle
-    range_sigma_m: float = 0.01  # laser range noise, floor of each feature's covariance
+    min_points: Annotated[StrictInt, Field(ge=3, le=1_000_000)] = 4  # a circle needs 3
+    max_points: Annotated[StrictInt, Field(ge=3, le=1_000_000)] = 400  # >= min_points
+    min_radius_m: NonNeg = 0.03
+    max_radius_m: Pos = 0.6  # > min_radius_m
+    max_circle_rms_m: Pos = 0.03  # circularity: RMS distance of the points to the fitted circle
+    range_sigma_m: Pos = 0.01  # laser range noise, floor of each feature's covariance
     # --- scan matching (matching.py) ---
-    gate_m: float = 0.6  # association gate around the predicted position of a tree
-    consistency_m: float = 0.2  # pairwise-distance tolerance for rejecting wrong pairs
-    max_match_rmse_m: float = 0.04  # a feature match fitting worse than this is not trusted
-    local_map_scans: int = 30  # a tree of the local map is dropped after this many scans unseen
-    imu_yaw_sigma_rad: float = 0.003  # IMU heading-change noise per scan (0 disables the prior)
+    gate_m: Pos = 0.6  # association gate around the predicted position of a tree
+    consistency_m: Pos = 0.2  # pairwise-distance tolerance for rejecting wrong pairs
+    max_match_rmse_m: Pos = 0.04  # a feature match fitting worse than this is not trusted
+    local_map_scans: Count = 30  # a tree of the local map is dropped after this many scans unseen
+    imu_yaw_sigma_rad: NonNeg = 0.003  # IMU heading-change noise per scan (0 disables the prior)
     # --- dense fallback (icp.py) ---
-    icp_max_distance_m: float = 0.3
-    icp_voxel_m: float = 0.05
-    icp_iterations: int = 30
-    icp_gate_chi2: float = 100.0  # with an IMU, ICP steps this far (Mahalanobis²) from the prediction are rejected
-    icp_gate_max_scans: int = 20  # ... for at most this many scans in a row
-    icp_effective_points: int = 20  # ICP covariance as if the scan held this many independent points
+    icp_max_distance_m: Pos = 0.3
+    icp_voxel_m: NonNeg = 0.05  # 0: no downsampling
+    icp_iterations: Count = 30
+    icp_gate_chi2: NonNeg = 100.0  # with an IMU, ICP steps this far (Mahalanobis²) from the prediction are rejected (0 = off)
+    icp_gate_max_scans: NonNegInt = 20  # ... for at most this many scans in a row
+    icp_effective_points: Count = 20  # ICP covariance as if the scan held this many independent points
     # ICP registers against a reference scan until the motion since it exceeds these
     # (0 = always the previous scan, plain scan-to-scan odometry)
-    icp_keyframe_m: float = 1.0
-    icp_keyframe_deg: float = 30.0
+    icp_keyframe_m: NonNeg = 1.0
+    icp_keyframe_deg: Annotated[StrictFloat, Field(ge=0, le=360)] = 30.0
     # --- Kalman filter (kalman.py) ---
-    accel_sigma_mps2: float = 0.3  # white specific-force noise (process noise with an IMU)
-    cv_accel_sigma_mps2: float = 1.0  # acceleration noise of the constant-velocity model (no IMU)
-    accel_bias_walk_mps2: float = 0.002  # accelerometer bias random walk per sqrt(s); 0 disables
-    height_sigma_m: float = 0.05
-    min_velocity_sigma_mps: float = 0.02  # floor of the scan-matching velocity noise
-    velocity_gate_chi2: float = 30.0  # innovation gate of the velocity update (0 = off)
+    accel_sigma_mps2: Pos = 0.3  # white specific-force noise (process noise with an IMU)
+    cv_accel_sigma_mps2: Pos = 1.0  # acceleration noise of the constant-velocity model (no IMU)
+    accel_bias_walk_mps2: NonNeg = 0.002  # accelerometer bias random walk per sqrt(s); 0 disables
+    height_sigma_m: Pos = 0.05
+    min_velocity_sigma_mps: Pos = 0.02  # floor of the scan-matching velocity noise
+    velocity_gate_chi2: NonNeg = 30.0  # innovation gate of the velocity update (0 = off)
 
 
+@with_config(_STRICT)
 @dataclass
 class BackendConfig:
     """GraphSLAM back-end (mapreview.backend)."""
 
-    window_s: float = 10.0
-    loop_search_radius_m: float = 8.0
-    loop_min_separation_s: float = 20.0
-    robust: str = "gnc"  # "gnc", "pcm" or "none"
-    use_landmarks: bool = True
+    window_s: Seconds = 10.0
+    loop_search_radius_m: Pos = 8.0
+    loop_min_separation_s: NonNegSeconds = 20.0
+    robust: Literal["gnc", "pcm", "none"] = "gnc"
+    use_landmarks: Flag = True
     # fixed-lag smoother of the replay: "incremental" (iSAM2-based) or "batch" (LM)
-    window_smoother: str = "incremental"
+    window_smoother: Literal["incremental", "batch"] = "incremental"
     # keyframes per smoother update (1: every keyframe); a pose's window estimate is taken
     # when the next update would marginalize it, so it has seen at least window_s minus
     # (window_batch - 1) keyframe intervals of the future
-    window_batch: int = 5
+    window_batch: Count = 5
     # landmark association across keyframes (tracking on the front-end's poses)
-    landmark_gate_m: float = 0.5  # a feature joins a track whose last position is this close
-    landmark_track_s: float = 3.0  # a track not seen for longer cannot be continued
-    landmark_min_obs: int = 3  # shorter tracks are dropped (they constrain nothing)
-    landmark_sigma_floor_m: float = 0.01  # lower bound of an observation's std
+    landmark_gate_m: Pos = 0.5  # a feature joins a track whose last position is this close
+    landmark_track_s: Seconds = 3.0  # a track not seen for longer cannot be continued
+    landmark_min_obs: Count = 3  # shorter tracks are dropped (they constrain nothing)
+    landmark_sigma_floor_m: Pos = 0.01  # lower bound of an observation's std
     # loop closure verification (RANSAC over pairs of trees, then closed-form refit)
-    loop_every_s: float = 1.0  # at most one query keyframe per this interval of a revisit
-    loop_max_tries: int = 3  # nearest earlier keyframes verified per query keyframe
-    loop_min_inliers: int = 5
-    loop_min_inlier_ratio: float = 0.4  # of the smaller feature set within the overlap
-    loop_inlier_gate_m: float = 0.3
-    loop_max_rmse_m: float = 0.15
-    loop_yaw_gate_deg: float = 45.0  # hypotheses this far from the front-end's yaw are ignored
-    loop_ransac_iters: int = 300
-    loop_seed: int = 0
+    loop_every_s: NonNegSeconds = 1.0  # at most one query keyframe per this interval of a revisit
+    loop_max_tries: Count = 3  # nearest earlier keyframes verified per query keyframe
+    loop_min_inliers: Annotated[StrictInt, Field(ge=2, le=10_000)] = 5  # a 2D rigid fit needs 2
+    loop_min_inlier_ratio: Annotated[StrictFloat, Field(gt=0, le=1)] = 0.4  # of the smaller feature set within the overlap
+    loop_inlier_gate_m: Pos = 0.3
+    loop_max_rmse_m: Pos = 0.15
+    loop_yaw_gate_deg: Annotated[StrictFloat, Field(gt=0, le=180)] = 45.0  # hypotheses this far from the front-end's yaw are ignored
+    loop_ransac_iters: Count = 300
+    loop_seed: Seed = 0
     # a loop's matched trees tie the landmarks of the two passes together (zero-offset
     # Point2 between factors, Huber at landmark_huber_k), in the solve exactly when the loop is
-    loop_landmark_ties: bool = True
-    loop_tie_sigma_m: float = 0.005
+    loop_landmark_ties: Flag = True
+    loop_tie_sigma_m: Pos = 0.005
     # robust classification of undecided loops
-    gnc_inlier_probability: float = 0.99  # chi-square quantile of the GNC inlier threshold
+    gnc_inlier_probability: OpenProb = 0.99  # chi-square quantile of the GNC inlier threshold
     # GNC loss: "gm" (Geman-McClure) or "tls" (truncated least squares); TLS needs a start
     # near the answer, GM separates from a drifted front-end start as well
-    gnc_loss: str = "gm"
-    gnc_inner_iterations: int = 10  # LM iterations per GNC step
+    gnc_loss: Literal["gm", "tls"] = "gm"
+    gnc_inner_iterations: Count = 10  # LM iterations per GNC step
     # start GNC from PCM's consistent set; candidates whose squared residual exceeds
     # gnc_seed_margin x the threshold there are left out of GNC (dropped)
-    gnc_seed_pcm: bool = True
-    gnc_seed_margin: float = 100.0
+    gnc_seed_pcm: Flag = True
+    gnc_seed_margin: Annotated[StrictFloat, Field(ge=1, le=_BIG)] = 100.0
     # Huber threshold (in sigmas) on the odometry edges of the solves; 0: Gaussian. A
     # front-end whose odometry has rare large errors (scan-matching failures) needs it, or the
     # true loops that disagree with such a step are dropped as outliers.
-    odom_huber_k: float = 3.0
-    landmark_huber_k: float = 3.0  # the same for tree observations (wrong associations)
-    pcm_probability: float = 0.99  # chi-square quantile of PCM's pairwise test
-    max_iterations: int = 100
-    relative_error_tol: float = 1e-7
+    odom_huber_k: NonNeg = 3.0
+    landmark_huber_k: NonNeg = 3.0  # the same for tree observations (wrong associations)
+    pcm_probability: OpenProb = 0.99  # chi-square quantile of PCM's pairwise test
+    max_iterations: Count = 100
+    relative_error_tol: OpenProb = 1e-7
     # start of the first global solve: "frontend" (the initial poses) or "sequential" (poses
     # added in time order, sequential_chunk at a time, each from the optimized previous one by
     # its odometry, with sequential_iterations of LM after each chunk — for graphs whose dead
     # reckoning is poor, e.g. imported ones)
-    global_init: str = "frontend"
-    sequential_chunk: int = 500
-    sequential_iterations: int = 3
+    global_init: Literal["frontend", "sequential"] = "frontend"
+    sequential_chunk: Count = 500
+    sequential_iterations: Count = 3
 
 
+@with_config(_STRICT)
 @dataclass
 class MapsConfig:
     """Maps, metrics and exports (mapreview.maps)."""
 
-    voxel_m: float = 0.05
-    grid_resolution_m: float = 0.1
+    voxel_m: Annotated[StrictFloat, Field(ge=0.001, le=1e3)] = 0.05  # Open3D refuses finer voxels of large clouds
+    grid_resolution_m: Annotated[StrictFloat, Field(gt=0, le=1e3)] = 0.1
     # outlier removal after downsampling: "statistical", "radius" or "none"
-    outlier_method: str = "statistical"
-    outlier_neighbors: int = 16
-    outlier_std: float = 2.0
-    outlier_radius_m: float = 0.3  # "radius": a point needs outlier_neighbors within this radius
+    outlier_method: Literal["statistical", "radius", "none"] = "statistical"
+    outlier_neighbors: Count = 16
+    outlier_std: Pos = 2.0
+    outlier_radius_m: Pos = 0.3  # "radius": a point needs outlier_neighbors within this radius
     # occupancy grid: log-odds increments per hit / per pass-through, clamp, margin around the map
-    grid_log_odds_hit: float = 0.85
-    grid_log_odds_free: float = -0.4
-    grid_log_odds_clamp: float = 5.0
-    grid_margin_m: float = 2.0
+    grid_log_odds_hit: Pos = 0.85
+    grid_log_odds_free: Annotated[StrictFloat, Field(lt=0, ge=-_BIG)] = -0.4
+    grid_log_odds_clamp: Pos = 5.0
+    grid_margin_m: NonNeg = 2.0
     # beams with no return (+inf) clear free space up to this range (None: the scanner's max)
-    grid_free_range_m: float | None = None
+    grid_free_range_m: Pos | None = None
     # tree inventory: cloud points within this distance of a landmark's circle support its refit
-    tree_gate_m: float = 0.3
-    tree_min_points: int = 8
+    tree_gate_m: Pos = 0.3
+    tree_min_points: Annotated[StrictInt, Field(ge=3, le=1_000_000)] = 8  # a circle needs 3
     # map quality: two stems closer than the sum of their radii plus this gap are duplicates
-    duplicate_gap_m: float = 0.2
+    duplicate_gap_m: NonNeg = 0.2
     # geo-reference of the map frame for GeoJSON/CSV: [lat, lon] of the map origin (WGS84
-    # degrees) and the compass heading of the map's +x axis (degrees clockwise from true north)
-    geo_origin_lat_lon: list[float] | None = None
-    geo_heading_deg: float = 90.0
+    # degrees, |lat| <= 90, |lon| <= 180) and the compass heading of the map's +x axis
+    # (degrees clockwise from true north)
+    geo_origin_lat_lon: Pair | None = None
+    geo_heading_deg: Deg = 90.0
 
 
+@with_config(_STRICT)
 @dataclass
 class ReviewConfig:
     """The review session (mapreview.review)."""
 
-    db_path: str | None = None  # default: review.sqlite beside the outputs
+    db_path: Name | None = None  # default: review.sqlite beside the outputs
 
 
+@with_config(_STRICT)
 @dataclass
 class WebConfig:
     """The browser app (mapreview.web)."""
 
-    host: str = "127.0.0.1"
-    port: int = 8080
+    host: Name = "127.0.0.1"
+    port: Annotated[StrictInt, Field(ge=0, le=65535)] = 8080  # 0: any free port
 
 
+@with_config(_STRICT)
 @dataclass
 class Config:
     logs: LogsConfig = field(default_factory=LogsConfig)
@@ -268,28 +323,42 @@ class Config:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any] | None, *, source: str = "config") -> Config:
-        """Build a config from nested mappings; unknown keys are errors that name the key."""
-        return _build(cls, data or {}, source)
+        """Build a checked config from nested mappings; the first problems name their keys."""
+        if data is None:
+            data = {}
+        if not isinstance(data, dict):
+            raise ConfigError(f"{source}: the top level must be a mapping of sections, got {_kind(data)}")
+        try:
+            config = _ADAPTER.validate_python(data)
+        except ValidationError as exc:
+            raise ConfigError(f"{source}: {_describe(exc, cls)}") from None
+        _check_relations(config, source)
+        return config
 
     @classmethod
     def load(cls, path: str | Path) -> Config:
         """Read a YAML (``.yaml``/``.yml``) or TOML (``.toml``) file."""
         path = Path(path)
+        if path.exists() and not path.is_file():
+            raise ConfigError(f"{path}: not a regular file — give a YAML or TOML configuration file")
         try:
-            text = path.read_text()
+            with path.open("rb") as fh:
+                raw = fh.read(_MAX_FILE_BYTES + 1)
         except OSError as exc:
             raise ConfigError(f"{path}: cannot read configuration ({exc.strerror})") from exc
+        if len(raw) > _MAX_FILE_BYTES:
+            raise ConfigError(f"{path}: larger than {_MAX_FILE_BYTES // 1024} KiB — not a configuration file")
         try:
+            text = raw.decode("utf-8")
             if path.suffix == ".toml":
                 import tomllib
 
                 data = tomllib.loads(text)
             else:
                 data = yaml.safe_load(text)
-        except Exception as exc:  # yaml and tomllib raise their own hierarchies
-            raise ConfigError(f"{path}: not valid {path.suffix[1:] or 'YAML'}: {exc}") from exc
-        if data is not None and not isinstance(data, dict):
-            raise ConfigError(f"{path}: the top level must be a mapping of sections")
+        except Exception as exc:  # yaml, tomllib and the decoder raise their own hierarchies
+            detail = " ".join(str(exc).split())
+            raise ConfigError(f"{path}: not valid {path.suffix[1:] or 'YAML'}: {detail}") from exc
         return cls.from_dict(data, source=str(path))
 
     def dump(self, path: str | Path) -> None:
@@ -304,29 +373,94 @@ class Config:
         return hashlib.sha256(blob).hexdigest()[:16]
 
     def with_overrides(self, section: str, **values: Any) -> Config:
-        """A copy with some fields of one section replaced; ``None`` values are ignored."""
+        """A checked copy with some fields of one section replaced; ``None`` values are ignored."""
         values = {k: v for k, v in values.items() if v is not None}
-        current = getattr(self, section)
-        for key in values:
-            if not hasattr(current, key):
-                raise ConfigError(f"unknown option {section}.{key}")
-        return dataclasses.replace(self, **{section: dataclasses.replace(current, **values)})
+        data = self.to_dict()
+        if section not in data:
+            raise ConfigError(f"unknown section {section!r}{_nearest(section, list(data))}; known: {', '.join(data)}")
+        data[section].update(values)
+        return Config.from_dict(data, source="options")
+
+    def checked(self, source: str = "config") -> Config:
+        """This config after the checks of ``from_dict`` (for configs built or edited in code)."""
+        return Config.from_dict(self.to_dict(), source=source)
 
 
-def _build(cls: type, data: dict[str, Any], where: str) -> Any:
-    if not isinstance(data, dict):
-        raise ConfigError(f"{where}: expected a mapping, got {type(data).__name__}")
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - set(fields))
-    if unknown:
-        raise ConfigError(
-            f"{where}: unknown option(s) {', '.join(unknown)}; known: {', '.join(fields)}"
-        )
-    kwargs = {}
-    for name, value in data.items():
-        default = fields[name].default_factory() if fields[name].default_factory is not dataclasses.MISSING else fields[name].default  # type: ignore[misc]
-        if dataclasses.is_dataclass(default):
-            kwargs[name] = _build(type(default), value, f"{where}.{name}")
-        else:
-            kwargs[name] = value
-    return cls(**kwargs)
+_ADAPTER: TypeAdapter[Config] = TypeAdapter(Config)
+_MAX_FILE_BYTES = 1 << 20
+
+# (section, smaller, larger): pairs of fields whose order matters
+_ORDERED = (
+    ("frontend", "min_range_m", "max_range_m"),
+    ("frontend", "min_points", "max_points"),
+    ("frontend", "min_radius_m", "max_radius_m"),
+)
+
+
+def _check_relations(config: Config, source: str) -> None:
+    problems = []
+    for section, lo, hi in _ORDERED:
+        a, b = getattr(getattr(config, section), lo), getattr(getattr(config, section), hi)
+        if not a < b and not (lo == "min_points" and a == b):
+            problems.append(f"{section}.{lo} ({a}) must be below {section}.{hi} ({b})")
+    r_min, r_max = config.sim.tree_radius_m
+    if r_min > r_max:
+        problems.append(f"sim.tree_radius_m must be [min, max], got {config.sim.tree_radius_m}")
+    if min(config.sim.area_m) <= 16.0:
+        problems.append(f"sim.area_m sides must exceed 16 m (the path keeps 8 m from the edges), got {config.sim.area_m}")
+    if min(config.sim.room_m) <= 5.0:
+        problems.append(f"sim.room_m sides must exceed 5 m (the path keeps 2.5 m from the walls), got {config.sim.room_m}")
+    if config.sim.format == "mcap" and config.sim.compression == "bz2":  # bags write zstd as lz4
+        problems.append("sim.compression 'bz2' is not available for sim.format 'mcap'; use 'zstd', 'lz4' or 'none'")
+    geo = config.maps.geo_origin_lat_lon
+    if geo is not None and not (abs(geo[0]) <= 90.0 and abs(geo[1]) <= 180.0):
+        problems.append(f"maps.geo_origin_lat_lon must be [lat, lon] with |lat| <= 90 and |lon| <= 180, got {geo}")
+    if problems:
+        raise ConfigError(f"{source}: {'; '.join(problems)}")
+
+
+def _describe(exc: ValidationError, root: type) -> str:
+    """pydantic's errors as one line: ``backend.window_s: should be a valid number, got 'ten'``."""
+    parts = []
+    for err in exc.errors(include_url=False)[:5]:
+        loc = [x for x in err["loc"] if x not in ("function-after",)]
+        key = ".".join(str(x) for x in loc if isinstance(x, str))
+        key += "".join(f"[{x}]" for x in loc if isinstance(x, int))
+        kind = err["type"]
+        got = err.get("input")
+        if kind == "unexpected_keyword_argument":
+            known = _field_names(root, [x for x in loc[:-1] if isinstance(x, str)])
+            parts.append(f"{key}: unknown option{_nearest(str(loc[-1]), known)}; known: {', '.join(known)}")
+            continue
+        if kind in ("dataclass_type", "dataclass_args_type"):
+            parts.append(f"{key}: should be a mapping of options, got {_kind(got)}")
+            continue
+        msg = err["msg"].replace("Input should be", "should be")
+        if kind == "finite_number":
+            msg = "should be a finite number (not NaN or infinity)"
+        parts.append(f"{key}: {msg}, got {_show(got)}")
+    more = len(exc.errors()) - len(parts)
+    return "; ".join(parts) + (f" (and {more} more)" if more > 0 else "")
+
+
+def _field_names(root: type, path: list[str]) -> list[str]:
+    cls = root
+    for name in path:
+        types = {f.name: f for f in dataclasses.fields(cls)}
+        default = types[name].default_factory()  # type: ignore[misc]
+        cls = type(default)
+    return [f.name for f in dataclasses.fields(cls)]
+
+
+def _nearest(name: str, known: list[str]) -> str:
+    close = difflib.get_close_matches(name, known, n=1, cutoff=0.6)
+    return f" (did you mean {close[0]}?)" if close else ""
+
+
+def _kind(value: Any) -> str:
+    return f"{type(value).__name__} {_show(value)}"
+
+
+def _show(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."

@@ -412,8 +412,10 @@ def process(
     use_cache: bool = True,
 ) -> ProcessResult:
     """``mapreview process``: run the pipeline and write the output contract."""
-    config = config or Config()
-    out = Path(out_dir)
+    from mapreview.maps.export import writable_dir
+
+    config = (config or Config()).checked()
+    out = writable_dir(out_dir)  # fail now, not after the whole pipeline has run
     bar = _ProgressBar() if progress else None
     result = run(paths, config, progress=bar, use_cache=use_cache, cache_dir=out / ".cache")
     if bar:

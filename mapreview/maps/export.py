@@ -25,6 +25,7 @@ from __future__ import annotations
 import csv
 import json
 import logging
+import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -70,6 +71,28 @@ def _prepare(path: str | Path) -> Path:
         path.parent.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise ExportError(f"{path.parent}: cannot create the output folder ({exc.strerror}) — choose another --out") from exc
+    return path
+
+
+def writable_dir(path: str | Path) -> Path:
+    """``path`` as an output folder that exists and takes files, checked before any work: made
+    if missing, then a probe file written and removed. ExportError names the folder otherwise
+    (an existing file, a folder below a file, the kernel's virtual file systems, no permission)."""
+    path = Path(path)
+    remedy = "choose another --out folder"
+    if path.exists() and not path.is_dir():
+        raise ExportError(f"{path}: exists and is not a folder — {remedy}")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ExportError(f"{path}: cannot create the output folder ({exc.strerror or exc}) — {remedy}") from None
+    probe = path / f".mapreview-probe-{os.getpid()}"
+    try:
+        with open(probe, "xb") as fh:
+            fh.write(b"probe\n")
+        probe.unlink()
+    except OSError as exc:
+        raise ExportError(f"{path}: cannot write files in the output folder ({exc.strerror or exc}) — {remedy}") from None
     return path
 
 
@@ -390,6 +413,7 @@ def export_review(
     except (ValueError, KeyError) as exc:
         raise ExportError(f"{report_path}: not a mapreview report (no 'logs' entry) — re-run `mapreview process`") from exc
     config = Config.load(folder / "config.yaml") if (folder / "config.yaml").is_file() else Config()
+    out = writable_dir(out_dir if out_dir is not None else folder)  # before the pipeline runs
     result = run([Path(p) for p in logs], config, cache_dir=folder / ".cache")
     solutions = dict(result.solutions)
     decisions: dict = {}
@@ -409,7 +433,7 @@ def export_review(
     if trajectory not in solutions:
         raise ExportError(f"no {trajectory!r} trajectory; choose one of {', '.join(solutions)}")
     return export_maps(
-        Path(out_dir) if out_dir is not None else folder,
+        out,
         flight=result.flight, frontend=result.frontend, graph=result.graph, solutions=solutions,
         formats=formats, config=config, loop_rows=loop_rows(result.graph, solutions[trajectory], decisions),
         trajectory=trajectory,
