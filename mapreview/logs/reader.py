@@ -9,6 +9,7 @@ container that cannot be opened or read is a :class:`LogError`.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import sys
 from collections.abc import Sequence
@@ -22,7 +23,7 @@ from mapreview.config import LogsConfig
 from mapreview.errors import LogError
 from mapreview.logs import decode, frames
 from mapreview.logs.sources import Channel, Source, open_source
-from mapreview.logs.validate import StreamRecord, validate
+from mapreview.logs.validate import StreamRecord, sanitize, validate
 from mapreview.types import (
     Flight,
     HeightSource,
@@ -634,10 +635,12 @@ def _build(paths: list[Path], sources: list[Source], topics: dict[str, _Topic], 
     for src in sources:
         for kind, text in src.notes:
             issues.append(ValidationIssue(Severity.WARNING, src.path.name, kind, text))
-    report = validate(records, scan, imu, cfg, issues, fast_fail, extra_skipped=other_skipped)
     size = sum(s.size_bytes for s in sources)
-    return Flight(
+    flight = Flight(
         paths=tuple(paths), scan=scan, imu=imu, height=height, truth=truth, truth_trees=trees,
         reference=reference, T_body_laser=T_laser, T_body_imu=T_imu, streams=tuple(streams),
-        report=report, size_bytes=int(size),
+        size_bytes=int(size),
     )
+    flight, records = sanitize(flight, records, cfg, issues)  # damage never reaches the stages
+    report = validate(records, flight.scan, flight.imu, cfg, issues, fast_fail, extra_skipped=other_skipped)
+    return dataclasses.replace(flight, report=report)

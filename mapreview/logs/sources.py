@@ -337,7 +337,7 @@ class McapSource(Source):
         self.notes = []
         self._file = path.open("rb")
         try:
-            self.reader = make_reader(self._file)
+            self.reader = make_reader(self._file, validate_crcs=True)
             summary = self.reader.get_summary()
         except Exception as exc:
             self._file.close()
@@ -423,8 +423,9 @@ class McapSource(Source):
             raise self.damaged(exc) from exc
 
     def _chunked(self, channel_ids: set[int] | None) -> Iterator[tuple[int, int, bytes | None]]:
-        """Messages chunk by chunk (file order, CRCs checked): a damaged chunk costs only its own
-        messages, yielded with ``raw=None`` per its message index (counted as skipped)."""
+        """Messages chunk by chunk (file order, CRCs checked): a damaged chunk — unreadable, or
+        failing its CRC — costs only its own messages, yielded with ``raw=None`` per its message
+        index (counted as skipped)."""
         from mcap.data_stream import ReadDataStream
         from mcap.records import Chunk, Message
         from mcap.stream_reader import breakup_chunk
@@ -437,16 +438,9 @@ class McapSource(Source):
             try:
                 self._file.seek(ci.chunk_start_offset + 1 + 8)
                 chunk = Chunk.read(ReadDataStream(self._file))
-                try:
-                    records = breakup_chunk(chunk, validate_crc=True)
-                except Exception as crc_exc:
-                    if "crc" not in str(crc_exc).lower():
-                        raise
-                    # the chunk still parses: keep its messages (each is checked when decoded)
-                    # but say that their values may be damaged
-                    records = breakup_chunk(chunk, validate_crc=False)
-                    self.notes.append(("crc_mismatch", f"chunk at byte {ci.chunk_start_offset} fails its CRC; "
-                                       f"its messages were read but may carry damaged values"))
+                # a chunk failing its CRC is not decoded: its values cannot be trusted, and a
+                # flipped byte in a float is a plausible-looking value no later check can catch
+                records = breakup_chunk(chunk, validate_crc=True)
             except Exception as exc:
                 lost = self._index_counts(ci)
                 log.warning("%s: damaged chunk at byte %d (%s); %d message(s) skipped", self.path,

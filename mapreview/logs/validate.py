@@ -8,12 +8,25 @@ ranges (NaN, +-inf, outside [range_min, range_max]); for the IMU saturated sampl
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from mapreview.config import LogsConfig
-from mapreview.types import ImuStream, ScanStream, Severity, ValidationIssue, ValidationReport
+from mapreview.errors import LogError
+from mapreview.types import (
+    Flight,
+    HeightSource,
+    ImuStream,
+    PoseStream,
+    ScanStream,
+    Severity,
+    TreeMap,
+    ValidationIssue,
+    ValidationReport,
+)
 
 # above these shares the invalid ranges are a warning rather than information
 INVALID_WARN_SHARE = 0.5
@@ -135,3 +148,198 @@ def validate(records: list[StreamRecord], scan: ScanStream, imu: ImuStream | Non
         stats["slow_path_messages"] = dict(fast_fail)
     skipped = sum(r.skipped for r in records) + extra_skipped
     return ValidationReport(issues=tuple(out), stats=stats, skipped_messages=int(skipped))
+
+
+# ------------------------------------------------------------------------------------------
+# dropping what no sensor measured: damage (a flipped byte), not data
+# ------------------------------------------------------------------------------------------
+
+# IMU samples beyond this factor of the saturation limits cannot come from the sensor
+ABSURD_IMU_FACTOR = 4.0
+MAX_POSITION_M = 1e6  # ground-truth / reference positions farther from the origin
+POSITION_JUMP_M = 100.0  # ... or this far from the running median of their neighbours
+MAX_HEIGHT_M = 1e4
+MAX_TREE_RADIUS_M = 10.0
+QUAT_NORM_TOL = 0.1  # |‖q‖ - 1| beyond this: not an orientation
+# a header stamp whose offset to the log time differs from its neighbours' by more than this
+STAMP_JUMP_S = 5.0
+# a few samples (at most ISLAND_MAX_SHARE of the stream, or 3) separated from the rest of
+# their stream by more than ISLAND_GAP_S and 1000 median periods
+ISLAND_GAP_S = 60.0
+ISLAND_MAX_SHARE = 0.01
+NEIGHBOURS = 101  # running-median window (samples)
+
+
+def _stamp_outliers(rec: StreamRecord, n: int) -> np.ndarray:
+    """``(n,)`` in timeline (sorted) order: stamps far from their neighbours'."""
+    if rec.stamp_ns.size != n or n < 3:
+        return np.zeros(n, bool)
+    order = np.argsort(rec.stamp_ns, kind="stable")
+    bad = np.zeros(n, bool)
+    off = rec.stamp_ns.astype(np.float64) - rec.log_ns.astype(np.float64)  # float: no int64 wrap
+    if np.any(off != 0):
+        from scipy.ndimage import median_filter
+
+        local = median_filter(off, size=min(NEIGHBOURS, n if n % 2 else n - 1), mode="nearest")
+        bad = np.abs(off - local) > STAMP_JUMP_S * 1e9
+    bad = bad[order]
+    s = rec.stamp_ns[order].astype(np.float64)
+    idx = np.flatnonzero(~bad)
+    if idx.size >= 3:
+        d = np.diff(s[idx])
+        pos = d[d > 0]
+        period = float(np.median(pos)) if pos.size else 0.0
+        cut = np.flatnonzero(d > max(ISLAND_GAP_S * 1e9, 1000.0 * period))
+        if cut.size:
+            bounds = np.concatenate([[0], cut + 1, [idx.size]])
+            sizes = np.diff(bounds)
+            small = max(3, int(ISLAND_MAX_SHARE * n))
+            for k in range(sizes.size):
+                if k != int(np.argmax(sizes)) and sizes[k] <= small:
+                    bad[idx[bounds[k]:bounds[k + 1]]] = True
+    return bad
+
+
+def _finding(issues: list[ValidationIssue], stream: str, kind: str, n: int, what: str) -> None:
+    if n:
+        issues.append(ValidationIssue(Severity.WARNING, stream, kind, f"{n} {what} dropped", n))
+
+
+def _pose_values_bad(p: PoseStream) -> np.ndarray:
+    pos, q = np.asarray(p.position_m, float), np.asarray(p.orientation_xyzw, float)
+    with np.errstate(invalid="ignore", over="ignore"):
+        bad = ~np.isfinite(pos).all(axis=1) | (np.abs(pos) > MAX_POSITION_M).any(axis=1)
+        qn = np.linalg.norm(np.nan_to_num(q, nan=0.0, posinf=1e300, neginf=1e300), axis=1)
+        q_bad = ~np.isfinite(q).all(axis=1) | (np.abs(qn - 1.0) > QUAT_NORM_TOL)
+        if q_bad.mean() < 0.1:  # a stream with orientations: a broken one is damage
+            bad |= q_bad
+        good = np.flatnonzero(~bad)
+        if good.size >= 5:
+            from scipy.ndimage import median_filter
+
+            med = median_filter(pos[good], size=(5, 1), mode="nearest")
+            jump = np.linalg.norm(pos[good] - med, axis=1) > POSITION_JUMP_M
+            bad[good[jump]] = True
+    return bad
+
+
+def _take(obj: Any, keep: np.ndarray, fields: tuple[str, ...]) -> Any:
+    return dataclasses.replace(obj, **{f: getattr(obj, f)[keep] for f in fields})
+
+
+def sanitize(flight: Flight, records: list[StreamRecord], cfg: LogsConfig,
+             issues: list[ValidationIssue]) -> tuple[Flight, list[StreamRecord]]:
+    """Drop the samples that no sensor measured — non-finite or absurd values (IMU beyond
+    ``ABSURD_IMU_FACTOR`` x its saturation limits, positions beyond ``MAX_POSITION_M`` or jumping
+    ``POSITION_JUMP_M`` off their neighbours, broken quaternions), header stamps far from their
+    neighbours — before they reach the front-end and the solvers. Each kind is a finding in
+    ``issues``; ``records`` lose the same samples so that the timing checks see the clean
+    streams. Raises LogError when no usable laser scans remain."""
+    by_topic = {r.topic: r for r in records}
+    keep_rec: dict[str, np.ndarray] = {}
+
+    def stamps_bad(topic: str, n: int) -> np.ndarray:
+        rec = by_topic.get(topic)
+        return _stamp_outliers(rec, n) if rec is not None else np.zeros(n, bool)
+
+    def note_keep(topic: str, keep: np.ndarray) -> None:
+        rec = by_topic.get(topic)
+        if rec is not None and rec.stamp_ns.size == keep.size and not keep.all():
+            order = np.argsort(rec.stamp_ns, kind="stable")
+            k = np.empty_like(keep)
+            k[order] = keep
+            keep_rec[topic] = k
+
+    changes: dict[str, Any] = {}
+    scan = flight.scan
+    bad_t = stamps_bad(scan.topic, len(scan))
+    _finding(issues, scan.topic, "stamp_outlier", int(bad_t.sum()), "scan(s) whose stamp is far from their neighbours'")
+    if bad_t.any():
+        keep = ~bad_t
+        changes["scan"] = _take(scan, keep, ("stamp_ns", "ranges_m") + (("intensities",) if scan.intensities is not None else ()))
+        note_keep(scan.topic, keep)
+    if len(changes.get("scan", scan)) < 2:
+        where = flight.paths[0] if len(flight.paths) == 1 else None
+        raise LogError(where, f"the laser topic {scan.topic} has fewer than 2 usable scans after dropping damaged ones",
+                       "check the recording, or pick another laser topic with --scan-topic")
+
+    imu = flight.imu
+    if imu is not None and len(imu):
+        f, w = imu.specific_force_mps2, imu.angular_velocity_radps
+        with np.errstate(invalid="ignore"):
+            bad_v = (~np.isfinite(f).all(axis=1) | ~np.isfinite(w).all(axis=1)
+                     | (np.abs(f) > ABSURD_IMU_FACTOR * cfg.accel_saturation_mps2).any(axis=1)
+                     | (np.abs(w) > ABSURD_IMU_FACTOR * cfg.gyro_saturation_radps).any(axis=1))
+        bad_t = stamps_bad(imu.topic, len(imu)) & ~bad_v
+        _finding(issues, imu.topic, "imu_absurd", int(bad_v.sum()),
+                 f"IMU sample(s) with NaN, inf or values beyond {ABSURD_IMU_FACTOR:g} x the saturation limits")
+        _finding(issues, imu.topic, "stamp_outlier", int(bad_t.sum()), "IMU sample(s) whose stamp is far from their neighbours'")
+        q = imu.orientation_xyzw
+        with np.errstate(over="ignore", invalid="ignore"):
+            qn = np.linalg.norm(np.nan_to_num(q, nan=1.0, posinf=1e300, neginf=1e300), axis=1)
+        q_bad = np.isfinite(q).all(axis=1) & (np.abs(qn - 1.0) > QUAT_NORM_TOL)
+        if q_bad.any() and q_bad.mean() < 0.1:  # a few broken orientations: unknown there
+            q = q.copy()
+            q[q_bad] = np.nan
+            n_q = int(q_bad.sum())
+            issues.append(ValidationIssue(Severity.WARNING, imu.topic, "imu_orientation_invalid",
+                                          f"{n_q} IMU orientation(s) that are no unit quaternion treated as missing", n_q))
+            imu = dataclasses.replace(imu, orientation_xyzw=q)
+            changes["imu"] = imu
+        keep = ~(bad_v | bad_t)
+        if not keep.all():
+            changes["imu"] = _take(imu, keep, ("stamp_ns", "orientation_xyzw", "angular_velocity_radps", "specific_force_mps2"))
+            note_keep(imu.topic, keep)
+            if not keep.any():
+                changes["imu"] = None
+                _finding(issues, imu.topic, "imu_unusable", 1, "IMU stream (no usable sample left)")
+
+    height = flight.height
+    if height is not None and len(height):
+        h = np.asarray(height.height_m, float)
+        with np.errstate(invalid="ignore"):
+            bad_v = ~np.isfinite(h) | (np.abs(h) > MAX_HEIGHT_M)
+        bad_t = stamps_bad(height.topic, len(height)) & ~bad_v
+        n_inf = int(np.count_nonzero(np.isinf(h))) if height.source == HeightSource.RANGE else 0
+        if n_inf:  # REP-117: a range sensor's ±inf is "no return", not damage
+            issues.append(ValidationIssue(Severity.INFO, height.topic, "height_no_return",
+                                          f"{n_inf} height sample(s) without a return dropped", n_inf))
+        _finding(issues, height.topic, "height_absurd", int(bad_v.sum()) - n_inf,
+                 f"height sample(s) that are NaN or beyond {MAX_HEIGHT_M:g} m")
+        _finding(issues, height.topic, "stamp_outlier", int(bad_t.sum()), "height sample(s) whose stamp is far from their neighbours'")
+        keep = ~(bad_v | bad_t)
+        if not keep.all():
+            changes["height"] = _take(height, keep, ("stamp_ns", "height_m")) if keep.any() else None
+            note_keep(height.topic, keep)
+
+    for role in ("truth", "reference"):
+        p = getattr(flight, role)
+        if p is None or not len(p):
+            continue
+        bad_v = _pose_values_bad(p)
+        bad_t = (stamps_bad(p.topic, len(p)) if role == "truth" else np.zeros(len(p), bool)) & ~bad_v
+        _finding(issues, p.topic, "pose_absurd", int(bad_v.sum()),
+                 f"{role} pose(s) with NaN, inf, positions beyond {MAX_POSITION_M:g} m or "
+                 f"{POSITION_JUMP_M:g} m off their neighbours, or broken quaternions")
+        _finding(issues, p.topic, "stamp_outlier", int(bad_t.sum()), f"{role} pose(s) whose stamp is far from their neighbours'")
+        keep = ~(bad_v | bad_t)
+        if not keep.all():
+            changes[role] = _take(p, keep, ("stamp_ns", "position_m", "orientation_xyzw")) if keep.sum() >= 2 else None
+            if role == "truth":
+                note_keep(p.topic, keep)
+
+    trees = flight.truth_trees
+    if trees is not None and len(trees):
+        xy, r = np.asarray(trees.xy_m, float), np.asarray(trees.radius_m, float)
+        with np.errstate(invalid="ignore"):
+            keep = (np.isfinite(xy).all(axis=1) & (np.abs(xy) <= MAX_POSITION_M).all(axis=1)
+                    & np.isfinite(r) & (r > 0) & (r <= MAX_TREE_RADIUS_M))
+        _finding(issues, "truth_trees", "tree_absurd", int((~keep).sum()),
+                 "ground-truth tree(s) with NaN, inf or absurd position or radius")
+        if not keep.all():
+            changes["truth_trees"] = TreeMap(xy[keep], r[keep]) if keep.any() else None
+
+    if keep_rec:
+        records = [dataclasses.replace(r, stamp_ns=r.stamp_ns[k], log_ns=r.log_ns[k], file_idx=r.file_idx[k])
+                   if (k := keep_rec.get(r.topic)) is not None else r for r in records]
+    return (dataclasses.replace(flight, **changes) if changes else flight), records
