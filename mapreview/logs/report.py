@@ -132,8 +132,9 @@ def format_info(flight: Flight) -> str:
     for key, label in (("truth", "Truth:"), ("reference", "Reference:")):
         p = d[key]
         if p:
+            length = p["path_length_m"]  # None when not finite
             lines.append(f"{label:<11} {p['topic']} ({p['type'].split('/')[-1]}, {p['count']} poses, "
-                         f"frame {p['frame_id'] or '?'}, path {p['path_length_m']:.1f} m)")
+                         f"frame {p['frame_id'] or '?'}, path {'?' if length is None else f'{length:.1f}'} m)")
     if d["truth_trees"]:
         lines.append(f"Trees:      {d['truth_trees']['count']} ground-truth trees")
     v = d["validation"]

@@ -28,6 +28,12 @@ ROSBAG_MAGIC = b"#ROSBAG V"
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 SQLITE_MAGIC = b"SQLite format 3\x00"
 
+# resource bounds: a chunk that would decompress to more than this is refused as damaged (a
+# "zip bomb" of a few KB must not take gigabytes), and a stored message definition longer than
+# this (bytes, or field lines) is not parsed — its topic is listed, not decoded
+MAX_CHUNK_BYTES = 256 << 20
+MAX_DEFINITION_BYTES = 256 << 10
+MAX_DEFINITION_FIELDS = 2000
 SUPPORTED = "ROS1 .bag (V2.0), ROS2 bag folders (sqlite3 or mcap storage), .db3 or .mcap files"
 
 
@@ -63,6 +69,8 @@ def detect_kind(path: Path) -> str:
             "folder without metadata.yaml, so it is not a ROS2 bag",
             "pass the bag folder that holds metadata.yaml, or the .db3/.mcap file itself",
         )
+    if not path.is_file():  # opening a FIFO would wait for a writer for ever
+        raise LogError(path, "not a regular file (a FIFO, socket or device)", "pass the log file itself")
     try:
         with path.open("rb") as f:
             head = f.read(64)
@@ -133,6 +141,24 @@ def _size_of(path: Path) -> int:
     return path.stat().st_size
 
 
+def _decompress_bounded(decompressor: Any, data: bytes) -> bytes:
+    """A ROS1 chunk's bytes, refusing more than MAX_CHUNK_BYTES (ValueError: a damaged chunk)."""
+    import bz2
+
+    import lz4.frame
+
+    name = getattr(decompressor, "__module__", "") or ""
+    if "bz2" in name:
+        out = bz2.BZ2Decompressor().decompress(data, max_length=MAX_CHUNK_BYTES + 1)
+    elif "lz4" in name:
+        out = lz4.frame.LZ4FrameDecompressor().decompress(data, max_length=MAX_CHUNK_BYTES + 1)
+    else:
+        out = decompressor(data)
+    if len(out) > MAX_CHUNK_BYTES:
+        raise ValueError(f"decompresses to more than the {MAX_CHUNK_BYTES >> 20} MiB a chunk may hold")
+    return out
+
+
 class _Typestore:
     """A rosbags typestore built from the definitions stored in the log, plus a default store
     for the types whose definitions are absent. Channels whose definition cannot be parsed are
@@ -149,6 +175,12 @@ class _Typestore:
         for msgtype, (fmt, text) in definitions.items():
             if not text or msgtype in self.store.fielddefs:
                 continue  # standard types keep the store's definition; parsing them is the slow part
+            fields = sum(1 for line in text.splitlines() if line.strip() and not line.lstrip().startswith(("#", "MSG:", "=")))
+            if len(text) > MAX_DEFINITION_BYTES or fields > MAX_DEFINITION_FIELDS:
+                log.warning("the stored definition of %s is too large to parse (%d bytes, %d field lines; "
+                            "at most %d and %d)", msgtype, len(text), fields, MAX_DEFINITION_BYTES, MAX_DEFINITION_FIELDS)
+                self.failed.add(msgtype)
+                continue
             try:
                 if fmt == "idl":
                     sep = "=" * 80 + "\n"
@@ -294,7 +326,7 @@ class RosbagsSource(Source):
             try:
                 head = r.chunks[pos]
                 r.bio.seek(head.datapos)
-                chunk = BytesIO(head.decompressor(read_bytes(r.bio, head.datasize)))
+                chunk = BytesIO(_decompress_bounded(head.decompressor, read_bytes(r.bio, head.datasize)))
             except Exception as exc:  # a damaged chunk: all of its messages are lost
                 log.warning("%s: damaged chunk at byte %d (%s); %d message(s) skipped", self.path, pos, exc, j - i)
                 self.notes.append(("damaged_chunk", f"chunk at byte {pos} is damaged ({exc}); {j - i} message(s) lost"))
@@ -438,6 +470,9 @@ class McapSource(Source):
             try:
                 self._file.seek(ci.chunk_start_offset + 1 + 8)
                 chunk = Chunk.read(ReadDataStream(self._file))
+                if chunk.uncompressed_size > MAX_CHUNK_BYTES:
+                    raise ValueError(f"declares {chunk.uncompressed_size} bytes uncompressed, more than "
+                                     f"the {MAX_CHUNK_BYTES >> 20} MiB a chunk may hold")
                 # a chunk failing its CRC is not decoded: its values cannot be trusted, and a
                 # flipped byte in a float is a plausible-looking value no later check can catch
                 records = breakup_chunk(chunk, validate_crc=True)
