@@ -252,8 +252,10 @@ class RosbagsSource(Source):
             raise LogError(
                 path,
                 f"cannot open the {'ROS1 bag' if self.ros1 else 'ROS2 bag'}: its index or "
-                f"metadata is damaged ({type(exc).__name__}: {str(exc) or 'inconsistent record'})",
-                "copy the log again; for a ROS1 bag `rosbag reindex` can rebuild the index",
+                f"metadata is damaged ({type(exc).__name__}: {' '.join(str(exc).split()) or 'inconsistent record'})",
+                "copy the log again; `rosbag reindex` can rebuild a ROS1 bag's index" if self.ros1 else
+                "copy the log again; a .db3 must be the database of a ROS2 bag (messages, topics tables), "
+                "and its folder's metadata.yaml must be intact",
             ) from exc
         try:
             conns = list(self.reader.connections)

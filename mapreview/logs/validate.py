@@ -180,7 +180,7 @@ def _stamp_outliers(rec: StreamRecord, n: int) -> np.ndarray:
     if np.any(off != 0):
         from scipy.ndimage import median_filter
 
-        local = median_filter(off, size=min(NEIGHBOURS, n if n % 2 else n - 1), mode="nearest")
+        local = median_filter(off, size=min(NEIGHBOURS, n if n % 2 else n - 1), mode="mirror")
         bad = np.abs(off - local) > STAMP_JUMP_S * 1e9
     bad = bad[order]
     s = rec.stamp_ns[order].astype(np.float64)
@@ -194,8 +194,9 @@ def _stamp_outliers(rec: StreamRecord, n: int) -> np.ndarray:
             bounds = np.concatenate([[0], cut + 1, [idx.size]])
             sizes = np.diff(bounds)
             small = max(3, int(ISLAND_MAX_SHARE * n))
+            main = int(np.argmax(sizes))
             for k in range(sizes.size):
-                if k != int(np.argmax(sizes)) and sizes[k] <= small:
+                if k != main and sizes[k] <= small < sizes[main] // 2:
                     bad[idx[bounds[k]:bounds[k + 1]]] = True
     return bad
 
@@ -252,6 +253,9 @@ def sanitize(flight: Flight, records: list[StreamRecord], cfg: LogsConfig,
 
     changes: dict[str, Any] = {}
     scan = flight.scan
+    nan = np.isnan(scan.ranges_m)
+    if nan.any() and scan.ranges_m.flags.writeable:
+        scan.ranges_m[nan] = np.nan  # flipped bits can make signalling NaNs, which warn when cast
     bad_t = stamps_bad(scan.topic, len(scan))
     _finding(issues, scan.topic, "stamp_outlier", int(bad_t.sum()), "scan(s) whose stamp is far from their neighbours'")
     if bad_t.any():
