@@ -460,3 +460,25 @@ def test_process_flipped_simulated_mcap_writes_no_nan(short_mcap: Path, tmp_path
         _assert_no_nan(tmp_path / "out")
     else:  # refused with one clear line is allowed too, but must not be what happens here
         pytest.fail("process refused a log with 40 flipped bytes")
+
+
+def test_process_across_a_lost_chunk_with_a_short_window(short_mcap: Path, tmp_path: Path) -> None:
+    # a chunk failing its CRC leaves a gap in every stream; with a window shorter than the gap
+    # and than the keyframe spacing, the smoother must still give every keyframe its estimate
+    # (it used to marginalize poses in the update that added them: IndexError 'x0')
+    src = _rechunk(short_mcap, tmp_path / "crc.mcap", crcs=True)
+    data = bytearray(src.read_bytes())
+    data[len(data) // 2] ^= 0x40
+    bad = tmp_path / "lost_chunk.mcap"
+    bad.write_bytes(bytes(data))
+    f = open_flight(bad)
+    steps = np.diff(f.scan.stamp_ns) * 1e-9
+    window_s = 0.5 * float(np.median(steps))
+    assert steps.max() > 4 * window_s
+    cfg = tmp_path / "short_window.yaml"
+    cfg.write_text(f"backend:\n  window_s: {window_s:.4f}\n")
+    assert cli.main(["process", str(bad), "--config", str(cfg), "--out", str(tmp_path / "out")]) == 0
+    _assert_no_nan(tmp_path / "out")
+    window = np.loadtxt(tmp_path / "out" / "trajectory_window.tum")
+    frontend = np.loadtxt(tmp_path / "out" / "trajectory_frontend.tum")
+    assert window.shape == frontend.shape

@@ -375,6 +375,7 @@ def solve_window(graph: PoseGraph, config: BackendConfig | None = None) -> Solut
     lm_generation = 0
     current = np.array(graph.initial, dtype=float, copy=True)  # latest estimates
     next_to_leave = 0
+    first_pending = 0  # the oldest keyframe not yet given to the smoother
     used_loops: set[int] = set()
     batch = max(int(config.window_batch), 1)
     new_f = gtsam.NonlinearFactorGraph()
@@ -419,8 +420,12 @@ def solve_window(graph: PoseGraph, config: BackendConfig | None = None) -> Solut
             if lp.i >= next_to_leave:  # its older end is still inside the window
                 new_f.add(factors.loops[c])
                 used_loops.add(c)
-        if (k + 1) % batch and k + 1 < k_all:
-            continue  # the batch goes to the smoother at its last keyframe
+        if (k + 1) % batch and k + 1 < k_all and t_s[k + 1] - lag < t_s[first_pending]:
+            continue  # the batch goes to the smoother at its last keyframe, or earlier when
+            # the next keyframe would push its first pose out of the window (a gap in the log,
+            # keyframes farther apart than window_s / window_batch): the smoother would
+            # marginalize that pose in the very update that adds it, before its estimate is taken
+        first_pending = k + 1
         try:
             smoother.update(new_f, new_v, stamps)
         except RuntimeError as exc:
