@@ -99,12 +99,12 @@ class SimConfig:
     scenario: Literal["forest", "indoor"] = "forest"
     seed: Seed = 0
     duration_s: Seconds = 120.0
-    area_m: PosPair = field(default_factory=lambda: [60.0, 40.0])  # each side > 16 m
-    tree_density_per_ha: NonNeg = 400.0
+    area_m: PosPair = field(default_factory=lambda: [60.0, 40.0])  # each side 16..5000 m
+    tree_density_per_ha: Annotated[StrictFloat, Field(ge=0, le=100_000)] = 400.0  # at most 10 per m²
     tree_radius_m: PosPair = field(default_factory=lambda: [0.05, 0.5])  # [min, max]
     tree_min_spacing_m: NonNeg = 2.5
     clutter: Prob = 0.3  # 0..1: branch clusters, bushes, ground strikes
-    moving_objects: NonNegInt = 0
+    moving_objects: Annotated[StrictInt, Field(ge=0, le=1000)] = 0
     flight_height_m: Pos = 1.5
     speed_mps: Pos = 1.0
     laser_rate_hz: Hz = 10.0
@@ -119,8 +119,8 @@ class SimConfig:
     format: Literal["mcap", "bag"] = "mcap"  # "mcap" (ROS2 CDR), "bag" (ROS1)
     compression: Literal["zstd", "lz4", "bz2", "none"] = "zstd"  # mcap: zstd/lz4/none, bag: lz4/bz2/none
     # indoor scenario (paper Fig. 9): room size, cylindrical poles, square pillars
-    room_m: PosPair = field(default_factory=lambda: [18.0, 12.0])  # each side > 5 m
-    indoor_poles: NonNegInt = 14
+    room_m: PosPair = field(default_factory=lambda: [18.0, 12.0])  # each side 5..1000 m
+    indoor_poles: Annotated[StrictInt, Field(ge=0, le=10_000)] = 14
     pole_radius_m: Pos = 0.08
     pillar_size_m: Pos = 0.6
     # terrain (forest): a constant slope plus smooth undulations; flight follows the terrain
@@ -179,7 +179,7 @@ class FrontendConfig:
     # --- dense fallback (icp.py) ---
     icp_max_distance_m: Pos = 0.3
     icp_voxel_m: NonNeg = 0.05  # 0: no downsampling
-    icp_iterations: Count = 30
+    icp_iterations: Annotated[StrictInt, Field(ge=1, le=1000)] = 30
     icp_gate_chi2: NonNeg = 100.0  # with an IMU, ICP steps this far (Mahalanobis²) from the prediction are rejected (0 = off)
     icp_gate_max_scans: NonNegInt = 20  # ... for at most this many scans in a row
     icp_effective_points: Count = 20  # ICP covariance as if the scan held this many independent points
@@ -219,13 +219,13 @@ class BackendConfig:
     landmark_sigma_floor_m: Pos = 0.01  # lower bound of an observation's std
     # loop closure verification (RANSAC over pairs of trees, then closed-form refit)
     loop_every_s: NonNegSeconds = 1.0  # at most one query keyframe per this interval of a revisit
-    loop_max_tries: Count = 3  # nearest earlier keyframes verified per query keyframe
+    loop_max_tries: Annotated[StrictInt, Field(ge=1, le=1000)] = 3  # nearest earlier keyframes verified per query keyframe
     loop_min_inliers: Annotated[StrictInt, Field(ge=2, le=10_000)] = 5  # a 2D rigid fit needs 2
     loop_min_inlier_ratio: Annotated[StrictFloat, Field(gt=0, le=1)] = 0.4  # of the smaller feature set within the overlap
     loop_inlier_gate_m: Pos = 0.3
     loop_max_rmse_m: Pos = 0.15
     loop_yaw_gate_deg: Annotated[StrictFloat, Field(gt=0, le=180)] = 45.0  # hypotheses this far from the front-end's yaw are ignored
-    loop_ransac_iters: Count = 300
+    loop_ransac_iters: Annotated[StrictInt, Field(ge=1, le=100_000)] = 300
     loop_seed: Seed = 0
     # a loop's matched trees tie the landmarks of the two passes together (zero-offset
     # Point2 between factors, Huber at landmark_huber_k), in the solve exactly when the loop is
@@ -236,7 +236,7 @@ class BackendConfig:
     # GNC loss: "gm" (Geman-McClure) or "tls" (truncated least squares); TLS needs a start
     # near the answer, GM separates from a drifted front-end start as well
     gnc_loss: Literal["gm", "tls"] = "gm"
-    gnc_inner_iterations: Count = 10  # LM iterations per GNC step
+    gnc_inner_iterations: Annotated[StrictInt, Field(ge=1, le=1000)] = 10  # LM iterations per GNC step
     # start GNC from PCM's consistent set; candidates whose squared residual exceeds
     # gnc_seed_margin x the threshold there are left out of GNC (dropped)
     gnc_seed_pcm: Flag = True
@@ -247,7 +247,7 @@ class BackendConfig:
     odom_huber_k: NonNeg = 3.0
     landmark_huber_k: NonNeg = 3.0  # the same for tree observations (wrong associations)
     pcm_probability: OpenProb = 0.99  # chi-square quantile of PCM's pairwise test
-    max_iterations: Count = 100
+    max_iterations: Annotated[StrictInt, Field(ge=1, le=100_000)] = 100
     relative_error_tol: OpenProb = 1e-7
     # start of the first global solve: "frontend" (the initial poses) or "sequential" (poses
     # added in time order, sequential_chunk at a time, each from the optimized previous one by
@@ -255,7 +255,7 @@ class BackendConfig:
     # reckoning is poor, e.g. imported ones)
     global_init: Literal["frontend", "sequential"] = "frontend"
     sequential_chunk: Count = 500
-    sequential_iterations: Count = 3
+    sequential_iterations: Annotated[StrictInt, Field(ge=1, le=1000)] = 3
 
 
 @with_config(_STRICT)
@@ -267,7 +267,7 @@ class MapsConfig:
     grid_resolution_m: Annotated[StrictFloat, Field(gt=0, le=1e3)] = 0.1
     # outlier removal after downsampling: "statistical", "radius" or "none"
     outlier_method: Literal["statistical", "radius", "none"] = "statistical"
-    outlier_neighbors: Count = 16
+    outlier_neighbors: Annotated[StrictInt, Field(ge=1, le=10_000)] = 16
     outlier_std: Pos = 2.0
     outlier_radius_m: Pos = 0.3  # "radius": a point needs outlier_neighbors within this radius
     # occupancy grid: log-odds increments per hit / per pass-through, clamp, margin around the map
@@ -278,10 +278,10 @@ class MapsConfig:
     # beams with no return (+inf) clear free space up to this range (None: the scanner's max)
     grid_free_range_m: Pos | None = None
     # tree inventory: cloud points within this distance of a landmark's circle support its refit
-    tree_gate_m: Pos = 0.3
+    tree_gate_m: Annotated[StrictFloat, Field(gt=0, le=5)] = 0.3
     tree_min_points: Annotated[StrictInt, Field(ge=3, le=1_000_000)] = 8  # a circle needs 3
     # map quality: two stems closer than the sum of their radii plus this gap are duplicates
-    duplicate_gap_m: NonNeg = 0.2
+    duplicate_gap_m: Annotated[StrictFloat, Field(ge=0, le=10)] = 0.2
     # geo-reference of the map frame for GeoJSON/CSV: [lat, lon] of the map origin (WGS84
     # degrees, |lat| <= 90, |lon| <= 180) and the compass heading of the map's +x axis
     # (degrees clockwise from true north)
@@ -406,10 +406,12 @@ def _check_relations(config: Config, source: str) -> None:
     r_min, r_max = config.sim.tree_radius_m
     if r_min > r_max:
         problems.append(f"sim.tree_radius_m must be [min, max], got {config.sim.tree_radius_m}")
-    if min(config.sim.area_m) <= 16.0:
-        problems.append(f"sim.area_m sides must exceed 16 m (the path keeps 8 m from the edges), got {config.sim.area_m}")
-    if min(config.sim.room_m) <= 5.0:
-        problems.append(f"sim.room_m sides must exceed 5 m (the path keeps 2.5 m from the walls), got {config.sim.room_m}")
+    if not (16.0 < min(config.sim.area_m) and max(config.sim.area_m) <= 5000.0):
+        problems.append(f"sim.area_m sides must be over 16 m (the path keeps 8 m from the edges) and at most 5000 m, "
+                        f"got {config.sim.area_m}")
+    if not (5.0 < min(config.sim.room_m) and max(config.sim.room_m) <= 1000.0):
+        problems.append(f"sim.room_m sides must be over 5 m (the path keeps 2.5 m from the walls) and at most 1000 m, "
+                        f"got {config.sim.room_m}")
     if config.sim.format == "mcap" and config.sim.compression == "bz2":  # bags write zstd as lz4
         problems.append("sim.compression 'bz2' is not available for sim.format 'mcap'; use 'zstd', 'lz4' or 'none'")
     geo = config.maps.geo_origin_lat_lon
