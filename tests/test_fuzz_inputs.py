@@ -227,6 +227,10 @@ def _absurd_rows():
                 d["header"]["stamp"]["sec"] += 52_560  # 14.6 h off
             if r == "scan" and i == 12:
                 d["ranges"][:5] = [-1e30, 1e30, float("nan"), 0.0, -0.0]
+            if r == "scan" and i == 13:
+                d["range_max"] = float("nan")  # a damaged geometry: the scan is skipped
+            if r == "scan" and i == 14:
+                d["angle_increment"] = 1.0  # 180 beams a radian apart
             if r == "imu" and i in (40, 41):
                 d["linear_acceleration"]["x"] = 1e308 if i == 40 else float("nan")
             if r == "imu" and i == 42:
@@ -260,9 +264,11 @@ def test_absurd_values_are_findings_and_dropped(tmp_path: Path, fmt: str) -> Non
     assert found[(TOPICS["height"], "height_absurd")] == 2
     assert found[(TOPICS["truth"], "pose_absurd")] == 3
     assert found[("truth_trees", "tree_absurd")] == 1
-    # the 14.6 h stamp is dropped, not reported as a gap; the other scans are kept as written
-    assert len(f.scan) == 29 and (TOPICS["scan"], "gap") not in found
-    keep = [i for i in range(30) if i != 11]
+    # the 14.6 h stamp is dropped, not reported as a gap; the scans of damaged geometry are
+    # skipped and counted; the other scans are kept as written
+    assert found[(TOPICS["scan"], "damaged")] == 2 and f.report.skipped_messages == 2
+    assert len(f.scan) == 27 and (TOPICS["scan"], "gap") not in found
+    keep = [i for i in range(30) if i not in (11, 13, 14)]
     np.testing.assert_array_equal(f.scan.stamp_ns, exp["scan_stamps"][keep])
     assert len(f.imu) == len(exp["imu_stamps"]) - 3 and np.isnan(f.imu.orientation_xyzw).any()
     assert len(f.truth) == 60 - 3 and len(f.height) == 60 - 2 and len(f.truth_trees) == 6

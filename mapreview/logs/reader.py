@@ -447,6 +447,10 @@ def _check_scan(m: decode.ScanMsg) -> None:
         raise ValueError("scan without ranges")
     if not (np.isfinite(m.angle_increment) and np.isfinite(m.angle_min)) or m.angle_increment == 0:
         raise ValueError("scan with invalid angles")
+    if abs(m.angle_min) > 2 * np.pi + 0.1 or abs(m.angle_increment) * (n - 1) > 2 * np.pi + 0.1:
+        raise ValueError("scan whose beams span more than a full turn")
+    if not (m.range_min >= 0 and m.range_max > m.range_min):  # NaN fails too; +inf is allowed
+        raise ValueError("scan with invalid range limits")
 
 
 # ------------------------------------------------------------------------------------------
