@@ -180,8 +180,12 @@ def _stamp_outliers(rec: StreamRecord, n: int) -> np.ndarray:
     if np.any(off != 0):
         from scipy.ndimage import median_filter
 
-        local = median_filter(off, size=min(NEIGHBOURS, n if n % 2 else n - 1), mode="mirror")
-        bad = np.abs(off - local) > STAMP_JUMP_S * 1e9
+        for f in np.unique(rec.file_idx):  # each file of a flight may have its recorder's clock
+            idx = np.flatnonzero(rec.file_idx == f)
+            if idx.size >= 3:
+                size = min(NEIGHBOURS, idx.size if idx.size % 2 else idx.size - 1)
+                local = median_filter(off[idx], size=size, mode="mirror")
+                bad[idx] = np.abs(off[idx] - local) > STAMP_JUMP_S * 1e9
     bad = bad[order]
     s = rec.stamp_ns[order].astype(np.float64)
     idx = np.flatnonzero(~bad)
