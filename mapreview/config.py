@@ -19,6 +19,7 @@ import dataclasses
 import difflib
 import hashlib
 import json
+import reprlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -463,6 +464,11 @@ def _kind(value: Any) -> str:
     return f"{type(value).__name__} {_show(value)}"
 
 
+_REPR = reprlib.Repr()
+_REPR.maxlevel, _REPR.maxlist, _REPR.maxdict, _REPR.maxstring, _REPR.maxother = 2, 4, 4, 40, 40
+
+
 def _show(value: Any) -> str:
-    text = repr(value)
+    """A short repr, also of a YAML alias bomb (a full repr would expand it)."""
+    text = _REPR.repr(value)
     return text if len(text) <= 60 else text[:57] + "..."

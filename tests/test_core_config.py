@@ -125,3 +125,21 @@ def test_overrides_and_code_built_configs_are_checked():
     with pytest.raises(ConfigError, match="backend.window_batch"):
         edited.checked()
     assert Config().checked() == Config()
+
+
+def test_alias_bomb_and_special_files_are_refused(tmp_path):
+    levels = ['a: &a ["lol", "lol", "lol", "lol", "lol", "lol", "lol", "lol", "lol"]']
+    for prev, name in zip("abcdefg", "bcdefgh", strict=True):
+        levels.append(f"{name}: &{name} [{', '.join(['*' + prev] * 9)}]")
+    (tmp_path / "bomb.yaml").write_text("\n".join(levels) + "\nmaps:\n  voxel_m: *h\n")
+    with pytest.raises(ConfigError) as err:
+        Config.load(tmp_path / "bomb.yaml")
+    assert "maps.voxel_m" in str(err.value) and len(str(err.value)) < 1000  # 9^8 items not printed
+    with pytest.raises(ConfigError, match="not a regular file"):
+        Config.load(tmp_path)
+    (tmp_path / "big.yaml").write_text("# padding\n" * 200_000)
+    with pytest.raises(ConfigError, match="larger than"):
+        Config.load(tmp_path / "big.yaml")
+    (tmp_path / "list.yaml").write_text("- 1\n- 2\n")
+    with pytest.raises(ConfigError, match="mapping of sections"):
+        Config.load(tmp_path / "list.yaml")
