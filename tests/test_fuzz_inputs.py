@@ -488,3 +488,36 @@ def test_process_across_a_lost_chunk_with_a_short_window(short_mcap: Path, tmp_p
     window = np.loadtxt(tmp_path / "out" / "trajectory_window.tum")
     frontend = np.loadtxt(tmp_path / "out" / "trajectory_frontend.tum")
     assert window.shape == frontend.shape
+
+
+@pytest.mark.parametrize("compression", ["bz2", "lz4"])
+def test_decompression_bomb_chunk_is_refused(tmp_path: Path, monkeypatch, compression: str) -> None:
+    # a chunk holding 8 MiB of zeros (a few hundred bytes compressed) against a 1 MiB bound:
+    # refused as damaged after decompressing at most the bound; the other chunks are read
+    from rosbags.rosbag1 import Writer
+    from test_logs_synth import _obj, _store
+
+    import mapreview.logs.sources as sources
+
+    monkeypatch.setattr(sources, "MAX_CHUNK_BYTES", 1 << 20)
+    rows, exp = make_messages(seed=6, n_scans=30, beams=181)
+    store = _store(True)
+    p = tmp_path / f"bomb_{compression}.bag"
+    w = Writer(p)
+    w.set_compression(getattr(Writer.CompressionFormat, compression.upper()))
+    w.chunk_threshold = 16_000
+    with w:
+        conns = {}
+        blob = w.add_connection("/blob", "my_pkg/msg/Blob", msgdef="uint8[] data\n", md5sum="0" * 32)
+        for k, (topic, ty, d, t) in enumerate(rows):
+            if topic not in conns:
+                conns[topic] = w.add_connection(topic, ty, typestore=store)
+            w.write(conns[topic], t, store.serialize_ros1(_obj(store, ty, d), ty))
+            if k == len(rows) // 2:
+                n = 8 << 20
+                w.write(blob, t, struct.pack("<I", n) + bytes(n))
+    assert p.stat().st_size < 2 << 20
+    f = open_flight(p)
+    notes = [i for i in f.report.issues if i.kind == "damaged_chunk"]
+    assert len(notes) == 1 and "MiB a chunk may hold" in notes[0].message
+    assert 0 < len(exp["scan_stamps"]) - len(f.scan) <= 6
