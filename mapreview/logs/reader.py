@@ -25,7 +25,7 @@ from mapreview.config import LogsConfig
 from mapreview.errors import LogError
 from mapreview.logs import decode, frames
 from mapreview.logs.sources import Channel, Source, open_source
-from mapreview.logs.validate import StreamRecord, validate
+from mapreview.logs.validate import StreamRecord, sanitize, validate
 from mapreview.types import (
     Flight,
     HeightSource,
@@ -604,6 +604,10 @@ def _check_scan(m: decode.ScanMsg) -> None:
         raise ValueError("scan without ranges")
     if not (np.isfinite(m.angle_increment) and np.isfinite(m.angle_min)) or m.angle_increment == 0:
         raise ValueError("scan with invalid angles")
+    if abs(m.angle_min) > 2 * np.pi + 0.1 or abs(m.angle_increment) * (n - 1) > 2 * np.pi + 0.1:
+        raise ValueError("scan whose beams span more than a full turn")
+    if not (m.range_min >= 0 and m.range_max > m.range_min):  # NaN fails too; +inf is allowed
+        raise ValueError("scan with invalid range limits")
 
 
 # ------------------------------------------------------------------------------------------
@@ -795,10 +799,12 @@ def _build(paths: list[Path], sources: list[Source], topics: dict[str, _Topic], 
     for src in sources:
         for kind, text in src.notes:
             issues.append(ValidationIssue(Severity.WARNING, src.path.name, kind, text))
-    report = validate(records, scan, imu, cfg, issues, fast_fail, extra_skipped=other_skipped)
     size = sum(s.size_bytes for s in sources)
-    return Flight(
+    flight = Flight(
         paths=tuple(paths), scan=scan, imu=imu, height=height, truth=truth, truth_trees=trees,
         reference=reference, T_body_laser=T_laser, T_body_imu=T_imu, streams=tuple(streams),
-        report=report, size_bytes=int(size),
+        size_bytes=int(size),
     )
+    flight, records = sanitize(flight, records, cfg, issues)  # damage never reaches the stages
+    report = validate(records, flight.scan, flight.imu, cfg, issues, fast_fail, extra_skipped=other_skipped)
+    return dataclasses.replace(flight, report=report)
