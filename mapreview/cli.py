@@ -89,10 +89,13 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     from mapreview.web.app import serve
 
     config = _load_config(args)
-    config = config.with_overrides("web", host=args.host, port=args.port)
+    config = config.with_overrides(
+        "web", host=args.host, port=args.port, token=args.token,
+        allowed_origins=args.allow_origin or None, logs_root=str(args.logs_root) if args.logs_root else None,
+    )
     if args.review_db:
         config = config.with_overrides("review", db_path=str(args.review_db))
-    serve(args.logs, config, out_dir=args.out)
+    serve(args.logs, config, out_dir=args.out, announce=lambda text: print(text, file=sys.stderr, flush=True))
     return 0
 
 
@@ -139,6 +142,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--port", type=int, help="port (default 8080)")
     p.add_argument("--out", type=Path, help="output folder (default: out/<log name>)")
     p.add_argument("--review-db", type=Path, help="review database (default: review.sqlite in the output folder)")
+    p.add_argument("--token", help="access token the page must carry (default: none on 127.0.0.1; a new one, printed, on any other --host)")
+    p.add_argument("--allow-origin", action="append", metavar="ORIGIN", help="another origin that may connect, e.g. https://review.example.org behind a reverse proxy (repeatable; default: the page's own)")
+    p.add_argument("--logs-root", type=Path, help="folder the Log tab may open logs from (default: the folder of the served log)")
     p.set_defaults(func=_cmd_serve)
 
     p = sub.add_parser("export", help="export the maps of a reviewed flight")

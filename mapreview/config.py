@@ -250,6 +250,12 @@ class WebConfig:
 
     host: str = "127.0.0.1"
     port: int = 8080
+    #: access token every request must carry; None = none on loopback, a new one printed at start off loopback
+    token: str | None = None
+    #: origins besides the page's own that may open the WebSocket (e.g. "https://review.example.org"; "*" = any)
+    allowed_origins: list[str] = field(default_factory=list)
+    #: the Log tab opens logs only below this folder (default: the folder of the served log)
+    logs_root: str | None = None
 
 
 @dataclass
@@ -292,8 +298,12 @@ class Config:
             raise ConfigError(f"{path}: the top level must be a mapping of sections")
         return cls.from_dict(data, source=str(path))
 
+    def dumps(self) -> str:
+        """The configuration as YAML text (what :meth:`dump` writes)."""
+        return yaml.safe_dump(self.to_dict(), sort_keys=False)
+
     def dump(self, path: str | Path) -> None:
-        Path(path).write_text(yaml.safe_dump(self.to_dict(), sort_keys=False))
+        Path(path).write_text(self.dumps())
 
     def digest(self, *sections: str) -> str:
         """A short hash of the chosen sections (all when none), for caching results."""

@@ -44,3 +44,7 @@ class ExportError(MapReviewError):
 
 class ReviewError(MapReviewError):
     """A review database or decision is invalid (unknown loop closure, foreign database)."""
+
+
+class ServerError(MapReviewError):
+    """The review server cannot start as asked (port in use, unsafe binding) or refuses a path."""

@@ -175,6 +175,9 @@ def default_cache_dir() -> Path:
 class StageCache:
     """Pickled stage results under ``root/<log digest>/<stage>-<config digest>.pkl``.
 
+    Unpickling can run code: the cache folder (``DIR/.cache`` of ``--out DIR``) must be as
+    trusted as the program itself (README, Security).
+
     A damaged or foreign cache entry is ignored (and recomputed), never an error. With
     ``enabled`` false nothing is read, but fresh results are still saved for the next run."""
 
@@ -360,11 +363,18 @@ def write_outputs(
 ) -> list[Path]:
     """Write the output contract of DESIGN.md into ``out_dir``. With ``solution`` (the reviewed
     state) every "global" product — ``trajectory_global.tum``, map, trees, loop list, graph,
-    report — is that of the review. ``formats`` may add any of ``mapreview.maps.FORMATS``."""
+    report — is that of the review. ``formats`` may add any of ``mapreview.maps.FORMATS``.
+
+    Each file is written under a temporary name and renamed into place (symlinks at the final
+    names are replaced, not written through); ``report.json`` is removed first and written
+    last, so a folder holding ``report.json`` is a finished one (see :mod:`mapreview.atomicio`)."""
+    from mapreview import atomicio
     from mapreview.maps import export_maps
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    atomicio.unlink(out / "report.json")  # the completion marker goes first and comes back last
+    atomicio.remove_leftovers(out)
     sols = solutions_with(result, solution)
     layers = result.layers(sols)
     rows = loop_rows(result.graph, sols["global"], decisions)
@@ -381,11 +391,11 @@ def write_outputs(
         layers=layers,
     )
     files.append(_write_loop_csv(out / "loop_closures.csv", rows))
-    report = build_report(result, solution, layers)
-    (out / "report.json").write_text(json.dumps(report, indent=2))
-    files.append(out / "report.json")
-    result.config.dump(out / "config.yaml")
+    atomicio.write_text(out / "config.yaml", result.config.dumps())
     files.append(out / "config.yaml")
+    report = build_report(result, solution, layers)
+    atomicio.write_text(out / "report.json", json.dumps(report, indent=2))
+    files.append(out / "report.json")
     return files
 
 
@@ -395,8 +405,10 @@ LOOP_COLUMNS = ("id", "from_t", "to_t", "dx", "dy", "dyaw", "inliers", "rmse", "
 def _write_loop_csv(path: Path, rows: list[dict]) -> Path:
     import csv
 
+    from mapreview.atomicio import atomic_path
+
     extra = [k for k in (rows[0] if rows else {}) if k not in LOOP_COLUMNS]
-    with open(path, "w", newline="") as f:
+    with atomic_path(path) as tmp, open(tmp, "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=[*LOOP_COLUMNS, *extra])
         writer.writeheader()
         writer.writerows(rows)
@@ -425,7 +437,9 @@ def process(
         bar.close()
     report = json.loads((out / "report.json").read_text())
     report["timings_s"] = dict(result.timings_s)
-    (out / "report.json").write_text(json.dumps(report, indent=2))
+    from mapreview.atomicio import write_text
+
+    write_text(out / "report.json", json.dumps(report, indent=2))
     return ProcessResult(out_dir=out, files=files, report=report)
 
 

@@ -31,6 +31,8 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from mapreview.atomicio import atomic_path
+from mapreview.atomicio import write_text as _write_text
 from mapreview.config import Config, MapsConfig
 from mapreview.errors import ExportError
 from mapreview.geometry import quat_from_yaw
@@ -95,8 +97,9 @@ def write_point_cloud(cloud: MapCloud, path: str | Path) -> Path:
     path = _prepare(path)
     if len(cloud) == 0:
         raise ExportError(f"{path}: the map has no points — the scans have no valid returns")
-    if not o3d.t.io.write_point_cloud(str(path), _tensor_cloud(cloud)):
-        raise ExportError(f"{path}: Open3D could not write the point cloud")
+    with atomic_path(path) as tmp:
+        if not o3d.t.io.write_point_cloud(str(tmp), _tensor_cloud(cloud)):
+            raise ExportError(f"{path}: Open3D could not write the point cloud")
     return path
 
 
@@ -121,10 +124,11 @@ def write_las(cloud: MapCloud, path: str | Path) -> Path:
     las.gps_time = _stamp_s(cloud)
     las.keyframe = cloud.keyframe.astype(np.uint32)
     try:
-        if path.suffix.lower() == ".laz":
-            las.write(str(path), laz_backend=laspy.LazBackend.Lazrs)
-        else:
-            las.write(str(path))
+        with atomic_path(path) as tmp:
+            if path.suffix.lower() == ".laz":
+                las.write(str(tmp), laz_backend=laspy.LazBackend.Lazrs)
+            else:
+                las.write(str(tmp))
     except (OSError, laspy.LaspyException) as exc:
         raise ExportError(f"{path}: cannot write LAS/LAZ ({exc})") from exc
     return path
@@ -137,10 +141,11 @@ def write_occupancy(grid: OccupancyGrid, pgm_path: str | Path) -> tuple[Path, Pa
     import cv2
 
     pgm_path = _prepare(pgm_path)
-    if not cv2.imwrite(str(pgm_path), grid.image):
-        raise ExportError(f"{pgm_path}: OpenCV could not write the PGM image")
+    with atomic_path(pgm_path) as tmp:
+        if not cv2.imwrite(str(tmp), grid.image):
+            raise ExportError(f"{pgm_path}: OpenCV could not write the PGM image")
     yaml_path = pgm_path.with_suffix(".yaml")
-    yaml_path.write_text(yaml.safe_dump(grid.yaml_dict(pgm_path.name), sort_keys=False))
+    _write_text(yaml_path, yaml.safe_dump(grid.yaml_dict(pgm_path.name), sort_keys=False))
     return pgm_path, yaml_path
 
 
@@ -177,7 +182,7 @@ def write_trees_csv(inventory: TreeInventory, path: str | Path, config: MapsConf
     path = _prepare(path)
     geo = config.geo_origin_lat_lon is not None
     lonlat = local_to_wgs84(inventory.xy_m, config.geo_origin_lat_lon, config.geo_heading_deg) if geo and len(inventory) else None
-    with path.open("w", newline="") as f:
+    with atomic_path(path) as tmp, tmp.open("w", newline="") as f:
         w = csv.writer(f)
         w.writerow(TREE_COLUMNS + (["lat", "lon"] if geo else []))
         for i, row in enumerate(_tree_rows(inventory)):
@@ -225,7 +230,7 @@ def write_trees_geojson(
             "set maps.geo_origin_lat_lon and maps.geo_heading_deg to geo-reference",
             "trajectory": trajectory,
         }
-    path.write_text(json.dumps(doc, indent=1))
+    _write_text(path, json.dumps(doc, indent=1))
     return path
 
 
@@ -235,7 +240,7 @@ def write_tum(path: str | Path, stamp_ns: np.ndarray, poses: np.ndarray, z_m: np
     """TUM lines ``t x y z qx qy qz qw``, ``t`` in seconds of the log's clock, one per keyframe."""
     path = _prepare(path)
     q = quat_from_yaw(np.asarray(poses)[:, 2])
-    with path.open("w") as f:
+    with atomic_path(path) as tmp, tmp.open("w") as f:
         for s, p, z, qq in zip(np.asarray(stamp_ns, np.int64), poses, z_m, q, strict=True):
             sec, ns = divmod(int(s), 1_000_000_000)
             f.write(f"{sec}.{ns:09d} {p[0]:.6f} {p[1]:.6f} {z:.6f} {qq[0]:.9f} {qq[1]:.9f} {qq[2]:.9f} {qq[3]:.9f}\n")
@@ -246,7 +251,7 @@ def write_kitti(path: str | Path, poses: np.ndarray, z_m: np.ndarray) -> Path:
     """KITTI odometry lines: the 3x4 matrix ``[R | t]`` of ``T_world_body`` row-major, one per
     keyframe (no time column: KITTI's format has none; the TUM file carries the stamps)."""
     path = _prepare(path)
-    with path.open("w") as f:
+    with atomic_path(path) as tmp, tmp.open("w") as f:
         for p, z in zip(np.asarray(poses, float), z_m, strict=True):
             c, s = np.cos(p[2]), np.sin(p[2])
             m = [c, -s, 0.0, p[0], s, c, 0.0, p[1], 0.0, 0.0, 1.0, z]
@@ -257,7 +262,8 @@ def write_kitti(path: str | Path, poses: np.ndarray, z_m: np.ndarray) -> Path:
 def _write_g2o(path: Path, graph: PoseGraph, solution: Solution) -> Path:
     from mapreview.backend.g2o import write_g2o
 
-    write_g2o(path, graph, solution)
+    with atomic_path(path) as tmp:
+        write_g2o(tmp, graph, solution)
     return path
 
 
@@ -339,7 +345,9 @@ def export_maps(
             lay = layer(trajectory)
             trajs = {k: (graph.stamp_ns, s.poses, graph.z_m) for k, s in solutions.items()}
             height = float(np.median(graph.z_m)) if len(graph.z_m) else 0.0
-            written.append(write_mcap(out / "maps.mcap", trajectories=trajs, cloud=lay.cloud, inventory=lay.inventory, start_ns=flight.start_ns, flight_height_m=height))
+            with atomic_path(out / "maps.mcap") as tmp:
+                write_mcap(tmp, trajectories=trajs, cloud=lay.cloud, inventory=lay.inventory, start_ns=flight.start_ns, flight_height_m=height)
+            written.append(out / "maps.mcap")
         elif fmt == "html":
             from mapreview.maps.report import render_report
 
@@ -351,9 +359,7 @@ def export_maps(
                 inventory=layer(trajectory).inventory, tree_trajectory=trajectory,
                 loop_rows=loop_rows if loop_rows is not None else loop_rows_from_graph(graph, sol),
             )
-            path = out / "report.html"
-            path.write_text(text, encoding="utf-8")
-            written.append(path)
+            written.append(_write_text(out / "report.html", text))
     log.info("exported %d file(s) to %s", len(written), out)
     return written
 

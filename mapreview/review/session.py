@@ -193,26 +193,31 @@ class ReviewSession:
             self._listeners.append(listener)
 
     # ---------------------------------------------------------------------------- decisions
-    def decide(self, loop_id: int, decision: Decision | str, *, comment: str = "", client: str = "") -> ReviewEvent:
-        """Record ``decision`` on a loop closure; returns once the store has committed it."""
+    def decide(self, loop_id: int, decision: Decision | str, *, comment: str = "", client: str = "") -> ReviewEvent | None:
+        """Record ``decision`` on a loop closure; returns once the store has committed it.
+
+        Repeating the loop's current decision without a comment is a no-op: no event, no
+        re-optimization, ``None``."""
         decision = Decision(decision)
         with self._lock:
             key = self._key_of.get(loop_id)
             if key is None:
                 loop = self.loop(loop_id)
                 key = (int(loop.stamp_i_ns), int(loop.stamp_j_ns))
-            event = self.store.decide(key, decision, comment=comment, client=client)
+            event = self.store.decide(key, decision, comment=comment, client=client, skip_same=not comment)
+            if event is None:
+                return None
             self._refresh()
         self._announce()
         return event
 
-    def accept(self, loop_id: int, **kw: str) -> ReviewEvent:
+    def accept(self, loop_id: int, **kw: str) -> ReviewEvent | None:
         return self.decide(loop_id, Decision.ACCEPTED, **kw)
 
-    def reject(self, loop_id: int, **kw: str) -> ReviewEvent:
+    def reject(self, loop_id: int, **kw: str) -> ReviewEvent | None:
         return self.decide(loop_id, Decision.REJECTED, **kw)
 
-    def reset(self, loop_id: int, **kw: str) -> ReviewEvent:
+    def reset(self, loop_id: int, **kw: str) -> ReviewEvent | None:
         return self.decide(loop_id, Decision.UNDECIDED, **kw)
 
     def undo(self, *, client: str = "") -> ReviewEvent | None:

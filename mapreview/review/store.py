@@ -190,15 +190,19 @@ class ReviewStore:
         self.close()
 
     # ---------------------------------------------------------------------------- writing
-    def decide(self, key: StampKey, decision: Decision | str, *, comment: str = "", client: str = "") -> ReviewEvent:
+    def decide(self, key: StampKey, decision: Decision | str, *, comment: str = "", client: str = "", skip_same: bool = False) -> ReviewEvent | None:
         """Record a decision on the loop closure ``key`` = ``(stamp_i_ns, stamp_j_ns)``.
 
-        Committed (and fsync'd) when this returns. Clears the redo stack."""
+        Committed (and fsync'd) when this returns. Clears the redo stack. With ``skip_same``,
+        a decision equal to the current one writes nothing and returns ``None`` (checked in
+        the same transaction, so concurrent writers agree)."""
         decision = Decision(decision)
         si, sj = int(key[0]), int(key[1])
         now = time.time()
         with self._transaction() as db:
             previous = self._current(db, (si, sj))
+            if skip_same and previous is decision:
+                return None
             db.execute("UPDATE events SET state='discarded' WHERE kind='decide' AND state='undone'")
             cur = db.execute(
                 "INSERT INTO events (time_s, kind, stamp_i_ns, stamp_j_ns, decision, previous, comment, client, target, state)"

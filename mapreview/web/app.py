@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import io
 import logging
+import re
 import threading
 import time
 import zipfile
@@ -24,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from mapreview.config import Config
-from mapreview.errors import MapReviewError
+from mapreview.errors import MapReviewError, ServerError
 from mapreview.geometry import compose, inverse, relative, transform_points
 from mapreview.review.session import ReviewSession
 from mapreview.review.store import ReviewStore
@@ -38,11 +39,55 @@ STAGE_LABELS = {"read": "reading the log", "frontend": "laser odometry (front-en
                 "window": "sliding-window GraphSLAM", "global": "global GraphSLAM", "review": "restoring the review"}
 #: extra export formats offered besides the output contract (see mapreview.maps.export_maps)
 EXTRA_FORMATS = ("pcd", "geojson", "kitti", "las")
+#: what the Log tab opens besides ROS2 bag folders
+LOG_SUFFIXES = (".bag", ".mcap", ".db3")
 
 
 def default_out_dir(paths: Sequence[Path]) -> Path:
     first = Path(paths[0])
     return Path("out") / (first.stem if first.suffix else first.name)
+
+
+def _default_logs_root(paths: Sequence[Path]) -> Path:
+    """The folder of the served log (of a ROS2 bag folder: the folder holding it)."""
+    return Path(paths[0]).resolve().parent if paths else Path.cwd().resolve()
+
+
+def _port_taken(host: str, port: int, reason: str = "address already in use") -> ServerError:
+    return ServerError(f"cannot serve on {host}:{port}: {reason} — stop the program that uses it, or choose another port with --port N (--port 0 picks a free one)")
+
+
+def _claim_port(host: str, port: int) -> int:
+    """``port`` when it can be bound on ``host`` (a free one when 0); else ServerError.
+
+    viser would silently move to the next free port; the reviewers' bookmarks and the printed
+    address would then point at nothing, so a taken port is an error that names the flag."""
+    import socket
+
+    try:
+        family = socket.getaddrinfo(host or None, port, type=socket.SOCK_STREAM)[0][0]
+    except socket.gaierror as exc:
+        raise ServerError(f"cannot serve on {host!r}: {exc.strerror} — give an address of this machine with --host (127.0.0.1 for this machine only)") from exc
+    with socket.socket(family, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as asyncio binds: TIME_WAIT is no conflict
+        try:
+            s.bind((host, port))
+        except OSError as exc:
+            raise _port_taken(host, port, exc.strerror or str(exc)) from exc
+        return int(s.getsockname()[1])
+
+
+def start_banner(app: ReviewApp) -> str:
+    """What the terminal says when the server is up: where, and how to get in."""
+    web, access = app.config.web, app.access
+    lines = [f"mapreview review app: {app.url}"]
+    if access is not None and access.token:
+        lines.append("  open this address (it carries the access token) — it is the password of this review; share it only with its reviewers")
+    if web.host in ("0.0.0.0", "::", ""):
+        lines.append(f"  listening on every interface of this machine, port {app.port}: reviewers use this machine's name or address instead of 127.0.0.1")
+    lines.append(f"  logs folder for the Log tab: {app.logs_root}")
+    lines.append("  Ctrl-C to stop (every decision is already saved)")
+    return "\n".join(lines)
 
 
 class ReviewApp:
@@ -75,8 +120,14 @@ class ReviewApp:
         self._suspicion_order: list[int] = []
         self._syncing = False
         self._last_saved = ""
+        self._moved_text = ""  # how far the last re-optimization moved the trajectory
         self._clouds: dict = {}  # full-resolution MapClouds: frontend, window, reviewed
         self.last_export: Path | None = None
+        self.access = None  # AccessPolicy once started
+        self._view_lock = threading.RLock()  # one scene/panel redraw at a time (GUI callbacks run concurrently)
+        self._initial = (list(self.paths), self.out_dir, self.config.review.db_path)
+        root = self.config.web.logs_root
+        self.logs_root = Path(root).resolve() if root else _default_logs_root(self.paths)
 
     # ---------------------------------------------------------------------------- lifecycle
     @property
@@ -85,8 +136,11 @@ class ReviewApp:
 
     @property
     def url(self) -> str:
+        """The page's address, with ``?token=`` when the server needs its token."""
         host = self.config.web.host
-        return f"http://{'127.0.0.1' if host in ('0.0.0.0', '') else host}:{self.port}"
+        host = "127.0.0.1" if host in ("0.0.0.0", "") else f"[{host}]" if ":" in host else host
+        token = self.access.token if self.access is not None else None
+        return f"http://{host}:{self.port}/" + (f"?token={token}" if token else "")
 
     @property
     def status_text(self) -> str:
@@ -94,16 +148,23 @@ class ReviewApp:
         return str(self._gui["status"].content) if "status" in self._gui else ""
 
     def start(self) -> ReviewApp:
+        """Bind the server (:class:`~mapreview.errors.ServerError` when the port is taken),
+        build the page and start processing."""
         import viser
 
-        port = int(self.config.web.port)
-        if port == 0:
-            import socket
+        from mapreview.web.access import AccessPolicy, is_loopback, new_token, start_guarded
 
-            with socket.socket() as s:
-                s.bind((self.config.web.host, 0))
-                port = s.getsockname()[1]
-        self.server = viser.ViserServer(host=self.config.web.host, port=port, label="mapreview", verbose=False)
+        web = self.config.web
+        host = web.host
+        port = _claim_port(host, int(web.port))
+        # Off loopback a token is always required; on loopback only when one is given.
+        token = web.token or (None if is_loopback(host) else new_token())
+        self.access = AccessPolicy(host, port, token, list(web.allowed_origins or ()))
+        self.server = start_guarded(lambda: viser.ViserServer(host=host, port=port, label="mapreview", verbose=False), self.access, stop=lambda srv: srv.stop())
+        if int(self.server.get_port()) != port:  # taken between the check and viser's bind
+            self.server.stop()
+            self.server = None
+            raise _port_taken(host, port)
         self.server.scene.set_up_direction("+z")
         self._build_gui()
         self.open(self.paths)
@@ -130,11 +191,22 @@ class ReviewApp:
             if self.state == "processing":
                 return
             self.paths = [Path(p) for p in paths]
+            self.out_dir, self._db_path = self.output_for(self.paths)
             self.state = "processing"
             self.error = None
             self._ready.clear()
             self._thread = threading.Thread(target=self._process, name="review-process", daemon=True)
             self._thread.start()
+
+    def output_for(self, paths: Sequence[Path]) -> tuple[Path, Path]:
+        """``(out_dir, review database)`` of a flight: the served one keeps its own (``--out``,
+        ``--review-db``); another log opened from the Log tab gets ``<log name>/`` beside it, so
+        each log's review lives in its own folder."""
+        first_paths, first_out, first_db = self._initial
+        if [Path(p).resolve() for p in paths] == [p.resolve() for p in first_paths]:
+            return first_out, Path(first_db) if first_db else first_out / "review.sqlite"
+        out = first_out.parent / default_out_dir(paths).name
+        return out, out / "review.sqlite"
 
     # ---------------------------------------------------------------------------- processing
     def _progress(self, stage: str, fraction: float) -> None:
@@ -153,13 +225,14 @@ class ReviewApp:
             self._teardown_review()
             result = run(self.paths, self.config, progress=self._progress, use_cache=self.use_cache, cache_dir=self.out_dir / ".cache")
             self._progress("review", 0.0)
-            db_path = Path(self.config.review.db_path) if self.config.review.db_path else self.out_dir / "review.sqlite"
+            db_path = self._db_path
             store = ReviewStore(db_path, log_names=[p.name for p in self.paths])
             session = ReviewSession(result.graph, result.solver, store, solution=result.solutions["global"])
             session.wait_idle(120.0)
             with self._lock:
                 self.result, self.store, self.session = result, store, session
-            self._load_scene()
+            with self._view_lock:
+                self._load_scene()
             session.on_change(self._on_session_change)
             self.state = "ready"
             self._gui["progress"].visible = False
@@ -176,16 +249,23 @@ class ReviewApp:
         finally:
             self._ready.set()
 
+    def _public(self, message: str) -> str:
+        """An error message as every browser may see it: paths relative to the logs root,
+        no bytes of the file."""
+        message = message.replace(str(self.logs_root) + "/", "")
+        return re.sub(r"""\(starts with b(['"]).*?(?<!\\)\2\)""", "(its first bytes are no known log header)", message)
+
     def _fail(self, message: str) -> None:
+        log.error("%s", message)
+        message = self._public(message)
         self.state = "error"
         self.error = message
         self._gui["progress"].visible = False
         self._gui["status"].content = f"**Cannot review this log.**\n\n{message}\n\nOpen another log below (Log tab); the server keeps running."
         self._notify("Cannot review this log", message, color="red")
-        log.error("%s", message)
 
     def _teardown_review(self) -> None:
-        with self._lock:
+        with self._lock, self._view_lock:
             if self.session is not None:
                 self.session.close()
             if self.store is not None:
@@ -252,9 +332,9 @@ class ReviewApp:
             g["export"] = gui.add_button("Download reviewed map (.zip)", icon=None)
             g["export_info"] = gui.add_markdown("")
         with tabs.add_tab("Log"):
-            g["log_path"] = gui.add_text("Log file(s)", ", ".join(str(p) for p in self.paths))
+            g["log_path"] = gui.add_text("Log file(s)", self._shown_paths(self.paths), hint="comma-separated, relative to the logs folder")
             g["open"] = gui.add_button("Open log")
-            g["log_info"] = gui.add_markdown("")
+            g["log_info"] = gui.add_markdown(f"Logs are opened from the server's logs folder `{self.logs_root.name}/` (`mapreview serve --logs-root DIR`); give paths relative to it.")
 
         g["loop"].on_update(lambda ev: self._on_loop_dropdown(ev))
         g["nav"].on_click(lambda ev: self.step_selection(-1 if "Previous" in ev.target.value else 1, client=ev.client))
@@ -274,8 +354,47 @@ class ReviewApp:
         g["tree"].on_update(lambda ev: self._on_tree_dropdown(ev))
         g["time"].on_update(lambda ev: self.show_time(int(ev.target.value)))
         g["export"].on_click(lambda ev: threading.Thread(target=self._export_clicked, args=(ev.client,), daemon=True).start())
-        g["open"].on_click(lambda ev: self.open([Path(s.strip()) for s in str(g["log_path"].value).split(",") if s.strip()]))
+        g["open"].on_click(lambda ev: self._open_clicked(str(g["log_path"].value), ev.client))
         self.server.on_client_connect(self._on_connect)
+
+    # ---------------------------------------------------------------------------- Log tab
+    def _shown_paths(self, paths: Sequence[Path]) -> str:
+        """Paths as the page shows them: relative to the logs root (a name when outside it)."""
+        shown = []
+        for p in paths:
+            try:
+                shown.append(str(Path(p).resolve().relative_to(self.logs_root)))
+            except ValueError:
+                shown.append(Path(p).name)
+        return ", ".join(shown)
+
+    def resolve_log_paths(self, text: str) -> list[Path]:
+        """The logs named in the Log tab (comma-separated, relative to the logs root).
+
+        Raises ServerError for an empty entry list, a path that leaves the root (``..``, an
+        absolute path elsewhere, a symlink out of it) — without saying whether it exists — and
+        for a path below the root that is no log (not .bag/.mcap/.db3, nor a ROS2 bag folder)."""
+        entries = [e.strip() for e in text.split(",") if e.strip()]
+        if not entries:
+            raise ServerError("no log given — type a log's path relative to the logs folder")
+        paths = []
+        for entry in entries:
+            p = (self.logs_root / entry).resolve()
+            if not p.is_relative_to(self.logs_root):
+                raise ServerError(f"{entry!r} is outside the logs folder {self.logs_root.name}/ — only logs below it can be opened (the server's operator chooses it with --logs-root)")
+            rel = p.relative_to(self.logs_root)
+            if not (p.is_file() and p.suffix.lower() in LOG_SUFFIXES) and not (p / "metadata.yaml").is_file():
+                raise ServerError(f"{str(rel)!r} is not a log in {self.logs_root.name}/ — give a .bag, .mcap or .db3 file or a ROS2 bag folder")
+            paths.append(p)
+        return paths
+
+    def _open_clicked(self, text: str, client) -> None:
+        try:
+            paths = self.resolve_log_paths(text)
+        except ServerError as exc:  # only the reviewer who asked sees why
+            client.add_notification("Cannot open this log", str(exc), color="red", auto_close_seconds=10.0)
+            return
+        self.open(paths)
 
     def _on_connect(self, client) -> None:
         if self.state == "ready" and self.result is not None:
@@ -460,8 +579,12 @@ class ReviewApp:
     def select_loop(self, loop_id: int | None, *, client=None) -> None:
         """Select a loop closure: highlight it, show its evidence, fly the camera to it
         (``client``'s camera, or every client's when None)."""
+        with self._view_lock:
+            self._select_loop(loop_id, client)
+
+    def _select_loop(self, loop_id: int | None, client) -> None:
         s = self.session
-        if s is None:
+        if s is None or self.scene is None:
             return
         self.selected = loop_id
         self._update_review_panel()
@@ -478,14 +601,25 @@ class ReviewApp:
         self._gui["time"].value = int(lp.j)
 
     def step_selection(self, step: int, *, client=None) -> None:
-        order = self._suspicion_order
-        if not order:
-            return
+        """Select the next (``step`` > 0) or previous undecided loop closure in suspicion order
+        from the selected one; every loop when all are decided."""
+        with self._view_lock:
+            nxt = self._next_loop(step)
+            if nxt is not None:
+                self._select_loop(nxt, client)
+
+    def _next_loop(self, step: int) -> int | None:
+        s, order = self.session, list(self._suspicion_order)
+        if s is None or not order:
+            return None
+        undecided = [i for i in order if s.decision(i) is Decision.UNDECIDED]
+        pool = set(undecided or order)
         if self.selected not in order:
-            nxt = order[0] if step > 0 else order[-1]
+            ring = order if step > 0 else order[::-1]
         else:
-            nxt = order[(order.index(self.selected) + step) % len(order)]
-        self.select_loop(nxt, client=client)
+            k = order.index(self.selected)
+            ring = order[k + 1:] + order[:k] if step > 0 else order[:k][::-1] + order[k + 1:][::-1]
+        return next((i for i in ring if i in pool), self.selected if self.selected in pool else None)
 
     def _on_loop_dropdown(self, ev) -> None:
         if self._syncing or self.session is None:
@@ -495,46 +629,61 @@ class ReviewApp:
             self.select_loop(int(value[1:].split()[0]), client=ev.client)
 
     def _decide_clicked(self, decision: Decision, ev) -> None:
-        if self.selected is None:
+        loop_id = self.selected
+        if loop_id is None or self.session is None:
             return
         comment = str(self._gui["comment"].value)
-        self.decide(self.selected, decision, comment=comment, client=str(ev.client.client_id))
+        self.decide(loop_id, decision, comment=comment, client=str(ev.client.client_id))
         self._gui["comment"].value = ""
+        if decision is not Decision.UNDECIDED and self.selected == loop_id:
+            self.step_selection(1, client=ev.client)  # on to the next undecided loop
 
     def decide(self, loop_id: int, decision: Decision | str, *, comment: str = "", client: str = "") -> None:
         """Record a decision (committed when this returns); re-optimization follows in the
-        background and every browser updates."""
+        background and every browser updates. Repeating the loop's current decision (without
+        a comment) records nothing and solves nothing."""
         if self.session is None:
             raise MapReviewError("no review is loaded yet")
         ev = self.session.decide(loop_id, decision, comment=comment, client=client)
-        self._last_saved = f"Saved: loop #{loop_id} → **{ev.decision.value}** at {time.strftime('%H:%M:%S', time.localtime(ev.time_s))} (event {ev.seq})"
+        if ev is None:
+            self._last_saved = f"Loop #{loop_id} is already **{Decision(decision).value}**: nothing to save."
+            self._gui["saved"].content = self._last_saved
+        else:
+            self._last_saved = f"Saved: loop #{loop_id} → **{ev.decision.value}** at {time.strftime('%H:%M:%S', time.localtime(ev.time_s))} (event {ev.seq})"
+            self._show_saved()
+
+    def _show_saved(self) -> None:
+        """The acknowledgement line: the newest saved event and where the solve stands. Drawn
+        from the current state, so the listener and :meth:`decide` may call it in any order."""
+        s = self.session
+        if s is None or "saved" not in self._gui:
+            return
+        tail = f"Re-optimized in {s.last_solve_s:.2f} s; the reviewed trajectory moved by up to {self._moved_text}." if s.up_to_date and self._moved_text else "Re-optimizing…" if not s.up_to_date else ""
+        self._gui["saved"].content = f"{self._last_saved}\n\n{tail}" if tail else self._last_saved
 
     def undo(self, *, client: str = "") -> None:
         ev = self.session.undo(client=client) if self.session else None
         self._last_saved = f"Undone: loop #{self.session.loop_of_event(ev)} back to **{ev.decision.value}** (event {ev.seq})" if ev else "Nothing to undo."
-        if ev is None:
-            self._gui["saved"].content = self._last_saved
+        self._show_saved()
 
     def redo(self, *, client: str = "") -> None:
         ev = self.session.redo(client=client) if self.session else None
         self._last_saved = f"Redone: loop #{self.session.loop_of_event(ev)} → **{ev.decision.value}** (event {ev.seq})" if ev else "Nothing to redo."
-        if ev is None:
-            self._gui["saved"].content = self._last_saved
+        self._show_saved()
 
     def _on_session_change(self, kind: str) -> None:
         """Session listener (any thread): redraw for every browser."""
-        if self.server is None or self.session is None or self.state != "ready":
-            return
-        if kind == "solution":
-            self._suspicion_order = [s.loop_id for s in self.session.suspicion()]
-            prev, sol = self.session.previous_solution, self.session.solution
-            moved = float(np.max(np.hypot(*(sol.poses[:, :2] - prev.poses[:, :2]).T))) if prev is not None and prev.poses.shape == sol.poses.shape and len(sol.poses) else 0.0
-            self._draw_solution()
-            amount = f"{moved * 1000:.1f} mm" if moved < 0.01 else f"{moved:.3f} m"
-            self._gui["saved"].content = f"{self._last_saved}\n\nRe-optimized in {self.session.last_solve_s:.2f} s; the reviewed trajectory moved by up to {amount}."
-        elif kind == "decision":
-            self._gui["saved"].content = f"{self._last_saved}\n\nRe-optimizing…"
-        self._update_review_panel()
+        with self._view_lock:
+            if self.server is None or self.session is None or self.state != "ready":
+                return
+            if kind == "solution":
+                self._suspicion_order = [s.loop_id for s in self.session.suspicion()]
+                prev, sol = self.session.previous_solution, self.session.solution
+                moved = float(np.max(np.hypot(*(sol.poses[:, :2] - prev.poses[:, :2]).T))) if prev is not None and prev.poses.shape == sol.poses.shape and len(sol.poses) else 0.0
+                self._draw_solution()
+                self._moved_text = f"{moved * 1000:.1f} mm" if moved < 0.01 else f"{moved:.3f} m"
+            self._show_saved()
+            self._update_review_panel()
 
     # ---------------------------------------------------------------------------- trees, time
     def _on_tree_dropdown(self, ev) -> None:
@@ -546,6 +695,10 @@ class ReviewApp:
 
     def select_tree(self, lm: int) -> None:
         """Show one tree's contour: its scan points on the initial and the reviewed trajectory."""
+        with self._view_lock:
+            self._select_tree(lm)
+
+    def _select_tree(self, lm: int) -> None:
         from mapreview.maps.trees import fit_circle
 
         r, s = self.result, self.session
@@ -587,6 +740,10 @@ class ReviewApp:
 
     def show_time(self, k: int) -> None:
         """Move the timeline to keyframe ``k``: pose, live scan, KF state."""
+        with self._view_lock:
+            self._show_time(k)
+
+    def _show_time(self, k: int) -> None:
         r, s = self.result, self.session
         if r is None or s is None or self.scene is None:
             return
@@ -651,10 +808,13 @@ class ReviewApp:
             g["export"].disabled = False
 
 
-def serve(paths: Sequence[str | Path], config: Config | None = None, out_dir: str | Path | None = None) -> None:
-    """Run the review app until Ctrl-C; every decision is already saved when it stops."""
+def serve(paths: Sequence[str | Path], config: Config | None = None, out_dir: str | Path | None = None, *, announce=None) -> None:
+    """Run the review app until Ctrl-C; every decision is already saved when it stops.
+
+    ``announce(text)`` receives the lines a reviewer needs (the address, with its token);
+    the CLI prints them on the terminal."""
     app = ReviewApp(paths, config, out_dir=out_dir).start()
-    log.info("review app at %s (Ctrl-C to stop)", app.url)
+    (announce or log.info)(start_banner(app))
     try:
         while True:
             time.sleep(1.0)

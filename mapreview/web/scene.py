@@ -3,12 +3,15 @@
 :class:`MapScene` owns the scene nodes under stable names (``/map/traj/<name>``,
 ``/map/points/<name>``, ``/map/trees/<id>``, ``/map/loops``, ``/timeline/...``) so a redraw
 replaces a node instead of piling up new ones. It holds no review logic; the app tells it what
-to draw. Every method may be called from a worker thread.
+to draw. Every method may be called from any thread: one lock serializes them, so a handle
+is never touched after another call replaced or removed it (viser raises on a removed handle).
 """
 
 from __future__ import annotations
 
+import functools
 import logging
+import threading
 from collections.abc import Callable, Mapping
 
 import numpy as np
@@ -50,6 +53,17 @@ def _disc_mesh(height_m: float, segments: int = 16) -> tuple[np.ndarray, np.ndar
     return vertices.astype(np.float32), faces.astype(np.int32)
 
 
+def _locked(method):
+    """Run a MapScene method under the scene's lock."""
+
+    @functools.wraps(method)
+    def wrapper(self, *args, **kwargs):
+        with self._lock:
+            return method(self, *args, **kwargs)
+
+    return wrapper
+
+
 def _quat_wxyz(yaw: float) -> np.ndarray:
     x, y, z, w = quat_from_yaw(yaw)
     return np.array([w, x, y, z])
@@ -70,12 +84,14 @@ class MapScene:
         self._cloud_kf: dict[str, np.ndarray] = {}
         self._handles: dict[str, object] = {}
         self._tree_handles: list = []
+        self._lock = threading.RLock()
 
     # ---------------------------------------------------------------------------- helpers
     def _set(self, key: str, handle) -> None:
         self._handles[key] = handle
         handle.visible = self.visible.get(key, True)
 
+    @_locked
     def set_visible(self, key: str, visible: bool) -> None:
         self.visible[key] = visible
         if key == "trees":
@@ -84,17 +100,16 @@ class MapScene:
         elif key in self._handles:
             self._handles[key].visible = visible
 
+    @_locked
     def clear(self) -> None:
         for h in list(self._handles.values()) + self._tree_handles:
-            try:
-                h.remove()
-            except Exception:  # already gone with its parent
-                pass
+            _remove(h)
         self._handles.clear()
         self._tree_handles = []
         self._clouds.clear()
 
     # ---------------------------------------------------------------------------- trajectories
+    @_locked
     def trajectory(self, name: str, poses: np.ndarray, z_m: np.ndarray | None = None) -> None:
         """A polyline through ``poses`` ``(K, 3)`` in the trajectory's colour."""
         z = self.z_m if z_m is None else np.asarray(z_m, float)
@@ -109,6 +124,7 @@ class MapScene:
             f"/map/traj/{name}", seg.astype(np.float32), TRAJ_COLOURS.get(name, (90, 90, 90)), thickness=4.0, thickness_units="screen"))
 
     # ---------------------------------------------------------------------------- points
+    @_locked
     def points(self, name: str, xyz_m: np.ndarray, keyframe: np.ndarray) -> None:
         """The scans projected on one trajectory, ``xyz_m`` ``(N, 3)``; subsampled by a
         fixed stride so every layer keeps the same beams and layers stay comparable."""
@@ -130,6 +146,7 @@ class MapScene:
             f"/map/points/{name}", xyz if len(xyz) else np.zeros((0, 3), np.float32), colours if len(xyz) else (0, 0, 0),
             point_size=self.point_size, point_shape="circle", precision="float32", point_shading="flat"))
 
+    @_locked
     def restyle(self, *, point_size: float | None = None, colour_by: str | None = None) -> None:
         if point_size is not None:
             self.point_size = float(point_size)
@@ -143,6 +160,7 @@ class MapScene:
                 self._draw_points(name)
 
     # ---------------------------------------------------------------------------- trees
+    @_locked
     def trees(self, xy_m: np.ndarray, radius_m: np.ndarray, on_click: Callable[[int], None] | None = None) -> None:
         """Tree landmarks as discs at their fitted radius, one batched mesh (one draw call for
         hundreds of trees). A click picks the tree: viser's instance index, or else the tree
@@ -153,7 +171,7 @@ class MapScene:
         self._tree_ids = idx
         self._tree_xy = np.asarray(xy_m, float)[idx]
         for h in self._tree_handles:
-            h.remove()
+            _remove(h)
         self._tree_handles = []
         if not len(idx):
             return
@@ -180,6 +198,7 @@ class MapScene:
         on_click(int(self._tree_ids[int(k)]))
 
     # ---------------------------------------------------------------------------- loops
+    @_locked
     def loops(self, poses: np.ndarray, pairs: np.ndarray, status: list[str], selected: int | None) -> None:
         """Loop-closure edges ``pairs`` ``(C, 2)`` keyframe indices between ``poses``,
         coloured by status, the ``selected`` one (index into pairs) highlighted."""
@@ -188,8 +207,7 @@ class MapScene:
             idx = [c for c, s in enumerate(status) if s == st]
             key = f"loops/{st}"
             if not idx:
-                if key in self._handles:
-                    self._handles.pop(key).remove()
+                _remove(self._handles.pop(key, None))
                 continue
             a = np.column_stack([poses[pairs[idx, 0], :2], z[pairs[idx, 0]] + 0.05])
             b = np.column_stack([poses[pairs[idx, 1], :2], z[pairs[idx, 1]] + 0.05])
@@ -201,9 +219,10 @@ class MapScene:
             seg = np.array([[[*poses[i, :2], z[i] + 0.1], [*poses[j, :2], z[j] + 0.1]]], np.float32)
             self._handles["loops/selected"] = self.server.scene.add_line_segments(
                 "/map/loops/selected", seg, (255, 220, 0), thickness=8.0, thickness_units="screen")
-        elif "loops/selected" in self._handles:
-            self._handles.pop("loops/selected").remove()
+        else:
+            _remove(self._handles.pop("loops/selected", None))
 
+    @_locked
     def set_loops_visible(self, visible: bool) -> None:
         self.visible["loops"] = visible
         for key, h in self._handles.items():
@@ -211,6 +230,7 @@ class MapScene:
                 h.visible = visible
 
     # ---------------------------------------------------------------------------- timeline
+    @_locked
     def current(self, pose: np.ndarray, z: float, scan_body: np.ndarray) -> None:
         """The pose of the timeline's keyframe and its live scan ``(B, 2)`` body frame."""
         pos = (float(pose[0]), float(pose[1]), float(z))
@@ -222,6 +242,16 @@ class MapScene:
         self._handles["timeline/scan"] = self.server.scene.add_point_cloud(
             "/timeline/scan", xyz if len(xyz) else np.zeros((1, 3), np.float32), (255, 200, 0),
             point_size=max(self.point_size * 1.5, 0.08), point_shape="circle", precision="float32", point_shading="flat")
+
+
+def _remove(handle) -> None:
+    """Remove a scene node; one already gone (with its parent, or replaced) is no error."""
+    if handle is None:
+        return
+    try:
+        handle.remove()
+    except Exception:  # already removed
+        pass
 
 
 def fly_to(clients: Mapping[int, object], target_xy: np.ndarray, z: float, *, distance_m: float = 18.0) -> None:
