@@ -152,6 +152,9 @@ class AccessPolicy:
     def refusal(self, request: Any) -> tuple[int, str] | None:
         """``(status, reason)`` when the request must be refused, ``None`` when it may pass."""
         headers = request.headers
+        for name in ("Host", "Origin", "Upgrade", "Authorization"):
+            if len(headers.get_all(name)) > 1:
+                return 400, f"the request has several {name} headers"
         host_header = headers.get("Host", "")
         if not self._host_allowed(host_header):
             return 403, f"host name {host_header!r} is not allowed for this server (use http://127.0.0.1:{self.port}/, or add the origin with --allow-origin)"

@@ -253,7 +253,7 @@ class ReviewApp:
         """An error message as every browser may see it: paths relative to the logs root,
         no bytes of the file."""
         message = message.replace(str(self.logs_root) + "/", "")
-        return re.sub(r"""\(starts with b(['"]).*?(?<!\\)\2\)""", "(its first bytes are no known log header)", message)
+        return re.sub(r"""\(starts with b(['"]).*?(?<!\\)\1\)""", "(its first bytes are no known log header)", message)
 
     def _fail(self, message: str) -> None:
         log.error("%s", message)
