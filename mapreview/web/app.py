@@ -171,10 +171,12 @@ class ReviewApp:
         return self
 
     def stop(self) -> None:
-        # The server first, so no GUI callback reaches a closed session.
-        if self.server is not None:
-            self.server.stop()
-            self.server = None
+        # The server first, so no GUI callback reaches a closed session; under the view lock,
+        # so a redraw in progress finishes first and later ones see no server.
+        with self._view_lock:
+            if self.server is not None:
+                self.server.stop()
+                self.server = None
         if self.session is not None:
             self.session.close()
         if self.store is not None:
@@ -629,14 +631,20 @@ class ReviewApp:
             self.select_loop(int(value[1:].split()[0]), client=ev.client)
 
     def _decide_clicked(self, decision: Decision, ev) -> None:
+        comment = str(self._gui["comment"].value)
+        self._gui["comment"].value = ""
+        self.decide_selected(decision, comment=comment, client=ev.client)
+
+    def decide_selected(self, decision: Decision, *, comment: str = "", client=None) -> int | None:
+        """Decide the selected loop closure (the Accept/Reject/Reset buttons), then, after an
+        accept or reject, select the next undecided one. Returns the loop decided."""
         loop_id = self.selected
         if loop_id is None or self.session is None:
-            return
-        comment = str(self._gui["comment"].value)
-        self.decide(loop_id, decision, comment=comment, client=str(ev.client.client_id))
-        self._gui["comment"].value = ""
+            return None
+        self.decide(loop_id, decision, comment=comment, client=str(client.client_id) if client is not None else "")
         if decision is not Decision.UNDECIDED and self.selected == loop_id:
-            self.step_selection(1, client=ev.client)  # on to the next undecided loop
+            self.step_selection(1, client=client)
+        return loop_id
 
     def decide(self, loop_id: int, decision: Decision | str, *, comment: str = "", client: str = "") -> None:
         """Record a decision (committed when this returns); re-optimization follows in the

@@ -1,0 +1,180 @@
+"""The review app on the sample log, without a browser: a repeated decision is a no-op, Next ▶
+goes to undecided loops only, and five clients stepping and deciding at once break nothing.
+Real WebSocket clients are connected, so every scene and GUI update is sent to them."""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import threading
+import time
+
+import msgspec
+import pytest
+import viser
+from viser import _messages
+from websockets.asyncio.client import connect
+from websockets.exceptions import ConnectionClosed
+
+from mapreview.config import Config
+from mapreview.types import Decision
+
+
+@pytest.fixture(scope="module")
+def app(sample_logs, tmp_path_factory):
+    from mapreview.web.app import ReviewApp
+
+    log = sample_logs / "forest_loop.mcap"
+    if not log.exists():
+        pytest.skip(f"sample log {log} is missing (make it with `mapreview simulate --out {log}`)")
+    a = ReviewApp([log], Config().with_overrides("web", port=0), out_dir=tmp_path_factory.mktemp("review") / "out").start()
+    try:
+        assert a.wait_ready(900), a.error
+        assert len(a.session.loops) >= 6
+        yield a
+    finally:
+        a.stop()
+
+
+class Browsers:
+    """``n`` WebSocket clients that keep reading what the server sends, on their own loop."""
+
+    def __init__(self, app, n: int) -> None:
+        self.app, self.n, self.received = app, n, [0] * n
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=lambda: asyncio.run(self._run()), daemon=True)
+
+    async def _client(self, k: int) -> None:
+        url = f"ws://127.0.0.1:{self.app.port}/"
+        async with connect(url, subprotocols=[f"viser-v{viser.__version__}"], origin=url.replace("ws", "http", 1).rstrip("/"), max_size=None, open_timeout=60) as ws:
+            # viser counts a client as connected once it reports its camera, as a browser does
+            camera = _messages.ViewerCameraMessage(
+                wxyz=(1.0, 0.0, 0.0, 0.0), position=(0.0, 0.0, 30.0), fov=1.0, near=0.01, far=1000.0,
+                image_height=600, image_width=800, look_at=(0.0, 0.0, 0.0), up_direction=(0.0, 0.0, 1.0))
+            await ws.send(msgspec.msgpack.encode(camera.as_serializable_dict()))
+            while not self._stop.is_set():
+                try:
+                    await asyncio.wait_for(ws.recv(), 0.2)
+                    self.received[k] += 1
+                except TimeoutError:
+                    pass
+                except ConnectionClosed:
+                    return
+
+    async def _run(self) -> None:
+        await asyncio.gather(*(self._client(k) for k in range(self.n)))
+
+    def __enter__(self):
+        self._thread.start()
+        deadline = time.monotonic() + 120
+        while len(self.app.server.get_clients()) < self.n:
+            assert time.monotonic() < deadline, "clients did not connect"
+            time.sleep(0.05)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join(timeout=30)
+
+
+def _until(condition, timeout_s: float = 120.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        assert time.monotonic() < deadline, "timed out waiting for the page"
+        time.sleep(0.05)
+
+
+def _clear(app) -> None:
+    s = app.session
+    for lp in s.loops:
+        s.decide(lp.id, Decision.UNDECIDED)
+    assert s.wait_idle(300)
+
+
+def test_repeated_decision_is_a_noop(app):
+    s = app.session
+    _clear(app)
+    loop_id = s.loops[0].id
+    app.decide(loop_id, Decision.REJECTED)
+    assert s.wait_idle(300)
+    n_events, version, solution = len(s.history()), s.decision_version, s.solution
+    assert "Saved: loop #" in app._gui["saved"].content
+    app.decide(loop_id, Decision.REJECTED)  # the same again
+    assert len(s.history()) == n_events and s.decision_version == version
+    assert s.up_to_date and s.solution is solution  # no re-optimization
+    assert "already **rejected**" in app._gui["saved"].content
+    # a repeated decision with a comment is a note worth keeping; a different one is saved
+    app.decide(loop_id, Decision.REJECTED, comment="trees do not line up")
+    assert len(s.history()) == n_events + 1
+    app.decide(loop_id, Decision.ACCEPTED)
+    assert len(s.history()) == n_events + 2 and s.decision(loop_id) is Decision.ACCEPTED
+    assert s.wait_idle(300)
+    _until(lambda: "Re-optimized in" in app._gui["saved"].content)  # the listener draws after the solve
+    saved = app._gui["saved"].content
+    assert f"Saved: loop #{loop_id} → **accepted**" in saved and f"(event {s.history()[-1].seq})" in saved
+
+
+def test_next_skips_decided_loops_and_deciding_moves_on(app):
+    s = app.session
+    _clear(app)
+    order = list(app._suspicion_order)
+    decided = set(order[1:4])
+    for lid in decided:
+        s.decide(lid, Decision.REJECTED)
+    assert s.wait_idle(300)
+    app.select_loop(None)
+    seen = []
+    for _ in range(2 * len(order)):
+        app.step_selection(1)
+        seen.append(app.selected)
+    assert not decided & set(seen)
+    assert set(seen) == set(order) - decided  # and every undecided one comes round
+    for _ in range(len(order)):
+        app.step_selection(-1)
+        assert app.selected not in decided
+    # Accept moves the selection to the next undecided loop
+    app.select_loop(order[0])
+    assert app.decide_selected(Decision.ACCEPTED) == order[0]
+    assert app.selected != order[0] and s.decision(app.selected) is Decision.UNDECIDED
+    # Reset keeps it (the reviewer wants to look again)
+    here = app.selected
+    app.decide_selected(Decision.UNDECIDED)
+    assert app.selected == here
+    assert s.wait_idle(300)
+    _clear(app)
+
+
+def test_five_clients_next_and_decide_at_once(app, caplog):
+    s = app.session
+    _clear(app)
+    errors: list[BaseException] = []
+    caplog.set_level(logging.ERROR)
+    with Browsers(app, 5) as browsers:
+        clients = list(app.server.get_clients().values())
+        start = threading.Barrier(len(clients))
+
+        def reviewer(k: int, client) -> None:
+            try:
+                start.wait(60)
+                for r in range(12):
+                    app.step_selection(1 if (r + k) % 3 else -1, client=client)
+                    if r % 4 == k % 4:
+                        app.decide_selected([Decision.ACCEPTED, Decision.REJECTED][(r + k) % 2], client=client)
+                    app.show_time(r * 37 + k)
+            except BaseException as exc:  # surfaced below
+                errors.append(exc)
+
+        threads = [threading.Thread(target=reviewer, args=(k, c)) for k, c in enumerate(clients)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(timeout=600)
+        assert s.wait_idle(300)
+        got = list(browsers.received)
+    assert not errors, errors
+    assert not [r for r in caplog.records if r.levelno >= logging.ERROR], [r.getMessage() for r in caplog.records]
+    assert all(n > 0 for n in got)
+    assert s.store.check() == []
+    # the panel is consistent with the session after the storm
+    assert app.selected is None or app.selected in app._suspicion_order
+    _clear(app)
