@@ -55,6 +55,22 @@ def test_decisions_reoptimize_undo_redo(graph, tmp_path):
     s.close()
 
 
+def test_repeated_decision_adds_no_event_and_no_solve(graph, tmp_path):
+    s = _session(graph, tmp_path / "r.sqlite", background=False)
+    loop = graph.loops[0]
+    assert s.reset(loop.id) is None  # undecided already
+    assert s.reject(loop.id) is not None
+    heard: list[str] = []
+    s.on_change(heard.append)
+    n, version, solution = len(s.history()), s.decision_version, s.solution
+    assert s.reject(loop.id) is None
+    assert len(s.history()) == n and s.decision_version == version and s.solution is solution and heard == []
+    assert s.can_undo()  # the redo stack and undo history are untouched
+    ev = s.reject(loop.id, comment="second look: still wrong")  # a comment is kept
+    assert ev is not None and ev.comment.startswith("second look") and len(s.history()) == n + 1
+    s.close()
+
+
 def test_restart_restores_decisions_and_state(graph, tmp_path):
     path = tmp_path / "r.sqlite"
     s = _session(graph, path, background=False)
@@ -127,7 +143,7 @@ def test_ten_clients_hundred_decisions_consistent(graph, tmp_path):
     for t in threads:
         t.join(timeout=120)
     assert not errors
-    assert len(written) > 900
+    assert len(written) > 500  # a repeated decision writes nothing
     assert sorted(written) == [e.seq for e in s.history()]
     assert s.store.check() == []
     stored = {k: v.decision for k, v in s.store.decisions().items() if v.decision is not Decision.UNDECIDED}

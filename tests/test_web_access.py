@@ -17,8 +17,8 @@ from websockets.exceptions import InvalidStatus
 
 from mapreview.config import Config
 from mapreview.errors import ServerError
-from mapreview.web.app import ReviewApp, start_banner
 from mapreview.web.access import AccessPolicy, normalize_origin
+from mapreview.web.app import ReviewApp, start_banner
 
 
 def _app(tmp_path, **web) -> ReviewApp:

@@ -125,6 +125,10 @@ def test_review_in_the_browser(forest_log, browser, tmp_path):
             # Rejecting a closure the solver already drops changes nothing; accept it first.
             page.get_by_role("button", name="Accept").click()
             _shown(page, loop_id, "accepted")
+            # deciding moves on to the next undecided loop; come back to this one
+            _until(lambda: app.selected != loop_id)
+            app.select_loop(loop_id)
+            page.get_by_text(f"Loop #{loop_id}").first.wait_for()
         assert _status(app, loop_id) in (LoopStatus.KEPT.value, LoopStatus.ACCEPTED.value)
         before = app.session.solution.poses.copy()
 
@@ -174,4 +178,46 @@ def test_review_in_the_browser(forest_log, browser, tmp_path):
         row = next(r.split(",") for r in loops_csv[1:] if r.split(",")[0] == str(loop_id))
         assert row[header.index("status")] == "rejected"
     finally:
+        app.stop()
+
+
+def test_token_and_origin_in_the_browser(browser, tmp_path):
+    """A server that needs a token: the page without it is refused; with ``?token=`` the page
+    loads and its WebSocket (which carries no query) gets in by the cookie; a page of another
+    origin in the same browser cannot open the socket."""
+    from mapreview.web.app import ReviewApp
+
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    app = ReviewApp([logs / "missing.mcap"], Config().with_overrides("web", port=0, token="browser-test-token"), out_dir=tmp_path / "out").start()
+    context = browser.new_context(viewport={"width": 1000, "height": 700})
+    try:
+        app.wait_ready(60)
+        page = context.new_page()
+        page.set_default_timeout(120_000)
+        plain = f"http://127.0.0.1:{app.port}/"
+        resp = page.goto(plain)
+        assert resp.status == 401 and "access token" in page.inner_text("body")
+        page.goto(app.url)
+        page.get_by_text("Cannot review this log").first.wait_for(timeout=180_000)  # GUI state arrived over the socket
+        assert len(app.server.get_clients()) == 1
+        refused = app.access.refused
+        # Another site's page tries to drive the app from the same browser.
+        evil = context.new_page()
+        evil.route("http://evil.example/", lambda route: route.fulfill(status=200, content_type="text/html", body="<html><body>evil</body></html>"))
+        evil.goto("http://evil.example/")
+        outcome = evil.evaluate(
+            """([url, proto]) => new Promise(done => {
+                const ws = new WebSocket(url, [proto]);
+                ws.onopen = () => done("open");
+                ws.onerror = () => done("refused");
+                setTimeout(() => done("timeout"), 60000);
+            })""",
+            [f"ws://127.0.0.1:{app.port}/", f"viser-v{__import__('viser').__version__}"],
+        )
+        assert outcome == "refused"
+        _until(lambda: app.access.refused > refused)
+        assert len(app.server.get_clients()) == 1
+    finally:
+        context.close()
         app.stop()
