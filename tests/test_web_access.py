@@ -68,7 +68,9 @@ def test_foreign_origin_refused_same_origin_accepted(tmp_path):
         status, _, body = _get(app, headers={"Host": f"evil.example:{app.port}"})
         assert status == 403 and b"evil.example" in body and b"<html" not in body.lower()
         assert _ws(app, origin=f"http://evil.example:{app.port}", headers={"Host": f"evil.example:{app.port}"}) in (403, 400)
-        assert app.access.refused >= 4
+        assert _get(app, headers={"Origin": "http://evil.example"})[0] == 403  # a foreign page's fetch too
+        assert _get(app, headers={"Origin": f"http://127.0.0.1:{app.port}"})[0] == 200
+        assert app.access.refused >= 5
         with urllib.request.urlopen(app.url, timeout=30) as resp:
             assert resp.status == 200
     finally:

@@ -24,6 +24,9 @@ def test_corrupt_log_does_not_kill_the_server(real_data, tmp_path):
         assert app.wait_ready(300), app.error
         assert app.session is not None and app.session.solution is not None
         assert "Reviewing" in app.status_text
+        # its review lives in its own folder, not in the first log's
+        assert app.store.path == tmp_path / "datmo_intersection" / "review.sqlite"
+        assert not (tmp_path / "out" / "review.sqlite").exists()
     finally:
         app.stop()
 

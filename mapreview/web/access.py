@@ -17,7 +17,7 @@ The checks (:meth:`AccessPolicy.refusal`), for every request:
   the URL (the page then gets it as a cookie, as Jupyter does, because viser's client opens its
   WebSocket without the page's query), the cookie ``mapreview-token-<port>``, or the header
   ``Authorization: Bearer <token>``.
-- **Origin** (WebSocket upgrades): a browser's ``Origin`` must be the page's own origin (its host
+- **Origin** (WebSocket upgrades and any request that carries one): a browser's ``Origin`` must be the page's own origin (its host
   and port equal the ``Host`` header) or one of ``allowed_origins`` (``*`` allows any). Clients
   that send no Origin (scripts, not browsers) pass this check; the token still applies to them.
 
@@ -162,7 +162,9 @@ class AccessPolicy:
             given, _ = self._token_of(request)
             if given is None or not hmac.compare_digest(given.encode(), self.token.encode()):
                 return 401, "this review server needs its access token: open the address that `mapreview serve` printed (it ends in ?token=…)"
-        if headers.get("Upgrade", "").lower() == "websocket" and not self._origin_allowed(headers.get("Origin"), host_header):
+        # Every request that names an origin (a browser's WebSocket always does), whatever its
+        # Upgrade header says: a foreign page gets nothing from this server.
+        if not self._origin_allowed(headers.get("Origin"), host_header):
             return 403, f"origin {headers.get('Origin')!r} may not connect to this review server (allow it with --allow-origin)"
         return None
 
