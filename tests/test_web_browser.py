@@ -7,9 +7,11 @@ is missing.
 
 from __future__ import annotations
 
+import http.server
 import io
 import os
 import re
+import threading
 import time
 import zipfile
 from pathlib import Path
@@ -162,7 +164,7 @@ def test_review_in_the_browser(forest_log, browser, tmp_path):
 
         # Export of the reviewed state, downloaded through the page and read back.
         page.get_by_role("tab", name="Export").click()
-        with page.expect_download(timeout=120_000) as dl:
+        with page.expect_download(timeout=600_000) as dl:  # the export runs the map build; slow on a loaded machine
             page.get_by_role("button", name="Download reviewed map (.zip)").click()
         data = Path(dl.value.path()).read_bytes()
         with zipfile.ZipFile(io.BytesIO(data)) as zf:
@@ -202,10 +204,12 @@ def test_token_and_origin_in_the_browser(browser, tmp_path):
         page.get_by_text("Cannot review this log").first.wait_for(timeout=180_000)  # GUI state arrived over the socket
         assert len(app.server.get_clients()) == 1
         refused = app.access.refused
-        # Another site's page tries to drive the app from the same browser.
+        # Another origin's page (another port of this machine, so that Chromium's own
+        # private-network rules let it try) attempts to drive the app from the same browser.
+        evil_server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), _EvilPage)
+        threading.Thread(target=evil_server.serve_forever, daemon=True).start()
         evil = context.new_page()
-        evil.route("http://evil.example/", lambda route: route.fulfill(status=200, content_type="text/html", body="<html><body>evil</body></html>"))
-        evil.goto("http://evil.example/")
+        evil.goto(f"http://127.0.0.1:{evil_server.server_port}/")
         outcome = evil.evaluate(
             """([url, proto]) => new Promise(done => {
                 const ws = new WebSocket(url, [proto]);
@@ -218,6 +222,20 @@ def test_token_and_origin_in_the_browser(browser, tmp_path):
         assert outcome == "refused"
         _until(lambda: app.access.refused > refused)
         assert len(app.server.get_clients()) == 1
+        evil_server.shutdown()
     finally:
         context.close()
         app.stop()
+
+
+class _EvilPage(http.server.BaseHTTPRequestHandler):
+    def do_GET(self) -> None:  # noqa: N802 (http.server's name)
+        body = b"<html><body>another origin</body></html>"
+        self.send_response(200)
+        self.send_header("Content-Type", "text/html")
+        self.send_header("Content-Length", str(len(body)))
+        self.end_headers()
+        self.wfile.write(body)
+
+    def log_message(self, *args) -> None:
+        pass

@@ -102,7 +102,10 @@ class AccessPolicy:
     refused: int = 0  # requests refused so far (for the log and tests)
 
     def __post_init__(self) -> None:
-        self.allowed_origins = tuple(normalize_origin(o) for o in self.allowed_origins if o.strip())
+        origins = self.allowed_origins
+        if isinstance(origins, str):  # one origin, or several separated by commas or spaces
+            origins = origins.replace(",", " ").split()
+        self.allowed_origins = tuple(normalize_origin(str(o)) for o in origins if str(o).strip())
         if self.token is None and not is_loopback(self.host):
             raise ServerError(f"{self.host}:{self.port} is not a loopback address: the review server needs an access token there — give --token TOKEN or let `mapreview serve` make one")
 

@@ -7,6 +7,9 @@
 module only draws their values and forwards clicks. GUI state lives on the server, so every
 browser connected to one server sees the same review; a decision made in one shows in all.
 
+Access: :mod:`mapreview.web.access` checks Host, Origin and the token of every request before
+viser sees it (README, Security); the Log tab opens logs below :attr:`ReviewApp.logs_root` only.
+
 Threads: processing runs on a worker thread (the page shows each stage), re-optimization on the
 session's worker; GUI callbacks only record a decision (one SQLite commit) and return.
 """
@@ -159,7 +162,7 @@ class ReviewApp:
         port = _claim_port(host, int(web.port))
         # Off loopback a token is always required; on loopback only when one is given.
         token = web.token or (None if is_loopback(host) else new_token())
-        self.access = AccessPolicy(host, port, token, list(web.allowed_origins or ()))
+        self.access = AccessPolicy(host, port, token, web.allowed_origins or ())
         self.server = start_guarded(lambda: viser.ViserServer(host=host, port=port, label="mapreview", verbose=False), self.access, stop=lambda srv: srv.stop())
         if int(self.server.get_port()) != port:  # taken between the check and viser's bind
             self.server.stop()
