@@ -299,11 +299,17 @@ class Config:
         return cls.from_dict(data, source=str(path))
 
     def dumps(self) -> str:
-        """The configuration as YAML text (what :meth:`dump` writes)."""
-        return yaml.safe_dump(self.to_dict(), sort_keys=False)
+        """The configuration as YAML text (what :meth:`dump` writes). The review server's
+        access token is left out: the file goes into output folders and exports."""
+        data = self.to_dict()
+        if data["web"].get("token"):
+            data["web"]["token"] = None
+        return yaml.safe_dump(data, sort_keys=False)
 
     def dump(self, path: str | Path) -> None:
-        Path(path).write_text(self.dumps())
+        from mapreview.atomicio import write_text
+
+        write_text(path, self.dumps())
 
     def digest(self, *sections: str) -> str:
         """A short hash of the chosen sections (all when none), for caching results."""

@@ -175,3 +175,11 @@ def test_log_tab_stays_inside_the_logs_root(tmp_path):
         assert app._shown_paths([root / "flight.mcap"]) == "flight.mcap"
     finally:
         app.stop()
+
+
+def test_the_token_stays_out_of_written_configs(tmp_path):
+    config = Config().with_overrides("web", token="never-in-a-file")
+    config.dump(tmp_path / "config.yaml")
+    text = (tmp_path / "config.yaml").read_text()
+    assert "never-in-a-file" not in text
+    assert Config.load(tmp_path / "config.yaml").web.token is None

@@ -797,7 +797,10 @@ class ReviewApp:
                 if Path(f).is_file():
                     zf.write(f, Path(f).relative_to(out))
         zpath = self.out_dir / "reviewed.zip"
-        zpath.write_bytes(buf.getvalue())
+        from mapreview.atomicio import atomic_path
+
+        with atomic_path(zpath) as tmp:
+            tmp.write_bytes(buf.getvalue())
         self.last_export = zpath
         return zpath
 
