@@ -141,7 +141,7 @@ class ReviewApp:
     def url(self) -> str:
         """The page's address, with ``?token=`` when the server needs its token."""
         host = self.config.web.host
-        host = "127.0.0.1" if host in ("0.0.0.0", "") else f"[{host}]" if ":" in host else host
+        host = "127.0.0.1" if host in ("0.0.0.0", "", "::") else f"[{host}]" if ":" in host else host
         token = self.access.token if self.access is not None else None
         return f"http://{host}:{self.port}/" + (f"?token={token}" if token else "")
 
