@@ -305,6 +305,12 @@ class WebConfig:
 
     host: Name = "127.0.0.1"
     port: Annotated[StrictInt, Field(ge=0, le=65535)] = 8080  # 0: any free port
+    #: access token every request must carry; None = none on loopback, a new one printed at start off loopback
+    token: Name | None = None
+    #: origins besides the page's own that may open the WebSocket (e.g. "https://review.example.org"; "*" = any)
+    allowed_origins: list[Name] | Name = field(default_factory=list)
+    #: the Log tab opens logs only below this folder (default: the folder of the served log)
+    logs_root: Name | None = None
 
 
 @with_config(_STRICT)
@@ -362,8 +368,18 @@ class Config:
             raise ConfigError(f"{path}: not valid {path.suffix[1:] or 'YAML'}: {detail}") from exc
         return cls.from_dict(data, source=str(path))
 
+    def dumps(self) -> str:
+        """The configuration as YAML text (what :meth:`dump` writes). The review server's
+        access token is left out: the file goes into output folders and exports."""
+        data = self.to_dict()
+        if data["web"].get("token"):
+            data["web"]["token"] = None
+        return yaml.safe_dump(data, sort_keys=False)
+
     def dump(self, path: str | Path) -> None:
-        Path(path).write_text(yaml.safe_dump(self.to_dict(), sort_keys=False))
+        from mapreview.atomicio import write_text
+
+        write_text(path, self.dumps())
 
     def digest(self, *sections: str) -> str:
         """A short hash of the chosen sections (all when none), for caching results."""

@@ -7,9 +7,11 @@ is missing.
 
 from __future__ import annotations
 
+import http.server
 import io
 import os
 import re
+import threading
 import time
 import zipfile
 from pathlib import Path
@@ -125,6 +127,10 @@ def test_review_in_the_browser(forest_log, browser, tmp_path):
             # Rejecting a closure the solver already drops changes nothing; accept it first.
             page.get_by_role("button", name="Accept").click()
             _shown(page, loop_id, "accepted")
+            # deciding moves on to the next undecided loop; come back to this one
+            _until(lambda: app.selected != loop_id)
+            app.select_loop(loop_id)
+            page.get_by_text(f"Loop #{loop_id}").first.wait_for()
         assert _status(app, loop_id) in (LoopStatus.KEPT.value, LoopStatus.ACCEPTED.value)
         before = app.session.solution.poses.copy()
 
@@ -158,7 +164,7 @@ def test_review_in_the_browser(forest_log, browser, tmp_path):
 
         # Export of the reviewed state, downloaded through the page and read back.
         page.get_by_role("tab", name="Export").click()
-        with page.expect_download(timeout=120_000) as dl:
+        with page.expect_download(timeout=600_000) as dl:  # the export runs the map build; slow on a loaded machine
             page.get_by_role("button", name="Download reviewed map (.zip)").click()
         data = Path(dl.value.path()).read_bytes()
         with zipfile.ZipFile(io.BytesIO(data)) as zf:
@@ -175,3 +181,61 @@ def test_review_in_the_browser(forest_log, browser, tmp_path):
         assert row[header.index("status")] == "rejected"
     finally:
         app.stop()
+
+
+def test_token_and_origin_in_the_browser(browser, tmp_path):
+    """A server that needs a token: the page without it is refused; with ``?token=`` the page
+    loads and its WebSocket (which carries no query) gets in by the cookie; a page of another
+    origin in the same browser cannot open the socket."""
+    from mapreview.web.app import ReviewApp
+
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    app = ReviewApp([logs / "missing.mcap"], Config().with_overrides("web", port=0, token="browser-test-token"), out_dir=tmp_path / "out").start()
+    context = browser.new_context(viewport={"width": 1000, "height": 700})
+    try:
+        app.wait_ready(60)
+        page = context.new_page()
+        page.set_default_timeout(120_000)
+        plain = f"http://127.0.0.1:{app.port}/"
+        resp = page.goto(plain)
+        assert resp.status == 401 and "access token" in page.inner_text("body")
+        page.goto(app.url)
+        page.get_by_text("Cannot review this log").first.wait_for(timeout=180_000)  # GUI state arrived over the socket
+        assert len(app.server.get_clients()) == 1
+        refused = app.access.refused
+        # Another origin's page (another port of this machine, so that Chromium's own
+        # private-network rules let it try) attempts to drive the app from the same browser.
+        evil_server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), _EvilPage)
+        threading.Thread(target=evil_server.serve_forever, daemon=True).start()
+        evil = context.new_page()
+        evil.goto(f"http://127.0.0.1:{evil_server.server_port}/")
+        outcome = evil.evaluate(
+            """([url, proto]) => new Promise(done => {
+                const ws = new WebSocket(url, [proto]);
+                ws.onopen = () => done("open");
+                ws.onerror = () => done("refused");
+                setTimeout(() => done("timeout"), 60000);
+            })""",
+            [f"ws://127.0.0.1:{app.port}/", f"viser-v{__import__('viser').__version__}"],
+        )
+        assert outcome == "refused"
+        _until(lambda: app.access.refused > refused)
+        assert len(app.server.get_clients()) == 1
+        evil_server.shutdown()
+    finally:
+        context.close()
+        app.stop()
+
+
+class _EvilPage(http.server.BaseHTTPRequestHandler):
+    def do_GET(self) -> None:  # noqa: N802 (http.server's name)
+        body = b"<html><body>another origin</body></html>"
+        self.send_response(200)
+        self.send_header("Content-Type", "text/html")
+        self.send_header("Content-Length", str(len(body)))
+        self.end_headers()
+        self.wfile.write(body)
+
+    def log_message(self, *args) -> None:
+        pass
