@@ -308,7 +308,7 @@ class WebConfig:
     #: access token every request must carry; None = none on loopback, a new one printed at start off loopback
     token: Name | None = None
     #: origins besides the page's own that may open the WebSocket (e.g. "https://review.example.org"; "*" = any)
-    allowed_origins: list[Name] | Name = field(default_factory=list)
+    allowed_origins: list[Name] = field(default_factory=list)
     #: the Log tab opens logs only below this folder (default: the folder of the served log)
     logs_root: Name | None = None
 
