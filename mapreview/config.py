@@ -167,6 +167,18 @@ class BackendConfig:
     landmark_track_s: float = 3.0  # a track not seen for longer cannot be continued
     landmark_min_obs: int = 3  # shorter tracks are dropped (they constrain nothing)
     landmark_sigma_floor_m: float = 0.01  # lower bound of an observation's std
+    # landmarks earn their place (mapreview.backend.landmarks): tested on the front-end poses
+    # against one static point within the odometry's drift and against a moving object, then
+    # after the solve by the chi-square of their residuals, with the observation noise
+    # calibrated from the data; failures are left out and the graph solved again
+    landmark_gating: bool = True
+    landmark_screen_probability: float = 0.999  # chi-square quantile of the front-end tests
+    landmark_screen_margin: float = 5.0  # inconsistent on the front-end: chi2 > margin x quantile
+    landmark_moving_speed_mps: float = 0.1  # a moving landmark goes at least this fast...
+    landmark_moving_min_m: float = 0.3  # ...and travels at least this far while tracked
+    landmark_calibrate_noise: bool = True  # scale the observation covariances by the residuals
+    landmark_chi2_probability: float = 0.999  # chi-square quantile of the post-solve test
+    landmark_gate_rounds: int = 3  # reject-and-re-solve rounds after the first solve
     # loop closure verification (RANSAC over pairs of trees, then closed-form refit)
     loop_every_s: float = 1.0  # at most one query keyframe per this interval of a revisit
     loop_max_tries: int = 3  # nearest earlier keyframes verified per query keyframe

@@ -403,6 +403,12 @@ class Solution:
     order) ``loop_weight`` ``(C,)`` in [0, 1] and ``loop_status`` ``(C,)`` of
     :class:`LoopStatus` values; ``loop_residual`` ``(C,)`` whitened residual norm;
     ``odom_residual`` ``(E,)``. ``kind`` is "frontend", "window" or "global".
+    Per landmark ``(L,)`` (empty when the solver did not say): ``landmark_status`` "kept" or
+    "rejected" (in the solve or left out), ``landmark_reason`` why ("" for an automatically
+    kept one; "moving", "inconsistent", "residual", "reviewer", "fallback", "restored" — see
+    :mod:`mapreview.backend.landmarks`), ``landmark_cost`` the chi-square of its observation
+    residuals at the solution (NaN when left out); ``landmark_noise_scale`` the factor applied
+    to the observation standard deviations, calibrated from the residuals.
     """
 
     kind: str
@@ -416,6 +422,10 @@ class Solution:
     final_error: float = float("nan")
     iterations: int = 0
     time_s: float = 0.0
+    landmark_status: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=object))
+    landmark_reason: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=object))
+    landmark_cost: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    landmark_noise_scale: float = 1.0
 
 
 # --------------------------------------------------------------------------------------------

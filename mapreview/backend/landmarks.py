@@ -118,3 +118,157 @@ def _empty() -> LandmarkTracks:
         obs_cov=np.zeros((0, 2, 2)),
         obs_feature=np.zeros(0, dtype=np.int64),
     )
+
+
+# --------------------------------------------------------------------------------------------
+# which landmarks earn their place in the solve
+
+#: a landmark's status in a :class:`~mapreview.types.Solution` (``landmark_status``)
+KEPT = "kept"
+REJECTED = "rejected"
+#: why a landmark is out (``landmark_reason``; "" when kept)
+MOVING = "moving"  # its positions on the front-end poses move consistently over time
+INCONSISTENT = "inconsistent"  # not one static point within the odometry's drift
+RESIDUAL = "residual"  # its observation residuals fail the chi-square test after a solve
+REVIEWER = "reviewer"  # rejected by the reviewer
+FALLBACK = "fallback"  # the global map was worse than the front-end's with the landmarks in
+RESTORED = "restored"  # kept because the reviewer restored it (status "kept")
+
+
+@dataclass(frozen=True)
+class LandmarkScreen:
+    """The tests of :func:`screen_landmarks`, per landmark ``(L,)``: ``reason`` ("" when it
+    passes, else :data:`MOVING` or :data:`INCONSISTENT`), ``static_ratio`` its static-point
+    chi-square over the threshold (> 1 fails), ``speed_mps`` the fitted speed over the ground,
+    ``span_s`` the time between its first and last observation; ``sigma_m`` the observation
+    std calibrated from the data (consecutive observations of one landmark)."""
+
+    reason: np.ndarray
+    static_ratio: np.ndarray
+    speed_mps: np.ndarray
+    span_s: np.ndarray
+    sigma_m: float
+
+    @property
+    def kept(self) -> np.ndarray:
+        return self.reason == ""
+
+
+def observation_sigma(graph, floor_m: float) -> float:
+    """Observation std (m) calibrated from the data: a robust scale (median absolute value,
+    per axis) of the second difference ``w[k+1] - 2 w[k] + w[k-1]`` of a landmark's world
+    positions on the front-end poses over three consecutive keyframes — odometry drift is
+    negligible there and an object moving at constant speed cancels out (``/ sqrt 6``: three
+    observations' noise). At least ``floor_m``; ``floor_m`` when there are no such triples."""
+    lm, k = np.asarray(graph.obs_landmark), np.asarray(graph.obs_pose)
+    if lm.size < 3:
+        return float(floor_m)
+    order = np.lexsort((k, lm))
+    lm, k = lm[order], k[order]
+    world = _world(graph, graph.initial)[order]
+    triple = (lm[2:] == lm[:-2]) & (k[1:-1] - k[:-2] == 1) & (k[2:] - k[1:-1] == 1)
+    if not triple.any():
+        return float(floor_m)
+    d = (world[2:] - 2.0 * world[1:-1] + world[:-2])[triple].ravel()
+    sigma = 1.4826 * float(np.median(np.abs(d))) / np.sqrt(6.0)
+    return max(sigma, float(floor_m))
+
+
+def screen_landmarks(graph, config: BackendConfig) -> LandmarkScreen:
+    """Test every landmark on the front-end (odometry) poses, before any solve.
+
+    Each observation is put in the world with its keyframe's front-end pose. Its variance is
+    that of the observation (its covariance, at least :func:`observation_sigma` squared) plus the
+    odometry's drift between its keyframe and the landmark's middle keyframe (the summed
+    odometry covariances: translation, and heading times the lever arm — range plus distance
+    travelled). Then
+
+    * static: the weighted mean fits with chi-square ``chi2`` (``2(m-1)`` dof) below
+      ``landmark_screen_margin`` times the ``landmark_screen_probability`` quantile, else
+      :data:`INCONSISTENT` (the margin: this drift model is rough, the finer test comes after
+      the solve);
+    * moving: not a static point (chi-square above the quantile), a constant-velocity fit
+      explains significantly more (likelihood-ratio test, 2 dof, same quantile), a speed of at least ``landmark_moving_speed_mps`` and a travel of at
+      least ``landmark_moving_min_m``: :data:`MOVING` (people, vehicles).
+    """
+    n_lm = len(graph.landmark_xy)
+    reason = np.full(n_lm, "", dtype=object)
+    ratio = np.zeros(n_lm)
+    speed = np.zeros(n_lm)
+    span = np.zeros(n_lm)
+    sigma = observation_sigma(graph, float(config.landmark_sigma_floor_m))
+    if n_lm == 0:
+        return LandmarkScreen(reason, ratio, speed, span, sigma)
+    from scipy.stats import chi2
+
+    poses = np.asarray(graph.initial, float)
+    k_all = len(poses)
+    ct, cy = np.zeros(k_all), np.zeros(k_all)
+    if len(graph.odom_cov):
+        cov = np.asarray(graph.odom_cov, float)
+        to = np.asarray(graph.odom_to, np.int64)
+        step_t = np.zeros(k_all)
+        step_y = np.zeros(k_all)
+        step_t[to] = 0.5 * (cov[:, 0, 0] + cov[:, 1, 1])
+        step_y[to] = cov[:, 2, 2]
+        ct, cy = np.cumsum(step_t), np.cumsum(step_y)
+    world = _world(graph, poses)
+    obs_var = np.maximum(0.5 * np.trace(np.asarray(graph.obs_cov, float), axis1=1, axis2=2), sigma**2)
+    rng_m = np.hypot(*np.asarray(graph.obs_xy, float).T)
+    t_s = (np.asarray(graph.stamp_ns, np.int64) - int(graph.stamp_ns[0])) * 1e-9
+    p_test = float(config.landmark_screen_probability)
+    lr_limit = float(chi2.ppf(p_test, 2))
+    order = np.argsort(graph.obs_landmark, kind="stable")
+    bounds = np.searchsorted(np.asarray(graph.obs_landmark)[order], np.arange(n_lm + 1))
+    for lm in range(n_lm):
+        idx = order[bounds[lm] : bounds[lm + 1]]
+        m = idx.size
+        if m < 2:
+            continue
+        k = np.asarray(graph.obs_pose)[idx]
+        ref = int(k[m // 2])
+        lever = rng_m[idx] + np.hypot(*(poses[k, :2] - poses[ref, :2]).T)
+        var = obs_var[idx] + np.abs(ct[k] - ct[ref]) + np.abs(cy[k] - cy[ref]) * lever**2
+        w = 1.0 / var
+        xy = world[idx]
+        mu = (w[:, None] * xy).sum(0) / w.sum()
+        chi_static = float((w * ((xy - mu) ** 2).sum(1)).sum())
+        ratio[lm] = chi_static / float(chi2.ppf(p_test, 2 * (m - 1)))
+        tt = t_s[k]
+        span[lm] = float(tt[-1] - tt[0]) if m else 0.0
+        moving = False
+        if m >= 4 and span[lm] > 0:
+            tc = tt - (w * tt).sum() / w.sum()
+            sw = float((w * tc * tc).sum())
+            if sw > 0:
+                vel = (w[:, None] * tc[:, None] * (xy - mu)).sum(0) / sw
+                fit = mu + tc[:, None] * vel
+                chi_lin = float((w * ((xy - fit) ** 2).sum(1)).sum())
+                speed[lm] = float(np.hypot(*vel))
+                moving = (
+                    ratio[lm] > 1.0
+                    and chi_static - chi_lin > lr_limit
+                    and speed[lm] >= float(config.landmark_moving_speed_mps)
+                    and speed[lm] * span[lm] >= float(config.landmark_moving_min_m)
+                )
+        if moving:
+            reason[lm] = MOVING
+        elif ratio[lm] > float(config.landmark_screen_margin):
+            reason[lm] = INCONSISTENT
+    return LandmarkScreen(reason, ratio, speed, span, sigma)
+
+
+def residual_scale(chi2_per_obs: np.ndarray) -> float:
+    """Robust scale of 2-dof whitened residuals: ``sqrt(median(r²) / median of chi²(2))`` —
+    1 when the observation covariances are right, above 1 when they are optimistic."""
+    r2 = np.asarray(chi2_per_obs, float)
+    r2 = r2[np.isfinite(r2)]
+    if r2.size == 0:
+        return 1.0
+    return float(np.sqrt(np.median(r2) / (2.0 * np.log(2.0))))
+
+
+def _world(graph, poses: np.ndarray) -> np.ndarray:
+    """``(O, 2)`` every observation in the world with ``poses`` of its keyframe."""
+    p = np.asarray(poses, float)[np.asarray(graph.obs_pose, np.int64)]
+    return np.einsum("nij,nj->ni", rot2(p[:, 2]), np.asarray(graph.obs_xy, float)) + p[:, :2]

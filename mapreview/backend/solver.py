@@ -28,6 +28,17 @@ import numpy as np
 from gtsam.symbol_shorthand import L, X
 from scipy.stats import chi2
 
+from mapreview.backend.landmarks import (
+    FALLBACK,
+    KEPT,
+    REJECTED,
+    RESIDUAL,
+    RESTORED,
+    REVIEWER,
+    LandmarkScreen,
+    residual_scale,
+    screen_landmarks,
+)
 from mapreview.backend.pcm import pcm_consistent_set
 from mapreview.config import BackendConfig
 from mapreview.errors import ConfigError, SolverError
@@ -92,6 +103,8 @@ class _Factors:
         odom_huber_k: float = 0.0,
         landmark_huber_k: float = 0.0,
         tie_sigma_m: float = 0.0,
+        landmark_mask: np.ndarray | None = None,
+        landmark_noise_scale: float = 1.0,
     ) -> None:
         self.graph = graph
         self.prior = gtsam.PriorFactorPose2(
@@ -103,30 +116,27 @@ class _Factors:
                 graph.odom_from, graph.odom_to, graph.odom_rel, graph.odom_cov, strict=True
             )
         ]
-        self.landmarks: list = []
-        self.landmark_obs: list[int] = []  # observation index of each landmark factor
-        observed = np.zeros(len(graph.landmark_xy), dtype=bool)
+        self.n_odom_factors = 1 + len(self.odom)  # prior and odometry come first in base
+        self._use_landmarks = bool(use_landmarks)
+        self._landmark_huber_k = float(landmark_huber_k)
+        self._all_landmarks: list = []  # per observation: its factor at noise_scale, or None
+        self.noise_scale = float("nan")
+        self.landmark_mask = np.zeros(len(graph.landmark_xy), dtype=bool)
+        self.set_landmarks(landmark_mask, landmark_noise_scale)
+        has_obs = np.zeros(len(graph.landmark_xy), dtype=bool)
         if use_landmarks:
-            for n, (k, lm, xy, cov) in enumerate(
-                zip(graph.obs_pose, graph.obs_landmark, graph.obs_xy, graph.obs_cov, strict=True)
-            ):
-                f = _bearing_range(X(int(k)), L(int(lm)), xy, cov, landmark_huber_k)
-                if f is not None:
-                    self.landmarks.append(f)
-                    self.landmark_obs.append(n)
-                    observed[lm] = True
-        self.observed = observed
+            has_obs[np.asarray(graph.obs_landmark, dtype=np.int64)] = True
         self.loops = [_between(c.i, c.j, c.rel_pose, c.cov) for c in graph.loops]
         # landmark ties of each loop: (a, b) pairs with a < b, one factor per pair however many
-        # loops matched it (in the solve when any of them is)
+        # loops matched it (in the solve when any of them is and both landmarks are)
         self.tie_factors: dict[tuple[int, int], gtsam.NonlinearFactor] = {}
         self.loop_ties: list[list[tuple[int, int]]] = [[] for _ in graph.loops]
         ties = np.asarray(graph.loop_landmark_ties, dtype=np.int64).reshape(-1, 4)
         if use_landmarks and tie_sigma_m > 0 and len(ties):
             by_ij: dict[tuple[int, int], list[tuple[int, int]]] = {}
             for i, j, a, b in ties.tolist():
-                if a != b and 0 <= min(a, b) and max(a, b) < len(observed):
-                    if observed[a] and observed[b]:
+                if a != b and 0 <= min(a, b) and max(a, b) < len(has_obs):
+                    if has_obs[a] and has_obs[b]:
                         by_ij.setdefault((i, j), []).append((min(a, b), max(a, b)))
             noise = gtsam.noiseModel.Isotropic.Sigma(2, float(tie_sigma_m))
             if landmark_huber_k > 0:
@@ -141,17 +151,79 @@ class _Factors:
                         self.tie_factors[(a, b)] = gtsam.BetweenFactorPoint2(
                             L(a), L(b), gtsam.Point2(0.0, 0.0), noise
                         )
-        self.n_odom_factors = 1 + len(self.odom)  # prior and odometry come first in base
+
+    def set_landmarks(self, mask: np.ndarray | None = None, noise_scale: float = 1.0) -> bool:
+        """Put the landmarks of ``mask`` ``(L,)`` (None: all) in the base factors, their
+        observation standard deviations times ``noise_scale``. Returns whether anything
+        changed (then values of an earlier solve need :meth:`reseed`)."""
+        g = self.graph
+        n_lm = len(g.landmark_xy)
+        mask = np.ones(n_lm, dtype=bool) if mask is None else np.asarray(mask, dtype=bool).copy()
+        if not self._use_landmarks:
+            mask[:] = False
+        scale = float(noise_scale)
+        if scale == self.noise_scale and np.array_equal(mask, self.landmark_mask):
+            return False
+        if scale != self.noise_scale:
+            self._all_landmarks = (
+                [
+                    _bearing_range(X(int(k)), L(int(lm)), xy, cov * scale**2, self._landmark_huber_k)
+                    for k, lm, xy, cov in zip(g.obs_pose, g.obs_landmark, g.obs_xy, g.obs_cov, strict=True)
+                ]
+                if self._use_landmarks
+                else []
+            )
+        self.noise_scale = scale
+        self.landmark_mask = mask
+        self.landmarks = []
+        self.landmark_obs = []  # observation index of each landmark factor
+        observed = np.zeros(n_lm, dtype=bool)
+        for n, f in enumerate(self._all_landmarks):
+            lm = int(g.obs_landmark[n])
+            if f is not None and mask[lm]:
+                self.landmarks.append(f)
+                self.landmark_obs.append(n)
+                observed[lm] = True
+        self.observed = observed
         self.base = gtsam.NonlinearFactorGraph()
         self.base.add(self.prior)
         for f in self.odom:
             self.base.add(f)
         for f in self.landmarks:
             self.base.add(f)
+        return True
+
+    def reseed(self, values: gtsam.Values) -> gtsam.Values:
+        """``values`` restricted to the current variables: poses and the landmarks in the solve
+        keep their estimates, a landmark put back starts from its initial position."""
+        poses, lm = self.arrays_any(values)
+        return self.values(poses, lm)
+
+    def arrays_any(self, values: gtsam.Values) -> tuple[np.ndarray, np.ndarray]:
+        """Like :meth:`arrays`, for values of any earlier landmark set."""
+        poses = np.asarray(gtsam.utilities.extractPose2(values), dtype=float).reshape(-1, 3)
+        lm = np.array(self.graph.landmark_xy, dtype=float, copy=True)
+        for i in range(len(lm)):
+            if values.exists(L(i)):
+                lm[i] = values.atPoint2(L(i))
+        return poses, lm
+
+    def landmark_chi2(self, values: gtsam.Values) -> np.ndarray:
+        """``(O,)`` squared whitened residual of every observation in the solve (with the
+        Gaussian part of its noise, also where a Huber loss is applied); NaN for the others."""
+        out = np.full(len(self.graph.obs_pose), np.nan)
+        for n, f in zip(self.landmark_obs, self.landmarks, strict=True):
+            model = f.noiseModel()
+            if isinstance(model, gtsam.noiseModel.Robust):
+                model = model.noise()
+            e = np.asarray(model.whiten(f.unwhitenedError(values)), dtype=float)
+            out[n] = float(e @ e)
+        return out
 
     def ties_of(self, loops) -> list[tuple[int, int]]:
-        """The landmark pairs tied by any of ``loops`` (sorted, each once)."""
-        return sorted({t for c in loops for t in self.loop_ties[c]})
+        """The landmark pairs tied by any of ``loops`` (sorted, each once), both in the solve."""
+        obs = self.observed
+        return sorted({t for c in loops for t in self.loop_ties[c] if obs[t[0]] and obs[t[1]]})
 
     def with_loops(
         self, loops: list[int], untied: list[int] = (), base: gtsam.NonlinearFactorGraph | None = None
@@ -348,11 +420,15 @@ def solve_window(graph: PoseGraph, config: BackendConfig | None = None) -> Solut
         raise ConfigError(
             f"backend.window_smoother: unknown value {config.window_smoother!r}; use 'incremental' or 'batch'"
         )
+    screen = (
+        screen_landmarks(graph, config) if config.landmark_gating and config.use_landmarks else None
+    )
     factors = _Factors(
         graph,
         use_landmarks=config.use_landmarks,
         odom_huber_k=float(config.odom_huber_k),
         landmark_huber_k=float(config.landmark_huber_k),
+        landmark_mask=screen.kept if screen is not None else None,
     )
     t_s = (np.asarray(graph.stamp_ns, dtype=np.int64) - int(graph.stamp_ns[0])) * 1e-9
     obs_by_pose: dict[int, list[int]] = {}
@@ -397,6 +473,8 @@ def solve_window(graph: PoseGraph, config: BackendConfig | None = None) -> Solut
         current[k] = guess
         new_v.insert(X(k), _pose(guess))
         for n in obs_by_pose.get(k, []):
+            if n not in factor_of_obs:
+                continue  # a landmark left out (or an observation with no bearing)
             lm = int(graph.obs_landmark[n])
             if lm in lm_key and lm_last_t[lm] < t_s[k] - lag:
                 del lm_key[lm]  # it left the window: start a new variable
@@ -448,6 +526,8 @@ def solve_window(graph: PoseGraph, config: BackendConfig | None = None) -> Solut
     n = len(graph.loops)
     weights = np.array([1.0 if c in used_loops else 0.0 for c in range(n)])
     return Solution(
+        landmark_status=np.where(factors.landmark_mask, KEPT, REJECTED).astype(object),
+        landmark_reason=screen.reason.copy() if screen is not None else np.full(len(out_lm), "", dtype=object),
         kind="window",
         poses=out_poses,
         landmark_xy=out_lm,
@@ -460,6 +540,14 @@ def solve_window(graph: PoseGraph, config: BackendConfig | None = None) -> Solut
         iterations=k_all,
         time_s=time.perf_counter() - t_start,
     )
+
+
+def _observed_world(graph: PoseGraph, poses: np.ndarray) -> np.ndarray:
+    """``(O, 2)`` every tree observation in the world with ``poses`` of its keyframe."""
+    p = np.asarray(poses, dtype=float)[np.asarray(graph.obs_pose, dtype=np.int64)]
+    c, s = np.cos(p[:, 2]), np.sin(p[:, 2])
+    x, y = np.asarray(graph.obs_xy, dtype=float).T
+    return np.column_stack([p[:, 0] + c * x - s * y, p[:, 1] + s * x + c * y])
 
 
 def _pose_array(p: gtsam.Pose2) -> np.ndarray:
@@ -527,10 +615,163 @@ class GlobalSolver:
         self._marginals: gtsam.Marginals | None = None
         self._threshold = float(chi2.ppf(self.config.gnc_inlier_probability, 3))
         self.last_solution: Solution | None = None
+        # landmark gating (see _gate_landmarks): the front-end screen once, the post-solve
+        # rejections and the calibrated noise scale of the current solve
+        n_lm = len(graph.landmark_xy)
+        gating = bool(self.config.landmark_gating) and self.config.use_landmarks
+        self.screen: LandmarkScreen | None = screen_landmarks(graph, self.config) if gating else None
+        self._residual_rejected: set[int] = set()
+        self._noise_scale = 1.0
+        #: when True every landmark the reviewer did not restore is left out (the pipeline's
+        #: fall-back when the landmarks made the map worse than the front-end's)
+        self.landmarks_off = False
+        self._landmark_reason = np.full(n_lm, "", dtype=object)
+        if self.screen is not None:
+            self.factors.set_landmarks(self.screen.kept, 1.0)
+            self._landmark_reason = self.screen.reason.copy()
 
     # ----------------------------------------------------------------------------------------
-    def solve(self, decisions: Mapping[int, Decision] | None = None) -> Solution:
-        """Optimize under ``decisions`` (keys: loop ids; missing ids are undecided)."""
+    def solve(
+        self,
+        decisions: Mapping[int, Decision] | None = None,
+        landmark_decisions: Mapping[int, Decision] | None = None,
+    ) -> Solution:
+        """Optimize under ``decisions`` (keys: loop ids; missing ids are undecided) and
+        ``landmark_decisions`` (keys: landmark indices; accepted puts a landmark in whatever the
+        tests say, rejected leaves it out), then gate the landmarks (:meth:`_gate_landmarks`)."""
+        t0 = time.perf_counter()
+        lm_decided = self._landmark_decided(landmark_decisions or {})
+        # the post-solve tests start afresh under every set of decisions: what a wrong accepted
+        # loop made fail comes back when that loop goes
+        self._residual_rejected = set()
+        self._noise_scale = 1.0
+        self._apply_landmarks(lm_decided)
+        sol = self._solve_loops(decisions)
+        if self.config.use_landmarks and self.screen is not None:
+            sol = self._gate_landmarks(sol, decisions, lm_decided)
+        return self._with_landmarks(sol, lm_decided, time.perf_counter() - t0)
+
+    # ----------------------------------------------------------------------------------------
+    # landmark gating — kept apart from the loop classification
+
+    def _landmark_decided(self, decisions: Mapping[int, Decision]) -> dict[int, Decision]:
+        n_lm = len(self.graph.landmark_xy)
+        out: dict[int, Decision] = {}
+        for lm, d in decisions.items():
+            if not 0 <= int(lm) < n_lm:
+                raise SolverError(f"decision for unknown landmark {lm} (the graph has {n_lm})")
+            d = Decision(d)
+            if d is not Decision.UNDECIDED:
+                out[int(lm)] = d
+        return out
+
+    def _auto_reason(self) -> np.ndarray:
+        """``(L,)`` why each landmark is out by the tests alone ("" when in)."""
+        reason = (
+            self.screen.reason.copy()
+            if self.screen is not None
+            else np.full(len(self.graph.landmark_xy), "", dtype=object)
+        )
+        for lm in self._residual_rejected:
+            if reason[lm] == "":
+                reason[lm] = RESIDUAL
+        if self.landmarks_off:
+            reason[reason == ""] = FALLBACK
+        return reason
+
+    def _apply_landmarks(self, lm_decided: dict[int, Decision]) -> None:
+        """Put the landmark set and noise scale of the tests and decisions into the factors
+        (reseeding the warm values when it changed)."""
+        reason = self._auto_reason()
+        for lm, d in lm_decided.items():
+            reason[lm] = RESTORED if d is Decision.ACCEPTED else REVIEWER
+        self._landmark_reason = reason
+        mask = (reason == "") | (reason == RESTORED)
+        if self.factors.set_landmarks(mask, self._noise_scale) and self._values is not None:
+            self._values = self.factors.reseed(self._values)
+            self._initial_values = None
+
+    def _landmark_cost(self, values: gtsam.Values) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per observation its chi-square, per landmark ``(L,)`` the summed chi-square and the
+        number of observations in the solve."""
+        per_obs = self.factors.landmark_chi2(values)
+        n_lm = len(self.graph.landmark_xy)
+        ok = np.isfinite(per_obs)
+        lm = np.asarray(self.graph.obs_landmark, dtype=np.int64)
+        cost = np.bincount(lm[ok], weights=per_obs[ok], minlength=n_lm)
+        count = np.bincount(lm[ok], minlength=n_lm)
+        return per_obs, cost, count
+
+    def _gate_landmarks(
+        self, sol: Solution, decisions, lm_decided: dict[int, Decision]
+    ) -> Solution:
+        """Landmarks earn their place after the solve. First the observation noise is
+        calibrated: the robust scale of the whitened residuals
+        (:func:`~mapreview.backend.landmarks.residual_scale`) multiplies the observation
+        standard deviations when above 1 (``landmark_calibrate_noise``) and the graph is solved
+        again. Then each landmark in the solve whose summed chi-square exceeds the
+        ``landmark_chi2_probability`` quantile for ``2m - 2`` dof (``m`` observations) is left
+        out — the worst first (those within half of the worst ratio), up to
+        ``landmark_gate_rounds`` rounds, solving again after each; landmarks the reviewer
+        restored are never left out."""
+        threshold_p = float(self.config.landmark_chi2_probability)
+        if self.config.landmark_calibrate_noise and self.factors.landmarks:
+            per_obs, _, _ = self._landmark_cost(self._values)
+            scale = self._noise_scale * max(residual_scale(per_obs), 1.0)
+            if scale > 1.1 * self._noise_scale:
+                log.info("landmark observation noise calibrated: std x %.2f", scale)
+                self._noise_scale = scale
+                self._apply_landmarks(lm_decided)
+                sol = self._solve_loops(decisions)
+        for _ in range(max(int(self.config.landmark_gate_rounds), 0)):
+            _, cost, count = self._landmark_cost(self._values)
+            dof = np.maximum(2 * count - 2, 1)
+            ratio = np.where(count >= 2, cost / chi2.ppf(threshold_p, dof), 0.0)
+            for lm, d in lm_decided.items():
+                if d is Decision.ACCEPTED:
+                    ratio[lm] = 0.0
+            worst = float(ratio.max()) if ratio.size else 0.0
+            if worst <= 1.0:
+                break
+            out = np.flatnonzero((ratio > 1.0) & (ratio >= 0.5 * worst))
+            log.info("landmarks failing their chi-square test left out: %s", out.tolist())
+            self._residual_rejected.update(int(i) for i in out)
+            self._apply_landmarks(lm_decided)
+            sol = self._solve_loops(decisions)
+        return sol
+
+    def _with_landmarks(self, sol: Solution, lm_decided, time_s: float) -> Solution:
+        from dataclasses import replace
+
+        reason = self._landmark_reason.copy()
+        status = np.where(self.factors.landmark_mask, KEPT, REJECTED).astype(object)
+        _, cost, count = self._landmark_cost(self._values)
+        cost = np.where(count > 0, cost, np.nan)
+        # a landmark left out is drawn where its observations put it on the solved poses
+        out = ~self.factors.landmark_mask
+        lm_xy = np.array(sol.landmark_xy, dtype=float, copy=True)
+        if out.any() and len(self.graph.obs_pose):
+            world = _observed_world(self.graph, sol.poses)
+            lm = np.asarray(self.graph.obs_landmark, dtype=np.int64)
+            n = np.bincount(lm, minlength=len(lm_xy))
+            for d in range(2):
+                s = np.bincount(lm, weights=world[:, d], minlength=len(lm_xy))
+                lm_xy[:, d] = np.where(out & (n > 0), s / np.maximum(n, 1), lm_xy[:, d])
+        sol = replace(
+            sol,
+            landmark_xy=lm_xy,
+            landmark_status=status,
+            landmark_reason=reason,
+            landmark_cost=cost,
+            landmark_noise_scale=float(self._noise_scale),
+            time_s=time_s,
+        )
+        self.last_solution = sol
+        return sol
+
+    # ----------------------------------------------------------------------------------------
+    def _solve_loops(self, decisions: Mapping[int, Decision] | None = None) -> Solution:
+        """One optimization under the loop ``decisions`` with the current landmark set."""
         t0 = time.perf_counter()
         decided = self._decided(decisions or {})
         n = len(self.graph.loops)
