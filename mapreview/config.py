@@ -179,6 +179,9 @@ class BackendConfig:
     landmark_calibrate_noise: bool = True  # scale the observation covariances by the residuals
     landmark_chi2_probability: float = 0.999  # chi-square quantile of the post-solve test
     landmark_gate_rounds: int = 3  # reject-and-re-solve rounds after the first solve
+    # never silently worse than the front-end (mapreview.maps.trust): when the global map is
+    # worse by the rule, solve without landmarks, then take the front-end poses
+    trust_fallback: bool = True
     # loop closure verification (RANSAC over pairs of trees, then closed-form refit)
     loop_every_s: float = 1.0  # at most one query keyframe per this interval of a revisit
     loop_max_tries: int = 3  # nearest earlier keyframes verified per query keyframe

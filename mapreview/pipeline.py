@@ -37,7 +37,7 @@ STAGES: dict[str, tuple[str, ...]] = {
     "frontend": ("logs", "frontend"),
     "graph": ("logs", "frontend", "backend"),
     "window": ("logs", "frontend", "backend"),
-    "global": ("logs", "frontend", "backend"),
+    "global": ("logs", "frontend", "backend", "maps"),  # the never-worse rule reads the maps
     "maps": ("logs", "frontend", "backend", "maps"),
 }
 CACHE_VERSION = "1"
@@ -74,6 +74,9 @@ class PipelineResult:
     timings_s: dict[str, float] = field(default_factory=dict)
     cached: dict[str, bool] = field(default_factory=dict)
     log_digest: str = ""
+
+    #: the never-worse rule on the pipeline's global solution (:func:`trusted_global`)
+    trust: dict[str, Any] = field(default_factory=dict)
 
     cache: StageCache | None = field(default=None, repr=False)
     _layers: dict[str, tuple[Solution, Any]] = field(default_factory=dict, repr=False)
@@ -123,12 +126,16 @@ class ProcessResult:
             f"  keyframes {c.get('keyframes')}, tree landmarks {c.get('landmarks')}, loop candidates "
             f"{c.get('loop_candidates')} (kept {c.get('loops_kept')})"
         )
+        for w in r.get("warnings", []):
+            lines.append(f"  WARNING: {w['message']}; {w['action']}")
         t = r.get("timings_s", {})
         lines.append("  timings: " + ", ".join(f"{k} {v:.2f}s" for k, v in t.items()))
         for name, truth in r.get("truth", {}).items():
             m = truth.get("trajectory", {})
             if m:
-                line = f"  {name:9s} vs truth: ATE {m['ate_rmse_m']:.3f} m, drift {100 * m['rpe_per_10m']:.2f}% of distance"
+                line = f"  {name:9s} vs truth: ATE {m['ate_rmse_m']:.3f} m"
+                if m.get("rpe_per_10m") is not None:  # None on a path shorter than 10 m
+                    line += f", drift {100 * m['rpe_per_10m']:.2f}% of distance"
                 if truth.get("tree_rmse_m") is not None:
                     line += f", trees RMSE {truth['tree_rmse_m']:.3f} m"
                 lines.append(line)
@@ -259,20 +266,93 @@ def run(
     graph = stage("graph", lambda: build_graph(frontend, config.backend))
     window = stage("window", lambda: solve_window(graph, config.backend))
     solver = GlobalSolver(graph, config.backend)
-    global_ = stage("global", lambda: solver.solve())
-    return PipelineResult(
+    fe_solution = frontend_solution(graph)
+    fresh: dict[str, tuple[Solution, Any]] = {}
+    global_, trust = stage(
+        "global", lambda: trusted_global(flight, frontend, graph, solver, config, fe_solution, fresh)
+    )
+    if trust.get("fallback"):
+        solver.landmarks_off = True  # the review goes on from the fall-back's landmark set
+    for kind, (sol, layers) in fresh.items():
+        cache.save(f"maps-{kind}", layers)
+    result = PipelineResult(
         paths=tuple(path_list),
         config=config,
         flight=flight,
         frontend=frontend,
         graph=graph,
-        solutions={"frontend": frontend_solution(graph), "window": window, "global": global_},
+        solutions={"frontend": fe_solution, "window": window, "global": global_},
         solver=solver,
         timings_s=timings,
         cached=cached,
         log_digest=key,
+        trust=trust,
         cache=cache,
     )
+    result._layers.update({k: v for k, v in fresh.items() if result.solutions[k] is v[0]})
+    for w in trust.get("warnings", []):
+        log.warning("%s; %s", w["message"], w["action"])
+    return result
+
+
+def trusted_global(flight, frontend, graph, solver, config, fe_solution, layers_out=None):
+    """The global solution that is never silently worse than the front-end
+    (:mod:`mapreview.maps.trust`): solve, compare the maps; when the global map is worse (and
+    ``backend.trust_fallback``), solve again without the landmarks (``solver.landmarks_off``),
+    and when that is still worse take the front-end poses. Returns ``(solution, trust)``,
+    ``trust`` holding the verdicts, the fall-back taken ("landmarks", "frontend" or None) and
+    the ``warnings`` with their evidence. The maps built on the way go into ``layers_out``
+    (kind → (solution, layers))."""
+    from dataclasses import replace
+
+    from mapreview.backend.landmarks import FALLBACK, REJECTED
+    from mapreview.maps import build_layers
+    from mapreview.maps.trust import assess, warning_record
+
+    layers_out = {} if layers_out is None else layers_out
+
+    def layers_of(kind: str, sol: Solution):
+        return build_layers(flight, frontend, graph, sol, config.maps, trajectory=kind)
+
+    fe_layers = layers_of("frontend", fe_solution)
+    layers_out["frontend"] = (fe_solution, fe_layers)
+    sol = solver.solve()
+    layers = layers_of("global", sol)
+    verdict = assess(fe_layers.quality, layers.quality, trajectory="global")
+    trust: dict[str, Any] = {"rule": "maps.trust", "verdicts": [_verdict_dict(verdict, "global")], "fallback": None, "warnings": []}
+    if verdict.worse:
+        if not config.backend.trust_fallback:
+            action = "kept it (backend.trust_fallback is off): review the landmarks and loops named, or export the front-end trajectory"
+        else:
+            first = sol
+            solver.landmarks_off = True
+            sol = solver.solve()
+            layers = layers_of("global", sol)
+            again = assess(fe_layers.quality, layers.quality, trajectory="global")
+            trust["verdicts"].append(_verdict_dict(again, "global without landmarks"))
+            if not again.worse:
+                trust["fallback"] = "landmarks"
+                action = "fell back to the global solution without tree landmarks"
+            else:
+                n_lm = len(graph.landmark_xy)
+                sol = replace(
+                    fe_solution,
+                    kind="global",
+                    landmark_status=np.full(n_lm, REJECTED, dtype=object),
+                    landmark_reason=np.full(n_lm, FALLBACK, dtype=object),
+                    landmark_cost=np.full(n_lm, np.nan),
+                )
+                layers = layers_of("global", sol)
+                trust["fallback"] = "frontend"
+                action = "fell back to the front-end trajectory (also worse without landmarks)"
+            verdict_sol = first
+        trust["warnings"].append(warning_record(verdict, graph, verdict_sol if config.backend.trust_fallback else sol, action=action))
+    layers_out["global"] = (sol, layers)
+    return sol, trust
+
+
+def _verdict_dict(verdict, label: str) -> dict:
+    return {"solution": label, "worse_than_frontend": verdict.worse, "figures": verdict.figures}
 
 
 # --------------------------------------------------------------------------------------------
@@ -335,7 +415,45 @@ def build_report(
     }
     if any(layers[name].truth for name in sols):
         report["truth"] = {name: layers[name].truth for name in sols}
+    report["counts"].update(landmark_counts(final))
+    report.update(trust_report(result, solution, layers))
     return jsonable(report)
+
+
+def landmark_counts(solution: Solution) -> dict[str, Any]:
+    """How many landmarks the solution keeps, and why the others are out."""
+    status = np.asarray(solution.landmark_status, dtype=object)
+    reason = np.asarray(solution.landmark_reason, dtype=object)
+    if status.size == 0:
+        return {}
+    out = reason[status != "kept"]
+    return {
+        "landmarks_kept": int((status == "kept").sum()),
+        "landmarks_rejected": {str(r): int((out == r).sum()) for r in sorted(set(out.tolist()))},
+        "landmark_noise_scale": float(solution.landmark_noise_scale),
+    }
+
+
+def trust_report(result: PipelineResult, solution: Solution | None, layers: dict[str, Any]) -> dict[str, Any]:
+    """``trust`` and ``warnings`` of ``report.json``: the pipeline's own (with its fall-back)
+    for its global solution; for a reviewed ``solution`` the rule applied to the reviewed map."""
+    from mapreview.maps.trust import assess, warning_record
+
+    if solution is None:
+        trust = dict(result.trust)
+        warnings = trust.pop("warnings", [])
+        return {"trust": trust, "warnings": warnings}
+    verdict = assess(layers["frontend"].quality, layers["global"].quality, trajectory="reviewed")
+    warnings = []
+    if verdict.worse:
+        warnings.append(
+            warning_record(
+                verdict, result.graph, solution,
+                action="the reviewer chose this solution; the front-end trajectory is exported beside it",
+            )
+        )
+    trust = {"rule": "maps.trust", "verdicts": [_verdict_dict(verdict, "reviewed")], "fallback": None}
+    return {"trust": trust, "warnings": warnings}
 
 
 def solutions_with(result: PipelineResult, solution: Solution | None) -> dict[str, Solution]:

@@ -120,3 +120,7 @@ def test_process_sample_logs_corrects_the_frontend(sample_logs, tmp_path, name):
     assert ate["global"] < ate["frontend"] and ate["global"] < 0.05
     assert truth["global"]["tree_rmse_m"] < truth["frontend"]["tree_rmse_m"]
     assert truth["global"]["tree_rmse_m"] < 0.05
+    # a good flight: the never-worse rule stays quiet and nothing falls back
+    assert report["warnings"] == [] and report["trust"]["fallback"] is None
+    assert not report["trust"]["verdicts"][0]["worse_than_frontend"]
+    assert "WARNING" not in result.summary()
