@@ -273,7 +273,7 @@ def run(
     )
     if trust.get("fallback"):
         solver.landmarks_off = True  # the review goes on from the fall-back's landmark set
-    for kind, (sol, layers) in fresh.items():
+    for kind, (_sol, layers) in fresh.items():
         cache.save(f"maps-{kind}", layers)
     result = PipelineResult(
         paths=tuple(path_list),

@@ -19,7 +19,7 @@ from mapreview.backend.landmarks import (
 )
 from mapreview.backend.solver import GlobalSolver, solve_window
 from mapreview.config import BackendConfig
-from mapreview.geometry import compose, inverse, relative, transform_points, trajectory_errors
+from mapreview.geometry import compose, inverse, relative, trajectory_errors, transform_points
 from mapreview.types import Decision, PoseGraph
 
 DT_S = 0.1
