@@ -321,10 +321,13 @@ def trusted_global(flight, frontend, graph, solver, config, fe_solution, layers_
     verdict = assess(fe_layers.quality, layers.quality, trajectory="global")
     trust: dict[str, Any] = {"rule": "maps.trust", "verdicts": [_verdict_dict(verdict, "global")], "fallback": None, "warnings": []}
     if verdict.worse:
+        from mapreview.maps.trust import pull_candidates
+
+        pull = solver.landmark_pull(pull_candidates(sol))
+        first = sol  # the evidence is of the solution that was worse
         if not config.backend.trust_fallback:
             action = "kept it (backend.trust_fallback is off): review the landmarks and loops named, or export the front-end trajectory"
         else:
-            first = sol
             solver.landmarks_off = True
             sol = solver.solve()
             layers = layers_of("global", sol)
@@ -345,8 +348,9 @@ def trusted_global(flight, frontend, graph, solver, config, fe_solution, layers_
                 layers = layers_of("global", sol)
                 trust["fallback"] = "frontend"
                 action = "fell back to the front-end trajectory (also worse without landmarks)"
-            verdict_sol = first
-        trust["warnings"].append(warning_record(verdict, graph, verdict_sol if config.backend.trust_fallback else sol, action=action))
+        trust["warnings"].append(
+            warning_record(verdict, graph, first, action=action, pull=pull)
+        )
     layers_out["global"] = (sol, layers)
     return sol, trust
 

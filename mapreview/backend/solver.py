@@ -740,6 +740,45 @@ class GlobalSolver:
             sol = self._solve_loops(decisions)
         return sol
 
+    def landmark_pull(self, landmarks) -> dict[int, float]:
+        """How much each of ``landmarks`` (indices in the last solve) pulls the trajectory: the
+        RMS shift (m) of the poses when it alone is left out, from the last solution, with the
+        same loops. The solver's state is unchanged afterwards."""
+        if self._values is None or self._last_graph is None:
+            self.solve()
+        base_values, base_graph = self._values, self._last_graph
+        mask0, scale = self.factors.landmark_mask.copy(), self.factors.noise_scale
+        poses0 = self.factors.arrays(base_values, self.graph.landmark_xy)[0]
+        # the loops in the last solve: the factors of the last graph past the base ones
+        extra = [base_graph.at(n) for n in range(self.factors.base.size(), base_graph.size())]
+        out: dict[int, float] = {}
+        try:
+            for lm in landmarks:
+                lm = int(lm)
+                if not mask0[lm]:
+                    continue
+                mask = mask0.copy()
+                mask[lm] = False
+                self.factors.set_landmarks(mask, scale)
+                g = gtsam.NonlinearFactorGraph()
+                g.push_back(self.factors.base)
+                for f in extra:
+                    if all(self._has_key(k) for k in f.keys()):
+                        g.add(f)
+                values, _ = _optimize_lm(g, self.factors.reseed(base_values), self.config)
+                poses = self.factors.arrays(values, self.graph.landmark_xy)[0]
+                out[lm] = float(np.sqrt(np.mean(np.sum((poses[:, :2] - poses0[:, :2]) ** 2, axis=1))))
+        finally:
+            self.factors.set_landmarks(mask0, scale)
+        return out
+
+    def _has_key(self, key: int) -> bool:
+        """Whether ``key`` is a variable of the current factor set (a pose, or a landmark in)."""
+        sym = gtsam.Symbol(key)
+        if chr(sym.chr()) == "l":
+            return bool(self.factors.observed[int(sym.index())])
+        return True
+
     def _with_landmarks(self, sol: Solution, lm_decided, time_s: float) -> Solution:
         from dataclasses import replace
 

@@ -117,20 +117,34 @@ def assess(frontend_quality: dict, candidate_quality: dict, *, trajectory: str =
     return TrustVerdict(trajectory=trajectory, worse=n_worse >= MIN_WORSE and n_worse > n_better, figures=figures)
 
 
-def evidence(graph: PoseGraph, solution: Solution, *, top: int = 5) -> dict:
-    """What pulls ``solution`` most: the landmarks in the solve with the largest chi-square of
-    their observations (``Solution.landmark_cost``), the loops in the solve with the largest
+def pull_candidates(solution: Solution, limit: int = 30) -> list[int]:
+    """The landmarks in the solve whose pull is worth measuring: all of them up to ``limit``,
+    else the ``limit`` with the largest chi-square."""
+    cost = np.asarray(solution.landmark_cost, dtype=float)
+    order = [int(i) for i in np.argsort(np.where(np.isfinite(cost), -cost, np.inf)) if np.isfinite(cost[i])]
+    return order[:limit]
+
+
+def evidence(graph: PoseGraph, solution: Solution, *, pull: dict | None = None, top: int = 5) -> dict:
+    """What pulls ``solution`` most: the landmarks in the solve that move the trajectory most
+    when left out alone (``pull``: landmark → RMS pose shift in m, from
+    ``GlobalSolver.landmark_pull``), else those with the largest chi-square of their
+    observations (``Solution.landmark_cost``); the loops in the solve with the largest
     residuals, and the largest odometry residuals (whitened, with the keyframe stamps)."""
     t0 = int(graph.stamp_ns[0]) if graph.n_poses else 0
     out: dict = {"landmarks": [], "loops": [], "odometry": []}
     cost = np.asarray(solution.landmark_cost, dtype=float)
+    pull = pull or {}
     if cost.size == len(graph.landmark_xy) and cost.size:
         n_obs = np.bincount(np.asarray(graph.obs_landmark, dtype=np.int64), minlength=cost.size)
-        order = [int(i) for i in np.argsort(np.where(np.isfinite(cost), -cost, np.inf)) if np.isfinite(cost[i])]
+        order = pull_candidates(solution, limit=cost.size)
+        if pull:
+            order = sorted(pull, key=lambda i: -pull[i]) + [i for i in order if i not in pull]
         for i in order[:top]:
             out["landmarks"].append(
                 {
-                    "id": i,
+                    "id": int(i),
+                    "pull_m": float(pull[i]) if i in pull else None,
                     "chi2": float(cost[i]),
                     "chi2_per_obs": float(cost[i] / max(n_obs[i], 1)),
                     "observations": int(n_obs[i]),
@@ -160,9 +174,11 @@ def evidence(graph: PoseGraph, solution: Solution, *, top: int = 5) -> dict:
     return out
 
 
-def warning_record(verdict: TrustVerdict, graph: PoseGraph, solution: Solution, *, action: str) -> dict:
+def warning_record(
+    verdict: TrustVerdict, graph: PoseGraph, solution: Solution, *, action: str, pull: dict | None = None
+) -> dict:
     """The ``report.json`` ``warnings`` entry of a map worse than the front-end's."""
-    ev = evidence(graph, solution)
+    ev = evidence(graph, solution, pull=pull)
     lms = ", ".join(str(e["id"]) for e in ev["landmarks"][:3])
     message = f"the {verdict.trajectory} map is worse than the front-end's ({verdict.describe()})"
     if lms:
