@@ -20,7 +20,14 @@ from typing import Protocol
 import numpy as np
 
 from mapreview.errors import MapReviewError, ReviewError
-from mapreview.review.store import ReviewEvent, ReviewStore, StampKey, match_keys
+from mapreview.review.store import (
+    ReviewEvent,
+    ReviewStore,
+    StampKey,
+    is_landmark_key,
+    landmark_spans,
+    match_keys,
+)
 from mapreview.types import Decision, LoopCandidate, PoseGraph, Solution
 
 log = logging.getLogger(__name__)
@@ -33,6 +40,9 @@ class Solver(Protocol):
     keyed by loop-candidate id. :class:`mapreview.backend.solver.GlobalSolver` is one."""
 
     def solve(self, decisions: Mapping[int, Decision]) -> Solution: ...
+
+    # a solver with tree landmarks also takes ``landmark_decisions`` (landmark index ->
+    # decision) as a keyword; it is passed only when the reviewer made some
 
 
 @dataclass(frozen=True)
@@ -70,6 +80,22 @@ def suspicion(loops: tuple[LoopCandidate, ...], solution: Solution | None) -> li
     return out
 
 
+def _landmark_spans(graph: PoseGraph):
+    """Each landmark as a stamp span (first and last observation), keyed as the store keeps it."""
+    n = len(graph.landmark_xy)
+    if n == 0:
+        return []
+    stamps = np.asarray(graph.stamp_ns, dtype=np.int64)[np.asarray(graph.obs_pose, dtype=np.int64)]
+    lm = np.asarray(graph.obs_landmark, dtype=np.int64)
+    first = np.full(n, np.iinfo(np.int64).max)
+    last = np.full(n, -1, dtype=np.int64)
+    np.minimum.at(first, lm, stamps)
+    np.maximum.at(last, lm, stamps)
+    first = np.where(last >= 0, first, 0)
+    last = np.maximum(last, 0)
+    return landmark_spans(first.tolist(), last.tolist())
+
+
 class ReviewSession:
     """Review of one pose graph, persisted in ``store``.
 
@@ -105,6 +131,10 @@ class ReviewSession:
         self._cond = threading.Condition(self._lock)
         self._listeners: list[Listener] = []
         self._decisions: dict[int, Decision] = {}
+        self._landmark_decisions: dict[int, Decision] = {}
+        self._landmark_key_of: dict[int, StampKey] = {}
+        self._landmark_of: dict[StampKey, int] = {}
+        self._spans = _landmark_spans(graph)
         self._key_of: dict[int, StampKey] = {}
         self._loop_of: dict[StampKey, int] = {}
         self.unmatched: list[StampKey] = []
@@ -130,6 +160,46 @@ class ReviewSession:
         """``{loop id: decision}`` for the loops with an accepted/rejected decision."""
         with self._lock:
             return dict(self._decisions)
+
+    @property
+    def landmark_decisions(self) -> dict[int, Decision]:
+        """``{landmark index: decision}``: accepted restores a landmark the tests left out,
+        rejected leaves a landmark out (see ``GlobalSolver.solve``)."""
+        with self._lock:
+            return dict(self._landmark_decisions)
+
+    def landmark_decision(self, landmark: int) -> Decision:
+        with self._lock:
+            return self._landmark_decisions.get(int(landmark), Decision.UNDECIDED)
+
+    def landmark_of_event(self, event: ReviewEvent) -> int | None:
+        """The landmark an event is about (None for a loop closure's event)."""
+        with self._lock:
+            return self._landmark_of.get(event.key)
+
+    def decide_landmark(self, landmark: int, decision: Decision | str, *, comment: str = "", client: str = "") -> ReviewEvent:
+        """Record a decision on tree landmark ``landmark``: accepted (restore it), rejected
+        (leave it out) or undecided (back to the tests); committed when this returns."""
+        decision = Decision(decision)
+        landmark = int(landmark)
+        if not 0 <= landmark < len(self._spans):
+            raise ReviewError(f"no tree landmark {landmark}; the graph has {len(self._spans)}")
+        with self._lock:
+            span = self._spans[landmark]
+            key = self._landmark_key_of.get(landmark, (span.stamp_i_ns, span.stamp_j_ns))
+            event = self.store.decide(key, decision, comment=comment, client=client)
+            self._refresh()
+        self._announce()
+        return event
+
+    def restore_landmark(self, landmark: int, **kw: str) -> ReviewEvent:
+        return self.decide_landmark(landmark, Decision.ACCEPTED, **kw)
+
+    def reject_landmark(self, landmark: int, **kw: str) -> ReviewEvent:
+        return self.decide_landmark(landmark, Decision.REJECTED, **kw)
+
+    def reset_landmark(self, landmark: int, **kw: str) -> ReviewEvent:
+        return self.decide_landmark(landmark, Decision.UNDECIDED, **kw)
 
     def decision(self, loop_id: int) -> Decision:
         with self._lock:
@@ -242,19 +312,28 @@ class ReviewSession:
     def _refresh(self) -> None:
         """Re-read the decisions from the store (another process may share it) and match
         their stamp keys to this run's candidates."""
-        stored = self.store.decisions()
+        every = self.store.decisions()
+        stored = {k: v for k, v in every.items() if not is_landmark_key(k)}
+        lm_stored = {k: v for k, v in every.items() if is_landmark_key(k)}
         # Each loop is reviewed under the key it matched, so a review carried over from
         # another run keeps writing the same rows.
         matched = match_keys(stored, self.loops, tolerance_ns=self._tolerance_ns)
         decisions = {lid: stored[k].decision for k, lid in matched.items() if stored[k].decision is not Decision.UNDECIDED}
+        lm_matched = match_keys(lm_stored, self._spans, tolerance_ns=self._tolerance_ns)
+        lm_decisions = {i: lm_stored[k].decision for k, i in lm_matched.items() if lm_stored[k].decision is not Decision.UNDECIDED}
         with self._lock:
-            changed = decisions != self._decisions
+            changed = decisions != self._decisions or lm_decisions != self._landmark_decisions
             self._decisions = decisions
+            self._landmark_decisions = lm_decisions
+            self._landmark_key_of = {i: k for k, i in lm_matched.items()}
+            self._landmark_of = dict(lm_matched)
+            for sp in self._spans:
+                self._landmark_of.setdefault((sp.stamp_i_ns, sp.stamp_j_ns), sp.id)
             self._key_of = {lid: k for k, lid in matched.items()}
             self._loop_of = dict(matched)
             for loop in self.loops:
                 self._loop_of.setdefault((int(loop.stamp_i_ns), int(loop.stamp_j_ns)), loop.id)
-            self.unmatched = [k for k in stored if k not in matched]
+            self.unmatched = [k for k in stored if k not in matched] + [k for k in lm_stored if k not in lm_matched]
             if changed:
                 self._decision_version += 1
 
@@ -289,10 +368,14 @@ class ReviewSession:
                 if version == self._solved_version:
                     return False
                 decisions = dict(self._decisions)
+                lm_decisions = dict(self._landmark_decisions)
                 self._solving_version = version
             t0 = time.perf_counter()
             try:
-                solution = self._solver.solve(decisions)
+                if lm_decisions:
+                    solution = self._solver.solve(decisions, landmark_decisions=lm_decisions)
+                else:
+                    solution = self._solver.solve(decisions)
             except MapReviewError as exc:
                 log.warning("re-optimization failed: %s", exc)
                 with self._cond:

@@ -11,7 +11,10 @@ One file (``<out_dir>/review.sqlite`` by default) holds the history of a review:
 
 Loop closures are keyed by their keyframes' stamps ``(stamp_i_ns, stamp_j_ns)``, not by the
 candidate's index, so a review can be re-applied to a re-run of the pipeline with other
-settings (see :func:`match_decisions`).
+settings (see :func:`match_decisions`). Tree landmarks (restored or rejected by the reviewer)
+share the tables and the history: a landmark is keyed by the stamps of its first and last
+observation, stored negated (:func:`landmark_key`; log stamps are never negative), so that
+undo/redo cover both kinds of decision in one order.
 
 Durability: WAL journal with ``synchronous=FULL`` and one ``BEGIN IMMEDIATE`` transaction per
 event, so SQLite has fsync'd an event before :meth:`ReviewStore.decide` returns — a decision
@@ -307,6 +310,36 @@ class ReviewStore:
             diff = sorted(set(table.items()) ^ set(state.items()))
             problems.append(f"decisions table differs from the event log at {diff[:5]}")
         return problems
+
+
+def landmark_key(first_ns: int, last_ns: int) -> StampKey:
+    """The store key of a landmark observed from ``first_ns`` to ``last_ns``."""
+    return (-1 - int(first_ns), -1 - int(last_ns))
+
+
+def is_landmark_key(key: StampKey) -> bool:
+    return int(key[0]) < 0
+
+
+def landmark_stamps(key: StampKey) -> StampKey:
+    """The ``(first_ns, last_ns)`` of a landmark key (the inverse of :func:`landmark_key`)."""
+    return (-1 - int(key[0]), -1 - int(key[1]))
+
+
+@dataclass(frozen=True)
+class _Span:
+    """A landmark as something :func:`match_keys` matches: its observation stamps, its index."""
+
+    id: int
+    stamp_i_ns: int
+    stamp_j_ns: int
+
+
+def landmark_spans(first_ns: Sequence[int], last_ns: Sequence[int]) -> list[_Span]:
+    """Landmark ``k`` observed from ``first_ns[k]`` to ``last_ns[k]``, keyed as stored."""
+    return [
+        _Span(k, *landmark_key(a, b)) for k, (a, b) in enumerate(zip(first_ns, last_ns, strict=True))
+    ]
 
 
 def match_keys(keys: Iterable[StampKey], loops: Sequence[LoopCandidate], *, tolerance_ns: int) -> dict[StampKey, int]:
