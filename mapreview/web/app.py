@@ -28,7 +28,7 @@ from mapreview.errors import MapReviewError
 from mapreview.geometry import compose, inverse, relative, transform_points
 from mapreview.review.session import ReviewSession
 from mapreview.review.store import ReviewStore
-from mapreview.types import Decision
+from mapreview.types import Decision, Solution
 from mapreview.web import plots
 from mapreview.web.scene import TRAJECTORY_LABELS, MapScene, fly_to
 
@@ -210,6 +210,8 @@ class ReviewApp:
         g["progress"] = gui.add_progress_bar(0.0, animated=True)
         tabs = gui.add_tab_group()
         with tabs.add_tab("Review"):
+            g["trust"] = gui.add_markdown("")
+            g["trust_check"] = gui.add_button("Check the reviewed map against the front-end", color="gray", hint="the never-worse rule on the truth-free map figures")
             g["summary"] = gui.add_markdown("")
             g["loop"] = gui.add_dropdown("Loop closure", ["(none)"], hint="sorted most suspicious first")
             g["nav"] = gui.add_button_group("Go to", ["◀ Previous", "Next ▶"])
@@ -236,7 +238,11 @@ class ReviewApp:
         with tabs.add_tab("Trees"):
             g["tree"] = gui.add_dropdown("Tree", ["(none)"], hint="or click a tree in the 3D view")
             g["tree_info"] = gui.add_markdown("Click a tree to compare its contour on the initial and the reviewed trajectory.")
+            g["tree_restore"] = gui.add_button("Restore landmark", color="teal", hint="put this landmark in the solve whatever its tests say", disabled=True)
+            g["tree_reject"] = gui.add_button("Reject landmark", color="grape", hint="leave this landmark out of the solve", disabled=True)
+            g["tree_reset"] = gui.add_button("Reset landmark", color="gray", hint="leave it to the landmark tests", disabled=True)
             g["tree_plot"] = gui.add_plotly(plots.go.Figure(), aspect=1.0, visible=False)
+            g["landmarks"] = gui.add_markdown("")
         with tabs.add_tab("Timeline"):
             g["time"] = gui.add_slider("Keyframe", min=0, max=1, step=1, initial_value=0)
             g["time_info"] = gui.add_markdown("")
@@ -249,6 +255,7 @@ class ReviewApp:
             gui.add_markdown("The map of the **current reviewed state**: PLY point cloud, PGM+YAML occupancy grid, trees CSV, TUM trajectories, loop_closures.csv, g2o graph, report.json, plus:")
             for fmt in EXTRA_FORMATS:
                 g[f"fmt/{fmt}"] = gui.add_checkbox(fmt.upper() if fmt != "geojson" else "trees GeoJSON", fmt in ("pcd", "geojson"))
+            g["export_traj"] = gui.add_dropdown("Trajectory of the map", ["reviewed", "front-end"], initial_value="reviewed", hint="front-end: fall back to the front-end trajectory (e.g. when the reviewed map is worse)")
             g["export"] = gui.add_button("Download reviewed map (.zip)", icon=None)
             g["export_info"] = gui.add_markdown("")
         with tabs.add_tab("Log"):
@@ -272,6 +279,10 @@ class ReviewApp:
         g["point_size"].on_update(lambda ev: self.scene and self.scene.restyle(point_size=ev.target.value))
         g["top_view"].on_click(lambda ev: self._top_view(ev.client))
         g["tree"].on_update(lambda ev: self._on_tree_dropdown(ev))
+        g["tree_restore"].on_click(lambda ev: self._landmark_clicked(Decision.ACCEPTED, ev))
+        g["tree_reject"].on_click(lambda ev: self._landmark_clicked(Decision.REJECTED, ev))
+        g["tree_reset"].on_click(lambda ev: self._landmark_clicked(Decision.UNDECIDED, ev))
+        g["trust_check"].on_click(lambda ev: threading.Thread(target=self.check_trust, daemon=True).start())
         g["time"].on_update(lambda ev: self.show_time(int(ev.target.value)))
         g["export"].on_click(lambda ev: threading.Thread(target=self._export_clicked, args=(ev.client,), daemon=True).start())
         g["open"].on_click(lambda ev: self.open([Path(s.strip()) for s in str(g["log_path"].value).split(",") if s.strip()]))
@@ -325,6 +336,7 @@ class ReviewApp:
             self._syncing = False
         g["validation"].content = plots.validation_table(r.flight.report) + "\n\n" + self._report_md()
         self._suspicion_order = [s.loop_id for s in self.session.suspicion()]
+        self._trust_md = trust_markdown(r.trust.get("warnings", []), r.trust.get("fallback"), "pipeline")
         self._draw_solution()
         self._update_review_panel()
         for client in self.server.get_clients().values():
@@ -355,9 +367,15 @@ class ReviewApp:
             sc.points("global", cloud.xyz_m, cloud.keyframe)
             # a row is one stem; a click shows the contour of its first landmark
             ids = inv.landmark_ids or tuple(np.arange(len(inv))[:, None])
-            sc.trees(inv.xy_m, inv.radius_m, on_click=lambda row: self.select_tree(int(ids[row][0])))
+            lm_status = np.asarray(sol.landmark_status, dtype=object)
+            rejected = (
+                np.array([bool(len(m)) and all(lm_status[int(i)] == "rejected" for i in m) for m in ids], bool)
+                if lm_status.size == r.graph.landmark_xy.shape[0] else None
+            )
+            sc.trees(inv.xy_m, inv.radius_m, on_click=lambda row: self.select_tree(int(ids[row][0])), rejected=rejected)
             sc.loops(sol.poses, pairs, status, sel)
         self._draw_plots()
+        self._gui["landmarks"].content = landmarks_markdown(sol, session.landmark_decisions)
         self.show_time(int(self._gui["time"].value))
         if self.selected_tree is not None:
             self.select_tree(self.selected_tree)
@@ -408,6 +426,7 @@ class ReviewApp:
         counts = {st: sum(v == st for v in status.values()) for st in plots.STATUS_COLOURS}
         state = "up to date" if s.up_to_date else "re-optimizing…"
         err = f"\n\n**Re-optimization failed:** {s.last_error}" if s.last_error else ""
+        g["trust"].content = getattr(self, "_trust_md", "")
         g["summary"].content = (
             f"**{len(ids)} loop closures** — accepted {counts['accepted']}, rejected {counts['rejected']}, "
             f"kept {counts['undecided-kept']}, dropped {counts['undecided-dropped']}. Graph: {state}"
@@ -426,8 +445,10 @@ class ReviewApp:
         lines = []
         for ev in reversed(hist):
             lid = s.loop_of_event(ev)
+            lm = s.landmark_of_event(ev)
             what = {"decide": "", "undo": "undo → ", "redo": "redo → "}[ev.kind]
-            lines.append(f"- {time.strftime('%H:%M:%S', time.localtime(ev.time_s))} loop #{lid if lid is not None else '?'}: {what}{ev.decision.value}" + (f" — {ev.comment}" if ev.comment else ""))
+            item = f"tree {lm}" if lm is not None else f"loop #{lid if lid is not None else '?'}"
+            lines.append(f"- {time.strftime('%H:%M:%S', time.localtime(ev.time_s))} {item}: {what}{ev.decision.value}" + (f" — {ev.comment}" if ev.comment else ""))
         g["history"].content = "**History** (newest first)\n\n" + ("\n".join(lines) if lines else "no decisions yet")
 
     def _update_evidence(self) -> None:
@@ -511,15 +532,52 @@ class ReviewApp:
 
     def undo(self, *, client: str = "") -> None:
         ev = self.session.undo(client=client) if self.session else None
-        self._last_saved = f"Undone: loop #{self.session.loop_of_event(ev)} back to **{ev.decision.value}** (event {ev.seq})" if ev else "Nothing to undo."
+        self._last_saved = f"Undone: {self._event_item(ev)} back to **{ev.decision.value}** (event {ev.seq})" if ev else "Nothing to undo."
         if ev is None:
             self._gui["saved"].content = self._last_saved
 
     def redo(self, *, client: str = "") -> None:
         ev = self.session.redo(client=client) if self.session else None
-        self._last_saved = f"Redone: loop #{self.session.loop_of_event(ev)} → **{ev.decision.value}** (event {ev.seq})" if ev else "Nothing to redo."
+        self._last_saved = f"Redone: {self._event_item(ev)} → **{ev.decision.value}** (event {ev.seq})" if ev else "Nothing to redo."
         if ev is None:
             self._gui["saved"].content = self._last_saved
+
+    def _event_item(self, ev) -> str:
+        lm = self.session.landmark_of_event(ev)
+        return f"tree {lm}" if lm is not None else f"loop #{self.session.loop_of_event(ev)}"
+
+    def _landmark_clicked(self, decision: Decision, ev) -> None:
+        if self.selected_tree is None:
+            return
+        comment = str(self._gui["comment"].value)
+        self.decide_landmark(self.selected_tree, decision, comment=comment, client=str(ev.client.client_id))
+        self._gui["comment"].value = ""
+
+    def decide_landmark(self, landmark: int, decision: Decision | str, *, comment: str = "", client: str = "") -> None:
+        """Restore (accepted), reject or reset a tree landmark (committed when this returns);
+        re-optimization follows in the background."""
+        if self.session is None:
+            raise MapReviewError("no review is loaded yet")
+        ev = self.session.decide_landmark(landmark, decision, comment=comment, client=client)
+        self._last_saved = f"Saved: tree {landmark} → **{ev.decision.value}** at {time.strftime('%H:%M:%S', time.localtime(ev.time_s))} (event {ev.seq})"
+
+    def check_trust(self) -> dict:
+        """The never-worse rule on the reviewed map against the front-end map; the verdict
+        and its evidence go to the Review tab. Returns the report's ``trust`` part."""
+        from mapreview.pipeline import trust_report
+
+        s, r = self.session, self.result
+        if s is None or r is None:
+            raise MapReviewError("no review is loaded yet")
+        self._gui["trust"].content = "Checking the reviewed map…"
+        s.wait_idle(60.0)
+        sols = dict(r.solutions)
+        sols["global"] = s.solution
+        layers = r.layers(sols)
+        out = trust_report(r, s.solution, layers)
+        self._trust_md = trust_markdown(out["warnings"], None, "reviewed", verdict=out["trust"]["verdicts"][0])
+        self._gui["trust"].content = self._trust_md
+        return out
 
     def _on_session_change(self, kind: str) -> None:
         """Session listener (any thread): redraw for every browser."""
@@ -576,7 +634,18 @@ class ReviewApp:
             xy_true = transform_points(self._T_map_truth, tt.xy_m)
             near = np.hypot(*(xy_true - centre).T) < window + 1.0
             truth = (xy_true[near], tt.radius_m[near])
+        status = np.asarray(sol.landmark_status, dtype=object)
+        if status.size > lm:
+            reason = str(sol.landmark_reason[lm]) or "passes its tests"
+            cost = float(sol.landmark_cost[lm]) if len(sol.landmark_cost) > lm else float("nan")
+            info += f"\n\nLandmark status: **{status[lm]}** ({reason})"
+            if np.isfinite(cost):
+                n_obs = int(np.count_nonzero(np.asarray(r.graph.obs_landmark) == lm))
+                info += f"; chi-square {cost:.1f} over {n_obs} observations"
+            info += f"; reviewer: {s.landmark_decision(lm).value}"
         g = self._gui
+        for key in ("tree_restore", "tree_reject", "tree_reset"):
+            g[key].disabled = False
         g["tree_info"].content = info
         g["tree_plot"].figure, g["tree_plot"].visible = plots.tree_contour(lm, centre, radius, clouds, truth), True
         self._syncing = True
@@ -606,9 +675,10 @@ class ReviewApp:
         )
 
     # ---------------------------------------------------------------------------- export
-    def export(self, formats: Sequence[str] = ("pcd", "geojson")) -> Path:
+    def export(self, formats: Sequence[str] = ("pcd", "geojson"), *, trajectory: str = "reviewed") -> Path:
         """Write the maps of the current reviewed state to ``out_dir/reviewed`` and return a
-        zip of them (``out_dir/reviewed.zip``)."""
+        zip of them (``out_dir/reviewed.zip``); ``trajectory`` "front-end" exports the maps on
+        the front-end trajectory instead (the fall-back when the reviewed map is worse)."""
         from mapreview.pipeline import write_outputs
 
         s, r = self.session, self.result
@@ -616,12 +686,17 @@ class ReviewApp:
             raise MapReviewError("nothing to export: no review is loaded")
         s.wait_idle(60.0)
         out = self.out_dir / "reviewed"
-        files = write_outputs(r, out, solution=s.solution, decisions=s.decisions)
+        solution = s.solution
+        if trajectory == "front-end":  # the reviewer falls back to the front-end trajectory
+            from dataclasses import replace
+
+            solution = replace(r.solutions["frontend"], kind="global")
+        files = write_outputs(r, out, solution=solution, decisions=s.decisions)
         if formats:
             from mapreview.maps import export_maps
 
             sols = dict(r.solutions)
-            sols["global"] = s.solution
+            sols["global"] = solution
             files += export_maps(out, flight=r.flight, frontend=r.frontend, graph=r.graph, solutions=sols, formats=list(formats), config=self.config.maps, trajectory="global")
         buf = io.BytesIO()
         with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as zf:
@@ -639,7 +714,7 @@ class ReviewApp:
         g["export_info"].content = "Writing the reviewed map…"
         try:
             fmts = [f for f in EXTRA_FORMATS if g[f"fmt/{f}"].value]
-            zpath = self.export(fmts)
+            zpath = self.export(fmts, trajectory=str(g["export_traj"].value))
             client.send_file_download(f"{self.out_dir.name}_reviewed.zip", zpath.read_bytes(), save_immediately=True)
             g["export_info"].content = f"Written to `{zpath.parent / 'reviewed'}` and sent as {zpath.name} ({zpath.stat().st_size / 1e6:.1f} MB)."
         except MapReviewError as exc:
@@ -649,6 +724,58 @@ class ReviewApp:
             g["export_info"].content = f"**Export failed:** {type(exc).__name__}: {exc}"
         finally:
             g["export"].disabled = False
+
+
+def trust_markdown(warnings: Sequence[dict], fallback: str | None, what: str, *, verdict: dict | None = None) -> str:
+    """The Review tab's never-worse panel: each warning with its figures and evidence."""
+    if not warnings:
+        if verdict is None:
+            return f"Map check ({what}): not worse than the front-end map by the truth-free figures."
+        figs = ", ".join(f"{k} {v['verdict']}" for k, v in verdict["figures"].items())
+        return f"Map check ({what}): **not worse** than the front-end map ({figs})."
+    lines = []
+    for w in warnings:
+        lines.append(f"**⚠ Warning ({what}):** {w['message']}.\n\n*Action:* {w['action']}.")
+        rows = [f"| {k} | {_fig(f['frontend'])} | {_fig(f['candidate'])} | {f['verdict']} |" for k, f in w["figures"].items()]
+        lines.append("| figure | front-end | this map | |\n| --- | ---: | ---: | --- |\n" + "\n".join(rows))
+        ev = w.get("evidence", {})
+        if ev.get("landmarks"):
+            lm_rows = [f"| tree {e['id']} | {_fig(e.get('pull_m'))} m | {e['chi2']:.1f} | {e['observations']} |" for e in ev["landmarks"]]
+            lines.append("Landmarks pulling most (select one in the Trees tab to reject or restore it):\n\n| landmark | pull | chi-square | observations |\n| --- | ---: | ---: | ---: |\n" + "\n".join(lm_rows))
+        if ev.get("loops"):
+            lines.append("Loops with the largest residuals: " + ", ".join(f"#{e['id']} ({e['residual']:.1f})" for e in ev["loops"]))
+    if fallback:
+        lines.append(f"The pipeline fell back ({fallback}); the Export tab can also write the map on the front-end trajectory.")
+    else:
+        lines.append("The Export tab can write the map on the front-end trajectory instead.")
+    return "\n\n".join(lines)
+
+
+def _fig(v) -> str:
+    return "–" if v is None else f"{float(v):.4g}"
+
+
+def landmarks_markdown(solution: Solution, decisions: dict) -> str:
+    """The Trees tab's list: how many landmarks are in the solve, and each one left out with
+    its reason (violet discs in the 3D view)."""
+    status = np.asarray(solution.landmark_status, dtype=object)
+    if status.size == 0:
+        return ""
+    reason = np.asarray(solution.landmark_reason, dtype=object)
+    out = np.flatnonzero(status != "kept")
+    counts = {}
+    for i in out:
+        counts[str(reason[i])] = counts.get(str(reason[i]), 0) + 1
+    head = f"**Landmarks**: {int((status == 'kept').sum())} in the solve, {len(out)} left out" + (
+        " (" + ", ".join(f"{n} {k}" for k, n in sorted(counts.items())) + ")" if counts else ""
+    ) + f"; observation noise × {solution.landmark_noise_scale:.2f}. Left-out trees are violet."
+    rows = [f"- tree {int(i)}: {reason[i]}" for i in out[:40]]
+    if len(out) > 40:
+        rows.append(f"- … and {len(out) - 40} more")
+    restored = [int(k) for k, d in decisions.items() if getattr(d, "value", d) == "accepted"]
+    if restored:
+        rows.append("Restored by the reviewer: " + ", ".join(f"tree {k}" for k in sorted(restored)))
+    return head + ("\n\n" + "\n".join(rows) if rows else "")
 
 
 def serve(paths: Sequence[str | Path], config: Config | None = None, out_dir: str | Path | None = None) -> None:

@@ -20,6 +20,8 @@ log = logging.getLogger(__name__)
 
 #: at most this many points per projected-scan layer go to the browser
 MAX_LAYER_POINTS = 50_000
+TREE_COLOUR = (150, 100, 50)  # a tree landmark in the solve: brown
+REJECTED_TREE_COLOUR = (140, 60, 220)  # left out (moving, inconsistent, by the reviewer...): violet
 TRAJECTORY_LABELS = {"frontend": "front-end (green)", "window": "windowed (blue)", "global": "global / reviewed (red)", "truth": "ground truth (black)"}
 
 
@@ -143,10 +145,17 @@ class MapScene:
                 self._draw_points(name)
 
     # ---------------------------------------------------------------------------- trees
-    def trees(self, xy_m: np.ndarray, radius_m: np.ndarray, on_click: Callable[[int], None] | None = None) -> None:
+    def trees(
+        self,
+        xy_m: np.ndarray,
+        radius_m: np.ndarray,
+        on_click: Callable[[int], None] | None = None,
+        rejected: np.ndarray | None = None,
+    ) -> None:
         """Tree landmarks as discs at their fitted radius, one batched mesh (one draw call for
-        hundreds of trees). A click picks the tree: viser's instance index, or else the tree
-        nearest to where the click ray meets the scan plane."""
+        hundreds of trees); ``rejected`` ``(N,)`` bool marks trees left out of the solve, drawn
+        violet (:data:`REJECTED_TREE_COLOUR`). A click picks the tree: viser's instance index, or
+        else the tree nearest to where the click ray meets the scan plane."""
         z0 = float(np.nanmedian(self.z_m)) if self.z_m.size else 0.0
         ok = np.isfinite(xy_m).all(1) & np.isfinite(radius_m)
         idx = np.flatnonzero(ok)
@@ -161,9 +170,12 @@ class MapScene:
         pos = np.column_stack([self._tree_xy, np.full(len(idx), z0)]).astype(np.float32)
         r = np.maximum(np.asarray(radius_m, float)[idx], 0.03)
         scales = np.column_stack([r, r, np.ones_like(r)]).astype(np.float32)
+        colours = np.tile(np.array(TREE_COLOUR, np.uint8), (len(idx), 1))
+        if rejected is not None:
+            colours[np.asarray(rejected, bool)[idx]] = REJECTED_TREE_COLOUR
         h = self.server.scene.add_batched_meshes_simple(
             "/map/trees", vertices, faces, np.tile([1.0, 0.0, 0.0, 0.0], (len(idx), 1)), pos,
-            batched_scales=scales, batched_colors=(150, 100, 50), flat_shading=True, cast_shadow=False, receive_shadow=False)
+            batched_scales=scales, batched_colors=colours, flat_shading=True, cast_shadow=False, receive_shadow=False)
         h.visible = self.visible.get("trees", True)
         if on_click is not None:
             h.on_click(lambda event: self._tree_clicked(event, z0, on_click))
