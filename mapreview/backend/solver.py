@@ -210,14 +210,38 @@ class _Factors:
 
     def landmark_chi2(self, values: gtsam.Values) -> np.ndarray:
         """``(O,)`` squared whitened residual of every observation in the solve (with the
-        Gaussian part of its noise, also where a Huber loss is applied); NaN for the others."""
-        out = np.full(len(self.graph.obs_pose), np.nan)
-        for n, f in zip(self.landmark_obs, self.landmarks, strict=True):
-            model = f.noiseModel()
-            if isinstance(model, gtsam.noiseModel.Robust):
-                model = model.noise()
-            e = np.asarray(model.whiten(f.unwhitenedError(values)), dtype=float)
-            out[n] = float(e @ e)
+        Gaussian part of its noise, also where a Huber loss is applied); NaN for the others.
+        Evaluated in NumPy with the factors' own measurement and noise (bearing–range)."""
+        poses, lm = self.arrays(values, self.graph.landmark_xy)
+        return self.landmark_chi2_at(poses, lm, np.asarray(self.landmark_obs, dtype=np.int64))
+
+    def landmark_chi2_at(self, poses: np.ndarray, landmark_xy: np.ndarray, obs: np.ndarray) -> np.ndarray:
+        """``(O,)`` the chi-square of observations ``obs`` (indices) with ``poses`` and
+        ``landmark_xy`` (NaN elsewhere), at the current noise scale."""
+        g = self.graph
+        out = np.full(len(g.obs_pose), np.nan)
+        obs = np.asarray(obs, dtype=np.int64)
+        if obs.size == 0:
+            return out
+        if not hasattr(self, "_br"):
+            xy = np.asarray(g.obs_xy, dtype=float)
+            r = np.hypot(xy[:, 0], xy[:, 1])
+            rs = np.maximum(r, MIN_RANGE_M)
+            jac = np.zeros((len(xy), 2, 2))
+            jac[:, 0, 0], jac[:, 0, 1] = -xy[:, 1] / rs**2, xy[:, 0] / rs**2
+            jac[:, 1, 0], jac[:, 1, 1] = xy[:, 0] / rs, xy[:, 1] / rs
+            cov = np.einsum("nij,njk,nlk->nil", jac, np.asarray(g.obs_cov, dtype=float), jac)
+            self._br = (np.arctan2(xy[:, 1], xy[:, 0]), r, np.linalg.inv(cov))
+        bearing, rng, info = self._br
+        p = np.asarray(poses, dtype=float)[np.asarray(g.obs_pose, dtype=np.int64)[obs]]
+        d = np.asarray(landmark_xy, dtype=float)[np.asarray(g.obs_landmark, dtype=np.int64)[obs]] - p[:, :2]
+        c, s = np.cos(p[:, 2]), np.sin(p[:, 2])
+        bx, by = c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]
+        e = np.column_stack([
+            np.arctan2(np.sin(np.arctan2(by, bx) - bearing[obs]), np.cos(np.arctan2(by, bx) - bearing[obs])),
+            np.hypot(bx, by) - rng[obs],
+        ])
+        out[obs] = np.einsum("ni,nij,nj->n", e, info[obs], e) / self.noise_scale**2
         return out
 
     def ties_of(self, loops) -> list[tuple[int, int]]:
@@ -641,10 +665,9 @@ class GlobalSolver:
         tests say, rejected leaves it out), then gate the landmarks (:meth:`_gate_landmarks`)."""
         t0 = time.perf_counter()
         lm_decided = self._landmark_decided(landmark_decisions or {})
-        # the post-solve tests start afresh under every set of decisions: what a wrong accepted
-        # loop made fail comes back when that loop goes
-        self._residual_rejected = set()
-        self._noise_scale = 1.0
+        # the post-solve tests start from the previous verdict (a warm start) and re-admit what
+        # passes at the new optimum: what a wrong accepted loop made fail comes back when that
+        # loop goes (see _gate_landmarks)
         self._apply_landmarks(lm_decided)
         sol = self._solve_loops(decisions)
         if self.config.use_landmarks and self.screen is not None:
@@ -715,10 +738,16 @@ class GlobalSolver:
         ``landmark_gate_rounds`` rounds, solving again after each; landmarks the reviewer
         restored are never left out."""
         threshold_p = float(self.config.landmark_chi2_probability)
+        back = self._readmit(sol.poses, threshold_p, lm_decided)
+        if back:
+            log.info("landmarks fitting again at the new optimum put back: %s", sorted(back))
+            self._residual_rejected -= back
+            self._apply_landmarks(lm_decided)
+            sol = self._solve_loops(decisions)
         if self.config.landmark_calibrate_noise and self.factors.landmarks:
             per_obs, _, _ = self._landmark_cost(self._values)
-            scale = self._noise_scale * max(residual_scale(per_obs), 1.0)
-            if scale > 1.1 * self._noise_scale:
+            scale = max(self._noise_scale * residual_scale(per_obs), 1.0)
+            if abs(scale - self._noise_scale) > 0.1 * self._noise_scale:
                 log.info("landmark observation noise calibrated: std x %.2f", scale)
                 self._noise_scale = scale
                 self._apply_landmarks(lm_decided)
@@ -778,6 +807,31 @@ class GlobalSolver:
         if chr(sym.chr()) == "l":
             return bool(self.factors.observed[int(sym.index())])
         return True
+
+    def _readmit(self, poses: np.ndarray, threshold_p: float, lm_decided) -> set[int]:
+        """The landmarks left out by an earlier post-solve test that pass it at ``poses``: the
+        chi-square of their observations (bearing–range, as in the solve) at the weighted mean
+        of their world positions, at the current noise scale — never below the optimum's, so
+        what comes back passes in the solve too."""
+        out: set[int] = set()
+        cand = [lm for lm in self._residual_rejected if lm not in lm_decided]
+        if not cand:
+            return out
+        g = self.graph
+        lm_of = np.asarray(g.obs_landmark, dtype=np.int64)
+        world = _observed_world(g, poses)
+        var = 0.5 * np.trace(np.asarray(g.obs_cov, dtype=float), axis1=1, axis2=2) * self._noise_scale**2
+        for lm in cand:
+            idx = np.flatnonzero(lm_of == lm)
+            if idx.size < 2:
+                continue
+            w = 1.0 / var[idx]
+            xy = np.array(g.landmark_xy, dtype=float, copy=True)
+            xy[lm] = (w[:, None] * world[idx]).sum(0) / w.sum()
+            chi = float(np.nansum(self.factors.landmark_chi2_at(poses, xy, idx)))
+            if chi <= chi2.ppf(threshold_p, 2 * idx.size - 2):
+                out.add(int(lm))
+        return out
 
     def _with_landmarks(self, sol: Solution, lm_decided, time_s: float) -> Solution:
         from dataclasses import replace
