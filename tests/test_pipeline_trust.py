@@ -160,7 +160,7 @@ def test_people_walking_in_the_forest_are_rejected_and_do_not_hurt(tmp_path):
             print(
                 f"forest with {n} people: {people.sum()} landmarks on people, {rejected} rejected; "
                 f"report counts {r['counts']['landmarks_rejected']}; global ATE {ate[n]:.4f} m "
-                f"(without people {ate[0]:.4f} m)"
+                f"(without people {ate[0]:.4f} m), front-end ATE {_ate(r, 'frontend'):.4f} m"
             )
             assert people.sum() >= 5
             assert rejected >= 0.9 * people.sum()
