@@ -218,6 +218,21 @@ class BackendConfig:
     landmark_track_s: Seconds = 3.0  # a track not seen for longer cannot be continued
     landmark_min_obs: Count = 3  # shorter tracks are dropped (they constrain nothing)
     landmark_sigma_floor_m: Pos = 0.01  # lower bound of an observation's std
+    # landmarks earn their place (mapreview.backend.landmarks): tested on the front-end poses
+    # against one static point within the odometry's drift and against a moving object, then
+    # after the solve by the chi-square of their residuals, with the observation noise
+    # calibrated from the data; failures are left out and the graph solved again
+    landmark_gating: Flag = True
+    landmark_screen_probability: OpenProb = 0.999  # chi-square quantile of the front-end tests
+    landmark_screen_margin: Annotated[StrictFloat, Field(ge=1, le=_BIG)] = 5.0  # inconsistent on the front-end: chi2 > margin x quantile
+    landmark_moving_speed_mps: Pos = 0.1  # a moving landmark goes at least this fast...
+    landmark_moving_min_m: Pos = 0.3  # ...and travels at least this far while tracked
+    landmark_calibrate_noise: Flag = True  # scale the observation covariances by the residuals
+    landmark_chi2_probability: OpenProb = 0.999  # chi-square quantile of the post-solve test
+    landmark_gate_rounds: Annotated[StrictInt, Field(ge=0, le=100)] = 3  # reject-and-re-solve rounds after the first solve
+    # never silently worse than the front-end (mapreview.maps.trust): when the global map is
+    # worse by the rule, solve without landmarks, then take the front-end poses
+    trust_fallback: Flag = True
     # loop closure verification (RANSAC over pairs of trees, then closed-form refit)
     loop_every_s: NonNegSeconds = 1.0  # at most one query keyframe per this interval of a revisit
     loop_max_tries: Annotated[StrictInt, Field(ge=1, le=1000)] = 3  # nearest earlier keyframes verified per query keyframe
