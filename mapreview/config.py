@@ -42,6 +42,9 @@ class LogsConfig:
     gyro_saturation_radps: float = 34.9  # 2000 deg/s
     # use header stamps (True) or the log's receive time (False) as the timeline
     use_header_stamps: bool = True
+    # CARMEN logs: the robot pose of the laser lines is the reference ("reference"), wheel
+    # odometry ("odometry"), or decided from the log ("auto", see mapreview/logs/carmen.py)
+    carmen_poses: str = "auto"
 
 
 @dataclass

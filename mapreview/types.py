@@ -171,7 +171,7 @@ class StreamInfo:
     rate_hz: float
     first_ns: int
     last_ns: int
-    role: str = ""  # "scan", "imu", "height", "truth", "truth_trees", "reference", "tf" or ""
+    role: str = ""  # "scan", "imu", "height", "truth", "odometry", "truth_trees", "reference", "tf" or ""
 
 
 class Severity(str, enum.Enum):
@@ -210,7 +210,9 @@ class Flight:
 
     ``T_body_laser`` / ``T_body_imu`` come from ``/tf_static`` or configuration (identity by
     default). ``truth`` is the ground-truth body pose when the log carries it; ``truth_trees``
-    and ``reference`` are written by the simulator.
+    and ``reference`` are written by the simulator. ``odometry`` is the wheel odometry of a
+    ground robot (``T_odom_body``, e.g. CARMEN ``ODOM`` lines); ``odometry_is_reference`` marks
+    odometry that is the reference itself (a corrected log), which the front-end must not use.
     """
 
     paths: tuple[Path, ...]
@@ -222,6 +224,8 @@ class Flight:
     reference: PoseStream | None = None
     T_body_laser: StaticTransform | None = None
     T_body_imu: StaticTransform | None = None
+    odometry: PoseStream | None = None
+    odometry_is_reference: bool = False
     streams: tuple[StreamInfo, ...] = ()
     report: ValidationReport = field(default_factory=ValidationReport)
     size_bytes: int = 0

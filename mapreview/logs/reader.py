@@ -21,7 +21,8 @@ import numpy as np
 from mapreview.config import LogsConfig
 from mapreview.errors import LogError
 from mapreview.logs import decode, frames
-from mapreview.logs.sources import Channel, Source, open_source
+from mapreview.logs.carmen import read_carmen
+from mapreview.logs.sources import Channel, Source, detect_kind, open_source
 from mapreview.logs.validate import StreamRecord, validate
 from mapreview.types import (
     Flight,
@@ -138,6 +139,12 @@ def open_flight(
     if cfg.echo not in ("first", "strongest", "last"):
         raise LogError(None, f"unknown echo choice {cfg.echo!r}", "use first, strongest or last (--echo)")
     plist = _as_paths(paths)
+    kinds = [detect_kind(p) for p in plist]
+    if "carmen" in kinds:
+        if any(k != "carmen" for k in kinds):
+            raise _flight_error(plist, "CARMEN logs cannot be merged with bag or MCAP files",
+                                "open the CARMEN log on its own")
+        return read_carmen(plist, cfg)
     sources: list[Source] = []
     try:
         for p in plist:

@@ -9,7 +9,8 @@ import numpy as np
 from mapreview.jsonable import jsonable
 from mapreview.types import Flight, PoseStream
 
-ROLE_ORDER = {"scan": 0, "imu": 1, "height": 2, "truth": 3, "truth_trees": 4, "reference": 5, "tf": 6, "": 7}
+ROLE_ORDER = {"scan": 0, "imu": 1, "height": 2, "odometry": 3, "truth": 4, "truth_trees": 5, "reference": 6, "tf": 7,
+              "": 8}
 
 
 def _mb(n: int) -> str:
@@ -74,6 +75,8 @@ def info_dict(flight: Flight) -> dict:
             "topic": flight.height.topic, "type": flight.height.msg_type, "source": flight.height.source.value,
             "count": len(flight.height),
         },
+        "odometry": None if flight.odometry is None else {
+            **_pose_summary(flight.odometry), "is_reference": flight.odometry_is_reference},
         "truth": _pose_summary(flight.truth),
         "reference": _pose_summary(flight.reference),
         "truth_trees": None if flight.truth_trees is None else {"count": len(flight.truth_trees)},
@@ -129,11 +132,12 @@ def format_info(flight: Flight) -> str:
                      f"{'yes' if d['imu']['has_orientation'] else 'no'})")
     if d["height"]:
         lines.append(f"Height:     {d['height']['topic']} ({d['height']['source']}, {d['height']['count']} samples)")
-    for key, label in (("truth", "Truth:"), ("reference", "Reference:")):
+    for key, label in (("odometry", "Odometry:"), ("truth", "Truth:"), ("reference", "Reference:")):
         p = d[key]
         if p:
+            note = " — the reference itself (corrected log), not used" if p.get("is_reference") else ""
             lines.append(f"{label:<11} {p['topic']} ({p['type'].split('/')[-1]}, {p['count']} poses, "
-                         f"frame {p['frame_id'] or '?'}, path {p['path_length_m']:.1f} m)")
+                         f"frame {p['frame_id'] or '?'}, path {p['path_length_m']:.1f} m){note}")
     if d["truth_trees"]:
         lines.append(f"Trees:      {d['truth_trees']['count']} ground-truth trees")
     v = d["validation"]

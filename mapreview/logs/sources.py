@@ -28,7 +28,8 @@ ROSBAG_MAGIC = b"#ROSBAG V"
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 SQLITE_MAGIC = b"SQLite format 3\x00"
 
-SUPPORTED = "ROS1 .bag (V2.0), ROS2 bag folders (sqlite3 or mcap storage), .db3 or .mcap files"
+SUPPORTED = ("ROS1 .bag (V2.0), ROS2 bag folders (sqlite3 or mcap storage), .db3 or .mcap files, "
+             "CARMEN logs (.log, .clf, plain or .gz)")
 
 
 def normalize_type(name: str) -> str:
@@ -52,7 +53,8 @@ class Channel:
 
 
 def detect_kind(path: Path) -> str:
-    """``"bag1"``, ``"rosbag2"`` (folder), ``"db3"`` or ``"mcap"``; raises LogError otherwise."""
+    """``"bag1"``, ``"rosbag2"`` (folder), ``"db3"``, ``"mcap"`` or ``"carmen"`` (text, plain or
+    gzip, recognised by content); raises LogError otherwise."""
     if not path.exists():
         raise LogError(path, "no such file or folder", "check the path of the log")
     if path.is_dir():
@@ -83,6 +85,10 @@ def detect_kind(path: Path) -> str:
         return "mcap"
     if head.startswith(SQLITE_MAGIC):
         return "db3"
+    from mapreview.logs.carmen import sniff
+
+    if sniff(path, head):
+        return "carmen"
     raise LogError(
         path,
         f"not a recognised log format (starts with {head[:16]!r})",
@@ -488,6 +494,9 @@ class McapSource(Source):
 def open_source(path: Path) -> Source:
     """Open one log file or ROS2 bag folder; raises LogError naming the file when it cannot."""
     kind = detect_kind(path)
+    if kind == "carmen":
+        raise LogError(path, "a CARMEN log is read as a whole, not as a message source",
+                       "open it with mapreview.logs.open_flight")
     if kind == "mcap":
         return McapSource(path)
     if kind == "db3" and (path.parent / "metadata.yaml").is_file():
