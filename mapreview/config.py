@@ -141,6 +141,19 @@ class FrontendConfig:
     # (0 = always the previous scan, plain scan-to-scan odometry)
     icp_keyframe_m: float = 1.0
     icp_keyframe_deg: float = 30.0
+    # sparse logs (a scan every few seconds): ICP from several initial guesses, coarse to fine
+    # (icp.register_search). "auto": when the median scan period exceeds icp_search_period_s
+    icp_search: str = "auto"  # "auto", "on" or "off"
+    icp_search_period_s: float = 0.5
+    icp_search_yaw_deg: list[float] = field(default_factory=lambda: [15.0, 30.0, 45.0, 60.0, 90.0])
+    icp_search_distances_m: list[float] = field(default_factory=lambda: [1.0, 0.5, 0.25, 0.15])
+    icp_search_accept_fitness: float = 0.9
+    # ... and against a local map of the last icp_map_scans registered scans
+    icp_map_scans: int = 3
+    # wheel odometry (Flight.odometry) as the motion prior between scans when there is no IMU:
+    # "auto" uses it unless it is the log's reference itself (a corrected log), "on", "off"
+    wheel_odometry: str = "auto"
+    wheel_odometry_sigma: list[float] = field(default_factory=lambda: [0.05, 0.05, 0.02])  # per step: x, y m; yaw rad
     # --- Kalman filter (kalman.py) ---
     accel_sigma_mps2: float = 0.3  # white specific-force noise (process noise with an IMU)
     cv_accel_sigma_mps2: float = 1.0  # acceleration noise of the constant-velocity model (no IMU)

@@ -314,6 +314,15 @@ def frontend_solution(graph: PoseGraph) -> Solution:
     )
 
 
+def _estimate_or(read, key: int, fallback: np.ndarray) -> np.ndarray:
+    """The smoother's estimate of ``key``, or ``fallback`` when it was marginalized already."""
+    try:
+        est = read(key)
+    except (IndexError, RuntimeError):
+        return np.asarray(fallback, dtype=float).copy()
+    return _pose_array(est) if isinstance(est, gtsam.Pose2) else np.asarray(est, dtype=float)
+
+
 def solve_window(graph: PoseGraph, config: BackendConfig | None = None) -> Solution:
     """Replay the flight through GTSAM's fixed-lag smoother over the last ``window_s`` seconds.
 
@@ -432,15 +441,17 @@ def solve_window(graph: PoseGraph, config: BackendConfig | None = None) -> Solut
         # marginalize out
         t_next = t_s[min(k + batch, k_all - 1)] if k + 1 < k_all else np.inf
         while next_to_leave <= k and t_s[next_to_leave] < t_next - lag:
-            out_poses[next_to_leave] = _pose_array(
-                smoother.calculateEstimatePose2(X(next_to_leave))
+            # a pose that came in with this batch after a time gap longer than the window
+            # already left with this update: its estimate is the odometry's
+            out_poses[next_to_leave] = _estimate_or(
+                smoother.calculateEstimatePose2, X(next_to_leave), current[next_to_leave]
             )
             next_to_leave += 1
         if k + 1 < k_all:
             current[k] = _pose_array(smoother.calculateEstimatePose2(X(k)))
         for lm, key in list(lm_key.items()):
             if lm_last_t[lm] < t_next - lag or k + 1 == k_all:
-                out_lm[lm] = np.asarray(smoother.calculateEstimatePoint2(key), dtype=float)
+                out_lm[lm] = _estimate_or(smoother.calculateEstimatePoint2, key, out_lm[lm])
                 if k + 1 < k_all:
                     del lm_key[lm]
     values = factors.values(out_poses, out_lm)

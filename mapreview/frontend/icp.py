@@ -4,6 +4,13 @@ Open3D's ICP, point-to-line: the 2D points are put in the plane z = 0 with norma
 in 2D from neighbouring beams, so Open3D's point-to-plane objective becomes point-to-line.
 The out-of-plane motions are unobservable there; Open3D's solver leaves them at zero and the
 result is projected back to SE(2) anyway.
+
+:func:`register_search` is for sparse logs (a scan every few seconds, a metre and tens of
+degrees apart: the classic CARMEN datasets), where ICP from one initial guess falls into the
+wrong minimum: ICP runs from several initial guesses (the prediction and no motion, each turned
+by a set of yaw offsets) at a coarse correspondence distance, every result is scored by the
+share of source points that find a target point within the finest distance, and the best few
+are refined coarse to fine.
 """
 
 from __future__ import annotations
@@ -60,6 +67,24 @@ def make_cloud(xy: np.ndarray, *, voxel_m: float) -> ScanCloud:
     return ScanCloud(xy=pts, cloud=pcd)
 
 
+def merge_clouds(clouds: list[ScanCloud], poses: list[np.ndarray], *, voxel_m: float) -> ScanCloud:
+    """One cloud of several scans, each moved by its pose ``(3,)`` (points and normals)."""
+    import open3d as o3d
+
+    pts, nrm = [], []
+    for c, p in zip(clouds, poses, strict=True):
+        R = np.array([[np.cos(p[2]), -np.sin(p[2])], [np.sin(p[2]), np.cos(p[2])]])
+        pts.append(np.asarray(c.cloud.points)[:, :2] @ R.T + p[:2])
+        nrm.append(np.asarray(c.cloud.normals)[:, :2] @ R.T)
+    xy, n = np.vstack(pts), np.vstack(nrm)
+    pcd = o3d.geometry.PointCloud()
+    pcd.points = o3d.utility.Vector3dVector(np.column_stack([xy, np.zeros(len(xy))]))
+    pcd.normals = o3d.utility.Vector3dVector(np.column_stack([n, np.zeros(len(xy))]))
+    if voxel_m > 0 and len(xy):
+        pcd = pcd.voxel_down_sample(voxel_m)
+    return ScanCloud(xy=np.asarray(pcd.points)[:, :2], cloud=pcd)
+
+
 def register(
     target: ScanCloud,
     source: ScanCloud,
@@ -104,6 +129,75 @@ def register(
     if effective_points > 0:
         cov = cov * max(1.0, len(corr) / effective_points)
     return MatchResult(pose, 0.5 * (cov + cov.T), corr.astype(int), int(len(corr)), float(res.inlier_rmse), True)
+
+
+def register_search(
+    target: ScanCloud,
+    source: ScanCloud,
+    *,
+    priors: list[np.ndarray],
+    yaw_offsets_rad: list[float],
+    distances_m: list[float],
+    iterations: int,
+    sigma_m: float,
+    accept_fitness: float = 0.9,
+    refine: int = 3,
+    min_points: int = 20,
+    effective_points: int = 0,
+) -> MatchResult:
+    """Like :func:`register`, from several initial guesses (see the module docstring).
+
+    Every prior of ``priors`` is tried as is, then turned by ``±yaw_offsets_rad``; ICP from each
+    at ``distances_m[0]``; a result whose fitness at ``distances_m[-1]`` reaches
+    ``accept_fitness`` ends the search early. The ``refine`` best are refined through
+    ``distances_m`` and the final one is :func:`register` at ``distances_m[-1]`` (its
+    covariance). ``inliers``/``rmse_m`` are the final registration's."""
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    fail = MatchResult(np.asarray(priors[0], float).copy(), np.diag([1e6, 1e6, 1e3]), np.zeros((0, 2), int), 0, np.nan, False)
+    if len(target) < min_points or len(source) < min_points:
+        return fail
+    est = reg.TransformationEstimationPointToPlane()
+    crit = reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=iterations)
+    fine = distances_m[-1]
+
+    def score(t: np.ndarray) -> tuple[float, float]:
+        ev = reg.evaluate_registration(source.cloud, target.cloud, fine, t)
+        return float(ev.fitness), -float(ev.inlier_rmse)
+
+    inits = []
+    for p in priors:
+        p = np.asarray(p, float)
+        if any(np.hypot(*(p[:2] - q[:2])) < 0.1 and abs((p[2] - q[2] + np.pi) % (2 * np.pi) - np.pi) < 0.05 for q in inits):
+            continue
+        inits.append(p)
+    hyps = [p + np.array([0.0, 0.0, d]) for p in inits for d in [0.0] + [s * a for a in yaw_offsets_rad for s in (1, -1)]]
+    scored = []
+    for h in hyps:
+        r = reg.registration_icp(source.cloud, target.cloud, distances_m[0], _se2_to_mat(h), est, crit)
+        t = _planar(np.asarray(r.transformation))
+        sc = score(t)
+        scored.append((sc, t))
+        if sc[0] >= accept_fitness:
+            break
+    scored.sort(key=lambda x: x[0], reverse=True)
+    best_sc, best_t = scored[0]
+    for _, t in scored[:refine]:
+        for d in distances_m[1:]:
+            r = reg.registration_icp(source.cloud, target.cloud, d, t, est, crit)
+            t = _planar(np.asarray(r.transformation))
+        sc = score(t)
+        if sc > best_sc:
+            best_sc, best_t = sc, t
+    pose = np.array([best_t[0, 3], best_t[1, 3], np.arctan2(best_t[1, 0], best_t[0, 0])])
+    return register(target, source, prior=pose, max_distance_m=fine, iterations=iterations, sigma_m=sigma_m,
+                    min_points=min_points, effective_points=effective_points)
+
+
+def _planar(t: np.ndarray) -> np.ndarray:
+    """The SE(2) part of a 4x4 transform, as a 4x4 transform."""
+    return _se2_to_mat(np.array([t[0, 3], t[1, 3], np.arctan2(t[1, 0], t[0, 0])]))
 
 
 def _se2_to_mat(pose: np.ndarray) -> np.ndarray:

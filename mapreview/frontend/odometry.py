@@ -33,7 +33,7 @@ import numpy as np
 
 from mapreview import geometry as geo
 from mapreview.config import FrontendConfig
-from mapreview.errors import LogError
+from mapreview.errors import ConfigError, LogError
 from mapreview.frontend import icp
 from mapreview.frontend.features import preprocess, trees_from_clean
 from mapreview.frontend.kalman import GRAVITY_ENU, VelocityKF
@@ -364,6 +364,9 @@ def run_frontend(flight: Flight, config: FrontendConfig | None = None) -> FrontE
     h_l = heights.tolist() if heights is not None else None
     prior_cov = np.diag([_FAR, _FAR, cfg.imu_yaw_sigma_rad**2]) if use_heading and cfg.imu_yaw_sigma_rad > 0 else None
     min_trees = cfg.min_trees_for_features
+    search = _use_search(cfg, stamps)
+    map_scans = max(int(cfg.icp_map_scans), 1)
+    search_yaw = [math.radians(a) for a in cfg.icp_search_yaw_deg]
     eye2_v = cfg.min_velocity_sigma_mps**2 * np.eye(2)
     for k in range(1, n):
         dt = dt_all[k - 1]
@@ -433,7 +436,23 @@ def run_frontend(flight: Flight, config: FrontendConfig | None = None) -> FrontE
                 # ICP against a reference scan kept while the motion since it is small (the
                 # errors of consecutive scan-to-scan steps would add up), else the previous one
                 ti0 = time.perf_counter()
-                for ref in dict.fromkeys([k - 1 if icp_ref is None else icp_ref, k - 1]):
+                if search:
+                    # sparse scans: several initial guesses against the last scans' local map,
+                    # in the frame of the previous scan
+                    ref = k - 1
+                    for i in range(max(k - map_scans, 0), k + 1):
+                        if i not in clouds:
+                            clouds[i] = icp.make_cloud(icp.scan_points(clean[i], geom.angles_rad, laser), voxel_m=cfg.icp_voxel_m)
+                    target = icp.merge_clouds([clouds[i] for i in range(max(k - map_scans, 0), k)],
+                                              [_relative(poses[ref], poses[i]) for i in range(max(k - map_scans, 0), k)],
+                                              voxel_m=cfg.icp_voxel_m)
+                    res = icp.register_search(
+                        target, clouds[k], priors=[_relative(poses[ref], pred), np.zeros(3)],
+                        yaw_offsets_rad=search_yaw, distances_m=list(cfg.icp_search_distances_m),
+                        iterations=cfg.icp_iterations, sigma_m=cfg.range_sigma_m,
+                        accept_fitness=cfg.icp_search_accept_fitness, effective_points=cfg.icp_effective_points,
+                    )
+                for ref in ([] if search else dict.fromkeys([k - 1 if icp_ref is None else icp_ref, k - 1])):
                     for i in (ref, k):
                         if i not in clouds:
                             clouds[i] = icp.make_cloud(icp.scan_points(clean[i], geom.angles_rad, laser), voxel_m=cfg.icp_voxel_m)
@@ -470,11 +489,12 @@ def run_frontend(flight: Flight, config: FrontendConfig | None = None) -> FrontE
                     rel_cov[k] = res.cov
                     matcher[k] = Matcher.ICP.value
                     moved = np.hypot(*res.rel_pose[:2]) > cfg.icp_keyframe_m or abs(res.rel_pose[2]) > np.radians(cfg.icp_keyframe_deg)
-                    icp_ref = k if moved or res.inliers < 0.5 * len(clouds[k]) else ref
+                    icp_ref = k if moved or res.inliers < 0.5 * len(clouds[k]) or search else ref
                 elif not res.ok:
                     res = None
                     icp_ref = None
-                for i in [i for i in clouds if i not in (icp_ref, k)]:
+                keep = range(k - map_scans + 1, k + 1) if search else (icp_ref, k)
+                for i in [i for i in clouds if i not in keep]:
                     del clouds[i]
             if res is None:
                 poses[k] = pred
@@ -548,6 +568,18 @@ def run_frontend(flight: Flight, config: FrontendConfig | None = None) -> FrontE
         state=sx,
         timings_s=timings,
     )
+
+
+def _use_search(cfg: FrontendConfig, stamps: np.ndarray) -> bool:
+    """Whether the ICP fallback searches several initial guesses (``frontend.icp_search``):
+    ``auto`` does when the log's median scan period exceeds ``icp_search_period_s``."""
+    if cfg.icp_search not in ("auto", "on", "off"):
+        raise ConfigError(f"frontend.icp_search is {cfg.icp_search!r}; use auto, on or off")
+    if cfg.icp_search != "auto":
+        return cfg.icp_search == "on"
+    d = np.diff(stamps)
+    d = d[d > 0]
+    return bool(d.size) and float(np.median(d)) * 1e-9 > cfg.icp_search_period_s
 
 
 def _height_at(flight: Flight, stamps: np.ndarray) -> np.ndarray | None:
