@@ -10,10 +10,19 @@ Per scan, in order:
    dense ICP takes over, against a reference scan kept while the motion since it is small;
    with an IMU, an ICP step far outside the inertial prediction (``icp_gate_chi2``) is refused
    for a bounded number of scans. With neither, the prediction stands. Each step records which
-   :class:`Matcher` produced it;
+   :class:`Matcher` produced it. On sparse logs (``frontend.icp_search``) ICP starts from
+   several initial guesses against a local map of the last scans (:func:`icp.register_search`);
 3. correct — the scan-matching velocity and the height update the filter (eq. 12), behind an
    innovation gate when the IMU informs the prediction;
 4. map — the local tree map takes in the scan's trees.
+
+Wheel odometry (a ground robot's ``Flight.odometry``, ``frontend.wheel_odometry``): when it is
+used (:func:`wheel_steps`), its relative motion between the two scans, in the body frame,
+replaces the constant-velocity prediction of step 1 as the initial guess of the registration
+and, when nothing registers, as the step itself (covariance ``wheel_odometry_sigma``). The
+filter's velocity state still comes from the registered motion (eq. 12): the odometry informs
+the prediction only, so an odometry that slips does not bias the corrected velocity. Odometry
+that is the log's reference (a corrected log) is never used.
 
 Tree extraction runs once over all scans (one vectorised pass) before the loop.
 
@@ -365,6 +374,8 @@ def run_frontend(flight: Flight, config: FrontendConfig | None = None) -> FrontE
     prior_cov = np.diag([_FAR, _FAR, cfg.imu_yaw_sigma_rad**2]) if use_heading and cfg.imu_yaw_sigma_rad > 0 else None
     min_trees = cfg.min_trees_for_features
     search = _use_search(cfg, stamps)
+    wheel_rel = wheel_steps(flight, cfg, stamps)
+    wheel_sig = [float(x) for x in cfg.wheel_odometry_sigma]
     map_scans = max(int(cfg.icp_map_scans), 1)
     search_yaw = [math.radians(a) for a in cfg.icp_search_yaw_deg]
     eye2_v = cfg.min_velocity_sigma_mps**2 * np.eye(2)
@@ -401,8 +412,12 @@ def run_frontend(flight: Flight, config: FrontendConfig | None = None) -> FrontE
         R_prev = np.array([[cy, -sy], [sy, cy]])
         vx, vy = float(kf.x[3]), float(kf.x[4])
         prior_rel = np.array([(cy * vx + sy * vy) * dt, (-sy * vx + cy * vy) * dt, d_yaw])
-        pred = _compose(prev, prior_rel)
         sig_t = math.sqrt(max(float(kf.P[3, 3]), float(kf.P[4, 4]))) * dt + 0.05
+        if wheel_rel is not None:
+            # wheel odometry: its relative motion between the two scans is the prediction
+            prior_rel = wheel_rel[k - 1]
+            sig_t = wheel_sig[0]
+        pred = _compose(prev, prior_rel)
         gate = max(cfg.gate_m, 3.0 * sig_t)
 
         # 2. register
@@ -500,6 +515,8 @@ def run_frontend(flight: Flight, config: FrontendConfig | None = None) -> FrontE
                 poses[k] = pred
                 s_yaw = cfg.imu_yaw_sigma_rad if use_heading else 0.05
                 rel_cov[k] = np.diag([sig_t**2, sig_t**2, max(s_yaw, 1e-3) ** 2])
+                if wheel_rel is not None:
+                    rel_cov[k] = np.diag(np.square(wheel_sig))
                 matcher[k] = Matcher.PREDICTION.value
         rel[k] = _relative(prev, poses[k])
         last_rel = rel[k]
@@ -568,6 +585,38 @@ def run_frontend(flight: Flight, config: FrontendConfig | None = None) -> FrontE
         state=sx,
         timings_s=timings,
     )
+
+
+def wheel_steps(flight: Flight, cfg: FrontendConfig, stamps: np.ndarray) -> np.ndarray | None:
+    """``(N-1, 3)`` body-frame motion between consecutive scans from the wheel odometry
+    (``Flight.odometry`` interpolated at the scan stamps), or None when it is not used.
+
+    ``frontend.wheel_odometry``: ``auto`` uses it when the log has odometry and no IMU, unless
+    the odometry is the log's reference itself (``Flight.odometry_is_reference``, a corrected
+    log: using it would score the reference against itself); ``on`` uses it whenever the log has
+    it (and refuses a reference); ``off`` never."""
+    mode = cfg.wheel_odometry
+    if mode not in ("auto", "on", "off"):
+        raise ConfigError(f"frontend.wheel_odometry is {mode!r}; use auto, on or off")
+    odo = flight.odometry
+    if mode == "off" or odo is None or len(odo) < 2:
+        return None
+    if flight.odometry_is_reference:
+        if mode == "on":
+            raise ConfigError(
+                f"frontend.wheel_odometry is on, but the odometry {odo.topic!r} of this log is its reference "
+                "trajectory (a corrected log), not wheel odometry; use auto or off")
+        return None
+    if mode == "auto" and flight.imu is not None:
+        return None
+    order = np.argsort(odo.stamp_ns, kind="stable")
+    t, p = odo.stamp_ns[order], odo.poses2d[order]
+    last = np.append(t[1:] != t[:-1], True)  # of duplicated stamps keep the last
+    t, p = t[last], p[last]
+    if len(t) < 2:
+        return None
+    at = geo.interpolate_poses(t, p, np.clip(stamps, t[0], t[-1]))
+    return geo.relative(at[:-1], at[1:])
 
 
 def _use_search(cfg: FrontendConfig, stamps: np.ndarray) -> bool:
