@@ -148,6 +148,7 @@ class FrontendConfig:
     icp_search_yaw_deg: list[float] = field(default_factory=lambda: [15.0, 30.0, 45.0, 60.0, 90.0])
     icp_search_distances_m: list[float] = field(default_factory=lambda: [1.0, 0.5, 0.25, 0.15])
     icp_search_accept_fitness: float = 0.9
+    icp_search_prior_cost: list[float] = field(default_factory=lambda: [0.03, 0.1])  # overlap lost per m, per rad off the prediction
     # ... and against a local map of the last icp_map_scans registered scans
     icp_map_scans: int = 3
     # wheel odometry (Flight.odometry) as the motion prior between scans when there is no IMU:

@@ -142,10 +142,15 @@ def register_search(
     sigma_m: float,
     accept_fitness: float = 0.9,
     refine: int = 3,
+    prior_cost: tuple[float, float] = (0.0, 0.0),
     min_points: int = 20,
     effective_points: int = 0,
 ) -> MatchResult:
     """Like :func:`register`, from several initial guesses (see the module docstring).
+
+    A result is scored by its overlap (the share of source and target points within the finest
+    distance of the other cloud) less ``prior_cost`` ``(per metre, per radian)`` of its distance
+    from ``priors[0]``.
 
     Every prior of ``priors`` is tried as is, then turned by ``±yaw_offsets_rad``; ICP from each
     at ``distances_m[0]``; a result whose fitness at ``distances_m[-1]`` reaches
@@ -162,9 +167,20 @@ def register_search(
     crit = reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=iterations)
     fine = distances_m[-1]
 
+    inv = np.linalg.inv
+    n_src, n_tgt = len(source), len(target)
+
+    p0 = np.asarray(priors[0], float)
+
     def score(t: np.ndarray) -> tuple[float, float]:
+        # overlap both ways (a wrong turn in a symmetric room matches fewer map points), less
+        # a small cost of straying from the first prior (a corridor slides along itself)
         ev = reg.evaluate_registration(source.cloud, target.cloud, fine, t)
-        return float(ev.fitness), -float(ev.inlier_rmse)
+        back = reg.evaluate_registration(target.cloud, source.cloud, fine, inv(t))
+        both = (len(ev.correspondence_set) + len(back.correspondence_set)) / (n_src + n_tgt)
+        dyaw = abs((np.arctan2(t[1, 0], t[0, 0]) - p0[2] + np.pi) % (2 * np.pi) - np.pi)
+        cost = prior_cost[0] * float(np.hypot(t[0, 3] - p0[0], t[1, 3] - p0[1])) + prior_cost[1] * dyaw
+        return float(both) - cost, -float(ev.inlier_rmse)
 
     inits = []
     for p in priors:

@@ -466,6 +466,7 @@ def run_frontend(flight: Flight, config: FrontendConfig | None = None) -> FrontE
                         yaw_offsets_rad=search_yaw, distances_m=list(cfg.icp_search_distances_m),
                         iterations=cfg.icp_iterations, sigma_m=cfg.range_sigma_m,
                         accept_fitness=cfg.icp_search_accept_fitness, effective_points=cfg.icp_effective_points,
+                        prior_cost=tuple(cfg.icp_search_prior_cost),
                     )
                 for ref in ([] if search else dict.fromkeys([k - 1 if icp_ref is None else icp_ref, k - 1])):
                     for i in (ref, k):
