@@ -1,0 +1,90 @@
+"""The front-end on CARMEN logs: wheel odometry as the motion prior (never the reference of a
+corrected log), ICP from several initial guesses on sparse scans, and ``process`` on the
+smallest shared log writes the output contract with global ≤ front-end ≪ plain ICP."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from test_logs_carmen import _flaser_log, _write
+from test_pipeline_process import CONTRACT
+
+from mapreview import geometry as geo
+from mapreview.config import Config, FrontendConfig
+from mapreview.errors import ConfigError
+from mapreview.frontend import run_frontend
+from mapreview.frontend.odometry import wheel_steps
+from mapreview.logs import open_flight
+from mapreview.maps.metrics import truth_at
+from mapreview.pipeline import process
+
+FREIBURG = "freiburg-101-corrected.log.gz"
+# prediction only (no ICP, no trees), so the steps show which prior was used
+PREDICT_ONLY = dict(dense_fallback=False, min_trees_for_features=10**6)
+
+
+def test_wheel_odometry_is_the_prior(tmp_path: Path) -> None:
+    text, poses = _flaser_log(n=8, odom_offset=0.3)  # raw odometry beside corrected poses
+    flight = open_flight(_write(tmp_path / "raw.log", text))
+    assert not flight.odometry_is_reference
+    steps = wheel_steps(flight, FrontendConfig(), flight.scan.stamp_ns)
+    true = geo.relative(poses[:-1], poses[1:])
+    # the ODOM lines are 0.1 s before each scan: interpolated between them, close to the truth
+    np.testing.assert_allclose(steps[1:], true[1:], atol=0.06)
+    on = run_frontend(flight, FrontendConfig(wheel_odometry="auto", **PREDICT_ONLY))
+    np.testing.assert_allclose(on.odom_rel, steps, atol=1e-9)
+    off = run_frontend(flight, FrontendConfig(wheel_odometry="off", **PREDICT_ONLY))
+    assert np.abs(off.odom_rel - steps).max() > 0.1  # constant velocity from rest: not the odometry
+
+
+def test_reference_odometry_is_never_used(tmp_path: Path) -> None:
+    text, _ = _flaser_log(n=8)
+    flight = open_flight(_write(tmp_path / "run-corrected.log", text))
+    assert flight.odometry_is_reference
+    assert wheel_steps(flight, FrontendConfig(wheel_odometry="auto"), flight.scan.stamp_ns) is None
+    with pytest.raises(ConfigError, match="reference"):
+        run_frontend(flight, FrontendConfig(wheel_odometry="on", **PREDICT_ONLY))
+    auto = run_frontend(flight, FrontendConfig(**PREDICT_ONLY))
+    off = run_frontend(flight, FrontendConfig(wheel_odometry="off", **PREDICT_ONLY))
+    np.testing.assert_array_equal(auto.poses, off.poses)
+
+
+def _ate(flight, fe) -> float:
+    return geo.trajectory_errors(fe.poses, truth_at(flight, fe.stamp_ns))["ate_rmse_m"]
+
+
+@pytest.fixture(scope="module")
+def freiburg(real_data: Path) -> Path:
+    p = real_data / "carmen" / FREIBURG
+    if not p.is_file():
+        pytest.skip(f"{p} absent")
+    return p
+
+
+def test_process_freiburg(freiburg: Path, tmp_path_factory: pytest.TempPathFactory) -> None:
+    out = tmp_path_factory.mktemp("freiburg")
+    result = process([freiburg], Config(), out_dir=out, use_cache=False)
+    for name in CONTRACT:
+        assert (out / name).is_file() and (out / name).stat().st_size > 0, name
+    n = len(result.frontend)
+    assert n == 292
+    for kind in ("frontend", "window", "global"):
+        assert np.loadtxt(out / f"trajectory_{kind}.tum").shape == (n, 8)
+    report = json.loads((out / "report.json").read_text())
+    truth = report["truth"]
+    fe_ate = truth["frontend"]["trajectory"]["ate_rmse_m"]
+    gl_ate = truth["global"]["trajectory"]["ate_rmse_m"]
+    assert gl_ate <= fe_ate + 1e-6
+    # plain Open3D scan-to-scan ICP on the same log, same run: the front-end is far better
+    flight = result.flight
+    plain = run_frontend(flight, FrontendConfig(min_trees_for_features=10**6, icp_keyframe_m=0.0, icp_keyframe_deg=0.0,
+                                                icp_max_distance_m=0.5, icp_voxel_m=0.0, icp_search="off"))
+    plain_ate = _ate(flight, plain)
+    assert fe_ate < 3.0 and fe_ate < 0.1 * plain_ate, (fe_ate, plain_ate)
+    # the reference odometry did not leak into the result: without it, the same front-end
+    again = run_frontend(dataclasses.replace(flight, odometry=None), Config().frontend)
+    np.testing.assert_allclose(again.poses, result.frontend.poses, atol=1e-9)
