@@ -141,13 +141,18 @@ class FrontendConfig:
     # (0 = always the previous scan, plain scan-to-scan odometry)
     icp_keyframe_m: float = 1.0
     icp_keyframe_deg: float = 30.0
-    # sparse logs (a scan every few seconds): ICP from several initial guesses, coarse to fine
-    # (icp.register_search). "auto": when the median scan period exceeds icp_search_period_s
+    # sparse logs (a scan every few seconds): a correlative search over yaws within
+    # ±icp_search_yaw_deg and translations within ±icp_search_window_m proposes initial guesses
+    # that ICP refines through icp_search_distances_m (icp.register_search).
+    # "auto": when the median scan period exceeds icp_search_period_s
     icp_search: str = "auto"  # "auto", "on" or "off"
     icp_search_period_s: float = 0.5
-    icp_search_yaw_deg: list[float] = field(default_factory=lambda: [15.0, 30.0, 45.0, 60.0, 90.0])
-    icp_search_distances_m: list[float] = field(default_factory=lambda: [1.0, 0.5, 0.25, 0.15])
-    icp_search_accept_fitness: float = 0.9
+    icp_search_yaw_deg: float = 70.0
+    icp_search_yaw_step_deg: float = 2.0
+    icp_search_window_m: float = 1.6
+    icp_search_grid_m: float = 0.1
+    icp_search_candidates: int = 6
+    icp_search_distances_m: list[float] = field(default_factory=lambda: [0.3, 0.15])
     icp_search_prior_cost: list[float] = field(default_factory=lambda: [0.03, 0.1])  # overlap lost per m, per rad off the prediction
     # ... and against a local map of the last icp_map_scans registered scans
     icp_map_scans: int = 3

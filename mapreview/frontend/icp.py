@@ -7,10 +7,10 @@ result is projected back to SE(2) anyway.
 
 :func:`register_search` is for sparse logs (a scan every few seconds, a metre and tens of
 degrees apart: the classic CARMEN datasets), where ICP from one initial guess falls into the
-wrong minimum: ICP runs from several initial guesses (the prediction and no motion, each turned
-by a set of yaw offsets) at a coarse correspondence distance, every result is scored by the
-share of source points that find a target point within the finest distance, and the best few
-are refined coarse to fine.
+wrong minimum (and a wide correspondence distance biases it): a correlative search over a grid
+of yaws and translations on a likelihood field of the target proposes the initial guesses, ICP
+refines each (and the prediction) with short correspondence distances, and the result that
+overlaps the target best wins.
 """
 
 from __future__ import annotations
@@ -125,10 +125,66 @@ def register(
     sel = [3, 4, 2]
     info = info6[np.ix_(sel, sel)]
     scale = max(sigma_m, float(res.inlier_rmse)) ** 2
-    cov = np.linalg.pinv(info) * scale
+    # along a corridor the information is (nearly) singular: a weak prior of 1 m / 1 rad keeps
+    # the unobservable direction's variance large but finite (a pseudo-inverse would make it 0)
+    cov = np.linalg.inv(info + np.eye(3) * scale) * scale
     if effective_points > 0:
         cov = cov * max(1.0, len(corr) / effective_points)
     return MatchResult(pose, 0.5 * (cov + cov.T), corr.astype(int), int(len(corr)), float(res.inlier_rmse), True)
+
+
+def correlative_candidates(
+    target_xy: np.ndarray,
+    source_xy: np.ndarray,
+    *,
+    window_m: float,
+    yaw_window_rad: float,
+    yaw_step_rad: float,
+    grid_m: float,
+    n_best: int,
+) -> list[np.ndarray]:
+    """The ``n_best`` poses ``(3,)`` of the source in the target's frame that put most source
+    points near target points, over a grid of yaws within ``±yaw_window_rad`` and translations
+    within ``±window_m`` (steps ``yaw_step_rad``, ``grid_m``): a correlative search on a
+    likelihood field of the target (SciPy distance transform), the coarse stage that ICP
+    cannot do from a far initial guess. Peaks closer than two cells and two yaw steps to a
+    better one are skipped."""
+    from scipy.ndimage import distance_transform_edt
+
+    if len(target_xy) == 0 or len(source_xy) == 0:
+        return []
+    lo = target_xy.min(0) - window_m - 2 * grid_m
+    hi = target_xy.max(0) + window_m + 2 * grid_m
+    shape = np.ceil((hi - lo) / grid_m).astype(int) + 1
+    occ = np.ones(shape, bool)
+    ij = np.floor((target_xy - lo) / grid_m).astype(int)
+    occ[ij[:, 0], ij[:, 1]] = False
+    d = distance_transform_edt(occ) * grid_m
+    field = np.exp(-0.5 * (d / grid_m) ** 2)
+    steps = np.arange(-window_m, window_m + 1e-9, grid_m)
+    off = np.round(steps / grid_m).astype(int)
+    yaws = np.arange(-yaw_window_rad, yaw_window_rad + 1e-9, yaw_step_rad)
+    if len(source_xy) > 200:  # an even subset is enough for the coarse stage
+        source_xy = source_xy[np.linspace(0, len(source_xy) - 1, 200).astype(int)]
+    scores = np.empty((len(yaws), len(off), len(off)))
+    for a, yaw in enumerate(yaws):
+        c, s = np.cos(yaw), np.sin(yaw)
+        p = source_xy @ np.array([[c, s], [-s, c]])
+        q = np.floor((p - lo) / grid_m + 0.5).astype(int)
+        ix = np.clip(q[:, 0, None] + off[None, :], 0, shape[0] - 1)  # (P, T)
+        iy = np.clip(q[:, 1, None] + off[None, :], 0, shape[1] - 1)
+        scores[a] = field[ix[:, :, None], iy[:, None, :]].sum(0)
+    out: list[np.ndarray] = []
+    taken: list[tuple[int, int, int]] = []
+    for flat in np.argsort(scores, axis=None)[::-1]:
+        a, u, v = np.unravel_index(flat, scores.shape)
+        if any(abs(a - a2) <= 2 and abs(u - u2) <= 2 and abs(v - v2) <= 2 for a2, u2, v2 in taken):
+            continue
+        taken.append((a, u, v))
+        out.append(np.array([steps[u], steps[v], yaws[a]]))
+        if len(out) >= n_best:
+            break
+    return out
 
 
 def register_search(
@@ -136,27 +192,24 @@ def register_search(
     source: ScanCloud,
     *,
     priors: list[np.ndarray],
-    yaw_offsets_rad: list[float],
     distances_m: list[float],
     iterations: int,
     sigma_m: float,
-    accept_fitness: float = 0.9,
-    refine: int = 3,
+    window_m: float = 1.6,
+    yaw_window_rad: float = 1.2,
+    yaw_step_rad: float = 0.035,
+    grid_m: float = 0.1,
+    n_best: int = 6,
     prior_cost: tuple[float, float] = (0.0, 0.0),
     min_points: int = 20,
     effective_points: int = 0,
 ) -> MatchResult:
-    """Like :func:`register`, from several initial guesses (see the module docstring).
-
-    A result is scored by its overlap (the share of source and target points within the finest
-    distance of the other cloud) less ``prior_cost`` ``(per metre, per radian)`` of its distance
-    from ``priors[0]``.
-
-    Every prior of ``priors`` is tried as is, then turned by ``±yaw_offsets_rad``; ICP from each
-    at ``distances_m[0]``; a result whose fitness at ``distances_m[-1]`` reaches
-    ``accept_fitness`` ends the search early. The ``refine`` best are refined through
-    ``distances_m`` and the final one is :func:`register` at ``distances_m[-1]`` (its
-    covariance). ``inliers``/``rmse_m`` are the final registration's."""
+    """Like :func:`register`, from several initial guesses (see the module docstring): the
+    ``priors`` and the ``n_best`` peaks of :func:`correlative_candidates`. ICP runs from each
+    through ``distances_m`` (coarse to fine); a result is scored by its overlap (the share of
+    source and target points within ``distances_m[-1]`` of the other cloud) less ``prior_cost``
+    ``(per metre, per radian)`` of its distance from ``priors[0]``; the best is
+    :func:`register` at ``distances_m[-1]`` (its covariance, inliers and RMSE)."""
     import open3d as o3d
 
     reg = o3d.pipelines.registration
@@ -166,45 +219,29 @@ def register_search(
     est = reg.TransformationEstimationPointToPlane()
     crit = reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=iterations)
     fine = distances_m[-1]
-
-    inv = np.linalg.inv
     n_src, n_tgt = len(source), len(target)
-
     p0 = np.asarray(priors[0], float)
 
     def score(t: np.ndarray) -> tuple[float, float]:
         # overlap both ways (a wrong turn in a symmetric room matches fewer map points), less
-        # a small cost of straying from the first prior (a corridor slides along itself)
+        # a small cost of straying from the first prior
         ev = reg.evaluate_registration(source.cloud, target.cloud, fine, t)
-        back = reg.evaluate_registration(target.cloud, source.cloud, fine, inv(t))
+        back = reg.evaluate_registration(target.cloud, source.cloud, fine, np.linalg.inv(t))
         both = (len(ev.correspondence_set) + len(back.correspondence_set)) / (n_src + n_tgt)
         dyaw = abs((np.arctan2(t[1, 0], t[0, 0]) - p0[2] + np.pi) % (2 * np.pi) - np.pi)
         cost = prior_cost[0] * float(np.hypot(t[0, 3] - p0[0], t[1, 3] - p0[1])) + prior_cost[1] * dyaw
         return float(both) - cost, -float(ev.inlier_rmse)
 
-    inits = []
-    for p in priors:
-        p = np.asarray(p, float)
-        if any(np.hypot(*(p[:2] - q[:2])) < 0.1 and abs((p[2] - q[2] + np.pi) % (2 * np.pi) - np.pi) < 0.05 for q in inits):
-            continue
-        inits.append(p)
-    hyps = [p + np.array([0.0, 0.0, d]) for p in inits for d in [0.0] + [s * a for a in yaw_offsets_rad for s in (1, -1)]]
-    scored = []
+    hyps = [np.asarray(p, float) for p in priors]
+    hyps += correlative_candidates(target.xy, source.xy, window_m=window_m, yaw_window_rad=yaw_window_rad,
+                                   yaw_step_rad=yaw_step_rad, grid_m=grid_m, n_best=n_best)
+    best_sc, best_t = None, None
     for h in hyps:
-        r = reg.registration_icp(source.cloud, target.cloud, distances_m[0], _se2_to_mat(h), est, crit)
-        t = _planar(np.asarray(r.transformation))
+        t = _se2_to_mat(h)
+        for d in distances_m:
+            t = _planar(np.asarray(reg.registration_icp(source.cloud, target.cloud, d, t, est, crit).transformation))
         sc = score(t)
-        scored.append((sc, t))
-        if sc[0] >= accept_fitness:
-            break
-    scored.sort(key=lambda x: x[0], reverse=True)
-    best_sc, best_t = scored[0]
-    for _, t in scored[:refine]:
-        for d in distances_m[1:]:
-            r = reg.registration_icp(source.cloud, target.cloud, d, t, est, crit)
-            t = _planar(np.asarray(r.transformation))
-        sc = score(t)
-        if sc > best_sc:
+        if best_sc is None or sc > best_sc:
             best_sc, best_t = sc, t
     pose = np.array([best_t[0, 3], best_t[1, 3], np.arctan2(best_t[1, 0], best_t[0, 0])])
     return register(target, source, prior=pose, max_distance_m=fine, iterations=iterations, sigma_m=sigma_m,

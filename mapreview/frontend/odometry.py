@@ -377,7 +377,7 @@ def run_frontend(flight: Flight, config: FrontendConfig | None = None) -> FrontE
     wheel_rel = wheel_steps(flight, cfg, stamps)
     wheel_sig = [float(x) for x in cfg.wheel_odometry_sigma]
     map_scans = max(int(cfg.icp_map_scans), 1)
-    search_yaw = [math.radians(a) for a in cfg.icp_search_yaw_deg]
+    search_yaw = math.radians(cfg.icp_search_yaw_deg)
     eye2_v = cfg.min_velocity_sigma_mps**2 * np.eye(2)
     for k in range(1, n):
         dt = dt_all[k - 1]
@@ -463,9 +463,10 @@ def run_frontend(flight: Flight, config: FrontendConfig | None = None) -> FrontE
                                               voxel_m=cfg.icp_voxel_m)
                     res = icp.register_search(
                         target, clouds[k], priors=[_relative(poses[ref], pred), np.zeros(3)],
-                        yaw_offsets_rad=search_yaw, distances_m=list(cfg.icp_search_distances_m),
-                        iterations=cfg.icp_iterations, sigma_m=cfg.range_sigma_m,
-                        accept_fitness=cfg.icp_search_accept_fitness, effective_points=cfg.icp_effective_points,
+                        distances_m=list(cfg.icp_search_distances_m), iterations=cfg.icp_iterations,
+                        sigma_m=cfg.range_sigma_m, window_m=cfg.icp_search_window_m, yaw_window_rad=search_yaw,
+                        yaw_step_rad=math.radians(cfg.icp_search_yaw_step_deg), grid_m=cfg.icp_search_grid_m,
+                        n_best=cfg.icp_search_candidates, effective_points=cfg.icp_effective_points,
                         prior_cost=tuple(cfg.icp_search_prior_cost),
                     )
                 for ref in ([] if search else dict.fromkeys([k - 1 if icp_ref is None else icp_ref, k - 1])):
