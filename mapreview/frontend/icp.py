@@ -164,8 +164,8 @@ def correlative_candidates(
     steps = np.arange(-window_m, window_m + 1e-9, grid_m)
     off = np.round(steps / grid_m).astype(int)
     yaws = np.arange(-yaw_window_rad, yaw_window_rad + 1e-9, yaw_step_rad)
-    if len(source_xy) > 200:  # an even subset is enough for the coarse stage
-        source_xy = source_xy[np.linspace(0, len(source_xy) - 1, 200).astype(int)]
+    if len(source_xy) > 120:  # an even subset is enough for the coarse stage
+        source_xy = source_xy[np.linspace(0, len(source_xy) - 1, 120).astype(int)]
     scores = np.empty((len(yaws), len(off), len(off)))
     for a, yaw in enumerate(yaws):
         c, s = np.cos(yaw), np.sin(yaw)
@@ -235,13 +235,18 @@ def register_search(
     hyps = [np.asarray(p, float) for p in priors]
     hyps += correlative_candidates(target.xy, source.xy, window_m=window_m, yaw_window_rad=yaw_window_rad,
                                    yaw_step_rad=yaw_step_rad, grid_m=grid_m, n_best=n_best)
-    best_sc, best_t = None, None
-    for h in hyps:
-        t = _se2_to_mat(h)
-        for d in distances_m:
-            t = _planar(np.asarray(reg.registration_icp(source.cloud, target.cloud, d, t, est, crit).transformation))
+    def icp(t: np.ndarray, d: float) -> np.ndarray:
+        return _planar(np.asarray(reg.registration_icp(source.cloud, target.cloud, d, t, est, crit).transformation))
+
+    # every guess at the first distance; the two best through the finer ones
+    first = sorted(((score(t), i, t) for i, t in enumerate(icp(_se2_to_mat(h), distances_m[0]) for h in hyps)),
+                   key=lambda x: x[:2], reverse=True)
+    best_sc, _, best_t = first[0]
+    for _, _, t in first[:2]:
+        for d in distances_m[1:]:
+            t = icp(t, d)
         sc = score(t)
-        if best_sc is None or sc > best_sc:
+        if sc > best_sc:
             best_sc, best_t = sc, t
     pose = np.array([best_t[0, 3], best_t[1, 3], np.arctan2(best_t[1, 0], best_t[0, 0])])
     return register(target, source, prior=pose, max_distance_m=fine, iterations=iterations, sigma_m=sigma_m,
