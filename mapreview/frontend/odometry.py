@@ -417,6 +417,13 @@ def run_frontend(flight: Flight, config: FrontendConfig | None = None) -> FrontE
             # wheel odometry: its relative motion between the two scans is the prediction
             prior_rel = wheel_rel[k - 1]
             sig_t = wheel_sig[0]
+        elif search and imu is None:
+            # sparse logs are usually kept by distance travelled (a scan per metre or per turn),
+            # whatever the time between them: the last step, not velocity x time, is the
+            # prediction, and the search window bounds its uncertainty (a long gap would
+            # otherwise extrapolate the velocity over tens of seconds)
+            prior_rel = last_rel.copy()
+            sig_t = cfg.icp_search_window_m
         pred = _compose(prev, prior_rel)
         gate = max(cfg.gate_m, 3.0 * sig_t)
 
