@@ -19,7 +19,7 @@ position RMSE; RPE = mean translation error over 10 m of path, % of 10 m (the dr
 Goals: global ATE ≤ front-end ATE on every log; global drift ≤ 1 % of distance.
 
 Run: ``.venv/bin/python bench/bench_carmen.py [--logs intel aces freiburg-101]``; writes
-``bench/results/bench_carmen.json``.
+``bench/results/bench_carmen.json`` (``bench_carmen-<logs>.json`` for a subset).
 """
 
 from __future__ import annotations
@@ -96,7 +96,8 @@ def main() -> None:
               f"global drift <= 1 %: {'met' if g['rpe_pct'] <= 1.0 else 'NOT MET'}; matchers {f['matchers']}; "
               f"loops {g['loops']} ({g['loops_kept']} kept)")
     RESULTS.mkdir(parents=True, exist_ok=True)
-    (RESULTS / "bench_carmen.json").write_text(json.dumps(rows, indent=2))
+    name = "bench_carmen.json" if args.logs == LOGS else f"bench_carmen-{'-'.join(args.logs)}.json"
+    (RESULTS / name).write_text(json.dumps(rows, indent=2))
 
 
 if __name__ == "__main__":

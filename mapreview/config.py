@@ -153,7 +153,8 @@ class FrontendConfig:
     icp_search_grid_m: float = 0.1
     icp_search_candidates: int = 6
     icp_search_distances_m: list[float] = field(default_factory=lambda: [0.3, 0.15])
-    icp_search_prior_cost: list[float] = field(default_factory=lambda: [0.03, 0.1])  # overlap lost per m, per rad off the prediction
+    icp_search_degenerate_ratio: float = 30.0  # a corridor: the prediction gives the translation along it
+    icp_search_prior_cost: list[float] = field(default_factory=lambda: [0.1, 0.1])  # overlap lost per m, per rad off the prediction
     # ... and against a local map of the last icp_map_scans registered scans
     icp_map_scans: int = 3
     # wheel odometry (Flight.odometry) as the motion prior between scans when there is no IMU:

@@ -15,6 +15,7 @@ overlaps the target best wins.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -201,6 +202,7 @@ def register_search(
     grid_m: float = 0.1,
     n_best: int = 6,
     prior_cost: tuple[float, float] = (0.0, 0.0),
+    degenerate_ratio: float = 0.0,
     min_points: int = 20,
     effective_points: int = 0,
 ) -> MatchResult:
@@ -209,7 +211,9 @@ def register_search(
     through ``distances_m`` (coarse to fine); a result is scored by its overlap (the share of
     source and target points within ``distances_m[-1]`` of the other cloud) less ``prior_cost``
     ``(per metre, per radian)`` of its distance from ``priors[0]``; the best is
-    :func:`register` at ``distances_m[-1]`` (its covariance, inliers and RMSE)."""
+    :func:`register` at ``distances_m[-1]`` (its covariance, inliers and RMSE). When the
+    translation's variance along one direction exceeds ``degenerate_ratio`` times the other's (a
+    corridor), the translation along it is ``priors[0]``'s (0 disables)."""
     import open3d as o3d
 
     reg = o3d.pipelines.registration
@@ -249,8 +253,16 @@ def register_search(
         if sc > best_sc:
             best_sc, best_t = sc, t
     pose = np.array([best_t[0, 3], best_t[1, 3], np.arctan2(best_t[1, 0], best_t[0, 0])])
-    return register(target, source, prior=pose, max_distance_m=fine, iterations=iterations, sigma_m=sigma_m,
-                    min_points=min_points, effective_points=effective_points)
+    res = register(target, source, prior=pose, max_distance_m=fine, iterations=iterations, sigma_m=sigma_m,
+                   min_points=min_points, effective_points=effective_points)
+    if res.ok and degenerate_ratio > 0:
+        # along a corridor the scans do not see the translation: there the prior's stands
+        w, v = np.linalg.eigh(res.cov[:2, :2])
+        if w[1] > degenerate_ratio * max(w[0], 1e-12):
+            u = v[:, 1]
+            t = res.rel_pose[:2] + u * float(u @ (p0[:2] - res.rel_pose[:2]))
+            res = dataclasses.replace(res, rel_pose=np.array([t[0], t[1], res.rel_pose[2]]))
+    return res
 
 
 def _planar(t: np.ndarray) -> np.ndarray:

@@ -474,7 +474,7 @@ def run_frontend(flight: Flight, config: FrontendConfig | None = None) -> FrontE
                         sigma_m=cfg.range_sigma_m, window_m=cfg.icp_search_window_m, yaw_window_rad=search_yaw,
                         yaw_step_rad=math.radians(cfg.icp_search_yaw_step_deg), grid_m=cfg.icp_search_grid_m,
                         n_best=cfg.icp_search_candidates, effective_points=cfg.icp_effective_points,
-                        prior_cost=tuple(cfg.icp_search_prior_cost),
+                        prior_cost=tuple(cfg.icp_search_prior_cost), degenerate_ratio=cfg.icp_search_degenerate_ratio,
                     )
                 for ref in ([] if search else dict.fromkeys([k - 1 if icp_ref is None else icp_ref, k - 1])):
                     for i in (ref, k):
