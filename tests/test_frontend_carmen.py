@@ -84,4 +84,29 @@ def test_process_freiburg(freiburg: Path, tmp_path_factory: pytest.TempPathFacto
     plain = run_frontend(flight, FrontendConfig(min_trees_for_features=10**6, icp_keyframe_m=0.0, icp_keyframe_deg=0.0,
                                                 icp_max_distance_m=0.5, icp_voxel_m=0.0, icp_search="off"))
     plain_ate = _ate(flight, plain)
-    assert fe_ate < 3.0 and fe_ate < 0.1 * plain_ate, (fe_ate, plain_ate)
+    assert fe_ate < 0.5 and fe_ate < 0.01 * plain_ate, (fe_ate, plain_ate)
+
+
+def _room(rng: np.random.Generator) -> np.ndarray:
+    """Ordered points along the walls of an asymmetric room with a pillar, metres."""
+    corners = np.array([[-3, -2], [5, -2], [5, 1], [2, 1], [2, 4], [-3, 4], [-3, -2]], float)
+    pts = [np.linspace(a, b, int(np.linalg.norm(b - a) / 0.05), endpoint=False) for a, b in zip(corners[:-1], corners[1:], strict=True)]
+    ang = np.linspace(0, 2 * np.pi, 40, endpoint=False)
+    pts.append(np.column_stack([0.5 + 0.3 * np.cos(ang), 1.0 + 0.3 * np.sin(ang)]))
+    return np.vstack(pts) + rng.normal(0, 0.005, (sum(len(p) for p in pts), 2))
+
+
+def test_register_search_finds_large_motion() -> None:
+    from mapreview.frontend import icp
+
+    rng = np.random.default_rng(0)
+    world = _room(rng)
+    motion = np.array([1.0, -0.3, np.radians(50.0)])  # the source's pose in the target's frame
+    source_xy = geo.transform_points(geo.inverse(motion), world) + rng.normal(0, 0.005, world.shape)
+    target, source = icp.make_cloud(world, voxel_m=0.05), icp.make_cloud(source_xy, voxel_m=0.05)
+    plain = icp.register(target, source, prior=np.zeros(3), max_distance_m=0.5, iterations=30, sigma_m=0.01)
+    found = icp.register_search(target, source, priors=[np.zeros(3)], distances_m=[0.3, 0.15], iterations=30,
+                                sigma_m=0.01, prior_cost=(0.1, 0.1))
+    err = lambda r: (np.hypot(*(r.rel_pose[:2] - motion[:2])), abs(geo.wrap_angle(r.rel_pose[2] - motion[2])))  # noqa: E731
+    assert found.ok and err(found)[0] < 0.03 and err(found)[1] < np.radians(1.0)
+    assert not plain.ok or err(plain)[0] > 0.3 or err(plain)[1] > np.radians(10)  # one guess is not enough
