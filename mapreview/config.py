@@ -147,7 +147,7 @@ class FrontendConfig:
     # "auto": when the median scan period exceeds icp_search_period_s
     icp_search: str = "auto"  # "auto", "on" or "off"
     icp_search_period_s: float = 0.5
-    icp_search_yaw_deg: float = 70.0
+    icp_search_yaw_deg: float = 90.0
     icp_search_yaw_step_deg: float = 2.0
     icp_search_window_m: float = 1.6
     icp_search_grid_m: float = 0.1
