@@ -34,7 +34,7 @@ def _load_config(args: argparse.Namespace) -> Config:
 
 
 def _add_log_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("logs", nargs="+", type=Path, help="log file(s) of one flight: .bag, .mcap, .db3 or a ROS2 bag folder")
+    p.add_argument("logs", nargs="+", type=Path, help="log file(s) of one flight: .bag, .mcap, .db3, a ROS2 bag folder or a CARMEN .log/.clf (plain or .gz)")
     p.add_argument("--config", type=Path, help="YAML or TOML configuration file")
     p.add_argument("--scan-topic", help="laser topic, when the log has several")
     p.add_argument("--imu-topic", help="IMU topic, when the log has several")
