@@ -154,7 +154,10 @@ class BackendConfig:
     window_s: float = 10.0
     loop_search_radius_m: float = 8.0
     loop_min_separation_s: float = 20.0
-    robust: str = "gnc"  # "gnc", "pcm" or "none"
+    # classifier of undecided loops: "dcs" (nothing-to-reject check, then dynamic covariance
+    # scaling with a noise-scale estimate; see GlobalSolver._classify_dcs), "gnc" (PCM seed,
+    # then GTSAM's GNC), "pcm" or "none"
+    robust: str = "dcs"
     use_landmarks: bool = True
     # fixed-lag smoother of the replay: "incremental" (iSAM2-based) or "batch" (LM)
     window_smoother: str = "incremental"
@@ -196,6 +199,17 @@ class BackendConfig:
     # true loops that disagree with such a step are dropped as outliers.
     odom_huber_k: float = 3.0
     landmark_huber_k: float = 3.0  # the same for tree observations (wrong associations)
+    # DCS classifier: phi = dcs_phi_factor x the chi-square threshold; the nothing-to-reject
+    # check (an LM of at most robust_fit_iterations with every loop, passed when all residuals
+    # are within the family-wise bound at robust_family_probability); the noise scale of the
+    # loops estimated from robust_scale_min_loops candidates on, in up to robust_scale_rounds
+    dcs_phi_factor: float = 1.0
+    robust_fast_path: bool = True
+    robust_fit_iterations: int = 30
+    robust_family_probability: float = 0.99
+    robust_scale_min_loops: int = 50
+    robust_scale_rounds: int = 3
+    robust_scale_trigger: float = 0.1  # the scale is applied when it is below this
     pcm_probability: float = 0.99  # chi-square quantile of PCM's pairwise test
     max_iterations: int = 100
     relative_error_tol: float = 1e-7

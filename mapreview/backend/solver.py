@@ -505,9 +505,10 @@ class GlobalSolver:
     def __init__(self, graph: PoseGraph, config: BackendConfig | None = None) -> None:
         self.graph = graph
         self.config = config or BackendConfig()
-        if self.config.robust not in ("gnc", "pcm", "none"):
+        if self.config.robust not in ("dcs", "gnc", "pcm", "none"):
             raise ConfigError(
-                f"backend.robust: unknown value {self.config.robust!r}; use 'gnc', 'pcm' or 'none'"
+                f"backend.robust: unknown value {self.config.robust!r}; "
+                "use 'dcs', 'gnc', 'pcm' or 'none'"
             )
         if graph.n_poses == 0:
             raise SolverError("the pose graph has no poses")
@@ -526,6 +527,8 @@ class GlobalSolver:
         self._last_graph: gtsam.NonlinearFactorGraph | None = None
         self._marginals: gtsam.Marginals | None = None
         self._threshold = float(chi2.ppf(self.config.gnc_inlier_probability, 3))
+        # the DCS classifier's bound on a kept loop's squared residual (its last verdict's)
+        self._bound: float | None = None
         self.last_solution: Solution | None = None
 
     # ----------------------------------------------------------------------------------------
@@ -639,7 +642,8 @@ class GlobalSolver:
         the chi-square threshold are dropped and the rest optimized again. (Taking dropped loops
         back when they fit is not done: with optimistic odometry covariances that walks towards
         a worse set.)"""
-        bad = {c for c in kept if 2.0 * self.factors.loops[c].error(values) > self._threshold}
+        thr = self._loop_threshold()
+        bad = {c for c in kept if 2.0 * self.factors.loops[c].error(values) > thr}
         if not bad:
             return kept, values, graph, 0
         kept = [c for c in kept if c not in bad]
@@ -650,11 +654,17 @@ class GlobalSolver:
     def _classes_hold(self, values: gtsam.Values, undecided: list[int], kept: set[int]) -> bool:
         """The previous verdict still holds when every kept loop is within the chi-square
         threshold at the new optimum — the same test the cold path ends with."""
+        thr = self._loop_threshold()
         return all(
-            2.0 * self.factors.loops[c].error(values) <= self._threshold
-            for c in undecided
-            if c in kept
+            2.0 * self.factors.loops[c].error(values) <= thr for c in undecided if c in kept
         )
+
+    def _loop_threshold(self) -> float:
+        """The bound of a kept loop's squared whitened residual: the chi-square quantile
+        ``gnc_inlier_probability``, or the DCS classifier's (see :meth:`_classify_dcs`)."""
+        if self.config.robust == "dcs" and self._bound is not None:
+            return self._bound
+        return self._threshold
 
     def _classify(self, accepted: list[int], undecided: list[int], initial: gtsam.Values):
         """Robust classification of the undecided loops: returns (kept, values, iterations)."""
@@ -663,6 +673,8 @@ class GlobalSolver:
                 self.graph, undecided, self._reference_poses(accepted, initial), self.config
             )
             return sorted(kept), initial, 0
+        if self.config.robust == "dcs":
+            return self._classify_dcs(accepted, undecided, initial)
         iterations = 0
         if self.config.gnc_seed_pcm and len(undecided) > 1:
             # seed GNC with PCM's consistent set: start at its optimum and leave out the loops
@@ -716,6 +728,96 @@ class GlobalSolver:
         kept = [
             c for c in undecided if 2.0 * self.factors.loops[c].error(values) <= self._threshold
         ]
+        return kept, values, iterations
+
+    def _loop_residuals2(self, loops: list[int], values: gtsam.Values) -> np.ndarray:
+        """Squared whitened residuals of ``loops`` at ``values``."""
+        return np.array([2.0 * self.factors.loops[c].error(values) for c in loops], dtype=float)
+
+    def _all_fit(self, accepted: list[int], undecided: list[int], initial: gtsam.Values):
+        """Nothing to reject? One LM with every undecided loop in (a bounded number of
+        iterations: a graph with outliers converges slowly, and is then handed to the robust
+        classifier); the answer is yes when every loop's squared residual is within the
+        family-wise chi-square bound (``robust_family_probability`` over all undecided loops,
+        Šidák) and no odometry edge is beyond the same bound over the edges (a wrong loop that
+        breaks one Huber odometry step fits otherwise). Returns (values or None, iterations,
+        the loop bound)."""
+        n = len(undecided)
+        p = float(self.config.robust_family_probability)
+        params = _lm_params(self.config)
+        params.setMaxIterations(int(self.config.robust_fit_iterations))
+        try:
+            values, it = _optimize_lm(
+                self.factors.with_loops(accepted + undecided), initial, self.config, params
+            )
+        except SolverError:
+            return None, 0, 0.0
+        loop_bound = float(chi2.ppf(p ** (1.0 / max(n, 1)), 3))
+        if it >= int(self.config.robust_fit_iterations):
+            return None, it, loop_bound
+        if float(self._loop_residuals2(undecided, values).max()) > loop_bound:
+            return None, it, loop_bound
+        _, odom = self.factors.residuals(values)
+        if len(odom):
+            odom_bound = float(chi2.ppf(p ** (1.0 / len(odom)), 3))
+            if float(np.max(odom) ** 2) > odom_bound:
+                return None, it, loop_bound
+        return values, it, loop_bound
+
+    def _dcs_solve(self, accepted, undecided, initial, phi):
+        """LM with the undecided loops under dynamic covariance scaling (Agarwal et al. 2013:
+        a loop of squared residual ``r2 > phi`` is scaled by ``(2 phi / (phi + r2))^2``); the
+        accepted loops and their ties stay Gaussian."""
+        graph = self.factors.with_loops(accepted)
+        kernel = gtsam.noiseModel.mEstimator.DCS.Create(float(phi))
+        for c in undecided:
+            f = self.factors.loops[c]
+            graph.add(f.cloneWithNewNoiseModel(gtsam.noiseModel.Robust.Create(kernel, f.noiseModel())))
+        return _optimize_lm(graph, initial, self.config)
+
+    def _classify_dcs(self, accepted: list[int], undecided: list[int], initial: gtsam.Values):
+        """DCS classification (see ``BackendConfig.robust``): returns (kept, values, iterations).
+
+        1. Nothing to reject (:meth:`_all_fit`): every loop is kept, at the cost of one LM.
+        2. Otherwise one LM under DCS with ``phi`` = the chi-square threshold from ``initial``
+           (odometry and accepted loops: the spanning tree start), and the verdict by the
+           chi-square test at its optimum. With at least ``robust_scale_min_loops``
+           candidates, the loops' noise scale is estimated as the median squared residual of
+           the kept loops over chi-square's median (capped at 1: covariances are only ever
+           tightened, for graphs with nominal information such as w10000's identities); when it
+           is below ``robust_scale_trigger`` (residuals at an optimum are smaller than the noise,
+           so a scale near 1 is no reason to tighten), the DCS solve and the test are repeated
+           at the scaled threshold, up to ``robust_scale_rounds`` times, until it settles.
+
+        The bound of the verdict (the family-wise one after step 1) is kept for the checks that
+        follow it (:meth:`_settle`, and the warm start's :meth:`_classes_hold`)."""
+        iterations = 0
+        if self.config.robust_fast_path:
+            values, iterations, bound = self._all_fit(accepted, undecided, initial)
+            if values is not None:
+                self._bound = bound
+                return list(undecided), values, iterations
+        phi_factor = float(self.config.dcs_phi_factor)
+        values, it = self._dcs_solve(accepted, undecided, initial, phi_factor * self._threshold)
+        iterations += it
+        r2 = self._loop_residuals2(undecided, values)
+        kept_mask = r2 <= self._threshold
+        scale = 1.0
+        if len(undecided) >= int(self.config.robust_scale_min_loops):
+            for _ in range(int(self.config.robust_scale_rounds)):
+                if kept_mask.sum() < int(self.config.robust_scale_min_loops):
+                    break
+                new = min(1.0, float(np.median(r2[kept_mask])) / float(chi2.median(3)))
+                if new > float(self.config.robust_scale_trigger) * scale:
+                    break  # settled (a residual is smaller than its noise: no tightening)
+                scale = new
+                thr = self._threshold * scale
+                values, it = self._dcs_solve(accepted, undecided, values, phi_factor * thr)
+                iterations += it
+                r2 = self._loop_residuals2(undecided, values)
+                kept_mask = r2 <= thr
+        self._bound = self._threshold * scale
+        kept = [c for c, k in zip(undecided, kept_mask, strict=True) if k]
         return kept, values, iterations
 
     def _sequential_values(self, accepted: list[int]) -> tuple[gtsam.Values, int]:
