@@ -147,17 +147,18 @@ def prepare(name: str, tmp: Path):
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--quick", action="store_true", help="w10000's first 2000 poses, one seed, 10 %% and 50 %%")
+    ap.add_argument("--quick", action="store_true", help="w100 and the Manhattan world, one seed, 10 %% and 50 %%")
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--graphs", default="w100,w10000_2k,manhattan3500,w10000")
     ap.add_argument("--ratios", default="0.1,0.2,0.5")
     ap.add_argument("--no-baseline", action="store_true")
+    ap.add_argument("--out", default="", help="JSON file name in bench/results/")
     args = ap.parse_args()
     graphs = args.graphs.split(",")
-    ratios = [float(r) for r in args.ratios.split(",")]
+    ratios = [float(r) for r in args.ratios.split(",") if r]
     seeds = args.seeds
     if args.quick:
-        graphs, ratios, seeds = ["w10000_2k"], [0.1, 0.5], 1
+        graphs, ratios, seeds = ["w100", "manhattan3500"], [0.1, 0.5], 1
     config = BackendConfig()
     rows = []
     tmp = Path(tempfile.mkdtemp(prefix="bench_robust_"))
@@ -221,7 +222,7 @@ def main() -> None:
                 r = row["ratio"]
                 print(f"{'':14} {'':10} ratio ATE {r['ate']:.2f}x  objective {r['objective']:.4f}x  time {r['time']:.2f}x", flush=True)
     RESULTS.mkdir(exist_ok=True)
-    out = RESULTS / ("robust_quick.json" if args.quick else "robust.json")
+    out = RESULTS / (args.out or ("robust_quick.json" if args.quick else "robust.json"))
     out.write_text(json.dumps(rows, indent=1))
     print(f"wrote {out}")
 

@@ -205,7 +205,7 @@ class BackendConfig:
     # loops estimated from robust_scale_min_loops candidates on, in up to robust_scale_rounds
     dcs_phi_factor: float = 1.0
     robust_fast_path: bool = True
-    robust_fit_iterations: int = 30
+    robust_fit_iterations: int = 10
     robust_family_probability: float = 0.99
     robust_scale_min_loops: int = 50
     robust_scale_rounds: int = 3

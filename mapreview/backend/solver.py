@@ -740,8 +740,8 @@ class GlobalSolver:
         classifier); the answer is yes when every loop's squared residual is within the
         family-wise chi-square bound (``robust_family_probability`` over all undecided loops,
         Šidák) and no odometry edge is beyond the same bound over the edges (a wrong loop that
-        breaks one Huber odometry step fits otherwise). Returns (values or None, iterations,
-        the loop bound)."""
+        breaks one Huber odometry step fits otherwise). Returns (fits, values or None,
+        iterations, the loop bound, the loops' squared residuals)."""
         n = len(undecided)
         p = float(self.config.robust_family_probability)
         params = _lm_params(self.config)
@@ -751,18 +751,15 @@ class GlobalSolver:
                 self.factors.with_loops(accepted + undecided), initial, self.config, params
             )
         except SolverError:
-            return None, 0, 0.0
+            return False, None, 0, 0.0, None
         loop_bound = float(chi2.ppf(p ** (1.0 / max(n, 1)), 3))
-        if it >= int(self.config.robust_fit_iterations):
-            return None, it, loop_bound
-        if float(self._loop_residuals2(undecided, values).max()) > loop_bound:
-            return None, it, loop_bound
-        _, odom = self.factors.residuals(values)
-        if len(odom):
+        r2 = self._loop_residuals2(undecided, values)
+        fits = it < int(self.config.robust_fit_iterations) and float(r2.max()) <= loop_bound
+        if fits and self.factors.odom:
+            _, odom = self.factors.residuals(values)
             odom_bound = float(chi2.ppf(p ** (1.0 / len(odom)), 3))
-            if float(np.max(odom) ** 2) > odom_bound:
-                return None, it, loop_bound
-        return values, it, loop_bound
+            fits = float(np.max(odom) ** 2) <= odom_bound
+        return fits, values, it, loop_bound, r2
 
     def _dcs_solve(self, accepted, undecided, initial, phi):
         """LM with the undecided loops under dynamic covariance scaling (Agarwal et al. 2013:
@@ -781,7 +778,8 @@ class GlobalSolver:
         1. Nothing to reject (:meth:`_all_fit`): every loop is kept, at the cost of one LM.
         2. Otherwise one LM under DCS with ``phi`` = the chi-square threshold from ``initial``
            (odometry and accepted loops: the spanning tree start), and the verdict by the
-           chi-square test at its optimum. With at least ``robust_scale_min_loops``
+           chi-square test at its optimum. (Scaled from the start when the residuals of step 1
+           already give a scale below ``robust_scale_trigger``.) With at least ``robust_scale_min_loops``
            candidates, the loops' noise scale is estimated as the median squared residual of
            the kept loops over chi-square's median (capped at 1: covariances are only ever
            tightened, for graphs with nominal information such as w10000's identities); when it
@@ -792,23 +790,31 @@ class GlobalSolver:
         The bound of the verdict (the family-wise one after step 1) is kept for the checks that
         follow it (:meth:`_settle`, and the warm start's :meth:`_classes_hold`)."""
         iterations = 0
+        scale = 1.0
+        enough = len(undecided) >= int(self.config.robust_scale_min_loops)
+        trigger = float(self.config.robust_scale_trigger)
         if self.config.robust_fast_path:
-            values, iterations, bound = self._all_fit(accepted, undecided, initial)
-            if values is not None:
+            fits, values, iterations, bound, r2 = self._all_fit(accepted, undecided, initial)
+            if fits:
                 self._bound = bound
                 return list(undecided), values, iterations
+            if enough and r2 is not None:
+                # a first scale from the residuals with every loop in (an upper bound: the
+                # wrong loops inflate them), so that the first DCS solve is near the right phi
+                est = min(1.0, float(np.median(r2)) / float(chi2.median(3)))
+                scale = est if est < trigger else 1.0
         phi_factor = float(self.config.dcs_phi_factor)
-        values, it = self._dcs_solve(accepted, undecided, initial, phi_factor * self._threshold)
+        thr = self._threshold * scale
+        values, it = self._dcs_solve(accepted, undecided, initial, phi_factor * thr)
         iterations += it
         r2 = self._loop_residuals2(undecided, values)
-        kept_mask = r2 <= self._threshold
-        scale = 1.0
-        if len(undecided) >= int(self.config.robust_scale_min_loops):
+        kept_mask = r2 <= thr
+        if enough:
             for _ in range(int(self.config.robust_scale_rounds)):
                 if kept_mask.sum() < int(self.config.robust_scale_min_loops):
                     break
                 new = min(1.0, float(np.median(r2[kept_mask])) / float(chi2.median(3)))
-                if new > float(self.config.robust_scale_trigger) * scale:
+                if new > trigger * scale:
                     break  # settled (a residual is smaller than its noise: no tightening)
                 scale = new
                 thr = self._threshold * scale
