@@ -209,7 +209,7 @@ class BackendConfig:
     robust_family_probability: float = 0.99
     robust_scale_min_loops: int = 50
     robust_scale_rounds: int = 3
-    robust_scale_trigger: float = 0.1  # the scale is applied when it is below this
+    robust_scale_trigger: float = 0.5  # the scale is applied when it is below this
     pcm_probability: float = 0.99  # chi-square quantile of PCM's pairwise test
     max_iterations: int = 100
     relative_error_tol: float = 1e-7

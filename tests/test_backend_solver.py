@@ -149,7 +149,7 @@ def graph_with_false(graph):
     return with_loops(graph, graph.loops + fake), {lp.id for lp in fake}
 
 
-@pytest.mark.parametrize("robust", ["gnc", "pcm"])
+@pytest.mark.parametrize("robust", ["dcs", "gnc", "pcm"])
 def test_injected_false_loops_are_dropped(graph_with_false, robust):
     g, fake = graph_with_false
     sol = GlobalSolver(g, BackendConfig(robust=robust)).solve()

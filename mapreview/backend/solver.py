@@ -786,6 +786,8 @@ class GlobalSolver:
            is below ``robust_scale_trigger`` (residuals at an optimum are smaller than the noise,
            so a scale near 1 is no reason to tighten), the DCS solve and the test are repeated
            at the scaled threshold, up to ``robust_scale_rounds`` times, until it settles.
+        3. The kept set is optimized from the DCS estimate and from ``initial``; the lower
+           optimum is returned.
 
         The bound of the verdict (the family-wise one after step 1) is kept for the checks that
         follow it (:meth:`_settle`, and the warm start's :meth:`_classes_hold`)."""
@@ -824,7 +826,20 @@ class GlobalSolver:
                 kept_mask = r2 <= thr
         self._bound = self._threshold * scale
         kept = [c for c, k in zip(undecided, kept_mask, strict=True) if k]
-        return kept, values, iterations
+        # the kept set's optimum from the DCS estimate and from the start, the lower one: DCS
+        # under many wrong loops can end in a bent local minimum that LM from there keeps
+        graph = self.factors.with_loops(accepted + kept)
+        best = None
+        for start in (values, initial):
+            try:
+                v, it = _optimize_lm(graph, start, self.config)
+            except SolverError:
+                continue
+            iterations += it
+            err = float(graph.error(v))
+            if best is None or err < best[0]:
+                best = (err, v)
+        return kept, (values if best is None else best[1]), iterations
 
     def _sequential_values(self, accepted: list[int]) -> tuple[gtsam.Values, int]:
         """An initial estimate built in time order (see ``BackendConfig.global_init``): each
