@@ -300,7 +300,7 @@ def section_b(results: dict, fe, truth: np.ndarray):
         fake = false_loops(graph, 0.2, np.random.default_rng(seed))
         g = with_loops(graph, graph.loops + fake)
         fake_ids = {lp.id for lp in fake}
-        for robust in ("gnc", "pcm", "none"):
+        for robust in ("dcs", "gnc", "pcm", "none"):
             t0 = time.perf_counter()
             sol = GlobalSolver(g, BackendConfig(robust=robust)).solve()
             dt = time.perf_counter() - t0
