@@ -11,7 +11,9 @@ Columns: false kept, true dropped, precision, recall, ATE to the reference (the 
 the clean graph's LM optimum), objective on the clean graph's Gaussian factors, wall time
 including reading the file — and the ratios to the baseline.
 
-    python bench/bench_robust.py [--quick] [--seeds N] [--graphs a,b]
+    python bench/bench_robust.py [--quick] [--seeds N] [--ratios 0.1,0.5] [--graphs a,b]
+
+By default w10000 runs clean only and its first 2000 poses at 10 % with one seed (see LIMITS).
 """
 
 from __future__ import annotations
@@ -42,6 +44,9 @@ from mapreview.backend.solver import GlobalSolver  # noqa: E402
 from mapreview.config import BackendConfig  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
+# cases of the big graphs by default (GTSAM's GNC takes ~7 min on w10000's first 2000 poses with
+# 10 % false loops, and hours on the whole graph): (ratios, seeds); --ratios/--seeds override
+LIMITS = {"w10000_2k": ([0.1], 1), "w10000": ([], 1)}
 
 
 def _pose(p) -> gtsam.Pose2:
@@ -149,12 +154,13 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="w100 and the Manhattan world, one seed, 10 %% and 50 %%")
     ap.add_argument("--seeds", type=int, default=3)
-    ap.add_argument("--graphs", default="w100,w10000_2k,manhattan3500,w10000")
+    ap.add_argument("--graphs", default="w100,manhattan3500,w10000_2k,w10000")
     ap.add_argument("--ratios", default="0.1,0.2,0.5")
     ap.add_argument("--no-baseline", action="store_true")
     ap.add_argument("--out", default="", help="JSON file name in bench/results/")
     args = ap.parse_args()
     graphs = args.graphs.split(",")
+    explicit = any(a.startswith(("--ratios", "--seeds")) for a in sys.argv[1:])
     ratios = [float(r) for r in args.ratios.split(",") if r]
     seeds = args.seeds
     if args.quick:
@@ -178,7 +184,10 @@ def main() -> None:
         lm_poses, lm_t, _ = run_lm(path)
         ref = truth if truth is not None else lm_poses
         n_true = len(clean.loops)
-        cases = [("clean", None, 0)] + [(f"{int(r * 100)}%", r, s) for r in ratios for s in range(seeds)]
+        g_ratios, g_seeds = LIMITS.get(name, (ratios, seeds)) if not explicit else (ratios, seeds)
+        cases = [("clean", None, 0)] + [
+            (f"{int(r * 100)}%", r, s) for r in g_ratios for s in range(g_seeds)
+        ]
         for case, ratio, seed in cases:
             if ratio is None:
                 p = path
@@ -205,7 +214,8 @@ def main() -> None:
                    "baseline_kind": who_base if base else None}
             if base:
                 row["ratio"] = {
-                    "ate": ours["ate_m"] / max(base["ate_m"], 1e-12),
+                    # against a reference that is the baseline's own optimum the ratio is moot
+                    "ate": ours["ate_m"] / base["ate_m"] if base["ate_m"] > 1e-6 else None,
                     "objective": ours["objective"] / max(base["objective"], 1e-12),
                     "time": ours["time_s"] / max(base["time_s"], 1e-12),
                 }
@@ -220,7 +230,8 @@ def main() -> None:
                 )
             if base:
                 r = row["ratio"]
-                print(f"{'':14} {'':10} ratio ATE {r['ate']:.2f}x  objective {r['objective']:.4f}x  time {r['time']:.2f}x", flush=True)
+                a = "-" if r["ate"] is None else f"{r['ate']:.2f}x"
+                print(f"{'':14} {'':10} ratio ATE {a}  objective {r['objective']:.4f}x  time {r['time']:.2f}x", flush=True)
     RESULTS.mkdir(exist_ok=True)
     out = RESULTS / (args.out or ("robust_quick.json" if args.quick else "robust.json"))
     out.write_text(json.dumps(rows, indent=1))
