@@ -152,7 +152,7 @@ def prepare(name: str, tmp: Path):
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--quick", action="store_true", help="w100 and the Manhattan world, one seed, 10 %% and 50 %%")
+    ap.add_argument("--quick", action="store_true", help="w100 at 10 %% and 50 %%, the Manhattan world at 10 %%, one seed")
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--graphs", default="w100,manhattan3500,w10000_2k,w10000")
     ap.add_argument("--ratios", default="0.1,0.2,0.5")
@@ -165,6 +165,8 @@ def main() -> None:
     seeds = args.seeds
     if args.quick:
         graphs, ratios, seeds = ["w100", "manhattan3500"], [0.1, 0.5], 1
+        explicit = False
+        LIMITS["manhattan3500"] = ([0.1], 1)
     config = BackendConfig()
     rows = []
     tmp = Path(tempfile.mkdtemp(prefix="bench_robust_"))
