@@ -736,8 +736,8 @@ class GlobalSolver:
 
     def _all_fit(self, accepted: list[int], undecided: list[int], initial: gtsam.Values):
         """Nothing to reject? One LM with every undecided loop in (a bounded number of
-        iterations: a graph with outliers converges slowly, and is then handed to the robust
-        classifier); the answer is yes when every loop's squared residual is within the
+        iterations: a graph with outliers converges slowly, and its wrong loops are far beyond
+        their bound anyway); the answer is yes when every loop's squared residual is within the
         family-wise chi-square bound (``robust_family_probability`` over all undecided loops,
         Šidák) and no odometry edge is beyond the same bound over the edges (a wrong loop that
         breaks one Huber odometry step fits otherwise). Returns (fits, values or None,
@@ -754,7 +754,9 @@ class GlobalSolver:
             return False, None, 0, 0.0, None
         loop_bound = float(chi2.ppf(p ** (1.0 / max(n, 1)), 3))
         r2 = self._loop_residuals2(undecided, values)
-        fits = it < int(self.config.robust_fit_iterations) and float(r2.max()) <= loop_bound
+        # not yet converged is no reason to reject: the LM on the kept set continues from here
+        # and _settle checks the optimum
+        fits = float(r2.max()) <= loop_bound
         if fits and self.factors.odom:
             _, odom = self.factors.residuals(values)
             odom_bound = float(chi2.ppf(p ** (1.0 / len(odom)), 3))
