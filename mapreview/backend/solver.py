@@ -5,7 +5,7 @@ gtsam.
 * :func:`solve_window` — replay with a fixed-lag smoother over the last ``window_s`` seconds, as
   the paper runs on board; each pose keeps the estimate it had when it left the window;
 * :class:`GlobalSolver` — Levenberg–Marquardt over the whole flight with the loop candidates,
-  undecided ones classified robustly (GNC or PCM), reviewer decisions overriding, warm-started
+  undecided ones classified robustly (DCS by default, GNC or PCM), reviewer decisions overriding, warm-started
   from its previous solution; marginal covariances on demand.
 
 Factors: a tight prior on the first pose (the gauge), ``BetweenFactorPose2`` for odometry and
