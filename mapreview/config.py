@@ -228,7 +228,10 @@ class BackendConfig:
     window_s: Seconds = 10.0
     loop_search_radius_m: Pos = 8.0
     loop_min_separation_s: NonNegSeconds = 20.0
-    robust: Literal["gnc", "pcm", "none"] = "gnc"
+    # classifier of undecided loops: "dcs" (nothing-to-reject check, then dynamic covariance
+    # scaling with a noise-scale estimate; see GlobalSolver._classify_dcs), "gnc" (PCM seed,
+    # then GTSAM's GNC), "pcm" or "none"
+    robust: Literal["dcs", "gnc", "pcm", "none"] = "dcs"
     use_landmarks: Flag = True
     # fixed-lag smoother of the replay: "incremental" (iSAM2-based) or "batch" (LM)
     window_smoother: Literal["incremental", "batch"] = "incremental"
@@ -285,6 +288,17 @@ class BackendConfig:
     # true loops that disagree with such a step are dropped as outliers.
     odom_huber_k: NonNeg = 3.0
     landmark_huber_k: NonNeg = 3.0  # the same for tree observations (wrong associations)
+    # DCS classifier: phi = dcs_phi_factor x the chi-square threshold; the nothing-to-reject
+    # check (an LM of at most robust_fit_iterations with every loop, passed when all residuals
+    # are within the family-wise bound at robust_family_probability); the noise scale of the
+    # loops estimated from robust_scale_min_loops candidates on, in up to robust_scale_rounds
+    dcs_phi_factor: Annotated[StrictFloat, Field(gt=0, le=1e6)] = 1.0
+    robust_fast_path: Flag = True
+    robust_fit_iterations: Annotated[StrictInt, Field(ge=1, le=100_000)] = 10
+    robust_family_probability: OpenProb = 0.99
+    robust_scale_min_loops: Annotated[StrictInt, Field(ge=2, le=1_000_000_000)] = 50
+    robust_scale_rounds: Annotated[StrictInt, Field(ge=0, le=100)] = 3
+    robust_scale_trigger: Annotated[StrictFloat, Field(gt=0, le=1)] = 0.5  # the scale is applied when it is below this
     pcm_probability: OpenProb = 0.99  # chi-square quantile of PCM's pairwise test
     max_iterations: Annotated[StrictInt, Field(ge=1, le=100_000)] = 100
     relative_error_tol: OpenProb = 1e-7
