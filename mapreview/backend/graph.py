@@ -126,3 +126,39 @@ def landmark_groups(graph: PoseGraph, loop_weight: np.ndarray) -> np.ndarray:
     first = np.full(label.max() + 1, n, dtype=np.int64)
     np.minimum.at(first, label, np.arange(n))
     return first[label]
+
+
+#: standard deviations of a rejected odometry edge's stand-in: this much plus the predicted
+#: motion itself (x, y in metres, yaw in radians), so the stand-in keeps the graph connected
+#: while any other evidence (landmarks, loops) outweighs it
+ODOM_FALLBACK_SIGMAS = (0.5, 0.5, 0.2)
+
+
+def odometry_fallback(graph: PoseGraph, edges) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    """``{edge: (rel, cov)}``: for each rejected odometry edge the constant-velocity
+    prediction — the rates of the nearest edges before and after it that are not rejected
+    (their mean), times this edge's duration — with a wide covariance
+    (:data:`ODOM_FALLBACK_SIGMAS` plus the predicted motion). No motion when no edge is left."""
+    rejected = {int(e) for e in edges}
+    n = len(graph.odom_rel)
+    stamps = np.asarray(graph.stamp_ns, dtype=np.int64)
+    dt = np.maximum((stamps[np.asarray(graph.odom_to)] - stamps[np.asarray(graph.odom_from)]) * 1e-9, 1e-6)
+    rates = np.asarray(graph.odom_rel, dtype=float) / dt[:, None]
+    out: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+    for e in sorted(rejected):
+        if not 0 <= e < n:
+            raise SolverError(f"odometry edge {e} out of range 0..{n - 1}")
+        near = [k for k in (_nearest(e, -1, n, rejected), _nearest(e, 1, n, rejected)) if k is not None]
+        rel = rates[near].mean(axis=0) * dt[e] if near else np.zeros(3)
+        sig = np.asarray(ODOM_FALLBACK_SIGMAS, dtype=float) + np.abs(rel)
+        out[e] = (rel, np.diag(sig**2))
+    return out
+
+
+def _nearest(e: int, step: int, n: int, rejected: set[int]) -> int | None:
+    k = e + step
+    while 0 <= k < n:
+        if k not in rejected:
+            return k
+        k += step
+    return None

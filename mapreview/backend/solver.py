@@ -42,7 +42,7 @@ from mapreview.backend.landmarks import (
 from mapreview.backend.pcm import pcm_consistent_set
 from mapreview.config import BackendConfig
 from mapreview.errors import ConfigError, SolverError
-from mapreview.types import Decision, LoopStatus, PoseGraph, Solution
+from mapreview.types import Decision, LoopCandidate, LoopStatus, PoseGraph, Solution
 
 log = logging.getLogger(__name__)
 
@@ -116,6 +116,7 @@ class _Factors:
                 graph.odom_from, graph.odom_to, graph.odom_rel, graph.odom_cov, strict=True
             )
         ]
+        self.odom_measured = list(self.odom)  # the front-end's edges, for the residuals
         self.n_odom_factors = 1 + len(self.odom)  # prior and odometry come first in base
         self._use_landmarks = bool(use_landmarks)
         self._landmark_huber_k = float(landmark_huber_k)
@@ -185,12 +186,29 @@ class _Factors:
                 self.landmark_obs.append(n)
                 observed[lm] = True
         self.observed = observed
+        self._build_base()
+        return True
+
+    def _build_base(self) -> None:
         self.base = gtsam.NonlinearFactorGraph()
         self.base.add(self.prior)
         for f in self.odom:
             self.base.add(f)
         for f in self.landmarks:
             self.base.add(f)
+
+    def override_odometry(self, overrides: Mapping[int, tuple[np.ndarray, np.ndarray]]) -> bool:
+        """Replace odometry edges ``{edge index: (rel, cov)}`` (the others back to the
+        front-end's); returns whether anything changed (the variables stay the same)."""
+        key = {int(e): (tuple(np.ravel(r)), tuple(np.ravel(c))) for e, (r, c) in overrides.items()}
+        if key == getattr(self, "_odom_overrides", {}):
+            return False
+        g = self.graph
+        self.odom = list(self.odom_measured)
+        for e, (rel, cov) in overrides.items():
+            self.odom[int(e)] = _between(g.odom_from[int(e)], g.odom_to[int(e)], rel, cov)
+        self._odom_overrides = key
+        self._build_base()
         return True
 
     def reseed(self, values: gtsam.Values) -> gtsam.Values:
@@ -309,7 +327,7 @@ class _Factors:
         loop = np.array([np.sqrt(2.0 * f.error(values)) for f in self.loops])
         if not self.odom:
             return loop, np.zeros(0)
-        e = np.array([f.unwhitenedError(values) for f in self.odom])
+        e = np.array([f.unwhitenedError(values) for f in self.odom_measured])
         info = np.linalg.inv(self.graph.odom_cov)
         odom = np.sqrt(np.maximum(np.einsum("ni,nij,nj->n", e, info, e), 0.0))
         return loop, odom
@@ -944,6 +962,35 @@ class GlobalSolver:
         )
         self.last_solution = sol
         return sol
+
+    def add_loop(self, loop: LoopCandidate) -> None:
+        """Add a loop candidate (one the reviewer found): a later ``solve`` takes it as any
+        other, under its decision. Warm values and the classes of the others are kept."""
+        from dataclasses import replace
+
+        if loop.id in self._index:
+            raise SolverError(f"loop closure id {loop.id} is already in the graph")
+        if not (0 <= loop.i < self.graph.n_poses and 0 <= loop.j < self.graph.n_poses and loop.i != loop.j):
+            raise SolverError(f"loop closure {loop.i}-{loop.j}: keyframes out of range 0..{self.graph.n_poses - 1}")
+        self.graph = replace(self.graph, loops=tuple(self.graph.loops) + (loop,))
+        self.factors.graph = self.graph
+        self.factors.loops.append(_between(loop.i, loop.j, loop.rel_pose, loop.cov))
+        self.factors.loop_ties.append([])
+        self._index[loop.id] = len(self.graph.loops) - 1
+        if self._kept is not None:
+            self._kept = np.append(self._kept, False)
+
+    def set_odometry_overrides(self, overrides: Mapping[int, tuple[np.ndarray, np.ndarray]]) -> None:
+        """Odometry edges the reviewer rejected, ``{edge index: (rel, cov)}``: each replaces
+        the front-end's edge in later solves (e.g. a constant-velocity prediction with a wide
+        covariance); edges not given are the front-end's again."""
+        n = len(self.graph.odom_rel)
+        for e in overrides:
+            if not 0 <= int(e) < n:
+                raise SolverError(f"odometry edge {e} out of range 0..{n - 1}")
+        if self.factors.override_odometry(overrides):
+            self._initial_values = None
+            self._kept = None  # loops dropped against the old edge get their chance again
 
     def marginal_covariance(self, index: int) -> np.ndarray:
         """``(3, 3)`` marginal covariance of pose ``index`` (x, y, yaw; GTSAM's tangent

@@ -21,12 +21,16 @@ import numpy as np
 
 from mapreview.errors import MapReviewError, ReviewError
 from mapreview.review.store import (
+    ManualLoop,
     ReviewEvent,
     ReviewStore,
     StampKey,
     is_landmark_key,
+    is_loop_key,
+    is_odometry_key,
     landmark_spans,
     match_keys,
+    odometry_spans,
 )
 from mapreview.types import Decision, LoopCandidate, PoseGraph, Solution
 
@@ -135,6 +139,12 @@ class ReviewSession:
         self._landmark_key_of: dict[int, StampKey] = {}
         self._landmark_of: dict[StampKey, int] = {}
         self._spans = _landmark_spans(graph)
+        st = np.asarray(graph.stamp_ns, dtype=np.int64)
+        self._odom_spans = odometry_spans(st[np.asarray(graph.odom_from, dtype=np.int64)].tolist(), st[np.asarray(graph.odom_to, dtype=np.int64)].tolist())
+        self._odom_decisions: dict[int, Decision] = {}
+        self._odom_key_of: dict[int, StampKey] = {}
+        self._odom_of: dict[StampKey, int] = {}
+        self.manual: dict[int, ManualLoop] = {}  # loop id -> the reviewer's loop closure
         self._key_of: dict[int, StampKey] = {}
         self._loop_of: dict[StampKey, int] = {}
         self.unmatched: list[StampKey] = []
@@ -146,6 +156,8 @@ class ReviewSession:
         self.last_error: str | None = None
         self.last_solve_s: float = float("nan")
         self._closed = False
+        for m in store.manual_loops():
+            self._attach_manual(m)
         self._refresh()
         self._worker: threading.Thread | None = None
         if background:
@@ -203,6 +215,105 @@ class ReviewSession:
 
     def reset_landmark(self, landmark: int, **kw: str) -> ReviewEvent | None:
         return self.decide_landmark(landmark, Decision.UNDECIDED, **kw)
+
+    # ---------------------------------------------------------------------------- odometry
+    @property
+    def odometry_decisions(self) -> dict[int, Decision]:
+        """``{odometry edge index: decision}``: a rejected edge is replaced in the solve by a
+        constant-velocity prediction with a wide covariance
+        (:func:`mapreview.backend.graph.odometry_fallback`)."""
+        with self._lock:
+            return dict(self._odom_decisions)
+
+    def odometry_decision(self, edge: int) -> Decision:
+        with self._lock:
+            return self._odom_decisions.get(int(edge), Decision.UNDECIDED)
+
+    def odometry_of_event(self, event: ReviewEvent) -> int | None:
+        """The odometry edge an event is about (None for other events)."""
+        with self._lock:
+            return self._odom_of.get(event.key) if is_odometry_key(event.key) else None
+
+    def decide_odometry(self, edge: int, decision: Decision | str, *, comment: str = "", client: str = "") -> ReviewEvent | None:
+        """Record a decision on odometry edge ``edge`` (keyframe ``edge`` → ``edge + 1``):
+        rejected replaces it in the solve by the constant-velocity stand-in; accepted or
+        undecided keeps the front-end's edge. A repeated decision is a no-op (``None``)."""
+        decision = Decision(decision)
+        edge = int(edge)
+        if not 0 <= edge < len(self._odom_spans):
+            raise ReviewError(f"no odometry edge {edge}; the graph has {len(self._odom_spans)}")
+        with self._lock:
+            sp = self._odom_spans[edge]
+            key = self._odom_key_of.get(edge, (sp.stamp_i_ns, sp.stamp_j_ns))
+            event = self.store.decide(key, decision, comment=comment, client=client, skip_same=not comment)
+            if event is None:
+                return None
+            self._refresh()
+        self._announce()
+        return event
+
+    # ---------------------------------------------------------------------------- added loops
+    def add_loop(self, i: int, j: int, rel_pose, cov, *, inliers: int = 0, rmse_m: float = float("nan"), method: str = "", comment: str = "", client: str = "") -> tuple[int, ReviewEvent | None]:
+        """Add the loop closure keyframe ``i`` ↔ ``j`` the detector missed (``rel_pose`` the
+        pose of ``j`` in ``i``'s frame, ``cov`` its covariance) as an accepted decision:
+        persisted with its alignment, undoable (undo takes it out of the graph), restored on
+        restart. Returns ``(loop id, event)``; the event is None when that loop was added and
+        accepted already. A pair that is a detected loop closure is refused (accept that one)."""
+        i, j = sorted((int(i), int(j)))
+        n = self.graph.n_poses
+        if not (0 <= i < n and 0 <= j < n) or i == j:
+            raise ReviewError(f"a loop closure needs two different keyframes in 0..{n - 1}, got {i} and {j}")
+        if not hasattr(self._solver, "add_loop"):
+            raise ReviewError("this solver cannot take a loop closure added by hand")
+        stamps = np.asarray(self.graph.stamp_ns, dtype=np.int64)
+        key = (int(stamps[i]), int(stamps[j]))
+        # the solver's graph changes: not during a solve (solve lock first, as the worker)
+        with self._solve_lock, self._lock:
+            for lp in self.loops:
+                if (lp.i, lp.j) == (i, j) and lp.id not in self.manual:
+                    raise ReviewError(f"keyframes {i} and {j} are loop closure #{lp.id} already: accept that one")
+            m = ManualLoop(key[0], key[1], tuple(float(v) for v in np.ravel(rel_pose)), tuple(tuple(float(v) for v in row) for row in np.asarray(cov, float)),
+                           int(inliers), float(rmse_m), str(method), time.time(), client)
+            event = self.store.add_manual_loop(m, comment=comment)
+            existing = next((lid for lid, x in self.manual.items() if x.key == key), None)
+            loop_id = existing if existing is not None else self._attach_manual(m)
+            self._refresh()
+        if event is not None:
+            self._announce()
+        return loop_id, event
+
+    def _attach_manual(self, m: ManualLoop) -> int | None:
+        """Put a stored manual loop into the graph and the solver (None: no keyframes of
+        this run at its stamps)."""
+        from dataclasses import replace
+
+        from mapreview.backend.loops import odom_disagreement
+        from mapreview.geometry import relative
+
+        stamps = np.asarray(self.graph.stamp_ns, dtype=np.int64)
+        idx = []
+        for st in m.key:
+            k = int(np.argmin(np.abs(stamps - st))) if len(stamps) else -1
+            if k < 0 or abs(int(stamps[k]) - st) > self._tolerance_ns:
+                return None
+            idx.append(k)
+        i, j = idx
+        rel = np.asarray(m.rel_pose, dtype=float)
+        loop_id = max((lp.id for lp in self.loops), default=-1) + 1
+        lp = LoopCandidate(
+            id=loop_id, i=i, j=j, stamp_i_ns=int(stamps[i]), stamp_j_ns=int(stamps[j]), rel_pose=rel,
+            cov=np.asarray(m.cov, dtype=float), matches=np.zeros((0, 2), dtype=np.int64), inliers=int(m.inliers),
+            rmse_m=float(m.rmse_m), odom_disagreement=odom_disagreement(rel, relative(self.graph.initial[i], self.graph.initial[j])),
+        )
+        self._solver.add_loop(lp)
+        self.loops = self.loops + (lp,)
+        self._by_id[loop_id] = len(self.loops) - 1
+        self.graph = replace(self.graph, loops=self.loops)
+        self.manual[loop_id] = m
+        return loop_id
+
+    def is_manual(self, loop_id: int) -> bool:
+        return int(loop_id) in self.manual
 
     def decision(self, loop_id: int) -> Decision:
         with self._lock:
@@ -321,8 +432,11 @@ class ReviewSession:
         """Re-read the decisions from the store (another process may share it) and match
         their stamp keys to this run's candidates."""
         every = self.store.decisions()
-        stored = {k: v for k, v in every.items() if not is_landmark_key(k)}
+        stored = {k: v for k, v in every.items() if is_loop_key(k)}
         lm_stored = {k: v for k, v in every.items() if is_landmark_key(k)}
+        od_stored = {k: v for k, v in every.items() if is_odometry_key(k)}
+        od_matched = match_keys(od_stored, self._odom_spans, tolerance_ns=self._tolerance_ns) if od_stored else {}
+        od_decisions = {e: od_stored[k].decision for k, e in od_matched.items() if od_stored[k].decision is not Decision.UNDECIDED}
         # Each loop is reviewed under the key it matched, so a review carried over from
         # another run keeps writing the same rows.
         matched = match_keys(stored, self.loops, tolerance_ns=self._tolerance_ns)
@@ -330,8 +444,13 @@ class ReviewSession:
         lm_matched = match_keys(lm_stored, self._spans, tolerance_ns=self._tolerance_ns)
         lm_decisions = {i: lm_stored[k].decision for k, i in lm_matched.items() if lm_stored[k].decision is not Decision.UNDECIDED}
         with self._lock:
-            changed = decisions != self._decisions or lm_decisions != self._landmark_decisions
+            changed = decisions != self._decisions or lm_decisions != self._landmark_decisions or od_decisions != self._odom_decisions
             self._decisions = decisions
+            self._odom_decisions = od_decisions
+            self._odom_key_of = {e: k for k, e in od_matched.items()}
+            self._odom_of = dict(od_matched)
+            for sp in self._odom_spans:
+                self._odom_of.setdefault((sp.stamp_i_ns, sp.stamp_j_ns), sp.id)
             self._landmark_decisions = lm_decisions
             self._landmark_key_of = {i: k for k, i in lm_matched.items()}
             self._landmark_of = dict(lm_matched)
@@ -341,7 +460,7 @@ class ReviewSession:
             self._loop_of = dict(matched)
             for loop in self.loops:
                 self._loop_of.setdefault((int(loop.stamp_i_ns), int(loop.stamp_j_ns)), loop.id)
-            self.unmatched = [k for k in stored if k not in matched] + [k for k in lm_stored if k not in lm_matched]
+            self.unmatched = [k for k in stored if k not in matched] + [k for k in lm_stored if k not in lm_matched] + [k for k in od_stored if k not in od_matched]
             if changed:
                 self._decision_version += 1
 
@@ -376,10 +495,19 @@ class ReviewSession:
                 if version == self._solved_version:
                     return False
                 decisions = dict(self._decisions)
+                # a loop the reviewer added is in the graph only while accepted
+                for lid in self.manual:
+                    if decisions.get(lid) is not Decision.ACCEPTED:
+                        decisions[lid] = Decision.REJECTED
                 lm_decisions = dict(self._landmark_decisions)
+                od_rejected = sorted(e for e, d in self._odom_decisions.items() if d is Decision.REJECTED)
                 self._solving_version = version
             t0 = time.perf_counter()
             try:
+                if hasattr(self._solver, "set_odometry_overrides"):
+                    from mapreview.backend.graph import odometry_fallback
+
+                    self._solver.set_odometry_overrides(odometry_fallback(self.graph, od_rejected))
                 if lm_decisions:
                     solution = self._solver.solve(decisions, landmark_decisions=lm_decisions)
                 else:

@@ -14,7 +14,10 @@ candidate's index, so a review can be re-applied to a re-run of the pipeline wit
 settings (see :func:`match_decisions`). Tree landmarks (restored or rejected by the reviewer)
 share the tables and the history: a landmark is keyed by the stamps of its first and last
 observation, stored negated (:func:`landmark_key`; log stamps are never negative), so that
-undo/redo cover both kinds of decision in one order.
+undo/redo cover both kinds of decision in one order. An odometry edge is keyed by its two
+keyframes' stamps, the second negated (:func:`odometry_key`). A loop closure the reviewer
+added by hand keeps its alignment in ``manual_loops`` (same stamp key); its decisions are
+those of any loop closure (accepted when added; undo takes it out of the graph).
 
 Durability: WAL journal with ``synchronous=FULL`` and one ``BEGIN IMMEDIATE`` transaction per
 event, so SQLite has fsync'd an event before :meth:`ReviewStore.decide` returns — a decision
@@ -24,6 +27,7 @@ processes may write the same file; SQLite's locking serialises them.
 
 from __future__ import annotations
 
+import json
 import logging
 import sqlite3
 import threading
@@ -67,6 +71,18 @@ CREATE TABLE IF NOT EXISTS decisions (
     seq INTEGER NOT NULL,
     PRIMARY KEY (stamp_i_ns, stamp_j_ns)
 );
+CREATE TABLE IF NOT EXISTS manual_loops (
+    stamp_i_ns INTEGER NOT NULL,
+    stamp_j_ns INTEGER NOT NULL,
+    rel TEXT NOT NULL,
+    cov TEXT NOT NULL,
+    inliers INTEGER NOT NULL DEFAULT 0,
+    rmse_m REAL,
+    method TEXT NOT NULL DEFAULT '',
+    time_s REAL NOT NULL,
+    client TEXT NOT NULL DEFAULT '',
+    PRIMARY KEY (stamp_i_ns, stamp_j_ns)
+);
 """
 
 
@@ -86,6 +102,26 @@ class ReviewEvent:
     client: str = ""
     target: int | None = None
     state: str = "done"
+
+    @property
+    def key(self) -> StampKey:
+        return (self.stamp_i_ns, self.stamp_j_ns)
+
+
+@dataclass(frozen=True)
+class ManualLoop:
+    """A loop closure the reviewer added: the pose of keyframe ``j`` in ``i``'s frame with its
+    covariance, and how it was found (``method``: "features", "icp" or "guess")."""
+
+    stamp_i_ns: int
+    stamp_j_ns: int
+    rel_pose: tuple[float, float, float]
+    cov: tuple[tuple[float, ...], ...]
+    inliers: int
+    rmse_m: float
+    method: str
+    time_s: float
+    client: str = ""
 
     @property
     def key(self) -> StampKey:
@@ -200,21 +236,48 @@ class ReviewStore:
         a decision equal to the current one writes nothing and returns ``None`` (checked in
         the same transaction, so concurrent writers agree)."""
         decision = Decision(decision)
+        with self._transaction() as db:
+            return self._decide(db, key, decision, comment, client, skip_same)
+
+    def _decide(self, db: sqlite3.Connection, key: StampKey, decision: Decision, comment: str, client: str, skip_same: bool) -> ReviewEvent | None:
         si, sj = int(key[0]), int(key[1])
         now = time.time()
-        with self._transaction() as db:
-            previous = self._current(db, (si, sj))
-            if skip_same and previous is decision:
-                return None
-            db.execute("UPDATE events SET state='discarded' WHERE kind='decide' AND state='undone'")
-            cur = db.execute(
-                "INSERT INTO events (time_s, kind, stamp_i_ns, stamp_j_ns, decision, previous, comment, client, target, state)"
-                " VALUES (?, 'decide', ?, ?, ?, ?, ?, ?, NULL, 'done')",
-                (now, si, sj, decision.value, previous.value, comment, client),
-            )
-            seq = int(cur.lastrowid)
-            self._set(db, (si, sj), decision, comment, now, seq)
+        previous = self._current(db, (si, sj))
+        if skip_same and previous is decision:
+            return None
+        db.execute("UPDATE events SET state='discarded' WHERE kind='decide' AND state='undone'")
+        cur = db.execute(
+            "INSERT INTO events (time_s, kind, stamp_i_ns, stamp_j_ns, decision, previous, comment, client, target, state)"
+            " VALUES (?, 'decide', ?, ?, ?, ?, ?, ?, NULL, 'done')",
+            (now, si, sj, decision.value, previous.value, comment, client),
+        )
+        seq = int(cur.lastrowid)
+        self._set(db, (si, sj), decision, comment, now, seq)
         return ReviewEvent(seq, now, "decide", si, sj, decision, previous, comment, client)
+
+    def add_manual_loop(self, loop: ManualLoop, *, comment: str = "") -> ReviewEvent | None:
+        """Record a loop closure the reviewer added and accept it, in one transaction (one
+        event, undoable). Adding a key that is already stored keeps its first alignment and
+        only accepts it again (``None`` when it is accepted already)."""
+        with self._transaction() as db:
+            db.execute(
+                "INSERT OR IGNORE INTO manual_loops VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                (int(loop.stamp_i_ns), int(loop.stamp_j_ns), json.dumps([float(v) for v in loop.rel_pose]),
+                 json.dumps([[float(v) for v in row] for row in loop.cov]), int(loop.inliers),
+                 float(loop.rmse_m) if loop.rmse_m == loop.rmse_m else None, str(loop.method), float(loop.time_s), str(loop.client)),
+            )
+            return self._decide(db, loop.key, Decision.ACCEPTED, comment, loop.client, True)
+
+    def manual_loops(self) -> list[ManualLoop]:
+        """The loop closures the reviewer added, oldest first (whatever their decision now)."""
+        rows = self._connect().execute(
+            "SELECT stamp_i_ns, stamp_j_ns, rel, cov, inliers, rmse_m, method, time_s, client FROM manual_loops ORDER BY time_s, stamp_i_ns"
+        ).fetchall()
+        return [
+            ManualLoop(r[0], r[1], tuple(json.loads(r[2])), tuple(tuple(x) for x in json.loads(r[3])), int(r[4]),
+                       float("nan") if r[5] is None else float(r[5]), r[6], float(r[7]), r[8])
+            for r in rows
+        ]
 
     def undo(self, *, client: str = "") -> ReviewEvent | None:
         """Revert the latest decision that is not undone; ``None`` when there is none."""
@@ -325,6 +388,20 @@ def is_landmark_key(key: StampKey) -> bool:
     return int(key[0]) < 0
 
 
+def odometry_key(stamp_from_ns: int, stamp_to_ns: int) -> StampKey:
+    """The store key of the odometry edge between keyframes stamped ``stamp_from_ns`` and
+    ``stamp_to_ns`` (the second negated: neither a loop's nor a landmark's key)."""
+    return (int(stamp_from_ns), -1 - int(stamp_to_ns))
+
+
+def is_odometry_key(key: StampKey) -> bool:
+    return int(key[0]) >= 0 and int(key[1]) < 0
+
+
+def is_loop_key(key: StampKey) -> bool:
+    return int(key[0]) >= 0 and int(key[1]) >= 0
+
+
 def landmark_stamps(key: StampKey) -> StampKey:
     """The ``(first_ns, last_ns)`` of a landmark key (the inverse of :func:`landmark_key`)."""
     return (-1 - int(key[0]), -1 - int(key[1]))
@@ -337,6 +414,11 @@ class _Span:
     id: int
     stamp_i_ns: int
     stamp_j_ns: int
+
+
+def odometry_spans(stamps_from_ns: Sequence[int], stamps_to_ns: Sequence[int]) -> list[_Span]:
+    """Odometry edge ``e`` from ``stamps_from_ns[e]`` to ``stamps_to_ns[e]``, keyed as stored."""
+    return [_Span(e, *odometry_key(a, b)) for e, (a, b) in enumerate(zip(stamps_from_ns, stamps_to_ns, strict=True))]
 
 
 def landmark_spans(first_ns: Sequence[int], last_ns: Sequence[int]) -> list[_Span]:
