@@ -48,7 +48,7 @@ def test_warning_evidence_and_landmark_decisions_in_the_browser(real_data, brows
         page.get_by_role("button", name="Reject landmark").click()
         _until(lambda: app.session.landmark_decision(worst) is Decision.REJECTED)
         assert app.session.wait_idle(60)
-        _until(lambda: f"tree {worst}: reviewer" in page.inner_text("body"))
+        _until(lambda: f"landmark {worst}: reviewer" in page.inner_text("body"))
         assert app.session.solution.landmark_reason[worst] == "reviewer"
         page.screenshot(path=str(RESULTS / "review_landmarks.png"))
 

@@ -44,6 +44,13 @@ STAGE_LABELS = {"read": "reading the log", "frontend": "laser odometry (front-en
 EXTRA_FORMATS = ("pcd", "geojson", "kitti", "las")
 #: what the Log tab opens besides ROS2 bag folders
 LOG_SUFFIXES = (".bag", ".mcap", ".db3")
+#: the Trees tab's orders: name -> sort key of an inventory row
+TREE_SORTS = {
+    "id": lambda inv, k: k,
+    "radius (largest first)": lambda inv, k: -float(inv.radius_m[k]),
+    "observations (most first)": lambda inv, k: -int(inv.n_obs[k]),
+    "contour spread (worst first)": lambda inv, k: -np.nan_to_num(float(inv.contour_spread_m[k]), nan=-1.0),
+}
 
 
 def default_out_dir(paths: Sequence[Path]) -> Path:
@@ -112,7 +119,8 @@ class ReviewApp:
         self.result = None
         self.session: ReviewSession | None = None
         self.store: ReviewStore | None = None
-        self.selected: int | None = None  # loop id
+        self._views: dict[int | None, _View] = {None: _View(None)}  # per browser (None: the API's)
+        self._active: int | None = None  # the view that selected last
         self.selected_tree: int | None = None
         self.server = None
         self.scene: MapScene | None = None
@@ -266,10 +274,27 @@ class ReviewApp:
         self.state = "error"
         self.error = message
         self._gui["progress"].visible = False
-        self._gui["status"].content = f"**Cannot review this log.**\n\n{message}\n\nOpen another log below (Log tab); the server keeps running."
+        # a zero-width space after each / lets a long path wrap inside the panel
+        wrapped = message.replace("/", "/\u200b")
+        self._gui["status"].content = f"**Cannot review this log.**\n\n{wrapped}\n\nOpen another log below (Log tab); the server keeps running."
+        self._disable_actions()
         self._notify("Cannot review this log", message, color="red")
 
+    #: buttons that act on a loaded review (disabled while none is)
+    ACTIONS = ("tree_restore", "tree_reject", "tree_reset", "add_align", "add_loop", "odom_reject", "odom_reset", "export", "trust_check")
+
+    def _disable_actions(self) -> None:
+        for key in self.ACTIONS:
+            if key in self._gui:
+                self._gui[key].disabled = True
+        for view in list(self._views.values()):
+            view.plotted = None
+            for key in ("accept", "reject", "reset"):
+                if key in view.g:
+                    view.g[key].disabled = True
+
     def _teardown_review(self) -> None:
+        self._disable_actions()
         with self._lock, self._view_lock:
             if self.session is not None:
                 self.session.close()
@@ -298,17 +323,13 @@ class ReviewApp:
             g["trust"] = gui.add_markdown("")
             g["trust_check"] = gui.add_button("Check the reviewed map against the front-end", color="gray", hint="the never-worse rule on the truth-free map figures")
             g["summary"] = gui.add_markdown("")
-            g["loop"] = gui.add_dropdown("Loop closure", ["(none)"], hint="sorted most suspicious first")
-            g["nav"] = gui.add_button_group("Go to", ["◀ Previous", "Next ▶"])
-            g["comment"] = gui.add_text("Comment", "")
-            g["accept"] = gui.add_button("Accept", color="teal", hint="keep this loop closure in the graph")
-            g["reject"] = gui.add_button("Reject", color="grape", hint="remove this loop closure from the graph")
-            g["reset"] = gui.add_button("Reset", color="gray", hint="leave the decision to the robust solver")
+            # each browser's own selection, decision buttons and evidence (see _add_view)
+            g["view_box"] = gui.add_folder("Your loop closure", expand_by_default=True)
             g["undoredo"] = gui.add_button_group("History", ["Undo", "Redo"])
             g["saved"] = gui.add_markdown("")
-            g["evidence"] = gui.add_markdown("")
-            g["evidence_plot"] = gui.add_plotly(plots.go.Figure(), aspect=1.6, visible=False)
             g["history"] = gui.add_markdown("")
+        with tabs.add_tab("Edit graph"):
+            self._build_edit_tab(gui)
         with tabs.add_tab("Layers"):
             for key, label in TRAJECTORY_LABELS.items():
                 g[f"show_traj/{key}"] = gui.add_checkbox(f"Trajectory {label}", True)
@@ -321,7 +342,8 @@ class ReviewApp:
             g["top_view"] = gui.add_button("Top view")
             gui.add_markdown("Edges: teal accepted, magenta rejected, orange kept by the solver, grey dropped; yellow: selected.")
         with tabs.add_tab("Trees"):
-            g["tree"] = gui.add_dropdown("Tree", ["(none)"], hint="or click a tree in the 3D view")
+            g["tree_sort"] = gui.add_dropdown("Sort trees by", list(TREE_SORTS), initial_value="id")
+            g["tree"] = gui.add_dropdown("Tree", ["(none)"], hint="numbered as the rows of trees.csv; or click a tree in the 3D view")
             g["tree_info"] = gui.add_markdown("Click a tree to compare its contour on the initial and the reviewed trajectory.")
             g["tree_restore"] = gui.add_button("Restore landmark", color="teal", hint="put this landmark in the solve whatever its tests say", disabled=True)
             g["tree_reject"] = gui.add_button("Reject landmark", color="grape", hint="leave this landmark out of the solve", disabled=True)
@@ -348,11 +370,6 @@ class ReviewApp:
             g["open"] = gui.add_button("Open log")
             g["log_info"] = gui.add_markdown(f"Logs are opened from the server's logs folder `{self.logs_root.name}/` (`mapreview serve --logs-root DIR`); give paths relative to it.")
 
-        g["loop"].on_update(lambda ev: self._on_loop_dropdown(ev))
-        g["nav"].on_click(lambda ev: self.step_selection(-1 if "Previous" in ev.target.value else 1, client=ev.client))
-        g["accept"].on_click(lambda ev: self._decide_clicked(Decision.ACCEPTED, ev))
-        g["reject"].on_click(lambda ev: self._decide_clicked(Decision.REJECTED, ev))
-        g["reset"].on_click(lambda ev: self._decide_clicked(Decision.UNDECIDED, ev))
         g["undoredo"].on_click(lambda ev: self.undo(client=str(ev.client.client_id)) if ev.target.value == "Undo" else self.redo(client=str(ev.client.client_id)))
         for key in TRAJECTORY_LABELS:
             g[f"show_traj/{key}"].on_update(lambda ev, key=key: self.scene and self.scene.set_visible(f"traj/{key}", ev.target.value))
@@ -364,6 +381,7 @@ class ReviewApp:
         g["point_size"].on_update(lambda ev: self.scene and self.scene.restyle(point_size=ev.target.value))
         g["top_view"].on_click(lambda ev: self._top_view(ev.client))
         g["tree"].on_update(lambda ev: self._on_tree_dropdown(ev))
+        g["tree_sort"].on_update(lambda ev: self._update_tree_list())
         g["tree_restore"].on_click(lambda ev: self._landmark_clicked(Decision.ACCEPTED, ev))
         g["tree_reject"].on_click(lambda ev: self._landmark_clicked(Decision.REJECTED, ev))
         g["tree_reset"].on_click(lambda ev: self._landmark_clicked(Decision.UNDECIDED, ev))
@@ -372,6 +390,242 @@ class ReviewApp:
         g["export"].on_click(lambda ev: threading.Thread(target=self._export_clicked, args=(ev.client,), daemon=True).start())
         g["open"].on_click(lambda ev: self._open_clicked(str(g["log_path"].value), ev.client))
         self.server.on_client_connect(self._on_connect)
+        self.server.on_client_disconnect(lambda client: self._views.pop(client.client_id, None))
+
+    # ---------------------------------------------------------------------------- per-browser view
+    def _add_view(self, client) -> _View:
+        """A browser's own selection panel, in the shared Review tab: viser nests client
+        elements in a server folder, so each browser sees its loop, its buttons and its
+        evidence while the decisions and the map stay shared."""
+        view = _View(client)
+        gui = client.gui
+        with self._view_lock, self._gui["view_box"]:
+            v = view.g
+            v["loop"] = gui.add_dropdown("Loop closure", ["(none)"], hint="sorted most suspicious first")
+            v["nav"] = gui.add_button_group("Go to", ["◀ Previous", "Next ▶"])
+            v["accept"] = gui.add_button("Accept", color="teal", hint="keep this loop closure in the graph")
+            v["reject"] = gui.add_button("Reject", color="grape", hint="remove this loop closure from the graph")
+            v["reset"] = gui.add_button("Reset", color="gray", hint="leave the decision to the robust solver")
+            v["comment"] = gui.add_text("Comment", "")
+            v["evidence"] = gui.add_markdown("")
+            v["evidence_plot"] = gui.add_plotly(plots.go.Figure(), aspect=1.6, visible=False)
+        v["loop"].on_update(lambda ev: self._on_loop_dropdown(ev))
+        v["nav"].on_click(lambda ev: self.step_selection(-1 if "Previous" in ev.target.value else 1, client=ev.client))
+        v["accept"].on_click(lambda ev: self._decide_clicked(Decision.ACCEPTED, ev))
+        v["reject"].on_click(lambda ev: self._decide_clicked(Decision.REJECTED, ev))
+        v["reset"].on_click(lambda ev: self._decide_clicked(Decision.UNDECIDED, ev))
+        self._views[client.client_id] = view
+        with self._view_lock:
+            self._render_view(view)
+        return view
+
+    def _view(self, client) -> _View:
+        """The view of ``client`` (a ClientHandle; None: the programmatic one)."""
+        key = getattr(client, "client_id", None)
+        view = self._views.get(key)
+        if view is None:
+            view = _View(client) if client is None or self.server is None else self._add_view(client)
+            self._views[key] = view
+        self._active = key
+        return view
+
+    @property
+    def selected(self) -> int | None:
+        """The loop selected in the view that selected last (each browser has its own)."""
+        view = self._views.get(self._active)
+        return view.selected if view is not None else None
+
+    @selected.setter
+    def selected(self, loop_id: int | None) -> None:
+        for view in self._views.values():
+            view.selected = loop_id
+
+    def _comment(self, client) -> str:
+        """The comment typed in ``client``'s panel, cleared once read."""
+        view = self._views.get(getattr(client, "client_id", None))
+        if view is None or "comment" not in view.g:
+            return ""
+        text = str(view.g["comment"].value)
+        view.g["comment"].value = ""
+        return text
+
+    # ---------------------------------------------------------------------------- Edit tab
+    def _build_edit_tab(self, gui) -> None:
+        """Add a loop closure the detector missed; reject a bad odometry edge."""
+        g = self._gui
+        gui.add_markdown("**Add a missed loop closure**: pick two keyframes of one place passed twice (move the Timeline to each and press *From* / *To*, or type them, or pick a revisit), *Align*, look at the evidence, *Add loop*.")
+        g["revisit"] = gui.add_dropdown("Revisits without a loop", ["(none)"], hint="places passed twice (within 3 m, 20 s apart) that no loop closure ties")
+        g["add_from"] = gui.add_number("From keyframe", 0, min=0, step=1)
+        g["add_to"] = gui.add_number("To keyframe", 0, min=0, step=1)
+        g["add_pick"] = gui.add_button_group("Timeline pose as", ["From", "To"])
+        g["add_align"] = gui.add_button("Align", color="blue", hint="match the trees of the two keyframes (ICP when they do not match), from the current solution as guess", disabled=True)
+        g["add_loop"] = gui.add_button("Add loop", color="teal", hint="add the aligned pair as an accepted loop closure (undoable)", disabled=True)
+        g["add_info"] = gui.add_markdown("")
+        g["add_plot"] = gui.add_plotly(plots.go.Figure(), aspect=1.6, visible=False)
+        gui.add_markdown("**Odometry edges**, largest residual first: reject a bad one and the solve replaces it by a constant-velocity prediction with a wide covariance.")
+        g["odom_edge"] = gui.add_dropdown("Odometry edge", ["(none)"])
+        g["odom_reject"] = gui.add_button("Reject edge", color="grape", disabled=True)
+        g["odom_reset"] = gui.add_button("Restore edge", color="gray", disabled=True)
+        g["odom_info"] = gui.add_markdown("")
+        self._pending = None  # the last Alignment shown
+        g["revisit"].on_update(lambda ev: self._on_revisit(str(ev.target.value)))
+        g["add_pick"].on_click(lambda ev: self._pick_timeline(ev.target.value))
+        g["add_align"].on_click(lambda ev: self.align_pair(int(g["add_from"].value), int(g["add_to"].value)))
+        g["add_loop"].on_click(lambda ev: self._add_loop_clicked(ev))
+        g["odom_reject"].on_click(lambda ev: self._odom_clicked(Decision.REJECTED, ev))
+        g["odom_reset"].on_click(lambda ev: self._odom_clicked(Decision.UNDECIDED, ev))
+
+    def _update_edit_tab(self) -> None:
+        self._update_odometry_panel()
+        g = self._gui
+        self._syncing = True
+        try:
+            g["revisit"].options = ["(pick a revisit)"] + [f"kf {i} ↔ kf {j}: {d:.1f} m apart, t {self._t_s[i]:.0f} s ↔ {self._t_s[j]:.0f} s" for i, j, d in self.revisits()]
+        finally:
+            self._syncing = False
+
+    def _pick_timeline(self, which: str) -> None:
+        self._gui["add_from" if which == "From" else "add_to"].value = int(self._gui["time"].value)
+
+    def _on_revisit(self, value: str) -> None:
+        if self._syncing or not value.startswith("kf "):
+            return
+        a, b = (int(x) for x in re.findall(r"kf (\d+)", value)[:2])
+        self._gui["add_from"].value, self._gui["add_to"].value = a, b
+        self.align_pair(a, b)
+
+    def revisits(self, radius_m: float = 3.0, min_gap_s: float = 20.0, limit: int = 30) -> list[tuple[int, int, float]]:
+        """Places passed twice on the reviewed trajectory that no loop closure ties:
+        ``(i, j, distance)``, one per pass (the closest pair), nearest first."""
+        from scipy.spatial import cKDTree
+
+        s = self.session
+        if s is None:
+            return []
+        p = s.solution.poses[:, :2]
+        t = self._t_s
+        tied = np.array([[lp.i, lp.j] for lp in s.loops if s.decision(lp.id) is not Decision.REJECTED], int).reshape(-1, 2)
+        out = []
+        for i, j in sorted(cKDTree(p).query_pairs(radius_m)):
+            if t[j] - t[i] < min_gap_s:
+                continue
+            if len(tied) and np.any((np.abs(t[tied[:, 0]] - t[i]) < min_gap_s / 2) & (np.abs(t[tied[:, 1]] - t[j]) < min_gap_s / 2)):
+                continue
+            d = float(np.hypot(*(p[i] - p[j])))
+            same = next((k for k, (a, b, _) in enumerate(out) if abs(t[a] - t[i]) < min_gap_s / 2 and abs(t[b] - t[j]) < min_gap_s / 2), None)
+            if same is None:
+                out.append((int(i), int(j), d))
+            elif d < out[same][2]:
+                out[same] = (int(i), int(j), d)
+        return sorted(out, key=lambda x: x[2])[:limit]
+
+    def align_pair(self, i: int, j: int, guess=None):
+        """Align keyframes ``i`` and ``j`` (trees, then ICP) from ``guess`` (pose of j in i;
+        default: the current solution's) and show the evidence; returns the Alignment."""
+        from mapreview.review.manual import align_keyframes
+
+        s, r = self.session, self.result
+        if s is None or r is None:
+            raise MapReviewError("no review is loaded yet")
+        n = len(r.frontend)
+        i, j = sorted((int(np.clip(i, 0, n - 1)), int(np.clip(j, 0, n - 1))))
+        g = self._gui
+        if i == j:
+            g["add_info"].content = "From and To are the same keyframe: pick two passes over one place."
+            g["add_loop"].disabled = True
+            return None
+        poses = s.solution.poses
+        guess = relative(poses[i], poses[j]) if guess is None else np.asarray(guess, float)
+        fe = r.frontend
+        a = align_keyframes(i, j, guess, fe.features[i], fe.features[j], self._scans_body[i], self._scans_body[j], self.config.backend, self.config.frontend)
+        self._pending = a if a.ok else None
+        from mapreview.types import LoopCandidate
+
+        shown = LoopCandidate(-1, i, j, int(fe.stamp_ns[i]), int(fe.stamp_ns[j]), a.match.rel_pose, a.match.cov,
+                              a.match.matches if a.method == "features" else np.zeros((0, 2), int), a.match.inliers, a.match.rmse_m, np.zeros(3))
+        g["add_info"].content = (
+            f"**Keyframes {i} ↔ {j}** (t {self._t_s[i]:.1f} s ↔ {self._t_s[j]:.1f} s, {float(np.hypot(*guess[:2])):.2f} m apart now): "
+            + a.summary() + (". *Add loop* makes it an accepted loop closure." if a.ok else ". Try another pair, or move the timeline to a pose nearer the first pass.")
+        )
+        g["add_plot"].figure = plots.loop_evidence(shown, self._scans_body[i], self._scans_body[j], guess, fe.features[i], fe.features[j], before="before: current solution", after=f"after: {a.method or 'no'} alignment")
+        g["add_plot"].visible = True
+        g["add_loop"].disabled = not a.ok
+        return a
+
+    def add_manual_loop(self, *, comment: str = "", client: str = "") -> int | None:
+        """Add the last successful alignment as an accepted loop closure (committed when
+        this returns; re-optimization follows). Returns its loop id."""
+        a, s = self._pending, self.session
+        if a is None or s is None:
+            return None
+        loop_id, ev = s.add_loop(a.i, a.j, a.match.rel_pose, a.match.cov, inliers=a.match.inliers, rmse_m=a.match.rmse_m, method=a.method, comment=comment, client=client)
+        with self._view_lock:
+            self._suspicion_order = [x.loop_id for x in s.suspicion()]
+        self._last_saved = (f"Saved: loop #{loop_id} (keyframes {a.i} ↔ {a.j}, {a.method}) added and **accepted** (event {ev.seq})" if ev is not None
+                            else f"Loop #{loop_id} was added and is accepted already: nothing to save.")
+        self._gui["add_loop"].disabled = True
+        self._gui["add_info"].content += f"\n\n{self._last_saved}"
+        self._show_saved()
+        return loop_id
+
+    def _add_loop_clicked(self, ev) -> None:
+        try:
+            self.add_manual_loop(comment=self._comment(ev.client), client=str(ev.client.client_id))
+        except MapReviewError as exc:
+            self._gui["add_info"].content = f"**Cannot add this loop:** {exc}"
+
+    def worst_odometry(self, limit: int = 15) -> list[int]:
+        """Odometry edges by whitened residual in the current solution, largest first."""
+        s = self.session
+        if s is None or not len(s.solution.odom_residual):
+            return []
+        res = np.nan_to_num(np.asarray(s.solution.odom_residual, float), nan=0.0)
+        return [int(e) for e in np.argsort(-res, kind="stable")[:limit]]
+
+    def _odom_label(self, e: int) -> str:
+        s, r = self.session, self.result
+        res = float(s.solution.odom_residual[e])
+        k = int(r.graph.odom_to[e])
+        fe = r.frontend
+        return f"edge {e}: kf {int(r.graph.odom_from[e])}→{k}, t {self._t_s[k]:.1f} s, residual {res:.1f}, {fe.matcher[k]}" + (" (rejected)" if s.odometry_decision(e) is Decision.REJECTED else "")
+
+    def _update_odometry_panel(self) -> None:
+        s, g = self.session, self._gui
+        if s is None or "odom_edge" not in g:
+            return
+        worst = self.worst_odometry()
+        rejected = [e for e, d in s.odometry_decisions.items() if d is Decision.REJECTED]
+        shown = list(dict.fromkeys(worst + sorted(rejected)))
+        self._syncing = True
+        try:
+            g["odom_edge"].options = [self._odom_label(e) for e in shown] or ["(none)"]
+            sel = getattr(self, "_odom_selected", None)
+            if sel in shown:
+                g["odom_edge"].value = self._odom_label(sel)
+        finally:
+            self._syncing = False
+        fe = self.result.frontend
+        rows = [f"| {e} | {float(s.solution.odom_residual[e]):.1f} | {fe.matcher[int(self.result.graph.odom_to[e])]} | {int(fe.inliers[int(self.result.graph.odom_to[e])])} | {s.odometry_decision(e).value} |" for e in shown[:8]]
+        g["odom_info"].content = "| edge | residual | matcher | inliers | decision |\n| ---: | ---: | --- | ---: | --- |\n" + "\n".join(rows) if rows else "No odometry edges."
+        for key in ("odom_reject", "odom_reset"):
+            g[key].disabled = self.state != "ready"
+
+    def _odom_clicked(self, decision: Decision, ev) -> None:
+        value = str(self._gui["odom_edge"].value)
+        if not value.startswith("edge "):
+            return
+        self.decide_odometry(int(value.split()[1].rstrip(":")), decision, client=str(ev.client.client_id))
+
+    def decide_odometry(self, edge: int, decision: Decision | str, *, comment: str = "", client: str = "") -> None:
+        """Reject (or restore) odometry edge ``edge``; committed when this returns."""
+        if self.session is None:
+            raise MapReviewError("no review is loaded yet")
+        self._odom_selected = int(edge)
+        ev = self.session.decide_odometry(edge, decision, comment=comment, client=client)
+        self._last_saved = (f"Odometry edge {edge} is already **{Decision(decision).value}**: nothing to save." if ev is None
+                            else f"Saved: odometry edge {edge} → **{ev.decision.value}** (event {ev.seq})")
+        self._gui["odom_info"].content = self._last_saved
+        self._show_saved()
 
     # ---------------------------------------------------------------------------- Log tab
     def _shown_paths(self, paths: Sequence[Path]) -> str:
@@ -413,6 +667,7 @@ class ReviewApp:
         self.open(paths)
 
     def _on_connect(self, client) -> None:
+        self._view(client)
         if self.state == "ready" and self.result is not None:
             self._top_view(client)
         elif self.state == "error":
@@ -455,7 +710,7 @@ class ReviewApp:
         g["time"].max = max(n - 1, 1)
         self._syncing = True  # setting options resets the value, which fires on_update
         try:
-            g["tree"].options = [f"tree {k}" for k in range(r.graph.landmark_xy.shape[0])] or ["(none)"]
+            g["tree"].options = ["(none)"]
         finally:
             self._syncing = False
         g["validation"].content = plots.validation_table(r.flight.report) + "\n\n" + self._report_md()
@@ -463,6 +718,10 @@ class ReviewApp:
         self._trust_md = trust_markdown(r.trust.get("warnings", []), r.trust.get("fallback"), "pipeline")
         self._draw_solution()
         self._update_review_panel()
+        g["add_from"].max = g["add_to"].max = max(n - 1, 0)
+        for key in ("add_align", "export", "trust_check"):
+            g[key].disabled = False
+        self._update_edit_tab()
         for client in self.server.get_clients().values():
             self._top_view(client)
 
@@ -482,10 +741,17 @@ class ReviewApp:
         sol = session.solution
         cloud = project_scans(r.flight, r.frontend, sol.poses, trajectory="global", config=self.config.maps)
         self._clouds["reviewed"] = cloud
-        inv = tree_inventory(r.graph, sol)
+        # with the cloud, as the exported trees.csv: the same rows, radii and spreads
+        inv = tree_inventory(r.graph, sol, cloud, config=self.config.maps)
+        self._inventory = inv
+        n_lm = r.graph.landmark_xy.shape[0]
+        self._row_of = np.full(n_lm, -1, dtype=np.int64)
+        for row, lms in enumerate(inv.landmark_ids or tuple(np.arange(len(inv))[:, None])):
+            self._row_of[np.asarray(lms, dtype=np.int64)] = row
         pairs = np.array([[lp.i, lp.j] for lp in session.loops], int).reshape(-1, 2)
-        status = [str(getattr(s, "value", s)) for s in sol.loop_status]
-        sel = session.index(self.selected) if self.selected is not None else None
+        status = self._loop_statuses()
+        api = self._views[None].selected
+        sel = session.index(api) if api is not None else None
         with self.server.atomic():
             sc.trajectory("global", sol.poses)
             sc.points("global", cloud.xyz_m, cloud.keyframe)
@@ -499,6 +765,7 @@ class ReviewApp:
             sc.trees(inv.xy_m, inv.radius_m, on_click=lambda row: self.select_tree(int(ids[row][0])), rejected=rejected)
             sc.loops(sol.poses, pairs, status, sel)
         self._draw_plots()
+        self._update_tree_list()
         self._gui["landmarks"].content = landmarks_markdown(sol, session.landmark_decisions)
         self.show_time(int(self._gui["time"].value))
         if self.selected_tree is not None:
@@ -515,7 +782,8 @@ class ReviewApp:
         g["plot_diff"].figure, g["plot_diff"].visible = fig, True
         ids = np.array([lp.id for lp in self.session.loops], int)
         if len(ids):
-            g["plot_loops"].figure = plots.loop_residuals(ids, sol.loop_residual, sol.loop_weight, [str(getattr(s, "value", s)) for s in sol.loop_status])
+            n = min(len(ids), len(sol.loop_residual))
+            g["plot_loops"].figure = plots.loop_residuals(ids[:n], sol.loop_residual[:n], sol.loop_weight[:n], self._loop_statuses()[:n])
             g["plot_loops"].visible = True
         if len(sol.odom_residual):
             t_edge = self._t_s[np.asarray(r.graph.odom_to, int)]
@@ -535,6 +803,13 @@ class ReviewApp:
             fly_to({0: client}, centre, z, distance_m=dist)
 
     # ---------------------------------------------------------------------------- review panel
+    def _loop_statuses(self) -> list[str]:
+        """The solver status of each of the session's loops; a loop added since the last
+        solve shows its decision until the re-optimization lands."""
+        s = self.session
+        st = list(s.solution.loop_status) if s is not None else []
+        return [str(getattr(st[k], "value", st[k])) if k < len(st) else s.decision(lp.id).value for k, lp in enumerate(s.loops)] if s is not None else []
+
     def _loop_label(self, loop_id: int) -> str:
         lp = self.session.loop(loop_id)
         return f"#{lp.id}  t {self._t_s[lp.i]:.0f}s ↔ {self._t_s[lp.j]:.0f}s"
@@ -544,9 +819,8 @@ class ReviewApp:
         if s is None:
             return
         g = self._gui
-        sol = s.solution
         ids = self._suspicion_order
-        status = {lp.id: str(getattr(sol.loop_status[k], "value", sol.loop_status[k])) for k, lp in enumerate(s.loops)}
+        status = dict(zip([lp.id for lp in s.loops], self._loop_statuses(), strict=True))
         counts = {st: sum(v == st for v in status.values()) for st in plots.STATUS_COLOURS}
         state = "up to date" if s.up_to_date else "re-optimizing…"
         err = f"\n\n**Re-optimization failed:** {s.last_error}" if s.last_error else ""
@@ -556,39 +830,66 @@ class ReviewApp:
             f"kept {counts['undecided-kept']}, dropped {counts['undecided-dropped']}. Graph: {state}"
             + (f" (last solve {s.last_solve_s:.2f} s)" if np.isfinite(s.last_solve_s) else "") + err
         )
-        self._syncing = True
-        try:
-            g["loop"].options = ["(select a loop closure)"] + [self._loop_label(i) for i in ids]
-            g["loop"].value = self._loop_label(self.selected) if self.selected is not None else "(select a loop closure)"
-        finally:
-            self._syncing = False
-        for key in ("accept", "reject", "reset"):
-            g[key].disabled = self.selected is None
-        self._update_evidence()
+        for view in list(self._views.values()):
+            self._render_view(view)
         hist = s.history(limit=8)
         lines = []
         for ev in reversed(hist):
             lid = s.loop_of_event(ev)
-            lm = s.landmark_of_event(ev)
             what = {"decide": "", "undo": "undo → ", "redo": "redo → "}[ev.kind]
-            item = f"tree {lm}" if lm is not None else f"loop #{lid if lid is not None else '?'}"
+            item = self._event_item(ev) if lid is not None or s.landmark_of_event(ev) is not None or s.odometry_of_event(ev) is not None else "loop #?"
+            if lid is not None and s.is_manual(lid):
+                item += " (added)"
             lines.append(f"- {time.strftime('%H:%M:%S', time.localtime(ev.time_s))} {item}: {what}{ev.decision.value}" + (f" — {ev.comment}" if ev.comment else ""))
         g["history"].content = "**History** (newest first)\n\n" + ("\n".join(lines) if lines else "no decisions yet")
 
-    def _update_evidence(self) -> None:
-        s, g = self.session, self._gui
-        if self.selected is None or s is None:
-            g["evidence"].content = "Select a loop closure (Next ▶ starts with the most suspicious)."
+    def _render_view(self, view: _View) -> None:
+        """One browser's panel: its loop in the list, its buttons, its evidence."""
+        s, v = self.session, view.g
+        if not v:
+            return
+        if view.selected is not None and (s is None or view.selected not in self._suspicion_order):
+            view.selected = None
+        self._syncing = True
+        try:
+            v["loop"].options = ["(select a loop closure)"] + ([self._loop_label(i) for i in self._suspicion_order] if s is not None else [])
+            v["loop"].value = self._loop_label(view.selected) if view.selected is not None else "(select a loop closure)"
+        finally:
+            self._syncing = False
+        for key in ("accept", "reject", "reset"):
+            v[key].disabled = view.selected is None or s is None or self.state != "ready"
+        self._update_evidence(view)
+        self._highlight(view)
+
+    def _highlight(self, view: _View) -> None:
+        """The selected loop's edge in yellow, in this browser only."""
+        s, client = self.session, view.client
+        if client is None or self.result is None or s is None:
+            return
+        if view.selected is None:
+            if view.highlight is not None:
+                view.highlight.remove()
+                view.highlight = None
+            return
+        lp, sol, z = s.loop(view.selected), s.solution, self.result.frontend.z_m
+        seg = np.array([[[*sol.poses[lp.i, :2], z[lp.i] + 0.1], [*sol.poses[lp.j, :2], z[lp.j] + 0.1]]], np.float32)
+        view.highlight = client.scene.add_line_segments("/map/loops/selected_here", seg, (255, 220, 0), thickness=8.0, thickness_units="screen")
+
+    def _update_evidence(self, view: _View) -> None:
+        s, g = self.session, view.g
+        if view.selected is None or s is None:
+            g["evidence"].content = ("Select a loop closure (Next ▶ starts with the most suspicious)." if s is not None and s.loops else
+                                     "No loop closures were found. Add one the detector missed in the *Edit graph* tab, or look at the odometry edges there." if s is not None else "")
             g["evidence_plot"].visible = False
             return
-        lp = s.loop(self.selected)
-        k = s.index(self.selected)
-        sol = s.solution
+        lp = s.loop(view.selected)
+        k = s.index(view.selected)
         sus = {x.loop_id: x for x in s.suspicion()}[lp.id]
-        status = str(getattr(sol.loop_status[k], "value", sol.loop_status[k]))
+        status = self._loop_statuses()[k]
         dis = np.asarray(lp.odom_disagreement, float)
+        made = f" · added by the reviewer ({s.manual[lp.id].method})" if s.is_manual(lp.id) else ""
         g["evidence"].content = (
-            f"**Loop #{lp.id}**: keyframes {lp.i} ↔ {lp.j} (t {self._t_s[lp.i]:.1f} s ↔ {self._t_s[lp.j]:.1f} s)\n\n"
+            f"**Loop #{lp.id}**: keyframes {lp.i} ↔ {lp.j} (t {self._t_s[lp.i]:.1f} s ↔ {self._t_s[lp.j]:.1f} s){made}\n\n"
             f"Decision: **{s.decision(lp.id).value}** · solver status: **{status}**\n\n"
             f"| evidence | value |\n| --- | --- |\n"
             f"| matched trees (inliers) | {lp.inliers} |\n| alignment RMSE | {lp.rmse_m:.3f} m |\n"
@@ -596,10 +897,13 @@ class ReviewApp:
             f"| odometry disagreement | {np.hypot(dis[0], dis[1]):.2f} m, {np.degrees(abs(dis[2])):.1f}° |\n"
             f"| suspicion score | {sus.score:.2f} |"
         )
-        r = self.result
-        fe = r.frontend
-        fig = plots.loop_evidence(lp, self._scans_body[lp.i], self._scans_body[lp.j], relative(fe.poses[lp.i], fe.poses[lp.j]), fe.features[lp.i], fe.features[lp.j])
-        g["evidence_plot"].figure, g["evidence_plot"].visible = fig, True
+        if view.plotted != lp.id:  # the scans of a loop do not change: draw its figure once
+            r = self.result
+            fe = r.frontend
+            fig = plots.loop_evidence(lp, self._scans_body[lp.i], self._scans_body[lp.j], relative(fe.poses[lp.i], fe.poses[lp.j]), fe.features[lp.i], fe.features[lp.j])
+            g["evidence_plot"].figure = fig
+            view.plotted = lp.id
+        g["evidence_plot"].visible = True
 
     # ---------------------------------------------------------------------------- actions
     def select_loop(self, loop_id: int | None, *, client=None) -> None:
@@ -612,40 +916,63 @@ class ReviewApp:
         s = self.session
         if s is None or self.scene is None:
             return
-        self.selected = loop_id
-        self._update_review_panel()
+        views = [self._view(client)] if client is not None else list(self._views.values())
+        for view in views:
+            view.selected = loop_id
+        if client is None:
+            self._active = None
         if loop_id is None:
+            for view in views:
+                self._render_view(view)
             return
         lp = s.loop(loop_id)
         sol = s.solution
-        pairs = np.array([[x.i, x.j] for x in s.loops], int).reshape(-1, 2)
-        self.scene.loops(sol.poses, pairs, [str(getattr(v, "value", v)) for v in sol.loop_status], s.index(loop_id))
+        if client is None:  # the shared highlight is the programmatic selection's
+            pairs = np.array([[x.i, x.j] for x in s.loops], int).reshape(-1, 2)
+            self.scene.loops(sol.poses, pairs, self._loop_statuses(), s.index(loop_id))
+        for view in views:
+            self._render_view(view)
         mid = (sol.poses[lp.i, :2] + sol.poses[lp.j, :2]) / 2
         span = float(np.hypot(*(sol.poses[lp.i, :2] - sol.poses[lp.j, :2])))
         clients = {0: client} if client is not None else self.server.get_clients()
         fly_to(clients, mid, float(self.result.frontend.z_m[lp.i]), distance_m=max(12.0, 1.5 * span))
-        self._gui["time"].value = int(lp.j)
+        if client is None:
+            self._gui["time"].value = int(lp.j)
 
     def step_selection(self, step: int, *, client=None) -> None:
         """Select the next (``step`` > 0) or previous undecided loop closure in suspicion order
         from the selected one; every loop when all are decided."""
         with self._view_lock:
-            nxt = self._next_loop(step)
-            if nxt is not None:
+            view = self._view(client)
+            nxt = self._next_loop(step, view.selected)
+            if nxt is None:
+                return
+            if client is not None:
                 self._select_loop(nxt, client)
+            else:
+                self._select_one_api(nxt)
 
-    def _next_loop(self, step: int) -> int | None:
+    def _select_one_api(self, loop_id: int) -> None:
+        """Select for the programmatic view only (tests, notebooks): the shared highlight."""
+        s = self.session
+        view = self._views[None]
+        view.selected = loop_id
+        self._active = None
+        pairs = np.array([[x.i, x.j] for x in s.loops], int).reshape(-1, 2)
+        self.scene.loops(s.solution.poses, pairs, self._loop_statuses(), s.index(loop_id))
+
+    def _next_loop(self, step: int, selected: int | None) -> int | None:
         s, order = self.session, list(self._suspicion_order)
         if s is None or not order:
             return None
         undecided = [i for i in order if s.decision(i) is Decision.UNDECIDED]
         pool = set(undecided or order)
-        if self.selected not in order:
+        if selected not in order:
             ring = order if step > 0 else order[::-1]
         else:
-            k = order.index(self.selected)
+            k = order.index(selected)
             ring = order[k + 1:] + order[:k] if step > 0 else order[:k][::-1] + order[k + 1:][::-1]
-        return next((i for i in ring if i in pool), self.selected if self.selected in pool else None)
+        return next((i for i in ring if i in pool), selected if selected in pool else None)
 
     def _on_loop_dropdown(self, ev) -> None:
         if self._syncing or self.session is None:
@@ -655,18 +982,17 @@ class ReviewApp:
             self.select_loop(int(value[1:].split()[0]), client=ev.client)
 
     def _decide_clicked(self, decision: Decision, ev) -> None:
-        comment = str(self._gui["comment"].value)
-        self._gui["comment"].value = ""
-        self.decide_selected(decision, comment=comment, client=ev.client)
+        self.decide_selected(decision, comment=self._comment(ev.client), client=ev.client)
 
     def decide_selected(self, decision: Decision, *, comment: str = "", client=None) -> int | None:
         """Decide the selected loop closure (the Accept/Reject/Reset buttons), then, after an
         accept or reject, select the next undecided one. Returns the loop decided."""
-        loop_id = self.selected
+        view = self._view(client)
+        loop_id = view.selected
         if loop_id is None or self.session is None:
             return None
         self.decide(loop_id, decision, comment=comment, client=str(client.client_id) if client is not None else "")
-        if decision is not Decision.UNDECIDED and self.selected == loop_id:
+        if decision is not Decision.UNDECIDED and view.selected == loop_id:
             self.step_selection(1, client=client)
         return loop_id
 
@@ -705,14 +1031,13 @@ class ReviewApp:
 
     def _event_item(self, ev) -> str:
         lm = self.session.landmark_of_event(ev)
-        return f"tree {lm}" if lm is not None else f"loop #{self.session.loop_of_event(ev)}"
+        od = self.session.odometry_of_event(ev)
+        return f"landmark {lm}" if lm is not None else f"odometry edge {od}" if od is not None else f"loop #{self.session.loop_of_event(ev)}"
 
     def _landmark_clicked(self, decision: Decision, ev) -> None:
         if self.selected_tree is None:
             return
-        comment = str(self._gui["comment"].value)
-        self.decide_landmark(self.selected_tree, decision, comment=comment, client=str(ev.client.client_id))
-        self._gui["comment"].value = ""
+        self.decide_landmark(self.selected_tree, decision, comment=self._comment(ev.client), client=str(ev.client.client_id))
 
     def decide_landmark(self, landmark: int, decision: Decision | str, *, comment: str = "", client: str = "") -> None:
         """Restore (accepted), reject or reset a tree landmark (committed when this returns);
@@ -721,9 +1046,9 @@ class ReviewApp:
             raise MapReviewError("no review is loaded yet")
         ev = self.session.decide_landmark(landmark, decision, comment=comment, client=client)
         if ev is None:
-            self._last_saved = f"Tree {landmark} is already **{Decision(decision).value}**: nothing to save."
+            self._last_saved = f"Landmark {landmark} is already **{Decision(decision).value}**: nothing to save."
         else:
-            self._last_saved = f"Saved: tree {landmark} → **{ev.decision.value}** at {time.strftime('%H:%M:%S', time.localtime(ev.time_s))} (event {ev.seq})"
+            self._last_saved = f"Saved: landmark {landmark} → **{ev.decision.value}** at {time.strftime('%H:%M:%S', time.localtime(ev.time_s))} (event {ev.seq})"
         self._show_saved()
 
     def check_trust(self) -> dict:
@@ -754,17 +1079,44 @@ class ReviewApp:
                 prev, sol = self.session.previous_solution, self.session.solution
                 moved = float(np.max(np.hypot(*(sol.poses[:, :2] - prev.poses[:, :2]).T))) if prev is not None and prev.poses.shape == sol.poses.shape and len(sol.poses) else 0.0
                 self._draw_solution()
+                self._update_edit_tab()
                 self._moved_text = f"{moved * 1000:.1f} mm" if moved < 0.01 else f"{moved:.3f} m"
             self._show_saved()
             self._update_review_panel()
 
     # ---------------------------------------------------------------------------- trees, time
+    def tree_landmarks(self, row: int) -> np.ndarray:
+        """The graph's landmarks of tree ``row`` (a row of trees.csv)."""
+        inv = self._inventory
+        return np.asarray(inv.landmark_ids[row] if inv.landmark_ids else [row], dtype=np.int64)
+
+    def _tree_label(self, row: int) -> str:
+        inv = self._inventory
+        spread = float(inv.contour_spread_m[row])
+        return (f"tree {row} — r {float(inv.radius_m[row]):.2f} m, {int(inv.n_obs[row])} obs"
+                + (f", spread {100 * spread:.1f} cm" if np.isfinite(spread) else ""))
+
+    def _update_tree_list(self) -> None:
+        inv = getattr(self, "_inventory", None)
+        if inv is None or "tree" not in self._gui:
+            return
+        key = TREE_SORTS.get(str(self._gui["tree_sort"].value), TREE_SORTS["id"])
+        order = sorted(range(len(inv)), key=lambda k: key(inv, k))
+        g = self._gui
+        self._syncing = True
+        try:
+            g["tree"].options = [self._tree_label(k) for k in order] or ["(none)"]
+            if self.selected_tree is not None and self._row_of[self.selected_tree] >= 0:
+                g["tree"].value = self._tree_label(int(self._row_of[self.selected_tree]))
+        finally:
+            self._syncing = False
+
     def _on_tree_dropdown(self, ev) -> None:
         if self._syncing:
             return
         value = str(ev.target.value)
         if value.startswith("tree "):
-            self.select_tree(int(value.split()[1]))
+            self.select_tree(int(self.tree_landmarks(int(value.split()[1]))[0]))
 
     def select_tree(self, lm: int) -> None:
         """Show one tree's contour: its scan points on the initial and the reviewed trajectory."""
@@ -790,7 +1142,10 @@ class ReviewApp:
             near = np.isin(cloud.keyframe, kfs) & (np.hypot(*(xy - centre).T) < window)
             clouds[name] = xy[near]
         fitted = clouds["reviewed"]
-        info = f"**Tree {lm}**: graph radius {radius:.2f} m, {len(clouds['reviewed'])} contour points"
+        row = int(self._row_of[lm]) if getattr(self, "_row_of", None) is not None and lm < len(self._row_of) else -1
+        lms = ", ".join(str(int(x)) for x in self.tree_landmarks(row)) if row >= 0 else str(lm)
+        head = f"**Tree {row}** (row of trees.csv; graph landmark {lms})" if row >= 0 else f"**Landmark {lm}**"
+        info = f"{head}: graph radius {radius:.2f} m, {len(clouds['reviewed'])} contour points"
         if len(fitted) >= 5:
             p, _, rms = fit_circle(fitted, centre, radius)
             if np.hypot(*(p[:2] - centre)) < window and 0 < p[2] < 2 * window:
@@ -818,7 +1173,8 @@ class ReviewApp:
         g["tree_plot"].figure, g["tree_plot"].visible = plots.tree_contour(lm, centre, radius, clouds, truth), True
         self._syncing = True
         try:
-            g["tree"].value = f"tree {lm}"
+            if row >= 0:
+                g["tree"].value = self._tree_label(row)
         finally:
             self._syncing = False
 
@@ -901,6 +1257,18 @@ class ReviewApp:
             g["export"].disabled = False
 
 
+class _View:
+    """One browser's view of the shared review: its selected loop, its panel's widgets, the
+    highlight of its selection and which loop its evidence plot shows."""
+
+    def __init__(self, client) -> None:
+        self.client = client
+        self.selected: int | None = None
+        self.g: dict[str, object] = {}
+        self.highlight = None
+        self.plotted: int | None = None
+
+
 def trust_markdown(warnings: Sequence[dict], fallback: str | None, what: str, *, verdict: dict | None = None) -> str:
     """The Review tab's never-worse panel: each warning with its figures and evidence."""
     if not warnings:
@@ -915,7 +1283,7 @@ def trust_markdown(warnings: Sequence[dict], fallback: str | None, what: str, *,
         lines.append("| figure | front-end | this map | |\n| --- | ---: | ---: | --- |\n" + "\n".join(rows))
         ev = w.get("evidence", {})
         if ev.get("landmarks"):
-            lm_rows = [f"| tree {e['id']} | {_fig(e.get('pull_m'))} m | {e['chi2']:.1f} | {e['observations']} |" for e in ev["landmarks"]]
+            lm_rows = [f"| landmark {e['id']} | {_fig(e.get('pull_m'))} m | {e['chi2']:.1f} | {e['observations']} |" for e in ev["landmarks"]]
             lines.append("Landmarks pulling most (select one in the Trees tab to reject or restore it):\n\n| landmark | pull | chi-square | observations |\n| --- | ---: | ---: | ---: |\n" + "\n".join(lm_rows))
         if ev.get("loops"):
             lines.append("Loops with the largest residuals: " + ", ".join(f"#{e['id']} ({e['residual']:.1f})" for e in ev["loops"]))
@@ -944,12 +1312,12 @@ def landmarks_markdown(solution: Solution, decisions: dict) -> str:
     head = f"**Landmarks**: {int((status == 'kept').sum())} in the solve, {len(out)} left out" + (
         " (" + ", ".join(f"{n} {k}" for k, n in sorted(counts.items())) + ")" if counts else ""
     ) + f"; observation noise × {solution.landmark_noise_scale:.2f}. Left-out trees are violet."
-    rows = [f"- tree {int(i)}: {reason[i]}" for i in out[:40]]
+    rows = [f"- landmark {int(i)}: {reason[i]}" for i in out[:40]]
     if len(out) > 40:
         rows.append(f"- … and {len(out) - 40} more")
     restored = [int(k) for k, d in decisions.items() if getattr(d, "value", d) == "accepted"]
     if restored:
-        rows.append("Restored by the reviewer: " + ", ".join(f"tree {k}" for k in sorted(restored)))
+        rows.append("Restored by the reviewer: " + ", ".join(f"landmark {k}" for k in sorted(restored)))
     return head + ("\n\n" + "\n".join(rows) if rows else "")
 
 

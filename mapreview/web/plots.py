@@ -101,13 +101,17 @@ def loop_evidence(
     odom_rel: np.ndarray,
     features_i: TreeFeatures,
     features_j: TreeFeatures,
+    *,
+    before: str = "before: odometry",
+    after: str = "after: loop alignment",
 ) -> go.Figure:
     """The two scans of a loop closure in the frame of keyframe i: scan j placed by the
     front-end's relative pose ``odom_rel`` (before) and by the closure's ``rel_pose`` (after),
-    with the matched tree pairs. Scans are ``(B, 2)`` body-frame points (NaN allowed)."""
+    with the matched tree pairs. Scans are ``(B, 2)`` body-frame points (NaN allowed). Both
+    panels are zoomed on the scans' overlap (:func:`scan_window`), not on the laser's range."""
     from plotly.subplots import make_subplots
 
-    fig = make_subplots(rows=1, cols=2, subplot_titles=("before: odometry", "after: loop alignment"), horizontal_spacing=0.06)
+    fig = make_subplots(rows=1, cols=2, subplot_titles=(before, after), horizontal_spacing=0.06)
     si = scan_i[np.isfinite(scan_i).all(1)][::2]
     sj = scan_j[np.isfinite(scan_j).all(1)][::2]
     matches = np.asarray(loop.matches, int).reshape(-1, 2)
@@ -125,9 +129,31 @@ def loop_evidence(
             ys = np.column_stack([a[:, 1], b[:, 1], np.full(len(a), np.nan)]).ravel()
             fig.add_trace(go.Scatter(x=xs, y=ys, mode="lines+markers", line={"color": "black", "width": 1},
                                      marker={"size": 5, "symbol": "circle-open"}, name="matched trees", showlegend=col == 1), row=1, col=col)
+    (x0, x1), (y0, y1) = scan_window(si, transform_points(np.asarray(loop.rel_pose, float), sj))
+    for col in (1, 2):
+        fig.update_xaxes(range=[x0, x1], row=1, col=col)
+        fig.update_yaxes(range=[y0, y1], row=1, col=col)
     fig.update_yaxes(scaleanchor="x", scaleratio=1, row=1, col=1)
     fig.update_yaxes(scaleanchor="x2", scaleratio=1, row=1, col=2)
-    return _layout(fig, f"loop #{loop.id}: keyframes {loop.i} ↔ {loop.j}", height=300)
+    fig.update_annotations(font_size=10, yshift=4)
+    title = f"loop #{loop.id}: keyframes {loop.i} ↔ {loop.j}" if loop.id >= 0 else f"keyframes {loop.i} ↔ {loop.j}"
+    fig = _layout(fig, title, height=320)
+    fig.update_layout(margin={"l": 40, "r": 10, "t": 56, "b": 30}, title={"y": 0.98, "yanchor": "top"})
+    return fig
+
+
+def scan_window(*clouds: np.ndarray, quantile: float = 0.05, pad_m: float = 1.0, max_half_m: float = 20.0) -> tuple[tuple[float, float], tuple[float, float]]:
+    """``((x0, x1), (y0, y1))`` square axis ranges around the bulk of the points of
+    ``clouds`` (the ``quantile``…``1 - quantile`` span of their union, padded), at most
+    ``2 max_half_m`` wide — a 30 m laser's stray far returns do not shrink the scans to a dot."""
+    pts = np.concatenate([np.asarray(c, float).reshape(-1, 2) for c in clouds]) if clouds else np.zeros((0, 2))
+    pts = pts[np.isfinite(pts).all(1)]
+    if len(pts) < 2:
+        return (-10.0, 10.0), (-10.0, 10.0)
+    lo, hi = np.quantile(pts, quantile, axis=0), np.quantile(pts, 1 - quantile, axis=0)
+    centre = (lo + hi) / 2
+    half = float(min(max(np.max(hi - lo) / 2 + pad_m, 2.0), max_half_m))
+    return (float(centre[0] - half), float(centre[0] + half)), (float(centre[1] - half), float(centre[1] + half))
 
 
 def tree_contour(
