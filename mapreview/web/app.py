@@ -318,6 +318,7 @@ class ReviewApp:
         gui.configure_theme(control_width="large", dark_mode=False)
         g["status"] = gui.add_markdown("**Starting…**")
         g["progress"] = gui.add_progress_bar(0.0, animated=True)
+        g["legend"] = gui.add_html("")  # the 3D view's colours, always in sight
         tabs = gui.add_tab_group()
         with tabs.add_tab("Review"):
             g["trust"] = gui.add_markdown("")
@@ -766,10 +767,26 @@ class ReviewApp:
             sc.loops(sol.poses, pairs, status, sel)
         self._draw_plots()
         self._update_tree_list()
+        self._draw_legend(inv, rejected, status)
         self._gui["landmarks"].content = landmarks_markdown(sol, session.landmark_decisions)
         self.show_time(int(self._gui["time"].value))
         if self.selected_tree is not None:
             self.select_tree(self.selected_tree)
+
+    def _draw_legend(self, inv, rejected, status) -> None:
+        from mapreview.web.scene import legend_html
+
+        counts: dict[str, int | str] = {f"traj/{k}": "" for k in ("frontend", "window", "global")}
+        if self._truth is not None:
+            counts["traj/truth"] = ""
+        for name, cloud_name in (("frontend", "frontend"), ("window", "window"), ("global", "reviewed")):
+            if cloud_name in self._clouds:
+                counts[f"points/{name}"] = f"{len(self._clouds[cloud_name].xyz_m):,}".replace(",", " ")
+        n_out = int(np.count_nonzero(rejected)) if rejected is not None else 0
+        counts["trees"], counts["trees_out"] = len(inv) - n_out, n_out
+        for st in plots.STATUS_COLOURS:
+            counts[f"loops/{st}"] = sum(1 for v in status if v == st)
+        self._gui["legend"].content = legend_html(counts)
 
     def _draw_plots(self) -> None:
         r, sol = self.result, self.session.solution

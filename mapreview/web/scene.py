@@ -25,6 +25,11 @@ log = logging.getLogger(__name__)
 MAX_LAYER_POINTS = 50_000
 TREE_COLOUR = (150, 100, 50)  # a tree landmark in the solve: brown
 REJECTED_TREE_COLOUR = (140, 60, 220)  # left out (moving, inconsistent, by the reviewer...): violet
+#: the scans projected on each trajectory: muted tints of their own, never a trajectory's colour
+POINT_COLOURS = {"frontend": (120, 175, 120), "window": (125, 150, 205), "global": (70, 70, 85)}
+#: line widths (px): the lower a trajectory is drawn, the wider, so each stays visible as a band
+TRAJ_THICKNESS = {"frontend": 9.0, "truth": 7.0, "window": 5.0, "global": 2.5}
+POSE_COLOUR = (255, 200, 0)
 TRAJECTORY_LABELS = {"frontend": "front-end (green)", "window": "windowed (blue)", "global": "global / reviewed (red)", "truth": "ground truth (black)"}
 
 
@@ -123,7 +128,7 @@ class MapScene:
         seg = np.stack([p[:-1], p[1:]], axis=1)
         key = f"traj/{name}"
         self._set(key, self.server.scene.add_line_segments(
-            f"/map/traj/{name}", seg.astype(np.float32), TRAJ_COLOURS.get(name, (90, 90, 90)), thickness=4.0, thickness_units="screen"))
+            f"/map/traj/{name}", seg.astype(np.float32), TRAJ_COLOURS.get(name, (90, 90, 90)), thickness=TRAJ_THICKNESS.get(name, 4.0), thickness_units="screen"))
 
     # ---------------------------------------------------------------------------- points
     @_locked
@@ -142,7 +147,7 @@ class MapScene:
         elif self.colour_by == "height":
             colours = colormap(xyz[:, 2], "plasma")
         else:
-            colours = np.asarray(TRAJ_COLOURS.get(name, (90, 90, 90)), np.uint8)
+            colours = np.asarray(POINT_COLOURS.get(name, (90, 90, 90)), np.uint8)
         key = f"points/{name}"
         self._set(key, self.server.scene.add_point_cloud(
             f"/map/points/{name}", xyz if len(xyz) else np.zeros((0, 3), np.float32), colours if len(xyz) else (0, 0, 0),
@@ -247,13 +252,36 @@ class MapScene:
         """The pose of the timeline's keyframe and its live scan ``(B, 2)`` body frame."""
         pos = (float(pose[0]), float(pose[1]), float(z))
         self._handles["timeline/pose"] = self.server.scene.add_frame(
-            "/timeline/pose", axes_length=1.0, axes_radius=0.05, position=pos, wxyz=_quat_wxyz(float(pose[2])))
+            "/timeline/pose", axes_length=2.5, axes_radius=0.12, position=pos, wxyz=_quat_wxyz(float(pose[2])))
+        # a disc around the pose, large enough to find in the overview
+        self._handles["timeline/marker"] = self.server.scene.add_icosphere(
+            "/timeline/marker", radius=0.6, color=POSE_COLOUR, position=(pos[0], pos[1], pos[2] + 0.4), subdivisions=2)
         pts = scan_body[np.isfinite(scan_body).all(1)]
         world = transform_points(pose, pts) if len(pts) else np.zeros((0, 2))
         xyz = np.column_stack([world, np.full(len(world), z)]).astype(np.float32)
         self._handles["timeline/scan"] = self.server.scene.add_point_cloud(
             "/timeline/scan", xyz if len(xyz) else np.zeros((1, 3), np.float32), (255, 200, 0),
             point_size=max(self.point_size * 1.5, 0.08), point_shape="circle", precision="float32", point_shading="flat")
+
+
+def legend_html(counts: Mapping[str, int | str]) -> str:
+    """The map's legend: every colour of the 3D view with what it stands for and how many
+    there are (``counts`` keyed like the layers: ``traj/<name>``, ``points/<name>``, ``trees``,
+    ``trees_out``, ``loops/<status>``)."""
+    def swatch(rgb, label, key, line=False):
+        c = f"rgb{tuple(int(v) for v in rgb)}"
+        shape = f"display:inline-block;width:18px;height:{4 if line else 10}px;background:{c};border-radius:{0 if line else 5}px;margin-right:4px;vertical-align:middle"
+        n = counts.get(key)
+        return f"<span style='white-space:nowrap;margin-right:10px'><span style='{shape}'></span>{label}{f' <b>{n}</b>' if n not in (None, '') else ''}</span>"
+
+    labels = {"frontend": "front-end", "window": "windowed", "global": "reviewed", "truth": "truth"}
+    parts = [swatch(TRAJ_COLOURS[k], v, f"traj/{k}", line=True) for k, v in labels.items() if f"traj/{k}" in counts]
+    parts += [swatch(POINT_COLOURS[k], f"scans on {labels[k]}", f"points/{k}") for k in POINT_COLOURS if f"points/{k}" in counts]
+    parts += [swatch(TREE_COLOUR, "trees", "trees"), swatch(REJECTED_TREE_COLOUR, "left out", "trees_out")]
+    names = {"accepted": "accepted", "rejected": "rejected", "undecided-kept": "kept", "undecided-dropped": "dropped"}
+    parts += [swatch(rgb, f"loop {names[k]}", f"loops/{k}", line=True) for k, rgb in STATUS_COLOURS.items()]
+    parts += [swatch((255, 220, 0), "selected loop", "", line=True), swatch(POSE_COLOUR, "timeline pose", "")]
+    return "<div style='font-size:11px;line-height:1.7'>" + " ".join(parts) + "</div>"
 
 
 def _remove(handle) -> None:
