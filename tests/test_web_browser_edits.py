@@ -49,15 +49,15 @@ def test_legend_and_manual_loop_in_the_browser(forest_log, browser, tmp_path):  
             if a is not None and a.ok:
                 break
         assert a is not None and a.ok
-        page.get_by_text(f"Keyframes {a.i} ↔ {a.j}").first.wait_for()
+        page.locator("p:visible", has_text=f"Keyframes {a.i} ↔ {a.j}").first.wait_for()
         page.get_by_role("button", name="Add loop").click()
         _until(lambda: len(s.manual) == 1)
         (loop_id,) = s.manual
         assert s.decision(loop_id) is Decision.ACCEPTED
-        page.get_by_text("added and accepted").first.wait_for()
+        page.locator("p:visible", has_text="added and accepted").first.wait_for()
         assert s.wait_idle(300)
         page.screenshot(path=str(RESULTS / "review_manual_loop.png"))
         page.get_by_role("tab", name="Review").click()
-        page.get_by_text("loop accepted 1").first.wait_for()
+        _until(lambda: "loop accepted 1" in page.inner_text("body"))
     finally:
         app.stop()

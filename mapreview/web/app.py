@@ -731,8 +731,9 @@ class ReviewApp:
         rows = [f"| {k} | {v:.2f} s |" for k, v in r.timings_s.items()]
         return "**Processing**\n\n| stage | time |\n| --- | --- |\n" + "\n".join(rows)
 
-    def _draw_solution(self) -> None:
-        """Redraw every layer that depends on the reviewed solution."""
+    def _draw_solution(self, *, panels: bool = True) -> None:
+        """Redraw every layer that depends on the reviewed solution (``panels``: and the
+        plots and lists, see :meth:`_draw_panels`)."""
         from mapreview.maps import tree_inventory
         from mapreview.maps.project import project_scans
 
@@ -765,11 +766,20 @@ class ReviewApp:
             )
             sc.trees(inv.xy_m, inv.radius_m, on_click=lambda row: self.select_tree(int(ids[row][0])), rejected=rejected)
             sc.loops(sol.poses, pairs, status, sel)
+        self._draw_legend(inv, rejected, status)
+        self.show_time(int(self._gui["time"].value))
+        if panels:
+            self._draw_panels()
+
+    def _draw_panels(self) -> None:
+        """What the solution changes outside the 3D view: plots, lists, the selected tree
+        (drawn after the acknowledgement, so a decision shows as done first)."""
+        session = self.session
+        if session is None or self.scene is None:
+            return
         self._draw_plots()
         self._update_tree_list()
-        self._draw_legend(inv, rejected, status)
-        self._gui["landmarks"].content = landmarks_markdown(sol, session.landmark_decisions)
-        self.show_time(int(self._gui["time"].value))
+        self._gui["landmarks"].content = landmarks_markdown(session.solution, session.landmark_decisions)
         if self.selected_tree is not None:
             self.select_tree(self.selected_tree)
 
@@ -1095,11 +1105,19 @@ class ReviewApp:
                 self._suspicion_order = [s.loop_id for s in self.session.suspicion()]
                 prev, sol = self.session.previous_solution, self.session.solution
                 moved = float(np.max(np.hypot(*(sol.poses[:, :2] - prev.poses[:, :2]).T))) if prev is not None and prev.poses.shape == sol.poses.shape and len(sol.poses) else 0.0
-                self._draw_solution()
-                self._update_edit_tab()
+                t0 = time.perf_counter()
+                self._draw_solution(panels=False)
+                t1 = time.perf_counter()
                 self._moved_text = f"{moved * 1000:.1f} mm" if moved < 0.01 else f"{moved:.3f} m"
             self._show_saved()
             self._update_review_panel()
+            if kind == "solution":
+                t2 = time.perf_counter()
+                self._draw_panels()
+                self._update_edit_tab()
+                #: seconds of the last redraw: the 3D view, the acknowledgement and review panel, the rest
+                self.last_redraw_s = {"scene": t1 - t0, "review": t2 - t1, "panels": time.perf_counter() - t2}
+                log.info("redraw after a solve: %s", ", ".join(f"{k} {v:.2f} s" for k, v in self.last_redraw_s.items()))
 
     # ---------------------------------------------------------------------------- trees, time
     def tree_landmarks(self, row: int) -> np.ndarray:

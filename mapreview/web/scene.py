@@ -255,7 +255,7 @@ class MapScene:
             "/timeline/pose", axes_length=2.5, axes_radius=0.12, position=pos, wxyz=_quat_wxyz(float(pose[2])))
         # a disc around the pose, large enough to find in the overview
         self._handles["timeline/marker"] = self.server.scene.add_icosphere(
-            "/timeline/marker", radius=0.6, color=POSE_COLOUR, position=(pos[0], pos[1], pos[2] + 0.4), subdivisions=2)
+            "/timeline/marker", radius=1.2, color=POSE_COLOUR, position=(pos[0], pos[1], pos[2] + 0.4), subdivisions=2)
         pts = scan_body[np.isfinite(scan_body).all(1)]
         world = transform_points(pose, pts) if len(pts) else np.zeros((0, 2))
         xyz = np.column_stack([world, np.full(len(world), z)]).astype(np.float32)
