@@ -535,6 +535,11 @@ class ReviewApp:
             g["add_info"].content = "From and To are the same keyframe: pick two passes over one place."
             g["add_loop"].disabled = True
             return None
+        self._syncing = True
+        try:
+            g["add_from"].value, g["add_to"].value = i, j
+        finally:
+            self._syncing = False
         poses = s.solution.poses
         guess = relative(poses[i], poses[j]) if guess is None else np.asarray(guess, float)
         fe = r.frontend
