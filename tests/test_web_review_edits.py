@@ -69,6 +69,13 @@ def test_add_a_missed_loop_reject_an_odometry_edge_and_restart(flight):
         assert "added and **accepted**" in app._gui["add_info"].content
         _until(lambda: "(added)" in app._gui["history"].content)
 
+        # the added loop is exported like the detected ones
+        zpath = app.export([])
+        with open(zpath.parent / "reviewed" / "loop_closures.csv") as f:
+            rows = list(csv.DictReader(f))
+        assert len(rows) == 1 and rows[0]["status"] == "accepted" and int(rows[0]["inliers"]) == a.match.inliers, rows
+        assert float(rows[0]["dx"]) == pytest.approx(float(a.match.rel_pose[0]), abs=1e-3)
+
         # the odometry edges listed worst first; reject the worst
         worst = app.worst_odometry()
         res = s.solution.odom_residual

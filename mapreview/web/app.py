@@ -32,7 +32,7 @@ from mapreview.errors import MapReviewError, ServerError
 from mapreview.geometry import compose, inverse, relative, transform_points
 from mapreview.review.session import ReviewSession
 from mapreview.review.store import ReviewStore
-from mapreview.types import Decision, Solution
+from mapreview.types import Decision, LoopStatus, Solution
 from mapreview.web import plots
 from mapreview.web.scene import TRAJECTORY_LABELS, MapScene, fly_to
 
@@ -1259,6 +1259,13 @@ class ReviewApp:
             from dataclasses import replace
 
             solution = replace(r.solutions["frontend"], kind="global")
+        from dataclasses import replace as _replace
+
+        # the session's graph: with the loops the reviewer added (exported like the others)
+        r = _replace(r, graph=s.graph) if s.graph is not r.graph else r
+        if len(solution.loop_weight) != len(s.graph.loops):  # the front-end fall-back has none
+            solution = _replace(solution, loop_weight=np.zeros(len(s.graph.loops)), loop_residual=np.zeros(len(s.graph.loops)),
+                                loop_status=np.array([LoopStatus.DROPPED] * len(s.graph.loops), dtype=object))
         files = write_outputs(r, out, solution=solution, decisions=s.decisions)
         if formats:
             from mapreview.maps import export_maps
