@@ -748,9 +748,9 @@ class ReviewApp:
         sol = session.solution
         cloud = project_scans(r.flight, r.frontend, sol.poses, trajectory="global", config=self.config.maps)
         self._clouds["reviewed"] = cloud
-        # with the cloud, as the exported trees.csv: the same rows, radii and spreads
-        inv = tree_inventory(r.graph, sol, cloud, config=self.config.maps)
-        self._inventory = inv
+        # the rows of trees.csv (the stems: groups of landmarks, by the smallest index); the
+        # refit radii and spreads of the list come after the acknowledgement (_draw_panels)
+        inv = tree_inventory(r.graph, sol)
         n_lm = r.graph.landmark_xy.shape[0]
         self._row_of = np.full(n_lm, -1, dtype=np.int64)
         for row, lms in enumerate(inv.landmark_ids or tuple(np.arange(len(inv))[:, None])):
@@ -782,7 +782,11 @@ class ReviewApp:
         session = self.session
         if session is None or self.scene is None:
             return
+        from mapreview.maps import tree_inventory
+
         self._draw_plots()
+        # with the cloud, as the exported trees.csv: the same rows, radii and spreads
+        self._inventory = tree_inventory(self.result.graph, session.solution, self._clouds["reviewed"], config=self.config.maps)
         self._update_tree_list()
         self._gui["landmarks"].content = landmarks_markdown(session.solution, session.landmark_decisions)
         if self.selected_tree is not None:
