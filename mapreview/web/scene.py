@@ -28,7 +28,7 @@ REJECTED_TREE_COLOUR = (140, 60, 220)  # left out (moving, inconsistent, by the 
 #: the scans projected on each trajectory: muted tints of their own, never a trajectory's colour
 POINT_COLOURS = {"frontend": (120, 175, 120), "window": (125, 150, 205), "global": (70, 70, 85)}
 #: line widths (px): the lower a trajectory is drawn, the wider, so each stays visible as a band
-TRAJ_THICKNESS = {"frontend": 9.0, "truth": 7.0, "window": 5.0, "global": 2.5}
+TRAJ_THICKNESS = {"frontend": 10.0, "truth": 7.5, "window": 5.5, "global": 3.0}
 POSE_COLOUR = (255, 200, 0)
 TRAJECTORY_LABELS = {"frontend": "front-end (green)", "window": "windowed (blue)", "global": "global / reviewed (red)", "truth": "ground truth (black)"}
 
@@ -121,7 +121,7 @@ class MapScene:
         """A polyline through ``poses`` ``(K, 3)`` in the trajectory's colour."""
         z = self.z_m if z_m is None else np.asarray(z_m, float)
         # drawn a little above the scan plane so the top view shows them over the points
-        lift = {"frontend": 0.30, "truth": 0.31, "window": 0.32}.get(name, 0.34)  # reviewed on top
+        lift = {"frontend": 0.30, "truth": 0.45, "window": 0.60}.get(name, 0.75)  # reviewed on top, apart enough not to z-fight
         p = np.column_stack([poses[:, 0], poses[:, 1], z[: len(poses)] + lift])
         if len(p) < 2:
             return
