@@ -80,6 +80,7 @@ class PipelineResult:
 
     cache: StageCache | None = field(default=None, repr=False)
     _layers: dict[str, tuple[Solution, Any]] = field(default_factory=dict, repr=False)
+    _saved: dict[str, frozenset] = field(default_factory=dict, repr=False)
     _report: dict[str, Any] | None = field(default=None, repr=False)
 
     @property
@@ -105,9 +106,23 @@ class PipelineResult:
                     layers = build_layers(self.flight, self.frontend, self.graph, sol, self.config.maps, trajectory=kind)
                     if own:
                         self.cache.save(f"maps-{kind}", layers)
+                else:
+                    layers.attach(self.flight, self.frontend, sol.poses)
+                if own:
+                    self._saved[kind] = layers.computed
                 self._layers[kind] = (sol, layers)
             out[kind] = self._layers[kind][1]
         return out
+
+    def save_layers(self) -> None:
+        """Cache again the maps of the pipeline's own solutions that gained a product (the
+        cleaned cloud, the grid) since they were cached, so a warm run does not redo it."""
+        if self.cache is None:
+            return
+        for kind, (sol, layers) in self._layers.items():
+            if self.solutions.get(kind) is sol and self._saved.get(kind) != layers.computed:
+                self.cache.save(f"maps-{kind}", layers)
+                self._saved[kind] = layers.computed
 
 
 @dataclass
@@ -295,6 +310,7 @@ def run(
         cache=cache,
     )
     result._layers.update({k: v for k, v in fresh.items() if result.solutions[k] is v[0]})
+    result._saved.update({k: v[1].computed for k, v in fresh.items()})
     for w in trust.get("warnings", []):
         log.warning("%s; %s", w["message"], w["action"])
     return result
@@ -519,6 +535,7 @@ def write_outputs(
         layers=layers,
     )
     files.append(_write_loop_csv(out / "loop_closures.csv", rows))
+    result.save_layers()
     atomicio.write_text(out / "config.yaml", result.config.dumps())
     files.append(out / "config.yaml")
     report = build_report(result, solution, layers)

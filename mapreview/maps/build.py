@@ -1,34 +1,95 @@
-"""All map products of one trajectory at once: the web app's layers and the exporters' inputs."""
+"""All map products of one trajectory: the web app's layers and the exporters' inputs.
+
+The products the quality figures need (the raw cloud, the tree inventory, the cells hit) are
+computed at once; the cleaned cloud and the ray-cast occupancy grid only when first asked for
+(the exported trajectory's map, the app's drawing), and then kept, so each product is made at
+most once per trajectory. One KD-tree of the raw cloud serves the tree refits and the figures.
+"""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from scipy.spatial import cKDTree
 
 from mapreview.config import MapsConfig
 from mapreview.maps.metrics import map_quality, truth_errors
-from mapreview.maps.occupancy import OccupancyGrid, occupancy_grid
+from mapreview.maps.occupancy import OccupancyGrid, hit_cell_count, occupancy_grid
 from mapreview.maps.project import clean_cloud, project_scans
 from mapreview.maps.trees import tree_inventory
 from mapreview.types import Flight, FrontEnd, MapCloud, PoseGraph, Solution, TreeInventory
 
 
-@dataclass(frozen=True)
 class MapLayers:
     """The maps of one trajectory.
 
     ``raw`` every valid return projected (the quality figures are computed on it, so maps of
     different trajectories compare like for like); ``cloud`` downsampled and outlier-filtered
     (what is exported and drawn); ``inventory`` refitted to ``raw``; ``grid`` the occupancy
-    grid; ``quality`` :func:`map_quality`; ``truth`` :func:`truth_errors` (``{}`` without truth).
+    grid (None when built ``with_grid=False``); ``quality`` :func:`map_quality`; ``truth``
+    :func:`truth_errors` (``{}`` without truth).
+
+    ``cloud`` and ``grid`` are computed on first access. A pickled ``MapLayers`` keeps what was
+    computed; the grid of one that was not needs :meth:`attach` (the flight it came from).
     """
 
-    trajectory: str
-    raw: MapCloud
-    cloud: MapCloud
-    inventory: TreeInventory
-    grid: OccupancyGrid | None
-    quality: dict
-    truth: dict
+    def __init__(
+        self,
+        trajectory: str,
+        raw: MapCloud,
+        inventory: TreeInventory,
+        quality: dict,
+        truth: dict,
+        *,
+        config: MapsConfig,
+        cloud: MapCloud | None = None,
+        grid: OccupancyGrid | None = None,
+        with_grid: bool = True,
+        source: tuple[Flight, FrontEnd, np.ndarray] | None = None,
+    ) -> None:
+        self.trajectory = trajectory
+        self.raw = raw
+        self.inventory = inventory
+        self.quality = quality
+        self.truth = truth
+        self.config = config
+        self.with_grid = with_grid
+        self._cloud = cloud
+        self._grid = grid
+        self._source = source
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = dict(self.__dict__)
+        state["_source"] = None  # the flight is cached on its own
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+
+    def attach(self, flight: Flight, frontend: FrontEnd, poses: np.ndarray) -> None:
+        """Give an unpickled ``MapLayers`` the scans its grid is cast from."""
+        self._source = (flight, frontend, np.asarray(poses, float))
+
+    @property
+    def computed(self) -> frozenset[str]:
+        """The lazy products already computed ("cloud", "grid")."""
+        return frozenset(k for k, v in (("cloud", self._cloud), ("grid", self._grid)) if v is not None)
+
+    @property
+    def cloud(self) -> MapCloud:
+        if self._cloud is None:
+            self._cloud = clean_cloud(self.raw, self.config)
+        return self._cloud
+
+    @property
+    def grid(self) -> OccupancyGrid | None:
+        if self._grid is None and self.with_grid:
+            if self._source is None:
+                raise RuntimeError("MapLayers.grid of unpickled layers needs attach(flight, frontend, poses) first")
+            flight, frontend, poses = self._source
+            self._grid = occupancy_grid(flight, frontend, poses, self.config, trajectory=self.trajectory)
+        return self._grid
 
 
 def build_layers(
@@ -41,18 +102,21 @@ def build_layers(
     trajectory: str | None = None,
     with_grid: bool = True,
 ) -> MapLayers:
-    """Project, clean, inventory, rasterise and assess the map on ``solution``'s poses."""
+    """Project, inventory and assess the map on ``solution``'s poses; clean and rasterise it
+    when asked (see :class:`MapLayers`)."""
     config = config or MapsConfig()
     kind = trajectory or solution.kind
     raw = project_scans(flight, frontend, solution.poses, trajectory=kind, config=config)
-    inventory = tree_inventory(graph, solution, raw, config=config)
-    grid = occupancy_grid(flight, frontend, solution.poses, config, trajectory=kind) if with_grid else None
+    tree = cKDTree(raw.xyz_m[:, :2].astype(np.float64)) if len(raw) else None
+    inventory = tree_inventory(graph, solution, raw, config=config, kdtree=tree)
+    hits = hit_cell_count(flight, frontend, solution.poses, config) if with_grid else None
     return MapLayers(
         trajectory=kind,
         raw=raw,
-        cloud=clean_cloud(raw, config),
         inventory=inventory,
-        grid=grid,
-        quality=map_quality(raw, inventory, grid=grid, config=config),
+        quality=map_quality(raw, inventory, hit_cells=hits, config=config, kdtree=tree),
         truth=truth_errors(flight, frontend, graph, solution, inventory=inventory),
+        config=config,
+        with_grid=with_grid,
+        source=(flight, frontend, np.asarray(solution.poses, float)),
     )

@@ -36,15 +36,16 @@ _NN_SAMPLES = 20_000
 _NN_K = 48
 
 
-def contour_spreads(cloud: MapCloud, inventory: TreeInventory, *, gate_m: float) -> np.ndarray:
+def contour_spreads(cloud: MapCloud, inventory: TreeInventory, *, gate_m: float, kdtree: cKDTree | None = None) -> np.ndarray:
     """``(L,)`` RMS distance (m) of the cloud's points within ``gate_m`` of each tree's circle to
-    that circle (NaN for a tree with fewer than 3 such points). All keyframes count."""
+    that circle (NaN for a tree with fewer than 3 such points). All keyframes count.
+    ``kdtree`` may pass the ``cKDTree`` of the cloud's x-y already built."""
     n = len(inventory)
     out = np.full(n, np.nan)
     if n == 0 or len(cloud) == 0:
         return out
     xy = cloud.xyz_m[:, :2].astype(np.float64)
-    near = cKDTree(xy).query_ball_point(inventory.xy_m, r=inventory.radius_m + gate_m)
+    near = (kdtree if kdtree is not None else cKDTree(xy)).query_ball_point(inventory.xy_m, r=inventory.radius_m + gate_m)
     for i, idx in enumerate(near):
         if len(idx) < 3:
             continue
@@ -74,7 +75,8 @@ def duplicate_pairs(inventory: TreeInventory, *, gap_m: float) -> tuple[np.ndarr
 
 
 def revisit_nn(
-    cloud: MapCloud, *, min_gap_s: float = 10.0, samples: int = _NN_SAMPLES, seed: int = 0
+    cloud: MapCloud, *, min_gap_s: float = 10.0, samples: int = _NN_SAMPLES, seed: int = 0,
+    kdtree: cKDTree | None = None,
 ) -> float:
     """Mean distance (m, in the x-y plane) from a sample of points to the nearest point of a
     scan taken at least ``min_gap_s`` earlier or later (points with none among their
@@ -89,7 +91,7 @@ def revisit_nn(
     rng = np.random.default_rng(seed)
     q = rng.choice(len(cloud), size=min(samples, len(cloud)), replace=False)
     k = min(_NN_K, len(cloud))
-    dist, nbr = cKDTree(xy).query(xy[q], k=k)
+    dist, nbr = (kdtree if kdtree is not None else cKDTree(xy)).query(xy[q], k=k)
     gap_ns = np.abs(cloud.stamp_ns[nbr] - cloud.stamp_ns[q][:, None])
     other = gap_ns >= int(min_gap_s * 1e9)
     first = np.argmax(other, axis=1)
@@ -104,7 +106,9 @@ def point_entropy(cloud: MapCloud, cell_m: float) -> float:
     if len(cloud) == 0:
         return float("nan")
     cells = np.floor(cloud.xyz_m[:, :2].astype(np.float64) / cell_m).astype(np.int64)
-    _, counts = np.unique(cells, axis=0, return_counts=True)
+    # one integer per cell, ordered as the (x, y) rows are: the counts come in the same order
+    cells -= cells.min(axis=0)
+    _, counts = np.unique(cells[:, 0] * (int(cells[:, 1].max()) + 1) + cells[:, 1], return_counts=True)
     p = counts / counts.sum()
     return float(-(p * np.log2(p)).sum())
 
@@ -115,13 +119,19 @@ def map_quality(
     *,
     grid: OccupancyGrid | None = None,
     config: MapsConfig | None = None,
+    hit_cells: int | None = None,
+    kdtree: cKDTree | None = None,
 ) -> dict:
     """The figures of the module docstring for one map (a JSON-ready dict; lower is better).
 
     Compare clouds built the same way (all raw, or all cleaned with the same options).
+    ``hit_cells`` comes from ``grid`` or is given (:func:`~mapreview.maps.occupancy.hit_cell_count`);
+    ``kdtree`` may pass the ``cKDTree`` of the cloud's x-y already built.
     """
     config = config or MapsConfig()
-    spread = contour_spreads(cloud, inventory, gate_m=config.tree_gate_m)
+    if len(cloud) == 0:
+        kdtree = None
+    spread = contour_spreads(cloud, inventory, gate_m=config.tree_gate_m, kdtree=kdtree)
     dup, same = duplicate_pairs(inventory, gap_m=config.duplicate_gap_m)
     finite = spread[np.isfinite(spread)]
     out = {
@@ -134,11 +144,13 @@ def map_quality(
         "duplicate_stems": int(dup.shape[0]),
         "duplicate_pairs": dup.tolist()[:100],
         "coincident_landmarks": int(same.shape[0]),
-        "revisit_nn_m": revisit_nn(cloud),
+        "revisit_nn_m": revisit_nn(cloud, kdtree=kdtree),
         "point_entropy_bits": point_entropy(cloud, config.grid_resolution_m),
     }
     if grid is not None:
-        out["hit_cells"] = int(np.count_nonzero(grid.hits))
+        hit_cells = int(np.count_nonzero(grid.hits))
+    if hit_cells is not None:
+        out["hit_cells"] = int(hit_cells)
     return out
 
 

@@ -87,20 +87,8 @@ class OccupancyGrid:
         }
 
 
-def occupancy_grid(
-    flight: Flight,
-    frontend: FrontEnd,
-    poses: np.ndarray,
-    config: MapsConfig | None = None,
-    *,
-    trajectory: str = "",
-) -> OccupancyGrid:
-    """The occupancy grid of the keyframes' scans on ``poses`` ``(K, 3)``.
-
-    The grid covers the laser origins and all returns plus ``config.grid_margin_m``, at
-    ``config.grid_resolution_m`` per cell.
-    """
-    config = config or MapsConfig()
+def _beams(flight: Flight, frontend: FrontEnd, poses: np.ndarray, config: MapsConfig) -> dict:
+    """The beams of the keyframes on ``poses`` and the grid's frame (see :func:`occupancy_grid`)."""
     poses = _check_poses(frontend, poses)
     res = float(config.grid_resolution_m)
     if res <= 0:
@@ -120,7 +108,6 @@ def occupancy_grid(
     laser_pose = compose(poses, T_bl)  # (K, 3) laser in world
     ang = geo.angles_rad[None, :] + laser_pose[:, 2:3]  # (K, B) world beam directions
     direction = np.stack([np.cos(ang), np.sin(ang)], -1)
-    ends = laser_pose[:, None, :2] + reach[..., None] * direction
     hit_xy = (laser_pose[:, None, :2] + np.where(hit, ranges, 0.0)[..., None] * direction)[hit]
     extent = np.vstack([laser_pose[:, :2], hit_xy]) if hit_xy.size else laser_pose[:, :2]
     lo = extent.min(0) - config.grid_margin_m
@@ -132,18 +119,48 @@ def occupancy_grid(
             f"(now {res} m)"
         )
     lo = np.floor(lo / res) * res  # cells aligned on multiples of the resolution
+    hc = np.floor((hit_xy - lo) / res).astype(np.int64)  # (N, 2) col,row of the returns
+    return {
+        "poses": poses, "res": res, "hit": hit, "reach": reach, "laser_pose": laser_pose,
+        "direction": direction, "hc": hc, "lo": lo, "w": w, "h": h,
+    }
+
+
+def hit_cell_count(flight: Flight, frontend: FrontEnd, poses: np.ndarray, config: MapsConfig | None = None) -> int:
+    """Number of cells of :func:`occupancy_grid` that any scan hits (``count_nonzero(hits)``),
+    without casting the rays."""
+    b = _beams(flight, frontend, poses, config or MapsConfig())
+    return int(np.unique(b["hc"][:, 1] * b["w"] + b["hc"][:, 0]).size)
+
+
+def occupancy_grid(
+    flight: Flight,
+    frontend: FrontEnd,
+    poses: np.ndarray,
+    config: MapsConfig | None = None,
+    *,
+    trajectory: str = "",
+) -> OccupancyGrid:
+    """The occupancy grid of the keyframes' scans on ``poses`` ``(K, 3)``.
+
+    The grid covers the laser origins and all returns plus ``config.grid_margin_m``, at
+    ``config.grid_resolution_m`` per cell.
+    """
+    config = config or MapsConfig()
+    b = _beams(flight, frontend, poses, config)
+    poses, res, hit, reach, laser_pose = b["poses"], b["res"], b["hit"], b["reach"], b["laser_pose"]
+    lo, w, h, hc = b["lo"], b["w"], b["h"], b["hc"]
+    ends = laser_pose[:, None, :2] + reach[..., None] * b["direction"]
 
     # Work in a y-up raster (row 0 at the bottom), flip to the image convention at the end.
-    hits = np.zeros((h, w), np.int32)
     passes = np.zeros((h, w), np.int32)
     cells_ends = np.floor((ends - lo) / res).astype(np.int64)  # (K, B, 2) col,row
     cells_origin = np.floor((laser_pose[:, :2] - lo) / res).astype(np.int64)
 
     # Hits: each (scan, cell) pair once.
     k_idx, _ = np.nonzero(hit)
-    hc = np.floor((hit_xy - lo) / res).astype(np.int64)
     flat = np.unique(k_idx * (h * w) + hc[:, 1] * w + hc[:, 0])
-    np.add.at(hits.reshape(-1), flat % (h * w), 1)
+    hits = np.bincount(flat % (h * w), minlength=h * w).astype(np.int32).reshape(h, w)
 
     reaches = reach > 0
     hit_bounds = np.searchsorted(k_idx, np.arange(poses.shape[0] + 1))  # k_idx is sorted

@@ -43,16 +43,18 @@ def support_points(
     radii_m: np.ndarray,
     *,
     gate_m: float,
+    kdtree: cKDTree | None = None,
 ) -> list[np.ndarray]:
     """Per landmark, the indices into ``cloud`` of its supporting contour points (see module).
 
-    ``centres_xy`` ``(L, 2)`` and ``radii_m`` ``(L,)`` are the circles to gate around.
+    ``centres_xy`` ``(L, 2)`` and ``radii_m`` ``(L,)`` are the circles to gate around;
+    ``kdtree`` may pass the ``cKDTree`` of the cloud's x-y already built.
     """
     n = centres_xy.shape[0]
     if len(cloud) == 0 or n == 0:
         return [np.zeros(0, np.int64) for _ in range(n)]
     xy = cloud.xyz_m[:, :2].astype(np.float64)
-    tree = cKDTree(xy)
+    tree = kdtree if kdtree is not None else cKDTree(xy)
     near = tree.query_ball_point(centres_xy, r=radii_m + gate_m)
     order = np.argsort(graph.obs_landmark, kind="stable")
     bounds = np.searchsorted(graph.obs_landmark[order], np.arange(n + 1))
@@ -119,6 +121,7 @@ def tree_inventory(
     cloud: MapCloud | None = None,
     *,
     config: MapsConfig | None = None,
+    kdtree: cKDTree | None = None,
 ) -> TreeInventory:
     """One row per stem, in the world frame of ``solution``; ``landmark_ids`` maps each row to
     the graph's landmarks it merges (landmarks tied by a loop the solution keeps, see
@@ -153,7 +156,7 @@ def tree_inventory(
     xy_cov = _observation_cov(graph, solution, m, row_of)
 
     if cloud is not None and len(cloud):
-        support = support_points(cloud, graph, centres, radii, gate_m=config.tree_gate_m)
+        support = support_points(cloud, graph, centres, radii, gate_m=config.tree_gate_m, kdtree=kdtree)
         pts_all = cloud.xyz_m[:, :2].astype(np.float64)
         refitted = 0
         for k, lms in enumerate(members):
