@@ -106,9 +106,11 @@ def _beams(flight: Flight, frontend: FrontEnd, poses: np.ndarray, config: MapsCo
 
     T_bl, _ = laser_in_body(flight)
     laser_pose = compose(poses, T_bl)  # (K, 3) laser in world
-    ang = geo.angles_rad[None, :] + laser_pose[:, 2:3]  # (K, B) world beam directions
-    direction = np.stack([np.cos(ang), np.sin(ang)], -1)
-    hit_xy = (laser_pose[:, None, :2] + np.where(hit, ranges, 0.0)[..., None] * direction)[hit]
+    # the returns, beam by beam as the full (K, B) arrays below would give them
+    k_idx, b_idx = np.nonzero(hit)
+    ang_hit = geo.angles_rad[b_idx] + laser_pose[k_idx, 2]
+    r_hit = ranges[k_idx, b_idx]
+    hit_xy = laser_pose[k_idx, :2] + r_hit[:, None] * np.column_stack([np.cos(ang_hit), np.sin(ang_hit)])
     extent = np.vstack([laser_pose[:, :2], hit_xy]) if hit_xy.size else laser_pose[:, :2]
     lo = extent.min(0) - config.grid_margin_m
     hi = extent.max(0) + config.grid_margin_m
@@ -122,7 +124,7 @@ def _beams(flight: Flight, frontend: FrontEnd, poses: np.ndarray, config: MapsCo
     hc = np.floor((hit_xy - lo) / res).astype(np.int64)  # (N, 2) col,row of the returns
     return {
         "poses": poses, "res": res, "hit": hit, "reach": reach, "laser_pose": laser_pose,
-        "direction": direction, "hc": hc, "lo": lo, "w": w, "h": h,
+        "angles": geo.angles_rad, "hc": hc, "lo": lo, "w": w, "h": h,
     }
 
 
@@ -150,7 +152,8 @@ def occupancy_grid(
     b = _beams(flight, frontend, poses, config)
     poses, res, hit, reach, laser_pose = b["poses"], b["res"], b["hit"], b["reach"], b["laser_pose"]
     lo, w, h, hc = b["lo"], b["w"], b["h"], b["hc"]
-    ends = laser_pose[:, None, :2] + reach[..., None] * b["direction"]
+    ang = b["angles"][None, :] + laser_pose[:, 2:3]  # (K, B) world beam directions
+    ends = laser_pose[:, None, :2] + reach[..., None] * np.stack([np.cos(ang), np.sin(ang)], -1)
 
     # Work in a y-up raster (row 0 at the bottom), flip to the image convention at the end.
     passes = np.zeros((h, w), np.int32)
