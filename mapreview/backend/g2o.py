@@ -70,6 +70,15 @@ def _upper(info: np.ndarray) -> list[float]:
     return [float(info[r, c]) for r in range(n) for c in range(r, n)]
 
 
+def _upper_all(cov, n: int) -> list[list[float]]:
+    """:func:`_upper` of the inverse of every ``(n, n)`` covariance, inverted in one call."""
+    cov = np.asarray(cov, dtype=float).reshape(-1, n, n)
+    if cov.shape[0] == 0:
+        return []
+    r, c = np.triu_indices(n)
+    return np.linalg.inv(cov)[:, r, c].tolist()
+
+
 def _fmt(values) -> str:
     return " ".join(f"{v:.17g}" for v in values)
 
@@ -88,10 +97,10 @@ def write_g2o(path: str | Path, graph: PoseGraph, solution: Solution | None = No
     for n in range(len(lms)):
         lines.append(f"VERTEX_XY {k + n} {_fmt(lms[n])}")
         extras.append(f"# MAPREVIEW_LANDMARK {k + n} {float(graph.landmark_radius_m[n]):.17g}")
-    for i, j, rel, cov in zip(
-        graph.odom_from, graph.odom_to, graph.odom_rel, graph.odom_cov, strict=True
+    for i, j, rel, info in zip(
+        graph.odom_from, graph.odom_to, np.asarray(graph.odom_rel).tolist(), _upper_all(graph.odom_cov, 3), strict=True
     ):
-        lines.append(f"EDGE_SE2 {int(i)} {int(j)} {_fmt(rel)} {_fmt(_upper(np.linalg.inv(cov)))}")
+        lines.append(f"EDGE_SE2 {int(i)} {int(j)} {_fmt(rel)} {_fmt(info)}")
     for lp in graph.loops:
         lines.append(
             f"EDGE_SE2 {lp.i} {lp.j} {_fmt(lp.rel_pose)} {_fmt(_upper(np.linalg.inv(lp.cov)))}"
@@ -101,12 +110,10 @@ def write_g2o(path: str | Path, graph: PoseGraph, solution: Solution | None = No
         )
     for i, j, a, b in np.asarray(graph.loop_landmark_ties, dtype=np.int64).reshape(-1, 4):
         extras.append(f"# MAPREVIEW_TIE {int(i)} {int(j)} {k + int(a)} {k + int(b)}")
-    for p, lm, xy, cov in zip(
-        graph.obs_pose, graph.obs_landmark, graph.obs_xy, graph.obs_cov, strict=True
+    for p, lm, xy, info in zip(
+        np.asarray(graph.obs_pose).tolist(), np.asarray(graph.obs_landmark).tolist(), np.asarray(graph.obs_xy).tolist(), _upper_all(graph.obs_cov, 2), strict=True
     ):
-        lines.append(
-            f"EDGE_SE2_XY {int(p)} {k + int(lm)} {_fmt(xy)} {_fmt(_upper(np.linalg.inv(cov)))}"
-        )
+        lines.append(f"EDGE_SE2_XY {int(p)} {k + int(lm)} {_fmt(xy)} {_fmt(info)}")
     # the extras go last: GTSAM's readG2o stops reading edges at the first comment line
     lines += extras
     try:

@@ -22,7 +22,7 @@ import re
 import threading
 import time
 import zipfile
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -847,15 +847,25 @@ class ReviewApp:
         )
 
     # ---------------------------------------------------------------------------- export
-    def export(self, formats: Sequence[str] = ("pcd", "geojson"), *, trajectory: str = "reviewed") -> Path:
+    def export(
+        self,
+        formats: Sequence[str] = ("pcd", "geojson"),
+        *,
+        trajectory: str = "reviewed",
+        progress: Callable[[str], None] | None = None,
+    ) -> Path:
         """Write the maps of the current reviewed state to ``out_dir/reviewed`` and return a
         zip of them (``out_dir/reviewed.zip``); ``trajectory`` "front-end" exports the maps on
-        the front-end trajectory instead (the fall-back when the reviewed map is worse)."""
-        from mapreview.pipeline import write_outputs
+        the front-end trajectory instead (the fall-back when the reviewed map is worse).
+        ``progress`` is told each step (the Export tab shows it). The maps of the reviewed
+        trajectory are built once and serve the contract and the extra formats."""
+        from mapreview.pipeline import solutions_with, write_outputs
 
+        step = progress or (lambda text: None)
         s, r = self.session, self.result
         if s is None or r is None:
             raise MapReviewError("nothing to export: no review is loaded")
+        step("waiting for the solver")
         s.wait_idle(60.0)
         out = self.out_dir / "reviewed"
         solution = s.solution
@@ -863,13 +873,17 @@ class ReviewApp:
             from dataclasses import replace
 
             solution = replace(r.solutions["frontend"], kind="global")
+        sols = solutions_with(r, solution)
+        step("building the maps")
+        layers = r.layers(sols)
+        step("writing the output contract")
         files = write_outputs(r, out, solution=solution, decisions=s.decisions)
         if formats:
             from mapreview.maps import export_maps
 
-            sols = dict(r.solutions)
-            sols["global"] = solution
-            files += export_maps(out, flight=r.flight, frontend=r.frontend, graph=r.graph, solutions=sols, formats=list(formats), config=self.config.maps, trajectory="global")
+            step("writing " + ", ".join(formats))
+            files += export_maps(out, flight=r.flight, frontend=r.frontend, graph=r.graph, solutions=sols, formats=list(formats), config=self.config.maps, trajectory="global", layers=layers)
+        step("zipping")
         buf = io.BytesIO()
         with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as zf:
             for f in sorted(set(files)):
@@ -883,13 +897,35 @@ class ReviewApp:
         self.last_export = zpath
         return zpath
 
+    def _export_progress(self, client) -> tuple[Callable[[str], None], Callable[[], None]]:
+        """The export's progress: ``(step, close)``. ``step(text)`` shows the step and the
+        seconds so far in the Export tab and in a notification on the browser that asked;
+        ``close()`` removes the notification when the export ends (done or failed)."""
+        t0 = time.perf_counter()
+        try:
+            note = client.add_notification("Exporting the reviewed map", "starting…", loading=True, with_close_button=False)
+        except Exception:  # the browser went away: the Export tab's text still shows it
+            note = None
+
+        def step(text: str) -> None:
+            self._gui["export_info"].content = f"Writing the reviewed map… {text} ({time.perf_counter() - t0:.1f} s)"
+            if note is not None:
+                note.body = f"{text} ({time.perf_counter() - t0:.1f} s)"
+
+        def close() -> None:
+            if note is not None:
+                note.remove()
+
+        return step, close
+
     def _export_clicked(self, client) -> None:
         g = self._gui
         g["export"].disabled = True
         g["export_info"].content = "Writing the reviewed map…"
+        step, close = self._export_progress(client)
         try:
             fmts = [f for f in EXTRA_FORMATS if g[f"fmt/{f}"].value]
-            zpath = self.export(fmts, trajectory=str(g["export_traj"].value))
+            zpath = self.export(fmts, trajectory=str(g["export_traj"].value), progress=step)
             client.send_file_download(f"{self.out_dir.name}_reviewed.zip", zpath.read_bytes(), save_immediately=True)
             g["export_info"].content = f"Written to `{zpath.parent / 'reviewed'}` and sent as {zpath.name} ({zpath.stat().st_size / 1e6:.1f} MB)."
         except MapReviewError as exc:
@@ -898,6 +934,7 @@ class ReviewApp:
             log.exception("export failed")
             g["export_info"].content = f"**Export failed:** {type(exc).__name__}: {exc}"
         finally:
+            close()
             g["export"].disabled = False
 
 
