@@ -98,9 +98,14 @@ class PipelineResult:
         for kind, sol in (solutions or self.solutions).items():
             # one entry per kind: a new reviewed solution replaces the previous one's maps
             held = self._layers.get(kind)
+            mine = self.solutions.get(kind)
+            if (held is None or held[0] is not sol) and mine is not None and mine is not sol and same_map(mine, sol):
+                # e.g. a review with no decision yet: the pipeline's own maps are those
+                self._layers[kind] = (sol, self.layers({kind: mine})[kind])
+                held = self._layers[kind]
             if held is None or held[0] is not sol:
                 # the maps of the pipeline's own solutions are cached like a stage
-                own = self.cache is not None and self.solutions.get(kind) is sol
+                own = self.cache is not None and mine is sol
                 layers = self.cache.load(f"maps-{kind}") if own else None
                 if layers is None:
                     layers = build_layers(self.flight, self.frontend, self.graph, sol, self.config.maps, trajectory=kind)
@@ -123,6 +128,15 @@ class PipelineResult:
             if self.solutions.get(kind) is sol and self._saved.get(kind) != layers.computed:
                 self.cache.save(f"maps-{kind}", layers)
                 self._saved[kind] = layers.computed
+
+
+def same_map(a: Solution, b: Solution) -> bool:
+    """Whether two solutions give the same maps: the same poses, landmarks and loop weights
+    (all that :func:`~mapreview.maps.build_layers` reads of a solution)."""
+    return all(
+        np.array_equal(np.asarray(getattr(a, f), float), np.asarray(getattr(b, f), float))
+        for f in ("poses", "landmark_xy", "loop_weight")
+    )
 
 
 @dataclass
@@ -372,6 +386,7 @@ def trusted_global(flight, frontend, graph, solver, config, fe_solution, layers_
         trust["warnings"].append(
             warning_record(verdict, graph, first, action=action, pull=pull)
         )
+    layers.prefetch()  # the exported map's cloud and grid, on threads while the rest goes on
     layers_out["global"] = (sol, layers)
     return sol, trust
 

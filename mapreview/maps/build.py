@@ -8,6 +8,8 @@ most once per trajectory. One KD-tree of the raw cloud serves the tree refits an
 
 from __future__ import annotations
 
+import threading
+from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
@@ -20,6 +22,18 @@ from mapreview.maps.project import clean_cloud, project_scans
 from mapreview.maps.trees import tree_inventory
 from mapreview.types import Flight, FrontEnd, MapCloud, PoseGraph, Solution, TreeInventory
 
+_POOL: ThreadPoolExecutor | None = None
+_POOL_LOCK = threading.Lock()
+
+
+def _pool() -> ThreadPoolExecutor:
+    """The threads the lazy products are prefetched on (OpenCV and Open3D work outside the GIL)."""
+    global _POOL
+    with _POOL_LOCK:
+        if _POOL is None:
+            _POOL = ThreadPoolExecutor(max_workers=2, thread_name_prefix="mapreview-maps")
+        return _POOL
+
 
 class MapLayers:
     """The maps of one trajectory.
@@ -30,7 +44,8 @@ class MapLayers:
     grid (None when built ``with_grid=False``); ``quality`` :func:`map_quality`; ``truth``
     :func:`truth_errors` (``{}`` without truth).
 
-    ``cloud`` and ``grid`` are computed on first access. A pickled ``MapLayers`` keeps what was
+    ``cloud`` and ``grid`` are computed on first access, or on threads after :meth:`prefetch`
+    (for the trajectory that will be exported). A pickled ``MapLayers`` keeps what was
     computed; the grid of one that was not needs :meth:`attach` (the flight it came from).
     """
 
@@ -58,14 +73,36 @@ class MapLayers:
         self._cloud = cloud
         self._grid = grid
         self._source = source
+        self._pending: dict[str, Future] = {}
 
     def __getstate__(self) -> dict[str, Any]:
+        self._settle(wait=False)  # what is still being computed is cached later
         state = dict(self.__dict__)
         state["_source"] = None  # the flight is cached on its own
+        state["_pending"] = {}
         return state
+
+    def prefetch(self) -> MapLayers:
+        """Start computing the cleaned cloud and the grid on worker threads; the properties
+        then wait for them. Returns ``self``."""
+        if self._cloud is None and "cloud" not in self._pending:
+            self._pending["cloud"] = _pool().submit(clean_cloud, self.raw, self.config)
+        if self._grid is None and self.with_grid and self._source is not None and "grid" not in self._pending:
+            flight, frontend, poses = self._source
+            self._pending["grid"] = _pool().submit(occupancy_grid, flight, frontend, poses, self.config, trajectory=self.trajectory)
+        return self
+
+    def _settle(self, wait: bool = True) -> None:
+        """Take the prefetched products that are ready (all of them with ``wait``)."""
+        for name in list(self._pending):
+            fut = self._pending.get(name)
+            if fut is not None and (wait or fut.done()):
+                setattr(self, f"_{name}", fut.result())
+                self._pending.pop(name, None)
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         self.__dict__.update(state)
+        self.__dict__.setdefault("_pending", {})
 
     def attach(self, flight: Flight, frontend: FrontEnd, poses: np.ndarray) -> None:
         """Give an unpickled ``MapLayers`` the scans its grid is cast from."""
@@ -74,16 +111,19 @@ class MapLayers:
     @property
     def computed(self) -> frozenset[str]:
         """The lazy products already computed ("cloud", "grid")."""
+        self._settle(wait=False)
         return frozenset(k for k, v in (("cloud", self._cloud), ("grid", self._grid)) if v is not None)
 
     @property
     def cloud(self) -> MapCloud:
+        self._settle()
         if self._cloud is None:
             self._cloud = clean_cloud(self.raw, self.config)
         return self._cloud
 
     @property
     def grid(self) -> OccupancyGrid | None:
+        self._settle()
         if self._grid is None and self.with_grid:
             if self._source is None:
                 raise RuntimeError("MapLayers.grid of unpickled layers needs attach(flight, frontend, poses) first")

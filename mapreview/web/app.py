@@ -876,6 +876,7 @@ class ReviewApp:
         sols = solutions_with(r, solution)
         step("building the maps")
         layers = r.layers(sols)
+        layers["global"].prefetch()  # cloud and grid on threads while the contract is written
         step("writing the output contract")
         files = write_outputs(r, out, solution=solution, decisions=s.decisions)
         if formats:
