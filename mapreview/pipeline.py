@@ -386,7 +386,6 @@ def trusted_global(flight, frontend, graph, solver, config, fe_solution, layers_
         trust["warnings"].append(
             warning_record(verdict, graph, first, action=action, pull=pull)
         )
-    layers.prefetch()  # the exported map's cloud and grid, on threads while the rest goes on
     layers_out["global"] = (sol, layers)
     return sol, trust
 
