@@ -80,6 +80,7 @@ class PipelineResult:
 
     cache: StageCache | None = field(default=None, repr=False)
     _layers: dict[str, tuple[Solution, Any]] = field(default_factory=dict, repr=False)
+    _saved: dict[str, frozenset] = field(default_factory=dict, repr=False)
     _report: dict[str, Any] | None = field(default=None, repr=False)
 
     @property
@@ -97,17 +98,45 @@ class PipelineResult:
         for kind, sol in (solutions or self.solutions).items():
             # one entry per kind: a new reviewed solution replaces the previous one's maps
             held = self._layers.get(kind)
+            mine = self.solutions.get(kind)
+            if (held is None or held[0] is not sol) and mine is not None and mine is not sol and same_map(mine, sol):
+                # e.g. a review with no decision yet: the pipeline's own maps are those
+                self._layers[kind] = (sol, self.layers({kind: mine})[kind])
+                held = self._layers[kind]
             if held is None or held[0] is not sol:
                 # the maps of the pipeline's own solutions are cached like a stage
-                own = self.cache is not None and self.solutions.get(kind) is sol
+                own = self.cache is not None and mine is sol
                 layers = self.cache.load(f"maps-{kind}") if own else None
                 if layers is None:
                     layers = build_layers(self.flight, self.frontend, self.graph, sol, self.config.maps, trajectory=kind)
                     if own:
                         self.cache.save(f"maps-{kind}", layers)
+                else:
+                    layers.attach(self.flight, self.frontend, sol.poses)
+                if own:
+                    self._saved[kind] = layers.computed
                 self._layers[kind] = (sol, layers)
             out[kind] = self._layers[kind][1]
         return out
+
+    def save_layers(self) -> None:
+        """Cache again the maps of the pipeline's own solutions that gained a product (the
+        cleaned cloud, the grid) since they were cached, so a warm run does not redo it."""
+        if self.cache is None:
+            return
+        for kind, (sol, layers) in self._layers.items():
+            if self.solutions.get(kind) is sol and self._saved.get(kind) != layers.computed:
+                self.cache.save(f"maps-{kind}", layers)
+                self._saved[kind] = layers.computed
+
+
+def same_map(a: Solution, b: Solution) -> bool:
+    """Whether two solutions give the same maps: the same poses, landmarks and loop weights
+    (all that :func:`~mapreview.maps.build_layers` reads of a solution)."""
+    return all(
+        np.array_equal(np.asarray(getattr(a, f), float), np.asarray(getattr(b, f), float))
+        for f in ("poses", "landmark_xy", "loop_weight")
+    )
 
 
 @dataclass
@@ -295,6 +324,7 @@ def run(
         cache=cache,
     )
     result._layers.update({k: v for k, v in fresh.items() if result.solutions[k] is v[0]})
+    result._saved.update({k: v[1].computed for k, v in fresh.items()})
     for w in trust.get("warnings", []):
         log.warning("%s; %s", w["message"], w["action"])
     return result
@@ -519,6 +549,7 @@ def write_outputs(
         layers=layers,
     )
     files.append(_write_loop_csv(out / "loop_closures.csv", rows))
+    result.save_layers()
     atomicio.write_text(out / "config.yaml", result.config.dumps())
     files.append(out / "config.yaml")
     report = build_report(result, solution, layers)
