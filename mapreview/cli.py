@@ -33,14 +33,21 @@ def _load_config(args: argparse.Namespace) -> Config:
     return config
 
 
-def _add_log_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("logs", nargs="+", type=Path, help="log file(s) of one flight: .bag, .mcap, .db3 or a ROS2 bag folder")
+def _add_log_options(p: argparse.ArgumentParser, logs_help: str = "log file(s) of one flight: .bag, .mcap, .db3 or a ROS2 bag folder") -> None:
+    p.add_argument("logs", nargs="+", type=Path, help=logs_help)
     p.add_argument("--config", type=Path, help="YAML or TOML configuration file")
     p.add_argument("--scan-topic", help="laser topic, when the log has several (default: a horizontal/front-looking name, then the /tf_static mounting, then most messages)")
     p.add_argument("--imu-topic", help="IMU topic, when the log has several")
     p.add_argument("--height-topic", help="height topic (Range, FluidPressure or pose)")
     p.add_argument("--truth-topic", help="ground-truth pose topic")
     p.add_argument("--echo", choices=["first", "strongest", "last"], help="MultiEchoLaserScan echo")
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"should be at least 1, got {value}")
+    return value
 
 
 def _cmd_info(args: argparse.Namespace) -> int:
@@ -84,6 +91,43 @@ def _cmd_process(args: argparse.Namespace) -> int:
     result = process(args.logs, config, out_dir=args.out, progress=True, use_cache=not args.no_cache)
     print(result.summary())
     return 0
+
+
+#: exit code of a campaign whose every flight ran but some failed (1 stays "could not run")
+EXIT_FAILED_FLIGHTS = 3
+
+
+def _cmd_batch(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from mapreview.batch import run_batch
+
+    config = _load_config(args)
+    if not args.verbose:  # Dask's own start/stop chatter; the bar and the summary say what matters
+        for handler in logging.getLogger().handlers:
+            handler.addFilter(lambda r: r.levelno >= logging.WARNING or not r.name.startswith("distributed"))
+    bar = None
+
+    def progress(row: dict, done: int, failed: int, total: int) -> None:
+        nonlocal bar
+        if bar is None:
+            bar = tqdm(total=total, unit="flight", desc="campaign", dynamic_ncols=True)
+        bar.update(1)
+        bar.set_postfix_str(f"done {done}, failed {failed}")
+        if row["status"] == "failed" and not row.get("reused"):
+            bar.write(f"FAILED {row['flight']}: {row['error']} — {row['remedy']}", file=sys.stderr)
+
+    try:
+        result = run_batch(
+            args.logs, args.out, config, scheduler=args.scheduler, workers=args.workers,
+            use_cache=not args.no_cache, retry_failed=args.retry_failed, progress=progress,
+            announce=lambda text: print(text, file=sys.stderr, flush=True),
+        )
+    finally:
+        if bar is not None:
+            bar.close()
+    print(result.summary())
+    return EXIT_FAILED_FLIGHTS if result.failed else 0
 
 
 def _cmd_serve(args: argparse.Namespace) -> int:
@@ -136,6 +180,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--no-cache", action="store_true", help="recompute every stage (and refresh the cache)")
     p.set_defaults(func=_cmd_process)
+
+    p = sub.add_parser("batch", help="process a campaign of many flights on Dask and rank them for review",
+                       description="Every log found is processed as its own flight into OUT/<flight>/ (as `process` does, plus report.html); "
+                                   "OUT/index.html, campaign.csv and campaign.json list them, those that need a person first. "
+                                   f"Exit code 0 when every flight is done, {EXIT_FAILED_FLIGHTS} when some failed, 1 when the campaign could not run.")
+    _add_log_options(p, "logs (one flight each) or folders searched for them")
+    p.add_argument("--out", type=Path, required=True, help="campaign folder (one folder per flight, plus the summary)")
+    p.add_argument("--scheduler", metavar="ADDRESS", help="a running Dask scheduler, e.g. tcp://host:8786 (default: a LocalCluster on this machine)")
+    p.add_argument("--workers", type=_positive_int, metavar="N", help="worker processes of the LocalCluster (default: one per core, at most one per flight)")
+    p.add_argument("--no-cache", action="store_true", help="recompute every flight, finished ones too")
+    p.add_argument("--retry-failed", action="store_true", help="run again the flights whose logs failed before (they are skipped while log, settings and code are unchanged)")
+    p.set_defaults(func=_cmd_batch)
 
     p = sub.add_parser("serve", help="review the flight in the browser")
     _add_log_options(p)

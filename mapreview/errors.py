@@ -48,3 +48,7 @@ class ReviewError(MapReviewError):
 
 class ServerError(MapReviewError):
     """The review server cannot start as asked (port in use, unsafe binding) or refuses a path."""
+
+
+class BatchError(MapReviewError):
+    """A campaign cannot run as asked (no logs found, the Dask scheduler cannot be reached)."""

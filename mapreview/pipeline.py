@@ -396,7 +396,9 @@ def build_report(
     layers = layers if layers is not None else result.layers(sols)
     report: dict[str, Any] = {
         "logs": [str(p.resolve()) for p in result.paths],
+        "log_digest": result.log_digest,
         "duration_s": flight.duration_s,
+        "distance_m": path_length(final),
         "counts": {
             "scans": len(flight.scan),
             "keyframes": len(fe),
@@ -429,8 +431,25 @@ def build_report(
     if any(layers[name].truth for name in sols):
         report["truth"] = {name: layers[name].truth for name in sols}
     report["counts"].update(landmark_counts(final))
+    report["suspicion"] = loop_suspicion(graph, final)
     report.update(trust_report(result, solution, layers))
     return jsonable(report)
+
+
+def path_length(solution: Solution) -> float:
+    """Planar length (m) of a solution's trajectory."""
+    xy = np.asarray(solution.poses, float).reshape(-1, 3)[:, :2]
+    return float(np.hypot(*np.diff(xy, axis=0).T).sum()) if len(xy) > 1 else 0.0
+
+
+def loop_suspicion(graph: PoseGraph, solution: Solution, *, top: int = 20) -> list[dict[str, Any]]:
+    """The ``top`` most suspicious loop closures, most suspicious first, as the review app
+    orders them (:func:`mapreview.review.session.suspicion`): what a campaign's triage sorts by."""
+    from dataclasses import asdict
+
+    from mapreview.review.session import suspicion
+
+    return [asdict(s) for s in suspicion(graph.loops, solution)[:top]]
 
 
 def landmark_counts(solution: Solution) -> dict[str, Any]:
@@ -550,8 +569,10 @@ def process(
     out_dir: str | Path,
     progress: bool = False,
     use_cache: bool = True,
+    formats: Sequence[str] = CONTRACT_FORMATS,
 ) -> ProcessResult:
-    """``mapreview process``: run the pipeline and write the output contract."""
+    """``mapreview process``: run the pipeline and write the output contract (``formats`` may
+    add any of ``mapreview.maps.FORMATS``, e.g. ``"html"`` for ``report.html``)."""
     from mapreview.maps.export import writable_dir
 
     config = (config or Config()).checked()
@@ -561,7 +582,7 @@ def process(
     if bar:
         bar("write", 0.0)
     t0 = time.perf_counter()
-    files = write_outputs(result, out)
+    files = write_outputs(result, out, formats=formats)
     result.timings_s["write"] = time.perf_counter() - t0
     if bar:
         bar.close()
