@@ -49,6 +49,8 @@ log = logging.getLogger(__name__)
 BATCH_FORMATS = ("ply", "pgm", "trees-csv", "tum", "g2o", "html")
 #: a task that raised outside the flight's own error handling is run again this many times
 RETRIES = 2
+#: how long to try reaching a scheduler given with ``--scheduler``
+CONNECT_TIMEOUT = "15s"
 #: ``progress(row, done, failed, total)`` after each flight
 BatchProgress = Callable[[dict, int, int, int], None]
 
@@ -163,7 +165,7 @@ def dask_client(scheduler: str | None = None, workers: int | None = None, *, n_t
 
     if scheduler:
         try:
-            client = Client(scheduler, timeout="20s")
+            client = Client(scheduler, timeout=CONNECT_TIMEOUT)
         except (OSError, TimeoutError) as exc:
             raise BatchError(
                 f"cannot reach the Dask scheduler at {scheduler} ({type(exc).__name__}: {exc}) — start one with "

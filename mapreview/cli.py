@@ -194,7 +194,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_batch)
 
     p = sub.add_parser("serve", help="review the flight in the browser")
-    _add_log_options(p)
+    _add_log_options(p, "log file(s) of one flight (.bag, .mcap, .db3 or a ROS2 bag folder), or a campaign folder of `mapreview batch`")
     p.add_argument("--host", help="interface to bind (default 127.0.0.1)")
     p.add_argument("--port", type=int, help="port (default 8080)")
     p.add_argument("--out", type=Path, help="output folder (default: out/<log name>)")

@@ -56,6 +56,17 @@ def _default_logs_root(paths: Sequence[Path]) -> Path:
     return Path(paths[0]).resolve().parent if paths else Path.cwd().resolve()
 
 
+def _campaign_of(paths: Sequence[Path]) -> tuple[Path | None, list[dict] | None]:
+    """``(folder, rows in triage order)`` when ``paths`` is one campaign folder of
+    ``mapreview batch`` (it holds ``campaign.json``), else ``(None, None)``."""
+    from mapreview.campaign import load_campaign
+
+    if len(paths) != 1 or not Path(paths[0]).is_dir() or (Path(paths[0]) / "metadata.yaml").is_file():
+        return None, None
+    rows = load_campaign(paths[0])
+    return (Path(paths[0]).resolve(), rows) if rows is not None else (None, None)
+
+
 def _port_taken(host: str, port: int, reason: str = "address already in use") -> ServerError:
     return ServerError(f"cannot serve on {host}:{port}: {reason} — stop the program that uses it, or choose another port with --port N (--port 0 picks a free one)")
 
@@ -88,6 +99,8 @@ def start_banner(app: ReviewApp) -> str:
         lines.append("  open this address (it carries the access token) — it is the password of this review; share it only with its reviewers")
     if web.host in ("0.0.0.0", "::", ""):
         lines.append(f"  listening on every interface of this machine, port {app.port}: reviewers use this machine's name or address instead of 127.0.0.1")
+    if app.campaign is not None:
+        lines.append(f"  campaign {app.campaign_dir}: {len(app.campaign)} flight(s); the Flights tab lists them, those that need a person first")
     lines.append(f"  logs folder for the Log tab: {app.logs_root}")
     lines.append("  Ctrl-C to stop (every decision is already saved)")
     return "\n".join(lines)
@@ -128,6 +141,13 @@ class ReviewApp:
         self.last_export: Path | None = None
         self.access = None  # AccessPolicy once started
         self._view_lock = threading.RLock()  # one scene/panel redraw at a time (GUI callbacks run concurrently)
+        self.campaign_dir, self.campaign = _campaign_of(self.paths)
+        if self.campaign is not None:  # a campaign folder: open the flight that needs a person most
+            first = next((r for r in self.campaign if r["status"] == "done"), None)
+            if first is None:
+                raise ServerError(f"{self.campaign_dir}: no flight of this campaign finished — see its index.html for the errors, fix them and run `mapreview batch` again")
+            self.paths = [Path(p) for p in first["logs"]]
+            self.out_dir = self.campaign_dir / first["flight"]
         self._initial = (list(self.paths), self.out_dir, self.config.review.db_path)
         root = self.config.web.logs_root
         self.logs_root = Path(root).resolve() if root else _default_logs_root(self.paths)
@@ -208,6 +228,10 @@ class ReviewApp:
         ``--review-db``); another log opened from the Log tab gets ``<log name>/`` beside it, so
         each log's review lives in its own folder."""
         first_paths, first_out, first_db = self._initial
+        flight = self._campaign_flight(paths)
+        if flight is not None:  # a campaign's flight reviews in its own batch folder, with its cache
+            out = self.campaign_dir / flight["flight"]
+            return out, Path(first_db) if first_db and out == first_out else out / "review.sqlite"
         if [Path(p).resolve() for p in paths] == [p.resolve() for p in first_paths]:
             return first_out, Path(first_db) if first_db else first_out / "review.sqlite"
         out = first_out.parent / default_out_dir(paths).name
@@ -347,6 +371,8 @@ class ReviewApp:
             g["log_path"] = gui.add_text("Log file(s)", self._shown_paths(self.paths), hint="comma-separated, relative to the logs folder")
             g["open"] = gui.add_button("Open log")
             g["log_info"] = gui.add_markdown(f"Logs are opened from the server's logs folder `{self.logs_root.name}/` (`mapreview serve --logs-root DIR`); give paths relative to it.")
+        if self.campaign is not None:
+            self._build_flights_tab(tabs)
 
         g["loop"].on_update(lambda ev: self._on_loop_dropdown(ev))
         g["nav"].on_click(lambda ev: self.step_selection(-1 if "Previous" in ev.target.value else 1, client=ev.client))
@@ -372,6 +398,47 @@ class ReviewApp:
         g["export"].on_click(lambda ev: threading.Thread(target=self._export_clicked, args=(ev.client,), daemon=True).start())
         g["open"].on_click(lambda ev: self._open_clicked(str(g["log_path"].value), ev.client))
         self.server.on_client_connect(self._on_connect)
+
+    # ---------------------------------------------------------------------------- Flights tab
+    def _campaign_flight(self, paths: Sequence[Path]) -> dict | None:
+        """The campaign row of the flight whose logs are ``paths`` (None outside a campaign)."""
+        wanted = [Path(p).resolve() for p in paths]
+        for row in self.campaign or ():
+            if [Path(p).resolve() for p in row.get("logs") or ()] == wanted:
+                return row
+        return None
+
+    def flight_labels(self) -> list[str]:
+        """The Flights picker's entries, in the campaign's triage order (most in need first)."""
+        out = []
+        for r in self.campaign or ():
+            if r["status"] == "failed":
+                what = "failed"
+            else:
+                what = f"{r.get('warnings') or 0} warning(s), loop suspicion {float(r.get('max_suspicion') or 0):.2f}, loops {r.get('loops_kept')}/{r.get('loops')} kept"
+            out.append(f"{r['rank']}. {r['flight']} — {what}")
+        return out
+
+    def _build_flights_tab(self, tabs) -> None:
+        gui, g = self.server.gui, self._gui
+        labels = self.flight_labels()
+        current = self._campaign_flight(self.paths)
+        with tabs.add_tab("Flights"):
+            g["flights_info"] = gui.add_markdown(
+                f"Campaign `{self.campaign_dir.name}/`: {len(labels)} flight(s), those that need a person first "
+                "(failed, then back-end warnings, then the most suspicious loop closures), as in its `index.html`.")
+            g["flight"] = gui.add_dropdown("Flight", labels, initial_value=labels[self.campaign.index(current)] if current else labels[0])
+            g["open_flight"] = gui.add_button("Open flight")
+        g["open_flight"].on_click(lambda ev: self.open_flight(labels.index(str(g["flight"].value)), client=ev.client))
+
+    def open_flight(self, index: int, *, client=None) -> None:
+        """Review the campaign's flight at ``index`` (triage order); a failed one shows its error."""
+        row = self.campaign[index]
+        if row["status"] != "done":
+            if client is not None:
+                client.add_notification(f"{row['flight']} failed", self._public(f"{row.get('error')} — {row.get('remedy')}"), color="red", auto_close_seconds=10.0)
+            return
+        self.open([Path(p) for p in row["logs"]])
 
     # ---------------------------------------------------------------------------- Log tab
     def _shown_paths(self, paths: Sequence[Path]) -> str:
