@@ -73,8 +73,9 @@ def find_logs(inputs: Sequence[str | Path], *, exclude: Iterable[Path] = ()) -> 
     """Every log below ``inputs``: a file or ROS 2 bag folder given is a log (whatever it
     holds: a bad one fails as its own flight); a folder is searched, recursively, for what the
     readers accept (:func:`mapreview.logs.sources.detect_kind`, by content) and for files named
-    like logs. Hidden entries and the ``exclude`` folders (the campaign's own) are skipped; a
-    ROS 2 bag folder is one log, not searched further."""
+    like logs. Hidden entries, the ``exclude`` folders (the campaign's own) and output folders of
+    mapreview (holding ``report.json`` or ``campaign.json``) are skipped; a ROS 2 bag folder is
+    one log, not searched further."""
     skip = {Path(p).resolve() for p in exclude}
     found: list[Path] = []
 
@@ -89,8 +90,8 @@ def find_logs(inputs: Sequence[str | Path], *, exclude: Iterable[Path] = ()) -> 
             if entry.is_dir():
                 if (entry / "metadata.yaml").is_file():
                     found.append(entry)
-                else:
-                    walk(entry)
+                elif not any((entry / f).is_file() for f in ("report.json", "campaign.json")):
+                    walk(entry)  # (an output folder of mapreview is not searched: its maps.mcap is no flight)
             elif entry.is_file() and (_has_log_suffix(entry) or _is_log(entry)):
                 found.append(entry)
 

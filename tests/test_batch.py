@@ -269,6 +269,9 @@ def test_find_logs_takes_what_the_readers_accept(real_data, tmp_path):
     (tmp_path / "notes.txt").write_text("not a log\n")
     (tmp_path / "out").mkdir()
     shutil.copy(real_data / "datmo_intersection.bag", tmp_path / "out" / "inside_output.bag")
+    (tmp_path / "old_campaign" / "f").mkdir(parents=True)  # an earlier output folder: its maps.mcap is no flight
+    (tmp_path / "old_campaign" / "f" / "report.json").write_text("{}")
+    shutil.copy(ROOT / "sample_logs" / "indoor.mcap", tmp_path / "old_campaign" / "f" / "maps.mcap")
     found = find_logs([tmp_path], exclude=[tmp_path / "out"])
     names = sorted(p.relative_to(tmp_path).as_posix() for p in found)
     assert names == ["day1/flight_a.bag", "day1/ros2bag", "empty.bag", "renamed_log"]
