@@ -117,7 +117,7 @@ def process_flight(job: FlightJob, out_dir: str, config: Config, use_cache: bool
     from mapreview.pipeline import process
 
     folder = Path(out_dir) / job.name
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     try:
         folder.mkdir(parents=True, exist_ok=True)
         atomicio.unlink(folder / FAILURE_FILE)
@@ -133,6 +133,7 @@ def process_flight(job: FlightJob, out_dir: str, config: Config, use_cache: bool
             pass
         row = failed_row(record)
     row["time_s"] = time.perf_counter() - t0
+    row["cpu_s"] = time.process_time() - c0  # the worker process's CPU (one task at a time per worker)
     row["worker_pid"] = os.getpid()
     return row
 
