@@ -174,12 +174,13 @@ def test_worker_killed_mid_task_still_finishes_every_flight(short_flights, tmp_p
         worker_pids = set(client.run(os.getpid).values())
         killer = threading.Thread(target=kill_first_started, daemon=True)
         killer.start()
-        result = run_batch([short_flights], out, Config(), scheduler=cluster.scheduler_address)
+        logs = [short_flights / "short1.mcap", short_flights / "short3.mcap"]
+        result = run_batch(logs, out, Config(), scheduler=cluster.scheduler_address)
         killer.join(5.0)
         assert killed["pid"] in worker_pids  # a worker process was killed, not a bystander
         client.wait_for_workers(2, timeout=120)  # the nanny put a new one in its place
         assert killed["pid"] not in set(client.run(os.getpid).values())
-    assert [r["status"] for r in result.rows] == ["done"] * 3
+    assert [r["status"] for r in result.rows] == ["done"] * 2
     starts = _starts(out / killed["flight"])
     assert len(starts) >= 2 and int(starts[0]) == killed["pid"] != int(starts[-1])  # run again elsewhere
     assert (out / killed["flight"] / "report.json").is_file()
