@@ -29,6 +29,8 @@ from mapreview.errors import LogError, MapReviewError
 #: files whose name says "flight log": when their content is no known log they are still
 #: flights (failed ones, with the reader's error), not silently skipped
 LOG_SUFFIXES = (".bag", ".mcap", ".db3", ".clf", ".clf.gz")
+#: suffixes left out of a flight's name (``intel.log.gz`` → ``intel``)
+NAME_SUFFIXES = (*LOG_SUFFIXES, ".log.gz", ".log", ".gz")
 #: the config sections that change a flight's outputs (those of the pipeline's last stage)
 PROCESS_SECTIONS = ("logs", "frontend", "backend", "maps")
 #: a flight folder's record of its last failure (removed when the flight succeeds)
@@ -59,10 +61,29 @@ def _is_log(path: Path) -> bool:
     from mapreview.logs.sources import detect_kind
 
     try:
-        detect_kind(path)
-        return True
+        kind = detect_kind(path)
     except LogError:
         return False
+    return kind != "carmen" or _carmen_messages(path)
+
+
+def _carmen_messages(path: Path) -> bool:
+    """Whether a text file taken for CARMEN holds a CARMEN message line near its start: the
+    reader also accepts a file that starts with a ``#`` comment, which in a folder search would
+    take every Markdown README for a flight."""
+    import gzip
+
+    from mapreview.logs.carmen import GZIP_MAGIC, KEYWORDS
+
+    try:
+        with open(path, "rb") as f:
+            gz = f.read(2) == GZIP_MAGIC
+        with (gzip.open(path, "rb") if gz else open(path, "rb")) as f:
+            head = f.read(16384).decode("latin-1")
+    except (OSError, EOFError, ValueError):
+        return False
+    starts = tuple(f"{k} " for k in KEYWORDS)  # at the line's start, as the logs write them
+    return any(line.startswith(starts) for line in head.splitlines())
 
 
 def _has_log_suffix(path: Path) -> bool:
@@ -109,7 +130,7 @@ def find_logs(inputs: Sequence[str | Path], *, exclude: Iterable[Path] = ()) -> 
 def flight_name(path: Path) -> str:
     """A flight's folder name: the log's name without its suffixes (``a.clf.gz`` → ``a``)."""
     name = path.name
-    for suffix in sorted(LOG_SUFFIXES, key=len, reverse=True):
+    for suffix in sorted(NAME_SUFFIXES, key=len, reverse=True):
         if name.lower().endswith(suffix):
             return name[: -len(suffix)] or name
     return Path(name).stem if Path(name).suffix else name

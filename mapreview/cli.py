@@ -33,7 +33,7 @@ def _load_config(args: argparse.Namespace) -> Config:
     return config
 
 
-def _add_log_options(p: argparse.ArgumentParser, logs_help: str = "log file(s) of one flight: .bag, .mcap, .db3 or a ROS2 bag folder") -> None:
+def _add_log_options(p: argparse.ArgumentParser, logs_help: str = "log file(s) of one flight: .bag, .mcap, .db3, a ROS2 bag folder or a CARMEN .log/.clf (plain or .gz)") -> None:
     p.add_argument("logs", nargs="+", type=Path, help=logs_help)
     p.add_argument("--config", type=Path, help="YAML or TOML configuration file")
     p.add_argument("--scan-topic", help="laser topic, when the log has several (default: a horizontal/front-looking name, then the /tf_static mounting, then most messages)")
@@ -194,7 +194,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_batch)
 
     p = sub.add_parser("serve", help="review the flight in the browser")
-    _add_log_options(p, "log file(s) of one flight (.bag, .mcap, .db3 or a ROS2 bag folder), or a campaign folder of `mapreview batch`")
+    _add_log_options(p, "log file(s) of one flight (.bag, .mcap, .db3, a ROS2 bag folder or a CARMEN .log/.clf), or a campaign folder of `mapreview batch`")
     p.add_argument("--host", help="interface to bind (default 127.0.0.1)")
     p.add_argument("--port", type=int, help="port (default 8080)")
     p.add_argument("--out", type=Path, help="output folder (default: out/<log name>)")

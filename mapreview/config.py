@@ -90,6 +90,9 @@ class LogsConfig:
     gyro_saturation_radps: Pos = 34.9  # 2000 deg/s
     # use header stamps (True) or the log's receive time (False) as the timeline
     use_header_stamps: Flag = True
+    # CARMEN logs: the robot pose of the laser lines is the reference ("reference"), wheel
+    # odometry ("odometry"), or decided from the log ("auto", see mapreview/logs/carmen.py)
+    carmen_poses: Literal["auto", "reference", "odometry"] = "auto"
 
 
 @with_config(_STRICT)
@@ -188,6 +191,26 @@ class FrontendConfig:
     # (0 = always the previous scan, plain scan-to-scan odometry)
     icp_keyframe_m: NonNeg = 1.0
     icp_keyframe_deg: Annotated[StrictFloat, Field(ge=0, le=360)] = 30.0
+    # sparse logs (a scan every few seconds): a correlative search over yaws within
+    # ±icp_search_yaw_deg and translations within ±icp_search_window_m proposes initial guesses
+    # that ICP refines through icp_search_distances_m (icp.register_search).
+    # "auto": when the median scan period exceeds icp_search_period_s
+    icp_search: Literal["auto", "on", "off"] = "auto"
+    icp_search_period_s: Seconds = 0.5
+    icp_search_yaw_deg: Annotated[StrictFloat, Field(ge=0, le=180)] = 90.0
+    icp_search_yaw_step_deg: Annotated[StrictFloat, Field(gt=0, le=90)] = 2.0
+    icp_search_window_m: Pos = 1.6
+    icp_search_grid_m: Annotated[StrictFloat, Field(gt=0, le=10)] = 0.1
+    icp_search_candidates: Annotated[StrictInt, Field(ge=1, le=100)] = 6
+    icp_search_distances_m: Annotated[list[Pos], Field(min_length=1, max_length=10)] = field(default_factory=lambda: [0.3, 0.15])
+    icp_search_degenerate_ratio: Annotated[StrictFloat, Field(ge=1, le=_BIG)] = 30.0  # a corridor: the prediction gives the translation along it
+    icp_search_prior_cost: Annotated[list[NonNeg], Field(min_length=2, max_length=2)] = field(default_factory=lambda: [0.1, 0.1])  # overlap lost per m, per rad off the prediction
+    # ... and against a local map of the last icp_map_scans registered scans
+    icp_map_scans: Annotated[StrictInt, Field(ge=1, le=100)] = 3
+    # wheel odometry (Flight.odometry) as the motion prior between scans when there is no IMU:
+    # "auto" uses it unless it is the log's reference itself (a corrected log), "on", "off"
+    wheel_odometry: Literal["auto", "on", "off"] = "auto"
+    wheel_odometry_sigma: Annotated[list[Pos], Field(min_length=3, max_length=3)] = field(default_factory=lambda: [0.05, 0.05, 0.02])  # per step: x, y m; yaw rad
     # --- Kalman filter (kalman.py) ---
     accel_sigma_mps2: Pos = 0.3  # white specific-force noise (process noise with an IMU)
     cv_accel_sigma_mps2: Pos = 1.0  # acceleration noise of the constant-velocity model (no IMU)
@@ -205,7 +228,10 @@ class BackendConfig:
     window_s: Seconds = 10.0
     loop_search_radius_m: Pos = 8.0
     loop_min_separation_s: NonNegSeconds = 20.0
-    robust: Literal["gnc", "pcm", "none"] = "gnc"
+    # classifier of undecided loops: "dcs" (nothing-to-reject check, then dynamic covariance
+    # scaling with a noise-scale estimate; see GlobalSolver._classify_dcs), "gnc" (PCM seed,
+    # then GTSAM's GNC), "pcm" or "none"
+    robust: Literal["dcs", "gnc", "pcm", "none"] = "dcs"
     use_landmarks: Flag = True
     # fixed-lag smoother of the replay: "incremental" (iSAM2-based) or "batch" (LM)
     window_smoother: Literal["incremental", "batch"] = "incremental"
@@ -262,6 +288,17 @@ class BackendConfig:
     # true loops that disagree with such a step are dropped as outliers.
     odom_huber_k: NonNeg = 3.0
     landmark_huber_k: NonNeg = 3.0  # the same for tree observations (wrong associations)
+    # DCS classifier: phi = dcs_phi_factor x the chi-square threshold; the nothing-to-reject
+    # check (an LM of at most robust_fit_iterations with every loop, passed when all residuals
+    # are within the family-wise bound at robust_family_probability); the noise scale of the
+    # loops estimated from robust_scale_min_loops candidates on, in up to robust_scale_rounds
+    dcs_phi_factor: Annotated[StrictFloat, Field(gt=0, le=1e6)] = 1.0
+    robust_fast_path: Flag = True
+    robust_fit_iterations: Annotated[StrictInt, Field(ge=1, le=100_000)] = 10
+    robust_family_probability: OpenProb = 0.99
+    robust_scale_min_loops: Annotated[StrictInt, Field(ge=2, le=1_000_000_000)] = 50
+    robust_scale_rounds: Annotated[StrictInt, Field(ge=0, le=100)] = 3
+    robust_scale_trigger: Annotated[StrictFloat, Field(gt=0, le=1)] = 0.5  # the scale is applied when it is below this
     pcm_probability: OpenProb = 0.99  # chi-square quantile of PCM's pairwise test
     max_iterations: Annotated[StrictInt, Field(ge=1, le=100_000)] = 100
     relative_error_tol: OpenProb = 1e-7

@@ -276,6 +276,9 @@ def test_find_logs_takes_what_the_readers_accept(real_data, tmp_path):
     found = find_logs([tmp_path], exclude=[tmp_path / "out"])
     names = sorted(p.relative_to(tmp_path).as_posix() for p in found)
     assert names == ["day1/flight_a.bag", "day1/ros2bag", "empty.bag", "renamed_log"]
+    carmen = sorted(p.name for p in find_logs([real_data / "carmen"]))  # CARMEN text logs, by content
+    assert carmen == ["aces-corrected.log.gz", "freiburg-101-corrected.log.gz", "intel-corrected.log.gz"]
+    assert [j.name for j in plan([real_data / "carmen" / n for n in carmen])] == ["aces-corrected", "freiburg-101-corrected", "intel-corrected"]
 
 
 def test_plan_gives_distinct_folder_names(tmp_path):

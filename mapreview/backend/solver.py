@@ -5,7 +5,7 @@ gtsam.
 * :func:`solve_window` — replay with a fixed-lag smoother over the last ``window_s`` seconds, as
   the paper runs on board; each pose keeps the estimate it had when it left the window;
 * :class:`GlobalSolver` — Levenberg–Marquardt over the whole flight with the loop candidates,
-  undecided ones classified robustly (GNC or PCM), reviewer decisions overriding, warm-started
+  undecided ones classified robustly (DCS by default, GNC or PCM), reviewer decisions overriding, warm-started
   from its previous solution; marginal covariances on demand.
 
 Factors: a tight prior on the first pose (the gauge), ``BetweenFactorPose2`` for odometry and
@@ -410,6 +410,15 @@ def frontend_solution(graph: PoseGraph) -> Solution:
     )
 
 
+def _estimate_or(read, key: int, fallback: np.ndarray) -> np.ndarray:
+    """The smoother's estimate of ``key``, or ``fallback`` when it was marginalized already."""
+    try:
+        est = read(key)
+    except (IndexError, RuntimeError):
+        return np.asarray(fallback, dtype=float).copy()
+    return _pose_array(est) if isinstance(est, gtsam.Pose2) else np.asarray(est, dtype=float)
+
+
 def solve_window(graph: PoseGraph, config: BackendConfig | None = None) -> Solution:
     """Replay the flight through GTSAM's fixed-lag smoother over the last ``window_s`` seconds.
 
@@ -539,15 +548,17 @@ def solve_window(graph: PoseGraph, config: BackendConfig | None = None) -> Solut
         # marginalize out
         t_next = t_s[min(k + batch, k_all - 1)] if k + 1 < k_all else np.inf
         while next_to_leave <= k and t_s[next_to_leave] < t_next - lag:
-            out_poses[next_to_leave] = _pose_array(
-                smoother.calculateEstimatePose2(X(next_to_leave))
+            # a pose that came in with this batch after a time gap longer than the window
+            # already left with this update: its estimate is the odometry's
+            out_poses[next_to_leave] = _estimate_or(
+                smoother.calculateEstimatePose2, X(next_to_leave), current[next_to_leave]
             )
             next_to_leave += 1
         if k + 1 < k_all:
             current[k] = _pose_array(smoother.calculateEstimatePose2(X(k)))
         for lm, key in list(lm_key.items()):
             if lm_last_t[lm] < t_next - lag or k + 1 == k_all:
-                out_lm[lm] = np.asarray(smoother.calculateEstimatePoint2(key), dtype=float)
+                out_lm[lm] = _estimate_or(smoother.calculateEstimatePoint2, key, out_lm[lm])
                 if k + 1 < k_all:
                     del lm_key[lm]
     values = factors.values(out_poses, out_lm)
@@ -622,9 +633,10 @@ class GlobalSolver:
     def __init__(self, graph: PoseGraph, config: BackendConfig | None = None) -> None:
         self.graph = graph
         self.config = config or BackendConfig()
-        if self.config.robust not in ("gnc", "pcm", "none"):
+        if self.config.robust not in ("dcs", "gnc", "pcm", "none"):
             raise ConfigError(
-                f"backend.robust: unknown value {self.config.robust!r}; use 'gnc', 'pcm' or 'none'"
+                f"backend.robust: unknown value {self.config.robust!r}; "
+                "use 'dcs', 'gnc', 'pcm' or 'none'"
             )
         if graph.n_poses == 0:
             raise SolverError("the pose graph has no poses")
@@ -643,6 +655,8 @@ class GlobalSolver:
         self._last_graph: gtsam.NonlinearFactorGraph | None = None
         self._marginals: gtsam.Marginals | None = None
         self._threshold = float(chi2.ppf(self.config.gnc_inlier_probability, 3))
+        # the DCS classifier's bound on a kept loop's squared residual (its last verdict's)
+        self._bound: float | None = None
         self.last_solution: Solution | None = None
         # landmark gating (see _gate_landmarks): the front-end screen once, the post-solve
         # rejections and the calibrated noise scale of the current solve
@@ -978,7 +992,8 @@ class GlobalSolver:
         the chi-square threshold are dropped and the rest optimized again. (Taking dropped loops
         back when they fit is not done: with optimistic odometry covariances that walks towards
         a worse set.)"""
-        bad = {c for c in kept if 2.0 * self.factors.loops[c].error(values) > self._threshold}
+        thr = self._loop_threshold()
+        bad = {c for c in kept if 2.0 * self.factors.loops[c].error(values) > thr}
         if not bad:
             return kept, values, graph, 0
         kept = [c for c in kept if c not in bad]
@@ -989,11 +1004,17 @@ class GlobalSolver:
     def _classes_hold(self, values: gtsam.Values, undecided: list[int], kept: set[int]) -> bool:
         """The previous verdict still holds when every kept loop is within the chi-square
         threshold at the new optimum — the same test the cold path ends with."""
+        thr = self._loop_threshold()
         return all(
-            2.0 * self.factors.loops[c].error(values) <= self._threshold
-            for c in undecided
-            if c in kept
+            2.0 * self.factors.loops[c].error(values) <= thr for c in undecided if c in kept
         )
+
+    def _loop_threshold(self) -> float:
+        """The bound of a kept loop's squared whitened residual: the chi-square quantile
+        ``gnc_inlier_probability``, or the DCS classifier's (see :meth:`_classify_dcs`)."""
+        if self.config.robust == "dcs" and self._bound is not None:
+            return self._bound
+        return self._threshold
 
     def _classify(self, accepted: list[int], undecided: list[int], initial: gtsam.Values):
         """Robust classification of the undecided loops: returns (kept, values, iterations)."""
@@ -1002,6 +1023,8 @@ class GlobalSolver:
                 self.graph, undecided, self._reference_poses(accepted, initial), self.config
             )
             return sorted(kept), initial, 0
+        if self.config.robust == "dcs":
+            return self._classify_dcs(accepted, undecided, initial)
         iterations = 0
         if self.config.gnc_seed_pcm and len(undecided) > 1:
             # seed GNC with PCM's consistent set: start at its optimum and leave out the loops
@@ -1056,6 +1079,119 @@ class GlobalSolver:
             c for c in undecided if 2.0 * self.factors.loops[c].error(values) <= self._threshold
         ]
         return kept, values, iterations
+
+    def _loop_residuals2(self, loops: list[int], values: gtsam.Values) -> np.ndarray:
+        """Squared whitened residuals of ``loops`` at ``values``."""
+        return np.array([2.0 * self.factors.loops[c].error(values) for c in loops], dtype=float)
+
+    def _all_fit(self, accepted: list[int], undecided: list[int], initial: gtsam.Values):
+        """Nothing to reject? One LM with every undecided loop in (a bounded number of
+        iterations: a graph with outliers converges slowly, and its wrong loops are far beyond
+        their bound anyway); the answer is yes when every loop's squared residual is within the
+        family-wise chi-square bound (``robust_family_probability`` over all undecided loops,
+        Šidák) and no odometry edge is beyond the same bound over the edges (a wrong loop that
+        breaks one Huber odometry step fits otherwise). Returns (fits, values or None,
+        iterations, the loop bound, the loops' squared residuals)."""
+        n = len(undecided)
+        p = float(self.config.robust_family_probability)
+        params = _lm_params(self.config)
+        params.setMaxIterations(int(self.config.robust_fit_iterations))
+        try:
+            values, it = _optimize_lm(
+                self.factors.with_loops(accepted + undecided), initial, self.config, params
+            )
+        except SolverError:
+            return False, None, 0, 0.0, None
+        loop_bound = float(chi2.ppf(p ** (1.0 / max(n, 1)), 3))
+        r2 = self._loop_residuals2(undecided, values)
+        # not yet converged is no reason to reject: the LM on the kept set continues from here
+        # and _settle checks the optimum
+        fits = float(r2.max()) <= loop_bound
+        if fits and self.factors.odom:
+            _, odom = self.factors.residuals(values)
+            odom_bound = float(chi2.ppf(p ** (1.0 / len(odom)), 3))
+            fits = float(np.max(odom) ** 2) <= odom_bound
+        return fits, values, it, loop_bound, r2
+
+    def _dcs_solve(self, accepted, undecided, initial, phi):
+        """LM with the undecided loops under dynamic covariance scaling (Agarwal et al. 2013:
+        a loop of squared residual ``r2 > phi`` is scaled by ``(2 phi / (phi + r2))^2``); the
+        accepted loops and their ties stay Gaussian."""
+        graph = self.factors.with_loops(accepted)
+        kernel = gtsam.noiseModel.mEstimator.DCS.Create(float(phi))
+        for c in undecided:
+            f = self.factors.loops[c]
+            graph.add(f.cloneWithNewNoiseModel(gtsam.noiseModel.Robust.Create(kernel, f.noiseModel())))
+        return _optimize_lm(graph, initial, self.config)
+
+    def _classify_dcs(self, accepted: list[int], undecided: list[int], initial: gtsam.Values):
+        """DCS classification (see ``BackendConfig.robust``): returns (kept, values, iterations).
+
+        1. Nothing to reject (:meth:`_all_fit`): every loop is kept, at the cost of one LM.
+        2. Otherwise one LM under DCS with ``phi`` = the chi-square threshold from ``initial``
+           (odometry and accepted loops: the spanning tree start), and the verdict by the
+           chi-square test at its optimum. (Scaled from the start when the residuals of step 1
+           already give a scale below ``robust_scale_trigger``.) With at least ``robust_scale_min_loops``
+           candidates, the loops' noise scale is estimated as the median squared residual of
+           the kept loops over chi-square's median (capped at 1: covariances are only ever
+           tightened, for graphs with nominal information such as w10000's identities); when it
+           is below ``robust_scale_trigger`` (residuals at an optimum are smaller than the noise,
+           so a scale near 1 is no reason to tighten), the DCS solve and the test are repeated
+           at the scaled threshold, up to ``robust_scale_rounds`` times, until it settles.
+        3. The kept set is optimized from the DCS estimate and from ``initial``; the lower
+           optimum is returned.
+
+        The bound of the verdict (the family-wise one after step 1) is kept for the checks that
+        follow it (:meth:`_settle`, and the warm start's :meth:`_classes_hold`)."""
+        iterations = 0
+        scale = 1.0
+        enough = len(undecided) >= int(self.config.robust_scale_min_loops)
+        trigger = float(self.config.robust_scale_trigger)
+        if self.config.robust_fast_path:
+            fits, values, iterations, bound, r2 = self._all_fit(accepted, undecided, initial)
+            if fits:
+                self._bound = bound
+                return list(undecided), values, iterations
+            if enough and r2 is not None:
+                # a first scale from the residuals with every loop in (an upper bound: the
+                # wrong loops inflate them), so that the first DCS solve is near the right phi
+                est = min(1.0, float(np.median(r2)) / float(chi2.median(3)))
+                scale = est if est < trigger else 1.0
+        phi_factor = float(self.config.dcs_phi_factor)
+        thr = self._threshold * scale
+        values, it = self._dcs_solve(accepted, undecided, initial, phi_factor * thr)
+        iterations += it
+        r2 = self._loop_residuals2(undecided, values)
+        kept_mask = r2 <= thr
+        if enough:
+            for _ in range(int(self.config.robust_scale_rounds)):
+                if kept_mask.sum() < int(self.config.robust_scale_min_loops):
+                    break
+                new = min(1.0, float(np.median(r2[kept_mask])) / float(chi2.median(3)))
+                if new > trigger * scale:
+                    break  # settled (a residual is smaller than its noise: no tightening)
+                scale = new
+                thr = self._threshold * scale
+                values, it = self._dcs_solve(accepted, undecided, values, phi_factor * thr)
+                iterations += it
+                r2 = self._loop_residuals2(undecided, values)
+                kept_mask = r2 <= thr
+        self._bound = self._threshold * scale
+        kept = [c for c, k in zip(undecided, kept_mask, strict=True) if k]
+        # the kept set's optimum from the DCS estimate and from the start, the lower one: DCS
+        # under many wrong loops can end in a bent local minimum that LM from there keeps
+        graph = self.factors.with_loops(accepted + kept)
+        best = None
+        for start in (values, initial):
+            try:
+                v, it = _optimize_lm(graph, start, self.config)
+            except SolverError:
+                continue
+            iterations += it
+            err = float(graph.error(v))
+            if best is None or err < best[0]:
+                best = (err, v)
+        return kept, (values if best is None else best[1]), iterations
 
     def _sequential_values(self, accepted: list[int]) -> tuple[gtsam.Values, int]:
         """An initial estimate built in time order (see ``BackendConfig.global_init``): each

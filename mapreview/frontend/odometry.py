@@ -10,10 +10,19 @@ Per scan, in order:
    dense ICP takes over, against a reference scan kept while the motion since it is small;
    with an IMU, an ICP step far outside the inertial prediction (``icp_gate_chi2``) is refused
    for a bounded number of scans. With neither, the prediction stands. Each step records which
-   :class:`Matcher` produced it;
+   :class:`Matcher` produced it. On sparse logs (``frontend.icp_search``) ICP starts from
+   several initial guesses against a local map of the last scans (:func:`icp.register_search`);
 3. correct — the scan-matching velocity and the height update the filter (eq. 12), behind an
    innovation gate when the IMU informs the prediction;
 4. map — the local tree map takes in the scan's trees.
+
+Wheel odometry (a ground robot's ``Flight.odometry``, ``frontend.wheel_odometry``): when it is
+used (:func:`wheel_steps`), its relative motion between the two scans, in the body frame,
+replaces the constant-velocity prediction of step 1 as the initial guess of the registration
+and, when nothing registers, as the step itself (covariance ``wheel_odometry_sigma``). The
+filter's velocity state still comes from the registered motion (eq. 12): the odometry informs
+the prediction only, so an odometry that slips does not bias the corrected velocity. Odometry
+that is the log's reference (a corrected log) is never used.
 
 Tree extraction runs once over all scans (one vectorised pass) before the loop.
 
@@ -33,7 +42,7 @@ import numpy as np
 
 from mapreview import geometry as geo
 from mapreview.config import FrontendConfig
-from mapreview.errors import LogError
+from mapreview.errors import ConfigError, LogError
 from mapreview.frontend import icp
 from mapreview.frontend.features import preprocess, trees_from_clean
 from mapreview.frontend.kalman import GRAVITY_ENU, VelocityKF
@@ -364,6 +373,11 @@ def run_frontend(flight: Flight, config: FrontendConfig | None = None) -> FrontE
     h_l = heights.tolist() if heights is not None else None
     prior_cov = np.diag([_FAR, _FAR, cfg.imu_yaw_sigma_rad**2]) if use_heading and cfg.imu_yaw_sigma_rad > 0 else None
     min_trees = cfg.min_trees_for_features
+    search = _use_search(cfg, stamps)
+    wheel_rel = wheel_steps(flight, cfg, stamps)
+    wheel_sig = [float(x) for x in cfg.wheel_odometry_sigma]
+    map_scans = max(int(cfg.icp_map_scans), 1)
+    search_yaw = math.radians(cfg.icp_search_yaw_deg)
     eye2_v = cfg.min_velocity_sigma_mps**2 * np.eye(2)
     for k in range(1, n):
         dt = dt_all[k - 1]
@@ -398,8 +412,19 @@ def run_frontend(flight: Flight, config: FrontendConfig | None = None) -> FrontE
         R_prev = np.array([[cy, -sy], [sy, cy]])
         vx, vy = float(kf.x[3]), float(kf.x[4])
         prior_rel = np.array([(cy * vx + sy * vy) * dt, (-sy * vx + cy * vy) * dt, d_yaw])
-        pred = _compose(prev, prior_rel)
         sig_t = math.sqrt(max(float(kf.P[3, 3]), float(kf.P[4, 4]))) * dt + 0.05
+        if wheel_rel is not None:
+            # wheel odometry: its relative motion between the two scans is the prediction
+            prior_rel = wheel_rel[k - 1]
+            sig_t = wheel_sig[0]
+        elif search and imu is None:
+            # sparse logs are usually kept by distance travelled (a scan per metre or per turn),
+            # whatever the time between them: the last step, not velocity x time, is the
+            # prediction, and the search window bounds its uncertainty (a long gap would
+            # otherwise extrapolate the velocity over tens of seconds)
+            prior_rel = last_rel.copy()
+            sig_t = cfg.icp_search_window_m
+        pred = _compose(prev, prior_rel)
         gate = max(cfg.gate_m, 3.0 * sig_t)
 
         # 2. register
@@ -433,7 +458,25 @@ def run_frontend(flight: Flight, config: FrontendConfig | None = None) -> FrontE
                 # ICP against a reference scan kept while the motion since it is small (the
                 # errors of consecutive scan-to-scan steps would add up), else the previous one
                 ti0 = time.perf_counter()
-                for ref in dict.fromkeys([k - 1 if icp_ref is None else icp_ref, k - 1]):
+                if search:
+                    # sparse scans: several initial guesses against the last scans' local map,
+                    # in the frame of the previous scan
+                    ref = k - 1
+                    for i in range(max(k - map_scans, 0), k + 1):
+                        if i not in clouds:
+                            clouds[i] = icp.make_cloud(icp.scan_points(clean[i], geom.angles_rad, laser), voxel_m=cfg.icp_voxel_m)
+                    target = icp.merge_clouds([clouds[i] for i in range(max(k - map_scans, 0), k)],
+                                              [_relative(poses[ref], poses[i]) for i in range(max(k - map_scans, 0), k)],
+                                              voxel_m=cfg.icp_voxel_m)
+                    res = icp.register_search(
+                        target, clouds[k], priors=[_relative(poses[ref], pred), np.zeros(3)],
+                        distances_m=list(cfg.icp_search_distances_m), iterations=cfg.icp_iterations,
+                        sigma_m=cfg.range_sigma_m, window_m=cfg.icp_search_window_m, yaw_window_rad=search_yaw,
+                        yaw_step_rad=math.radians(cfg.icp_search_yaw_step_deg), grid_m=cfg.icp_search_grid_m,
+                        n_best=cfg.icp_search_candidates, effective_points=cfg.icp_effective_points,
+                        prior_cost=tuple(cfg.icp_search_prior_cost), degenerate_ratio=cfg.icp_search_degenerate_ratio,
+                    )
+                for ref in ([] if search else dict.fromkeys([k - 1 if icp_ref is None else icp_ref, k - 1])):
                     for i in (ref, k):
                         if i not in clouds:
                             clouds[i] = icp.make_cloud(icp.scan_points(clean[i], geom.angles_rad, laser), voxel_m=cfg.icp_voxel_m)
@@ -470,16 +513,19 @@ def run_frontend(flight: Flight, config: FrontendConfig | None = None) -> FrontE
                     rel_cov[k] = res.cov
                     matcher[k] = Matcher.ICP.value
                     moved = np.hypot(*res.rel_pose[:2]) > cfg.icp_keyframe_m or abs(res.rel_pose[2]) > np.radians(cfg.icp_keyframe_deg)
-                    icp_ref = k if moved or res.inliers < 0.5 * len(clouds[k]) else ref
+                    icp_ref = k if moved or res.inliers < 0.5 * len(clouds[k]) or search else ref
                 elif not res.ok:
                     res = None
                     icp_ref = None
-                for i in [i for i in clouds if i not in (icp_ref, k)]:
+                keep = range(k - map_scans + 1, k + 1) if search else (icp_ref, k)
+                for i in [i for i in clouds if i not in keep]:
                     del clouds[i]
             if res is None:
                 poses[k] = pred
                 s_yaw = cfg.imu_yaw_sigma_rad if use_heading else 0.05
                 rel_cov[k] = np.diag([sig_t**2, sig_t**2, max(s_yaw, 1e-3) ** 2])
+                if wheel_rel is not None:
+                    rel_cov[k] = np.diag(np.square(wheel_sig))
                 matcher[k] = Matcher.PREDICTION.value
         rel[k] = _relative(prev, poses[k])
         last_rel = rel[k]
@@ -548,6 +594,50 @@ def run_frontend(flight: Flight, config: FrontendConfig | None = None) -> FrontE
         state=sx,
         timings_s=timings,
     )
+
+
+def wheel_steps(flight: Flight, cfg: FrontendConfig, stamps: np.ndarray) -> np.ndarray | None:
+    """``(N-1, 3)`` body-frame motion between consecutive scans from the wheel odometry
+    (``Flight.odometry`` interpolated at the scan stamps), or None when it is not used.
+
+    ``frontend.wheel_odometry``: ``auto`` uses it when the log has odometry and no IMU, unless
+    the odometry is the log's reference itself (``Flight.odometry_is_reference``, a corrected
+    log: using it would score the reference against itself); ``on`` uses it whenever the log has
+    it (and refuses a reference); ``off`` never."""
+    mode = cfg.wheel_odometry
+    if mode not in ("auto", "on", "off"):
+        raise ConfigError(f"frontend.wheel_odometry is {mode!r}; use auto, on or off")
+    odo = flight.odometry
+    if mode == "off" or odo is None or len(odo) < 2:
+        return None
+    if flight.odometry_is_reference:
+        if mode == "on":
+            raise ConfigError(
+                f"frontend.wheel_odometry is on, but the odometry {odo.topic!r} of this log is its reference "
+                "trajectory (a corrected log), not wheel odometry; use auto or off")
+        return None
+    if mode == "auto" and flight.imu is not None:
+        return None
+    order = np.argsort(odo.stamp_ns, kind="stable")
+    t, p = odo.stamp_ns[order], odo.poses2d[order]
+    last = np.append(t[1:] != t[:-1], True)  # of duplicated stamps keep the last
+    t, p = t[last], p[last]
+    if len(t) < 2:
+        return None
+    at = geo.interpolate_poses(t, p, np.clip(stamps, t[0], t[-1]))
+    return geo.relative(at[:-1], at[1:])
+
+
+def _use_search(cfg: FrontendConfig, stamps: np.ndarray) -> bool:
+    """Whether the ICP fallback searches several initial guesses (``frontend.icp_search``):
+    ``auto`` does when the log's median scan period exceeds ``icp_search_period_s``."""
+    if cfg.icp_search not in ("auto", "on", "off"):
+        raise ConfigError(f"frontend.icp_search is {cfg.icp_search!r}; use auto, on or off")
+    if cfg.icp_search != "auto":
+        return cfg.icp_search == "on"
+    d = np.diff(stamps)
+    d = d[d > 0]
+    return bool(d.size) and float(np.median(d)) * 1e-9 > cfg.icp_search_period_s
 
 
 def _height_at(flight: Flight, stamps: np.ndarray) -> np.ndarray | None:
