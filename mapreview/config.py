@@ -272,6 +272,28 @@ class BackendConfig:
     # a loop's matched trees tie the landmarks of the two passes together (zero-offset
     # Point2 between factors, Huber at landmark_huber_k), in the solve exactly when the loop is
     loop_landmark_ties: Flag = True
+    # loops verified by scan matching (mapreview.backend.scanloops), for keyframes without
+    # enough trees: "auto" when most keyframes hold fewer than frontend.min_trees_for_features
+    scan_loops: Literal["auto", "on", "off"] = "auto"
+    scan_loop_every_m: NonNeg = 1.0  # at most one query keyframe per this much path (and per loop_every_s)
+    scan_loop_max_radius_m: Pos = 20.0  # the drift-grown search radius (3 sigma) stops here
+    scan_loop_submap_scans: NonNegInt = 2  # the candidate's neighbours on each side in its submap
+    scan_loop_voxel_m: NonNeg = 0.05
+    scan_loop_min_points: Annotated[StrictInt, Field(ge=3, le=1_000_000)] = 30
+    scan_loop_window_m: Pos = 1.0  # correlative search: translations within ±max(this, 3 sigma)...
+    scan_loop_yaw_window_deg: Annotated[StrictFloat, Field(gt=0, le=180)] = 20.0  # ... yaws within ±max(this, 3 sigma)
+    scan_loop_yaw_step_deg: Annotated[StrictFloat, Field(gt=0, le=90)] = 2.0
+    scan_loop_grid_m: Annotated[StrictFloat, Field(gt=0, le=10)] = 0.15
+    scan_loop_candidates: Annotated[StrictInt, Field(ge=1, le=100)] = 6
+    scan_loop_distances_m: Annotated[list[Pos], Field(min_length=1, max_length=10)] = field(default_factory=lambda: [0.3, 0.15])
+    scan_loop_icp_iterations: Annotated[StrictInt, Field(ge=1, le=1000)] = 30
+    scan_loop_sigma_m: Pos = 0.02  # floor of the ICP residual std in the covariance
+    scan_loop_effective_points: Count = 20  # covariance as if the scan held this many independent points
+    # acceptance: overlap both ways, inlier RMSE, and no corridor (translation variance ratio)
+    scan_loop_min_overlap: Annotated[StrictFloat, Field(gt=0, le=1)] = 0.7
+    scan_loop_min_map_overlap: Annotated[StrictFloat, Field(ge=0, le=1)] = 0.4
+    scan_loop_max_rmse_m: Pos = 0.08
+    scan_loop_max_degeneracy: Annotated[StrictFloat, Field(ge=1, le=_BIG)] = 10.0
     loop_tie_sigma_m: Pos = 0.005
     # robust classification of undecided loops
     gnc_inlier_probability: OpenProb = 0.99  # chi-square quantile of the GNC inlier threshold

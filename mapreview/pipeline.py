@@ -268,7 +268,7 @@ def run(
 
     flight = stage("read", lambda: open_flight(path_list, config.logs))
     frontend = stage("frontend", lambda: run_frontend(flight, config.frontend))
-    graph = stage("graph", lambda: build_graph(frontend, config.backend))
+    graph = stage("graph", lambda: build_graph(frontend, config.backend, scans=loop_scans(flight, frontend, config)))
     window = stage("window", lambda: solve_window(graph, config.backend))
     solver = GlobalSolver(graph, config.backend)
     fe_solution = frontend_solution(graph)
@@ -298,6 +298,18 @@ def run(
     for w in trust.get("warnings", []):
         log.warning("%s; %s", w["message"], w["action"])
     return result
+
+
+def loop_scans(flight, frontend, config: Config) -> list[np.ndarray] | None:
+    """The keyframes' valid scan points ``(N, 2)`` in the body frame, for the scan-verified
+    loops (``backend.scan_loops``), or None when they are not searched."""
+    from mapreview.backend.scanloops import scan_loops_wanted
+    from mapreview.maps.project import scan_points_body
+
+    if not scan_loops_wanted(frontend, config.backend, config.frontend.min_trees_for_features):
+        return None
+    pts, valid = scan_points_body(flight, frontend)
+    return [p[v] for p, v in zip(pts, valid, strict=True)]
 
 
 def trusted_global(flight, frontend, graph, solver, config, fe_solution, layers_out=None):

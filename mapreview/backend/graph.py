@@ -8,12 +8,15 @@ front-end's covariances, tree landmarks come from associating the keyframes' tre
 from __future__ import annotations
 
 import logging
+from collections.abc import Sequence
+from dataclasses import replace
 
 import numpy as np
 
 from mapreview.backend.covariance import sanitize_covariance
 from mapreview.backend.landmarks import LandmarkTracks, associate_landmarks
 from mapreview.backend.loops import detect_loops
+from mapreview.backend.scanloops import detect_scan_loops
 from mapreview.config import BackendConfig
 from mapreview.errors import SolverError
 from mapreview.types import FrontEnd, LoopCandidate, PoseGraph
@@ -21,14 +24,23 @@ from mapreview.types import FrontEnd, LoopCandidate, PoseGraph
 log = logging.getLogger(__name__)
 
 
-def build_graph(frontend: FrontEnd, config: BackendConfig | None = None) -> PoseGraph:
+def build_graph(
+    frontend: FrontEnd,
+    config: BackendConfig | None = None,
+    *,
+    scans: Sequence[np.ndarray] | None = None,
+) -> PoseGraph:
     """The pose graph of one flight.
 
     Nodes: one per keyframe, initial pose ``frontend.poses`` (world ENU, ``(K, 3)``) and height
     ``frontend.z_m``. Odometry: keyframe ``k`` → ``k+1`` with ``frontend.odom_rel`` and its
     covariance. Landmarks (when ``config.use_landmarks``): trees tracked across keyframes, each
     observation a body-frame position with its covariance. Loops: verified candidates of
-    :func:`mapreview.backend.loops.detect_loops`, each with its evidence.
+    :func:`mapreview.backend.loops.detect_loops`, each with its evidence; with ``scans`` (one
+    ``(N, 2)`` array of body-frame scan points per keyframe, e.g. from
+    :func:`mapreview.maps.project.scan_points_body`) also the scan-verified ones of
+    :func:`mapreview.backend.scanloops.detect_scan_loops` for the query keyframes that closed
+    no tree loop (their ``matches`` are empty).
     """
     config = config or BackendConfig()
     k = len(frontend)
@@ -45,6 +57,11 @@ def build_graph(frontend: FrontEnd, config: BackendConfig | None = None) -> Pose
     else:
         lm = None
     loops = detect_loops(frontend, config)
+    if scans is not None:
+        found = {lp.j for lp in loops}
+        more = detect_scan_loops(frontend, scans, config, skip=found, first_id=len(loops))
+        loops = tuple(sorted(loops + more, key=lambda lp: (lp.j, lp.i)))
+        loops = tuple(replace(lp, id=n) for n, lp in enumerate(loops))
     graph = PoseGraph(
         stamp_ns=np.asarray(frontend.stamp_ns, dtype=np.int64).copy(),
         initial=np.asarray(frontend.poses, dtype=float).copy(),
