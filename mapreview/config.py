@@ -276,6 +276,7 @@ class BackendConfig:
     # enough trees: "auto" when most keyframes hold fewer than frontend.min_trees_for_features
     scan_loops: Literal["auto", "on", "off"] = "auto"
     scan_loop_every_m: NonNeg = 1.0  # at most one query keyframe per this much path (and per loop_every_s)
+    scan_loop_passes: Count = 1  # loops per query keyframe (to the nearest of loop_max_tries passes)
     scan_loop_max_radius_m: Pos = 20.0  # the drift-grown search radius (3 sigma) stops here
     scan_loop_submap_scans: NonNegInt = 2  # the candidate's neighbours on each side in its submap
     scan_loop_voxel_m: NonNeg = 0.05

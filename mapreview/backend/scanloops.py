@@ -9,7 +9,7 @@ odometry may have accumulated since an earlier keyframe ``i``: ``max(loop_search
 along the chain (translation variances plus each step's yaw variance times the squared
 distance to ``j``). A query keyframe is tried at most once per ``loop_every_s`` and per
 ``scan_loop_every_m`` of path, against the nearest keyframe of at most ``loop_max_tries``
-earlier passes.
+earlier passes, until ``scan_loop_passes`` of them verified.
 
 Verification: the front-end's ICP with search (:func:`mapreview.frontend.icp.register_search`:
 a correlative search over yaws and translations within the drift, Open3D ICP refining the
@@ -130,6 +130,7 @@ def detect_scan_loops(
         if len(near) == 0:
             continue
         last_t, last_s = stamps[j], step[j]
+        n_found = 0
         for i in _one_per_pass(near[np.argsort(dist)], stamps, min_sep, config.loop_max_tries):
             if len(scans[i]) < config.scan_loop_min_points:
                 continue
@@ -154,7 +155,9 @@ def detect_scan_loops(
                     odom_disagreement=odom_disagreement(rel, prior),
                 )
             )
-            break
+            n_found += 1
+            if n_found >= config.scan_loop_passes:
+                break
     log.info("scan loops: %d verified of %d tried", len(loops), n_tried)
     return tuple(loops)
 
