@@ -361,7 +361,10 @@ class LoopCandidate:
     """A verified loop-closure candidate between keyframes ``i < j`` with its evidence.
 
     ``rel_pose`` ``(3,)`` pose of j in the frame of i; ``cov`` ``(3, 3)``; ``matches``
-    ``(P, 2)`` feature index pairs (into the two keyframes' features); ``odom_disagreement``
+    ``(P, 2)`` feature index pairs (into the two keyframes' features), empty ``(0, 2)`` for a
+    loop verified by scan matching (:mod:`mapreview.backend.scanloops`: no tree matched;
+    ``inliers`` and ``rmse_m`` are then the ICP's point correspondences and their RMSE);
+    ``odom_disagreement``
     ``(3,)`` rel_pose minus the front-end's relative pose (yaw wrapped).
     ``injected`` marks candidates planted by tests or benchmarks.
     """
