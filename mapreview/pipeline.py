@@ -416,6 +416,12 @@ def build_report(
             "observations": int(graph.obs_pose.shape[0]),
             "loop_candidates": len(graph.loops),
             "loops_kept": int(sum(str(getattr(s, "value", s)) in ("accepted", "undecided-kept") for s in final.loop_status)),
+            # loops verified by scan matching (backend.scan_loops): no tree matched
+            "scan_loop_candidates": sum(1 for lp in graph.loops if len(lp.matches) == 0 and not lp.injected),
+            "scan_loops_kept": int(sum(
+                str(getattr(s, "value", s)) in ("accepted", "undecided-kept")
+                for lp, s in zip(graph.loops, final.loop_status, strict=True) if len(lp.matches) == 0 and not lp.injected
+            )),
             "matchers": {str(k): int(v) for k, v in zip(*np.unique(fe.matcher.astype(str), return_counts=True), strict=True)},
         },
         "scan_choice": None if flight.scan_choice is None else {

@@ -82,13 +82,11 @@ def test_process_freiburg(freiburg: Path, tmp_path_factory: pytest.TempPathFacto
     assert gl_ate <= fe_ate + 1e-6
     # a room and corridor log: loops verified by scan matching (no trees matched), kept by the
     # classifier, and they remove drift the tree loops alone left
-    scan_loops = [lp for lp in result.graph.loops if len(lp.matches) == 0]
-    kept = result.solutions["global"].loop_weight > 0.5
-    assert len(scan_loops) >= 1
-    assert sum(bool(w) for lp, w in zip(result.graph.loops, kept, strict=True) if len(lp.matches) == 0) >= 1
+    counts = report["counts"]
+    assert counts["scan_loop_candidates"] >= 1 and counts["scan_loops_kept"] >= 1, counts
     assert gl_ate < 0.8 * fe_ate, (gl_ate, fe_ate)
     rows = (out / "loop_closures.csv").read_text().splitlines()
-    assert len(rows) == 1 + len(result.graph.loops)
+    assert len(rows) == 1 + counts["loop_candidates"]
     # plain Open3D scan-to-scan ICP on the same log, same run: the front-end is far better
     flight = open_flight(freiburg)
     plain = run_frontend(flight, FrontendConfig(min_trees_for_features=10**6, icp_keyframe_m=0.0, icp_keyframe_deg=0.0,
