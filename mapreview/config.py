@@ -294,7 +294,7 @@ class BackendConfig:
     scan_loop_min_overlap: Annotated[StrictFloat, Field(gt=0, le=1)] = 0.7
     scan_loop_min_map_overlap: Annotated[StrictFloat, Field(ge=0, le=1)] = 0.4
     scan_loop_max_rmse_m: Pos = 0.08
-    scan_loop_max_degeneracy: Annotated[StrictFloat, Field(ge=1, le=_BIG)] = 10.0
+    scan_loop_max_degeneracy: Annotated[StrictFloat, Field(ge=1, le=_BIG)] = 30.0
     loop_tie_sigma_m: Pos = 0.005
     # robust classification of undecided loops
     gnc_inlier_probability: OpenProb = 0.99  # chi-square quantile of the GNC inlier threshold

@@ -189,17 +189,32 @@ def _verify(frontend, poses, cloud, i: int, j: int, sigma: float, config: Backen
     log.debug("scan loop %d-%d: overlap %.2f/%.2f rmse %.3f", i, j, src_share, map_share, res.rmse_m)
     if src_share < config.scan_loop_min_overlap or map_share < config.scan_loop_min_map_overlap:
         return None
-    w = np.linalg.eigvalsh(res.cov[:2, :2])
+    # a corridor: the point-to-line information of the translation is nearly singular
+    w = np.linalg.eigvalsh(np.linalg.inv(_line_information(target, source, res) + np.eye(3) * 1e-6)[:2, :2])
     if w[1] > config.scan_loop_max_degeneracy * max(w[0], 1e-12):
         return None
     delta = res.rel_pose
     rel = compose(relative(poses[i], poses[j]), delta)
     rel[2] = float(wrap_angle(rel[2]))
-    # Open3D's information is of a left perturbation in the target (predicted-j) frame;
-    # GTSAM's Pose2 perturbs on the right: rel ∘ exp(ξ) = prior ∘ delta ∘ exp(ξ)
+    # the covariance (Open3D's information, as the front-end's ICP steps) is of a left
+    # perturbation in the target (predicted-j) frame; GTSAM's Pose2 perturbs on the right: rel ∘ exp(ξ) = prior ∘ delta ∘ exp(ξ)
     ad = _ad_inverse(delta)
     cov = ad @ res.cov @ ad.T
     return rel, 0.5 * (cov + cov.T), int(res.inliers), float(res.rmse_m)
+
+
+def _line_information(target: icp.ScanCloud, source: icp.ScanCloud, res) -> np.ndarray:
+    """``(3, 3)`` point-to-line information (unit noise) of ICP's correspondences, rows/cols
+    ``(x, y, yaw)`` of a left perturbation in the target's frame. Open3D's own information
+    matrix is point-to-point: it sees the translation along a corridor as well as across it,
+    where only the walls' normals constrain it."""
+    corr = np.asarray(res.matches, dtype=np.int64).reshape(-1, 2)  # (source, target)
+    normals = np.asarray(target.cloud.normals)[corr[:, 1], :2]
+    p = source.xy[corr[:, 0]]
+    c, s = math.cos(res.rel_pose[2]), math.sin(res.rel_pose[2])
+    q = np.column_stack([c * p[:, 0] - s * p[:, 1], s * p[:, 0] + c * p[:, 1]]) + res.rel_pose[:2]
+    jac = np.column_stack([normals, normals[:, 1] * q[:, 0] - normals[:, 0] * q[:, 1]])
+    return jac.T @ jac
 
 
 def _yaw_var(frontend: FrontEnd, i: int, j: int) -> float:
