@@ -1,6 +1,7 @@
 """The front-end on CARMEN logs: wheel odometry as the motion prior (never the reference of a
 corrected log), ICP from several initial guesses on sparse scans, and ``process`` on the
-smallest shared log writes the output contract with global ≤ front-end ≪ plain ICP."""
+smallest shared log writes the output contract with global ≤ front-end ≪ plain ICP, the global
+drift corrected by scan-verified loops."""
 
 from __future__ import annotations
 
@@ -79,6 +80,13 @@ def test_process_freiburg(freiburg: Path, tmp_path_factory: pytest.TempPathFacto
     fe_ate = truth["frontend"]["trajectory"]["ate_rmse_m"]
     gl_ate = truth["global"]["trajectory"]["ate_rmse_m"]
     assert gl_ate <= fe_ate + 1e-6
+    # a room and corridor log: loops verified by scan matching (no trees matched), kept by the
+    # classifier, and they remove drift the tree loops alone left
+    counts = report["counts"]
+    assert counts["scan_loop_candidates"] >= 1 and counts["scan_loops_kept"] >= 1, counts
+    assert gl_ate < 0.8 * fe_ate, (gl_ate, fe_ate)
+    rows = (out / "loop_closures.csv").read_text().splitlines()
+    assert len(rows) == 1 + counts["loop_candidates"]
     # plain Open3D scan-to-scan ICP on the same log, same run: the front-end is far better
     flight = open_flight(freiburg)
     plain = run_frontend(flight, FrontendConfig(min_trees_for_features=10**6, icp_keyframe_m=0.0, icp_keyframe_deg=0.0,
