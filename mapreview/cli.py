@@ -65,6 +65,7 @@ def _cmd_info(args: argparse.Namespace) -> int:
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
+    from mapreview.pipeline import log_estimator
     from mapreview.sim import simulate
 
     config = _load_config(args)
@@ -79,7 +80,9 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         "controller_feedback": args.feedback,
     }
     config = config.with_overrides("sim", **overrides)
-    result = simulate(config.sim, args.out, report_dir=args.report)
+    # The simulator records; the front-end that feeds its controller comes from the pipeline.
+    estimator = log_estimator() if config.sim.controller_feedback == "frontend" else None
+    result = simulate(config.sim, args.out, report_dir=args.report, estimator=estimator)
     print(result.summary())
     return 0
 

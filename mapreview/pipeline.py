@@ -611,6 +611,21 @@ def _write_loop_csv(path: Path, rows: list[dict]) -> Path:
     return path
 
 
+def log_estimator(config: Config | None = None) -> Callable[[Path], FrontEnd]:
+    """The project's front-end as an estimator of a recorded log (``open_flight`` then
+    ``run_frontend``), handed to :func:`mapreview.sim.simulate` for
+    ``controller_feedback="frontend"``. ``config``: the logs and front-end settings (defaults)."""
+    from mapreview.frontend import run_frontend
+    from mapreview.logs import open_flight
+
+    config = config or Config()
+
+    def estimate(path: Path) -> FrontEnd:
+        return run_frontend(open_flight(path, config.logs), config.frontend)
+
+    return estimate
+
+
 def process(
     paths: str | Path | Sequence[str | Path],
     config: Config | None = None,

@@ -11,6 +11,7 @@ import pytest
 
 from mapreview.config import SimConfig
 from mapreview.errors import ConfigError, LogError
+from mapreview.pipeline import log_estimator
 from mapreview.sim import simulate
 
 SHORT = 16.0  # s: take-off, a short figure-eight, hover
@@ -152,7 +153,7 @@ def test_indoor_bag_pressure_is_deterministic_and_readable(tmp_path):
 
 def test_frontend_feedback_flies_on_the_front_end_estimate(forest, tmp_path):
     cfg = dataclasses.replace(forest.config, controller_feedback="frontend")
-    r = simulate(cfg, tmp_path / "fb.mcap")
+    r = simulate(cfg, tmp_path / "fb.mcap", estimator=log_estimator())
     # Two passes: the front-end estimates a truth-fed flight, its errors feed the second one.
     assert "front-end's estimate" in r.feedback_note
     assert r.world.n_trees == forest.world.n_trees  # same world, other flight
@@ -233,3 +234,10 @@ def test_scan_points_land_on_true_stems_only_with_the_laser_offset(forest):
     # The rest of the returns are ground, bushes, branch clusters and people (clutter 0.6).
     assert with_offset > 0.15
     assert with_offset > 3.0 * without
+
+
+def test_frontend_feedback_without_an_estimator_is_refused_before_flying(tmp_path):
+    cfg = SimConfig(duration_s=SHORT, controller_feedback="frontend")
+    with pytest.raises(ConfigError, match="estimator"):
+        simulate(cfg, tmp_path / "none.mcap")
+    assert not (tmp_path / "none.mcap").exists()

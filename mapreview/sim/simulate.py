@@ -27,19 +27,34 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+import tempfile
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from mapreview.config import SimConfig
-from mapreview.errors import ConfigError, LogError
+from mapreview.errors import ConfigError, LogError, MapReviewError
+from mapreview.geometry import (
+    compose,
+    interpolate_poses,
+    inverse,
+    rot2,
+    transform_points,
+    wrap_angle,
+)
 from mapreview.logs.writer import LogWriter, format_for
 from mapreview.sim.flight import Trajectory, fly
 from mapreview.sim.reference import Reference, build_reference, figure_eight
 from mapreview.sim.sensors import ImuModel, LaserModel, pressure_pa, specific_force_flu
 from mapreview.sim.world import World, make_forest, make_ground, make_indoor
-from mapreview.types import TreeMap
+from mapreview.types import FrontEnd, TreeMap
+
+#: Estimates a recorded log: the onboard estimator behind ``controller_feedback="frontend"``.
+#: The caller hands it in (:func:`mapreview.pipeline.log_estimator` builds the project's
+#: front-end); the simulator only records the log and measures the estimate against its truth.
+Estimator = Callable[[Path], FrontEnd]
 
 log = logging.getLogger(__name__)
 
@@ -169,13 +184,26 @@ def _check(cfg: SimConfig) -> None:
         raise ConfigError("sim.laser_beams must be at least 2")
 
 
-def simulate(config: SimConfig, out: str | Path, *, report_dir: Path | None = None) -> SimResult:
+def simulate(
+    config: SimConfig,
+    out: str | Path,
+    *,
+    report_dir: Path | None = None,
+    estimator: Estimator | None = None,
+) -> SimResult:
     """Simulate a flight per ``config`` and record it to ``out`` (``.mcap`` or ``.bag``).
 
     ``report_dir`` (optional): write ``tracking.png`` and ``tracking.json`` (Fig. 8 style).
+    ``estimator`` (needed for ``controller_feedback="frontend"``): estimates a recorded log;
+    :func:`mapreview.pipeline.log_estimator` builds the project's front-end.
     """
     cfg = config
     _check(cfg)
+    if cfg.controller_feedback == "frontend" and estimator is None:
+        raise ConfigError(
+            "sim.controller_feedback is 'frontend' but no estimator was handed in; pass "
+            "simulate(..., estimator=mapreview.pipeline.log_estimator()) or use 'truth' or 'model'"
+        )
     out = Path(out)
     try:  # fail before flying, not after
         out.parent.mkdir(parents=True, exist_ok=True)
@@ -220,7 +248,7 @@ def simulate(config: SimConfig, out: str | Path, *, report_dir: Path | None = No
     if cfg.controller_feedback == "frontend":
         # Pass 1 on truth, the project's front-end on its log, pass 2 fed by truth + its errors.
         first = flight("truth", np.random.default_rng(seeds[7]))
-        feedback, note = _frontend_feedback(cfg, out, world, reference, first, seeds[7])
+        feedback, note = _frontend_feedback(cfg, out, world, reference, first, seeds[7], estimator)
         traj = flight(feedback, np.random.default_rng(seeds[7]))
     elif cfg.controller_feedback == "model":
         note = "a noise-and-drift model of an onboard estimate"
@@ -265,37 +293,30 @@ def simulate(config: SimConfig, out: str | Path, *, report_dir: Path | None = No
 
 
 # ------------------------------------------------------------------------------------------------
-def _frontend_feedback(cfg: SimConfig, out: Path, world: World, reference: Reference, first: Trajectory, seed):
-    """What the controller sees when fed by the project's front-end (paper §V-B closed loop).
+def _frontend_feedback(
+    cfg: SimConfig,
+    out: Path,
+    world: World,
+    reference: Reference,
+    first: Trajectory,
+    seed: np.random.SeedSequence,
+    estimator: Estimator,
+):
+    """What the controller sees when fed by an onboard estimator (paper §V-B closed loop).
 
-    The front-end runs offline, so the closed loop is approximated in two passes: the flight
-    ``first`` (fed by truth) is recorded, :func:`mapreview.frontend.odometry.run_frontend`
-    estimates it, and its errors (Kalman-filter position and velocity, keyframe heading; the
-    estimate placed in the map by the true pose at its first keyframe, as an initialised system
-    would be, not fitted) are added to the true state of the second pass. Falls back to the
-    noise-and-drift model when the front-end is unavailable or fails.
+    The estimator runs offline, so the closed loop is approximated in two passes: the flight
+    ``first`` (fed by truth) is recorded, ``estimator`` (the project's front-end, handed in by
+    the caller) estimates it, and its errors (Kalman-filter position and velocity, keyframe
+    heading; the estimate placed in the map by the true pose at its first keyframe, as an
+    initialised system would be, not fitted) are added to the true state of the second pass.
+    Falls back to the noise-and-drift model when the estimator fails.
     """
-    import tempfile
-
-    from mapreview.errors import MapReviewError
-    from mapreview.geometry import (
-        compose,
-        interpolate_poses,
-        inverse,
-        rot2,
-        transform_points,
-        wrap_angle,
-    )
-
     rngs = [np.random.default_rng(s) for s in seed.spawn(3)]
     try:
-        from mapreview.frontend.odometry import run_frontend
-        from mapreview.logs.reader import open_flight
-
         with tempfile.TemporaryDirectory() as tmp:
             path = Path(tmp) / f"first_pass{out.suffix or '.mcap'}"
             _record(cfg, path, world, reference, first, *rngs)
-            fe = run_frontend(open_flight(path))
+            fe = estimator(path)
     except (ImportError, MapReviewError) as exc:
         log.warning("front-end feedback unavailable (%s); using the estimate model instead", exc)
         model = "model"
