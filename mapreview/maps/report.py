@@ -1,7 +1,7 @@
 """Top-view images of maps (OpenCV) and the self-contained HTML review report.
 
-The report's template and style sheet live in ``mapreview/maps/static/`` and are read with
-:mod:`importlib.resources`, so they load from the source tree and from an installed package;
+The report's template and style sheet live in the top-level ``static/`` and are read with
+:func:`mapreview.assets.read_asset`, so they load from the source tree and from an installed package;
 images are embedded as base64 PNG, so the one file can be mailed or archived.
 """
 
@@ -13,12 +13,12 @@ import math
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from importlib import resources
 from string import Template
 
 import cv2
 import numpy as np
 
+from mapreview.assets import read_asset
 from mapreview.types import Flight, MapCloud, TreeInventory
 
 # BGR colours per trajectory kind (the app uses the same hues)
@@ -243,7 +243,7 @@ def validation_section(flight: Flight) -> str:
 
 
 def _static(name: str) -> str:
-    return resources.files("mapreview.maps").joinpath("static", name).read_text(encoding="utf-8")
+    return read_asset(name)
 
 
 def render_report(
