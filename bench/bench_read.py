@@ -73,7 +73,7 @@ def _best(fn, repeat: int) -> tuple[float, object]:
 
 
 def synthetic(folder: Path, scans: int) -> list[Path]:
-    from test_logs_synth import make_messages, write_log
+    from synthetic.logs import make_messages, write_log
 
     rows, _ = make_messages(seed=0, n_scans=scans, beams=1081)
     out = []

@@ -6,7 +6,7 @@ import dataclasses
 
 import numpy as np
 import pytest
-from test_frontend_synth import synthetic_flight
+from synthetic.frontend import laser_imu_flight
 
 from mapreview import geometry as geo
 from mapreview.config import FrontendConfig, LogsConfig
@@ -17,7 +17,7 @@ from mapreview.types import Matcher
 
 @pytest.fixture(scope="module")
 def forest():
-    return synthetic_flight(duration_s=20.0, laser_x_m=0.15)
+    return laser_imu_flight(duration_s=20.0, laser_x_m=0.15)
 
 
 def _errors(fe, flight):

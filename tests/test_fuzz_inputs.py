@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_logs_synth import TOPICS, make_messages, write_log
+from synthetic.logs import TOPICS, make_messages, write_log
 
 from mapreview import cli
 from mapreview.config import Config, SimConfig
@@ -495,7 +495,7 @@ def test_decompression_bomb_chunk_is_refused(tmp_path: Path, monkeypatch, compre
     # a chunk holding 8 MiB of zeros (a few hundred bytes compressed) against a 1 MiB bound:
     # refused as damaged after decompressing at most the bound; the other chunks are read
     from rosbags.rosbag1 import Writer
-    from test_logs_synth import _obj, _store
+    from synthetic.logs import _obj, _store
 
     import mapreview.logs.sources as sources
 

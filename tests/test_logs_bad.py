@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_logs_synth import TOPICS, make_messages, write_log
+from synthetic.logs import TOPICS, make_messages, write_log
 
 from mapreview.errors import LogError
 from mapreview.logs import open_flight
@@ -74,7 +74,7 @@ def test_truncated_file(tmp_path: Path, fmt: str, name: str) -> None:
 
 def test_damaged_messages_are_skipped_and_counted(tmp_path: Path) -> None:
     from rosbags.rosbag1 import Writer
-    from test_logs_synth import _obj, _store
+    from synthetic.logs import _obj, _store
 
     rows, exp = make_messages(n_scans=12)
     store = _store(True)
@@ -195,7 +195,7 @@ def test_fuzz_copy_is_readable(real_data: Path, tmp_path: Path) -> None:
 
 def test_damaged_chunk_costs_only_its_messages(tmp_path: Path) -> None:
     from rosbags.rosbag1 import Reader, Writer
-    from test_logs_synth import _obj, _store
+    from synthetic.logs import _obj, _store
 
     rows, exp = make_messages(n_scans=30, beams=361)
     store = _store(True)

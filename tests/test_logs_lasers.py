@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_logs_synth import TOPICS, make_messages, write_log
+from synthetic.logs import TOPICS, make_messages, write_log
 
 from mapreview import cli
 from mapreview.config import Config, LogsConfig

@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-from test_maps_world import corrupt, make_world, with_poses
+from synthetic.maps import corrupt, make_world, with_poses
 
 from mapreview.maps import export_maps
 

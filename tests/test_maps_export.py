@@ -13,7 +13,7 @@ import numpy as np
 import open3d as o3d
 import pytest
 import yaml
-from test_maps_world import World, corrupt, make_world, with_poses
+from synthetic.maps import World, corrupt, make_world, with_poses
 
 from mapreview.config import Config, MapsConfig
 from mapreview.errors import ExportError

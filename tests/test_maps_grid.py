@@ -6,7 +6,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from test_maps_world import World, make_world
+from synthetic.maps import World, make_world
 
 from mapreview.config import MapsConfig
 from mapreview.errors import ExportError

@@ -1,4 +1,4 @@
-"""Tree inventory and map-quality figures on the simulated forest of ``test_maps_world``."""
+"""Tree inventory and map-quality figures on the simulated forest of ``synthetic.maps``."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from test_maps_world import World, corrupt, make_world, with_poses
+from synthetic.maps import World, corrupt, make_world, with_poses
 
 from mapreview.config import MapsConfig
 from mapreview.maps import (

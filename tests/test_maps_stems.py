@@ -6,7 +6,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from test_maps_world import World, make_world, with_poses
+from synthetic.maps import World, make_world, with_poses
 
 from mapreview.config import MapsConfig
 from mapreview.maps import map_quality, project_scans, tree_inventory
