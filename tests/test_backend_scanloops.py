@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from test_frontend_carmen import _room
+from synthetic.scans import room_walls
 
 from mapreview import geometry as geo
 from mapreview.backend import build_graph
@@ -57,7 +57,7 @@ def test_room_loops_have_the_true_relative_pose() -> None:
     rng = np.random.default_rng(1)
     truth, fe_poses = _drive()
     frontend = _frontend(fe_poses)
-    loops = detect_scan_loops(frontend, _scans(_room(rng), truth, rng), BackendConfig())
+    loops = detect_scan_loops(frontend, _scans(room_walls(rng), truth, rng), BackendConfig())
     assert len(loops) >= 5
     for lp in loops:
         assert lp.j - lp.i >= 10 and lp.matches.shape == (0, 2) and lp.inliers > 0
@@ -93,5 +93,5 @@ def test_scan_loops_option() -> None:
     truth, _ = _drive()
     frontend = _frontend(fe_poses)
     assert build_graph(frontend, BackendConfig()).loops == ()
-    graph = build_graph(frontend, BackendConfig(), scans=_scans(_room(rng), truth, rng))
+    graph = build_graph(frontend, BackendConfig(), scans=_scans(room_walls(rng), truth, rng))
     assert len(graph.loops) >= 5 and [lp.id for lp in graph.loops] == list(range(len(graph.loops)))

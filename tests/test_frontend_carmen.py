@@ -10,7 +10,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_logs_carmen import _flaser_log, _write
+from synthetic.carmen import flaser_log, write_text_log
+from synthetic.scans import room_walls
 from test_pipeline_process import CONTRACT
 
 from mapreview import geometry as geo
@@ -28,8 +29,8 @@ PREDICT_ONLY = dict(dense_fallback=False, min_trees_for_features=10**6)
 
 
 def test_wheel_odometry_is_the_prior(tmp_path: Path) -> None:
-    text, poses = _flaser_log(n=8, odom_offset=0.3)  # raw odometry beside corrected poses
-    flight = open_flight(_write(tmp_path / "raw.log", text))
+    text, poses = flaser_log(n=8, odom_offset=0.3)  # raw odometry beside corrected poses
+    flight = open_flight(write_text_log(tmp_path / "raw.log", text))
     assert not flight.odometry_is_reference
     steps = wheel_steps(flight, FrontendConfig(), flight.scan.stamp_ns)
     true = geo.relative(poses[:-1], poses[1:])
@@ -42,8 +43,8 @@ def test_wheel_odometry_is_the_prior(tmp_path: Path) -> None:
 
 
 def test_reference_odometry_is_never_used(tmp_path: Path) -> None:
-    text, _ = _flaser_log(n=8)
-    flight = open_flight(_write(tmp_path / "run-corrected.log", text))
+    text, _ = flaser_log(n=8)
+    flight = open_flight(write_text_log(tmp_path / "run-corrected.log", text))
     assert flight.odometry_is_reference
     assert wheel_steps(flight, FrontendConfig(wheel_odometry="auto"), flight.scan.stamp_ns) is None
     with pytest.raises(ConfigError, match="reference"):
@@ -95,20 +96,13 @@ def test_process_freiburg(freiburg: Path, tmp_path_factory: pytest.TempPathFacto
     assert fe_ate < 0.5 and fe_ate < 0.01 * plain_ate, (fe_ate, plain_ate)
 
 
-def _room(rng: np.random.Generator) -> np.ndarray:
-    """Ordered points along the walls of an asymmetric room with a pillar, metres."""
-    corners = np.array([[-3, -2], [5, -2], [5, 1], [2, 1], [2, 4], [-3, 4], [-3, -2]], float)
-    pts = [np.linspace(a, b, int(np.linalg.norm(b - a) / 0.05), endpoint=False) for a, b in zip(corners[:-1], corners[1:], strict=True)]
-    ang = np.linspace(0, 2 * np.pi, 40, endpoint=False)
-    pts.append(np.column_stack([0.5 + 0.3 * np.cos(ang), 1.0 + 0.3 * np.sin(ang)]))
-    return np.vstack(pts) + rng.normal(0, 0.005, (sum(len(p) for p in pts), 2))
 
 
 def test_register_search_finds_large_motion() -> None:
     from mapreview.frontend import icp
 
     rng = np.random.default_rng(0)
-    world = _room(rng)
+    world = room_walls(rng)
     motion = np.array([1.0, -0.3, np.radians(50.0)])  # the source's pose in the target's frame
     source_xy = geo.transform_points(geo.inverse(motion), world) + rng.normal(0, 0.005, world.shape)
     target, source = icp.make_cloud(world, voxel_m=0.05), icp.make_cloud(source_xy, voxel_m=0.05)

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from synthetic.carmen import flaser_log, flaser_ranges, write_text_log
 
 from mapreview import cli
 from mapreview.config import LogsConfig
@@ -22,46 +23,18 @@ from mapreview.logs.sources import detect_kind
 SHARED = ["intel-corrected.log.gz", "aces-corrected.log.gz", "freiburg-101-corrected.log.gz"]
 
 
-def _poses(n: int) -> np.ndarray:
-    t = np.arange(n)
-    return np.column_stack([0.5 * t, 0.1 * t, np.radians(10.0) * t - 1.0])
 
 
-def _ranges(n_beams: int, k: int) -> np.ndarray:
-    r = 2.0 + 0.01 * np.arange(n_beams) + 0.1 * k
-    r[5] = 81.91  # a SICK no-return
-    return r
 
 
-def _flaser_log(n: int = 6, beams: int = 180, odom_offset: float = 0.0, params: tuple[str, ...] = (),
-                extra: tuple[str, ...] = ()) -> tuple[str, np.ndarray]:
-    poses = _poses(n)
-    lines = ["# message formats defined: PARAM SYNC ODOM FLASER RLASER TRUEPOS"]
-    lines += [f"PARAM {p} nohost 0" for p in params]
-    for k, (x, y, th) in enumerate(poses):
-        t = 10.0 + 2.5 * k
-        lines.append(f"ODOM {x + odom_offset:.6f} {y:.6f} {th:.6f} 0.3 0.1 0 {t - 0.1:.6f} pippo {t - 0.1:.6f}")
-        rs = " ".join(f"{v:.2f}" for v in _ranges(beams, k))
-        lines.append(f"FLASER {beams} {rs} {x:.6f} {y:.6f} {th:.6f} {x + odom_offset:.6f} {y:.6f} {th:.6f} "
-                     f"{t:.6f} pippo {t:.6f}")
-        lines.append("NEFF 30")
-    lines += list(extra)
-    return "\n".join(lines) + "\n", poses
 
 
-def _write(path: Path, text: str) -> Path:
-    if path.name.endswith(".gz"):
-        with gzip.open(path, "wt") as f:
-            f.write(text)
-    else:
-        path.write_text(text)
-    return path
 
 
 @pytest.mark.parametrize("name", ["run-corrected.log", "run-corrected.clf.gz", "odd_name.dat"])
 def test_flaser_round_trip(tmp_path: Path, name: str) -> None:
-    text, poses = _flaser_log(params=("robot_frontlaser_offset 0.12", "robot_front_laser_max 80.99"))
-    p = _write(tmp_path / name, text)
+    text, poses = flaser_log(params=("robot_frontlaser_offset 0.12", "robot_front_laser_max 80.99"))
+    p = write_text_log(tmp_path / name, text)
     assert detect_kind(p) == "carmen"  # by content, whatever the name
     f = open_flight(p)
     assert len(f.scan) == 6 and f.scan.ranges_m.shape == (6, 180)
@@ -69,7 +42,7 @@ def test_flaser_round_trip(tmp_path: Path, name: str) -> None:
     assert g.angle_min_rad == pytest.approx(-math.pi / 2) and g.angle_increment_rad == pytest.approx(math.radians(1))
     assert g.range_max_m == pytest.approx(80.99)
     assert np.isposinf(f.scan.ranges_m[:, 5]).all()  # 81.91 m: no return
-    np.testing.assert_allclose(f.scan.ranges_m[2, :5], _ranges(180, 2)[:5], atol=1e-5)
+    np.testing.assert_allclose(f.scan.ranges_m[2, :5], flaser_ranges(180, 2)[:5], atol=1e-5)
     np.testing.assert_array_equal(f.scan.stamp_ns, (np.round((10.0 + 2.5 * np.arange(6)) * 1e9)).astype(np.int64))
     np.testing.assert_allclose(f.T_body_laser.translation_m, [0.12, 0.0, 0.0])
     roles = {s.topic: s.role for s in f.streams}
@@ -89,8 +62,8 @@ def test_flaser_round_trip(tmp_path: Path, name: str) -> None:
 def test_raw_odometry_beside_corrected_poses(tmp_path: Path) -> None:
     """Laser poses that differ from their odom fields: the poses are corrected (reference) and
     the odometry is raw wheel odometry the front-end may use, whatever the file name."""
-    text, poses = _flaser_log(odom_offset=0.3)
-    f = open_flight(_write(tmp_path / "raw.log", text))
+    text, poses = flaser_log(odom_offset=0.3)
+    f = open_flight(write_text_log(tmp_path / "raw.log", text))
     assert f.truth is not None and not f.odometry_is_reference
     np.testing.assert_allclose(f.odometry.poses2d[:, 0], poses[:, 0] + 0.3, atol=1e-6)
     # the configuration can say otherwise
@@ -102,10 +75,10 @@ def test_geometry_from_params_and_beam_counts(tmp_path: Path) -> None:
     assert carmen_angle_increment(360) == pytest.approx(math.radians(0.5))
     assert carmen_angle_increment(401) == pytest.approx(math.radians(0.25))
     assert carmen_angle_increment(91) == pytest.approx(math.pi / 90)
-    text, _ = _flaser_log(beams=360)
-    assert open_flight(_write(tmp_path / "a.log", text)).scan.geometry.angle_increment_rad == pytest.approx(math.radians(0.5))
-    text, _ = _flaser_log(beams=100, params=("laser_front_laser_fov 100", "laser_front_laser_resolution 1.0"))
-    g = open_flight(_write(tmp_path / "b.log", text)).scan.geometry
+    text, _ = flaser_log(beams=360)
+    assert open_flight(write_text_log(tmp_path / "a.log", text)).scan.geometry.angle_increment_rad == pytest.approx(math.radians(0.5))
+    text, _ = flaser_log(beams=100, params=("laser_front_laser_fov 100", "laser_front_laser_resolution 1.0"))
+    g = open_flight(write_text_log(tmp_path / "b.log", text)).scan.geometry
     assert g.angle_min_rad == pytest.approx(-math.radians(50)) and g.angle_increment_rad == pytest.approx(math.radians(1))
 
 
@@ -121,7 +94,7 @@ def test_robotlaser1(tmp_path: Path) -> None:
         t = 100.0 + k
         lines.append(f"ROBOTLASER1 0 -1.5708 3.14159 0.0174533 50.0 0.01 0 181 {rs} 181 {rem} "
                      f"{lx} {ly} {th} {x} {y} {th} 0.5 0.1 0.3 0.2 0 {t} host {t}")
-    f = open_flight(_write(tmp_path / "rl.gz", "\n".join(lines) + "\n"))
+    f = open_flight(write_text_log(tmp_path / "rl.gz", "\n".join(lines) + "\n"))
     g = f.scan.geometry
     assert g.n_beams == 181 and g.range_max_m == 50.0 and g.angle_min_rad == pytest.approx(-1.5708)
     assert f.scan.intensities is not None and f.scan.intensities.shape == (5, 181)
@@ -130,13 +103,13 @@ def test_robotlaser1(tmp_path: Path) -> None:
 
 
 def test_damaged_lines_are_skipped_with_line_numbers(tmp_path: Path) -> None:
-    text, _ = _flaser_log(n=8)
+    text, _ = flaser_log(n=8)
     lines = text.splitlines()
     bad = next(i for i, line in enumerate(lines) if line.startswith("FLASER"))
     lines[bad] = lines[bad][: len(lines[bad]) // 2]  # cut short
     lines.append("SYNC 123.0 host 123.0")
     lines.append("TRUEPOS 1 2 3 1 2 3 130.0 host 130.0")
-    f = open_flight(_write(tmp_path / "d-corrected.log", "\n".join(lines) + "\n"))
+    f = open_flight(write_text_log(tmp_path / "d-corrected.log", "\n".join(lines) + "\n"))
     assert len(f.scan) == 7
     issue = next(i for i in f.report.issues if i.kind == "damaged_lines")
     assert issue.stream == "FLASER" and f"d-corrected.log:{bad + 1}" in issue.message
@@ -148,24 +121,24 @@ def test_damaged_lines_are_skipped_with_line_numbers(tmp_path: Path) -> None:
 
 def test_not_carmen_or_nothing_usable(tmp_path: Path) -> None:
     # mostly malformed lines: refused, naming the first bad line
-    p = _write(tmp_path / "bad.log", "FLASER 3 1 2\nFLASER x\nODOM 1 2\nFLASER 180 1 2 3\n")
+    p = write_text_log(tmp_path / "bad.log", "FLASER 3 1 2\nFLASER x\nODOM 1 2\nFLASER 180 1 2 3\n")
     with pytest.raises(LogError) as err:
         open_flight(p)
     assert err.value.path == p and "line 1" in err.value.problem and err.value.remedy
     # readable, but no laser at all
-    p = _write(tmp_path / "odom.log", "ODOM 0 0 0 0 0 0 1.0 h 1.0\nODOM 0 0 0 0 0 0 2.0 h 2.0\n")
+    p = write_text_log(tmp_path / "odom.log", "ODOM 0 0 0 0 0 0 1.0 h 1.0\nODOM 0 0 0 0 0 0 2.0 h 2.0\n")
     with pytest.raises(LogError) as err:
         open_flight(p)
     assert "no laser lines" in err.value.problem and "ODOM (2)" in err.value.problem
     # plain text that is not CARMEN is not recognised
-    p = _write(tmp_path / "notes.log", "hello world\n")
+    p = write_text_log(tmp_path / "notes.log", "hello world\n")
     with pytest.raises(LogError) as err:
         open_flight(p)
     assert "not a recognised log format" in err.value.problem and "CARMEN" in err.value.remedy
 
 
 def test_truncated_gzip_keeps_the_lines_before(tmp_path: Path) -> None:
-    text, _ = _flaser_log(n=40)
+    text, _ = flaser_log(n=40)
     full = gzip.compress(text.encode())
     p = tmp_path / "cut.log.gz"
     p.write_bytes(full[: int(len(full) * 0.7)])

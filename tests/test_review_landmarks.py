@@ -3,7 +3,7 @@ solver's next solve, undone and redone in one history with the loops, restored o
 
 from __future__ import annotations
 
-from test_backend_landmark_gating import _corridor
+from synthetic.graphs import corridor_graph
 
 from mapreview.backend.landmarks import MOVING, RESTORED, REVIEWER
 from mapreview.backend.solver import GlobalSolver
@@ -21,7 +21,7 @@ def test_landmark_keys_never_clash_with_loop_keys():
 
 
 def test_restore_and_reject_landmarks_persist_and_re_optimize(tmp_path):
-    graph, truth, mover, _ = _corridor(1, mover_speed_mps=0.8, stem_step_m=5.0)
+    graph, truth, mover, _ = corridor_graph(1, mover_speed_mps=0.8, stem_step_m=5.0)
     db = tmp_path / "review.sqlite"
     store = ReviewStore(db)
     session = ReviewSession(graph, GlobalSolver(graph, BackendConfig()), store, background=False)
