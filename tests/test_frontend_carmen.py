@@ -10,9 +10,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from contract import CONTRACT
 from synthetic.carmen import flaser_log, write_text_log
 from synthetic.scans import room_walls
-from test_pipeline_process import CONTRACT
 
 from mapreview import geometry as geo
 from mapreview.config import Config, FrontendConfig

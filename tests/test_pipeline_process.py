@@ -10,24 +10,11 @@ import numpy as np
 import open3d as o3d
 import pytest
 import yaml
+from contract import CONTRACT
 
 from mapreview import cli
 from mapreview.config import Config
 from mapreview.pipeline import process, run
-
-CONTRACT = [
-    "trajectory_frontend.tum",
-    "trajectory_window.tum",
-    "trajectory_global.tum",
-    "trees.csv",
-    "loop_closures.csv",
-    "map.ply",
-    "map.pgm",
-    "map.yaml",
-    "graph.g2o",
-    "report.json",
-    "config.yaml",
-]
 
 REAL_LOGS = ["datmo_parallel.bag", "scan_tools_demo.bag", "cartographer_backpack_2d_tiny.bag"]
 
