@@ -57,11 +57,8 @@ def _save(png: bytes, path: Path, width: int = 1100) -> None:
 
 
 def _dismiss_notifications(page) -> None:
-    for button in page.locator("[class*='Notification'] button").all():
-        try:
-            button.click(timeout=2_000)
-        except Exception:  # gone already
-            pass
+    """Hide the toasts (viser's software-WebGL warning: true here, not for a user's GPU)."""
+    page.add_style_tag(content=".mantine-Notifications-root, [class*='Notification'] { display: none !important; }")
 
 
 def _settle(page, s: float = 3.0) -> None:
@@ -103,6 +100,7 @@ def main(argv: list[str] | None = None) -> None:
                 _settle(page)
                 _save(page.screenshot(), args.out / "review_overview.png")
 
+                page.set_viewport_size({"width": 1280, "height": 1560})  # the decision buttons and the evidence in one view
                 page.get_by_role("button", name="Next ▶").click()
                 _until(lambda: app.selected is not None, what="a loop selection")
                 page.get_by_text(f"Loop #{app.selected}").first.wait_for()
@@ -111,7 +109,7 @@ def main(argv: list[str] | None = None) -> None:
                 plot.scroll_into_view_if_needed()
                 _dismiss_notifications(page)
                 _settle(page)
-                _save(page.screenshot(), args.out / "review_loop_evidence.png")
+                _save(page.screenshot(), args.out / "review_loop_evidence.png", width=900)
                 page.close()
             finally:
                 app.stop()
@@ -131,7 +129,9 @@ def main(argv: list[str] | None = None) -> None:
                 i, j, _ = next(((i, j, d) for i, j, d in revisits[:10] if app.align_pair(i, j).ok), revisits[0])
                 app.align_pair(i, j)  # what the From/To fields and Align do, or a pick in the revisit list
                 page.get_by_text(f"Keyframes {i} ↔ {j}").first.wait_for()
+                page.set_viewport_size({"width": 1280, "height": 1000})  # the fit, the buttons and the evidence in one view
                 page.locator(".js-plotly-plot").last.scroll_into_view_if_needed()
+                page.mouse.move(5, 5)  # away from the plot's toolbar
                 _dismiss_notifications(page)
                 _settle(page)
                 _save(page.screenshot(), args.out / "review_manual_loop.png")

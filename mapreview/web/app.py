@@ -435,7 +435,7 @@ class ReviewApp:
             v["reset"] = gui.add_button("Reset", color="gray", hint="leave the decision to the robust solver")
             v["comment"] = gui.add_text("Comment", "")
             v["evidence"] = gui.add_markdown("")
-            v["evidence_plot"] = gui.add_plotly(plots.go.Figure(), aspect=1.6, visible=False)
+            v["evidence_plot"] = gui.add_plotly(plots.go.Figure(), aspect=0.85, visible=False)  # height / width: two square panels, title and legend
         v["loop"].on_update(lambda ev: self._on_loop_dropdown(ev))
         v["nav"].on_click(lambda ev: self.step_selection(-1 if "Previous" in ev.target.value else 1, client=ev.client))
         v["accept"].on_click(lambda ev: self._decide_clicked(Decision.ACCEPTED, ev))
@@ -488,7 +488,7 @@ class ReviewApp:
         g["add_align"] = gui.add_button("Align", color="blue", hint="match the trees of the two keyframes (ICP when they do not match), from the current solution as guess", disabled=True)
         g["add_loop"] = gui.add_button("Add loop", color="teal", hint="add the aligned pair as an accepted loop closure (undoable)", disabled=True)
         g["add_info"] = gui.add_markdown("")
-        g["add_plot"] = gui.add_plotly(plots.go.Figure(), aspect=1.6, visible=False)
+        g["add_plot"] = gui.add_plotly(plots.go.Figure(), aspect=0.85, visible=False)  # height / width: two square panels, title and legend
         gui.add_markdown("**Odometry edges**, largest residual first: reject a bad one and the solve replaces it by a constant-velocity prediction with a wide covariance.")
         g["odom_edge"] = gui.add_dropdown("Odometry edge", ["(none)"])
         g["odom_reject"] = gui.add_button("Reject edge", color="grape", disabled=True)

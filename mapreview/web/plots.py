@@ -135,6 +135,8 @@ def loop_evidence(
         fig.update_yaxes(range=[y0, y1], row=1, col=col)
     fig.update_yaxes(scaleanchor="x", scaleratio=1, row=1, col=1)
     fig.update_yaxes(scaleanchor="x2", scaleratio=1, row=1, col=2)
+    fig.update_xaxes(constrain="domain")  # equal scale by shrinking the panel, not by widening the window
+    fig.update_yaxes(constrain="domain")
     fig.update_annotations(font_size=10, yshift=4)
     title = f"loop #{loop.id}: keyframes {loop.i} ↔ {loop.j}" if loop.id >= 0 else f"keyframes {loop.i} ↔ {loop.j}"
     fig = _layout(fig, title, height=320)
