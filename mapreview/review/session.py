@@ -197,15 +197,11 @@ class ReviewSession:
         landmark = int(landmark)
         if not 0 <= landmark < len(self._spans):
             raise ReviewError(f"no tree landmark {landmark}; the graph has {len(self._spans)}")
-        with self._lock:
+        def key() -> tuple[int, int]:
             span = self._spans[landmark]
-            key = self._landmark_key_of.get(landmark, (span.stamp_i_ns, span.stamp_j_ns))
-            event = self.store.decide(key, decision, comment=comment, client=client, skip_same=not comment)
-            if event is None:
-                return None
-            self._refresh()
-        self._announce()
-        return event
+            return self._landmark_key_of.get(landmark, (span.stamp_i_ns, span.stamp_j_ns))
+
+        return self._record(key, decision, comment, client)
 
     def restore_landmark(self, landmark: int, **kw: str) -> ReviewEvent | None:
         return self.decide_landmark(landmark, Decision.ACCEPTED, **kw)
@@ -242,15 +238,11 @@ class ReviewSession:
         edge = int(edge)
         if not 0 <= edge < len(self._odom_spans):
             raise ReviewError(f"no odometry edge {edge}; the graph has {len(self._odom_spans)}")
-        with self._lock:
+        def key() -> tuple[int, int]:
             sp = self._odom_spans[edge]
-            key = self._odom_key_of.get(edge, (sp.stamp_i_ns, sp.stamp_j_ns))
-            event = self.store.decide(key, decision, comment=comment, client=client, skip_same=not comment)
-            if event is None:
-                return None
-            self._refresh()
-        self._announce()
-        return event
+            return self._odom_key_of.get(edge, (sp.stamp_i_ns, sp.stamp_j_ns))
+
+        return self._record(key, decision, comment, client)
 
     # ---------------------------------------------------------------------------- added loops
     def add_loop(self, i: int, j: int, rel_pose, cov, *, inliers: int = 0, rmse_m: float = float("nan"), method: str = "", comment: str = "", client: str = "") -> tuple[int, ReviewEvent | None]:
@@ -383,12 +375,21 @@ class ReviewSession:
         Repeating the loop's current decision without a comment is a no-op: no event, no
         re-optimization, ``None``."""
         decision = Decision(decision)
-        with self._lock:
-            key = self._key_of.get(loop_id)
-            if key is None:
+
+        def key() -> tuple[int, int]:
+            k = self._key_of.get(loop_id)
+            if k is None:
                 loop = self.loop(loop_id)
-                key = (int(loop.stamp_i_ns), int(loop.stamp_j_ns))
-            event = self.store.decide(key, decision, comment=comment, client=client, skip_same=not comment)
+                k = (int(loop.stamp_i_ns), int(loop.stamp_j_ns))
+            return k
+
+        return self._record(key, decision, comment, client)
+
+    def _record(self, key: Callable[[], tuple[int, int]], decision: Decision, comment: str, client: str) -> ReviewEvent | None:
+        """Commit one decision under the session lock (the store key is taken there), then
+        refresh the solution and tell the listeners; a repeat without a comment is ``None``."""
+        with self._lock:
+            event = self.store.decide(key(), decision, comment=comment, client=client, skip_same=not comment)
             if event is None:
                 return None
             self._refresh()
