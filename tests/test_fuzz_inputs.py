@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from synthetic.logs import TOPICS, make_messages, write_log
+from synthetic.logs import TOPICS, make_messages, mutate, write_log
 
 from mapreview import cli
 from mapreview.config import Config, SimConfig
@@ -82,22 +82,10 @@ def _outcome(fn, what: str, span_limit_s: float | None = None) -> str:
         signal.signal(signal.SIGALRM, old)
 
 
-def _mutate(good: bytes, seed: int) -> bytes:
-    rng = np.random.default_rng(seed)
-    data = bytearray(good)
-    mode = seed % 3
-    if mode in (0, 2):  # flip 1..8 random bytes
-        for pos in rng.integers(0, len(data), rng.integers(1, 9)):
-            data[pos] ^= int(rng.integers(1, 256))
-    if mode in (1, 2):  # truncate anywhere
-        data = data[: int(rng.integers(0, len(data)))]
-    return bytes(data)
-
-
 def _fuzz(good: bytes, target: Path, seeds: range, span_limit_s: float) -> dict[str, int]:
     out = {"flight": 0, "error": 0}
     for seed in seeds:
-        target.write_bytes(_mutate(good, seed))
+        target.write_bytes(mutate(good, seed))
         out[_outcome(lambda: open_flight(target), f"{target.name} seed {seed}", span_limit_s)] += 1
     return out
 

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from synthetic.logs import TOPICS, make_messages, write_log
+from synthetic.logs import TOPICS, make_messages, mutate, write_log
 
 from mapreview.errors import LogError
 from mapreview.logs import open_flight
@@ -143,15 +143,7 @@ def _fuzz(good: bytes, target: Path, seeds: range) -> dict[str, int]:
     old = signal.signal(signal.SIGALRM, _alarm)
     try:
         for seed in seeds:
-            rng = np.random.default_rng(seed)
-            data = bytearray(good)
-            mode = seed % 3
-            if mode in (0, 2):  # flip 1..8 random bytes
-                for pos in rng.integers(0, len(data), rng.integers(1, 9)):
-                    data[pos] ^= int(rng.integers(1, 256))
-            if mode in (1, 2):  # truncate anywhere
-                data = data[: int(rng.integers(0, len(data)))]
-            target.write_bytes(bytes(data))
+            target.write_bytes(mutate(good, seed))
             signal.alarm(20)
             try:
                 result = open_flight(target)

@@ -237,3 +237,17 @@ def _plain(d):
     if isinstance(d, np.generic):
         return d.item()
     return d
+
+
+def mutate(good: bytes, seed: int) -> bytes:
+    """The fuzz tests' damage of a file's bytes: by ``seed % 3``, flip 1..8 random bytes,
+    truncate anywhere, or both; the same seed gives the same bytes."""
+    rng = np.random.default_rng(seed)
+    data = bytearray(good)
+    mode = seed % 3
+    if mode in (0, 2):  # flip 1..8 random bytes
+        for pos in rng.integers(0, len(data), rng.integers(1, 9)):
+            data[pos] ^= int(rng.integers(1, 256))
+    if mode in (1, 2):  # truncate anywhere
+        data = data[: int(rng.integers(0, len(data)))]
+    return bytes(data)
