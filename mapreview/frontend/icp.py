@@ -1,9 +1,14 @@
 """Dense scan-to-scan registration, the fallback when a scan holds too few trees (walls, rooms).
 
-Open3D's ICP, point-to-line: the 2D points are put in the plane z = 0 with normals estimated
-in 2D from neighbouring beams, so Open3D's point-to-plane objective becomes point-to-line.
-The out-of-plane motions are unobservable there; Open3D's solver leaves them at zero and the
-result is projected back to SE(2) anyway.
+ICP, point-to-line: the 2D points are put in the plane z = 0 with normals estimated in 2D from
+neighbouring beams, so Open3D's point-to-plane objective becomes point-to-line. The
+out-of-plane motions are unobservable there; Open3D's solver leaves them at zero and the
+result is projected back to SE(2) anyway. :func:`register` runs that same iteration in its
+planar form, compiled (:func:`mapreview.frontend.kernels.icp_point_to_line`: Open3D's
+correspondences, normal equations, update and convergence test, poses equal to Open3D's to
+1e-9), because Open3D's fixed cost per call (its KD-tree, the search structures, a second
+correspondence pass for the information matrix) was most of the time on a 1000-point scan;
+the clouds themselves (voxel down-sampling, merging) stay Open3D's.
 
 :func:`register_search` is for sparse logs (a scan every few seconds, a metre and tens of
 degrees apart: the classic CARMEN datasets), where ICP from one initial guess falls into the
@@ -26,10 +31,18 @@ from mapreview.frontend.matching import MatchResult
 @dataclass(frozen=True)
 class ScanCloud:
     """A scan prepared for registration: ``xy`` ``(N, 2)`` body-frame points and the Open3D
-    cloud built from them (with 2D normals)."""
+    cloud built from them (with 2D normals); ``normals`` ``(N, 2)`` the cloud's normals in the
+    plane (taken from the cloud when not given)."""
 
     xy: np.ndarray
     cloud: object  # open3d.geometry.PointCloud
+    normals: np.ndarray | None = None
+
+    def normals2d(self) -> np.ndarray:
+        """``(N, 2)`` C-contiguous planar normals."""
+        if self.normals is not None:
+            return self.normals
+        return np.ascontiguousarray(np.asarray(self.cloud.normals)[:, :2])
 
     def __len__(self) -> int:
         return int(self.xy.shape[0])
@@ -64,8 +77,8 @@ def make_cloud(xy: np.ndarray, *, voxel_m: float) -> ScanCloud:
     pcd.normals = o3d.utility.Vector3dVector(np.column_stack([normal, np.zeros(len(xy))]))
     if voxel_m > 0 and len(xy):
         pcd = pcd.voxel_down_sample(voxel_m)
-    pts = np.asarray(pcd.points)[:, :2]
-    return ScanCloud(xy=pts, cloud=pcd)
+    pts = np.ascontiguousarray(np.asarray(pcd.points)[:, :2])
+    return ScanCloud(xy=pts, cloud=pcd, normals=np.ascontiguousarray(np.asarray(pcd.normals)[:, :2]))
 
 
 def merge_clouds(clouds: list[ScanCloud], poses: list[np.ndarray], *, voxel_m: float) -> ScanCloud:
@@ -83,7 +96,8 @@ def merge_clouds(clouds: list[ScanCloud], poses: list[np.ndarray], *, voxel_m: f
     pcd.normals = o3d.utility.Vector3dVector(np.column_stack([n, np.zeros(len(xy))]))
     if voxel_m > 0 and len(xy):
         pcd = pcd.voxel_down_sample(voxel_m)
-    return ScanCloud(xy=np.asarray(pcd.points)[:, :2], cloud=pcd)
+    return ScanCloud(xy=np.ascontiguousarray(np.asarray(pcd.points)[:, :2]), cloud=pcd,
+                     normals=np.ascontiguousarray(np.asarray(pcd.normals)[:, :2]))
 
 
 def register(
@@ -103,35 +117,64 @@ def register(
     correspondences (rows/cols of x, y, yaw), scaled by ``sigma_m²`` and the fit's RMSE, and
     by ``correspondences / effective_points`` when positive: neighbouring points' errors are
     correlated (surface texture, beam footprint), so a scan is worth fewer independent points
-    than it holds."""
-    import open3d as o3d
+    than it holds.
 
-    reg = o3d.pipelines.registration
+    Point-to-line runs compiled (see the module docstring); its information matrix is Open3D's
+    ``get_information_matrix_from_point_clouds`` (point-to-point, of the target points of the
+    final correspondences) in closed form. ``point_to_line=False`` is Open3D's point-to-point
+    ICP."""
     fail = MatchResult(np.asarray(prior, float).copy(), np.diag([1e6, 1e6, 1e3]), np.zeros((0, 2), int), 0, np.nan, False)
-    if len(target) < min_points or len(source) < min_points:
+    if len(target) < max(min_points, 1) or len(source) < max(min_points, 1):
         return fail
-    init = _se2_to_mat(prior)
-    est = reg.TransformationEstimationPointToPlane() if point_to_line else reg.TransformationEstimationPointToPoint()
-    crit = reg.ICPConvergenceCriteria(relative_fitness=1e-7, relative_rmse=1e-7, max_iteration=iterations)
-    res = reg.registration_icp(source.cloud, target.cloud, max_distance_m, init, est, crit)
-    corr = np.asarray(res.correspondence_set)
-    if len(corr) < min_points or not np.isfinite(res.inlier_rmse):
-        return fail
-    t = np.asarray(res.transformation)
-    pose = np.array([t[0, 3], t[1, 3], np.arctan2(t[1, 0], t[0, 0])])
-    info6 = np.asarray(
-        reg.get_information_matrix_from_point_clouds(source.cloud, target.cloud, max_distance_m, t)
-    )
-    # Open3D orders the 6 DoF as (rx, ry, rz, tx, ty, tz): take (tx, ty, rz).
-    sel = [3, 4, 2]
-    info = info6[np.ix_(sel, sel)]
-    scale = max(sigma_m, float(res.inlier_rmse)) ** 2
+    if point_to_line:
+        from mapreview.frontend.kernels import icp_point_to_line
+
+        pose, corr, rmse = icp_point_to_line(
+            source.xy, target.xy, target.normals2d(), np.asarray(prior, float), float(max_distance_m),
+            int(iterations), _REL_FITNESS, _REL_RMSE, _STEP_TOL,
+        )
+        if len(corr) < min_points or not np.isfinite(rmse):
+            return fail
+        # Open3D's information matrix at z = 0, rows/cols (x, y, yaw): per target point q of a
+        # correspondence the Jacobian rows [1, 0, -q_y] and [0, 1, q_x]
+        q = target.xy[corr[:, 1]]
+        sx, sy = float(q[:, 0].sum()), float(q[:, 1].sum())
+        m = float(len(q))
+        info = np.array([[m, 0.0, -sy], [0.0, m, sx], [-sy, sx, float(np.einsum("ij,ij->", q, q))]])
+    else:
+        pose, corr, rmse, info = _register_open3d(target, source, prior, max_distance_m, iterations)
+        if len(corr) < min_points or not np.isfinite(rmse):
+            return fail
+    scale = max(sigma_m, float(rmse)) ** 2
     # along a corridor the information is (nearly) singular: a weak prior of 1 m / 1 rad keeps
     # the unobservable direction's variance large but finite (a pseudo-inverse would make it 0)
     cov = np.linalg.inv(info + np.eye(3) * scale) * scale
     if effective_points > 0:
         cov = cov * max(1.0, len(corr) / effective_points)
-    return MatchResult(pose, 0.5 * (cov + cov.T), corr.astype(int), int(len(corr)), float(res.inlier_rmse), True)
+    return MatchResult(pose, 0.5 * (cov + cov.T), corr.astype(int), int(len(corr)), float(rmse), True)
+
+
+# Open3D's convergence test as the front-end has always used it (relative change of fitness
+# and RMSE), and an update below 1e-9 m / rad ends the iteration too (it has converged)
+_REL_FITNESS = 1e-7
+_REL_RMSE = 1e-7
+_STEP_TOL = 1e-9
+
+
+def _register_open3d(target: ScanCloud, source: ScanCloud, prior: np.ndarray, max_distance_m: float, iterations: int):
+    """Open3D's point-to-point ICP: pose, correspondences, RMSE and information (x, y, yaw)."""
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    est = reg.TransformationEstimationPointToPoint()
+    crit = reg.ICPConvergenceCriteria(relative_fitness=_REL_FITNESS, relative_rmse=_REL_RMSE, max_iteration=iterations)
+    res = reg.registration_icp(source.cloud, target.cloud, max_distance_m, _se2_to_mat(prior), est, crit)
+    t = np.asarray(res.transformation)
+    pose = np.array([t[0, 3], t[1, 3], np.arctan2(t[1, 0], t[0, 0])])
+    info6 = np.asarray(reg.get_information_matrix_from_point_clouds(source.cloud, target.cloud, max_distance_m, t))
+    # Open3D orders the 6 DoF as (rx, ry, rz, tx, ty, tz): take (tx, ty, rz).
+    sel = [3, 4, 2]
+    return pose, np.asarray(res.correspondence_set), float(res.inlier_rmse), info6[np.ix_(sel, sel)]
 
 
 def correlative_candidates(
