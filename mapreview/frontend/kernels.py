@@ -154,3 +154,209 @@ def icp_point_to_line(src, tgt, tgt_normal, x0, max_d, max_iter, rel_fitness, re
             break
     x[2] = math.atan2(math.sin(x[2]), math.cos(x[2]))
     return x, pair[:n].copy(), rmse
+
+
+# ---- feature matching (mapreview.frontend.matching.match_features) ------------------------
+
+
+@njit(cache=True)
+def _rigid(sx, sy, dx_, dy_, w):
+    """Weighted closed-form 2D rigid transform ``dst ≈ R src + t`` (``len ≥ 2``) and the largest
+    residual of the pairs under it (``matching._rigid_c``)."""
+    n = sx.shape[0]
+    ws = 0.0
+    for i in range(n):
+        ws += w[i]
+    msx = msy = mdx = mdy = 0.0
+    for i in range(n):
+        wn = w[i] / ws
+        msx += wn * sx[i]
+        msy += wn * sy[i]
+        mdx += wn * dx_[i]
+        mdy += wn * dy_[i]
+    cr = ci = 0.0
+    for i in range(n):
+        wn = w[i] / ws
+        ax, ay = sx[i] - msx, sy[i] - msy
+        bx, by = dx_[i] - mdx, dy_[i] - mdy
+        # conj(a) b = (a · b) + i (a × b)
+        cr += wn * (ax * bx + ay * by)
+        ci += wn * (ax * by - ay * bx)
+    yaw = math.atan2(ci, cr)
+    c, s = math.cos(yaw), math.sin(yaw)
+    tx = mdx - (c * msx - s * msy)
+    ty = mdy - (s * msx + c * msy)
+    resid = 0.0
+    for i in range(n):
+        ex = c * sx[i] - s * sy[i] + tx - dx_[i]
+        ey = s * sx[i] + c * sy[i] + ty - dy_[i]
+        resid = max(resid, math.hypot(ex, ey))
+    return tx, ty, yaw, resid
+
+
+@njit(cache=True)
+def _associate(a, b, px, py, pyaw, gate):
+    """Mutually nearest pairs within ``gate`` after moving ``b`` by the pose (``_associate_c``)."""
+    na, nb = a.shape[0], b.shape[0]
+    c, s = math.cos(pyaw), math.sin(pyaw)
+    d = np.empty((nb, na))
+    for j in range(nb):
+        qx = c * b[j, 0] - s * b[j, 1] + px
+        qy = s * b[j, 0] + c * b[j, 1] + py
+        for i in range(na):
+            d[j, i] = math.hypot(qx - a[i, 0], qy - a[i, 1])
+    best_b = np.empty(na, np.int64)
+    for i in range(na):
+        k = 0
+        for j in range(1, nb):
+            if d[j, i] < d[k, i]:
+                k = j
+        best_b[i] = k
+    ia = np.empty(nb, np.int64)
+    ib = np.empty(nb, np.int64)
+    n = 0
+    for j in range(nb):
+        k = 0
+        for i in range(1, na):
+            if d[j, i] < d[j, k]:
+                k = i
+        if d[j, k] <= gate and best_b[k] == j:
+            ia[n] = k
+            ib[n] = j
+            n += 1
+    return ia[:n], ib[:n]
+
+
+@njit(cache=True)
+def _consistent(ax, ay, bx, by, tol):
+    """Greedy largest set of pairs whose mutual distances agree within ``tol``
+    (``_consistent_c``: pairs by decreasing degree, stable, each kept when it agrees with all
+    kept so far)."""
+    n = ax.shape[0]
+    keep = np.ones(n, np.bool_)
+    if n <= 1:
+        return keep
+    ok = np.empty((n, n), np.bool_)
+    deg = np.zeros(n, np.int64)
+    all_ok = True
+    for i in range(n):
+        for j in range(n):
+            v = abs(math.hypot(ax[i] - ax[j], ay[i] - ay[j]) - math.hypot(bx[i] - bx[j], by[i] - by[j])) <= tol
+            ok[i, j] = v
+            if v:
+                deg[i] += 1
+            else:
+                all_ok = False
+    if all_ok:
+        return keep
+    order = np.argsort(-deg, kind="mergesort")
+    keep[:] = False
+    for q in range(n):
+        i = order[q]
+        good = True
+        for j in range(n):
+            if keep[j] and not ok[i, j]:
+                good = False
+                break
+        if good:
+            keep[i] = True
+    return keep
+
+
+@njit(cache=True)
+def _inv3(m):
+    """Inverse of a 3x3 matrix by its adjugate (``matching._inv3_list``'s arithmetic); false
+    when singular."""
+    a, b, c = m[0, 0], m[0, 1], m[0, 2]
+    d, e, f = m[1, 0], m[1, 1], m[1, 2]
+    g, h, i = m[2, 0], m[2, 1], m[2, 2]
+    A, B, C = e * i - f * h, f * g - d * i, d * h - e * g
+    det = a * A + b * B + c * C
+    out = np.zeros((3, 3))
+    if det == 0.0 or not math.isfinite(det):
+        return False, out
+    r = 1.0 / det
+    out[0, 0], out[0, 1], out[0, 2] = A * r, (c * h - b * i) * r, (b * f - c * e) * r
+    out[1, 0], out[1, 1], out[1, 2] = B * r, (a * i - c * g) * r, (c * d - a * f) * r
+    out[2, 0], out[2, 1], out[2, 2] = C * r, (b * g - a * h) * r, (a * e - b * d) * r
+    return True, out
+
+
+@njit(cache=True)
+def match_trees(a, b, var_a, var_b, pose0, gate, consistency, need, iterations, fuse, p_info):
+    """The association, solve and rejection rounds of ``matching.match_features`` and its
+    covariance (with the prior's information ``p_info`` fused when ``fuse``): ``status`` (0
+    failed, 1 ok, 2 a singular information matrix, left to the caller), the pose, its
+    covariance, the pairs ``(P, 2)`` (a, b) and the RMSE."""
+    px, py, pyaw = pose0[0], pose0[1], pose0[2]
+    have = False
+    best_a = np.empty(0, np.int64)
+    best_b = np.empty(0, np.int64)
+    key_a = np.empty(0, np.int64)
+    key_b = np.empty(0, np.int64)
+    cov = np.zeros((3, 3))
+    for _ in range(iterations + 1):
+        ia, ib = _associate(a, b, px, py, pyaw, gate)
+        if ia.shape[0] < need:
+            break
+        # the association unchanged since the last round: done
+        if have and ia.shape[0] == key_a.shape[0] and np.all(ia == key_a) and np.all(ib == key_b):
+            break
+        key_a, key_b = ia, ib
+        w = 1.0 / (var_a[ia] + var_b[ib])
+        tx, ty, tyaw, resid = _rigid(b[ib, 0], b[ib, 1], a[ia, 0], a[ia, 1], w)
+        if resid > consistency:
+            keep = _consistent(a[ia, 0], a[ia, 1], b[ib, 0], b[ib, 1], consistency)
+            ia, ib = ia[keep], ib[keep]
+            if ia.shape[0] < need:
+                break
+            w = 1.0 / (var_a[ia] + var_b[ib])
+            tx, ty, tyaw, resid = _rigid(b[ib, 0], b[ib, 1], a[ia, 0], a[ia, 1], w)
+        best_a, best_b = ia, ib
+        have = True
+        px, py, pyaw = tx, ty, tyaw
+    if not have:
+        return 0, np.array([px, py, pyaw]), cov, np.zeros((0, 2), np.int64), np.nan
+    ia, ib = best_a, best_b
+    n = ia.shape[0]
+    c, s = math.cos(pyaw), math.sin(pyaw)
+    sw = swx = swy = swr = chi2 = 0.0
+    for k in range(n):
+        wk = 1.0 / (var_a[ia[k]] + var_b[ib[k]])
+        rbx = c * b[ib[k], 0] - s * b[ib[k], 1]
+        rby = s * b[ib[k], 0] + c * b[ib[k], 1]
+        ex, ey = rbx + px - a[ia[k], 0], rby + py - a[ia[k], 1]
+        sw += wk
+        swx += wk * rbx
+        swy += wk * rby
+        swr += wk * (rbx * rbx + rby * rby)
+        chi2 += wk * (ex * ex + ey * ey)
+    dof = max(2 * n - 3, 1)
+    scale = 1.0 / max(1.0, chi2 / dof)
+    info = np.array([[sw * scale, 0.0, -swy * scale], [0.0, sw * scale, swx * scale], [-swy * scale, swx * scale, swr * scale]])
+    if fuse:
+        info = info + p_info
+    pairs = np.empty((n, 2), np.int64)
+    pairs[:, 0] = ia
+    pairs[:, 1] = ib
+    ok, cov = _inv3(info)
+    if not ok:
+        return 2, np.array([px, py, pyaw]), cov, pairs, np.nan
+    if fuse:
+        d0, d1 = pose0[0] - px, pose0[1] - py
+        d2 = (pose0[2] - pyaw + math.pi) % (2 * math.pi) - math.pi
+        g0 = p_info[0, 0] * d0 + p_info[0, 1] * d1 + p_info[0, 2] * d2
+        g1 = p_info[1, 0] * d0 + p_info[1, 1] * d1 + p_info[1, 2] * d2
+        g2 = p_info[2, 0] * d0 + p_info[2, 1] * d1 + p_info[2, 2] * d2
+        qx = px + (cov[0, 0] * g0 + cov[0, 1] * g1 + cov[0, 2] * g2)
+        qy = py + (cov[1, 0] * g0 + cov[1, 1] * g1 + cov[1, 2] * g2)
+        pyaw = pyaw + (cov[2, 0] * g0 + cov[2, 1] * g1 + cov[2, 2] * g2)
+        px, py = qx, qy
+        c, s = math.cos(pyaw), math.sin(pyaw)
+    e2 = 0.0
+    for k in range(n):
+        ex = c * b[ib[k], 0] - s * b[ib[k], 1] + px - a[ia[k], 0]
+        ey = s * b[ib[k], 0] + c * b[ib[k], 1] + py - a[ia[k], 1]
+        e2 += ex * ex + ey * ey
+    cov = 0.5 * (cov + cov.T)
+    return 1, np.array([px, py, pyaw]), cov, pairs, math.sqrt(e2 / n)

@@ -84,7 +84,58 @@ def match_features(
 
     ``prior_cov`` ``(3, 3)``: when given, the prior is also a measurement (e.g. the IMU's heading
     change, tight on yaw and loose on x, y), fused with the match by information weighting.
+
+    The rounds run compiled (:func:`mapreview.frontend.kernels.match_trees`, the arithmetic of
+    :func:`match_features_reference`, which stays as the reference and the fallback for a
+    singular information matrix).
     """
+    a = np.ascontiguousarray(a_xy, dtype=float).reshape(-1, 2)
+    b = np.ascontiguousarray(b_xy, dtype=float).reshape(-1, 2)
+    pose0 = np.zeros(3) if prior is None else np.asarray(prior, dtype=float).reshape(3)
+    need = max(min_inliers, 2)
+    if len(a) < need or len(b) < need:
+        return _failed(pose0)
+    var_a = np.ascontiguousarray(_variances(a_cov, len(a), sigma_m), dtype=float)
+    var_b = np.ascontiguousarray(_variances(b_cov, len(b), 0.0 if a_cov is not None else sigma_m), dtype=float)
+    fuse = prior_cov is not None and prior is not None
+    p_info = np.array(_inv3_list(np.asarray(prior_cov, float).tolist())) if fuse else _ZERO3
+    status, pose, cov, pairs, rmse = _kernels().match_trees(
+        a, b, var_a, var_b, pose0, float(gate_m), float(consistency_m), need, int(iterations), fuse, p_info
+    )
+    if status == 0:
+        return _failed(pose)
+    if status == 2:
+        return match_features_reference(
+            a_xy, b_xy, prior=prior, prior_cov=prior_cov, a_cov=a_cov, b_cov=b_cov, gate_m=gate_m,
+            consistency_m=consistency_m, min_inliers=min_inliers, sigma_m=sigma_m, iterations=iterations,
+        )
+    return MatchResult(pose, cov, pairs, len(pairs), float(rmse), True)
+
+
+_ZERO3 = np.zeros((3, 3))
+
+
+def _kernels():
+    from mapreview.frontend import kernels
+
+    return kernels
+
+
+def match_features_reference(
+    a_xy: np.ndarray,
+    b_xy: np.ndarray,
+    *,
+    prior: np.ndarray | None = None,
+    prior_cov: np.ndarray | None = None,
+    a_cov: np.ndarray | None = None,
+    b_cov: np.ndarray | None = None,
+    gate_m: float = 0.6,
+    consistency_m: float = 0.2,
+    min_inliers: int = 3,
+    sigma_m: float = 0.02,
+    iterations: int = 1,
+) -> MatchResult:
+    """:func:`match_features` in NumPy (the reference of the compiled rounds)."""
     # Points as complex numbers x + iy: a rotation is one multiplication, a distance one abs,
     # so a scan costs a few dozen array operations on these small sets.
     az = _as_complex(a_xy)
