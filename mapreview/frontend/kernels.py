@@ -196,31 +196,37 @@ def _rigid(sx, sy, dx_, dy_, w):
 
 @njit(cache=True)
 def _associate(a, b, px, py, pyaw, gate):
-    """Mutually nearest pairs within ``gate`` after moving ``b`` by the pose (``_associate_c``)."""
+    """Mutually nearest pairs within ``gate`` after moving ``b`` by the pose (``_associate_c``;
+    nearest by squared distance, the first of equals as ``argmin``)."""
     na, nb = a.shape[0], b.shape[0]
     c, s = math.cos(pyaw), math.sin(pyaw)
     d = np.empty((nb, na))
+    near_a = np.empty(nb, np.int64)
     for j in range(nb):
         qx = c * b[j, 0] - s * b[j, 1] + px
         qy = s * b[j, 0] + c * b[j, 1] + py
-        for i in range(na):
-            d[j, i] = math.hypot(qx - a[i, 0], qy - a[i, 1])
-    best_b = np.empty(na, np.int64)
-    for i in range(na):
         k = 0
-        for j in range(1, nb):
-            if d[j, i] < d[k, i]:
-                k = j
-        best_b[i] = k
+        for i in range(na):
+            ex, ey = qx - a[i, 0], qy - a[i, 1]
+            v = ex * ex + ey * ey
+            d[j, i] = v
+            if v < d[j, k]:
+                k = i
+        near_a[j] = k
     ia = np.empty(nb, np.int64)
     ib = np.empty(nb, np.int64)
     n = 0
     for j in range(nb):
-        k = 0
-        for i in range(1, na):
-            if d[j, i] < d[j, k]:
-                k = i
-        if d[j, k] <= gate and best_b[k] == j:
+        k = near_a[j]
+        if math.sqrt(d[j, k]) > gate:
+            continue
+        # mutual: no b before j as near to a_k, none after nearer
+        mutual = True
+        for jj in range(nb):
+            if d[jj, k] < d[j, k] or (jj < j and d[jj, k] == d[j, k]):
+                mutual = False
+                break
+        if mutual:
             ia[n] = k
             ib[n] = j
             n += 1
@@ -360,3 +366,58 @@ def match_trees(a, b, var_a, var_b, pose0, gate, consistency, need, iterations, 
         e2 += ex * ex + ey * ey
     cov = 0.5 * (cov + cov.T)
     return 1, np.array([px, py, pyaw]), cov, pairs, math.sqrt(e2 / n)
+
+
+@njit(cache=True)
+def tree_map_update(z, var, radius, n_obs, last, n, pose, xy_body, fvar, fradius, matches, scan_index, gate, floor,
+                    horizon):
+    """``matching.LocalTreeMap.update`` on its storage arrays (capacity for ``n + F`` trees):
+    the matched trees fused, the others added unless a tree lies within ``gate``, trees unseen
+    for ``horizon`` scans dropped; returns the new count."""
+    f = xy_body.shape[0]
+    rot = complex(math.cos(pose[2]), math.sin(pose[2]))
+    t = complex(pose[0], pose[1])
+    world = np.empty(f, np.complex128)
+    for j in range(f):
+        world[j] = complex(xy_body[j, 0], xy_body[j, 1]) * rot + t
+    fresh = np.ones(f, np.bool_)
+    for q in range(matches.shape[0]):
+        im, jf = matches[q, 0], matches[q, 1]
+        wm, wf = 1.0 / var[im], 1.0 / fvar[jf]
+        zi = z[im]
+        s = wm + wf
+        z[im] = complex((wm * zi.real + wf * world[jf].real) / s, (wm * zi.imag + wf * world[jf].imag) / s)
+        var[im] = 1.0 / s + floor
+        radius[im] += (fradius[jf] - radius[im]) / (min(n_obs[im], 50) + 1)
+        n_obs[im] += 1
+        last[im] = scan_index
+        fresh[jf] = False
+    if n > 0:
+        for j in range(f):
+            if fresh[j]:
+                dmin = np.inf
+                for i in range(n):
+                    dmin = min(dmin, abs(world[j] - z[i]))
+                if dmin < gate:
+                    fresh[j] = False
+    m = n
+    for j in range(f):
+        if fresh[j]:
+            z[m] = world[j]
+            var[m] = fvar[j] + floor
+            radius[m] = fradius[j]
+            n_obs[m] = 1
+            last[m] = scan_index
+            m += 1
+    if m > 0:
+        oldest = last[0]
+        for i in range(1, m):
+            oldest = min(oldest, last[i])
+        if oldest < scan_index - horizon:
+            k = 0
+            for i in range(m):
+                if last[i] >= scan_index - horizon:
+                    z[k], var[k], radius[k], n_obs[k], last[k] = z[i], var[i], radius[i], n_obs[i], last[i]
+                    k += 1
+            m = k
+    return m

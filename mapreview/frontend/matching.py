@@ -364,7 +364,30 @@ class LocalTreeMap:
     ) -> None:
         """Add the features ``(F, 2)`` (variances ``(F,)``) seen from world ``pose`` ``(3,)``;
         ``matches`` ``(P, 2)`` pairs (map index, feature index) are fused into their trees, the
-        others become new trees unless one already lies within the gate."""
+        others become new trees unless one already lies within the gate (compiled:
+        :func:`mapreview.frontend.kernels.tree_map_update`)."""
+        f = len(xy_body)
+        if self._n + f > len(self._z):
+            self._alloc(2 * (self._n + f))
+        from mapreview.frontend.kernels import tree_map_update
+
+        self._n = int(tree_map_update(
+            self._z, self._var, self._radius, self._n_obs, self._last, self._n, np.asarray(pose, float),
+            np.ascontiguousarray(xy_body, dtype=float).reshape(-1, 2), np.ascontiguousarray(var, dtype=float),
+            np.ascontiguousarray(radius, dtype=float), np.ascontiguousarray(matches, dtype=np.int64).reshape(-1, 2),
+            int(scan_index), float(self.gate), float(self.floor), int(self.horizon),
+        ))
+
+    def update_reference(
+        self,
+        pose: np.ndarray,
+        xy_body: np.ndarray,
+        var: np.ndarray,
+        radius: np.ndarray,
+        matches: np.ndarray,
+        scan_index: int,
+    ) -> None:
+        """:meth:`update` in NumPy (the reference of the compiled one)."""
         n = self._n
         yaw = float(pose[2])
         world = _as_complex(xy_body) * complex(math.cos(yaw), math.sin(yaw)) + complex(float(pose[0]), float(pose[1]))
