@@ -104,14 +104,38 @@ def trees_from_clean(
     """Segmentation and extraction on preprocessed ranges ``(N, B)`` (NaN = invalid), as
     :func:`preprocess` returns them → N :class:`TreeFeatures`, in the laser frame or, with
     ``laser_pose`` ``(3,)`` (the laser's planar pose in the body), in the body frame."""
-    clusters = _segment(r2, geometry, config)
-    fit = _fit_clusters(clusters, geometry, config)
+    fit = _fit_compiled(r2, geometry, config)
     if laser_pose is not None and np.any(laser_pose):
         c, s = np.cos(laser_pose[2]), np.sin(laser_pose[2])
         rot = np.array([[c, -s], [s, c]])
         fit["xy"] = fit["xy"] @ rot.T + np.asarray(laser_pose[:2], float)
         fit["cov"] = rot @ fit["cov"] @ rot.T
     return _split_by_scan(fit, r2.shape[0])
+
+
+def _fit_compiled(r2: np.ndarray, geometry: LaserGeometry, cfg: FrontendConfig) -> dict:
+    """Segmentation and extraction compiled (:func:`mapreview.frontend.kernels.segment_beams`,
+    :func:`~mapreview.frontend.kernels.fit_clusters`): the arithmetic of :func:`_segment` and
+    :func:`_fit_clusters`, which stay as their reference, in one pass over the beams and one
+    over the clusters instead of array operations whose fixed cost per call dominated."""
+    from mapreview.frontend import kernels
+
+    ang = np.ascontiguousarray(geometry.angles_rad, dtype=np.float64)
+    dth = abs(float(geometry.angle_increment_rad))
+    scan, beam, r, x, y, start, end, occluded = kernels.segment_beams(
+        np.ascontiguousarray(r2, dtype=np.float64), np.cos(ang), np.sin(ang), float(cfg.jump_base_m),
+        float(cfg.jump_beam_factor), dth, int(cfg.max_gap_beams),
+    )
+    first, xy, radius, cov, n_points, span = kernels.fit_clusters(
+        x, y, r, beam, start, end, occluded, ang, int(cfg.min_points), int(cfg.max_points), float(cfg.min_radius_m),
+        float(cfg.max_radius_m), float(cfg.max_circle_rms_m), float(cfg.range_sigma_m), dth,
+    )
+    return dict(scan=scan[first], xy=xy, radius=radius, cov=cov, n_points=n_points, span=span)
+
+
+def _fit_reference(r2: np.ndarray, geometry: LaserGeometry, cfg: FrontendConfig) -> dict:
+    """:func:`_fit_compiled` in NumPy, vectorised over all beams (the reference)."""
+    return _fit_clusters(_segment(r2, geometry, cfg), geometry, cfg)
 
 
 # --------------------------------------------------------------------------------------------

@@ -421,3 +421,213 @@ def tree_map_update(z, var, radius, n_obs, last, n, pose, xy_body, fvar, fradius
                     k += 1
             m = k
     return m
+
+
+# ---- tree extraction (mapreview.frontend.features) -----------------------------------------
+
+
+@njit(cache=True)
+def segment_beams(r2, cos_a, sin_a, jump_base, jump_factor, angle_step, max_gap):
+    """``features._segment`` in one pass over the beams of ``r2`` ``(N, B)`` (NaN = invalid):
+    the valid beams' scan, beam, range and laser-frame x, y, the clusters' first and last
+    index into them and whether a cluster's end is occluded. The jump threshold is
+    ``jump_base + jump_factor * range * angle_step``."""
+    n_scans, n_beams = r2.shape
+    m = 0
+    for k in range(n_scans):
+        for b in range(n_beams):
+            if math.isfinite(r2[k, b]):
+                m += 1
+    scan = np.empty(m, np.int64)
+    beam = np.empty(m, np.int64)
+    r = np.empty(m)
+    x = np.empty(m)
+    y = np.empty(m)
+    start = np.empty(m, np.int64)
+    n_cl = 0
+    i = 0
+    for k in range(n_scans):
+        for b in range(n_beams):
+            v = r2[k, b]
+            if not math.isfinite(v):
+                continue
+            scan[i], beam[i], r[i] = k, b, v
+            x[i], y[i] = v * cos_a[b], v * sin_a[b]
+            new = True
+            if i > 0:
+                dx, dy = x[i] - x[i - 1], y[i] - y[i - 1]
+                tau = jump_base + jump_factor * min(v, r[i - 1]) * angle_step
+                if scan[i - 1] == k and b - beam[i - 1] <= max_gap + 1 and dx * dx + dy * dy <= tau * tau:
+                    new = False
+            if new:
+                start[n_cl] = i
+                n_cl += 1
+            i += 1
+    start = start[:n_cl].copy()
+    end = np.empty(n_cl, np.int64)
+    occluded = np.zeros(n_cl, np.bool_)
+    for c in range(n_cl):
+        e = start[c + 1] - 1 if c + 1 < n_cl else m - 1
+        end[c] = e
+        s = start[c]
+        occ = beam[s] == 0 or beam[e] == n_beams - 1
+        if s - 1 >= 0 and scan[s - 1] == scan[s] and beam[s] - beam[s - 1] <= max_gap + 2 and r[s - 1] < r[s]:
+            occ = True
+        if e + 1 < m and scan[e + 1] == scan[e] and beam[e + 1] - beam[e] <= max_gap + 2 and r[e + 1] < r[e]:
+            occ = True
+        occluded[c] = occ
+    return scan, beam, r, x, y, start, end, occluded
+
+
+@njit(cache=True)
+def _gn(px, py, cx, cy, rad):
+    """Gauss-Newton system of ``sum (|p - c| - r)²`` (``features._gn_system`` for one
+    cluster): J^T J's six entries, J^T r and the sum of squared residuals."""
+    s_xx = s_yy = s_xy = s_x = s_y = 0.0
+    r_x = r_y = r_1 = rr = 0.0
+    for q in range(px.shape[0]):
+        dx, dy = px[q] - cx, py[q] - cy
+        d = max(math.sqrt(dx * dx + dy * dy), 1e-12)
+        ux, uy = dx / d, dy / d
+        res = d - rad
+        s_xx += ux * ux
+        s_yy += uy * uy
+        s_xy += ux * uy
+        s_x += ux
+        s_y += uy
+        r_x += ux * res
+        r_y += uy * res
+        r_1 += res
+        rr += res * res
+    return s_xx, s_xy, s_x, s_yy, s_y, float(px.shape[0]), -r_x, -r_y, -r_1, rr
+
+
+@njit(cache=True)
+def _adj_sym3(a, b, c, d, e, f):
+    """``features._inv_sym3`` for one matrix [[a, b, c], [b, d, e], [c, e, f]]: the adjugate's
+    entries (A, B, C, D, E, F) and 1 / det."""
+    A, B, C = d * f - e * e, c * e - b * f, b * e - c * d
+    D, E, F = a * f - c * c, b * c - a * e, a * d - b * b
+    det = a * A + b * B + c * C
+    inv_det = 1.0 / det
+    return A, B, C, D, E, F, inv_det
+
+
+@njit(cache=True, error_model="numpy")
+def fit_clusters(x, y, r, beam, start, end, occluded, angles, min_points, max_points, min_radius, max_radius,
+                 max_rms, sigma, dth):
+    """``features._fit_clusters`` cluster by cluster: the validated stems' first point index
+    (for their scan), centre ``(K, 2)``, radius, covariance ``(K, 2, 2)`` (with the range
+    noise floor), point count and beam span."""
+    n_cl = start.shape[0]
+    out_first = np.empty(n_cl, np.int64)
+    out_xy = np.empty((n_cl, 2))
+    out_rad = np.empty(n_cl)
+    out_cov = np.empty((n_cl, 2, 2))
+    out_n = np.empty(n_cl, np.int32)
+    out_span = np.empty((n_cl, 2), np.int32)
+    sig2_floor = sigma * sigma
+    floor = sig2_floor / 4
+    k_out = 0
+    for c in range(n_cl):
+        s, e = start[c], end[c]
+        n = e - s + 1
+        width = math.hypot(x[e] - x[s], y[e] - y[s])
+        if not (n >= min_points and n <= max_points and width <= 2.2 * max_radius):
+            continue
+        px, py, pr = x[s:e + 1], y[s:e + 1], r[s:e + 1]
+        # Kasa algebraic fit on centred points
+        sx = sy = 0.0
+        for q in range(n):
+            sx += px[q]
+            sy += py[q]
+        mx, my = sx / n, sy / n
+        suu = svv = suv = suz = svz = sz = 0.0
+        for q in range(n):
+            u, v = px[q] - mx, py[q] - my
+            z = u * u + v * v
+            suu += u * u
+            svv += v * v
+            suv += u * v
+            suz += u * z
+            svz += v * z
+            sz += z
+        det = suu * svv - suv * suv
+        d_ = -(svv * suz - suv * svz) / det
+        e_ = -(suu * svz - suv * suz) / det
+        f_ = -sz / n
+        kx, ky = mx - d_ / 2, my - e_ / 2
+        krad = math.sqrt(max((d_ * d_ + e_ * e_) / 4 - f_, 0.0))
+        plausible = math.isfinite(kx) and math.isfinite(ky) and krad <= 1.5 * max_radius
+        geo_ok = False
+        gx, gy, gr = kx, ky, krad
+        c00 = c01 = c11 = 0.0
+        if n >= 8 and plausible:
+            gr = max(krad, 1e-3)
+            for _ in range(2):
+                a, b, cc, d, ee, f, j0, j1, j2, _rr = _gn(px, py, gx, gy, gr)
+                A, B, C, D, E, F, inv_det = _adj_sym3(a, b, cc, d, ee, f)
+                m00, m01, m02 = A * inv_det, B * inv_det, C * inv_det
+                m10, m11, m12 = B * inv_det, D * inv_det, E * inv_det
+                m20, m21, m22 = C * inv_det, E * inv_det, F * inv_det
+                st0 = -(m00 * j0 + m01 * j1 + m02 * j2)
+                st1 = -(m10 * j0 + m11 * j1 + m12 * j2)
+                st2 = -(m20 * j0 + m21 * j1 + m22 * j2)
+                gx, gy, gr = gx + st0, gy + st1, abs(gr + st2)
+            a, b, cc, d, ee, f, j0, j1, j2, rr = _gn(px, py, gx, gy, gr)
+            rms_geo = math.sqrt(rr / n)
+            sig2 = max(rms_geo * rms_geo * n / max(n - 3, 1), sig2_floor)
+            A, B, C, D, E, F, inv_det = _adj_sym3(a, b, cc, d, ee, f)
+            c00, c01, c11 = sig2 * (A * inv_det), sig2 * (B * inv_det), sig2 * (D * inv_det)
+            v = c00 + c11
+            sd = math.nan if v != v else math.sqrt(v if v > 0.0 else 0.0)
+            spr = 0.0
+            for q in range(n):
+                spr += pr[q]
+            geo_ok = (math.isfinite(gr) and gr >= min_radius and gr <= max_radius and rms_geo <= max_rms
+                      and math.hypot(gx, gy) > spr / n and sd < 0.5 * gr)
+        if geo_ok:
+            out_xy[k_out, 0], out_xy[k_out, 1], out_rad[k_out] = gx, gy, gr
+            out_cov[k_out, 0, 0], out_cov[k_out, 0, 1] = c00 + floor, c01
+            out_cov[k_out, 1, 0], out_cov[k_out, 1, 1] = c01, c11 + floor
+        elif not occluded[c]:
+            # constrained fit of the silhouette
+            th0, th1 = angles[beam[s]], angles[beam[e]]
+            phi = 0.5 * (th0 + th1)
+            beta = 0.5 * (abs(th1 - th0) + dth)
+            rho_min = pr[0]
+            for q in range(1, n):
+                rho_min = min(rho_min, pr[q])
+            sb = math.sin(min(beta, 1.2))
+            rt = min(max(rho_min * sb / (1.0 - sb), min_radius), max_radius)
+            ux, uy = math.cos(phi), math.sin(phi)
+            sd_ = 0.0
+            for q in range(n):
+                along = px[q] * ux + py[q] * uy
+                across = -px[q] * uy + py[q] * ux
+                sd_ += along + math.sqrt(max(rt * rt - across * across, 0.0))
+            dist = sd_ / n
+            qx, qy = dist * ux, dist * uy
+            s2 = 0.0
+            for q in range(n):
+                res_c = math.hypot(px[q] - qx, py[q] - qy) - rt
+                s2 += res_c * res_c
+            rms_c = math.sqrt(s2 / n)
+            if not rms_c <= max_rms:
+                continue
+            s_al2 = (rho_min * dth / 2) ** 2 + max(rms_c * rms_c, sig2_floor) / n
+            s_ac2 = (dist * dth) ** 2 / 12 + sig2_floor / n
+            out_xy[k_out, 0], out_xy[k_out, 1], out_rad[k_out] = qx, qy, rt
+            off = (s_al2 - s_ac2) * ux * uy
+            out_cov[k_out, 0, 0] = s_al2 * ux * ux + s_ac2 * uy * uy + floor
+            out_cov[k_out, 1, 1] = s_al2 * uy * uy + s_ac2 * ux * ux + floor
+            out_cov[k_out, 0, 1] = off
+            out_cov[k_out, 1, 0] = off
+        else:
+            continue
+        out_first[k_out] = s
+        out_n[k_out] = n
+        out_span[k_out, 0], out_span[k_out, 1] = beam[s], beam[e]
+        k_out += 1
+    return (out_first[:k_out].copy(), out_xy[:k_out].copy(), out_rad[:k_out].copy(), out_cov[:k_out].copy(),
+            out_n[:k_out].copy(), out_span[:k_out].copy())
