@@ -29,6 +29,7 @@ NED_FROM_ENU = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 _I3 = np.arange(3)
 # state entries measured by eq. (12) and the pseudo-measurement of v_U
 _ZVXY, _VXY, _Z, _VZ = np.array([2, 3, 4]), np.array([3, 4]), np.array([2]), np.array([5])
+_NO_R = np.zeros((3, 3))
 
 
 class VelocityKF:
@@ -174,12 +175,13 @@ class VelocityKF:
     def _propagate_cov(self, dt: float, R_wb: np.ndarray | None) -> None:
         # F = [[I, dt I, -dt²/2 R], [0, I, -dt R], [0, 0, I]]; Q from a white acceleration
         # (variance rate q): [[dt³/3, dt²/2], [dt²/2, dt]] q per axis, plus the bias walk.
-        F = self._eye + dt * self._E_pv
-        if self.with_bias and R_wb is not None:
-            F[0:3, 6:9] = (-0.5 * dt * dt) * R_wb
-            F[3:6, 6:9] = -dt * R_wb
+        # Compiled (kernels.kf_propagate): NumPy's cost per call on 9x9 matrices dominated.
+        from mapreview.frontend.kernels import kf_propagate
+
         Q3, Q2, Q1 = self._Q
-        self.P = F @ self.P @ F.T + (dt**3 / 3) * Q3 + (dt**2 / 2) * Q2 + dt * Q1
+        use_R = self.with_bias and R_wb is not None
+        R = np.ascontiguousarray(R_wb, dtype=float) if use_R else _NO_R
+        self.P = kf_propagate(self.P, float(dt), R, use_R, self._E_pv, self._eye, Q3, Q2, Q1)
 
     def update_eq12(self, z_m: float | None, v_xy: np.ndarray | None, cov_v: np.ndarray | None, sigma_z_m: float) -> float:
         """Eq. (12): measure the height ``p_U`` and/or the horizontal velocity ``(v_E, v_N)``
@@ -209,19 +211,17 @@ class VelocityKF:
 
     def _update_rows(self, rows: np.ndarray, y: np.ndarray, R: np.ndarray) -> float:
         """:meth:`update` for an ``H`` that selects the state entries ``rows`` (each row of H a
-        unit vector): the same maths with the products by H done as indexing."""
-        innov = y - self.x[rows]
-        PHt = self.P[:, rows]
-        S = PHt[rows] + R
-        S_inv = _inv_small(S)
-        K = PHt @ S_inv
-        self.x = self.x + K @ innov
+        unit vector): the same maths with the products by H done as indexing, compiled
+        (:func:`mapreview.frontend.kernels.kf_update_rows`)."""
+        from mapreview.frontend.kernels import kf_update_rows
+
         H = self._H.get(id(rows))
         if H is None:
             H = self._H[id(rows)] = self._eye[rows]
-        IKH = self._eye - K @ H
-        self.P = IKH @ self.P @ IKH.T + K @ R @ K.T  # Joseph form: stays symmetric PSD
-        return float(innov @ S_inv @ innov)
+        self.x, self.P, d2 = kf_update_rows(
+            self.x, self.P, rows, H, np.asarray(y, dtype=float), np.asarray(R, dtype=float), self._eye
+        )
+        return float(d2)
 
     def update_velocity_xy(self, v_xy: np.ndarray, cov: np.ndarray) -> float:
         """Eq. (12), horizontal part: the scan-matching velocity ``(v_E, v_N)`` m/s."""
@@ -238,25 +238,3 @@ class VelocityKF:
     def update_velocity_z(self, vz_mps: float, sigma_mps: float) -> float:
         """A pseudo-measurement of vertical velocity (keeps z bounded without a height sensor)."""
         return self._update_rows(_VZ, np.array([vz_mps]), np.array([[sigma_mps**2]]))
-
-
-def _inv_small(S: np.ndarray) -> np.ndarray:
-    """Inverse of a 1x1, 2x2 or 3x3 innovation covariance by the adjugate (``np.linalg.inv``
-    costs more than the arithmetic at this size); LAPACK for anything else or singular."""
-    n = S.shape[0]
-    if n == 1:
-        return 1.0 / S
-    if n == 2:
-        (a, b), (c, d) = S.tolist()
-        det = a * d - b * c
-        if det != 0.0:
-            return np.array([[d, -b], [-c, a]]) / det
-    elif n == 3:
-        (a, b, c), (d, e, f), (g, h, i) = S.tolist()
-        A, B, C = e * i - f * h, f * g - d * i, d * h - e * g
-        det = a * A + b * B + c * C
-        if det != 0.0:
-            return np.array(
-                [[A, c * h - b * i, b * f - c * e], [B, a * i - c * g, c * d - a * f], [C, b * g - a * h, a * e - b * d]]
-            ) / det
-    return np.linalg.inv(S)

@@ -631,3 +631,63 @@ def fit_clusters(x, y, r, beam, start, end, occluded, angles, min_points, max_po
         k_out += 1
     return (out_first[:k_out].copy(), out_xy[:k_out].copy(), out_rad[:k_out].copy(), out_cov[:k_out].copy(),
             out_n[:k_out].copy(), out_span[:k_out].copy())
+
+
+# ---- the velocity filter (mapreview.frontend.kalman.VelocityKF) ----------------------------
+
+
+@njit(cache=True)
+def kf_propagate(P, dt, R_wb, use_R, E_pv, eye, Q3, Q2, Q1):
+    """``VelocityKF._propagate_cov``: ``F P Fᵀ + Q(dt)`` with the bias coupling through
+    ``R_wb`` when ``use_R``."""
+    F = eye + dt * E_pv
+    if use_R:
+        F[0:3, 6:9] = (-0.5 * dt * dt) * R_wb
+        F[3:6, 6:9] = -dt * R_wb
+    return F @ P @ F.T + (dt**3 / 3) * Q3 + (dt**2 / 2) * Q2 + dt * Q1
+
+
+@njit(cache=True)
+def _inv_small(S):
+    """``kalman._inv_small``: the adjugate for 1x1 to 3x3, LAPACK when singular or larger."""
+    n = S.shape[0]
+    if n == 1:
+        return 1.0 / S
+    if n == 2:
+        a, b, c, d = S[0, 0], S[0, 1], S[1, 0], S[1, 1]
+        det = a * d - b * c
+        if det != 0.0:
+            return np.array([[d, -b], [-c, a]]) / det
+    elif n == 3:
+        a, b, c = S[0, 0], S[0, 1], S[0, 2]
+        d, e, f = S[1, 0], S[1, 1], S[1, 2]
+        g, h, i = S[2, 0], S[2, 1], S[2, 2]
+        A, B, C = e * i - f * h, f * g - d * i, d * h - e * g
+        det = a * A + b * B + c * C
+        if det != 0.0:
+            return np.array([[A, c * h - b * i, b * f - c * e], [B, a * i - c * g, c * d - a * f],
+                             [C, b * g - a * h, a * e - b * d]]) / det
+    return np.ascontiguousarray(np.linalg.inv(S))
+
+
+@njit(cache=True)
+def kf_update_rows(x, P, rows, H, y, R, eye):
+    """``VelocityKF._update_rows``: the measurement update of the state entries ``rows``
+    (``H`` their selection matrix), Joseph form; the new state, covariance and the
+    innovation's squared Mahalanobis norm."""
+    m = rows.shape[0]
+    innov = np.empty(m)
+    PHt = np.empty((P.shape[0], m))
+    for j in range(m):
+        innov[j] = y[j] - x[rows[j]]
+        PHt[:, j] = P[:, rows[j]]
+    S = np.empty((m, m))
+    for i in range(m):
+        for j in range(m):
+            S[i, j] = PHt[rows[i], j] + R[i, j]
+    S_inv = _inv_small(S)
+    K = PHt @ S_inv
+    x_new = x + K @ innov
+    IKH = eye - K @ H
+    P_new = IKH @ P @ IKH.T + K @ R @ K.T
+    return x_new, P_new, innov @ S_inv @ innov
