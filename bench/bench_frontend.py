@@ -27,6 +27,11 @@ Run: ``.venv/bin/python bench/bench_frontend.py [--seeds 0 1] [--duration 120] [
 [--core 0] [--no-stress] [--speed-only]`` (stress flights: 2.5 m/s, and a sparse forest of
 80 stems/ha; ``--speed-only``: the front-end's throughput on the logs, no baselines).
 Writes ``bench/results/bench_frontend.json``.
+
+Cold start: the inner loops are compiled with numba (``mapreview.frontend.kernels``,
+``cache=True``). A fresh process runs the front-end on the sample log twice; the first run's
+extra time over the second is the cost of loading the compiled code from numba's cache, and,
+with an empty cache (``NUMBA_CACHE_DIR`` a new directory), of compiling it once.
 """
 
 from __future__ import annotations
@@ -50,7 +55,7 @@ from mapreview.types import Flight
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "bench" / "results"
-REAL = ROOT.parent / "shared" / "data" / "real"
+REAL = Path(os.environ.get("MAPREVIEW_REAL_DATA") or ROOT.parent / "shared" / "data" / "real")  # as tests/conftest.py
 
 
 def imu_dead_reckoning(flight: Flight, query_ns: np.ndarray) -> np.ndarray:
@@ -163,6 +168,40 @@ def evaluate(name: str, flight: Flight, repeat: int, speed_only: bool = False) -
     return rows
 
 
+_COLD = """
+import sys, time
+t0 = time.perf_counter()
+from mapreview.frontend import run_frontend
+from mapreview.logs import open_flight
+fl = open_flight(sys.argv[1])
+t1 = time.perf_counter()
+run_frontend(fl)
+t2 = time.perf_counter()
+run_frontend(fl)
+t3 = time.perf_counter()
+print(t1 - t0, t2 - t1, t3 - t2)
+"""
+
+
+def cold_start(log: Path) -> dict:
+    """Seconds of a fresh process: import + open, the first and the second front-end run, with
+    numba's cache in place and with an empty one."""
+    import subprocess
+    import sys
+    import tempfile
+
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    out = {}
+    subprocess.run([sys.executable, "-c", _COLD, str(log)], env=env, check=True, capture_output=True)  # fill the cache
+    for name, extra in (("cache", {}), ("empty_cache", None)):
+        with tempfile.TemporaryDirectory() as d:
+            e = env if extra is not None else dict(env, NUMBA_CACHE_DIR=d)
+            run = subprocess.run([sys.executable, "-c", _COLD, str(log)], env=e, check=True, capture_output=True, text=True)
+        imp, first, second = (float(v) for v in run.stdout.split()[-3:])
+        out[name] = dict(import_open_s=imp, first_run_s=first, second_run_s=second, extra_s=first - second)
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
@@ -259,7 +298,14 @@ def main() -> None:
             f"{name}: baseline ATE / front-end ATE: "
             + ", ".join(f"{k} {v:.1f}x" for k, v in ratios.items())
         )
-    (RESULTS / "bench_frontend.json").write_text(json.dumps(rows, indent=1))
+    cold = cold_start(sample) if sample.exists() else {}
+    for name, c in cold.items():
+        print(
+            f"cold start ({'numba cache in place' if name == 'cache' else 'empty numba cache: compiling'}): "
+            f"import + open {c['import_open_s']:.2f} s, first front-end run {c['first_run_s']:.2f} s, "
+            f"second {c['second_run_s']:.2f} s: {c['extra_s']:.2f} s once per process"
+        )
+    (RESULTS / "bench_frontend.json").write_text(json.dumps(dict(rows=rows, cold_start=cold), indent=1))
 
 
 if __name__ == "__main__":

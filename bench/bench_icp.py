@@ -84,18 +84,19 @@ def _run(flight, method: str, repeat: int) -> dict:
     reg_now, cloud_now = icp.register, icp.make_cloud
     fn = register_open3d if method == "open3d" else reg_now
     calls: list[tuple] = []
-    clouds = [0.0]
+    clouds = [0.0, 0.0]  # CPU, wall
 
     def timed(*a, **kw):
-        c0 = time.process_time()
+        c0, w0 = time.process_time(), time.perf_counter()
         r = fn(*a, **kw)
-        calls.append((time.process_time() - c0, a, kw, r))
+        calls.append((time.process_time() - c0, a, kw, r, time.perf_counter() - w0))
         return r
 
     def timed_cloud(*a, **kw):
-        c0 = time.process_time()
+        c0, w0 = time.process_time(), time.perf_counter()
         r = cloud_now(*a, **kw)
         clouds[0] += time.process_time() - c0
+        clouds[1] += time.perf_counter() - w0
         return r
 
     best = None
@@ -103,7 +104,7 @@ def _run(flight, method: str, repeat: int) -> dict:
     try:
         for _ in range(repeat):
             calls.clear()
-            clouds[0] = 0.0
+            clouds[0] = clouds[1] = 0.0
             c0 = time.process_time()
             fe = run_frontend(flight)
             cpu = time.process_time() - c0
@@ -112,6 +113,7 @@ def _run(flight, method: str, repeat: int) -> dict:
                 fe=fe,
                 total_cpu_s=cpu,
                 icp_cpu_s=reg_s + clouds[0],
+                icp_wall_s=float(sum(c[4] for c in calls)) + clouds[1],
                 icp_scans=int(np.sum(fe.matcher == "icp")),
                 register_calls=len(calls),
                 register_s=reg_s,
@@ -180,6 +182,7 @@ def main() -> None:
             row[m] = dict(
                 icp_scans=r["icp_scans"],
                 ms_per_scan=1e3 * r["icp_cpu_s"] / max(r["icp_scans"], 1),
+                wall_ms_per_scan=1e3 * r["icp_wall_s"] / max(r["icp_scans"], 1),
                 register_ms=1e3 * r["register_s"] / max(r["register_calls"], 1),
                 frontend_cpu_s=r["total_cpu_s"],
             )
@@ -198,14 +201,15 @@ def main() -> None:
     cold = _cold_start()
 
     print(f"ICP fallback per scan, CPU time on one core (core {args.core}), best of {args.repeat}")
-    print("| log | beams | ICP scans | open3d ms/scan | compiled ms/scan | speed-up | register ms open3d → compiled "
-          "| ATE m open3d → compiled | max pose diff m / rad | same-input diff |")
-    print("| --- | ---: | ---: | ---: | ---: | ---: | --- | --- | --- | ---: |")
+    print("| log | beams | ICP scans | open3d ms/scan | compiled ms/scan | speed-up | wall ms/scan open3d → compiled "
+          "| register ms open3d → compiled | ATE m open3d → compiled | max pose diff m / rad | same-input diff |")
+    print("| --- | ---: | ---: | ---: | ---: | ---: | --- | --- | --- | --- | ---: |")
     for r in rows:
         o, c = r["open3d"], r["compiled"]
         ate = f"{o['ate_m']:.4f} → {c['ate_m']:.4f}" if "ate_m" in o else "no truth"
         print(f"| {r['log']} | {r['n_beams']} | {c['icp_scans']} | {o['ms_per_scan']:.2f} | {c['ms_per_scan']:.2f} | "
-              f"{o['ms_per_scan'] / c['ms_per_scan']:.1f}x | {o['register_ms']:.2f} → {c['register_ms']:.2f} | {ate} | "
+              f"{o['ms_per_scan'] / c['ms_per_scan']:.1f}x | {o['wall_ms_per_scan']:.2f} → {c['wall_ms_per_scan']:.2f} | "
+              f"{o['register_ms']:.2f} → {c['register_ms']:.2f} | {ate} | "
               f"{r['max_position_diff_m']:.1e} / {r['max_yaw_diff_rad']:.1e} | {r['same_input_max_pose_diff']:.1e} |")
     print(f"cold start of the kernel (fresh process, import + first call): {cold['warm_cache_s']:.2f} s with numba's "
           f"cache, {cold['empty_cache_s']:.2f} s compiling from an empty cache")
