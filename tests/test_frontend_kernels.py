@@ -138,7 +138,8 @@ def test_filter_kernels_match_the_numpy_formulas():
     S = H @ P @ H.T + R
     K = P @ H.T @ np.linalg.inv(S)
     IKH = np.eye(9) - K @ H
-    x_new, P_new, d2 = kernels.kf_update_rows(x, P, rows, H, y, R, np.eye(9))
+    ok, x_new, P_new, d2 = kernels.kf_update_rows(x, P, rows, y, R)
+    assert ok
     np.testing.assert_allclose(x_new, x + K @ (y - H @ x), rtol=1e-10, atol=1e-12)
     np.testing.assert_allclose(P_new, IKH @ P @ IKH.T + K @ R @ K.T, rtol=1e-10, atol=1e-12)
     assert abs(d2 - (y - H @ x) @ np.linalg.solve(S, y - H @ x)) < 1e-9

@@ -65,7 +65,6 @@ class VelocityKF:
         self.accel_var = accel_sigma_mps2**2
         self.bias_var = bias_walk_mps2**2
         self._eye = np.eye(n)
-        self._H: dict[int, np.ndarray] = {}  # selection matrices of the measured entries
         # F = I + dt E_pv (+ bias blocks); Q = dt³/3 Q3 + dt²/2 Q2 + dt Q1
         self._E_pv = np.zeros((n, n))
         self._E_pv[_I3, _I3 + 3] = 1.0
@@ -212,15 +211,14 @@ class VelocityKF:
     def _update_rows(self, rows: np.ndarray, y: np.ndarray, R: np.ndarray) -> float:
         """:meth:`update` for an ``H`` that selects the state entries ``rows`` (each row of H a
         unit vector): the same maths with the products by H done as indexing, compiled
-        (:func:`mapreview.frontend.kernels.kf_update_rows`)."""
+        (:func:`mapreview.frontend.kernels.kf_update_rows`); :meth:`update` when the
+        innovation covariance is singular."""
         from mapreview.frontend.kernels import kf_update_rows
 
-        H = self._H.get(id(rows))
-        if H is None:
-            H = self._H[id(rows)] = self._eye[rows]
-        self.x, self.P, d2 = kf_update_rows(
-            self.x, self.P, rows, H, np.asarray(y, dtype=float), np.asarray(R, dtype=float), self._eye
-        )
+        ok, x, P, d2 = kf_update_rows(self.x, self.P, rows, np.asarray(y, dtype=float), np.asarray(R, dtype=float))
+        if not ok:
+            return self.update(self._eye[rows], np.asarray(y, float), np.asarray(R, float))
+        self.x, self.P = x, P
         return float(d2)
 
     def update_velocity_xy(self, v_xy: np.ndarray, cov: np.ndarray) -> float:

@@ -160,26 +160,26 @@ def icp_point_to_line(src, tgt, tgt_normal, x0, max_d, max_iter, rel_fitness, re
 
 
 @njit(cache=True)
-def _rigid(sx, sy, dx_, dy_, w):
-    """Weighted closed-form 2D rigid transform ``dst ≈ R src + t`` (``len ≥ 2``) and the largest
-    residual of the pairs under it (``matching._rigid_c``)."""
-    n = sx.shape[0]
+def _rigid(a, b, ia, ib, n, var_a, var_b):
+    """Weighted closed-form 2D rigid transform of the pairs ``b[ib[:n]] → a[ia[:n]]``
+    (``len ≥ 2``, weights ``1 / (var_a + var_b)``) and the largest residual under it
+    (``matching._rigid_c``)."""
     ws = 0.0
-    for i in range(n):
-        ws += w[i]
+    for k in range(n):
+        ws += 1.0 / (var_a[ia[k]] + var_b[ib[k]])
     msx = msy = mdx = mdy = 0.0
-    for i in range(n):
-        wn = w[i] / ws
-        msx += wn * sx[i]
-        msy += wn * sy[i]
-        mdx += wn * dx_[i]
-        mdy += wn * dy_[i]
+    for k in range(n):
+        wn = (1.0 / (var_a[ia[k]] + var_b[ib[k]])) / ws
+        msx += wn * b[ib[k], 0]
+        msy += wn * b[ib[k], 1]
+        mdx += wn * a[ia[k], 0]
+        mdy += wn * a[ia[k], 1]
     cr = ci = 0.0
-    for i in range(n):
-        wn = w[i] / ws
-        ax, ay = sx[i] - msx, sy[i] - msy
-        bx, by = dx_[i] - mdx, dy_[i] - mdy
-        # conj(a) b = (a · b) + i (a × b)
+    for k in range(n):
+        wn = (1.0 / (var_a[ia[k]] + var_b[ib[k]])) / ws
+        ax, ay = b[ib[k], 0] - msx, b[ib[k], 1] - msy
+        bx, by = a[ia[k], 0] - mdx, a[ia[k], 1] - mdy
+        # conj(s) d = (s · d) + i (s × d)
         cr += wn * (ax * bx + ay * by)
         ci += wn * (ax * by - ay * bx)
     yaw = math.atan2(ci, cr)
@@ -187,9 +187,10 @@ def _rigid(sx, sy, dx_, dy_, w):
     tx = mdx - (c * msx - s * msy)
     ty = mdy - (s * msx + c * msy)
     resid = 0.0
-    for i in range(n):
-        ex = c * sx[i] - s * sy[i] + tx - dx_[i]
-        ey = s * sx[i] + c * sy[i] + ty - dy_[i]
+    for k in range(n):
+        sx, sy = b[ib[k], 0], b[ib[k], 1]
+        ex = c * sx - s * sy + tx - a[ia[k], 0]
+        ey = s * sx + c * sy + ty - a[ia[k], 1]
         resid = max(resid, math.hypot(ex, ey))
     return tx, ty, yaw, resid
 
@@ -234,29 +235,37 @@ def _associate(a, b, px, py, pyaw, gate):
 
 
 @njit(cache=True)
-def _consistent(ax, ay, bx, by, tol):
-    """Greedy largest set of pairs whose mutual distances agree within ``tol``
-    (``_consistent_c``: pairs by decreasing degree, stable, each kept when it agrees with all
-    kept so far)."""
-    n = ax.shape[0]
-    keep = np.ones(n, np.bool_)
+def _consistent(a, b, ia, ib, n, tol):
+    """Keep (compacted in ``ia``, ``ib``; the new count returned) the greedy largest set of
+    pairs whose mutual distances agree within ``tol`` (``_consistent_c``: pairs by decreasing
+    degree, stable, each kept when it agrees with all kept so far)."""
     if n <= 1:
-        return keep
+        return n
     ok = np.empty((n, n), np.bool_)
     deg = np.zeros(n, np.int64)
     all_ok = True
     for i in range(n):
         for j in range(n):
-            v = abs(math.hypot(ax[i] - ax[j], ay[i] - ay[j]) - math.hypot(bx[i] - bx[j], by[i] - by[j])) <= tol
+            da = math.hypot(a[ia[i], 0] - a[ia[j], 0], a[ia[i], 1] - a[ia[j], 1])
+            db = math.hypot(b[ib[i], 0] - b[ib[j], 0], b[ib[i], 1] - b[ib[j], 1])
+            v = abs(da - db) <= tol
             ok[i, j] = v
             if v:
                 deg[i] += 1
             else:
                 all_ok = False
     if all_ok:
-        return keep
-    order = np.argsort(-deg, kind="mergesort")
-    keep[:] = False
+        return n
+    # order by decreasing degree, stable (insertion sort: tens of pairs)
+    order = np.arange(n)
+    for q in range(1, n):
+        v = order[q]
+        p = q - 1
+        while p >= 0 and deg[order[p]] < deg[v]:
+            order[p + 1] = order[p]
+            p -= 1
+        order[p + 1] = v
+    keep = np.zeros(n, np.bool_)
     for q in range(n):
         i = order[q]
         good = True
@@ -266,7 +275,12 @@ def _consistent(ax, ay, bx, by, tol):
                 break
         if good:
             keep[i] = True
-    return keep
+    m = 0
+    for i in range(n):
+        if keep[i]:
+            ia[m], ib[m] = ia[i], ib[i]
+            m += 1
+    return m
 
 
 @njit(cache=True)
@@ -289,6 +303,13 @@ def _inv3(m):
 
 
 @njit(cache=True)
+def _vec3(a, b, c):
+    out = np.empty(3)
+    out[0], out[1], out[2] = a, b, c
+    return out
+
+
+@njit(cache=True)
 def match_trees(a, b, var_a, var_b, pose0, gate, consistency, need, iterations, fuse, p_info):
     """The association, solve and rejection rounds of ``matching.match_features`` and its
     covariance (with the prior's information ``p_info`` fused when ``fuse``): ``status`` (0
@@ -303,26 +324,30 @@ def match_trees(a, b, var_a, var_b, pose0, gate, consistency, need, iterations, 
     cov = np.zeros((3, 3))
     for _ in range(iterations + 1):
         ia, ib = _associate(a, b, px, py, pyaw, gate)
-        if ia.shape[0] < need:
+        n = ia.shape[0]
+        if n < need:
             break
         # the association unchanged since the last round: done
-        if have and ia.shape[0] == key_a.shape[0] and np.all(ia == key_a) and np.all(ib == key_b):
-            break
-        key_a, key_b = ia, ib
-        w = 1.0 / (var_a[ia] + var_b[ib])
-        tx, ty, tyaw, resid = _rigid(b[ib, 0], b[ib, 1], a[ia, 0], a[ia, 1], w)
-        if resid > consistency:
-            keep = _consistent(a[ia, 0], a[ia, 1], b[ib, 0], b[ib, 1], consistency)
-            ia, ib = ia[keep], ib[keep]
-            if ia.shape[0] < need:
+        if have and n == key_a.shape[0]:
+            same = True
+            for k in range(n):
+                if ia[k] != key_a[k] or ib[k] != key_b[k]:
+                    same = False
+                    break
+            if same:
                 break
-            w = 1.0 / (var_a[ia] + var_b[ib])
-            tx, ty, tyaw, resid = _rigid(b[ib, 0], b[ib, 1], a[ia, 0], a[ia, 1], w)
-        best_a, best_b = ia, ib
+        key_a, key_b = ia.copy(), ib.copy()
+        tx, ty, tyaw, resid = _rigid(a, b, ia, ib, n, var_a, var_b)
+        if resid > consistency:
+            n = _consistent(a, b, ia, ib, n, consistency)
+            if n < need:
+                break
+            tx, ty, tyaw, resid = _rigid(a, b, ia, ib, n, var_a, var_b)
+        best_a, best_b = ia[:n], ib[:n]
         have = True
         px, py, pyaw = tx, ty, tyaw
     if not have:
-        return 0, np.array([px, py, pyaw]), cov, np.zeros((0, 2), np.int64), np.nan
+        return 0, _vec3(px, py, pyaw), cov, np.zeros((0, 2), np.int64), np.nan
     ia, ib = best_a, best_b
     n = ia.shape[0]
     c, s = math.cos(pyaw), math.sin(pyaw)
@@ -339,15 +364,20 @@ def match_trees(a, b, var_a, var_b, pose0, gate, consistency, need, iterations, 
         chi2 += wk * (ex * ex + ey * ey)
     dof = max(2 * n - 3, 1)
     scale = 1.0 / max(1.0, chi2 / dof)
-    info = np.array([[sw * scale, 0.0, -swy * scale], [0.0, sw * scale, swx * scale], [-swy * scale, swx * scale, swr * scale]])
+    info = np.empty((3, 3))
+    info[0, 0], info[0, 1], info[0, 2] = sw * scale, 0.0, -swy * scale
+    info[1, 0], info[1, 1], info[1, 2] = 0.0, sw * scale, swx * scale
+    info[2, 0], info[2, 1], info[2, 2] = -swy * scale, swx * scale, swr * scale
     if fuse:
-        info = info + p_info
+        for i in range(3):
+            for j in range(3):
+                info[i, j] += p_info[i, j]
     pairs = np.empty((n, 2), np.int64)
-    pairs[:, 0] = ia
-    pairs[:, 1] = ib
+    for k in range(n):  # (a column assignment costs numba seconds to compile)
+        pairs[k, 0], pairs[k, 1] = ia[k], ib[k]
     ok, cov = _inv3(info)
     if not ok:
-        return 2, np.array([px, py, pyaw]), cov, pairs, np.nan
+        return 2, _vec3(px, py, pyaw), cov, pairs, np.nan
     if fuse:
         d0, d1 = pose0[0] - px, pose0[1] - py
         d2 = (pose0[2] - pyaw + math.pi) % (2 * math.pi) - math.pi
@@ -364,8 +394,11 @@ def match_trees(a, b, var_a, var_b, pose0, gate, consistency, need, iterations, 
         ex = c * b[ib[k], 0] - s * b[ib[k], 1] + px - a[ia[k], 0]
         ey = s * b[ib[k], 0] + c * b[ib[k], 1] + py - a[ia[k], 1]
         e2 += ex * ex + ey * ey
-    cov = 0.5 * (cov + cov.T)
-    return 1, np.array([px, py, pyaw]), cov, pairs, math.sqrt(e2 / n)
+    sym = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            sym[i, j] = 0.5 * (cov[i, j] + cov[j, i])
+    return 1, _vec3(px, py, pyaw), sym, pairs, math.sqrt(e2 / n)
 
 
 @njit(cache=True)
@@ -634,60 +667,106 @@ def fit_clusters(x, y, r, beam, start, end, occluded, angles, min_points, max_po
 
 
 # ---- the velocity filter (mapreview.frontend.kalman.VelocityKF) ----------------------------
+# Explicit loops over the (at most 9x9) matrices: numba compiles them in a fraction of the
+# time its BLAS/LAPACK bindings take.
+
+
+@njit(cache=True)
+def _mul(A, B):
+    n, m, q = A.shape[0], A.shape[1], B.shape[1]
+    out = np.zeros((n, q))
+    for i in range(n):
+        for k in range(m):
+            a = A[i, k]
+            if a != 0.0:
+                for j in range(q):
+                    out[i, j] += a * B[k, j]
+    return out
+
+
+@njit(cache=True)
+def _mul_t(A, B):
+    """``A @ B.T``."""
+    n, m, q = A.shape[0], A.shape[1], B.shape[0]
+    out = np.zeros((n, q))
+    for i in range(n):
+        for j in range(q):
+            acc = 0.0
+            for k in range(m):
+                acc += A[i, k] * B[j, k]
+            out[i, j] = acc
+    return out
 
 
 @njit(cache=True)
 def kf_propagate(P, dt, R_wb, use_R, E_pv, eye, Q3, Q2, Q1):
     """``VelocityKF._propagate_cov``: ``F P Fᵀ + Q(dt)`` with the bias coupling through
     ``R_wb`` when ``use_R``."""
+    n = P.shape[0]
     F = eye + dt * E_pv
     if use_R:
-        F[0:3, 6:9] = (-0.5 * dt * dt) * R_wb
-        F[3:6, 6:9] = -dt * R_wb
-    return F @ P @ F.T + (dt**3 / 3) * Q3 + (dt**2 / 2) * Q2 + dt * Q1
+        for i in range(3):
+            for j in range(3):
+                F[i, 6 + j] = (-0.5 * dt * dt) * R_wb[i, j]
+                F[3 + i, 6 + j] = -dt * R_wb[i, j]
+    out = _mul_t(_mul(F, P), F)
+    c3, c2 = dt**3 / 3, dt**2 / 2
+    for i in range(n):
+        for j in range(n):
+            out[i, j] += c3 * Q3[i, j] + c2 * Q2[i, j] + dt * Q1[i, j]
+    return out
 
 
 @njit(cache=True)
-def _inv_small(S):
-    """``kalman._inv_small``: the adjugate for 1x1 to 3x3, LAPACK when singular or larger."""
-    n = S.shape[0]
-    if n == 1:
-        return 1.0 / S
-    if n == 2:
-        a, b, c, d = S[0, 0], S[0, 1], S[1, 0], S[1, 1]
-        det = a * d - b * c
-        if det != 0.0:
-            return np.array([[d, -b], [-c, a]]) / det
-    elif n == 3:
-        a, b, c = S[0, 0], S[0, 1], S[0, 2]
-        d, e, f = S[1, 0], S[1, 1], S[1, 2]
-        g, h, i = S[2, 0], S[2, 1], S[2, 2]
-        A, B, C = e * i - f * h, f * g - d * i, d * h - e * g
-        det = a * A + b * B + c * C
-        if det != 0.0:
-            return np.array([[A, c * h - b * i, b * f - c * e], [B, a * i - c * g, c * d - a * f],
-                             [C, b * g - a * h, a * e - b * d]]) / det
-    return np.ascontiguousarray(np.linalg.inv(S))
-
-
-@njit(cache=True)
-def kf_update_rows(x, P, rows, H, y, R, eye):
-    """``VelocityKF._update_rows``: the measurement update of the state entries ``rows``
-    (``H`` their selection matrix), Joseph form; the new state, covariance and the
-    innovation's squared Mahalanobis norm."""
-    m = rows.shape[0]
+def kf_update_rows(x, P, rows, y, R):
+    """``VelocityKF._update_rows``: the measurement update of the (at most three) state entries
+    ``rows``, Joseph form; ``ok`` (false when the innovation covariance is singular: left to
+    the caller), the new state, covariance and the innovation's squared Mahalanobis norm."""
+    n, m = P.shape[0], rows.shape[0]
     innov = np.empty(m)
-    PHt = np.empty((P.shape[0], m))
+    PHt = np.empty((n, m))
     for j in range(m):
         innov[j] = y[j] - x[rows[j]]
-        PHt[:, j] = P[:, rows[j]]
+        for i in range(n):
+            PHt[i, j] = P[i, rows[j]]
     S = np.empty((m, m))
     for i in range(m):
         for j in range(m):
             S[i, j] = PHt[rows[i], j] + R[i, j]
-    S_inv = _inv_small(S)
-    K = PHt @ S_inv
-    x_new = x + K @ innov
-    IKH = eye - K @ H
-    P_new = IKH @ P @ IKH.T + K @ R @ K.T
-    return x_new, P_new, innov @ S_inv @ innov
+    Si = np.empty((m, m))
+    if m == 1:
+        Si[0, 0] = 1.0 / S[0, 0]
+    elif m == 2:
+        a, b, c, d = S[0, 0], S[0, 1], S[1, 0], S[1, 1]
+        det = a * d - b * c
+        if det == 0.0:
+            return False, x, P, 0.0
+        Si[0, 0], Si[0, 1], Si[1, 0], Si[1, 1] = d / det, -b / det, -c / det, a / det
+    else:
+        a, b, c = S[0, 0], S[0, 1], S[0, 2]
+        d, e, f = S[1, 0], S[1, 1], S[1, 2]
+        g, h, i_ = S[2, 0], S[2, 1], S[2, 2]
+        A, B, C = e * i_ - f * h, f * g - d * i_, d * h - e * g
+        det = a * A + b * B + c * C
+        if det == 0.0:
+            return False, x, P, 0.0
+        Si[0, 0], Si[0, 1], Si[0, 2] = A / det, (c * h - b * i_) / det, (b * f - c * e) / det
+        Si[1, 0], Si[1, 1], Si[1, 2] = B / det, (a * i_ - c * g) / det, (c * d - a * f) / det
+        Si[2, 0], Si[2, 1], Si[2, 2] = C / det, (b * g - a * h) / det, (a * e - b * d) / det
+    K = _mul(PHt, Si)
+    x_new = x.copy()
+    for i in range(n):
+        for j in range(m):
+            x_new[i] += K[i, j] * innov[j]
+    # I - K H: H selects the rows, so K H has K's columns at those state entries
+    IKH = np.zeros((n, n))
+    for i in range(n):
+        IKH[i, i] = 1.0
+        for j in range(m):
+            IKH[i, rows[j]] -= K[i, j]
+    P_new = _mul_t(_mul(IKH, P), IKH) + _mul_t(_mul(K, R), K)
+    d2 = 0.0
+    for i in range(m):
+        for j in range(m):
+            d2 += innov[i] * Si[i, j] * innov[j]
+    return True, x_new, P_new, d2

@@ -89,8 +89,7 @@ def match_features(
     :func:`match_features_reference`, which stays as the reference and the fallback for a
     singular information matrix).
     """
-    a = np.ascontiguousarray(a_xy, dtype=float).reshape(-1, 2)
-    b = np.ascontiguousarray(b_xy, dtype=float).reshape(-1, 2)
+    a, b = _points(a_xy), _points(b_xy)
     pose0 = np.zeros(3) if prior is None else np.asarray(prior, dtype=float).reshape(3)
     need = max(min_inliers, 2)
     if len(a) < need or len(b) < need:
@@ -98,7 +97,7 @@ def match_features(
     var_a = np.ascontiguousarray(_variances(a_cov, len(a), sigma_m), dtype=float)
     var_b = np.ascontiguousarray(_variances(b_cov, len(b), 0.0 if a_cov is not None else sigma_m), dtype=float)
     fuse = prior_cov is not None and prior is not None
-    p_info = np.array(_inv3_list(np.asarray(prior_cov, float).tolist())) if fuse else _ZERO3
+    p_info = _prior_information(prior_cov) if fuse else _ZERO3
     status, pose, cov, pairs, rmse = _kernels().match_trees(
         a, b, var_a, var_b, pose0, float(gate_m), float(consistency_m), need, int(iterations), fuse, p_info
     )
@@ -113,6 +112,27 @@ def match_features(
 
 
 _ZERO3 = np.zeros((3, 3))
+_P_INFO: dict[bytes, np.ndarray] = {}
+
+
+def _points(xy: np.ndarray) -> np.ndarray:
+    """``(N, 2)`` C-contiguous float64 (no copy when it already is)."""
+    if isinstance(xy, np.ndarray) and xy.dtype == np.float64 and xy.ndim == 2 and xy.flags.c_contiguous:
+        return xy
+    return np.ascontiguousarray(xy, dtype=float).reshape(-1, 2)
+
+
+def _prior_information(prior_cov: np.ndarray) -> np.ndarray:
+    """The inverse of a prior covariance ``(3, 3)`` (the front-end passes the same one for every
+    scan: kept by value)."""
+    c = np.asarray(prior_cov, float)
+    key = c.tobytes()
+    out = _P_INFO.get(key)
+    if out is None:
+        if len(_P_INFO) > 64:
+            _P_INFO.clear()
+        out = _P_INFO[key] = np.array(_inv3_list(c.tolist()))
+    return out
 
 
 def _kernels():
