@@ -31,7 +31,8 @@ Writes ``bench/results/bench_frontend.json``.
 Cold start: the inner loops are compiled with numba (``mapreview.frontend.kernels``,
 ``cache=True``). A fresh process runs the front-end on the sample log twice; the first run's
 extra time over the second is the cost of loading the compiled code from numba's cache, and,
-with an empty cache (``NUMBA_CACHE_DIR`` a new directory), of compiling it once.
+with an empty cache (``NUMBA_CACHE_DIR`` a new directory), of compiling it once; the peak RSS before and after shows
+the memory numba and LLVM take.
 """
 
 from __future__ import annotations
@@ -169,17 +170,19 @@ def evaluate(name: str, flight: Flight, repeat: int, speed_only: bool = False) -
 
 
 _COLD = """
-import sys, time
+import resource, sys, time
+rss = lambda: resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 t0 = time.perf_counter()
 from mapreview.frontend import run_frontend
 from mapreview.logs import open_flight
 fl = open_flight(sys.argv[1])
 t1 = time.perf_counter()
+m1 = rss()
 run_frontend(fl)
 t2 = time.perf_counter()
 run_frontend(fl)
 t3 = time.perf_counter()
-print(t1 - t0, t2 - t1, t3 - t2)
+print(t1 - t0, t2 - t1, t3 - t2, m1, rss())
 """
 
 
@@ -197,8 +200,9 @@ def cold_start(log: Path) -> dict:
         with tempfile.TemporaryDirectory() as d:
             e = env if extra is not None else dict(env, NUMBA_CACHE_DIR=d)
             run = subprocess.run([sys.executable, "-c", _COLD, str(log)], env=e, check=True, capture_output=True, text=True)
-        imp, first, second = (float(v) for v in run.stdout.split()[-3:])
-        out[name] = dict(import_open_s=imp, first_run_s=first, second_run_s=second, extra_s=first - second)
+        imp, first, second, m0, m1 = (float(v) for v in run.stdout.split()[-5:])
+        out[name] = dict(import_open_s=imp, first_run_s=first, second_run_s=second, extra_s=first - second,
+                         peak_rss_before_mb=m0, peak_rss_after_mb=m1)
     return out
 
 
@@ -303,7 +307,8 @@ def main() -> None:
         print(
             f"cold start ({'numba cache in place' if name == 'cache' else 'empty numba cache: compiling'}): "
             f"import + open {c['import_open_s']:.2f} s, first front-end run {c['first_run_s']:.2f} s, "
-            f"second {c['second_run_s']:.2f} s: {c['extra_s']:.2f} s once per process"
+            f"second {c['second_run_s']:.2f} s: {c['extra_s']:.2f} s once per process; peak RSS "
+            f"{c['peak_rss_before_mb']:.0f} MB before the front-end, {c['peak_rss_after_mb']:.0f} MB after"
         )
     (RESULTS / "bench_frontend.json").write_text(json.dumps(dict(rows=rows, cold_start=cold), indent=1))
 
