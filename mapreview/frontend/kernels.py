@@ -3,7 +3,8 @@
 Where a loop's work per call is small (a scan's 1000 points, a few hundred clusters) NumPy's
 and Open3D's fixed cost per call is what remains of the time; these kernels do the same
 arithmetic in one compiled pass. The first call of a process loads the compiled code from
-numba's cache (``__pycache__``), or compiles it once when there is none.
+numba's cache (``__pycache__``), or compiles it once when there is none. Division follows
+NumPy's rules (``error_model="numpy"``: inf and NaN, no exception), as the code they replace.
 
 :func:`icp_point_to_line` is the planar form of Open3D's ``registration_icp`` with
 ``TransformationEstimationPointToPlane`` (the same correspondences, normal equations, update
@@ -21,7 +22,7 @@ from numba import njit
 _MAX_CELLS = 1 << 20
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _grid(tgt: np.ndarray, cell: float):
     """Target points ``(M, 2)`` binned in square cells of at least ``cell`` metres: the
     origin, the cell size, the grid shape, each cell's first index into ``order`` and
@@ -55,7 +56,7 @@ def _grid(tgt: np.ndarray, cell: float):
     return lo0, lo1, cell, nx, ny, start, order
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _correspond(src, tgt, x, lo0, lo1, cell, nx, ny, start, order, max_d, moved, pair):
     """Nearest target point within ``max_d`` of every source point moved by ``x`` (written to
     ``moved``): the pairs (source, target) in ``pair``, their count and squared distances' sum."""
@@ -89,7 +90,7 @@ def _correspond(src, tgt, x, lo0, lo1, cell, nx, ny, start, order, max_d, moved,
     return n, err2
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def icp_point_to_line(src, tgt, tgt_normal, x0, max_d, max_iter, rel_fitness, rel_rmse, step_tol):
     """Pose ``(3,)`` of the source points ``(N, 2)`` in the target's frame (``x_t = R x_s +
     t``) by point-to-line ICP from ``x0``, the correspondences ``(K, 2)`` (source, target) at
@@ -159,7 +160,7 @@ def icp_point_to_line(src, tgt, tgt_normal, x0, max_d, max_iter, rel_fitness, re
 # ---- feature matching (mapreview.frontend.matching.match_features) ------------------------
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _rigid(a, b, ia, ib, n, var_a, var_b):
     """Weighted closed-form 2D rigid transform of the pairs ``b[ib[:n]] → a[ia[:n]]``
     (``len ≥ 2``, weights ``1 / (var_a + var_b)``) and the largest residual under it
@@ -195,7 +196,7 @@ def _rigid(a, b, ia, ib, n, var_a, var_b):
     return tx, ty, yaw, resid
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _associate(a, b, px, py, pyaw, gate):
     """Mutually nearest pairs within ``gate`` after moving ``b`` by the pose (``_associate_c``;
     nearest by squared distance, the first of equals as ``argmin``)."""
@@ -234,7 +235,7 @@ def _associate(a, b, px, py, pyaw, gate):
     return ia[:n], ib[:n]
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _consistent(a, b, ia, ib, n, tol):
     """Keep (compacted in ``ia``, ``ib``; the new count returned) the greedy largest set of
     pairs whose mutual distances agree within ``tol`` (``_consistent_c``: pairs by decreasing
@@ -283,7 +284,7 @@ def _consistent(a, b, ia, ib, n, tol):
     return m
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _inv3(m):
     """Inverse of a 3x3 matrix by its adjugate (``matching._inv3_list``'s arithmetic); false
     when singular."""
@@ -302,14 +303,14 @@ def _inv3(m):
     return True, out
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _vec3(a, b, c):
     out = np.empty(3)
     out[0], out[1], out[2] = a, b, c
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def match_trees(a, b, var_a, var_b, pose0, gate, consistency, need, iterations, fuse, p_info):
     """The association, solve and rejection rounds of ``matching.match_features`` and its
     covariance (with the prior's information ``p_info`` fused when ``fuse``): ``status`` (0
@@ -401,7 +402,7 @@ def match_trees(a, b, var_a, var_b, pose0, gate, consistency, need, iterations, 
     return 1, _vec3(px, py, pyaw), sym, pairs, math.sqrt(e2 / n)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def tree_map_update(z, var, radius, n_obs, last, n, pose, xy_body, fvar, fradius, matches, scan_index, gate, floor,
                     horizon):
     """``matching.LocalTreeMap.update`` on its storage arrays (capacity for ``n + F`` trees):
@@ -459,7 +460,7 @@ def tree_map_update(z, var, radius, n_obs, last, n, pose, xy_body, fvar, fradius
 # ---- tree extraction (mapreview.frontend.features) -----------------------------------------
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def segment_beams(r2, cos_a, sin_a, jump_base, jump_factor, angle_step, max_gap):
     """``features._segment`` in one pass over the beams of ``r2`` ``(N, B)`` (NaN = invalid):
     the valid beams' scan, beam, range and laser-frame x, y, the clusters' first and last
@@ -512,7 +513,7 @@ def segment_beams(r2, cos_a, sin_a, jump_base, jump_factor, angle_step, max_gap)
     return scan, beam, r, x, y, start, end, occluded
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _gn(px, py, cx, cy, rad):
     """Gauss-Newton system of ``sum (|p - c| - r)²`` (``features._gn_system`` for one
     cluster): J^T J's six entries, J^T r and the sum of squared residuals."""
@@ -535,7 +536,7 @@ def _gn(px, py, cx, cy, rad):
     return s_xx, s_xy, s_x, s_yy, s_y, float(px.shape[0]), -r_x, -r_y, -r_1, rr
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _adj_sym3(a, b, c, d, e, f):
     """``features._inv_sym3`` for one matrix [[a, b, c], [b, d, e], [c, e, f]]: the adjugate's
     entries (A, B, C, D, E, F) and 1 / det."""
@@ -671,7 +672,7 @@ def fit_clusters(x, y, r, beam, start, end, occluded, angles, min_points, max_po
 # time its BLAS/LAPACK bindings take.
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _mul(A, B):
     n, m, q = A.shape[0], A.shape[1], B.shape[1]
     out = np.zeros((n, q))
@@ -684,7 +685,7 @@ def _mul(A, B):
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _mul_t(A, B):
     """``A @ B.T``."""
     n, m, q = A.shape[0], A.shape[1], B.shape[0]
@@ -698,7 +699,7 @@ def _mul_t(A, B):
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def kf_propagate(P, dt, R_wb, use_R, E_pv, eye, Q3, Q2, Q1):
     """``VelocityKF._propagate_cov``: ``F P Fᵀ + Q(dt)`` with the bias coupling through
     ``R_wb`` when ``use_R``."""
@@ -717,7 +718,7 @@ def kf_propagate(P, dt, R_wb, use_R, E_pv, eye, Q3, Q2, Q1):
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def kf_update_rows(x, P, rows, y, R):
     """``VelocityKF._update_rows``: the measurement update of the (at most three) state entries
     ``rows``, Joseph form; ``ok`` (false when the innovation covariance is singular: left to
