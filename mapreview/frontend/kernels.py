@@ -57,9 +57,13 @@ def _grid(tgt: np.ndarray, cell: float):
 
 
 @njit(cache=True, error_model="numpy")
-def _correspond(src, tgt, x, lo0, lo1, cell, nx, ny, start, order, max_d, moved, pair):
+def _correspond(src, tgt, x, lo0, lo1, cell, nx, ny, start, order, sx_, sy_, max_d, moved, pair):
     """Nearest target point within ``max_d`` of every source point moved by ``x`` (written to
-    ``moved``): the pairs (source, target) in ``pair``, their count and squared distances' sum."""
+    ``moved``; the smallest index of equally near ones): the pairs (source, target) in
+    ``pair``, their count and squared distances' sum. ``sx_``, ``sy_`` are the target
+    coordinates in ``order`` (cell by cell, read contiguously); the point's own cell is searched
+    first and a neighbouring cell is skipped when even its nearest edge is farther than the best
+    so far."""
     c, s = math.cos(x[2]), math.sin(x[2])
     d2max = max_d * max_d
     n = 0
@@ -69,19 +73,38 @@ def _correspond(src, tgt, x, lo0, lo1, cell, nx, ny, start, order, max_d, moved,
         py = s * src[i, 0] + c * src[i, 1] + x[1]
         moved[i, 0] = px
         moved[i, 1] = py
-        gx = int(math.floor((px - lo0) / cell))
-        gy = int(math.floor((py - lo1) / cell))
+        fx = (px - lo0) / cell
+        fy = (py - lo1) / cell
+        if not (fx > -1.0 and fy > -1.0 and fx < nx + 1.0 and fy < ny + 1.0):
+            continue  # no cell within reach (and no NaN)
+        gx = int(math.floor(fx))
+        gy = int(math.floor(fy))
         best, bj = d2max, -1
-        for ix in range(max(gx - 1, 0), min(gx + 2, nx)):
-            for iy in range(max(gy - 1, 0), min(gy + 2, ny)):
-                k = ix * ny + iy
-                for q in range(start[k], start[k + 1]):
-                    j = order[q]
-                    dx = tgt[j, 0] - px
-                    dy = tgt[j, 1] - py
-                    d2 = dx * dx + dy * dy
-                    if d2 < best or (d2 == best and bj >= 0 and j < bj):
-                        best, bj = d2, j
+        for step in range(10):
+            if step == 0:
+                ix, iy = gx, gy
+            else:
+                q9 = step - 1
+                ix, iy = gx - 1 + q9 // 3, gy - 1 + q9 % 3
+                if ix == gx and iy == gy:
+                    continue
+            if ix < 0 or iy < 0 or ix >= nx or iy >= ny:
+                continue
+            if step > 0:
+                # squared distance from the point to the cell's rectangle
+                ex = lo0 + ix * cell - px if ix > gx else (px - (lo0 + (ix + 1) * cell) if ix < gx else 0.0)
+                ey = lo1 + iy * cell - py if iy > gy else (py - (lo1 + (iy + 1) * cell) if iy < gy else 0.0)
+                if ex * ex + ey * ey > best:
+                    continue
+            k = ix * ny + iy
+            for q in range(start[k], start[k + 1]):
+                dx = sx_[q] - px
+                dy = sy_[q] - py
+                d2 = dx * dx + dy * dy
+                if d2 < best:
+                    best, bj = d2, order[q]
+                elif d2 == best and bj >= 0 and order[q] < bj:
+                    bj = order[q]
         if bj >= 0:
             pair[n, 0] = i
             pair[n, 1] = bj
@@ -105,10 +128,14 @@ def icp_point_to_line(src, tgt, tgt_normal, x0, max_d, max_iter, rel_fitness, re
     and radians: Gauss-Newton on unchanged pairs has converged)."""
     n_src = src.shape[0]
     lo0, lo1, cell, nx, ny, start, order = _grid(tgt, max_d)
+    sx_ = np.empty(order.shape[0])
+    sy_ = np.empty(order.shape[0])
+    for q in range(order.shape[0]):
+        sx_[q], sy_[q] = tgt[order[q], 0], tgt[order[q], 1]
     moved = np.empty((n_src, 2))
     pair = np.empty((n_src, 2), np.int64)
     x = x0.copy()
-    n, err2 = _correspond(src, tgt, x, lo0, lo1, cell, nx, ny, start, order, max_d, moved, pair)
+    n, err2 = _correspond(src, tgt, x, lo0, lo1, cell, nx, ny, start, order, sx_, sy_, max_d, moved, pair)
     fit = n / n_src
     rmse = math.sqrt(err2 / n) if n > 0 else 0.0
     for _ in range(max_iter):
@@ -146,7 +173,7 @@ def icp_point_to_line(src, tgt, tgt_normal, x0, max_d, max_iter, rel_fitness, re
         cu, su = math.cos(dyaw), math.sin(dyaw)
         x = np.array([cu * x[0] - su * x[1] + dx, su * x[0] + cu * x[1] + dy, x[2] + dyaw])
         fit0, rmse0 = fit, rmse
-        n, err2 = _correspond(src, tgt, x, lo0, lo1, cell, nx, ny, start, order, max_d, moved, pair)
+        n, err2 = _correspond(src, tgt, x, lo0, lo1, cell, nx, ny, start, order, sx_, sy_, max_d, moved, pair)
         fit = n / n_src
         rmse = math.sqrt(err2 / n) if n > 0 else 0.0
         if abs(fit0 - fit) < rel_fitness and abs(rmse0 - rmse) < rel_rmse:
