@@ -509,3 +509,47 @@ def test_decompression_bomb_chunk_is_refused(tmp_path: Path, monkeypatch, compre
     notes = [i for i in f.report.issues if i.kind == "damaged_chunk"]
     assert len(notes) == 1 and "MiB a chunk may hold" in notes[0].message
     assert 0 < len(exp["scan_stamps"]) - len(f.scan) <= 6
+
+
+@pytest.mark.parametrize("mode", ["file", "message"])
+def test_ros2_zstd_bomb_is_refused(tmp_path: Path, monkeypatch, mode: str) -> None:
+    # a ROS2 bag folder compressed with zstd holding one scan of 8 MiB of zeros (a few KB
+    # compressed) against a 1 MiB bound: per file, the folder is refused before rosbags
+    # decompresses it; per message, that one scan is lost and noted, the others are read
+    from rosbags.rosbag2 import Writer
+    from rosbags.rosbag2.enums import CompressionFormat, CompressionMode
+    from synthetic.logs import _obj, _store
+
+    import mapreview.logs.sources as sources
+
+    monkeypatch.setattr(sources, "MAX_CHUNK_BYTES", 1 << 20)
+    rows, exp = make_messages(seed=7, n_scans=30, beams=181)
+
+    def bag(path: Path, bomb: bool) -> Path:
+        store = _store(False)
+        w = Writer(path, version=9)
+        w.set_compression(CompressionMode[mode.upper()], CompressionFormat.ZSTD)
+        with w:
+            conns = {}
+            for k, (topic, ty, d, t) in enumerate(rows):
+                if topic not in conns:
+                    conns[topic] = w.add_connection(topic, ty, typestore=store)
+                if bomb and ty.endswith("LaserScan") and k > len(rows) // 2:
+                    d = {**d, "ranges": np.zeros(2 << 20, np.float32), "intensities": np.zeros(0, np.float32)}
+                    bomb = False
+                w.write(conns[topic], t, store.serialize_cdr(_obj(store, ty, d), ty))
+        return path
+
+    good = open_flight(bag(tmp_path / "good", bomb=False))
+    assert len(good.scan) == len(exp["scan_stamps"])
+    bad = bag(tmp_path / "bomb", bomb=True)
+    assert sum(p.stat().st_size for p in bad.rglob("*") if p.is_file()) < 1 << 20
+    if mode == "file":
+        with pytest.raises(MapReviewError, match="decompression bomb") as err:
+            open_flight(bad)
+        assert "bomb.db3.zstd" in str(err.value) and "ros2 bag convert" in str(err.value)
+    else:
+        f = open_flight(bad)
+        notes = [i for i in f.report.issues if i.kind == "damaged_chunk"]
+        assert len(notes) == 1 and "decompression bomb" in notes[0].message
+        assert len(f.scan) == len(exp["scan_stamps"]) - 1

@@ -32,6 +32,10 @@ SQLITE_MAGIC = b"SQLite format 3\x00"
 # "zip bomb" of a few KB must not take gigabytes), and a stored message definition longer than
 # this (bytes, or field lines) is not parsed — its topic is listed, not decoded
 MAX_CHUNK_BYTES = 256 << 20
+# ROS2 bags compressed with zstd (per file or per message): a file or message that would expand
+# more than MAX_COMPRESSION_RATIO times its compressed size, beyond MAX_CHUNK_BYTES, is refused
+# (sensor logs compress 2-10x; a "bomb" thousands of times)
+MAX_COMPRESSION_RATIO = 100
 MAX_DEFINITION_BYTES = 256 << 10
 MAX_DEFINITION_FIELDS = 2000
 SUPPORTED = ("ROS1 .bag (V2.0), ROS2 bag folders (sqlite3 or mcap storage), .db3 or .mcap files, "
@@ -147,6 +151,57 @@ def _size_of(path: Path) -> int:
     return path.stat().st_size
 
 
+def _zstd() -> Any:
+    """The zstd module rosbags itself uses (the standard library's from Python 3.14)."""
+    try:
+        from compression import zstd  # type: ignore[import-not-found]
+    except ImportError:
+        from backports import zstd  # type: ignore[import-not-found,no-redef]
+    return zstd
+
+
+def _zstd_limit(compressed_bytes: int) -> int:
+    return max(MAX_CHUNK_BYTES, MAX_COMPRESSION_RATIO * compressed_bytes)
+
+
+def _check_file_compression(folder: Path) -> None:
+    """Refuse a ROS2 bag folder compressed per file (zstd) whose files would expand beyond
+    :func:`_zstd_limit`, before rosbags decompresses them to a temporary folder. Each file is
+    decompressed once as a stream and counted, never held."""
+    meta = folder / "metadata.yaml" if folder.is_dir() else None
+    if meta is None or not meta.is_file():
+        return
+    import yaml
+
+    zstd = _zstd()
+    try:
+        info = (yaml.safe_load(meta.read_text(errors="replace")) or {}).get("rosbag2_bagfile_information", {})
+    except yaml.YAMLError:
+        return  # rosbags reports a damaged metadata.yaml with its own words
+    if str(info.get("compression_mode", "")).lower() != "file":
+        return
+    for rel in info.get("relative_file_paths", []) or []:
+        f = folder / str(rel)
+        if not f.is_file():
+            continue
+        limit, total = _zstd_limit(f.stat().st_size), 0
+        try:
+            with f.open("rb") as raw, zstd.open(raw, "rb") as stream:
+                while block := stream.read(1 << 20):
+                    total += len(block)
+                    if total > limit:
+                        raise LogError(
+                            f,
+                            f"this zstd-compressed file expands to more than {limit >> 20} MiB, "
+                            f"{MAX_COMPRESSION_RATIO}x its size: a damaged file or a decompression bomb",
+                            "copy the log again from the vehicle; if it is genuine, write an uncompressed "
+                            "copy with `ros2 bag convert` and open that",
+                        )
+        except zstd.ZstdError as exc:
+            raise LogError(f, f"its zstd compression is damaged ({exc})",
+                           "copy the log again from the vehicle") from exc
+
+
 def _decompress_bounded(decompressor: Any, data: bytes) -> bytes:
     """A ROS1 chunk's bytes, refusing more than MAX_CHUNK_BYTES (ValueError: a damaged chunk)."""
     import bz2
@@ -251,6 +306,7 @@ class RosbagsSource(Source):
                 from rosbags.rosbag2 import Reader as Reader2
 
                 self.reader = Reader2(path)
+                _check_file_compression(path)
             self.reader.open()
         except LogError:
             raise
@@ -291,6 +347,28 @@ class RosbagsSource(Source):
             self.close()
             raise self.damaged(exc, "in its connection records") from exc
 
+    def _bounded_message_mode(self, connections: list[Any]) -> Iterator[tuple[Any, int, bytes | None]]:
+        """rosbags' ``Reader.messages`` for a bag compressed per message, with each message's
+        zstd expansion bounded by :func:`_zstd_limit`: a message beyond it is lost (``None``)
+        and noted as damage, like a damaged chunk."""
+        zstd = _zstd()
+        for storage in self.reader.storage.storages:
+            connmap = {x.id: y for x in storage.connections for y in connections
+                       if y.topic == x.topic and y.msgtype == x.msgtype}
+            wanted = [x for x in storage.connections if x.id in connmap]
+            if not wanted:
+                continue
+            for sconn, stamp, data in storage.messages(wanted, None, None):
+                limit = _zstd_limit(len(data))
+                out = zstd.ZstdDecompressor().decompress(data, max_length=limit + 1)
+                if len(out) > limit:
+                    self.notes.append(("damaged_chunk", f"a message of {sconn.topic} at {stamp} ns expands to "
+                                       f"more than {limit >> 20} MiB, {MAX_COMPRESSION_RATIO}x its compressed "
+                                       "size (a decompression bomb?); 1 message lost"))
+                    yield connmap[sconn.id], stamp, None
+                    continue
+                yield connmap[sconn.id], stamp, out
+
     def close(self) -> None:
         try:
             self.reader.close()
@@ -305,8 +383,12 @@ class RosbagsSource(Source):
             yield from self._bag1_messages(ids)
             return
         conns = [self._conns[i] for i in ids]
+        messages = self.reader.messages
+        if not self.ros1 and self.reader.compression_mode == "message" and hasattr(
+                getattr(self.reader, "storage", None), "storages"):
+            messages = self._bounded_message_mode
         try:
-            for conn, stamp, raw in self.reader.messages(connections=conns):
+            for conn, stamp, raw in messages(connections=conns):
                 yield self._id_of[id(conn)], int(stamp), raw
         except LogError:
             raise
