@@ -302,248 +302,356 @@ def run_frontend(flight: Flight, config: FrontendConfig | None = None) -> FrontE
     Returns a :class:`FrontEnd` with one keyframe every ``config.keyframe_every`` scans.
     Raises :class:`LogError` when the flight has fewer than two scans.
     """
-    cfg = config or FrontendConfig()
-    t_start = time.perf_counter()
-    timings = {"preprocess_s": 0.0, "features_s": 0.0, "matching_s": 0.0, "icp_s": 0.0, "kalman_s": 0.0}
-    scan = flight.scan
-    path = flight.paths[0] if flight.paths else None
-    if len(scan) < 2:
-        raise LogError(path, f"the scan stream {scan.topic!r} holds {len(scan)} scan(s); the front-end needs at least two", "choose a log (or logs.scan_topic) with a laser stream")
-    geom = scan.geometry
-    stamps = scan.stamp_ns.astype(np.int64)
-    n = len(scan)
-    laser = laser_pose2d(flight.T_body_laser)
-    imu = prepare_imu(flight.imu, flight.T_body_imu) if flight.imu is not None else None
-    heights = _height_at(flight, stamps)
+    return LaserOdometry(flight, config).run()
 
-    # ---- features of all scans, one vectorised pass --------------------------------------
-    t0 = time.perf_counter()
-    ground = None
-    if imu is not None and heights is not None:
-        near = np.clip(np.searchsorted(imu.stamp_ns, stamps), 0, len(imu.stamp_ns) - 1)
-        ground = ground_ranges(geom.angles_rad, flight.T_body_laser, imu.R_level_body[near], np.nan_to_num(heights, nan=np.inf))
-    clean = preprocess(scan.ranges_m, geom, cfg, ground_range_m=ground)
-    t1 = time.perf_counter()
-    feats = trees_from_clean(clean, geom, cfg, laser_pose=laser)
-    timings["preprocess_s"] = t1 - t0
-    timings["features_s"] = time.perf_counter() - t1
 
-    # ---- the filter and the loop over scans ----------------------------------------------
-    use_heading = cfg.use_imu_heading and imu is not None
-    psi = imu.heading_at(stamps) if imu is not None else None
-    z0 = float(heights[0]) if heights is not None and np.isfinite(heights[0]) else 0.0
-    kf = VelocityKF(
-        accel_sigma_mps2=cfg.accel_sigma_mps2 if imu is not None else cfg.cv_accel_sigma_mps2,
-        bias_walk_mps2=cfg.accel_bias_walk_mps2 if imu is not None else 0.0,
-        p0=np.array([0.0, 0.0, z0]),
-        v0=np.zeros(3),
-    )
-    tmap = LocalTreeMap(horizon_scans=cfg.local_map_scans, gate_m=cfg.gate_m)
-    poses = np.zeros((n, 3))
-    rel = np.zeros((n, 3))
-    rel_cov = np.zeros((n, 3, 3))
-    matcher = np.empty(n, dtype=object)
-    inliers = np.zeros(n, dtype=np.int32)
-    resid = np.full(n, np.nan)
-    z = np.zeros(n)
-    z[0] = z0
-    matcher[0] = Matcher.FIRST.value
-    fvar = [0.5 * (f.cov_xy[:, 0, 0] + f.cov_xy[:, 1, 1]) for f in feats]
-    tmap.update(poses[0], feats[0].xy_m, fvar[0], feats[0].radius_m, np.zeros((0, 2), int), 0)
-    x0 = kf.x[:6].copy()
-    spans = imu_spans(imu, stamps) if imu is not None else None
-    delta = np.zeros(n - 1)  # heading of the front-end's world minus the IMU's, per interval
-    x_start = np.zeros((n - 1, len(kf.x)))  # filter state at the start of each interval
-    x_post = np.zeros((n - 1, 6))  # (p, v) after the correction at each scan
-    clouds: dict[int, icp.ScanCloud] = {}
-    icp_ref: int | None = None
-    gated = 0
-    icp_rejected = 0
-    last_rel = np.zeros(3)
+@dataclass(frozen=True)
+class Prediction:
+    """Scan k's prediction (step 1): the filter's view of the motion since scan k-1.
 
-    # per-scan invariants as Python scalars (element access on arrays costs more than the maths)
-    dt_all = (np.diff(stamps) * 1e-9).tolist()
-    here = [False] * (n - 1) if spans is None else spans.here.tolist()
-    if spans is not None:
-        span_total = spans.total_s.tolist()
-        span_sums = np.concatenate(
+    ``prev`` the pose of scan k-1, ``cos_yaw``/``sin_yaw`` of its heading and ``R_prev`` its
+    rotation; ``rel`` the predicted step in its frame and ``pose`` the predicted world pose,
+    ``sigma_m`` the step's translation uncertainty and ``gate_m`` the feature-association gate;
+    ``imu_here`` whether IMU samples informed it and ``a_mean_xy`` the interval's mean world
+    acceleration (zero without them).
+    """
+
+    dt: float
+    prev: np.ndarray
+    cos_yaw: float
+    sin_yaw: float
+    R_prev: np.ndarray
+    rel: np.ndarray
+    pose: np.ndarray
+    sigma_m: float
+    gate_m: float
+    imu_here: bool
+    a_mean_xy: tuple[float, float]
+
+
+class LaserOdometry:
+    """The front-end as a sequence of steps over one flight (the module docstring's order).
+
+    :meth:`run` does it all: :meth:`preprocess` and :meth:`extract` once over every scan
+    (vectorised), then :meth:`register_scan` per scan — :meth:`predict`, :meth:`match` against
+    the local tree map, :meth:`icp_fallback` when the trees do not register (else the prediction
+    stands, :meth:`bridge`), :meth:`correct` the filter, :meth:`update_map` — and
+    :meth:`result` gathers the keyframes into a :class:`FrontEnd`. The per-scan arrays are
+    indexed by scan; every step writes scan k's row.
+    """
+
+    def __init__(self, flight: Flight, config: FrontendConfig | None = None) -> None:
+        self.t_start = time.perf_counter()
+        self.cfg = cfg = config or FrontendConfig()
+        self.timings = {"preprocess_s": 0.0, "features_s": 0.0, "matching_s": 0.0, "icp_s": 0.0, "kalman_s": 0.0}
+        scan = flight.scan
+        path = flight.paths[0] if flight.paths else None
+        if len(scan) < 2:
+            raise LogError(path, f"the scan stream {scan.topic!r} holds {len(scan)} scan(s); the front-end needs at least two", "choose a log (or logs.scan_topic) with a laser stream")
+        self.flight = flight
+        self.ranges_m = scan.ranges_m
+        self.geom = scan.geometry
+        self.stamps = stamps = scan.stamp_ns.astype(np.int64)
+        self.n = len(scan)
+        self.laser = laser_pose2d(flight.T_body_laser)
+        self.imu = prepare_imu(flight.imu, flight.T_body_imu) if flight.imu is not None else None
+        self.heights = _height_at(flight, stamps)
+        self.use_heading = cfg.use_imu_heading and self.imu is not None
+        self.search = _use_search(cfg, stamps)
+        self.wheel_rel = wheel_steps(flight, cfg, stamps)
+        self.wheel_sig = [float(x) for x in cfg.wheel_odometry_sigma]
+        self.map_scans = max(int(cfg.icp_map_scans), 1)
+        self.search_yaw = math.radians(cfg.icp_search_yaw_deg)
+        self.eye2_v = cfg.min_velocity_sigma_mps**2 * np.eye(2)
+        self.prior_cov = (
+            np.diag([_FAR, _FAR, cfg.imu_yaw_sigma_rad**2]) if self.use_heading and cfg.imu_yaw_sigma_rad > 0 else None
+        )
+
+    def run(self) -> FrontEnd:
+        """All steps over the flight (see the class docstring)."""
+        self.preprocess()
+        self.extract()
+        self.start()
+        for k in range(1, self.n):
+            self.register_scan(k)
+        return self.result()
+
+    # ---- over all scans at once ----------------------------------------------------------
+
+    def preprocess(self) -> None:
+        """Clean every scan's ranges (:func:`features.preprocess`); with an IMU and a height,
+        beams that strike flat ground are removed."""
+        t0 = time.perf_counter()
+        imu, heights = self.imu, self.heights
+        ground = None
+        if imu is not None and heights is not None:
+            near = np.clip(np.searchsorted(imu.stamp_ns, self.stamps), 0, len(imu.stamp_ns) - 1)
+            ground = ground_ranges(self.geom.angles_rad, self.flight.T_body_laser, imu.R_level_body[near], np.nan_to_num(heights, nan=np.inf))
+        self.clean = preprocess(self.ranges_m, self.geom, self.cfg, ground_range_m=ground)
+        self.timings["preprocess_s"] = time.perf_counter() - t0
+
+    def extract(self) -> None:
+        """Trees of every scan, in the body frame, and their mean position variance."""
+        t1 = time.perf_counter()
+        self.feats = trees_from_clean(self.clean, self.geom, self.cfg, laser_pose=self.laser)
+        self.fvar = [0.5 * (f.cov_xy[:, 0, 0] + f.cov_xy[:, 1, 1]) for f in self.feats]
+        self.timings["features_s"] = time.perf_counter() - t1
+
+    def start(self) -> None:
+        """The filter, the local map (holding scan 0's trees) and the per-scan outputs."""
+        cfg, imu, heights, n, stamps = self.cfg, self.imu, self.heights, self.n, self.stamps
+        psi = imu.heading_at(stamps) if imu is not None else None
+        z0 = float(heights[0]) if heights is not None and np.isfinite(heights[0]) else 0.0
+        self.kf = kf = VelocityKF(
+            accel_sigma_mps2=cfg.accel_sigma_mps2 if imu is not None else cfg.cv_accel_sigma_mps2,
+            bias_walk_mps2=cfg.accel_bias_walk_mps2 if imu is not None else 0.0,
+            p0=np.array([0.0, 0.0, z0]),
+            v0=np.zeros(3),
+        )
+        self.tmap = LocalTreeMap(horizon_scans=cfg.local_map_scans, gate_m=cfg.gate_m)
+        self.poses = np.zeros((n, 3))
+        self.rel = np.zeros((n, 3))
+        self.rel_cov = np.zeros((n, 3, 3))
+        self.matcher = np.empty(n, dtype=object)
+        self.inliers = np.zeros(n, dtype=np.int32)
+        self.resid = np.full(n, np.nan)
+        self.z = np.zeros(n)
+        self.z[0] = z0
+        self.matcher[0] = Matcher.FIRST.value
+        self.tmap.update(self.poses[0], self.feats[0].xy_m, self.fvar[0], self.feats[0].radius_m, np.zeros((0, 2), int), 0)
+        self.x0 = kf.x[:6].copy()
+        self.spans = spans = imu_spans(imu, stamps) if imu is not None else None
+        self.delta = np.zeros(n - 1)  # heading of the front-end's world minus the IMU's, per interval
+        self.x_start = np.zeros((n - 1, len(kf.x)))  # filter state at the start of each interval
+        self.x_post = np.zeros((n - 1, 6))  # (p, v) after the correction at each scan
+        self.clouds: dict[int, icp.ScanCloud] = {}
+        self.icp_ref: int | None = None
+        self.gated = 0
+        self.icp_rejected = 0
+        self.last_rel = np.zeros(3)
+        # per-scan invariants as Python scalars (element access on arrays costs more than the maths)
+        self.dt_all: list[float] = (np.diff(stamps) * 1e-9).tolist()
+        self.here: list[bool] = [False] * (n - 1) if spans is None else spans.here.tolist()
+        self.span_total: list[float] = [] if spans is None else spans.total_s.tolist()
+        self.span_sums = np.zeros((0, 3, 11)) if spans is None else np.concatenate(
             [spans.sum_dt_a[:, :, None], spans.sum_dt_R, spans.sum_w_a[:, :, None], spans.sum_w_R, spans.R_mean], axis=2
         )
-    psi_l = psi.tolist() if psi is not None else None
-    h_l = heights.tolist() if heights is not None else None
-    prior_cov = np.diag([_FAR, _FAR, cfg.imu_yaw_sigma_rad**2]) if use_heading and cfg.imu_yaw_sigma_rad > 0 else None
-    min_trees = cfg.min_trees_for_features
-    search = _use_search(cfg, stamps)
-    wheel_rel = wheel_steps(flight, cfg, stamps)
-    wheel_sig = [float(x) for x in cfg.wheel_odometry_sigma]
-    map_scans = max(int(cfg.icp_map_scans), 1)
-    search_yaw = math.radians(cfg.icp_search_yaw_deg)
-    eye2_v = cfg.min_velocity_sigma_mps**2 * np.eye(2)
-    for k in range(1, n):
-        dt = dt_all[k - 1]
-        prev = poses[k - 1]
-        prev_yaw = float(prev[2])
-        # 1. predict (eq. 11) through the IMU samples of (t_{k-1}, t_k], one closed-form step
-        # over the interval's sums prepared for the whole log (see ImuSpans)
+        self.psi_l: list[float] | None = psi.tolist() if psi is not None else None
+        self.h_l: list[float] | None = heights.tolist() if heights is not None else None
+
+    # ---- per scan ------------------------------------------------------------------------
+
+    def register_scan(self, k: int) -> None:
+        """Steps 1-4 for scan k: predict, register (trees, else ICP, else the prediction),
+        correct the filter, update the local map."""
+        p = self.predict(k)
+        res = self.match(k, p)
+        matches = res.matches if res is not None else np.zeros((0, 2), int)
+        if res is None and self.cfg.dense_fallback:
+            res = self.icp_fallback(k, p)
+        if res is None:
+            self.bridge(k, p)
+        self.rel[k] = _relative(p.prev, self.poses[k])
+        self.last_rel = self.rel[k]
+        if res is not None:
+            self.inliers[k], self.resid[k] = res.inliers, res.rmse_m
+        self.correct(k, p, res)
+        self.update_map(k, matches)
+
+    def predict(self, k: int) -> Prediction:
+        """Step 1 (eq. 11): the filter through the IMU samples of (t_{k-1}, t_k], one
+        closed-form step over the interval's sums prepared for the whole log (see
+        :class:`ImuSpans`); then the registration's prior — rotation from the IMU heading
+        change, translation from the filter's velocity (or the wheel odometry's step)."""
+        cfg, kf = self.cfg, self.kf
         tk0 = time.perf_counter()
+        dt = self.dt_all[k - 1]
+        prev = self.poses[k - 1]
+        prev_yaw = float(prev[2])
         a_mean_xy = (0.0, 0.0)
-        imu_here = here[k - 1]
+        imu_here = self.here[k - 1]
         if imu_here:
+            assert self.psi_l is not None
             # world attitude: the IMU's tilt under the front-end's heading, which moves with the
             # IMU's heading change since the last scan: R_wb = Rz(delta) R_imu
-            d = prev_yaw - psi_l[k - 1]
-            delta[k - 1] = d
-            x_start[k - 1] = kf.x
+            d = prev_yaw - self.psi_l[k - 1]
+            self.delta[k - 1] = d
+            self.x_start[k - 1] = kf.x
             c, s = math.cos(d), math.sin(d)
             # all of the interval's sums rotated at once: (3, 11) = [Σdt a | Σdt R | Σw a | Σw R | R̄]
-            m = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ span_sums[k - 1]
-            kf.predict_span(span_total[k - 1], m[:, 0], m[:, 1:4], m[:, 4], m[:, 5:8], m[:, 8:11])
+            m = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ self.span_sums[k - 1]
+            kf.predict_span(self.span_total[k - 1], m[:, 0], m[:, 1:4], m[:, 4], m[:, 5:8], m[:, 8:11])
             if dt > 0:
                 # the interval's mean world acceleration (gravity removed): its velocity change
-                a_mean_xy = ((kf.x[3] - x_start[k - 1, 3]) / dt, (kf.x[4] - x_start[k - 1, 4]) / dt)
+                a_mean_xy = ((kf.x[3] - self.x_start[k - 1, 3]) / dt, (kf.x[4] - self.x_start[k - 1, 4]) / dt)
         else:
-            x_start[k - 1] = kf.x
+            self.x_start[k - 1] = kf.x
             kf.predict(dt)
-        timings["kalman_s"] += time.perf_counter() - tk0
+        self.timings["kalman_s"] += time.perf_counter() - tk0
 
         # priors: rotation from the IMU heading change, translation from the filter's velocity
-        d_yaw = psi_l[k] - psi_l[k - 1] if use_heading else float(last_rel[2])
+        if self.use_heading:
+            assert self.psi_l is not None
+            d_yaw = self.psi_l[k] - self.psi_l[k - 1]
+        else:
+            d_yaw = float(self.last_rel[2])
         cy, sy = math.cos(prev_yaw), math.sin(prev_yaw)
         R_prev = np.array([[cy, -sy], [sy, cy]])
         vx, vy = float(kf.x[3]), float(kf.x[4])
         prior_rel = np.array([(cy * vx + sy * vy) * dt, (-sy * vx + cy * vy) * dt, d_yaw])
         sig_t = math.sqrt(max(float(kf.P[3, 3]), float(kf.P[4, 4]))) * dt + 0.05
-        if wheel_rel is not None:
+        if self.wheel_rel is not None:
             # wheel odometry: its relative motion between the two scans is the prediction
-            prior_rel = wheel_rel[k - 1]
-            sig_t = wheel_sig[0]
-        elif search and imu is None:
+            prior_rel = self.wheel_rel[k - 1]
+            sig_t = self.wheel_sig[0]
+        elif self.search and self.imu is None:
             # sparse logs are usually kept by distance travelled (a scan per metre or per turn),
             # whatever the time between them: the last step, not velocity x time, is the
             # prediction, and the search window bounds its uncertainty (a long gap would
             # otherwise extrapolate the velocity over tens of seconds)
-            prior_rel = last_rel.copy()
+            prior_rel = self.last_rel.copy()
             sig_t = cfg.icp_search_window_m
-        pred = _compose(prev, prior_rel)
-        gate = max(cfg.gate_m, 3.0 * sig_t)
+        return Prediction(
+            dt=dt, prev=prev, cos_yaw=cy, sin_yaw=sy, R_prev=R_prev, rel=prior_rel,
+            pose=_compose(prev, prior_rel), sigma_m=sig_t, gate_m=max(cfg.gate_m, 3.0 * sig_t),
+            imu_here=imu_here, a_mean_xy=a_mean_xy,
+        )
 
-        # 2. register
+    def match(self, k: int, p: Prediction) -> MatchResult | None:
+        """Step 2, trees: scan k's trees against the local map. A match that fits well, or
+        fits fairly with many trees (a large mutually consistent set is hard to get by
+        chance), sets scan k's pose; otherwise None."""
+        cfg = self.cfg
         tm0 = time.perf_counter()
         res: MatchResult | None = None
-        f = feats[k]
-        if len(f) >= min_trees and len(tmap) >= min_trees:
+        f = self.feats[k]
+        min_trees = cfg.min_trees_for_features
+        if len(f) >= min_trees and len(self.tmap) >= min_trees:
             res = match_features(
-                tmap.xy, f.xy_m, prior=pred, prior_cov=prior_cov, a_cov=tmap.var, b_cov=fvar[k],
-                gate_m=gate, consistency_m=cfg.consistency_m, min_inliers=cfg.min_trees_for_features,
+                self.tmap.xy, f.xy_m, prior=p.pose, prior_cov=self.prior_cov, a_cov=self.tmap.var, b_cov=self.fvar[k],
+                gate_m=p.gate_m, consistency_m=cfg.consistency_m, min_inliers=cfg.min_trees_for_features,
                 sigma_m=cfg.range_sigma_m,
             )
-        timings["matching_s"] += time.perf_counter() - tm0
-        matches = np.zeros((0, 2), int)
-        # trust a feature match that fits well, or fits fairly with many trees (a large
-        # mutually consistent set is hard to get by chance)
+        self.timings["matching_s"] += time.perf_counter() - tm0
         good = res is not None and res.ok and (
             res.rmse_m <= cfg.max_match_rmse_m
             or (res.inliers >= 2 * cfg.min_trees_for_features and res.rmse_m <= 2.5 * cfg.max_match_rmse_m)
         )
-        if good:
-            poses[k] = res.rel_pose
-            J = np.array([[cy, sy, 0.0], [-sy, cy, 0.0], [0.0, 0.0, 1.0]])  # world → previous body
-            rel_cov[k] = J @ res.cov @ J.T
-            matcher[k] = Matcher.FEATURES.value
-            matches = res.matches
-            icp_ref = None
-        else:
-            res = None
-            if cfg.dense_fallback:
-                # ICP against a reference scan kept while the motion since it is small (the
-                # errors of consecutive scan-to-scan steps would add up), else the previous one
-                ti0 = time.perf_counter()
-                if search:
-                    # sparse scans: several initial guesses against the last scans' local map,
-                    # in the frame of the previous scan
-                    ref = k - 1
-                    for i in range(max(k - map_scans, 0), k + 1):
-                        if i not in clouds:
-                            clouds[i] = icp.make_cloud(icp.scan_points(clean[i], geom.angles_rad, laser), voxel_m=cfg.icp_voxel_m)
-                    target = icp.merge_clouds([clouds[i] for i in range(max(k - map_scans, 0), k)],
-                                              [_relative(poses[ref], poses[i]) for i in range(max(k - map_scans, 0), k)],
-                                              voxel_m=cfg.icp_voxel_m)
-                    res = icp.register_search(
-                        target, clouds[k], priors=[_relative(poses[ref], pred), np.zeros(3)],
-                        distances_m=list(cfg.icp_search_distances_m), iterations=cfg.icp_iterations,
-                        sigma_m=cfg.range_sigma_m, window_m=cfg.icp_search_window_m, yaw_window_rad=search_yaw,
-                        yaw_step_rad=math.radians(cfg.icp_search_yaw_step_deg), grid_m=cfg.icp_search_grid_m,
-                        n_best=cfg.icp_search_candidates, effective_points=cfg.icp_effective_points,
-                        prior_cost=tuple(cfg.icp_search_prior_cost), degenerate_ratio=cfg.icp_search_degenerate_ratio,
-                    )
-                for ref in ([] if search else dict.fromkeys([k - 1 if icp_ref is None else icp_ref, k - 1])):
-                    for i in (ref, k):
-                        if i not in clouds:
-                            clouds[i] = icp.make_cloud(icp.scan_points(clean[i], geom.angles_rad, laser), voxel_m=cfg.icp_voxel_m)
-                    res = icp.register(
-                        clouds[ref], clouds[k], prior=_relative(poses[ref], pred),
-                        max_distance_m=cfg.icp_max_distance_m, iterations=cfg.icp_iterations, sigma_m=cfg.range_sigma_m,
-                        effective_points=cfg.icp_effective_points,
-                    )
-                    if res.ok:
-                        break
-                timings["icp_s"] += time.perf_counter() - ti0
-                if res.ok:
-                    step = _relative(prev, _compose(poses[ref], res.rel_pose))
-                    if imu_here:
-                        # how far ICP lands from the inertial prediction, in its uncertainty
-                        s_yaw2 = cfg.imu_yaw_sigma_rad**2 if use_heading else 0.05**2
-                        p_cov = np.zeros((3, 3))
-                        p_cov[:2, :2] = R_prev.T @ kf.P[3:5, 3:5] @ R_prev * dt * dt + 1e-4 * np.eye(2)
-                        p_cov[2, 2] = max(s_yaw2, 1e-8)
-                        d = step - prior_rel
-                        d[2] = (d[2] + math.pi) % (2 * math.pi) - math.pi
-                        d2 = float(d @ np.linalg.solve(res.cov + p_cov, d))
-                    else:
-                        d2 = 0.0
-                if res.ok and cfg.icp_gate_chi2 > 0 and d2 > cfg.icp_gate_chi2 and icp_rejected < cfg.icp_gate_max_scans:
-                    # ICP contradicts the inertial prediction (a local minimum among sparse
-                    # stems, ground strikes): the prediction bridges, for a bounded time
-                    res = None
-                    icp_rejected += 1
-                    icp_ref = None
-                elif res.ok:
-                    icp_rejected = 0
-                    poses[k] = _compose(prev, step)
-                    rel_cov[k] = res.cov
-                    matcher[k] = Matcher.ICP.value
-                    moved = np.hypot(*res.rel_pose[:2]) > cfg.icp_keyframe_m or abs(res.rel_pose[2]) > np.radians(cfg.icp_keyframe_deg)
-                    icp_ref = k if moved or res.inliers < 0.5 * len(clouds[k]) or search else ref
-                elif not res.ok:
-                    res = None
-                    icp_ref = None
-                keep = range(k - map_scans + 1, k + 1) if search else (icp_ref, k)
-                for i in [i for i in clouds if i not in keep]:
-                    del clouds[i]
-            if res is None:
-                poses[k] = pred
-                s_yaw = cfg.imu_yaw_sigma_rad if use_heading else 0.05
-                rel_cov[k] = np.diag([sig_t**2, sig_t**2, max(s_yaw, 1e-3) ** 2])
-                if wheel_rel is not None:
-                    rel_cov[k] = np.diag(np.square(wheel_sig))
-                matcher[k] = Matcher.PREDICTION.value
-        rel[k] = _relative(prev, poses[k])
-        last_rel = rel[k]
-        if res is not None:
-            inliers[k], resid[k] = res.inliers, res.rmse_m
+        if not good or res is None:
+            return None
+        cy, sy = p.cos_yaw, p.sin_yaw
+        self.poses[k] = res.rel_pose
+        J = np.array([[cy, sy, 0.0], [-sy, cy, 0.0], [0.0, 0.0, 1.0]])  # world → previous body
+        self.rel_cov[k] = J @ res.cov @ J.T
+        self.matcher[k] = Matcher.FEATURES.value
+        self.icp_ref = None
+        return res
 
-        # 3. correct (eq. 12): scan-matching velocity (world frame) and height
+    def _cloud(self, i: int) -> icp.ScanCloud:
+        """Scan i's ICP cloud, made once and kept while it is a reference."""
+        if i not in self.clouds:
+            self.clouds[i] = icp.make_cloud(icp.scan_points(self.clean[i], self.geom.angles_rad, self.laser), voxel_m=self.cfg.icp_voxel_m)
+        return self.clouds[i]
+
+    def icp_fallback(self, k: int, p: Prediction) -> MatchResult | None:
+        """Step 2, dense: ICP against a reference scan kept while the motion since it is small
+        (the errors of consecutive scan-to-scan steps would add up), else the previous one; on
+        sparse logs a search from several initial guesses against the last scans' local map.
+        With an IMU, a step far outside the inertial prediction is refused for a bounded
+        number of scans. Sets scan k's pose and returns the registration, or None."""
+        cfg, poses, prev, pred = self.cfg, self.poses, p.prev, p.pose
+        search, map_scans, clouds = self.search, self.map_scans, self.clouds
+        res: MatchResult | None = None
+        ti0 = time.perf_counter()
+        if search:
+            # sparse scans: several initial guesses against the last scans' local map,
+            # in the frame of the previous scan
+            ref = k - 1
+            for i in range(max(k - map_scans, 0), k + 1):
+                self._cloud(i)
+            target = icp.merge_clouds([clouds[i] for i in range(max(k - map_scans, 0), k)],
+                                      [_relative(poses[ref], poses[i]) for i in range(max(k - map_scans, 0), k)],
+                                      voxel_m=cfg.icp_voxel_m)
+            res = icp.register_search(
+                target, clouds[k], priors=[_relative(poses[ref], pred), np.zeros(3)],
+                distances_m=list(cfg.icp_search_distances_m), iterations=cfg.icp_iterations,
+                sigma_m=cfg.range_sigma_m, window_m=cfg.icp_search_window_m, yaw_window_rad=self.search_yaw,
+                yaw_step_rad=math.radians(cfg.icp_search_yaw_step_deg), grid_m=cfg.icp_search_grid_m,
+                n_best=cfg.icp_search_candidates, effective_points=cfg.icp_effective_points,
+                prior_cost=tuple(cfg.icp_search_prior_cost), degenerate_ratio=cfg.icp_search_degenerate_ratio,
+            )
+        for ref in ([] if search else dict.fromkeys([k - 1 if self.icp_ref is None else self.icp_ref, k - 1])):
+            for i in (ref, k):
+                self._cloud(i)
+            res = icp.register(
+                clouds[ref], clouds[k], prior=_relative(poses[ref], pred),
+                max_distance_m=cfg.icp_max_distance_m, iterations=cfg.icp_iterations, sigma_m=cfg.range_sigma_m,
+                effective_points=cfg.icp_effective_points,
+            )
+            if res.ok:
+                break
+        assert res is not None
+        self.timings["icp_s"] += time.perf_counter() - ti0
+        d2 = 0.0
+        if res.ok:
+            step = _relative(prev, _compose(poses[ref], res.rel_pose))
+            if p.imu_here:
+                # how far ICP lands from the inertial prediction, in its uncertainty
+                s_yaw2 = cfg.imu_yaw_sigma_rad**2 if self.use_heading else 0.05**2
+                p_cov = np.zeros((3, 3))
+                p_cov[:2, :2] = p.R_prev.T @ self.kf.P[3:5, 3:5] @ p.R_prev * p.dt * p.dt + 1e-4 * np.eye(2)
+                p_cov[2, 2] = max(s_yaw2, 1e-8)
+                d = step - p.rel
+                d[2] = (d[2] + math.pi) % (2 * math.pi) - math.pi
+                d2 = float(d @ np.linalg.solve(res.cov + p_cov, d))
+        out: MatchResult | None = res
+        if res.ok and cfg.icp_gate_chi2 > 0 and d2 > cfg.icp_gate_chi2 and self.icp_rejected < cfg.icp_gate_max_scans:
+            # ICP contradicts the inertial prediction (a local minimum among sparse
+            # stems, ground strikes): the prediction bridges, for a bounded time
+            out = None
+            self.icp_rejected += 1
+            self.icp_ref = None
+        elif res.ok:
+            self.icp_rejected = 0
+            poses[k] = _compose(prev, step)
+            self.rel_cov[k] = res.cov
+            self.matcher[k] = Matcher.ICP.value
+            moved = np.hypot(*res.rel_pose[:2]) > cfg.icp_keyframe_m or abs(res.rel_pose[2]) > np.radians(cfg.icp_keyframe_deg)
+            self.icp_ref = k if moved or res.inliers < 0.5 * len(clouds[k]) or search else ref
+        else:
+            out = None
+            self.icp_ref = None
+        keep = range(k - map_scans + 1, k + 1) if search else (self.icp_ref, k)
+        for i in [i for i in clouds if i not in keep]:
+            del clouds[i]
+        return out
+
+    def bridge(self, k: int, p: Prediction) -> None:
+        """Nothing registered: the prediction stands, with its own uncertainty."""
+        cfg = self.cfg
+        self.poses[k] = p.pose
+        s_yaw = cfg.imu_yaw_sigma_rad if self.use_heading else 0.05
+        self.rel_cov[k] = np.diag([p.sigma_m**2, p.sigma_m**2, max(s_yaw, 1e-3) ** 2])
+        if self.wheel_rel is not None:
+            self.rel_cov[k] = np.diag(np.square(self.wheel_sig))
+        self.matcher[k] = Matcher.PREDICTION.value
+
+    def correct(self, k: int, p: Prediction, res: MatchResult | None) -> None:
+        """Step 3 (eq. 12): the scan-matching velocity (world frame) and the height update the
+        filter, behind an innovation gate when the IMU informs the prediction."""
+        cfg, kf, dt = self.cfg, self.kf, p.dt
         tk0 = time.perf_counter()
         v_xy = cov_v = None
         if res is not None and dt > 0:
             # the displacement gives the mean velocity over the interval; the IMU's mean
             # acceleration moves it to the end of the interval, where the filter stands
-            rx, ry = float(rel[k, 0]), float(rel[k, 1])
+            cy, sy = p.cos_yaw, p.sin_yaw
+            rx, ry = float(self.rel[k, 0]), float(self.rel[k, 1])
             v_xy = np.array([
-                (cy * rx - sy * ry) / dt + 0.5 * dt * a_mean_xy[0],
-                (sy * rx + cy * ry) / dt + 0.5 * dt * a_mean_xy[1],
+                (cy * rx - sy * ry) / dt + 0.5 * dt * p.a_mean_xy[0],
+                (sy * rx + cy * ry) / dt + 0.5 * dt * p.a_mean_xy[1],
             ])
-            cov_v = R_prev @ rel_cov[k, :2, :2] @ R_prev.T / dt**2 + eye2_v
+            cov_v = p.R_prev @ self.rel_cov[k, :2, :2] @ p.R_prev.T / dt**2 + self.eye2_v
             # innovation gate (with an IMU the prediction is informed): a registration that
             # disagrees grossly with the inertial prediction is kept out of the filter, for a
             # few scans at most so that a diverged filter is still pulled back
@@ -551,49 +659,59 @@ def run_frontend(flight: Flight, config: FrontendConfig | None = None) -> FrontE
             (s00, s01), (s10, s11) = (kf.P[3:5, 3:5] + cov_v).tolist()
             det = s00 * s11 - s01 * s10
             d2 = (s11 * ix * ix - (s01 + s10) * ix * iy + s00 * iy * iy) / det if det != 0.0 else math.inf
-            if imu_here and cfg.velocity_gate_chi2 > 0 and d2 > cfg.velocity_gate_chi2 and gated < 3:
+            if p.imu_here and cfg.velocity_gate_chi2 > 0 and d2 > cfg.velocity_gate_chi2 and self.gated < 3:
                 v_xy = cov_v = None
-                gated += 1
+                self.gated += 1
             else:
-                gated = 0
+                self.gated = 0
+        h_l = self.h_l
         zk = None if h_l is None or not math.isfinite(h_l[k]) else h_l[k]
         kf.update_eq12(zk, v_xy, cov_v, cfg.height_sigma_m)
-        if zk is None and imu is not None:
+        if zk is None and self.imu is not None:
             kf.update_velocity_z(0.0, 0.3)  # no height sensor: keep the integrated z bounded
-        z[k] = kf.position[2]
-        x_post[k - 1] = kf.x[:6]
-        timings["kalman_s"] += time.perf_counter() - tk0
+        self.z[k] = kf.position[2]
+        self.x_post[k - 1] = kf.x[:6]
+        self.timings["kalman_s"] += time.perf_counter() - tk0
 
-        # 4. local map
+    def update_map(self, k: int, matches: np.ndarray) -> None:
+        """Step 4: the local tree map takes in scan k's trees (``matches`` those it matched)."""
         tm0 = time.perf_counter()
-        tmap.update(poses[k], f.xy_m, fvar[k], f.radius_m, matches, k)
-        timings["matching_s"] += time.perf_counter() - tm0
+        f = self.feats[k]
+        self.tmap.update(self.poses[k], f.xy_m, self.fvar[k], f.radius_m, matches, k)
+        self.timings["matching_s"] += time.perf_counter() - tm0
 
-    out = _keyframes(cfg, stamps, poses, rel, rel_cov, matcher, inliers, resid, z, feats)
-    if spans is not None:
-        st = np.concatenate([stamps[:1], spans.t_end_ns])
-        sx = np.vstack([x0, _states_from_spans(spans, delta, x_start, x_post)])
-    else:
-        st, sx = stamps.copy(), np.vstack([x0, x_post])
-    timings["total_s"] = time.perf_counter() - t_start
-    counts = {m.value: int(np.sum(matcher == m.value)) for m in Matcher}
-    log.info("front-end: %d scans, %d keyframes, matchers %s, %.3f s", n, len(out[0]), counts, timings["total_s"])
-    kf_idx, kposes, krel, kcov, kmatch, kinl, kres, kz, kfeats = out
-    return FrontEnd(
-        stamp_ns=stamps[kf_idx],
-        scan_index=kf_idx,
-        poses=kposes,
-        z_m=kz,
-        features=kfeats,
-        odom_rel=krel,
-        odom_cov=kcov,
-        matcher=kmatch,
-        inliers=kinl,
-        residual_m=kres,
-        state_stamp_ns=st.astype(np.int64),
-        state=sx,
-        timings_s=timings,
-    )
+    # ---- the result ----------------------------------------------------------------------
+
+    def result(self) -> FrontEnd:
+        """The keyframes (every ``keyframe_every``-th scan and the last) and the filter's
+        states at the IMU rate."""
+        stamps, timings, matcher = self.stamps, self.timings, self.matcher
+        kf_idx, kposes, krel, kcov, kmatch, kinl, kres, kz, kfeats = _keyframes(
+            self.cfg, stamps, self.poses, self.rel, self.rel_cov, matcher, self.inliers, self.resid, self.z, self.feats
+        )
+        if self.spans is not None:
+            st = np.concatenate([stamps[:1], self.spans.t_end_ns])
+            sx = np.vstack([self.x0, _states_from_spans(self.spans, self.delta, self.x_start, self.x_post)])
+        else:
+            st, sx = stamps.copy(), np.vstack([self.x0, self.x_post])
+        timings["total_s"] = time.perf_counter() - self.t_start
+        counts = {m.value: int(np.sum(matcher == m.value)) for m in Matcher}
+        log.info("front-end: %d scans, %d keyframes, matchers %s, %.3f s", self.n, len(kf_idx), counts, timings["total_s"])
+        return FrontEnd(
+            stamp_ns=stamps[kf_idx],
+            scan_index=kf_idx,
+            poses=kposes,
+            z_m=kz,
+            features=kfeats,
+            odom_rel=krel,
+            odom_cov=kcov,
+            matcher=kmatch,
+            inliers=kinl,
+            residual_m=kres,
+            state_stamp_ns=st.astype(np.int64),
+            state=sx,
+            timings_s=timings,
+        )
 
 
 def wheel_steps(flight: Flight, cfg: FrontendConfig, stamps: np.ndarray) -> np.ndarray | None:
