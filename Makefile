@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 SAMPLE ?= sample_logs/forest_loop.mcap
 APT_PACKAGES := libusb-1.0-0 libgomp1 libgl1 chromium
 
-.PHONY: serve test bench system venv lint
+.PHONY: serve test typecheck bench system venv lint
 
 # Debian packages: Open3D needs libusb/libgomp/libGL, the browser tests need Chromium.
 system:
@@ -27,8 +27,13 @@ venv: system $(BIN)/mapreview
 serve: venv
 	$(BIN)/mapreview serve $(SAMPLE)
 
+# mypy (--strict, configured in pyproject.toml) and then the tests; both run, either failing fails.
 test: venv
-	$(BIN)/python -m pytest -q -ra
+	@$(BIN)/python -m mypy; m=$$?; $(BIN)/python -m pytest -q -ra; p=$$?; \
+	if [ $$m -ne 0 ]; then echo "mypy found type errors (above)"; fi; exit $$(( m || p ))
+
+typecheck: venv
+	$(BIN)/python -m mypy
 
 bench: venv
 	for b in bench/bench_*.py; do $(BIN)/python $$b || exit 1; done

@@ -20,11 +20,11 @@ import logging
 import os
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from mapreview import atomicio
 from mapreview.campaign import (
@@ -43,6 +43,9 @@ from mapreview.campaign import (
 from mapreview.config import Config
 from mapreview.errors import BatchError
 
+if TYPE_CHECKING:
+    from distributed import Client
+
 log = logging.getLogger(__name__)
 
 #: what each flight folder gets: the output contract plus the HTML report the index links to
@@ -52,7 +55,7 @@ RETRIES = 2
 #: how long to try reaching a scheduler given with ``--scheduler``
 CONNECT_TIMEOUT = "15s"
 #: ``progress(row, done, failed, total)`` after each flight
-BatchProgress = Callable[[dict, int, int, int], None]
+BatchProgress = Callable[[dict[str, Any], int, int, int], None]
 
 
 @dataclass
@@ -60,16 +63,16 @@ class BatchResult:
     """The campaign's rows in triage order and where they were written."""
 
     out_dir: Path
-    rows: list[dict]
+    rows: list[dict[str, Any]]
     files: list[Path] = field(default_factory=list)
     dashboard: str | None = None
 
     @property
-    def failed(self) -> list[dict]:
+    def failed(self) -> list[dict[str, Any]]:
         return [r for r in self.rows if r["status"] == "failed"]
 
     @property
-    def done(self) -> list[dict]:
+    def done(self) -> list[dict[str, Any]]:
         return [r for r in self.rows if r["status"] == "done"]
 
     def summary(self) -> str:
@@ -92,7 +95,7 @@ class BatchResult:
 
 
 @contextmanager
-def _flight_log(folder: Path):
+def _flight_log(folder: Path) -> Iterator[None]:
     """The flight's log records (this thread's only) go to ``folder/batch.log``, not to the
     worker's terminal."""
     logger = logging.getLogger("mapreview")
@@ -111,7 +114,7 @@ def _flight_log(folder: Path):
         handler.close()
 
 
-def process_flight(job: FlightJob, out_dir: str, config: Config, use_cache: bool = True) -> dict:
+def process_flight(job: FlightJob, out_dir: str, config: Config, use_cache: bool = True) -> dict[str, Any]:
     """Run one flight into ``out_dir/<job.name>`` and return its row; the flight's own failure
     (any exception) is recorded in its folder and returned as a failed row, never raised."""
     from mapreview.pipeline import process
@@ -151,14 +154,14 @@ def _dumps(data: Any) -> str:
 def _bokeh() -> bool:
     """Whether Dask's dashboard can be served here (it needs bokeh)."""
     try:
-        import bokeh  # noqa: F401
+        import bokeh  # type: ignore[import-not-found,unused-ignore]  # noqa: F401  (optional)
     except ImportError:
         return False
     return True
 
 
 @contextmanager
-def dask_client(scheduler: str | None = None, workers: int | None = None, *, n_tasks: int = 1):
+def dask_client(scheduler: str | None = None, workers: int | None = None, *, n_tasks: int = 1) -> Iterator[Client]:
     """A ``distributed.Client``: to the scheduler at ``scheduler`` (``tcp://host:port``), or to
     a new ``LocalCluster`` of ``workers`` single-threaded worker processes (default: one per
     core, at most one per task). BatchError when the scheduler cannot be reached."""
@@ -210,7 +213,7 @@ def run_batch(
     if not logs:
         raise BatchError(f"no flight logs found in {', '.join(map(str, inputs))} — give log files (.bag, .mcap, .db3, CARMEN .log/.clf), ROS 2 bag folders, or folders holding them")
     jobs = plan(logs)
-    rows: dict[str, dict] = {}
+    rows: dict[str, dict[str, Any]] = {}
     pending: list[FlightJob] = []
     for job in jobs:
         folder = out / job.name
@@ -218,8 +221,8 @@ def run_batch(
             from mapreview.errors import LogError
 
             rows[job.name] = failed_row(failure_record(job, config, LogError(job.paths[0], "no such file or folder", "check the path of the log")))
-        elif use_cache and (report := finished(folder, job, config)) is not None:
-            rows[job.name] = flight_row(job.name, report, reused=True)
+        elif use_cache and (done := finished(folder, job, config)) is not None:
+            rows[job.name] = flight_row(job.name, done, reused=True)
         elif use_cache and not retry_failed and (rec := known_failure(folder, job, config)) is not None:
             rows[job.name] = failed_row(rec, reused=True)
         else:
@@ -227,7 +230,7 @@ def run_batch(
     total = len(jobs)
     tally = {"done": 0, "failed": 0}
 
-    def report(row: dict) -> None:
+    def report(row: dict[str, Any]) -> None:
         tally[row["status"]] += 1
         if progress:
             progress(row, tally["done"], tally["failed"], total)
@@ -240,7 +243,7 @@ def run_batch(
         with dask_client(scheduler, workers, n_tasks=len(pending)) as client:
             result.dashboard = _dashboard(client)
             if announce:
-                announce(f"Dask: {len(client.scheduler_info(n_workers=-1).get('workers', {}))} worker(s) at {client.scheduler.address}"
+                announce(f"Dask: {len(client.scheduler_info(n_workers=-1).get('workers', {}))} worker(s) at {client.scheduler.address if client.scheduler else '?'}"
                          + (f", dashboard {result.dashboard}" if result.dashboard else ""))
             futures = {
                 client.submit(process_flight, job, str(out), config, use_cache, key=f"flight-{job.name}-{time.time_ns()}", retries=RETRIES, pure=False): job
@@ -271,11 +274,11 @@ def _lost(exc: BaseException) -> BaseException:
     return exc
 
 
-def _dashboard(client) -> str | None:
+def _dashboard(client: Client) -> str | None:
     """The Dask dashboard's address, when the scheduler serves one."""
     try:
         if "dashboard" not in client.scheduler_info(n_workers=0).get("services", {}):
             return None
-        return client.dashboard_link
+        return str(client.dashboard_link) if client.dashboard_link else None
     except Exception:  # the link is a convenience, never a reason to stop
         return None

@@ -165,7 +165,7 @@ def config_digest(config: Config) -> str:
     return config.digest(*PROCESS_SECTIONS)
 
 
-def _read_json(path: Path) -> dict | None:
+def _read_json(path: Path) -> dict[str, Any] | None:
     try:
         data = json.loads(path.read_text())
     except (OSError, ValueError):
@@ -173,7 +173,7 @@ def _read_json(path: Path) -> dict | None:
     return data if isinstance(data, dict) else None
 
 
-def finished(folder: Path, job: FlightJob, config: Config) -> dict | None:
+def finished(folder: Path, job: FlightJob, config: Config) -> dict[str, Any] | None:
     """The flight's ``report.json`` when ``folder`` holds a finished run of this log under
     these settings: ``report.json`` is written last, so its presence means complete; the log's
     digest and the settings (``config.yaml``) must match too. None otherwise."""
@@ -220,7 +220,7 @@ def failure_record(job: FlightJob, config: Config, exc: BaseException) -> dict[s
     }
 
 
-def known_failure(folder: Path, job: FlightJob, config: Config) -> dict | None:
+def known_failure(folder: Path, job: FlightJob, config: Config) -> dict[str, Any] | None:
     """The failure recorded in ``folder`` when it would happen again: an input error (not a
     bug, not a lost worker) of the same log under the same settings and code."""
     from mapreview.pipeline import code_digest, log_digest
@@ -240,7 +240,7 @@ def known_failure(folder: Path, job: FlightJob, config: Config) -> dict | None:
 # rows and the triage order
 
 
-def flight_row(name: str, report: dict, *, reused: bool = False) -> dict[str, Any]:
+def flight_row(name: str, report: dict[str, Any], *, reused: bool = False) -> dict[str, Any]:
     """A finished flight's row of the campaign table, from its ``report.json``."""
     counts = report.get("counts", {})
     quality = report.get("quality", {}).get("global", {})
@@ -269,12 +269,12 @@ def flight_row(name: str, report: dict, *, reused: bool = False) -> dict[str, An
     }
 
 
-def failed_row(record: dict, *, reused: bool = False) -> dict[str, Any]:
+def failed_row(record: dict[str, Any], *, reused: bool = False) -> dict[str, Any]:
     keep = ("flight", "status", "logs", "error", "remedy", "error_type", "error_kind")
     return {**{k: record.get(k) for k in keep}, "warnings": 0, "max_suspicion": 0.0, "report": None, "reused": reused}
 
 
-def triage_key(row: dict) -> tuple:
+def triage_key(row: dict[str, Any]) -> tuple[Any, ...]:
     """How much a flight needs a person, most first: failed flights (nothing usable), then
     those with back-end warnings (more first), then the most suspicious loop closure, then the
     loops the solver dropped, then the log's validation warnings; the name breaks ties."""
@@ -288,7 +288,7 @@ def triage_key(row: dict) -> tuple:
     )
 
 
-def sort_rows(rows: Iterable[dict]) -> list[dict]:
+def sort_rows(rows: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
     out = sorted(rows, key=triage_key)
     for k, row in enumerate(out, 1):
         row["rank"] = k
@@ -299,7 +299,7 @@ def sort_rows(rows: Iterable[dict]) -> list[dict]:
 # the summary files
 
 
-def write_summary(out_dir: Path, rows: Sequence[dict], *, meta: dict | None = None) -> list[Path]:
+def write_summary(out_dir: Path, rows: Sequence[dict[str, Any]], *, meta: dict[str, Any] | None = None) -> list[Path]:
     """``campaign.json``, ``campaign.csv`` and ``index.html`` in ``out_dir``, each written
     atomically, rows in triage order."""
     rows = sort_rows(rows)
@@ -324,7 +324,7 @@ def _cell(value: Any, digits: int = 3) -> str:
     return html.escape(str(value))
 
 
-def index_html(rows: Sequence[dict], doc: dict) -> str:
+def index_html(rows: Sequence[dict[str, Any]], doc: dict[str, Any]) -> str:
     """The campaign's triage page: one row per flight, most in need of a person first, each
     linking to the flight's ``report.html``."""
     head = ("#", "flight", "status", "warnings", "max loop suspicion", "loops kept / dropped", "duration s",
@@ -370,7 +370,7 @@ Map figures are the truth-free ones of the global map (lower is better). Review 
 """
 
 
-def load_campaign(folder: str | Path) -> list[dict] | None:
+def load_campaign(folder: str | Path) -> list[dict[str, Any]] | None:
     """The rows of the campaign in ``folder`` (triage order), or None when it is no campaign
     folder (no readable ``campaign.json``)."""
     doc = _read_json(Path(folder) / "campaign.json")

@@ -12,6 +12,7 @@ import logging
 import os
 import sys
 from pathlib import Path
+from typing import Any
 
 from mapreview.config import Config
 from mapreview.errors import MapReviewError
@@ -111,7 +112,7 @@ def _cmd_batch(args: argparse.Namespace) -> int:
             handler.addFilter(lambda r: r.levelno >= logging.WARNING or not r.name.startswith("distributed"))
     bar = None
 
-    def progress(row: dict, done: int, failed: int, total: int) -> None:
+    def progress(row: dict[str, Any], done: int, failed: int, total: int) -> None:
         nonlocal bar
         if bar is None:
             bar = tqdm(total=total, unit="flight", desc="campaign", dynamic_ncols=True)

@@ -402,7 +402,7 @@ def trusted_global(flight, frontend, graph, solver, config, fe_solution, layers_
     return sol, trust
 
 
-def _verdict_dict(verdict, label: str) -> dict:
+def _verdict_dict(verdict, label: str) -> dict[str, Any]:
     return {"solution": label, "worse_than_frontend": verdict.worse, "figures": verdict.figures}
 
 
@@ -410,7 +410,7 @@ def _verdict_dict(verdict, label: str) -> dict:
 # the report and the output contract
 
 
-def loop_rows(graph: PoseGraph, solution: Solution, decisions: dict[int, Any] | None = None) -> list[dict]:
+def loop_rows(graph: PoseGraph, solution: Solution, decisions: dict[int, Any] | None = None) -> list[dict[str, Any]]:
     """One row per loop candidate: the columns of ``loop_closures.csv`` then the reviewer's
     decision, the solver's residual and the disagreement with odometry."""
     from mapreview.maps.export import loop_rows_from_graph
@@ -598,7 +598,7 @@ def write_outputs(
 LOOP_COLUMNS = ("id", "from_t", "to_t", "dx", "dy", "dyaw", "inliers", "rmse", "gnc_weight", "status")
 
 
-def _write_loop_csv(path: Path, rows: list[dict]) -> Path:
+def _write_loop_csv(path: Path, rows: list[dict[str, Any]]) -> Path:
     import csv
 
     from mapreview.atomicio import atomic_path

@@ -18,6 +18,7 @@ from __future__ import annotations
 import enum
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -213,7 +214,7 @@ class ValidationReport:
     """What the validator found. ``stats`` holds the figures (``invalid_range_share`` ...)."""
 
     issues: tuple[ValidationIssue, ...] = ()
-    stats: dict = field(default_factory=dict)
+    stats: dict[str, Any] = field(default_factory=dict[str, Any])
     skipped_messages: int = 0
 
     @property
@@ -328,7 +329,7 @@ class FrontEnd:
     residual_m: np.ndarray
     state_stamp_ns: np.ndarray
     state: np.ndarray
-    timings_s: dict = field(default_factory=dict)
+    timings_s: dict[str, Any] = field(default_factory=dict[str, Any])
 
     def __len__(self) -> int:
         return int(self.stamp_ns.shape[0])

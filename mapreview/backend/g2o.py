@@ -53,6 +53,7 @@ import math
 import warnings
 from collections import Counter
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -506,7 +507,7 @@ def read_g2o(path: str | Path) -> PoseGraph:
         lm_radius[k[found]] = np.array([s[1] for s in radii], dtype=float)[found]
 
     # ---- loops with their evidence (written in loop order with the file's vertex ids)
-    ev_of: dict[int, tuple] = {}
+    ev_of: dict[int, tuple[Any, ...]] = {}
     if evidence:
         pending = 0
         for e in loop_e.tolist():

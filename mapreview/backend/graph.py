@@ -10,6 +10,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Sequence
 from dataclasses import replace
+from typing import Any
 
 import numpy as np
 
@@ -111,7 +112,7 @@ def loop_landmark_ties(lm: LandmarkTracks, loops: tuple[LoopCandidate, ...]) -> 
     return np.array(sorted(rows), dtype=np.int64)
 
 
-def with_loops(graph: PoseGraph, loops: tuple) -> PoseGraph:
+def with_loops(graph: PoseGraph, loops: tuple[Any, ...]) -> PoseGraph:
     """A copy of ``graph`` with another set of loop candidates (e.g. injected ones)."""
     from dataclasses import replace
 

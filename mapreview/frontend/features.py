@@ -20,6 +20,8 @@ the body frame with ``T_body_laser``.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from mapreview.config import FrontendConfig
@@ -119,7 +121,7 @@ def trees_from_clean(
 # --------------------------------------------------------------------------------------------
 
 
-def _segment(r2: np.ndarray, geometry: LaserGeometry, cfg: FrontendConfig) -> dict:
+def _segment(r2: np.ndarray, geometry: LaserGeometry, cfg: FrontendConfig) -> dict[str, Any]:
     """Cluster the valid beams of ``r2`` ``(N, B)`` (NaN = invalid) by jump distance."""
     angles = geometry.angles_rad
     n_scans, n_beams = r2.shape
@@ -187,7 +189,7 @@ class _Members:
         return _Members(self.px[pm], self.py[pm], self.pr[pm], self.n[mask])
 
 
-def _fit_clusters(c: dict, geometry: LaserGeometry, cfg: FrontendConfig) -> dict:
+def _fit_clusters(c: dict[str, Any], geometry: LaserGeometry, cfg: FrontendConfig) -> dict[str, Any]:
     start, end = c["start"], c["end"]
     x, y, r, beam = c["x"], c["y"], c["r"], c["beam"]
     n = end - start + 1
@@ -331,7 +333,7 @@ def _inv_sym3(m: np.ndarray) -> np.ndarray:
     return out * inv_det[:, None, None]
 
 
-def _no_fit() -> dict:
+def _no_fit() -> dict[str, Any]:
     return dict(
         scan=_EMPTY_I,
         xy=np.zeros((0, 2)),
@@ -342,7 +344,7 @@ def _no_fit() -> dict:
     )
 
 
-def _split_by_scan(fit: dict, n_scans: int) -> list[TreeFeatures]:
+def _split_by_scan(fit: dict[str, Any], n_scans: int) -> list[TreeFeatures]:
     bounds = np.searchsorted(fit["scan"], np.arange(n_scans + 1))
     out = []
     for a, b in zip(bounds[:-1], bounds[1:], strict=True):

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -194,7 +195,7 @@ def _consistent_c(a: np.ndarray, b: np.ndarray, tol: float) -> np.ndarray:
     return _greedy_consistent(ok)
 
 
-def _inv3_list(m: list) -> list:
+def _inv3_list(m: list[Any]) -> list[Any]:
     """Inverse of a 3x3 matrix given as nested lists (adjugate; pseudo-inverse when singular)."""
     (a, b, c), (d, e, f), (g, h, i) = m
     A, B, C = e * i - f * h, f * g - d * i, d * h - e * g

@@ -578,7 +578,7 @@ class LaserOdometry:
                 sigma_m=cfg.range_sigma_m, window_m=cfg.icp_search_window_m, yaw_window_rad=self.search_yaw,
                 yaw_step_rad=math.radians(cfg.icp_search_yaw_step_deg), grid_m=cfg.icp_search_grid_m,
                 n_best=cfg.icp_search_candidates, effective_points=cfg.icp_effective_points,
-                prior_cost=tuple(cfg.icp_search_prior_cost), degenerate_ratio=cfg.icp_search_degenerate_ratio,
+                prior_cost=(cfg.icp_search_prior_cost[0], cfg.icp_search_prior_cost[1]), degenerate_ratio=cfg.icp_search_degenerate_ratio,
             )
         for ref in ([] if search else dict.fromkeys([k - 1 if self.icp_ref is None else self.icp_ref, k - 1])):
             for i in (ref, k):
@@ -774,7 +774,10 @@ def _height_at(flight: Flight, stamps: np.ndarray) -> np.ndarray | None:
 _MATCHER_RANK = {Matcher.FIRST.value: 0, Matcher.FEATURES.value: 1, Matcher.ICP.value: 2, Matcher.PREDICTION.value: 3}
 
 
-def _keyframes(cfg, stamps, poses, rel, rel_cov, matcher, inliers, resid, z, feats):
+def _keyframes(
+    cfg: FrontendConfig, stamps: np.ndarray, poses: np.ndarray, rel: np.ndarray, rel_cov: np.ndarray, matcher: np.ndarray,
+    inliers: np.ndarray, resid: np.ndarray, z: np.ndarray, feats: list[TreeFeatures],
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, tuple[TreeFeatures, ...]]:
     """Keep every ``keyframe_every``-th scan (and the last); compound the edges between them."""
     n = len(stamps)
     every = max(int(cfg.keyframe_every), 1)

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import struct
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -67,7 +68,7 @@ class _Wire:
         if self.cdr:
             self.pos = (self.pos + n - 1) // n * n
 
-    def unpack(self, fmt: str, size: int, align: int) -> tuple:
+    def unpack(self, fmt: str, size: int, align: int) -> tuple[Any, ...]:
         self.align(align)
         if self.pos + size > len(self.buf):
             raise FastPathError("message ends early")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 
@@ -17,7 +18,7 @@ def _mb(n: int) -> str:
     return f"{n / 1e6:.2f} MB"
 
 
-def _pose_summary(p: PoseStream | None) -> dict | None:
+def _pose_summary(p: PoseStream | None) -> dict[str, Any] | None:
     if p is None:
         return None
     xy = p.position_m[:, :2]
@@ -25,7 +26,7 @@ def _pose_summary(p: PoseStream | None) -> dict | None:
     return {"topic": p.topic, "type": p.msg_type, "count": len(p), "frame_id": p.frame_id, "path_length_m": length}
 
 
-def _transform(t: object) -> dict | None:
+def _transform(t: object) -> dict[str, Any] | None:
     if t is None:
         return None
     return {
@@ -36,7 +37,7 @@ def _transform(t: object) -> dict | None:
     }
 
 
-def info_dict(flight: Flight) -> dict:
+def info_dict(flight: Flight) -> dict[str, Any]:
     """The content of :func:`format_info` as a JSON-serialisable dict."""
     g = flight.scan.geometry
     streams = sorted(flight.streams, key=lambda s: (ROLE_ORDER.get(s.role, 9), s.topic))

@@ -46,9 +46,9 @@ class StreamRecord:
     skipped: int = 0
 
 
-def _timing(rec: StreamRecord, cfg: LogsConfig, issues: list[ValidationIssue], stats: dict) -> None:
+def _timing(rec: StreamRecord, cfg: LogsConfig, issues: list[ValidationIssue], stats: dict[str, Any]) -> None:
     s = rec.stamp_ns
-    st: dict = {"count": int(s.size), "role": rec.role, "skipped": int(rec.skipped)}
+    st: dict[str, Any] = {"count": int(s.size), "role": rec.role, "skipped": int(rec.skipped)}
     stats["streams"][rec.topic] = st
     if rec.skipped:
         issues.append(ValidationIssue(Severity.WARNING, rec.topic, "damaged",
@@ -89,7 +89,7 @@ def _timing(rec: StreamRecord, cfg: LogsConfig, issues: list[ValidationIssue], s
             f"(median offset {np.median(off):+.3f} s)", bad))
 
 
-def _ranges(scan: ScanStream, issues: list[ValidationIssue], stats: dict) -> None:
+def _ranges(scan: ScanStream, issues: list[ValidationIssue], stats: dict[str, Any]) -> None:
     r = scan.ranges_m
     total = r.size
     if total == 0:
@@ -115,7 +115,7 @@ def _ranges(scan: ScanStream, issues: list[ValidationIssue], stats: dict) -> Non
             f"[{g.range_min_m:g}, {g.range_max_m:g}] m {n_out})", n_nan + n_inf + n_out))
 
 
-def _saturation(imu: ImuStream, cfg: LogsConfig, issues: list[ValidationIssue], stats: dict) -> None:
+def _saturation(imu: ImuStream, cfg: LogsConfig, issues: list[ValidationIssue], stats: dict[str, Any]) -> None:
     a = np.abs(imu.specific_force_mps2) >= cfg.accel_saturation_mps2
     w = np.abs(imu.angular_velocity_radps) >= cfg.gyro_saturation_radps
     na, nw = int(a.any(axis=1).sum()), int(w.any(axis=1).sum())
@@ -138,7 +138,7 @@ def validate(records: list[StreamRecord], scan: ScanStream, imu: ImuStream | Non
     """Check the role streams of a flight; ``issues`` found while building are kept first;
     ``extra_skipped`` counts damaged messages of the other topics."""
     out = list(issues or [])
-    stats: dict = {"streams": {}}
+    stats: dict[str, Any] = {"streams": {}}
     for rec in records:
         _timing(rec, cfg, out, stats)
     _ranges(scan, out, stats)

@@ -28,6 +28,7 @@ import logging
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import yaml
@@ -239,7 +240,7 @@ def write_trees_geojson(
             "geometry": {"type": "Point", "coordinates": [float(coords[i, 0]), float(coords[i, 1])]},
             "properties": props,
         })
-    doc: dict = {"type": "FeatureCollection", "features": features}
+    doc: dict[str, Any] = {"type": "FeatureCollection", "features": features}
     if geo:
         doc["properties"] = {
             "coordinates": "WGS84 longitude, latitude (degrees)",
@@ -295,7 +296,7 @@ def _value(v: object) -> str:
     return str(getattr(v, "value", v))
 
 
-def loop_rows_from_graph(graph: PoseGraph, solution: Solution | None = None) -> list[dict]:
+def loop_rows_from_graph(graph: PoseGraph, solution: Solution | None = None) -> list[dict[str, Any]]:
     """The loop-closure table rows (``loop_closures.csv``'s columns) from a graph and solution."""
     rows = []
     for c, loop in enumerate(graph.loops):
@@ -422,7 +423,7 @@ def export_review(
     out = writable_dir(out_dir if out_dir is not None else folder)  # before the pipeline runs
     result = run([Path(p) for p in logs], config, cache_dir=folder / ".cache")
     solutions = dict(result.solutions)
-    decisions: dict = {}
+    decisions: dict[str, Any] = {}
     db = review if review.suffix == ".sqlite" else Path(config.review.db_path or folder / "review.sqlite")
     if db.is_file():
         store = ReviewStore(db, log_names=[Path(p).name for p in logs])

@@ -16,10 +16,12 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from mcap.writer import CompressionType, Writer
 from rosbags.typesys import Stores, get_typestore
+from rosbags.typesys.store import Typestore
 
 from mapreview.geometry import quat_from_yaw
 from mapreview.types import MapCloud, TreeInventory
@@ -28,11 +30,11 @@ FRAME = "map"
 TREE_HEIGHT_M = 3.0
 
 
-def _store():
+def _store() -> Typestore:
     return get_typestore(Stores.ROS2_HUMBLE)
 
 
-def _header(ts, stamp_ns: int, frame: str = FRAME):
+def _header(ts: Typestore, stamp_ns: int, frame: str = FRAME) -> Any:
     T = ts.types
     return T["std_msgs/msg/Header"](
         stamp=T["builtin_interfaces/msg/Time"](sec=int(stamp_ns // 1_000_000_000), nanosec=int(stamp_ns % 1_000_000_000)),
@@ -40,7 +42,7 @@ def _header(ts, stamp_ns: int, frame: str = FRAME):
     )
 
 
-def _pose(ts, x: float, y: float, z: float, yaw: float):
+def _pose(ts: Typestore, x: float, y: float, z: float, yaw: float) -> Any:
     T = ts.types
     q = quat_from_yaw(yaw)
     return T["geometry_msgs/msg/Pose"](
@@ -49,7 +51,7 @@ def _pose(ts, x: float, y: float, z: float, yaw: float):
     )
 
 
-def path_msg(ts, stamp_ns: np.ndarray, poses: np.ndarray, z_m: np.ndarray, header_ns: int):
+def path_msg(ts: Typestore, stamp_ns: np.ndarray, poses: np.ndarray, z_m: np.ndarray, header_ns: int) -> Any:
     """``nav_msgs/msg/Path`` of ``(K, 3)`` poses at heights ``z_m`` ``(K,)``."""
     T = ts.types
     items = [
@@ -59,10 +61,10 @@ def path_msg(ts, stamp_ns: np.ndarray, poses: np.ndarray, z_m: np.ndarray, heade
     return T["nav_msgs/msg/Path"](header=_header(ts, header_ns), poses=items)
 
 
-def cloud_msg(ts, cloud: MapCloud, header_ns: int):
+def cloud_msg(ts: Typestore, cloud: MapCloud, header_ns: int) -> Any:
     """``sensor_msgs/msg/PointCloud2``, one row, little-endian float32 ``x y z keyframe``."""
     T = ts.types
-    PF = T["sensor_msgs/msg/PointField"]
+    PF: Any = T["sensor_msgs/msg/PointField"]  # the generated class; its constants are not in the stubs
     data = np.column_stack([cloud.xyz_m.astype(np.float32), cloud.keyframe.astype(np.float32)])
     data = np.ascontiguousarray(data, dtype="<f4")
     fields = [PF(name=n, offset=4 * i, datatype=PF.FLOAT32, count=1) for i, n in enumerate(["x", "y", "z", "keyframe"])]
@@ -72,17 +74,17 @@ def cloud_msg(ts, cloud: MapCloud, header_ns: int):
     )
 
 
-def trees_msg(ts, inventory: TreeInventory, z_m: float, header_ns: int):
+def trees_msg(ts: Typestore, inventory: TreeInventory, z_m: float, header_ns: int) -> Any:
     """``visualization_msgs/msg/MarkerArray``: a cylinder and a text label per tree."""
     T = ts.types
-    M = T["visualization_msgs/msg/Marker"]
+    M: Any = T["visualization_msgs/msg/Marker"]
     V3 = T["geometry_msgs/msg/Vector3"]
     RGBA = T["std_msgs/msg/ColorRGBA"]
     empty_texture = T["sensor_msgs/msg/CompressedImage"](header=_header(ts, 0, ""), format="", data=np.zeros(0, np.uint8))
     mesh = T["visualization_msgs/msg/MeshFile"](filename="", data=np.zeros(0, np.uint8))
     forever = T["builtin_interfaces/msg/Duration"](sec=0, nanosec=0)
 
-    def marker(ns: str, i: int, kind: int, pose, scale, color, text: str = ""):
+    def marker(ns: str, i: int, kind: int, pose: Any, scale: Any, color: Any, text: str = "") -> Any:
         return M(
             header=_header(ts, header_ns), ns=ns, id=int(i), type=kind, action=M.ADD, pose=pose, scale=scale,
             color=color, lifetime=forever, frame_locked=False, points=[], colors=[], texture_resource="",
@@ -127,5 +129,5 @@ def write_mcap(
             channel = writer.register_channel(topic=topic, message_encoding="cdr", schema_id=schemas[typename])
             data = bytes(ts.serialize_cdr(msg, typename))
             writer.add_message(channel, log_time=int(start_ns), publish_time=int(start_ns), data=data, sequence=0)
-        writer.finish()
+        writer.finish()  # type: ignore[no-untyped-call]  # mcap's Writer.finish has no annotations
     return path

@@ -20,6 +20,7 @@ reviewed maps of one flight can be compared side by side (lower is better for al
 from __future__ import annotations
 
 import logging
+from typing import Any
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
@@ -121,7 +122,7 @@ def map_quality(
     config: MapsConfig | None = None,
     hit_cells: int | None = None,
     kdtree: cKDTree | None = None,
-) -> dict:
+) -> dict[str, Any]:
     """The figures of the module docstring for one map (a JSON-ready dict; lower is better).
 
     Compare clouds built the same way (all raw, or all cleaned with the same options).
@@ -171,7 +172,7 @@ def truth_errors(
     *,
     inventory: TreeInventory | None = None,
     gate_m: float = 0.1,
-) -> dict:
+) -> dict[str, Any]:
     """Errors of ``solution`` against the log's ground truth; ``{}`` when it has none.
 
     Trajectory: :func:`mapreview.geometry.trajectory_errors` against the truth interpolated at
@@ -189,7 +190,7 @@ def truth_errors(
     if ref is None:
         return {}
     est = np.asarray(solution.poses, float)
-    out: dict = {"trajectory": trajectory_errors(est, ref)}
+    out: dict[str, Any] = {"trajectory": trajectory_errors(est, ref)}
     trees = flight.truth_trees
     if trees is None or len(trees) == 0:
         return out

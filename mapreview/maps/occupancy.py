@@ -10,6 +10,7 @@ the free range; erroneous beams (NaN, too close) clear nothing. Each scan counts
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
@@ -74,7 +75,7 @@ class OccupancyGrid:
         y = self.origin_xy[1] + (h - 1 - np.arange(h) + 0.5) * self.resolution_m
         return x, y
 
-    def yaml_dict(self, image_name: str) -> dict:
+    def yaml_dict(self, image_name: str) -> dict[str, Any]:
         """The map_server YAML metadata for this grid saved as ``image_name``."""
         return {
             "image": image_name,
@@ -87,7 +88,7 @@ class OccupancyGrid:
         }
 
 
-def _beams(flight: Flight, frontend: FrontEnd, poses: np.ndarray, config: MapsConfig) -> dict:
+def _beams(flight: Flight, frontend: FrontEnd, poses: np.ndarray, config: MapsConfig) -> dict[str, Any]:
     """The beams of the keyframes on ``poses`` and the grid's frame (see :func:`occupancy_grid`)."""
     poses = _check_poses(frontend, poses)
     res = float(config.grid_resolution_m)

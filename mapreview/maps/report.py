@@ -14,6 +14,7 @@ import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from string import Template
+from typing import Any
 
 import cv2
 import numpy as np
@@ -177,7 +178,7 @@ def quality_table(quality: Mapping[str, Mapping[str, object]]) -> str:
     return _table(["figure", *kinds], rows, classes=classes)
 
 
-def truth_table(truth: Mapping[str, Mapping]) -> str:
+def truth_table(truth: Mapping[str, Mapping[str, Any]]) -> str:
     kinds = [k for k, v in truth.items() if v]
     if not kinds:
         return _empty("the log carries no ground truth")
@@ -251,7 +252,7 @@ def render_report(
     flight: Flight,
     maps: Mapping[str, tuple[MapCloud, np.ndarray, TreeInventory | None]],
     quality: Mapping[str, Mapping[str, object]],
-    truth: Mapping[str, Mapping] | None = None,
+    truth: Mapping[str, Mapping[str, Any]] | None = None,
     inventory: TreeInventory | None = None,
     tree_trajectory: str = "global",
     loop_rows: Sequence[Mapping[str, object]] | None = None,

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -57,7 +58,7 @@ class TrustVerdict:
 
     trajectory: str
     worse: bool
-    figures: dict = field(default_factory=dict)
+    figures: dict[str, Any] = field(default_factory=dict[str, Any])
 
     @property
     def n_worse(self) -> int:
@@ -102,7 +103,7 @@ def compare_figure(name: str, frontend, candidate) -> str:
     return "same"
 
 
-def assess(frontend_quality: dict, candidate_quality: dict, *, trajectory: str = "global") -> TrustVerdict:
+def assess(frontend_quality: dict[str, Any], candidate_quality: dict[str, Any], *, trajectory: str = "global") -> TrustVerdict:
     """Apply the rule of the module docstring to two ``map_quality`` dicts."""
     figures = {}
     for name in TOLERANCES:
@@ -125,14 +126,14 @@ def pull_candidates(solution: Solution, limit: int = 30) -> list[int]:
     return order[:limit]
 
 
-def evidence(graph: PoseGraph, solution: Solution, *, pull: dict | None = None, top: int = 5) -> dict:
+def evidence(graph: PoseGraph, solution: Solution, *, pull: dict[str, Any] | None = None, top: int = 5) -> dict[str, Any]:
     """What pulls ``solution`` most: the landmarks in the solve that move the trajectory most
     when left out alone (``pull``: landmark → RMS pose shift in m, from
     ``GlobalSolver.landmark_pull``), else those with the largest chi-square of their
     observations (``Solution.landmark_cost``); the loops in the solve with the largest
     residuals, and the largest odometry residuals (whitened, with the keyframe stamps)."""
     t0 = int(graph.stamp_ns[0]) if graph.n_poses else 0
-    out: dict = {"landmarks": [], "loops": [], "odometry": []}
+    out: dict[str, Any] = {"landmarks": [], "loops": [], "odometry": []}
     cost = np.asarray(solution.landmark_cost, dtype=float)
     pull = pull or {}
     if cost.size == len(graph.landmark_xy) and cost.size:
@@ -175,8 +176,8 @@ def evidence(graph: PoseGraph, solution: Solution, *, pull: dict | None = None, 
 
 
 def warning_record(
-    verdict: TrustVerdict, graph: PoseGraph, solution: Solution, *, action: str, pull: dict | None = None
-) -> dict:
+    verdict: TrustVerdict, graph: PoseGraph, solution: Solution, *, action: str, pull: dict[str, Any] | None = None
+) -> dict[str, Any]:
     """The ``report.json`` ``warnings`` entry of a map worse than the front-end's."""
     ev = evidence(graph, solution, pull=pull)
     lms = ", ".join(str(e["id"]) for e in ev["landmarks"][:3])

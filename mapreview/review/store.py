@@ -36,6 +36,7 @@ from collections.abc import Iterable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from mapreview.errors import ReviewError
 from mapreview.types import Decision, LoopCandidate
@@ -333,7 +334,7 @@ class ReviewStore:
     def history(self, limit: int | None = None) -> list[ReviewEvent]:
         """Events, oldest first (the newest ``limit`` when given)."""
         sql = "SELECT seq, time_s, kind, stamp_i_ns, stamp_j_ns, decision, previous, comment, client, target, state FROM events ORDER BY seq DESC"
-        args: tuple = ()
+        args: tuple[Any, ...] = ()
         if limit is not None:
             sql += " LIMIT ?"
             args = (int(limit),)

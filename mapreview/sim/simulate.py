@@ -31,6 +31,7 @@ import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -524,7 +525,7 @@ def _q(q: np.ndarray) -> dict[str, float]:
     return {"x": float(q[0]), "y": float(q[1]), "z": float(q[2]), "w": float(q[3])}
 
 
-def _pose(p: np.ndarray, yaw: float) -> dict:
+def _pose(p: np.ndarray, yaw: float) -> dict[str, Any]:
     return {"position": _xyz(p), "orientation": {"z": math.sin(yaw / 2), "w": math.cos(yaw / 2)}}
 
 

@@ -172,13 +172,13 @@ class AccessPolicy:
         return None
 
     # ------------------------------------------------------------------------------ websockets glue
-    def wrap(self, inner: Callable | None) -> Callable:
+    def wrap(self, inner: Callable[..., Any] | None) -> Callable[..., Any]:
         """A ``process_request`` for ``websockets`` that applies :meth:`refusal` before ``inner``
         (viser's page server) and hands the token to the page as a cookie."""
         from websockets.datastructures import Headers
         from websockets.http11 import Response
 
-        async def process_request(connection, request):
+        async def process_request(connection: Any, request: Any) -> Any:
             refused = self.refusal(request)
             if refused is not None:
                 status, reason = refused
@@ -205,16 +205,16 @@ def start_guarded(make_server: Callable[[], T], policy: AccessPolicy, stop: Call
     installed: list[bool] = []
 
     class GuardedServe(original):  # type: ignore[misc, valid-type]
-        def __init__(self, handler, *args, process_request=None, **kwargs) -> None:
+        def __init__(self, handler: Any, *args: Any, process_request: Callable[..., Any] | None = None, **kwargs: Any) -> None:
             installed.append(True)
             super().__init__(handler, *args, process_request=policy.wrap(process_request), **kwargs)
 
     with _PATCH_LOCK:
-        ws_server.serve = GuardedServe
+        ws_server.serve = GuardedServe  # type: ignore[misc]  # the patch this function exists for
         try:
             server = make_server()
         finally:
-            ws_server.serve = original
+            ws_server.serve = original  # type: ignore[misc]
     if not installed:
         stop(server)
         raise ServerError("this viser version does not start its server through websockets.asyncio.server.serve, so mapreview cannot check Origin and token — install the viser version pinned in pyproject.toml")

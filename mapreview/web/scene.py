@@ -13,8 +13,10 @@ import functools
 import logging
 import threading
 from collections.abc import Callable, Mapping
+from typing import Any, Concatenate, ParamSpec, TypeVar
 
 import numpy as np
+import viser
 
 from mapreview.geometry import quat_from_yaw, transform_points
 from mapreview.web.plots import STATUS_COLOURS, TRAJ_COLOURS
@@ -60,11 +62,15 @@ def _disc_mesh(height_m: float, segments: int = 16) -> tuple[np.ndarray, np.ndar
     return vertices.astype(np.float32), faces.astype(np.int32)
 
 
-def _locked(method):
+_P = ParamSpec("_P")
+_R = TypeVar("_R")
+
+
+def _locked(method: Callable[Concatenate[MapScene, _P], _R]) -> Callable[Concatenate[MapScene, _P], _R]:
     """Run a MapScene method under the scene's lock."""
 
     @functools.wraps(method)
-    def wrapper(self, *args, **kwargs):
+    def wrapper(self: MapScene, /, *args: _P.args, **kwargs: _P.kwargs) -> _R:
         with self._lock:
             return method(self, *args, **kwargs)
 
@@ -80,7 +86,7 @@ class MapScene:
     """Scene layers on a viser server. ``z_m`` ``(K,)`` is the keyframes' height (trajectories
     are drawn at it); ``stamp_ns`` ``(K,)`` for colouring by time."""
 
-    def __init__(self, server, stamp_ns: np.ndarray, z_m: np.ndarray) -> None:
+    def __init__(self, server: viser.ViserServer, stamp_ns: np.ndarray, z_m: np.ndarray) -> None:
         self.server = server
         self.stamp_ns = np.asarray(stamp_ns)
         self.z_m = np.asarray(z_m, float)
@@ -89,12 +95,12 @@ class MapScene:
         self.colour_by = "trajectory"
         self._clouds: dict[str, np.ndarray] = {}
         self._cloud_kf: dict[str, np.ndarray] = {}
-        self._handles: dict[str, object] = {}
-        self._tree_handles: list = []
+        self._handles: dict[str, viser.SceneNodeHandle] = {}
+        self._tree_handles: list[viser.SceneNodeHandle] = []
         self._lock = threading.RLock()
 
     # ---------------------------------------------------------------------------- helpers
-    def _set(self, key: str, handle) -> None:
+    def _set(self, key: str, handle: viser.SceneNodeHandle) -> None:
         self._handles[key] = handle
         handle.visible = self.visible.get(key, True)
 
@@ -159,7 +165,7 @@ class MapScene:
             self.point_size = float(point_size)
             for name in self._clouds:
                 h = self._handles.get(f"points/{name}")
-                if h is not None and colour_by is None:
+                if isinstance(h, viser.PointCloudHandle) and colour_by is None:
                     h.point_size = self.point_size
         if colour_by is not None:
             self.colour_by = colour_by
@@ -204,7 +210,7 @@ class MapScene:
             h.on_click(lambda event: self._tree_clicked(event, z0, on_click))
         self._tree_handles.append(h)
 
-    def _tree_clicked(self, event, z0: float, on_click: Callable[[int], None]) -> None:
+    def _tree_clicked(self, event: viser.SceneNodePointerEvent[Any], z0: float, on_click: Callable[[int], None]) -> None:
         k = getattr(event, "instance_index", None)
         if k is None or not 0 <= int(k) < len(self._tree_ids):
             o, d = np.asarray(event.ray_origin, float), np.asarray(event.ray_direction, float)
@@ -268,7 +274,7 @@ def legend_html(counts: Mapping[str, int | str]) -> str:
     """The map's legend: every colour of the 3D view with what it stands for and how many
     there are (``counts`` keyed like the layers: ``traj/<name>``, ``points/<name>``, ``trees``,
     ``trees_out``, ``loops/<status>``)."""
-    def swatch(rgb, label, key, line=False):
+    def swatch(rgb: tuple[int, int, int] | np.ndarray, label: str, key: str, line: bool = False) -> str:
         c = f"rgb{tuple(int(v) for v in rgb)}"
         shape = f"display:inline-block;width:18px;height:{4 if line else 10}px;background:{c};border-radius:{0 if line else 5}px;margin-right:4px;vertical-align:middle"
         n = counts.get(key)
@@ -284,7 +290,7 @@ def legend_html(counts: Mapping[str, int | str]) -> str:
     return "<div style='font-size:11px;line-height:1.7'>" + " ".join(parts) + "</div>"
 
 
-def _remove(handle) -> None:
+def _remove(handle: viser.SceneNodeHandle | None) -> None:
     """Remove a scene node; one already gone (with its parent, or replaced) is no error."""
     if handle is None:
         return
@@ -294,7 +300,7 @@ def _remove(handle) -> None:
         pass
 
 
-def fly_to(clients: Mapping[int, object], target_xy: np.ndarray, z: float, *, distance_m: float = 18.0) -> None:
+def fly_to(clients: Mapping[int, viser.ClientHandle], target_xy: np.ndarray, z: float, *, distance_m: float = 18.0) -> None:
     """Point every client's camera at ``target_xy`` from above and slightly south."""
     for client in clients.values():
         cam = client.camera
