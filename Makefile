@@ -36,7 +36,7 @@ typecheck: venv
 	$(BIN)/python -m mypy
 
 bench: venv
-	for b in bench/bench_*.py; do $(BIN)/python $$b || exit 1; done
+	for b in bench/bench_*.py; do $(BIN)/python -m bench.$$(basename $$b .py) || exit 1; done
 
 lint: venv
 	$(BIN)/ruff check mapreview tests bench

@@ -1,9 +1,9 @@
 """Back-end benchmarks (issue 5): accuracy on a simulated forest flight with a loop, robustness to
 injected false loops, GTSAM's Victoria Park dataset, and scaling.
 
-    .venv/bin/python bench/bench_backend.py                # all sections
-    .venv/bin/python bench/bench_backend.py --only a,b     # some sections
-    .venv/bin/python bench/bench_backend.py --max-scale 10000
+    .venv/bin/python -m bench.bench_backend                # all sections
+    .venv/bin/python -m bench.bench_backend --only a,b     # some sections
+    .venv/bin/python -m bench.bench_backend --max-scale 10000
 
 Every figure is printed with the baseline measured in the same run; results go to
 ``bench/results/bench_backend.json`` and the Fig. 6(b)–(d) reproduction to
@@ -25,7 +25,6 @@ from pathlib import Path
 import numpy as np
 
 HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE))
 RESULTS = HERE / "results"
 
 
@@ -286,10 +285,10 @@ def section_b(results: dict, fe, truth: np.ndarray):
     from mapreview.backend import build_graph
     from mapreview.backend.graph import with_loops
     from mapreview.backend.solver import GlobalSolver
-    from mapreview.backend.synthetic import false_loops
     from mapreview.config import BackendConfig
     from mapreview.geometry import trajectory_errors
     from mapreview.types import LoopStatus
+    from tests.synthetic.graphs import false_loops
 
     say(
         "\n(b) 20% false loop candidates injected (plausible: near on the estimate, 1.5-5 m / <20 deg off)"
@@ -330,8 +329,8 @@ def section_b(results: dict, fe, truth: np.ndarray):
 
 def section_c(results: dict):
     import gtsam
-    from bench_backend_common import victoria_park_graph
 
+    from bench.bench_backend_common import victoria_park_graph
     from mapreview.backend.solver import GlobalSolver
     from mapreview.config import BackendConfig
 
@@ -444,10 +443,10 @@ def _scale_one(n: int, decision: bool) -> dict:
     import tracemalloc
 
     from mapreview.backend.solver import GlobalSolver
-    from mapreview.backend.synthetic import synthetic_pose_graph
     from mapreview.config import BackendConfig
     from mapreview.geometry import trajectory_errors
     from mapreview.types import Decision
+    from tests.synthetic.graphs import synthetic_pose_graph
 
     rss0 = _vm_hwm_mb()
     graph, truth = synthetic_pose_graph(n, odom_sigma=(0.01, 0.01, 0.0005))
@@ -492,11 +491,11 @@ def section_d(results: dict, max_scale: int):
         if n > max_scale:
             say(f"  {n}: skipped (--max-scale {max_scale})")
             continue
-        cmd = [sys.executable, __file__, "--scale-one", str(n)] + (
+        cmd = [sys.executable, "-m", "bench.bench_backend", "--scale-one", str(n)] + (
             ["--decision"] if n == 10000 else []
         )
         t0 = time.perf_counter()
-        proc = subprocess.run(cmd, capture_output=True, text=True)
+        proc = subprocess.run(cmd, capture_output=True, text=True, cwd=HERE.parent)
         if proc.returncode != 0:
             say(f"  {n}: failed: {proc.stderr[-800:]}")
             continue

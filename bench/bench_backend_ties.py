@@ -1,6 +1,6 @@
 """Loop landmark ties and window speed on a recorded forest log (default: the 120 s sample).
 
-    .venv/bin/python bench/bench_backend_ties.py [LOG] [--no-maps]
+    .venv/bin/python -m bench.bench_backend_ties [LOG] [--no-maps]
 
 Runs read → front-end once (cached under ``bench/results/``), then for the back-end with and
 without ``loop_landmark_ties`` (the baseline, same run): graph, window and global solve times,
@@ -16,14 +16,12 @@ import dataclasses
 import hashlib
 import json
 import pickle
-import sys
 import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 RESULTS = HERE / "results"
-sys.path.insert(0, str(ROOT))
 
 
 def say(text: str) -> None:

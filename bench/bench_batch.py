@@ -11,7 +11,7 @@ per flight of the batch on 1 worker over ``process`` alone, and for each run how
 ran at once (sum of task times / wall) and how many cores' worth of CPU the tasks obtained
 (their CPU time / wall: below the worker count when other jobs hold the cores). Writes bench/results/bench_batch.json.
 
-    .venv/bin/python bench/bench_batch.py [--flights 8] [--duration 25]
+    .venv/bin/python -m bench.bench_batch [--flights 8] [--duration 25]
 """
 
 from __future__ import annotations

@@ -18,7 +18,7 @@ Errors (``mapreview.geometry.trajectory_errors`` at the keyframe stamps): ATE = 
 position RMSE; RPE = mean translation error over 10 m of path, % of 10 m (the drift); yaw RMSE.
 Goals: global ATE ≤ front-end ATE on every log; global drift ≤ 1 % of distance.
 
-Run: ``.venv/bin/python bench/bench_carmen.py [--logs intel aces freiburg-101]``; writes
+Run: ``.venv/bin/python -m bench.bench_carmen [--logs intel aces freiburg-101]``; writes
 ``bench/results/bench_carmen.json`` (``bench_carmen-<logs>.json`` for a subset).
 """
 

@@ -23,7 +23,7 @@ primary figure is the ratio on CPU time (``time.process_time()``: the machine is
 wall time also counts time spent waiting for the core); the wall-clock ratio is printed beside
 it. Target (issue 4): at least 500x on CPU time on a 1081-beam, 10 Hz log.
 
-Run: ``.venv/bin/python bench/bench_frontend.py [--seeds 0 1] [--duration 120] [--repeat 3]
+Run: ``.venv/bin/python -m bench.bench_frontend [--seeds 0 1] [--duration 120] [--repeat 3]
 [--core 0] [--no-stress] [--speed-only]`` (stress flights: 2.5 m/s, and a sparse forest of
 80 stems/ha; ``--speed-only``: the front-end's throughput on the logs, no baselines).
 Writes ``bench/results/bench_frontend.json``.

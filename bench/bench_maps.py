@@ -7,7 +7,7 @@ inventory's errors against the true trees, and the time of each map step against
 projection's. Writes all exports, ``bench/results/maps.json`` and a screenshot of the HTML
 report (``bench/results/maps_report.png``, headless Chromium).
 
-    .venv/bin/python bench/bench_maps.py [--duration 120] [--seed 1] [--no-browser]
+    .venv/bin/python -m bench.bench_maps [--duration 120] [--seed 1] [--no-browser]
 """
 
 from __future__ import annotations

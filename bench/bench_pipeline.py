@@ -16,7 +16,7 @@ write stage; the baseline it is compared with is the SLAM part of the same run (
 front-end, graph, window and the global solve): ``maps / SLAM`` and ``maps / total``. Peak
 memory is the child's maximum RSS. Writes ``bench/results/pipeline.json``.
 
-    OMP_NUM_THREADS=1 .venv/bin/python bench/bench_pipeline.py [--only forest] [--skip-sim]
+    OMP_NUM_THREADS=1 .venv/bin/python -m bench.bench_pipeline [--only forest] [--skip-sim]
 """
 
 from __future__ import annotations

@@ -9,7 +9,7 @@ Logs: the real logs of ``../shared/data/real`` plus a synthetic 120 s flight (10
 10 Hz, IMU at 100 Hz, height and truth at 20 Hz) written as ROS1 bag, ROS2 sqlite3 and bare
 MCAP. Usage::
 
-    .venv/bin/python bench/bench_read.py [--repeat 5] [--scans 1200] [--json bench/results/read.json]
+    .venv/bin/python -m bench.bench_read [--repeat 5] [--scans 1200] [--json bench/results/read.json]
 """
 
 from __future__ import annotations
@@ -21,10 +21,9 @@ import tempfile
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tests"))  # the synthetic-log writer of the tests
+from mapreview.logs import open_flight
 
-from mapreview.logs import open_flight  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
 
 REAL = ROOT.parent / "shared" / "data" / "real"
 REAL_LOGS = ["datmo_parallel.bag", "cartographer_backpack_2d_tiny.bag", "scan_tools_demo.bag"]
@@ -73,7 +72,7 @@ def _best(fn, repeat: int) -> tuple[float, object]:
 
 
 def synthetic(folder: Path, scans: int) -> list[Path]:
-    from synthetic.logs import make_messages, write_log
+    from tests.synthetic.logs import make_messages, write_log
 
     rows, _ = make_messages(seed=0, n_scans=scans, beams=1081)
     out = []

@@ -8,7 +8,7 @@ reject it, then the opposite, then reset) measures
 
 and prints the ratio. Target: warm well under a second. Writes bench/results/bench_review.json.
 
-    .venv/bin/python bench/bench_review.py [LOG]
+    .venv/bin/python -m bench.bench_review [LOG]
 """
 
 from __future__ import annotations

@@ -11,7 +11,7 @@ Columns: false kept, true dropped, precision, recall, ATE to the reference (the 
 the clean graph's LM optimum), objective on the clean graph's Gaussian factors, wall time
 including reading the file — and the ratios to the baseline.
 
-    python bench/bench_robust.py [--quick] [--seeds N] [--ratios 0.1,0.5] [--graphs a,b]
+    python -m bench.bench_robust [--quick] [--seeds N] [--ratios 0.1,0.5] [--graphs a,b]
 
 By default w10000 runs clean only and its first 2000 poses at 10 % with one seed (see LIMITS).
 """
@@ -30,18 +30,16 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import X
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from robust_graphs import (  # noqa: E402
+from bench.robust_graphs import (
     ate,
     gtsam_data_file,
     manhattan_g2o,
     toro_to_g2o,
     vertigo_false_loops,
 )
-
-from mapreview.backend.g2o import read_g2o, write_g2o  # noqa: E402
-from mapreview.backend.solver import GlobalSolver  # noqa: E402
-from mapreview.config import BackendConfig  # noqa: E402
+from mapreview.backend.g2o import read_g2o, write_g2o
+from mapreview.backend.solver import GlobalSolver
+from mapreview.config import BackendConfig
 
 RESULTS = Path(__file__).resolve().parent / "results"
 # cases of the big graphs by default (GTSAM's GNC takes ~7 min on w10000's first 2000 poses with

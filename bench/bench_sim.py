@@ -1,8 +1,8 @@
 """Simulator benchmarks (issue 3): ray-casting speed against a dense baseline, simulation speed
 (real-time factor), log size per minute and the tracking error against the paper's Fig. 8.
 
-    .venv/bin/python bench/bench_sim.py            # all sections
-    .venv/bin/python bench/bench_sim.py --quick    # shorter flights
+    .venv/bin/python -m bench.bench_sim            # all sections
+    .venv/bin/python -m bench.bench_sim --quick    # shorter flights
 
 Baselines are measured in the same run: the dense cast evaluates every beam against every object
 (B x K broadcasting, the textbook vectorisation); the sparse cast (``mapreview.sim.laser``) only
@@ -14,20 +14,18 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE.parent))
-RESULTS = HERE / "results"
+from mapreview.config import SimConfig
+from mapreview.sim import simulate
+from mapreview.sim.laser import Scene
 
-from mapreview.config import SimConfig  # noqa: E402
-from mapreview.sim import simulate  # noqa: E402
-from mapreview.sim.laser import Scene  # noqa: E402
+HERE = Path(__file__).resolve().parent
+RESULTS = HERE / "results"
 
 
 def dense_circles(o, angles, centres, radii, max_range):

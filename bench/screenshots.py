@@ -6,7 +6,7 @@
 - ``docs/review_manual_loop.png``: the Edit graph tab, a revisit aligned, ready for *Add loop*
   (the log reviewed with loop detection off, so that the revisits have no loop).
 
-Usage: ``python bench/screenshots.py [--log LOG] [--out DIR]``. The processed logs are cached in
+Usage: ``python -m bench.screenshots [--log LOG] [--out DIR]``. The processed logs are cached in
 ``bench/results/screenshots/`` (a re-run skips the processing).
 """
 
@@ -14,16 +14,14 @@ from __future__ import annotations
 
 import argparse
 import io
-import sys
 import time
 from pathlib import Path
 
+from PIL import Image
+
+from mapreview.config import Config
+
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from PIL import Image  # noqa: E402
-
-from mapreview.config import Config  # noqa: E402
 
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = [

@@ -24,3 +24,24 @@ def real_data() -> Path:
 @pytest.fixture(scope="session")
 def sample_logs() -> Path:
     return SAMPLE_LOGS
+
+
+@pytest.fixture(scope="module")
+def forest_log(sample_logs: Path) -> Path:
+    """The sample forest flight (or ``MAPREVIEW_FOREST_LOG``); skips when it is missing."""
+    log = Path(os.environ.get("MAPREVIEW_FOREST_LOG", sample_logs / "forest_loop.mcap"))
+    if not log.exists():
+        pytest.skip(f"sample log {log} is missing (make it with `mapreview simulate --out {log}`)")
+    return log
+
+
+@pytest.fixture(scope="module")
+def browser():
+    """Headless Chromium through Playwright, one per test module."""
+    from webtools import CHROMIUM, CHROMIUM_ARGS
+
+    sync_api = pytest.importorskip("playwright.sync_api")
+    with sync_api.sync_playwright() as p:
+        b = p.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS, headless=True, timeout=60_000)
+        yield b
+        b.close()

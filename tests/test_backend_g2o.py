@@ -7,12 +7,12 @@ from pathlib import Path
 import gtsam
 import numpy as np
 import pytest
+from synthetic.graphs import false_loops, synthetic_flight
 
 from mapreview.backend import build_graph
 from mapreview.backend.g2o import read_g2o, write_g2o
 from mapreview.backend.graph import with_loops
 from mapreview.backend.solver import GlobalSolver
-from mapreview.backend.synthetic import false_loops, synthetic_flight
 from mapreview.config import BackendConfig
 from mapreview.errors import LogError
 from mapreview.geometry import relative

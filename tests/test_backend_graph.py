@@ -6,11 +6,11 @@ import dataclasses
 
 import numpy as np
 import pytest
+from synthetic.graphs import synthetic_flight
 
 from mapreview.backend import build_graph, detect_loops
 from mapreview.backend.landmarks import associate_landmarks
 from mapreview.backend.loops import verify_loop
-from mapreview.backend.synthetic import synthetic_flight
 from mapreview.config import BackendConfig
 from mapreview.errors import SolverError
 from mapreview.geometry import relative, wrap_angle

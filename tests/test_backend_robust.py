@@ -2,21 +2,17 @@
 Vertigo false loops are dropped and the solution stays at the clean one; a clean graph costs
 one LM and reaches LM's objective."""
 
-import sys
 from dataclasses import replace
-from pathlib import Path
 
 import gtsam
 import numpy as np
 import pytest
 from gtsam.symbol_shorthand import X
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
-from robust_graphs import ate, gtsam_data_file, toro_to_g2o, vertigo_false_loops  # noqa: E402
-
-from mapreview.backend.g2o import read_g2o  # noqa: E402
-from mapreview.backend.solver import GlobalSolver  # noqa: E402
-from mapreview.config import BackendConfig  # noqa: E402
+from bench.robust_graphs import ate, gtsam_data_file, toro_to_g2o, vertigo_false_loops
+from mapreview.backend.g2o import read_g2o
+from mapreview.backend.solver import GlobalSolver
+from mapreview.config import BackendConfig
 
 
 @pytest.fixture(scope="module")

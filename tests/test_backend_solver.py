@@ -7,16 +7,16 @@ import dataclasses
 
 import numpy as np
 import pytest
-
-from mapreview.backend import build_graph
-from mapreview.backend.graph import with_loops
-from mapreview.backend.solver import GlobalSolver, frontend_solution, solve_window
-from mapreview.backend.synthetic import (
+from synthetic.graphs import (
     false_loops,
     synthetic_flight,
     synthetic_pose_graph,
     transformed,
 )
+
+from mapreview.backend import build_graph
+from mapreview.backend.graph import with_loops
+from mapreview.backend.solver import GlobalSolver, frontend_solution, solve_window
 from mapreview.config import BackendConfig
 from mapreview.errors import ConfigError, SolverError
 from mapreview.geometry import compose, inverse, relative, trajectory_errors, wrap_angle

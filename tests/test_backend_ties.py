@@ -7,11 +7,11 @@ import dataclasses
 
 import numpy as np
 import pytest
+from synthetic.graphs import synthetic_flight
 
 from mapreview.backend import build_graph
 from mapreview.backend.g2o import read_g2o, write_g2o
 from mapreview.backend.solver import GlobalSolver
-from mapreview.backend.synthetic import synthetic_flight
 from mapreview.config import BackendConfig
 from mapreview.types import Decision, LoopStatus
 

@@ -8,10 +8,10 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from synthetic.graphs import synthetic_pose_graph
 
 from mapreview.backend.graph import odometry_fallback
 from mapreview.backend.solver import GlobalSolver
-from mapreview.backend.synthetic import synthetic_pose_graph
 from mapreview.config import BackendConfig
 from mapreview.errors import ReviewError
 from mapreview.geometry import relative

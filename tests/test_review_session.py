@@ -8,9 +8,9 @@ import threading
 
 import numpy as np
 import pytest
+from synthetic.graphs import false_loops, synthetic_pose_graph
 
 from mapreview.backend.solver import GlobalSolver
-from mapreview.backend.synthetic import false_loops, synthetic_pose_graph
 from mapreview.config import BackendConfig
 from mapreview.errors import ReviewError
 from mapreview.review.session import ReviewSession

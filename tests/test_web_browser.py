@@ -9,70 +9,24 @@ from __future__ import annotations
 
 import http.server
 import io
-import os
 import re
 import threading
-import time
 import zipfile
 from pathlib import Path
 
 import numpy as np
-import pytest
+from webtools import BROWSER_MARKS, RESULTS, dismiss_notifications, open_page, until
 
 from mapreview.config import Config
 from mapreview.types import Decision, LoopStatus
 
-CHROMIUM = Path("/usr/bin/chromium")
-CHROMIUM_ARGS = [
-    "--headless=new", "--no-sandbox", "--enable-unsafe-swiftshader", "--use-angle=swiftshader",
-    "--disable-background-networking", "--disable-component-update", "--disable-sync", "--no-first-run",
-]
-ROOT = Path(__file__).resolve().parents[1]
-RESULTS = ROOT / "bench" / "results"
-
-pytestmark = [
-    pytest.mark.browser,
-    pytest.mark.skipif(not CHROMIUM.exists(), reason="Debian's Chromium is not installed at /usr/bin/chromium (apt-get install chromium)"),
-]
-
-
-@pytest.fixture(scope="module")
-def forest_log(sample_logs: Path) -> Path:
-    log = Path(os.environ.get("MAPREVIEW_FOREST_LOG", sample_logs / "forest_loop.mcap"))
-    if not log.exists():
-        pytest.skip(f"sample log {log} is missing (make it with `mapreview simulate --out {log}`)")
-    return log
-
-
-@pytest.fixture(scope="module")
-def browser():
-    sync_api = pytest.importorskip("playwright.sync_api")
-    with sync_api.sync_playwright() as p:
-        b = p.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS, headless=True, timeout=60_000)
-        yield b
-        b.close()
+pytestmark = BROWSER_MARKS
 
 
 def _app(log: Path, out: Path):
     from mapreview.web.app import ReviewApp
 
     return ReviewApp([log], Config().with_overrides("web", port=0), out_dir=out).start()
-
-
-def _open(browser, app, *, small: bool = False):
-    # The second reviewer gets a small window: software WebGL renders every frame on the CPU.
-    size = {"width": 800, "height": 600} if small else {"width": 1280, "height": 800}
-    page = browser.new_page(viewport=size, accept_downloads=True)
-    page.set_default_timeout(120_000)
-    page.goto(app.url)
-    return page
-
-
-def _until(condition, timeout_s: float = 120.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not condition():
-        assert time.monotonic() < deadline, "timed out waiting for the server"
-        time.sleep(0.1)
 
 
 def _shown(page, loop_id: int, decision: str) -> re.Match:
@@ -86,17 +40,8 @@ def _shown(page, loop_id: int, decision: str) -> re.Match:
             found.append(m)
         return m is not None
 
-    _until(check, 180.0)
+    until(check, 180.0)
     return found[-1]
-
-
-def _dismiss_notifications(page) -> None:
-    """Close the toasts (e.g. viser's software-WebGL warning) before a screenshot."""
-    for button in page.locator("[class*='Notification'] button").all():
-        try:
-            button.click(timeout=2_000)
-        except Exception:  # gone already
-            pass
 
 
 def _status(app, loop_id: int) -> str:
@@ -108,19 +53,19 @@ def test_review_in_the_browser(forest_log, browser, tmp_path):
     out = tmp_path / "review"
     app = _app(forest_log, out)
     try:
-        page = _open(browser, app)
+        page = open_page(browser, app)
         assert app.wait_ready(300), app.error
         page.get_by_text("Reviewing").first.wait_for(timeout=180_000)
         assert len(app.session.loops) > 0, "the sample log should have loop closures to review"
-        _dismiss_notifications(page)
+        dismiss_notifications(page)
         RESULTS.mkdir(parents=True, exist_ok=True)
         page.screenshot(path=str(RESULTS / "review_main.png"))
-        other = _open(browser, app, small=True)  # a second reviewer on the same server
+        other = open_page(browser, app, small=True)  # a second reviewer on the same server
         other.get_by_text("Reviewing").first.wait_for(timeout=180_000)
 
         # The list is sorted most suspicious first: select the first.
         page.get_by_role("button", name="Next ▶").click()
-        _until(lambda: app.selected is not None)
+        until(lambda: app.selected is not None)
         loop_id = app.selected
         page.get_by_text(f"Loop #{loop_id}").first.wait_for()
         if _status(app, loop_id) == LoopStatus.DROPPED.value:
@@ -128,7 +73,7 @@ def test_review_in_the_browser(forest_log, browser, tmp_path):
             page.get_by_role("button", name="Accept").click()
             _shown(page, loop_id, "accepted")
             # deciding moves on to the next undecided loop; come back to this one
-            _until(lambda: app.selected != loop_id)
+            until(lambda: app.selected != loop_id)
             app.select_loop(loop_id)
             page.get_by_text(f"Loop #{loop_id}").first.wait_for()
         assert _status(app, loop_id) in (LoopStatus.KEPT.value, LoopStatus.ACCEPTED.value)
@@ -145,9 +90,9 @@ def test_review_in_the_browser(forest_log, browser, tmp_path):
         assert float(shown.group(1)) > 0
         # The other browser shows the decision too.
         other.get_by_text(re.compile(rf"loop #{loop_id}: rejected")).first.wait_for()
-        _until(lambda: "rejected 1" in other.inner_text("body").replace("\n", " "))
+        until(lambda: "rejected 1" in other.inner_text("body").replace("\n", " "))
 
-        _dismiss_notifications(page)
+        dismiss_notifications(page)
         page.screenshot(path=str(RESULTS / "review_loop.png"))
         reviewed = app.session.solution.poses.copy()
     finally:
@@ -156,7 +101,7 @@ def test_review_in_the_browser(forest_log, browser, tmp_path):
     # Restart on the same log and output folder: the decision and the state come back.
     app = _app(forest_log, out)
     try:
-        page = _open(browser, app)
+        page = open_page(browser, app)
         assert app.wait_ready(300), app.error
         assert app.session.decision(loop_id) is Decision.REJECTED
         assert np.abs(app.session.solution.poses - reviewed).max() < 0.05
@@ -220,7 +165,7 @@ def test_token_and_origin_in_the_browser(browser, tmp_path):
             [f"ws://127.0.0.1:{app.port}/", f"viser-v{__import__('viser').__version__}"],
         )
         assert outcome == "refused"
-        _until(lambda: app.access.refused > refused)
+        until(lambda: app.access.refused > refused)
         assert len(app.server.get_clients()) == 1
         evil_server.shutdown()
     finally:

@@ -5,36 +5,24 @@ manual-loop evidence go to bench/results/."""
 
 from __future__ import annotations
 
-import pytest
-from test_web_browser import (  # noqa: F401
-    CHROMIUM,
-    RESULTS,
-    _dismiss_notifications,
-    _open,
-    _until,
-    browser,
-    forest_log,
-)
+from webtools import BROWSER_MARKS, RESULTS, dismiss_notifications, open_page, until
 
 from mapreview.config import Config
 from mapreview.types import Decision
 
-pytestmark = [
-    pytest.mark.browser,
-    pytest.mark.skipif(not CHROMIUM.exists(), reason="Debian's Chromium is not installed at /usr/bin/chromium (apt-get install chromium)"),
-]
+pytestmark = BROWSER_MARKS
 
 
-def test_legend_and_manual_loop_in_the_browser(forest_log, browser, tmp_path):  # noqa: F811
+def test_legend_and_manual_loop_in_the_browser(forest_log, browser, tmp_path):
     from mapreview.web.app import ReviewApp
 
     cfg = Config().with_overrides("web", port=0).with_overrides("backend", loop_min_separation_s=1e6, use_landmarks=False)
     app = ReviewApp([forest_log], cfg, out_dir=tmp_path / "out").start()
     try:
-        page = _open(browser, app)
+        page = open_page(browser, app)
         assert app.wait_ready(900), app.error
         page.get_by_text("Reviewing").first.wait_for(timeout=180_000)
-        _dismiss_notifications(page)
+        dismiss_notifications(page)
         body = page.inner_text("body")
         for label in ("front-end", "reviewed", "scans on reviewed", "trees", "timeline pose", "loop accepted"):
             assert label in body, label
@@ -51,13 +39,13 @@ def test_legend_and_manual_loop_in_the_browser(forest_log, browser, tmp_path):  
         assert a is not None and a.ok
         page.locator("p:visible", has_text=f"Keyframes {a.i} ↔ {a.j}").first.wait_for()
         page.get_by_role("button", name="Add loop").click()
-        _until(lambda: len(s.manual) == 1)
+        until(lambda: len(s.manual) == 1)
         (loop_id,) = s.manual
         assert s.decision(loop_id) is Decision.ACCEPTED
         page.locator("p:visible", has_text="added and accepted").first.wait_for()
         assert s.wait_idle(300)
         page.screenshot(path=str(RESULTS / "review_manual_loop.png"))
         page.get_by_role("tab", name="Review").click()
-        _until(lambda: "loop accepted 1" in page.inner_text("body"))
+        until(lambda: "loop accepted 1" in page.inner_text("body"))
     finally:
         app.stop()

@@ -11,15 +11,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from test_web_browser import CHROMIUM, CHROMIUM_ARGS, _dismiss_notifications, _until
+from webtools import BROWSER_MARKS, CHROMIUM, CHROMIUM_ARGS, dismiss_notifications, until
 
 from mapreview.config import Config
 from mapreview.types import Decision
 
-pytestmark = [
-    pytest.mark.browser,
-    pytest.mark.skipif(not CHROMIUM.exists(), reason="Debian's Chromium is not installed at /usr/bin/chromium (apt-get install chromium)"),
-]
+pytestmark = BROWSER_MARKS
 
 
 def _ate(app) -> float:
@@ -56,18 +53,18 @@ def test_add_a_missed_loop_in_the_browser(sample_logs, tmp_path):
                 page.set_default_timeout(180_000)
                 page.goto(app.url)
                 page.get_by_text("Reviewing").first.wait_for()
-                _dismiss_notifications(page)
+                dismiss_notifications(page)
                 page.get_by_role("tab", name="Edit graph").click()
                 page.get_by_label("From keyframe").fill(str(j))  # the app sorts the pair
                 page.get_by_label("To keyframe").fill(str(i))
-                _until(lambda: (int(app._gui["add_from"].value), int(app._gui["add_to"].value)) == (j, i))
+                until(lambda: (int(app._gui["add_from"].value), int(app._gui["add_to"].value)) == (j, i))
                 page.get_by_role("button", name="Align").click()
                 page.locator("p:visible", has_text=f"Keyframes {i} ↔ {j}").first.wait_for()
                 add = page.get_by_role("button", name="Add loop")
-                _until(lambda: add.is_enabled())
+                until(lambda: add.is_enabled())
                 add.click()
                 page.locator("p:visible", has_text="added and accepted").first.wait_for()
-                _until(lambda: len(s.loops) == 1)
+                until(lambda: len(s.loops) == 1)
                 assert s.wait_idle(300)
             finally:
                 browser.close()

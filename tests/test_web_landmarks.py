@@ -11,28 +11,24 @@ import zipfile
 from pathlib import Path
 
 import numpy as np
-import pytest
-from test_web_browser import CHROMIUM, RESULTS, _dismiss_notifications, _open, _until, browser  # noqa: F401
+from webtools import BROWSER_MARKS, RESULTS, dismiss_notifications, open_page, until
 
 from mapreview.config import Config
 from mapreview.types import Decision
 
-pytestmark = [
-    pytest.mark.browser,
-    pytest.mark.skipif(not CHROMIUM.exists(), reason="Debian's Chromium is not installed at /usr/bin/chromium (apt-get install chromium)"),
-]
+pytestmark = BROWSER_MARKS
 
 
-def test_warning_evidence_and_landmark_decisions_in_the_browser(real_data, browser, tmp_path):  # noqa: F811
+def test_warning_evidence_and_landmark_decisions_in_the_browser(real_data, browser, tmp_path):
     from mapreview.web.app import ReviewApp
 
     cfg = Config().with_overrides("web", port=0).with_overrides("backend", landmark_gating=False, trust_fallback=False)
     app = ReviewApp([real_data / "datmo_parallel.bag"], cfg, out_dir=tmp_path / "review").start()
     try:
-        page = _open(browser, app)
+        page = open_page(browser, app)
         assert app.wait_ready(300), app.error
         page.get_by_text("Reviewing").first.wait_for(timeout=180_000)
-        _dismiss_notifications(page)
+        dismiss_notifications(page)
         # the pipeline's warning, with the landmarks pulling most
         page.get_by_text(re.compile(r"Warning \(pipeline\)")).first.wait_for()
         body = page.inner_text("body")
@@ -46,9 +42,9 @@ def test_warning_evidence_and_landmark_decisions_in_the_browser(real_data, brows
         app.select_tree(worst)
         page.get_by_text("Landmark status:").first.wait_for()
         page.get_by_role("button", name="Reject landmark").click()
-        _until(lambda: app.session.landmark_decision(worst) is Decision.REJECTED)
+        until(lambda: app.session.landmark_decision(worst) is Decision.REJECTED)
         assert app.session.wait_idle(60)
-        _until(lambda: f"landmark {worst}: reviewer" in page.inner_text("body"))
+        until(lambda: f"landmark {worst}: reviewer" in page.inner_text("body"))
         assert app.session.solution.landmark_reason[worst] == "reviewer"
         page.screenshot(path=str(RESULTS / "review_landmarks.png"))
 

@@ -4,17 +4,11 @@ Real WebSocket clients are connected, so every scene and GUI update is sent to t
 
 from __future__ import annotations
 
-import asyncio
 import logging
 import threading
-import time
 
-import msgspec
 import pytest
-import viser
-from viser import _messages
-from websockets.asyncio.client import connect
-from websockets.exceptions import ConnectionClosed
+from webtools import Browsers, until
 
 from mapreview.config import Config
 from mapreview.types import Decision
@@ -34,54 +28,6 @@ def app(sample_logs, tmp_path_factory):
         yield a
     finally:
         a.stop()
-
-
-class Browsers:
-    """``n`` WebSocket clients that keep reading what the server sends, on their own loop."""
-
-    def __init__(self, app, n: int) -> None:
-        self.app, self.n, self.received = app, n, [0] * n
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=lambda: asyncio.run(self._run()), daemon=True)
-
-    async def _client(self, k: int) -> None:
-        url = f"ws://127.0.0.1:{self.app.port}/"
-        async with connect(url, subprotocols=[f"viser-v{viser.__version__}"], origin=url.replace("ws", "http", 1).rstrip("/"), max_size=None, open_timeout=60) as ws:
-            # viser counts a client as connected once it reports its camera, as a browser does
-            camera = _messages.ViewerCameraMessage(
-                wxyz=(1.0, 0.0, 0.0, 0.0), position=(0.0, 0.0, 30.0), fov=1.0, near=0.01, far=1000.0,
-                image_height=600, image_width=800, look_at=(0.0, 0.0, 0.0), up_direction=(0.0, 0.0, 1.0))
-            await ws.send(msgspec.msgpack.encode(camera.as_serializable_dict()))
-            while not self._stop.is_set():
-                try:
-                    await asyncio.wait_for(ws.recv(), 0.2)
-                    self.received[k] += 1
-                except TimeoutError:
-                    pass
-                except ConnectionClosed:
-                    return
-
-    async def _run(self) -> None:
-        await asyncio.gather(*(self._client(k) for k in range(self.n)))
-
-    def __enter__(self):
-        self._thread.start()
-        deadline = time.monotonic() + 120
-        while len(self.app.server.get_clients()) < self.n:
-            assert time.monotonic() < deadline, "clients did not connect"
-            time.sleep(0.05)
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self._stop.set()
-        self._thread.join(timeout=30)
-
-
-def _until(condition, timeout_s: float = 120.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not condition():
-        assert time.monotonic() < deadline, "timed out waiting for the page"
-        time.sleep(0.05)
 
 
 def _clear(app) -> None:
@@ -109,7 +55,7 @@ def test_repeated_decision_is_a_noop(app):
     app.decide(loop_id, Decision.ACCEPTED)
     assert len(s.history()) == n_events + 2 and s.decision(loop_id) is Decision.ACCEPTED
     assert s.wait_idle(300)
-    _until(lambda: "Re-optimized in" in app._gui["saved"].content)  # the listener draws after the solve
+    until(lambda: "Re-optimized in" in app._gui["saved"].content)  # the listener draws after the solve
     saved = app._gui["saved"].content
     assert f"Saved: loop #{loop_id} → **accepted**" in saved and f"(event {s.history()[-1].seq})" in saved
 

@@ -11,7 +11,7 @@ import csv
 
 import numpy as np
 import pytest
-from test_web_review import Browsers, _until
+from webtools import Browsers, until
 
 from mapreview.config import Config
 from mapreview.types import Decision
@@ -67,7 +67,7 @@ def test_add_a_missed_loop_reject_an_odometry_edge_and_restart(flight):
         print(f"added loop #{added} ({a.summary()}): ATE to truth {before:.3f} -> {after:.3f} m, residual {s.solution.loop_residual[k]:.2f}")
         assert s.solution.loop_status[k] == "accepted" and after < before
         assert "added and **accepted**" in app._gui["add_info"].content
-        _until(lambda: "(added)" in app._gui["history"].content)
+        until(lambda: "(added)" in app._gui["history"].content)
 
         # the added loop is exported like the detected ones
         zpath = app.export([])
@@ -80,13 +80,13 @@ def test_add_a_missed_loop_reject_an_odometry_edge_and_restart(flight):
         worst = app.worst_odometry()
         res = s.solution.odom_residual
         assert worst[0] == int(np.argmax(res)) and all(res[a] >= res[b] for a, b in zip(worst, worst[1:], strict=False))
-        _until(lambda: app._gui["odom_edge"].options[0].startswith(f"edge {worst[0]}:"))  # the listener redraws after the solve
+        until(lambda: app._gui["odom_edge"].options[0].startswith(f"edge {worst[0]}:"))  # the listener redraws after the solve
         poses = s.solution.poses.copy()
         app.decide_odometry(worst[0], Decision.REJECTED, client="A")
         assert s.wait_idle(300)
         assert s.odometry_decision(worst[0]) is Decision.REJECTED
         assert float(np.max(np.abs(s.solution.poses - poses))) > 1e-6  # the solve changed
-        _until(lambda: "(rejected)" in " ".join(app._gui["odom_edge"].options))
+        until(lambda: "(rejected)" in " ".join(app._gui["odom_edge"].options))
         ate_edited = _ate(app)
     finally:
         app.stop()
@@ -123,7 +123,7 @@ def test_each_browser_has_its_own_selection_and_tree_numbers_match_trees_csv(sam
         assert len(s.loops) >= 3
         with Browsers(app, 2):
             a, b = list(app.server.get_clients().values())[:2]
-            _until(lambda: a.client_id in app._views and b.client_id in app._views)
+            until(lambda: a.client_id in app._views and b.client_id in app._views)
             app.step_selection(1, client=a)
             sel_a = app._views[a.client_id].selected
             assert sel_a is not None
@@ -139,7 +139,7 @@ def test_each_browser_has_its_own_selection_and_tree_numbers_match_trees_csv(sam
             assert s.decision(sel_b) is Decision.REJECTED
             assert app._views[a.client_id].selected == sel_a
             assert s.wait_idle(300)
-            _until(lambda: "Decision: **rejected**" in app._views[b.client_id].g["evidence"].content or app._views[b.client_id].selected != sel_b)
+            until(lambda: "Decision: **rejected**" in app._views[b.client_id].g["evidence"].content or app._views[b.client_id].selected != sel_b)
             assert app._views[a.client_id].selected == sel_a
             s.decide(sel_b, Decision.UNDECIDED)
             assert s.wait_idle(300)

@@ -6,9 +6,10 @@
 | ``logs`` | small logs in every container (bag, db3, ROS 2 MCAP, MCAP, ROS 1 MCAP) | reader tests, ``bench/bench_read.py`` |
 | ``carmen`` | small CARMEN text logs | CARMEN reader and front-end tests |
 | ``frontend`` | a laser + IMU + height flight with truth (``laser_imu_flight``) | front-end tests |
-| ``graphs`` | pose graphs along a corridor of stems (``corridor_graph``) | landmark screening |
+| ``graphs`` | front-end outputs of a known loop through a known forest (``synthetic_flight``), large pose graphs (``synthetic_pose_graph``), false loops, a corridor of stems (``corridor_graph``) | back-end, review and landmark tests, ``bench/bench_backend.py`` |
 | ``scans`` | laser worlds as point sets (``room_walls``) | scan matching, scan loops |
 
-The back-end's graph generator ships in the package (:mod:`mapreview.backend.synthetic`, used
-by ``bench/``); the full world model and flight simulator is :mod:`mapreview.sim`.
+Nothing here ships in the package. The benchmarks import it as ``tests.synthetic`` (they run as
+``python -m bench.NAME`` from the repository's root). The full world model and flight simulator
+of ``mapreview simulate`` is :mod:`mapreview.sim`.
 """

@@ -1,7 +1,7 @@
 """A small synthetic forest flight for the front-end's tests and benchmark, built directly from
 ``mapreview.types`` with the project's ray caster: trees, a smooth level flight, a 270° laser,
 an IMU (specific force, gyro, orientation) and a height sensor, all with ground truth.
-``laser_imu_flight`` builds it (distinct from :func:`mapreview.backend.synthetic.synthetic_flight`,
+``laser_imu_flight`` builds it (distinct from :func:`synthetic.graphs.synthetic_flight`,
 which builds stage values for the back-end).
 """
 
