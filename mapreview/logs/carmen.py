@@ -57,7 +57,7 @@ import logging
 import math
 import re
 import zlib
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -74,6 +74,7 @@ from mapreview.types import (
     PoseStream,
     ScanStream,
     Severity,
+    StaticTransform,
     StreamInfo,
     ValidationIssue,
 )
@@ -219,7 +220,7 @@ def _parse_laser(f: list[str], kind: str, acc: _Laser, si: int) -> None:
     acc.file_idx.append(si)
 
 
-def _lines(path: Path, notes: list[tuple[str, str]]):
+def _lines(path: Path, notes: list[tuple[str, str]]) -> Iterator[str]:
     """The lines of a plain or gzip file; a truncated gzip ends with a note, not an error."""
     with path.open("rb") as raw:
         gz = raw.read(2) == GZIP_MAGIC
@@ -323,43 +324,75 @@ def read_carmen(paths: Sequence[Path], config: LogsConfig | None = None) -> Flig
     docstring for roles, geometry and damage). Raises :class:`LogError` naming the file."""
     cfg = config or LogsConfig()
     plist = [Path(p) for p in paths]
-    where = plist[0] if len(plist) == 1 else None
     mode = getattr(cfg, "carmen_poses", "auto") or "auto"
     if mode not in ("auto", "reference", "odometry"):
         raise LogError(None, f"unknown logs.carmen_poses {mode!r}", "use auto, reference or odometry")
     parsed = _Parsed()
     for si, p in enumerate(plist):
         _parse_file(p, si, parsed)
-    n_damaged = sum(len(v) for v in parsed.damaged.values())
-    first_bad = min((d for v in parsed.damaged.values() for d in v), key=lambda d: (str(d[0]), d[1]), default=None)
-    if parsed.known_lines and n_damaged > MAX_DAMAGED_SHARE * parsed.known_lines:
-        p, ln, why = first_bad
-        raise LogError(p, f"{n_damaged} of {parsed.known_lines} CARMEN lines are malformed (first at line {ln}: {why})",
-                       "this does not read as a CARMEN log; check that the file is one and was copied whole")
+    n_damaged = _check_damage(parsed)
+    issues: list[ValidationIssue] = []
+    scan_name = _scan_laser(parsed, cfg, plist[0] if len(plist) == 1 else None)
+    acc = parsed.lasers[scan_name]
+    scan, order = _scan_stream(acc, scan_name, parsed.params, issues)
+    pose = np.asarray(acc.pose, float)[order]
+    truth, odom_stream, odometry_is_reference = _pose_streams(acc, order, pose, parsed, scan, plist, mode, issues)
+    T_laser = _laser_offset(cfg, scan, acc, order, pose, parsed.params, issues)
+    streams, records = _streams_and_records(parsed, acc, scan_name, truth, odom_stream, plist, issues)
+    flight = Flight(
+        paths=tuple(plist), scan=scan, truth=truth, odometry=odom_stream, odometry_is_reference=odometry_is_reference,
+        T_body_laser=T_laser, streams=tuple(streams),
+        size_bytes=int(sum(p.stat().st_size for p in plist)),
+    )
+    flight, records = sanitize(flight, records, cfg, issues)  # damage never reaches the stages
+    report = validate(records, flight.scan, None, cfg, issues, None, extra_skipped=n_damaged)
+    return dataclasses.replace(flight, report=report)
 
-    # ---- the laser --------------------------------------------------------------------
+
+def _first(damaged: list[tuple[Path, int, str]]) -> tuple[Path, int, str]:
+    return min(damaged, key=lambda d: (str(d[0]), d[1]))
+
+
+def _check_damage(parsed: _Parsed) -> int:
+    """The number of malformed lines; a LogError when they are more than ``MAX_DAMAGED_SHARE``
+    of the known lines (the file is not a CARMEN log)."""
+    bad = [d for v in parsed.damaged.values() for d in v]
+    if parsed.known_lines and len(bad) > MAX_DAMAGED_SHARE * parsed.known_lines:
+        p, ln, why = _first(bad)
+        raise LogError(p, f"{len(bad)} of {parsed.known_lines} CARMEN lines are malformed (first at line {ln}: {why})",
+                       "this does not read as a CARMEN log; check that the file is one and was copied whole")
+    return len(bad)
+
+
+def _scan_laser(parsed: _Parsed, cfg: LogsConfig, where: Path | None) -> str:
+    """The laser message type that is the scan: ``logs.scan_topic``, else the first of
+    :data:`LASERS` the log holds readable lines of."""
     lasers = {k: v for k, v in parsed.lasers.items() if v.ranges}
     if cfg.scan_topic:
         if cfg.scan_topic not in lasers:
             have = ", ".join(f"{k} ({len(v.ranges)} lines)" for k, v in lasers.items()) or "none"
             raise LogError(where, f"the scan topic {cfg.scan_topic!r} given by --scan-topic / logs.scan_topic is not "
                            "a laser message type of this log", f"pick one of: {have}")
-        scan_name = cfg.scan_topic
-    else:
-        scan_name = next((k for k in LASERS if k in lasers), None)
-    if scan_name is None:
-        if first_bad is not None and any(k in LASERS for k in parsed.damaged):
-            p, ln, why = min((d for k in LASERS for d in parsed.damaged.get(k, [])), key=lambda d: (str(d[0]), d[1]))
-            raise LogError(p, f"no readable laser line: every laser line is malformed (first at line {ln}: {why})",
-                           "check the recording; laser lines are FLASER, RLASER or ROBOTLASER1")
-        listed = ", ".join(f"{k} ({c})" for k, c in parsed.counts.items()) or "no messages"
-        raise LogError(where, f"no laser lines (FLASER, RLASER or ROBOTLASER1) in the CARMEN log; it holds {listed}",
-                       "give the log that holds the laser")
-    acc = lasers[scan_name]
+        return cfg.scan_topic
+    scan_name = next((k for k in LASERS if k in lasers), None)
+    if scan_name is not None:
+        return scan_name
+    bad_lasers = [d for k in LASERS for d in parsed.damaged.get(k, [])]
+    if bad_lasers:
+        p, ln, why = _first(bad_lasers)
+        raise LogError(p, f"no readable laser line: every laser line is malformed (first at line {ln}: {why})",
+                       "check the recording; laser lines are FLASER, RLASER or ROBOTLASER1")
+    listed = ", ".join(f"{k} ({c})" for k, c in parsed.counts.items()) or "no messages"
+    raise LogError(where, f"no laser lines (FLASER, RLASER or ROBOTLASER1) in the CARMEN log; it holds {listed}",
+                   "give the log that holds the laser")
+
+
+def _scan_stream(acc: _Laser, scan_name: str, params: dict[str, str], issues: list[ValidationIssue]) -> tuple[ScanStream, np.ndarray]:
+    """The scans in time order (``order`` into the parsed lines): scans of another beam count
+    resampled to the first one's, no-returns as ``+inf``, non-positive ranges as NaN."""
     order = np.argsort(np.asarray(acc.stamp_ns, np.int64), kind="stable")
     n0 = int(acc.ranges[order[0]].size)
-    issues: list[ValidationIssue] = []
-    geom = _geometry(acc, parsed.params, n0)
+    geom = _geometry(acc, params, n0)
     ranges = np.empty((len(order), n0), np.float32)
     changed = 0
     for row, i in enumerate(order):
@@ -380,14 +413,22 @@ def read_carmen(paths: Sequence[Path], config: LogsConfig | None = None) -> Flig
     stamps = np.asarray(acc.stamp_ns, np.int64)[order]
     scan = ScanStream(topic=scan_name, msg_type=MSG_PREFIX + scan_name, stamp_ns=stamps, ranges_m=ranges,
                       geometry=geom, intensities=rem)
+    return scan, order
 
-    # ---- poses: reference and odometry ----------------------------------------------------
-    pose = np.asarray(acc.pose, float)[order]
+
+def _pose_streams(
+    acc: _Laser, order: np.ndarray, pose: np.ndarray, parsed: _Parsed, scan: ScanStream, plist: list[Path], mode: str,
+    issues: list[ValidationIssue],
+) -> tuple[PoseStream | None, PoseStream | None, bool]:
+    """(truth, odometry, odometry_is_reference): the laser lines' poses are the reference of a
+    corrected log (``logs.carmen_poses``), the ODOM lines (else the laser lines' odometry) the
+    odometry."""
+    scan_name, stamps = scan.topic, scan.stamp_ns
     lodom = np.asarray(acc.odom, float)[order] if acc.odom else None
     corrected_name = any("corrected" in p.name.lower() for p in plist)
     differs = lodom is not None and bool(np.any(np.abs(pose - lodom) > 1e-6))
-    odom_lines = len(parsed.odom_pose) > 0
-    if odom_lines:
+    odom_stream: PoseStream | None
+    if parsed.odom_pose:
         oo = np.argsort(np.asarray(parsed.odom_stamp_ns, np.int64), kind="stable")
         odom_stream = _pose_stream("ODOM", np.asarray(parsed.odom_stamp_ns, np.int64)[oo],
                                    np.asarray(parsed.odom_pose, float)[oo], "odom")
@@ -409,34 +450,47 @@ def read_carmen(paths: Sequence[Path], config: LogsConfig | None = None) -> Flig
             Severity.INFO, odom_stream.topic, "odometry_is_reference",
             "the odometry equals the corrected reference poses (a corrected log): listed, not used by the "
             "front-end, never used for scoring"))
+    return truth, odom_stream, odometry_is_reference
 
-    # ---- laser offset ---------------------------------------------------------------------
+
+def _laser_offset(
+    cfg: LogsConfig, scan: ScanStream, acc: _Laser, order: np.ndarray, pose: np.ndarray, params: dict[str, str],
+    issues: list[ValidationIssue],
+) -> StaticTransform:
+    """The laser in the body frame: ``logs.laser_in_body``, else the laser lines' own laser
+    pose against the robot's, else the PARAM offsets."""
     body = cfg.body_frame or "base_link"
+    frame_id, scan_name = scan.geometry.frame_id, scan.topic
     if cfg.laser_in_body is not None:
         try:
-            T_laser = frames.from_xyz_yaw(body, geom.frame_id, cfg.laser_in_body)
+            return frames.from_xyz_yaw(body, frame_id, cfg.laser_in_body)
         except ValueError as exc:
             raise LogError(None, f"config logs.laser_in_body is invalid: {exc}", "give [x, y, z, yaw_rad]") from exc
-    elif acc.laser_pose:
+    if acc.laser_pose:
         lp, rp = np.asarray(acc.laser_pose[order[0]]), pose[0]
         c, s = math.cos(rp[2]), math.sin(rp[2])
         dx, dy = lp[0] - rp[0], lp[1] - rp[1]
         yaw = (lp[2] - rp[2] + math.pi) % (2 * math.pi) - math.pi
-        T_laser = frames.from_xyz_yaw(body, geom.frame_id, [c * dx + s * dy, -s * dx + c * dy, 0.0, yaw])
-    else:
-        # the front laser sits robot_frontlaser_offset ahead of the centre; the rear one looks
-        # backwards, robot_rearlaser_offset behind it
-        rear = scan_name == "RLASER"
-        side = "rear" if rear else "front"
-        off = _param_float(parsed.params, f"robot_{side}laser_offset")
-        if off is None:
-            issues.append(ValidationIssue(Severity.INFO, scan_name, "no_offset",
-                                          f"no PARAM robot_{side}laser_offset in the log (or logs.laser_in_body); "
-                                          "the laser is assumed at the body origin"))
-        x = -(off or 0.0) if rear else (off or 0.0)
-        T_laser = frames.from_xyz_yaw(body, geom.frame_id, [x, 0.0, 0.0, math.pi if rear else 0.0])
+        return frames.from_xyz_yaw(body, frame_id, [c * dx + s * dy, -s * dx + c * dy, 0.0, yaw])
+    # the front laser sits robot_frontlaser_offset ahead of the centre; the rear one looks
+    # backwards, robot_rearlaser_offset behind it
+    rear = scan_name == "RLASER"
+    side = "rear" if rear else "front"
+    off = _param_float(params, f"robot_{side}laser_offset")
+    if off is None:
+        issues.append(ValidationIssue(Severity.INFO, scan_name, "no_offset",
+                                      f"no PARAM robot_{side}laser_offset in the log (or logs.laser_in_body); "
+                                      "the laser is assumed at the body origin"))
+    x = -(off or 0.0) if rear else (off or 0.0)
+    return frames.from_xyz_yaw(body, frame_id, [x, 0.0, 0.0, math.pi if rear else 0.0])
 
-    # ---- streams and validation -------------------------------------------------------------
+
+def _streams_and_records(
+    parsed: _Parsed, acc: _Laser, scan_name: str, truth: PoseStream | None, odom_stream: PoseStream | None,
+    plist: list[Path], issues: list[ValidationIssue],
+) -> tuple[list[StreamInfo], list[StreamRecord]]:
+    """What the log holds (one StreamInfo per message type, and the derived pose streams), the
+    records validation reads, and the damaged lines and notes as issues."""
     roles = {scan_name: "scan"}
     if odom_stream is not None and odom_stream.topic == "ODOM":
         roles["ODOM"] = "odometry"
@@ -447,10 +501,9 @@ def read_carmen(paths: Sequence[Path], config: LogsConfig | None = None) -> Flig
     for ps, role in ((truth, "truth"), (odom_stream, "odometry")):
         if ps is not None and ps.topic not in parsed.counts:
             streams.append(_info(ps.topic, len(ps), ps.stamp_ns, role, ps.msg_type))
-
     records = [StreamRecord(scan_name, MSG_PREFIX + scan_name, "scan", np.asarray(acc.stamp_ns, np.int64),
                             np.asarray(acc.log_ns, np.int64), np.asarray(acc.file_idx, np.int64))]
-    if odom_lines:
+    if parsed.odom_pose:
         records.append(StreamRecord("ODOM", MSG_PREFIX + "ODOM", "odometry", np.asarray(parsed.odom_stamp_ns, np.int64),
                                     np.asarray(parsed.odom_log_ns, np.int64), np.asarray(parsed.odom_file_idx, np.int64)))
     # damaged lines are reported once, with their line numbers (not again per stream)
@@ -460,14 +513,7 @@ def read_carmen(paths: Sequence[Path], config: LogsConfig | None = None) -> Flig
                                       f"{len(bad)} malformed line(s) skipped (line {lines}; first: {bad[0][2]})", len(bad)))
     for kind, text in parsed.notes:
         issues.append(ValidationIssue(Severity.WARNING, plist[0].name, kind, text))
-    flight = Flight(
-        paths=tuple(plist), scan=scan, truth=truth, odometry=odom_stream, odometry_is_reference=odometry_is_reference,
-        T_body_laser=T_laser, streams=tuple(streams),
-        size_bytes=int(sum(p.stat().st_size for p in plist)),
-    )
-    flight, records = sanitize(flight, records, cfg, issues)  # damage never reaches the stages
-    report = validate(records, flight.scan, None, cfg, issues, None, extra_skipped=n_damaged)
-    return dataclasses.replace(flight, report=report)
+    return streams, records
 
 
 def _info(topic: str, count: int, stamps: np.ndarray, role: str, msg_type: str | None = None) -> StreamInfo:
