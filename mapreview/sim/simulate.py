@@ -56,6 +56,8 @@ from mapreview.types import FrontEnd, TreeMap
 #: The caller hands it in (:func:`mapreview.pipeline.log_estimator` builds the project's
 #: front-end); the simulator only records the log and measures the estimate against its truth.
 Estimator = Callable[[Path], FrontEnd]
+# what the controller is fed: "truth", "model", or a callable (k, p, v, psi) -> (p, v, psi)
+Feedback = str | Callable[[int, np.ndarray, np.ndarray, float], tuple[np.ndarray, np.ndarray, float]]
 
 log = logging.getLogger(__name__)
 
@@ -199,13 +201,51 @@ def simulate(
     :func:`mapreview.pipeline.log_estimator` builds the project's front-end.
     """
     cfg = config
+    out = _check_output(cfg, Path(out), estimator)
+    seeds = np.random.SeedSequence(int(cfg.seed)).spawn(8)
+    rng_world, rng_gust, rng_est, rng_laser, rng_imu, rng_height, rng_ground = (
+        np.random.default_rng(s) for s in seeds[:7]
+    )
+    world, reference = _make_world(cfg, rng_world, rng_ground)
+    traj, note = _fly(cfg, out, world, reference, seeds[7], rng_gust, rng_est, estimator)
+    topics = _record(cfg, out, world, reference, traj, rng_laser, rng_imu, rng_height)
+
+    every = int(round(cfg.physics_rate_hz / cfg.truth_rate_hz))
+    idx = np.arange(0, traj.t_s.size, every)
+    t = traj.t_s[idx]
+    err = traj.position_m[idx, :2] - traj.ref_position_m[idx, :2]
+    result = SimResult(
+        path=out,
+        config=cfg,
+        world=world,
+        reference=reference,
+        t_s=t,
+        stamp_ns=cfg.start_time_ns + np.round(t * 1e9).astype(np.int64),
+        position_m=traj.position_m[idx],
+        yaw_rad=traj.yaw_rad[idx],
+        ref_position_m=traj.ref_position_m[idx],
+        tracking_error_m=err,
+        tracking=_tracking(traj, idx, err),
+        topics=topics,
+        size_bytes=out.stat().st_size,
+        feedback_note=note,
+    )
+    if report_dir is not None:
+        from mapreview.sim.report import write_report
+
+        result = dataclasses.replace(result, report_files=write_report(result, Path(report_dir)))
+    return result
+
+
+def _check_output(cfg: SimConfig, out: Path, estimator: Estimator | None) -> Path:
+    """Refuse, before flying, what would fail after it: a front-end feedback without an
+    estimator, an output folder that cannot be made, a file name that says another format."""
     _check(cfg)
     if cfg.controller_feedback == "frontend" and estimator is None:
         raise ConfigError(
             "sim.controller_feedback is 'frontend' but no estimator was handed in; pass "
             "simulate(..., estimator=mapreview.pipeline.log_estimator()) or use 'truth' or 'model'"
         )
-    out = Path(out)
     try:  # fail before flying, not after
         out.parent.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
@@ -216,22 +256,30 @@ def simulate(
             f"{out}: the file name says {implied} but sim.format is {cfg.format!r}; "
             f"name the file .{cfg.format} or set the format to {implied} (--format {implied})"
         )
-    seeds = np.random.SeedSequence(int(cfg.seed)).spawn(8)
-    rng_world, rng_gust, rng_est, rng_laser, rng_imu, rng_height, rng_ground = (
-        np.random.default_rng(s) for s in seeds[:7]
-    )
+    return out
 
+
+def _make_world(cfg: SimConfig, rng_world: np.random.Generator, rng_ground: np.random.Generator) -> tuple[World, Reference]:
+    """The reference trajectory and the world built around its path (forest or indoor)."""
     ground = make_ground(cfg, rng_ground) if cfg.scenario == "forest" else None
     ground_fn = ground.height if ground is not None else None
     reference = plan_reference(cfg, ground_fn)
     path_xy = reference.at(np.linspace(0.0, reference.duration_s, int(reference.duration_s * 20) + 1))["pos"][:, :2]
-    if cfg.scenario == "forest":
+    if ground is not None:
         world = make_forest(cfg, rng_world, path_xy, ground)
     else:
         world = make_indoor(cfg, rng_world, path_xy)
     log.info("world: %s", world.counts())
+    return world, reference
 
-    def flight(feedback, rng):
+
+def _fly(
+    cfg: SimConfig, out: Path, world: World, reference: Reference, seed: np.random.SeedSequence,
+    rng_gust: np.random.Generator, rng_est: np.random.Generator, estimator: Estimator | None,
+) -> tuple[Trajectory, str]:
+    """The flight with the controller fed per ``sim.controller_feedback``, and what fed it."""
+
+    def flight(feedback: Feedback, rng: np.random.Generator) -> Trajectory:
         return fly(
             reference,
             world.ground,
@@ -245,52 +293,26 @@ def simulate(
             feedback=feedback,
         )
 
-    note = "the true state"
-    if cfg.controller_feedback == "frontend":
+    if cfg.controller_feedback == "frontend" and estimator is not None:
         # Pass 1 on truth, the project's front-end on its log, pass 2 fed by truth + its errors.
-        first = flight("truth", np.random.default_rng(seeds[7]))
-        feedback, note = _frontend_feedback(cfg, out, world, reference, first, seeds[7], estimator)
-        traj = flight(feedback, np.random.default_rng(seeds[7]))
-    elif cfg.controller_feedback == "model":
-        note = "a noise-and-drift model of an onboard estimate"
-        traj = flight("model", rng_est)
-    else:
-        traj = flight("truth", rng_gust)
-    topics = _record(cfg, out, world, reference, traj, rng_laser, rng_imu, rng_height)
+        first = flight("truth", np.random.default_rng(seed))
+        feedback, note = _frontend_feedback(cfg, out, world, reference, first, seed, estimator)
+        return flight(feedback, np.random.default_rng(seed)), note
+    if cfg.controller_feedback == "model":
+        return flight("model", rng_est), "a noise-and-drift model of an onboard estimate"
+    return flight("truth", rng_gust), "the true state"
 
-    every = int(round(cfg.physics_rate_hz / cfg.truth_rate_hz))
-    idx = np.arange(0, traj.t_s.size, every)
-    t = traj.t_s[idx]
-    err = traj.position_m[idx, :2] - traj.ref_position_m[idx, :2]
-    flying = t >= TAKEOFF_S
-    tracking = {
+
+def _tracking(traj: Trajectory, idx: np.ndarray, err: np.ndarray) -> dict[str, float]:
+    """RMS and maximum tracking errors after take-off, at the truth rate."""
+    flying = traj.t_s[idx] >= TAKEOFF_S
+    return {
         "rms_x_m": float(np.sqrt(np.mean(err[flying, 0] ** 2))),
         "rms_y_m": float(np.sqrt(np.mean(err[flying, 1] ** 2))),
         "max_x_m": float(np.abs(err[flying, 0]).max()),
         "max_y_m": float(np.abs(err[flying, 1]).max()),
         "rms_z_m": float(np.sqrt(np.mean((traj.position_m[idx, 2] - traj.ref_position_m[idx, 2])[flying] ** 2))),
     }
-    result = SimResult(
-        path=out,
-        config=cfg,
-        world=world,
-        reference=reference,
-        t_s=t,
-        stamp_ns=cfg.start_time_ns + np.round(t * 1e9).astype(np.int64),
-        position_m=traj.position_m[idx],
-        yaw_rad=traj.yaw_rad[idx],
-        ref_position_m=traj.ref_position_m[idx],
-        tracking_error_m=err,
-        tracking=tracking,
-        topics=topics,
-        size_bytes=out.stat().st_size,
-        feedback_note=note,
-    )
-    if report_dir is not None:
-        from mapreview.sim.report import write_report
-
-        result = dataclasses.replace(result, report_files=write_report(result, Path(report_dir)))
-    return result
 
 
 # ------------------------------------------------------------------------------------------------
@@ -367,15 +389,169 @@ def _record(
     rng_height: np.random.Generator,
 ) -> dict[str, int]:
     """Write every stream in log-time order; returns message counts per topic."""
-    t0 = int(cfg.start_time_ns)
-    phys = cfg.physics_rate_hz
+    clock = _Clock(int(cfg.start_time_ns), cfg.physics_rate_hz, traj)
+    with LogWriter(out, fmt=cfg.format, compression=cfg.compression) as w:
+        m = w.msg
+        events = (
+            _static_events(m, cfg, world, reference, clock)
+            + _truth_events(m, cfg, traj, clock)
+            + _imu_events(m, cfg, traj, clock, rng_imu)
+            + _height_events(m, cfg, world, traj, clock, rng_height)
+            + _laser_events(m, cfg, world, traj, clock, rng_laser)
+        )
+        events.sort(key=lambda e: (e[0], e[1]))
+        counts: dict[str, int] = {}
+        for s, _, topic, typ, msg in events:
+            w.add(topic, typ, msg, s)
+            counts[topic] = counts.get(topic, 0) + 1
+    return counts
 
-    def stamp(t_s: float) -> int:
-        return t0 + int(round(t_s * 1e9))
 
-    def steps(rate: float) -> np.ndarray:
-        return np.arange(0, traj.t_s.size, int(round(phys / rate)))
+# One message to write: (stamp_ns, order among equal stamps, topic, type, payload).
+_Event = tuple[int, int, str, str, object]
+_Msg = Callable[..., object]
 
+
+@dataclass(frozen=True)
+class _Clock:
+    """Log time of the trajectory's physics steps: ``stamp(t_s)`` in ns from the log's start,
+    ``steps(rate_hz)`` the physics-step indices of a stream at that rate."""
+
+    t0: int
+    physics_rate_hz: float
+    traj: Trajectory
+
+    def stamp(self, t_s: float) -> int:
+        return self.t0 + int(round(t_s * 1e9))
+
+    def steps(self, rate_hz: float) -> np.ndarray:
+        return np.arange(0, self.traj.t_s.size, int(round(self.physics_rate_hz / rate_hz)))
+
+
+def _static_events(m: _Msg, cfg: SimConfig, world: World, reference: Reference, clock: _Clock) -> list[_Event]:
+    """Once, at the start: the static transforms, the true stems as markers, the reference path."""
+    t0 = clock.t0
+
+    def tf(child: str, xyz: tuple[float, ...], q: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 1.0)) -> object:
+        return m(
+            "geometry_msgs/msg/TransformStamped",
+            header=(t0, "base_link"),
+            child_frame_id=child,
+            transform={
+                "translation": dict(zip("xyz", map(float, xyz), strict=True)),
+                "rotation": dict(zip("xyzw", q, strict=True)),
+            },
+        )
+
+    offset = np.asarray(cfg.laser_offset_m, float)
+    tfs = [tf("laser", tuple(offset)), tf("imu_link", (0.0, 0.0, 0.0))]
+    if cfg.height_sensor == "range":
+        tfs.append(tf("range_link", (0.0, 0.0, RANGE_LINK_Z_M), _QUAT_DOWN))
+    else:
+        tfs.append(tf("pressure_link", (0.0, 0.0, 0.0)))
+    events: list[_Event] = [(t0, 0, "/tf_static", "tf2_msgs/msg/TFMessage", m("tf2_msgs/msg/TFMessage", transforms=tfs))]
+
+    stem_h = 3.0 if world.scenario == "indoor" else 10.0
+    markers = []
+    for i, ((x, y), r) in enumerate(zip(world.trees_xy, world.tree_radius_m, strict=True)):
+        zg = float(world.ground.height(x, y))
+        markers.append(m(
+            "visualization_msgs/msg/Marker",
+            header=(t0, "map"), ns="trees", id=i, type=3, action=0,
+            pose={"position": {"x": float(x), "y": float(y), "z": zg + stem_h / 2}, "orientation": {"w": 1.0}},
+            scale={"x": 2.0 * float(r), "y": 2.0 * float(r), "z": stem_h},
+            color={"r": 0.45, "g": 0.3, "b": 0.15, "a": 1.0},
+        ))
+    events.append((t0, 1, "/ground_truth/trees", "visualization_msgs/msg/MarkerArray",
+                   m("visualization_msgs/msg/MarkerArray", markers=markers)))
+
+    t_ref = np.arange(0.0, reference.duration_s + 1e-9, 0.2)
+    ref = reference.at(t_ref)
+    poses = [
+        m("geometry_msgs/msg/PoseStamped", header=(clock.stamp(tt), "map"), pose=_pose(p, yaw))
+        for tt, p, yaw in zip(t_ref, ref["pos"], ref["yaw"], strict=True)
+    ]
+    events.append((t0, 2, "/reference/path", "nav_msgs/msg/Path", m("nav_msgs/msg/Path", header=(t0, "map"), poses=poses)))
+    return events
+
+
+def _truth_events(m: _Msg, cfg: SimConfig, traj: Trajectory, clock: _Clock) -> list[_Event]:
+    """The true pose and body-frame twist at ``truth_rate_hz``."""
+    events: list[_Event] = []
+    quat = _quats(traj.R_enu_flu)
+    for k in clock.steps(cfg.truth_rate_hz):
+        R = traj.R_enu_flu[k]
+        v_body = R.T @ traj.velocity_mps[k]
+        s = clock.stamp(traj.t_s[k])
+        events.append((s, 3, "/ground_truth/odom", "nav_msgs/msg/Odometry", m(
+            "nav_msgs/msg/Odometry",
+            header=(s, "map"),
+            child_frame_id="base_link",
+            pose={"pose": {"position": _xyz(traj.position_m[k]), "orientation": _q(quat[k])}},
+            twist={"twist": {"linear": _xyz(v_body), "angular": _xyz(traj.omega_flu_radps[k])}},
+        )))
+    return events
+
+
+def _imu_events(m: _Msg, cfg: SimConfig, traj: Trajectory, clock: _Clock, rng_imu: np.random.Generator) -> list[_Event]:
+    """The IMU's orientation, angular velocity and specific force at ``imu_rate_hz``."""
+    ki = clock.steps(cfg.imu_rate_hz)
+    f_flu = specific_force_flu(traj.R_enu_flu[ki], traj.acceleration_mps2[ki])
+    imu = ImuModel().measure(traj.t_s[ki], traj.R_enu_flu[ki], traj.omega_flu_radps[ki], f_flu, rng_imu)
+    im = ImuModel()
+    cov_q = np.diag([im.attitude_noise_rad**2, im.attitude_noise_rad**2, 0.01**2]).ravel()
+    cov_w = np.diag([im.gyro_noise_radps**2] * 3).ravel()
+    cov_a = np.diag([im.accel_noise_mps2**2] * 3).ravel()
+    events: list[_Event] = []
+    for j, k in enumerate(ki):
+        s = clock.stamp(traj.t_s[k])
+        events.append((s, 4, "/imu/data", "sensor_msgs/msg/Imu", m(
+            "sensor_msgs/msg/Imu",
+            header=(s, "imu_link"),
+            orientation=_q(imu["orientation_xyzw"][j]),
+            orientation_covariance=cov_q,
+            angular_velocity=_xyz(imu["angular_velocity"][j]),
+            angular_velocity_covariance=cov_w,
+            linear_acceleration=_xyz(imu["specific_force"][j]),
+            linear_acceleration_covariance=cov_a,
+        )))
+    return events
+
+
+def _height_events(
+    m: _Msg, cfg: SimConfig, world: World, traj: Trajectory, clock: _Clock, rng_height: np.random.Generator,
+) -> list[_Event]:
+    """The height sensor at ``height_rate_hz``: a downward range finder over the ground, or a
+    barometer with a slow drift."""
+    kh = clock.steps(cfg.height_rate_hz)
+    events: list[_Event] = []
+    if cfg.height_sensor == "range":
+        down = traj.R_enu_flu[kh] @ np.array([0.0, 0.0, -1.0])
+        link = traj.position_m[kh] + traj.R_enu_flu[kh] @ np.array([0.0, 0.0, RANGE_LINK_Z_M])
+        zg = world.ground.height(link[:, 0], link[:, 1])
+        rng_m = (link[:, 2] - zg) / np.maximum(-down[:, 2], 1e-3) + rng_height.normal(0.0, 0.02, kh.size)
+        rng_m = np.where(rng_m < 0.05, -np.inf, np.where(rng_m > 40.0, np.inf, rng_m))
+        for k, r in zip(kh, rng_m, strict=True):
+            s = clock.stamp(traj.t_s[k])
+            events.append((s, 5, "/height", "sensor_msgs/msg/Range", m(
+                "sensor_msgs/msg/Range", header=(s, "range_link"), radiation_type=1,
+                field_of_view=0.03, min_range=0.05, max_range=40.0, range=float(r),
+            )))
+        return events
+    drift = np.cumsum(rng_height.normal(0.0, 0.05, kh.size))  # Pa, slow weather drift
+    p = pressure_pa(SITE_ALTITUDE_M + traj.position_m[kh, 2]) + drift + rng_height.normal(0.0, 1.5, kh.size)
+    for k, pa in zip(kh, p, strict=True):
+        s = clock.stamp(traj.t_s[k])
+        events.append((s, 5, "/pressure", "sensor_msgs/msg/FluidPressure", m(
+            "sensor_msgs/msg/FluidPressure", header=(s, "pressure_link"), fluid_pressure=float(pa), variance=2.25,
+        )))
+    return events
+
+
+def _laser_events(
+    m: _Msg, cfg: SimConfig, world: World, traj: Trajectory, clock: _Clock, rng_laser: np.random.Generator,
+) -> list[_Event]:
+    """The laser scans at ``laser_rate_hz``, cast in the world from the laser's pose."""
     laser = LaserModel(
         n_beams=int(cfg.laser_beams),
         fov_rad=math.radians(cfg.laser_fov_deg),
@@ -385,136 +561,28 @@ def _record(
         mixed_pixel_prob=float(cfg.laser_mixed_pixel_prob),
     )
     offset = np.asarray(cfg.laser_offset_m, float)
-    events: list[tuple[int, int, str, str, object]] = []  # (stamp, order, topic, type, payload)
-
-    with LogWriter(out, fmt=cfg.format, compression=cfg.compression) as w:
-        m = w.msg
-        # --- once, at the start ---------------------------------------------------------
-        def tf(child: str, xyz: tuple[float, float, float], q=(0.0, 0.0, 0.0, 1.0)):
-            return m(
-                "geometry_msgs/msg/TransformStamped",
-                header=(t0, "base_link"),
-                child_frame_id=child,
-                transform={
-                    "translation": dict(zip("xyz", map(float, xyz), strict=True)),
-                    "rotation": dict(zip("xyzw", q, strict=True)),
-                },
-            )
-
-        tfs = [tf("laser", tuple(offset)), tf("imu_link", (0.0, 0.0, 0.0))]
-        if cfg.height_sensor == "range":
-            tfs.append(tf("range_link", (0.0, 0.0, RANGE_LINK_Z_M), _QUAT_DOWN))
-        else:
-            tfs.append(tf("pressure_link", (0.0, 0.0, 0.0)))
-        events.append((t0, 0, "/tf_static", "tf2_msgs/msg/TFMessage", m("tf2_msgs/msg/TFMessage", transforms=tfs)))
-
-        stem_h = 3.0 if world.scenario == "indoor" else 10.0
-        markers = []
-        for i, ((x, y), r) in enumerate(zip(world.trees_xy, world.tree_radius_m, strict=True)):
-            zg = float(world.ground.height(x, y))
-            markers.append(m(
-                "visualization_msgs/msg/Marker",
-                header=(t0, "map"), ns="trees", id=i, type=3, action=0,
-                pose={"position": {"x": float(x), "y": float(y), "z": zg + stem_h / 2}, "orientation": {"w": 1.0}},
-                scale={"x": 2.0 * float(r), "y": 2.0 * float(r), "z": stem_h},
-                color={"r": 0.45, "g": 0.3, "b": 0.15, "a": 1.0},
-            ))
-        events.append((t0, 1, "/ground_truth/trees", "visualization_msgs/msg/MarkerArray",
-                       m("visualization_msgs/msg/MarkerArray", markers=markers)))
-
-        t_ref = np.arange(0.0, reference.duration_s + 1e-9, 0.2)
-        ref = reference.at(t_ref)
-        poses = [
-            m("geometry_msgs/msg/PoseStamped", header=(stamp(tt), "map"), pose=_pose(p, yaw))
-            for tt, p, yaw in zip(t_ref, ref["pos"], ref["yaw"], strict=True)
-        ]
-        events.append((t0, 2, "/reference/path", "nav_msgs/msg/Path", m("nav_msgs/msg/Path", header=(t0, "map"), poses=poses)))
-
-        # --- truth ------------------------------------------------------------------------
-        quat = _quats(traj.R_enu_flu)
-        for k in steps(cfg.truth_rate_hz):
-            R = traj.R_enu_flu[k]
-            v_body = R.T @ traj.velocity_mps[k]
-            events.append((stamp(traj.t_s[k]), 3, "/ground_truth/odom", "nav_msgs/msg/Odometry", m(
-                "nav_msgs/msg/Odometry",
-                header=(stamp(traj.t_s[k]), "map"),
-                child_frame_id="base_link",
-                pose={"pose": {"position": _xyz(traj.position_m[k]), "orientation": _q(quat[k])}},
-                twist={"twist": {"linear": _xyz(v_body), "angular": _xyz(traj.omega_flu_radps[k])}},
-            )))
-
-        # --- IMU --------------------------------------------------------------------------
-        ki = steps(cfg.imu_rate_hz)
-        f_flu = specific_force_flu(traj.R_enu_flu[ki], traj.acceleration_mps2[ki])
-        imu = ImuModel().measure(traj.t_s[ki], traj.R_enu_flu[ki], traj.omega_flu_radps[ki], f_flu, rng_imu)
-        im = ImuModel()
-        cov_q = np.diag([im.attitude_noise_rad**2, im.attitude_noise_rad**2, 0.01**2]).ravel()
-        cov_w = np.diag([im.gyro_noise_radps**2] * 3).ravel()
-        cov_a = np.diag([im.accel_noise_mps2**2] * 3).ravel()
-        for j, k in enumerate(ki):
-            s = stamp(traj.t_s[k])
-            events.append((s, 4, "/imu/data", "sensor_msgs/msg/Imu", m(
-                "sensor_msgs/msg/Imu",
-                header=(s, "imu_link"),
-                orientation=_q(imu["orientation_xyzw"][j]),
-                orientation_covariance=cov_q,
-                angular_velocity=_xyz(imu["angular_velocity"][j]),
-                angular_velocity_covariance=cov_w,
-                linear_acceleration=_xyz(imu["specific_force"][j]),
-                linear_acceleration_covariance=cov_a,
-            )))
-
-        # --- height -----------------------------------------------------------------------
-        kh = steps(cfg.height_rate_hz)
-        if cfg.height_sensor == "range":
-            down = traj.R_enu_flu[kh] @ np.array([0.0, 0.0, -1.0])
-            link = traj.position_m[kh] + traj.R_enu_flu[kh] @ np.array([0.0, 0.0, RANGE_LINK_Z_M])
-            zg = world.ground.height(link[:, 0], link[:, 1])
-            rng_m = (link[:, 2] - zg) / np.maximum(-down[:, 2], 1e-3) + rng_height.normal(0.0, 0.02, kh.size)
-            rng_m = np.where(rng_m < 0.05, -np.inf, np.where(rng_m > 40.0, np.inf, rng_m))
-            for k, r in zip(kh, rng_m, strict=True):
-                s = stamp(traj.t_s[k])
-                events.append((s, 5, "/height", "sensor_msgs/msg/Range", m(
-                    "sensor_msgs/msg/Range", header=(s, "range_link"), radiation_type=1,
-                    field_of_view=0.03, min_range=0.05, max_range=40.0, range=float(r),
-                )))
-        else:
-            drift = np.cumsum(rng_height.normal(0.0, 0.05, kh.size))  # Pa, slow weather drift
-            p = pressure_pa(SITE_ALTITUDE_M + traj.position_m[kh, 2]) + drift + rng_height.normal(0.0, 1.5, kh.size)
-            for k, pa in zip(kh, p, strict=True):
-                s = stamp(traj.t_s[k])
-                events.append((s, 5, "/pressure", "sensor_msgs/msg/FluidPressure", m(
-                    "sensor_msgs/msg/FluidPressure", header=(s, "pressure_link"), fluid_pressure=float(pa), variance=2.25,
-                )))
-
-        # --- laser ------------------------------------------------------------------------
-        n_circles = world.scene.n_circles
-        period = 1.0 / cfg.laser_rate_hz
-        for k in steps(cfg.laser_rate_hz):
-            R = traj.R_enu_flu[k]
-            origin = traj.position_m[k] + R @ offset
-            ideal, label = laser.ideal(world, origin, R, float(traj.t_s[k]))
-            ranges = laser.measure(ideal, label, n_circles, rng_laser)
-            s = stamp(traj.t_s[k])
-            events.append((s, 6, "/scan", "sensor_msgs/msg/LaserScan", m(
-                "sensor_msgs/msg/LaserScan",
-                header=(s, "laser"),
-                angle_min=laser.angle_min_rad,
-                angle_max=laser.angle_min_rad + laser.angle_increment_rad * (laser.n_beams - 1),
-                angle_increment=laser.angle_increment_rad,
-                time_increment=0.0,
-                scan_time=period,
-                range_min=laser.range_min_m,
-                range_max=laser.range_max_m,
-                ranges=ranges,
-            )))
-
-        events.sort(key=lambda e: (e[0], e[1]))
-        counts: dict[str, int] = {}
-        for s, _, topic, typ, msg in events:
-            w.add(topic, typ, msg, s)
-            counts[topic] = counts.get(topic, 0) + 1
-    return counts
+    n_circles = world.scene.n_circles
+    period = 1.0 / cfg.laser_rate_hz
+    events: list[_Event] = []
+    for k in clock.steps(cfg.laser_rate_hz):
+        R = traj.R_enu_flu[k]
+        origin = traj.position_m[k] + R @ offset
+        ideal, label = laser.ideal(world, origin, R, float(traj.t_s[k]))
+        ranges = laser.measure(ideal, label, n_circles, rng_laser)
+        s = clock.stamp(traj.t_s[k])
+        events.append((s, 6, "/scan", "sensor_msgs/msg/LaserScan", m(
+            "sensor_msgs/msg/LaserScan",
+            header=(s, "laser"),
+            angle_min=laser.angle_min_rad,
+            angle_max=laser.angle_min_rad + laser.angle_increment_rad * (laser.n_beams - 1),
+            angle_increment=laser.angle_increment_rad,
+            time_increment=0.0,
+            scan_time=period,
+            range_min=laser.range_min_m,
+            range_max=laser.range_max_m,
+            ranges=ranges,
+        )))
+    return events
 
 
 def _xyz(v: np.ndarray) -> dict[str, float]:
