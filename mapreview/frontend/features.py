@@ -115,7 +115,7 @@ def trees_from_clean(
     return _split_by_scan(fit, r2.shape[0])
 
 
-def _fit_compiled(r2: np.ndarray, geometry: LaserGeometry, cfg: FrontendConfig) -> dict:
+def _fit_compiled(r2: np.ndarray, geometry: LaserGeometry, cfg: FrontendConfig) -> dict[str, Any]:
     """Segmentation and extraction compiled (:func:`mapreview.frontend.kernels.segment_beams`,
     :func:`~mapreview.frontend.kernels.fit_clusters`): the arithmetic of :func:`_segment` and
     :func:`_fit_clusters`, which stay as their reference, in one pass over the beams and one
@@ -135,7 +135,7 @@ def _fit_compiled(r2: np.ndarray, geometry: LaserGeometry, cfg: FrontendConfig) 
     return dict(scan=scan[first], xy=xy, radius=radius, cov=cov, n_points=n_points, span=span)
 
 
-def _fit_reference(r2: np.ndarray, geometry: LaserGeometry, cfg: FrontendConfig) -> dict:
+def _fit_reference(r2: np.ndarray, geometry: LaserGeometry, cfg: FrontendConfig) -> dict[str, Any]:
     """:func:`_fit_compiled` in NumPy, vectorised over all beams (the reference)."""
     return _fit_clusters(_segment(r2, geometry, cfg), geometry, cfg)
 

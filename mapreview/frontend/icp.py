@@ -161,7 +161,9 @@ _REL_RMSE = 1e-7
 _STEP_TOL = 1e-9
 
 
-def _register_open3d(target: ScanCloud, source: ScanCloud, prior: np.ndarray, max_distance_m: float, iterations: int):
+def _register_open3d(
+    target: ScanCloud, source: ScanCloud, prior: np.ndarray, max_distance_m: float, iterations: int
+) -> tuple[np.ndarray, np.ndarray, float, np.ndarray]:
     """Open3D's point-to-point ICP: pose, correspondences, RMSE and information (x, y, yaw)."""
     import open3d as o3d
 

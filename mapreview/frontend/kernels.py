@@ -23,7 +23,7 @@ _MAX_CELLS = 1 << 20
 
 
 @njit(cache=True, error_model="numpy")
-def _grid(tgt: np.ndarray, cell: float):
+def _grid(tgt: np.ndarray, cell: float) -> tuple[float, float, float, int, int, np.ndarray, np.ndarray]:
     """Target points ``(M, 2)`` binned in square cells of at least ``cell`` metres: the
     origin, the cell size, the grid shape, each cell's first index into ``order`` and
     ``order`` itself (point indices sorted by cell)."""
@@ -57,7 +57,11 @@ def _grid(tgt: np.ndarray, cell: float):
 
 
 @njit(cache=True, error_model="numpy")
-def _correspond(src, tgt, x, lo0, lo1, cell, nx, ny, start, order, sx_, sy_, max_d, moved, pair):
+def _correspond(
+    src: np.ndarray, tgt: np.ndarray, x: np.ndarray, lo0: float, lo1: float, cell: float, nx: int, ny: int,
+    start: np.ndarray, order: np.ndarray, sx_: np.ndarray, sy_: np.ndarray, max_d: float, moved: np.ndarray,
+    pair: np.ndarray,
+) -> tuple[int, float]:
     """Nearest target point within ``max_d`` of every source point moved by ``x`` (written to
     ``moved``; the smallest index of equally near ones): the pairs (source, target) in
     ``pair``, their count and squared distances' sum. ``sx_``, ``sy_`` are the target
@@ -114,7 +118,10 @@ def _correspond(src, tgt, x, lo0, lo1, cell, nx, ny, start, order, sx_, sy_, max
 
 
 @njit(cache=True, error_model="numpy")
-def icp_point_to_line(src, tgt, tgt_normal, x0, max_d, max_iter, rel_fitness, rel_rmse, step_tol):
+def icp_point_to_line(
+    src: np.ndarray, tgt: np.ndarray, tgt_normal: np.ndarray, x0: np.ndarray, max_d: float, max_iter: int,
+    rel_fitness: float, rel_rmse: float, step_tol: float,
+) -> tuple[np.ndarray, np.ndarray, float]:
     """Pose ``(3,)`` of the source points ``(N, 2)`` in the target's frame (``x_t = R x_s +
     t``) by point-to-line ICP from ``x0``, the correspondences ``(K, 2)`` (source, target) at
     the final pose and their RMSE (point-to-point distances).
@@ -188,7 +195,9 @@ def icp_point_to_line(src, tgt, tgt_normal, x0, max_d, max_iter, rel_fitness, re
 
 
 @njit(cache=True, error_model="numpy")
-def _rigid(a, b, ia, ib, n, var_a, var_b):
+def _rigid(
+    a: np.ndarray, b: np.ndarray, ia: np.ndarray, ib: np.ndarray, n: int, var_a: np.ndarray, var_b: np.ndarray
+) -> tuple[float, float, float, float]:
     """Weighted closed-form 2D rigid transform of the pairs ``b[ib[:n]] → a[ia[:n]]``
     (``len ≥ 2``, weights ``1 / (var_a + var_b)``) and the largest residual under it
     (``matching._rigid_c``)."""
@@ -224,7 +233,7 @@ def _rigid(a, b, ia, ib, n, var_a, var_b):
 
 
 @njit(cache=True, error_model="numpy")
-def _associate(a, b, px, py, pyaw, gate):
+def _associate(a: np.ndarray, b: np.ndarray, px: float, py: float, pyaw: float, gate: float) -> tuple[np.ndarray, np.ndarray]:
     """Mutually nearest pairs within ``gate`` after moving ``b`` by the pose (``_associate_c``;
     nearest by squared distance, the first of equals as ``argmin``)."""
     na, nb = a.shape[0], b.shape[0]
@@ -263,7 +272,7 @@ def _associate(a, b, px, py, pyaw, gate):
 
 
 @njit(cache=True, error_model="numpy")
-def _consistent(a, b, ia, ib, n, tol):
+def _consistent(a: np.ndarray, b: np.ndarray, ia: np.ndarray, ib: np.ndarray, n: int, tol: float) -> int:
     """Keep (compacted in ``ia``, ``ib``; the new count returned) the greedy largest set of
     pairs whose mutual distances agree within ``tol`` (``_consistent_c``: pairs by decreasing
     degree, stable, each kept when it agrees with all kept so far)."""
@@ -312,7 +321,7 @@ def _consistent(a, b, ia, ib, n, tol):
 
 
 @njit(cache=True, error_model="numpy")
-def _inv3(m):
+def _inv3(m: np.ndarray) -> tuple[bool, np.ndarray]:
     """Inverse of a 3x3 matrix by its adjugate (``matching._inv3_list``'s arithmetic); false
     when singular."""
     a, b, c = m[0, 0], m[0, 1], m[0, 2]
@@ -331,14 +340,17 @@ def _inv3(m):
 
 
 @njit(cache=True, error_model="numpy")
-def _vec3(a, b, c):
+def _vec3(a: float, b: float, c: float) -> np.ndarray:
     out = np.empty(3)
     out[0], out[1], out[2] = a, b, c
     return out
 
 
 @njit(cache=True, error_model="numpy")
-def match_trees(a, b, var_a, var_b, pose0, gate, consistency, need, iterations, fuse, p_info):
+def match_trees(
+    a: np.ndarray, b: np.ndarray, var_a: np.ndarray, var_b: np.ndarray, pose0: np.ndarray, gate: float,
+    consistency: float, need: int, iterations: int, fuse: bool, p_info: np.ndarray,
+) -> tuple[int, np.ndarray, np.ndarray, np.ndarray, float]:
     """The association, solve and rejection rounds of ``matching.match_features`` and its
     covariance (with the prior's information ``p_info`` fused when ``fuse``): ``status`` (0
     failed, 1 ok, 2 a singular information matrix, left to the caller), the pose, its
@@ -430,8 +442,11 @@ def match_trees(a, b, var_a, var_b, pose0, gate, consistency, need, iterations, 
 
 
 @njit(cache=True, error_model="numpy")
-def tree_map_update(z, var, radius, n_obs, last, n, pose, xy_body, fvar, fradius, matches, scan_index, gate, floor,
-                    horizon):
+def tree_map_update(
+    z: np.ndarray, var: np.ndarray, radius: np.ndarray, n_obs: np.ndarray, last: np.ndarray, n: int, pose: np.ndarray,
+    xy_body: np.ndarray, fvar: np.ndarray, fradius: np.ndarray, matches: np.ndarray, scan_index: int, gate: float,
+    floor: float, horizon: int,
+) -> int:
     """``matching.LocalTreeMap.update`` on its storage arrays (capacity for ``n + F`` trees):
     the matched trees fused, the others added unless a tree lies within ``gate``, trees unseen
     for ``horizon`` scans dropped; returns the new count."""
@@ -488,7 +503,10 @@ def tree_map_update(z, var, radius, n_obs, last, n, pose, xy_body, fvar, fradius
 
 
 @njit(cache=True, error_model="numpy")
-def segment_beams(r2, cos_a, sin_a, jump_base, jump_factor, angle_step, max_gap):
+def segment_beams(
+    r2: np.ndarray, cos_a: np.ndarray, sin_a: np.ndarray, jump_base: float, jump_factor: float, angle_step: float,
+    max_gap: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """``features._segment`` in one pass over the beams of ``r2`` ``(N, B)`` (NaN = invalid):
     the valid beams' scan, beam, range and laser-frame x, y, the clusters' first and last
     index into them and whether a cluster's end is occluded. The jump threshold is
@@ -541,7 +559,7 @@ def segment_beams(r2, cos_a, sin_a, jump_base, jump_factor, angle_step, max_gap)
 
 
 @njit(cache=True, error_model="numpy")
-def _gn(px, py, cx, cy, rad):
+def _gn(px: np.ndarray, py: np.ndarray, cx: float, cy: float, rad: float) -> tuple[float, float, float, float, float, float, float, float, float, float]:
     """Gauss-Newton system of ``sum (|p - c| - r)²`` (``features._gn_system`` for one
     cluster): J^T J's six entries, J^T r and the sum of squared residuals."""
     s_xx = s_yy = s_xy = s_x = s_y = 0.0
@@ -564,7 +582,7 @@ def _gn(px, py, cx, cy, rad):
 
 
 @njit(cache=True, error_model="numpy")
-def _adj_sym3(a, b, c, d, e, f):
+def _adj_sym3(a: float, b: float, c: float, d: float, e: float, f: float) -> tuple[float, float, float, float, float, float, float]:
     """``features._inv_sym3`` for one matrix [[a, b, c], [b, d, e], [c, e, f]]: the adjugate's
     entries (A, B, C, D, E, F) and 1 / det."""
     A, B, C = d * f - e * e, c * e - b * f, b * e - c * d
@@ -575,8 +593,11 @@ def _adj_sym3(a, b, c, d, e, f):
 
 
 @njit(cache=True, error_model="numpy")
-def fit_clusters(x, y, r, beam, start, end, occluded, angles, min_points, max_points, min_radius, max_radius,
-                 max_rms, sigma, dth):
+def fit_clusters(
+    x: np.ndarray, y: np.ndarray, r: np.ndarray, beam: np.ndarray, start: np.ndarray, end: np.ndarray,
+    occluded: np.ndarray, angles: np.ndarray, min_points: int, max_points: int, min_radius: float, max_radius: float,
+    max_rms: float, sigma: float, dth: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """``features._fit_clusters`` cluster by cluster: the validated stems' first point index
     (for their scan), centre ``(K, 2)``, radius, covariance ``(K, 2, 2)`` (with the range
     noise floor), point count and beam span."""
@@ -700,7 +721,7 @@ def fit_clusters(x, y, r, beam, start, end, occluded, angles, min_points, max_po
 
 
 @njit(cache=True, error_model="numpy")
-def _mul(A, B):
+def _mul(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     n, m, q = A.shape[0], A.shape[1], B.shape[1]
     out = np.zeros((n, q))
     for i in range(n):
@@ -713,7 +734,7 @@ def _mul(A, B):
 
 
 @njit(cache=True, error_model="numpy")
-def _mul_t(A, B):
+def _mul_t(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     """``A @ B.T``."""
     n, m, q = A.shape[0], A.shape[1], B.shape[0]
     out = np.zeros((n, q))
@@ -727,7 +748,10 @@ def _mul_t(A, B):
 
 
 @njit(cache=True, error_model="numpy")
-def kf_propagate(P, dt, R_wb, use_R, E_pv, eye, Q3, Q2, Q1):
+def kf_propagate(
+    P: np.ndarray, dt: float, R_wb: np.ndarray, use_R: bool, E_pv: np.ndarray, eye: np.ndarray, Q3: np.ndarray,
+    Q2: np.ndarray, Q1: np.ndarray,
+) -> np.ndarray:
     """``VelocityKF._propagate_cov``: ``F P Fᵀ + Q(dt)`` with the bias coupling through
     ``R_wb`` when ``use_R``."""
     n = P.shape[0]
@@ -746,7 +770,9 @@ def kf_propagate(P, dt, R_wb, use_R, E_pv, eye, Q3, Q2, Q1):
 
 
 @njit(cache=True, error_model="numpy")
-def kf_update_rows(x, P, rows, y, R):
+def kf_update_rows(
+    x: np.ndarray, P: np.ndarray, rows: np.ndarray, y: np.ndarray, R: np.ndarray
+) -> tuple[bool, np.ndarray, np.ndarray, float]:
     """``VelocityKF._update_rows``: the measurement update of the (at most three) state entries
     ``rows``, Joseph form; ``ok`` (false when the innovation covariance is singular: left to
     the caller), the new state, covariance and the innovation's squared Mahalanobis norm."""

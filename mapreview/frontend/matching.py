@@ -97,9 +97,11 @@ def match_features(
         return _failed(pose0)
     var_a = np.ascontiguousarray(_variances(a_cov, len(a), sigma_m), dtype=float)
     var_b = np.ascontiguousarray(_variances(b_cov, len(b), 0.0 if a_cov is not None else sigma_m), dtype=float)
+    from mapreview.frontend.kernels import match_trees
+
     fuse = prior_cov is not None and prior is not None
-    p_info = _prior_information(prior_cov) if fuse else _ZERO3
-    status, pose, cov, pairs, rmse = _kernels().match_trees(
+    p_info = _ZERO3 if prior_cov is None or prior is None else _prior_information(prior_cov)
+    status, pose, cov, pairs, rmse = match_trees(
         a, b, var_a, var_b, pose0, float(gate_m), float(consistency_m), need, int(iterations), fuse, p_info
     )
     if status == 0:
@@ -134,12 +136,6 @@ def _prior_information(prior_cov: np.ndarray) -> np.ndarray:
             _P_INFO.clear()
         out = _P_INFO[key] = np.array(_inv3_list(c.tolist()))
     return out
-
-
-def _kernels():
-    from mapreview.frontend import kernels
-
-    return kernels
 
 
 def match_features_reference(
