@@ -21,7 +21,7 @@ Cold start: a fresh process's import and first call of the compiled kernel, with
 in place (the normal case) and with an empty cache (the one-off compile).
 
 Target (issue 15): ≤ 1.5 ms per scan on the 1079-beam MultiEcho log, at least the baseline's
-accuracy. Run: ``.venv/bin/python bench/bench_icp.py [--repeat 3] [--core 0]``. Writes
+accuracy. Run: ``.venv/bin/python -m bench.bench_icp [--repeat 3] [--core 0]``. Writes
 ``bench/results/bench_icp.json``.
 """
 
