@@ -102,7 +102,7 @@ def fly(
     gust_time_s: float = 3.0,
     max_tilt_deg: float = 25.0,
     gear_height_m: float = 0.0,
-    feedback: str | Callable[[int, np.ndarray, np.ndarray, float], tuple[np.ndarray, np.ndarray, float]] = "truth",
+    feedback: Feedback = "truth",
 ) -> Trajectory:
     """Fly ``reference`` from rest on the ground at its start (base_link ``gear_height_m``
     above the ground on its landing gear); return the trajectory (ENU)."""
@@ -113,70 +113,32 @@ def fly(
     dtc = dt * div
     n = int(round(reference.duration_s * physics_rate_hz)) + 1
     t = np.arange(n) * dt
-
-    # References at the physics times, converted once to NED for the controllers.
     ref = reference.at(t)
-    r_p = frames.world_ned_to_enu(ref["pos"])
-    r_v = frames.world_ned_to_enu(ref["vel"])
-    r_a = frames.world_ned_to_enu(ref["acc"])
-    r_psi = frames.yaw_ned_to_enu(ref["yaw"])  # the same map takes ENU yaw to NED heading
-    r_psi_rate = -ref["yaw_rate"]
-
-    ctl_n, ctl_e = RptXY(**XY_PARAMS), RptXY(**XY_PARAMS)
-    ctl_h = RptHY(**HEIGHT_PARAMS)
-    ctl_yaw = RptHY(**YAW_PARAMS, angular=True)
-    if callable(feedback):
-        estimate = feedback
-    elif feedback == "model":
-        model = _EstimateModel(rng, dtc)
-
-        def estimate(k, p, v, psi):
-            return model(p, v, psi)
-    else:
-        estimate = None
+    outer = _OuterLoops(ref, dtc, drag_per_s, math.radians(max_tilt_deg))
+    estimate = _estimator(feedback, rng, dtc)
 
     inner = InnerLoop(dt)
-    inner.set_yaw(float(r_psi[0]))
-    p = r_p[0].copy()
+    inner.set_yaw(float(outer.r_psi[0]))
+    p = outer.r_p[0].copy()
     p[2] = -float(ground.height(p[1], p[0])) - gear_height_m  # resting on the ground (NED z down)
     v_h = np.zeros(2)
     gust = np.zeros(2)
     g_decay = math.exp(-dt / gust_time_s)
     g_kick = gust_mps2 * math.sqrt(1.0 - g_decay * g_decay)
-    max_tilt = math.radians(max_tilt_deg)
     u = np.zeros(4)
-
-    pos = np.empty((n, 3))
-    vel = np.empty((n, 3))
-    acc = np.empty((n, 3))
-    euler = np.empty((n, 3))
-    rates = np.empty((n, 3))
-    sticks = np.empty((n, 4))
-    est = np.empty((n, 3))
+    rec = _Samples(n)
     p_fb = p.copy()
     for k in range(n):
         y, ydot = inner.outputs(u)
         phi, theta, psi, w = (float(v) for v in y)
         v = np.array([v_h[0], v_h[1], w])
         if k % div == 0:
-            if estimate is None:
-                p_fb, v_fb, psi_fb = p, v, psi
-            else:
-                p_fb, v_fb, psi_fb = estimate(k, p, v, psi)
-            a_n = ctl_n.update(dtc, r_p[k, 0], r_v[k, 0], r_a[k, 0], p_fb[0], v_fb[0]) + drag_per_s * v_fb[0]
-            a_e = ctl_e.update(dtc, r_p[k, 1], r_v[k, 1], r_a[k, 1], p_fb[1], v_fb[1]) + drag_per_s * v_fb[1]
-            w_cmd = ctl_h.update(dtc, r_p[k, 2], r_v[k, 2], p_fb[2])
-            r_cmd = ctl_yaw.update(dtc, float(r_psi[k]), float(r_psi_rate[k]), psi_fb)
-            phi_ref, theta_ref = attitude_for_acceleration(a_n, a_e, psi_fb, max_tilt)
-            u = sticks_from_commands(phi_ref, theta_ref, r_cmd, w_cmd)
+            p_fb, v_fb, psi_fb = (p, v, psi) if estimate is None else estimate(k, p, v, psi)
+            u = outer.sticks(k, p_fb, v_fb, psi_fb)
             y, ydot = inner.outputs(u)
         a = thrust_acceleration_ned(phi, theta, psi, float(ydot[3]))
         a[:2] += -drag_per_s * v_h + gust
-        pos[k], vel[k], acc[k] = p, v, a
-        euler[k] = (phi, theta, psi)
-        rates[k] = body_rates_frd(phi, theta, float(ydot[0]), float(ydot[1]), float(ydot[2]))
-        sticks[k] = u
-        est[k] = p_fb
+        rec.store(k, p, v, a, (phi, theta, psi), body_rates_frd(phi, theta, float(ydot[0]), float(ydot[1]), float(ydot[2])), u, p_fb)
         # Advance: inner loop exactly (ZOH), translation by the trapezoid rule.
         inner.step(u)
         w_next = float(inner.C[3] @ inner.x)
@@ -191,18 +153,84 @@ def fly(
         # Gusts build up with height above the ground (sheltered at take-off).
         shelter = min(1.0, max(0.0, (z_ground - p[2]) / 1.0))
         gust = g_decay * gust + g_kick * shelter * rng.normal(size=2)
+    return rec.trajectory(t, ref)
 
-    R = frames.rotation_enu_flu(euler[:, 0], euler[:, 1], euler[:, 2])
-    return Trajectory(
-        t_s=t,
-        position_m=frames.world_ned_to_enu(pos),
-        velocity_mps=frames.world_ned_to_enu(vel),
-        acceleration_mps2=frames.world_ned_to_enu(acc),
-        R_enu_flu=R,
-        omega_flu_radps=frames.body_frd_to_flu(rates),
-        euler_ned=euler,
-        sticks=sticks,
-        ref_position_m=ref["pos"],
-        ref_yaw_rad=ref["yaw"],
-        estimate_position_m=frames.world_ned_to_enu(est),
-    )
+
+# what the controller is fed: "truth", "model", or a callable (k, p, v, psi) -> (p, v, psi), NED
+Estimate = Callable[[int, np.ndarray, np.ndarray, float], tuple[np.ndarray, np.ndarray, float]]
+Feedback = str | Estimate
+
+
+def _estimator(feedback: Feedback, rng: np.random.Generator, dtc: float) -> Estimate | None:
+    """The state the controllers see: None for the true state, else an estimate."""
+    if callable(feedback):
+        return feedback
+    if feedback == "model":
+        model = _EstimateModel(rng, dtc)
+
+        def estimate(k: int, p: np.ndarray, v: np.ndarray, psi: float) -> tuple[np.ndarray, np.ndarray, float]:
+            return model(p, v, psi)
+
+        return estimate
+    return None
+
+
+class _OuterLoops:
+    """The RPT outer loops (north, east, height, yaw) on the reference, converted once to NED."""
+
+    def __init__(self, ref: dict[str, np.ndarray], dtc: float, drag_per_s: float, max_tilt_rad: float) -> None:
+        self.r_p = frames.world_ned_to_enu(ref["pos"])
+        self.r_v = frames.world_ned_to_enu(ref["vel"])
+        self.r_a = frames.world_ned_to_enu(ref["acc"])
+        self.r_psi = frames.yaw_ned_to_enu(ref["yaw"])  # the same map takes ENU yaw to NED heading
+        self.r_psi_rate = -ref["yaw_rate"]
+        self.dtc, self.drag_per_s, self.max_tilt = dtc, drag_per_s, max_tilt_rad
+        self.ctl_n, self.ctl_e = RptXY(**XY_PARAMS), RptXY(**XY_PARAMS)
+        self.ctl_h = RptHY(**HEIGHT_PARAMS)
+        self.ctl_yaw = RptHY(**YAW_PARAMS, angular=True)
+
+    def sticks(self, k: int, p_fb: np.ndarray, v_fb: np.ndarray, psi_fb: float) -> np.ndarray:
+        """The stick inputs at physics step ``k`` from the fed-back state."""
+        dtc, drag = self.dtc, self.drag_per_s
+        r_p, r_v, r_a = self.r_p, self.r_v, self.r_a
+        a_n = self.ctl_n.update(dtc, r_p[k, 0], r_v[k, 0], r_a[k, 0], p_fb[0], v_fb[0]) + drag * v_fb[0]
+        a_e = self.ctl_e.update(dtc, r_p[k, 1], r_v[k, 1], r_a[k, 1], p_fb[1], v_fb[1]) + drag * v_fb[1]
+        w_cmd = self.ctl_h.update(dtc, r_p[k, 2], r_v[k, 2], p_fb[2])
+        r_cmd = self.ctl_yaw.update(dtc, float(self.r_psi[k]), float(self.r_psi_rate[k]), psi_fb)
+        phi_ref, theta_ref = attitude_for_acceleration(a_n, a_e, psi_fb, self.max_tilt)
+        return sticks_from_commands(phi_ref, theta_ref, r_cmd, w_cmd)
+
+
+class _Samples:
+    """The flight's state at every physics step (NED), turned into a :class:`Trajectory`."""
+
+    def __init__(self, n: int) -> None:
+        self.pos, self.vel, self.acc = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
+        self.euler, self.rates = np.empty((n, 3)), np.empty((n, 3))
+        self.sticks, self.est = np.empty((n, 4)), np.empty((n, 3))
+
+    def store(
+        self, k: int, p: np.ndarray, v: np.ndarray, a: np.ndarray, euler: tuple[float, float, float],
+        rates: np.ndarray, u: np.ndarray, p_fb: np.ndarray,
+    ) -> None:
+        self.pos[k], self.vel[k], self.acc[k] = p, v, a
+        self.euler[k] = euler
+        self.rates[k] = rates
+        self.sticks[k] = u
+        self.est[k] = p_fb
+
+    def trajectory(self, t: np.ndarray, ref: dict[str, np.ndarray]) -> Trajectory:
+        euler = self.euler
+        return Trajectory(
+            t_s=t,
+            position_m=frames.world_ned_to_enu(self.pos),
+            velocity_mps=frames.world_ned_to_enu(self.vel),
+            acceleration_mps2=frames.world_ned_to_enu(self.acc),
+            R_enu_flu=frames.rotation_enu_flu(euler[:, 0], euler[:, 1], euler[:, 2]),
+            omega_flu_radps=frames.body_frd_to_flu(self.rates),
+            euler_ned=euler,
+            sticks=self.sticks,
+            ref_position_m=ref["pos"],
+            ref_yaw_rad=ref["yaw"],
+            estimate_position_m=frames.world_ned_to_enu(self.est),
+        )

@@ -46,7 +46,7 @@ from mapreview.geometry import (
     wrap_angle,
 )
 from mapreview.logs.writer import LogWriter, format_for
-from mapreview.sim.flight import Trajectory, fly
+from mapreview.sim.flight import Feedback, Trajectory, fly
 from mapreview.sim.reference import Reference, build_reference, figure_eight
 from mapreview.sim.sensors import ImuModel, LaserModel, pressure_pa, specific_force_flu
 from mapreview.sim.world import World, make_forest, make_ground, make_indoor
@@ -56,8 +56,6 @@ from mapreview.types import FrontEnd, TreeMap
 #: The caller hands it in (:func:`mapreview.pipeline.log_estimator` builds the project's
 #: front-end); the simulator only records the log and measures the estimate against its truth.
 Estimator = Callable[[Path], FrontEnd]
-# what the controller is fed: "truth", "model", or a callable (k, p, v, psi) -> (p, v, psi)
-Feedback = str | Callable[[int, np.ndarray, np.ndarray, float], tuple[np.ndarray, np.ndarray, float]]
 
 log = logging.getLogger(__name__)
 
