@@ -240,45 +240,68 @@ def sanitize(flight: Flight, records: list[StreamRecord], cfg: LogsConfig,
     neighbours — before they reach the front-end and the solvers. Each kind is a finding in
     ``issues``; ``records`` lose the same samples so that the timing checks see the clean
     streams. Raises LogError when no usable laser scans remain."""
-    by_topic = {r.topic: r for r in records}
-    keep_rec: dict[str, np.ndarray] = {}
+    c = _Cleaning(flight, records, cfg, issues)
+    c.scan()
+    c.imu()
+    c.height()
+    c.poses()
+    c.trees()
+    return c.result()
 
-    def stamps_bad(topic: str, n: int) -> np.ndarray:
-        rec = by_topic.get(topic)
+
+class _Cleaning:
+    """One :func:`sanitize` run: each stream's method adds its findings to ``issues``, its
+    cleaned stream to ``changes`` and the samples it keeps to ``keep_rec`` (for the records)."""
+
+    def __init__(self, flight: Flight, records: list[StreamRecord], cfg: LogsConfig, issues: list[ValidationIssue]) -> None:
+        self.flight, self.records, self.cfg, self.issues = flight, records, cfg, issues
+        self.by_topic = {r.topic: r for r in records}
+        self.keep_rec: dict[str, np.ndarray] = {}
+        self.changes: dict[str, Any] = {}
+
+    def stamps_bad(self, topic: str, n: int) -> np.ndarray:
+        rec = self.by_topic.get(topic)
         return _stamp_outliers(rec, n) if rec is not None else np.zeros(n, bool)
 
-    def note_keep(topic: str, keep: np.ndarray) -> None:
-        rec = by_topic.get(topic)
+    def note_keep(self, topic: str, keep: np.ndarray) -> None:
+        """The stream's kept samples (in stamp order) as a mask over its record (log order)."""
+        rec = self.by_topic.get(topic)
         if rec is not None and rec.stamp_ns.size == keep.size and not keep.all():
             order = np.argsort(rec.stamp_ns, kind="stable")
             k = np.empty_like(keep)
             k[order] = keep
-            keep_rec[topic] = k
+            self.keep_rec[topic] = k
 
-    changes: dict[str, Any] = {}
-    scan = flight.scan
-    nan = np.isnan(scan.ranges_m)
-    if nan.any() and scan.ranges_m.flags.writeable:
-        scan.ranges_m[nan] = np.nan  # flipped bits can make signalling NaNs, which warn when cast
-    bad_t = stamps_bad(scan.topic, len(scan))
-    _finding(issues, scan.topic, "stamp_outlier", int(bad_t.sum()), "scan(s) whose stamp is far from their neighbours'")
-    if bad_t.any():
-        keep = ~bad_t
-        changes["scan"] = _take(scan, keep, ("stamp_ns", "ranges_m") + (("intensities",) if scan.intensities is not None else ()))
-        note_keep(scan.topic, keep)
-    if len(changes.get("scan", scan)) < 2:
-        where = flight.paths[0] if len(flight.paths) == 1 else None
-        raise LogError(where, f"the laser topic {scan.topic} has fewer than 2 usable scans after dropping damaged ones",
-                       "check the recording, or pick another laser topic with --scan-topic")
+    def scan(self) -> None:
+        """Scans with outlying stamps; a LogError when fewer than two remain."""
+        flight, issues = self.flight, self.issues
+        scan = flight.scan
+        nan = np.isnan(scan.ranges_m)
+        if nan.any() and scan.ranges_m.flags.writeable:
+            scan.ranges_m[nan] = np.nan  # flipped bits can make signalling NaNs, which warn when cast
+        bad_t = self.stamps_bad(scan.topic, len(scan))
+        _finding(issues, scan.topic, "stamp_outlier", int(bad_t.sum()), "scan(s) whose stamp is far from their neighbours'")
+        if bad_t.any():
+            keep = ~bad_t
+            self.changes["scan"] = _take(scan, keep, ("stamp_ns", "ranges_m") + (("intensities",) if scan.intensities is not None else ()))
+            self.note_keep(scan.topic, keep)
+        if len(self.changes.get("scan", scan)) < 2:
+            where = flight.paths[0] if len(flight.paths) == 1 else None
+            raise LogError(where, f"the laser topic {scan.topic} has fewer than 2 usable scans after dropping damaged ones",
+                           "check the recording, or pick another laser topic with --scan-topic")
 
-    imu = flight.imu
-    if imu is not None and len(imu):
+    def imu(self) -> None:
+        """IMU samples that are non-finite or absurd or have outlying stamps; a few broken
+        orientations become unknown."""
+        imu, cfg, issues, changes = self.flight.imu, self.cfg, self.issues, self.changes
+        if imu is None or not len(imu):
+            return
         f, w = imu.specific_force_mps2, imu.angular_velocity_radps
         with np.errstate(invalid="ignore"):
             bad_v = (~np.isfinite(f).all(axis=1) | ~np.isfinite(w).all(axis=1)
                      | (np.abs(f) > ABSURD_IMU_FACTOR * cfg.accel_saturation_mps2).any(axis=1)
                      | (np.abs(w) > ABSURD_IMU_FACTOR * cfg.gyro_saturation_radps).any(axis=1))
-        bad_t = stamps_bad(imu.topic, len(imu)) & ~bad_v
+        bad_t = self.stamps_bad(imu.topic, len(imu)) & ~bad_v
         _finding(issues, imu.topic, "imu_absurd", int(bad_v.sum()),
                  f"IMU sample(s) with NaN, inf or values beyond {ABSURD_IMU_FACTOR:g} x the saturation limits")
         _finding(issues, imu.topic, "stamp_outlier", int(bad_t.sum()), "IMU sample(s) whose stamp is far from their neighbours'")
@@ -297,17 +320,21 @@ def sanitize(flight: Flight, records: list[StreamRecord], cfg: LogsConfig,
         keep = ~(bad_v | bad_t)
         if not keep.all():
             changes["imu"] = _take(imu, keep, ("stamp_ns", "orientation_xyzw", "angular_velocity_radps", "specific_force_mps2"))
-            note_keep(imu.topic, keep)
+            self.note_keep(imu.topic, keep)
             if not keep.any():
                 changes["imu"] = None
                 _finding(issues, imu.topic, "imu_unusable", 1, "IMU stream (no usable sample left)")
 
-    height = flight.height
-    if height is not None and len(height):
+    def height(self) -> None:
+        """Height samples that are NaN or absurd or have outlying stamps (a range sensor's ±inf
+        is no return: dropped, noted)."""
+        height, issues = self.flight.height, self.issues
+        if height is None or not len(height):
+            return
         h = np.asarray(height.height_m, float)
         with np.errstate(invalid="ignore"):
             bad_v = ~np.isfinite(h) | (np.abs(h) > MAX_HEIGHT_M)
-        bad_t = stamps_bad(height.topic, len(height)) & ~bad_v
+        bad_t = self.stamps_bad(height.topic, len(height)) & ~bad_v
         n_inf = int(np.count_nonzero(np.isinf(h))) if height.source == HeightSource.RANGE else 0
         if n_inf:  # REP-117: a range sensor's ±inf is "no return", not damage
             issues.append(ValidationIssue(Severity.INFO, height.topic, "height_no_return",
@@ -317,37 +344,44 @@ def sanitize(flight: Flight, records: list[StreamRecord], cfg: LogsConfig,
         _finding(issues, height.topic, "stamp_outlier", int(bad_t.sum()), "height sample(s) whose stamp is far from their neighbours'")
         keep = ~(bad_v | bad_t)
         if not keep.all():
-            changes["height"] = _take(height, keep, ("stamp_ns", "height_m")) if keep.any() else None
-            note_keep(height.topic, keep)
+            self.changes["height"] = _take(height, keep, ("stamp_ns", "height_m")) if keep.any() else None
+            self.note_keep(height.topic, keep)
 
-    for role in ("truth", "reference"):
-        p = getattr(flight, role)
-        if p is None or not len(p):
-            continue
-        bad_v = _pose_values_bad(p)
-        bad_t = (stamps_bad(p.topic, len(p)) if role == "truth" else np.zeros(len(p), bool)) & ~bad_v
-        _finding(issues, p.topic, "pose_absurd", int(bad_v.sum()),
-                 f"{role} pose(s) with NaN, inf, positions beyond {MAX_POSITION_M:g} m or "
-                 f"{POSITION_JUMP_M:g} m off their neighbours, or broken quaternions")
-        _finding(issues, p.topic, "stamp_outlier", int(bad_t.sum()), f"{role} pose(s) whose stamp is far from their neighbours'")
-        keep = ~(bad_v | bad_t)
-        if not keep.all():
-            changes[role] = _take(p, keep, ("stamp_ns", "position_m", "orientation_xyzw")) if keep.sum() >= 2 else None
-            if role == "truth":
-                note_keep(p.topic, keep)
+    def poses(self) -> None:
+        """Truth and reference poses that are absurd (and truth poses with outlying stamps)."""
+        for role in ("truth", "reference"):
+            p = getattr(self.flight, role)
+            if p is None or not len(p):
+                continue
+            bad_v = _pose_values_bad(p)
+            bad_t = (self.stamps_bad(p.topic, len(p)) if role == "truth" else np.zeros(len(p), bool)) & ~bad_v
+            _finding(self.issues, p.topic, "pose_absurd", int(bad_v.sum()),
+                     f"{role} pose(s) with NaN, inf, positions beyond {MAX_POSITION_M:g} m or "
+                     f"{POSITION_JUMP_M:g} m off their neighbours, or broken quaternions")
+            _finding(self.issues, p.topic, "stamp_outlier", int(bad_t.sum()), f"{role} pose(s) whose stamp is far from their neighbours'")
+            keep = ~(bad_v | bad_t)
+            if not keep.all():
+                self.changes[role] = _take(p, keep, ("stamp_ns", "position_m", "orientation_xyzw")) if keep.sum() >= 2 else None
+                if role == "truth":
+                    self.note_keep(p.topic, keep)
 
-    trees = flight.truth_trees
-    if trees is not None and len(trees):
+    def trees(self) -> None:
+        """Ground-truth trees with a non-finite or absurd position or radius."""
+        trees = self.flight.truth_trees
+        if trees is None or not len(trees):
+            return
         xy, r = np.asarray(trees.xy_m, float), np.asarray(trees.radius_m, float)
         with np.errstate(invalid="ignore"):
             keep = (np.isfinite(xy).all(axis=1) & (np.abs(xy) <= MAX_POSITION_M).all(axis=1)
                     & np.isfinite(r) & (r > 0) & (r <= MAX_TREE_RADIUS_M))
-        _finding(issues, "truth_trees", "tree_absurd", int((~keep).sum()),
+        _finding(self.issues, "truth_trees", "tree_absurd", int((~keep).sum()),
                  "ground-truth tree(s) with NaN, inf or absurd position or radius")
         if not keep.all():
-            changes["truth_trees"] = TreeMap(xy[keep], r[keep]) if keep.any() else None
+            self.changes["truth_trees"] = TreeMap(xy[keep], r[keep]) if keep.any() else None
 
-    if keep_rec:
-        records = [dataclasses.replace(r, stamp_ns=r.stamp_ns[k], log_ns=r.log_ns[k], file_idx=r.file_idx[k])
-                   if (k := keep_rec.get(r.topic)) is not None else r for r in records]
-    return (dataclasses.replace(flight, **changes) if changes else flight), records
+    def result(self) -> tuple[Flight, list[StreamRecord]]:
+        records = self.records
+        if self.keep_rec:
+            records = [dataclasses.replace(r, stamp_ns=r.stamp_ns[k], log_ns=r.log_ns[k], file_idx=r.file_idx[k])
+                       if (k := self.keep_rec.get(r.topic)) is not None else r for r in records]
+        return (dataclasses.replace(self.flight, **self.changes) if self.changes else self.flight), records
