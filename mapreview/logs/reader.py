@@ -14,7 +14,7 @@ import logging
 import math
 import re
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -218,103 +218,132 @@ def _plan(topics: dict[str, _Topic], cfg: LogsConfig, paths: list[Path], sources
     """topic name -> role ("scan", "imu", "height", "height_pose", "truth", "truth_tf",
     "truth_trees", "reference", "tf_static"); how the laser was chosen when there are several;
     the roles left empty because ``lenient`` (as issues)."""
-    plan: dict[str, str] = {}
-    issues: list[ValidationIssue] = []
-    by_type: dict[str, list[_Topic]] = {}
-    for t in topics.values():
-        by_type.setdefault(t.msgtype, []).append(t)
+    p = _Planner(topics, cfg, paths, lenient)
+    scan_choice = p.scan(sources or [])
+    p.sensors()
+    p.truth()
+    p.extras()
+    return p.plan, scan_choice, p.issues
 
-    def cands(role: str) -> list[_Topic]:
-        return [t for ty in ROLE_TYPES[role] for t in by_type.get(ty, []) if t.decodable]
 
-    def configured(role: str, name: str | None, allowed: tuple[str, ...]) -> _Topic | None:
+class _Planner:
+    """One :func:`_plan`: each step assigns roles to topics in ``plan``."""
+
+    def __init__(self, topics: dict[str, _Topic], cfg: LogsConfig, paths: list[Path], lenient: bool) -> None:
+        self.topics, self.cfg, self.paths, self.lenient = topics, cfg, paths, lenient
+        self.plan: dict[str, str] = {}
+        self.issues: list[ValidationIssue] = []
+        self.by_type: dict[str, list[_Topic]] = {}
+        for t in topics.values():
+            self.by_type.setdefault(t.msgtype, []).append(t)
+
+    def cands(self, role: str) -> list[_Topic]:
+        return [t for ty in ROLE_TYPES[role] for t in self.by_type.get(ty, []) if t.decodable]
+
+    def configured(self, role: str, name: str | None, allowed: tuple[str, ...]) -> _Topic | None:
+        """The topic the config names for ``role`` (None when it names none); an error when it
+        is not in the log or not of an ``allowed`` type."""
         if not name:
             return None
-        t = topics.get(name)
+        t = self.topics.get(name)
         flag, key = OPTION[role]
         if t is None:
-            listed = _choices(cands(role)) or "none"
-            raise _flight_error(paths, f"the {role} topic {name!r} given by {flag} / {key} is not in the log",
-                           f"pick one of: {listed}")
+            listed = _choices(self.cands(role)) or "none"
+            raise _flight_error(self.paths, f"the {role} topic {name!r} given by {flag} / {key} is not in the log",
+                                f"pick one of: {listed}")
         if t.msgtype not in allowed:
-            raise _flight_error(paths, f"topic {name!r} is a {t.msgtype}, not a {role} type ({', '.join(allowed)})",
-                           f"pick another topic with {flag} / {key}")
+            raise _flight_error(self.paths, f"topic {name!r} is a {t.msgtype}, not a {role} type ({', '.join(allowed)})",
+                                f"pick another topic with {flag} / {key}")
         return t
 
-    def single(role: str, name: str | None) -> _Topic | None:
+    def single(self, role: str, name: str | None) -> _Topic | None:
+        """The configured topic, else the only candidate; several are an error (a warning and
+        none when lenient)."""
         allowed = ROLE_TYPES[role] + (POSE_TYPES if role == "height" else ())
-        chosen = configured(role, name, allowed)
+        chosen = self.configured(role, name, allowed)
         if chosen is not None:
             return chosen
-        c = cands(role)
+        c = self.cands(role)
         if len(c) > 1:
             flag, key = OPTION[role]
-            if lenient:
-                issues.append(ValidationIssue(Severity.WARNING, role, "several_topics",
-                                              f"several {role} topics, none used: {_choices(c)}; "
-                                              f"choose one with {flag} TOPIC"))
+            if self.lenient:
+                self.issues.append(ValidationIssue(Severity.WARNING, role, "several_topics",
+                                                   f"several {role} topics, none used: {_choices(c)}; "
+                                                   f"choose one with {flag} TOPIC"))
                 return None
-            raise _flight_error(paths, f"several {role} topics: {_choices(c)}",
-                           f"choose one with {flag} TOPIC (or `{key}` in the config file)")
+            raise _flight_error(self.paths, f"several {role} topics: {_choices(c)}",
+                                f"choose one with {flag} TOPIC (or `{key}` in the config file)")
         return c[0] if c else None
 
-    lasers = cands("scan")
-    scan = configured("scan", cfg.scan_topic, ROLE_TYPES["scan"])
-    scan_choice = None
-    if len(lasers) > 1:
-        scan, scan_choice = _choose_scan(lasers, scan, cfg, sources or [])
-        log.info("%s", scan_choice.reason)
-    elif scan is None and lasers:
-        scan = lasers[0]
-    if scan is None:
-        listed = ", ".join(f"{t.name} ({t.msgtype})" for t in topics.values()) or "no topics"
-        raise _flight_error(paths, f"no laser stream (LaserScan or MultiEchoLaserScan) in the log; it holds {listed}",
-                       "record the laser, or give the file that holds it together with this one")
-    plan[scan.name] = "scan"
-    for role in ("imu", "height"):
-        t = single(role, getattr(cfg, f"{role}_topic"))
-        if t is not None:
-            plan[t.name] = "height_pose" if role == "height" and t.msgtype in POSE_TYPES else role
+    def scan(self, sources: list[Source]) -> ScanChoice | None:
+        """The laser: configured, the only one, or chosen among several (:func:`_choose_scan`)."""
+        lasers = self.cands("scan")
+        scan = self.configured("scan", self.cfg.scan_topic, ROLE_TYPES["scan"])
+        scan_choice = None
+        if len(lasers) > 1:
+            scan, scan_choice = _choose_scan(lasers, scan, self.cfg, sources)
+            log.info("%s", scan_choice.reason)
+        elif scan is None and lasers:
+            scan = lasers[0]
+        if scan is None:
+            listed = ", ".join(f"{t.name} ({t.msgtype})" for t in self.topics.values()) or "no topics"
+            raise _flight_error(self.paths, f"no laser stream (LaserScan or MultiEchoLaserScan) in the log; it holds {listed}",
+                                "record the laser, or give the file that holds it together with this one")
+        self.plan[scan.name] = "scan"
+        return scan_choice
 
-    truth = configured("truth", cfg.truth_topic, POSE_TYPES + (TFMESSAGE,))
-    if truth is None:
-        c = [t for t in cands("truth") if t.name not in plan]
-        if len(c) > 1:
-            def score(t: _Topic) -> int:
-                name = t.name.lower()
-                return max((s for hint, s in TRUTH_HINTS if hint in name), default=0)
+    def sensors(self) -> None:
+        """The IMU and the height (a height sensor, or a pose topic's z)."""
+        for role in ("imu", "height"):
+            t = self.single(role, getattr(self.cfg, f"{role}_topic"))
+            if t is not None:
+                self.plan[t.name] = "height_pose" if role == "height" and t.msgtype in POSE_TYPES else role
 
-            best = max(score(t) for t in c)
-            top = [t for t in c if score(t) == best]
-            if best == 0 or len(top) > 1:
-                if not lenient:
-                    raise _flight_error(paths, f"several ground-truth pose topics: {_choices(c)}",
-                                   "choose one with --truth-topic TOPIC (or `logs.truth_topic` in the config file)")
-                issues.append(ValidationIssue(Severity.WARNING, "truth", "several_topics",
-                                              f"several ground-truth pose topics, none used: {_choices(c)}; "
-                                              "choose one with --truth-topic TOPIC"))
-            else:
-                truth = top[0]
-        elif c:
-            truth = c[0]
-    if truth is not None:
-        plan[truth.name] = "truth_tf" if truth.msgtype == TFMESSAGE else "truth"
-    for t in by_type.get(TFMESSAGE, []):
-        if "tf_static" in t.name:
-            plan[t.name] = "tf_static"
-        elif truth is None and t.name.rstrip("/").endswith("tf"):
-            plan[t.name] = "truth_tf"  # kept only if it carries the body frame
-            truth = t
+    def truth(self) -> None:
+        """The ground truth: configured, the only pose topic left, the one whose name says so
+        best (:data:`TRUTH_HINTS`), else a ``/tf`` that carries the body frame; and tf_static."""
+        plan = self.plan
+        truth = self.configured("truth", self.cfg.truth_topic, POSE_TYPES + (TFMESSAGE,))
+        if truth is None:
+            c = [t for t in self.cands("truth") if t.name not in plan]
+            if len(c) > 1:
+                def score(t: _Topic) -> int:
+                    name = t.name.lower()
+                    return max((s for hint, s in TRUTH_HINTS if hint in name), default=0)
 
-    for role, hint in (("truth_trees", "tree"), ("reference", "reference")):
-        c = cands(role)
-        hinted = [t for t in c if hint in t.name.lower()]
-        pick = hinted if hinted else c
-        if len(pick) == 1:
-            plan[pick[0].name] = role
-        elif len(pick) > 1:
-            log.info("several %s candidates (%s); none used", role, _choices(pick))
-    return plan, scan_choice, issues
+                best = max(score(t) for t in c)
+                top = [t for t in c if score(t) == best]
+                if best == 0 or len(top) > 1:
+                    if not self.lenient:
+                        raise _flight_error(self.paths, f"several ground-truth pose topics: {_choices(c)}",
+                                            "choose one with --truth-topic TOPIC (or `logs.truth_topic` in the config file)")
+                    self.issues.append(ValidationIssue(Severity.WARNING, "truth", "several_topics",
+                                                       f"several ground-truth pose topics, none used: {_choices(c)}; "
+                                                       "choose one with --truth-topic TOPIC"))
+                else:
+                    truth = top[0]
+            elif c:
+                truth = c[0]
+        if truth is not None:
+            plan[truth.name] = "truth_tf" if truth.msgtype == TFMESSAGE else "truth"
+        for t in self.by_type.get(TFMESSAGE, []):
+            if "tf_static" in t.name:
+                plan[t.name] = "tf_static"
+            elif truth is None and t.name.rstrip("/").endswith("tf"):
+                plan[t.name] = "truth_tf"  # kept only if it carries the body frame
+                truth = t
+
+    def extras(self) -> None:
+        """The ground-truth trees and the reference path, when one topic (or one whose name
+        says so) is there."""
+        for role, hint in (("truth_trees", "tree"), ("reference", "reference")):
+            c = self.cands(role)
+            hinted = [t for t in c if hint in t.name.lower()]
+            pick = hinted if hinted else c
+            if len(pick) == 1:
+                self.plan[pick[0].name] = role
+            elif len(pick) > 1:
+                log.info("several %s candidates (%s); none used", role, _choices(pick))
 
 
 def _name_rank(name: str) -> int:
@@ -495,99 +524,130 @@ def _read(sources: list[Source], topics: dict[str, _Topic], plan: dict[str, str]
 
 
 def _handle(acc: _Acc, src: Source, ch: Channel, log_ns: int, raw: bytes, cfg: LogsConfig) -> None:
-    """Decode one message of a role topic into ``acc`` (raises on a damaged message)."""
-    role, ty = acc.role, ch.msgtype
-    if role == "scan":
-        try:
-            if ty == MULTIECHO:
-                m = decode.multiecho(raw, ch.encoding, cfg.echo)
-            else:
-                m = decode.laserscan(raw, ch.encoding)
-        except decode.FastPathError:
-            acc.fast_fail += 1
-            m = decode.scan_from_object(src.deserialize(raw, ch), ty == MULTIECHO, cfg.echo)
-        _check_scan(m)
-        acc.stamp_ns.append(_stamp(m.header, log_ns, cfg))
-        acc.items.append(m)
-        acc.frame_id = acc.frame_id or m.header.frame_id
-    elif role == "imu":
-        try:
-            im = decode.imu(raw, ch.encoding)
-            h, v = im.header, im.values
-        except decode.FastPathError:
-            acc.fast_fail += 1
-            o = src.deserialize(raw, ch)
-            h = decode.header_of(o)
-            v = np.concatenate([
-                [o.orientation.x, o.orientation.y, o.orientation.z, o.orientation.w],
-                np.asarray(o.orientation_covariance, float),
-                [o.angular_velocity.x, o.angular_velocity.y, o.angular_velocity.z],
-                np.asarray(o.angular_velocity_covariance, float),
-                [o.linear_acceleration.x, o.linear_acceleration.y, o.linear_acceleration.z],
-                np.asarray(o.linear_acceleration_covariance, float),
-            ])
-            if v.shape != (37,):
-                raise ValueError("Imu covariance arrays of the wrong size") from None
-        acc.stamp_ns.append(_stamp(h, log_ns, cfg))
-        acc.items.append(v)
-        acc.frame_id = acc.frame_id or h.frame_id
-    elif role == "height":
-        try:
-            if ty == RANGE:
-                h, rmin, rmax, r = decode.range_(raw, ch.encoding)
-            else:
-                h, p = decode.fluid_pressure(raw, ch.encoding)
-        except decode.FastPathError:
-            acc.fast_fail += 1
-            o = src.deserialize(raw, ch)
-            h = decode.header_of(o)
-            if ty == RANGE:
-                rmin, rmax, r = float(o.min_range), float(o.max_range), float(o.range)
-            else:
-                p = float(o.fluid_pressure)
-        value = (r if rmin <= r <= rmax else np.nan) if ty == RANGE else p
-        acc.stamp_ns.append(_stamp(h, log_ns, cfg))
-        acc.items.append(value)
-        acc.frame_id = acc.frame_id or h.frame_id
-    elif role in ("truth", "height_pose"):
-        try:
-            h, values = decode.pose(raw, ch.encoding, ty)
-        except decode.FastPathError:
-            acc.fast_fail += 1
-            o = src.deserialize(raw, ch)
-            h = decode.header_of(o)
-            pos, q = _pose_of(o, ty)
-            values = (*pos, *q)
-        acc.stamp_ns.append(_stamp(h, log_ns, cfg))
-        acc.items.append(values)
-        acc.frame_id = acc.frame_id or h.frame_id
-    elif role == "truth_tf":
+    """Decode one message of a role topic into ``acc`` (raises on a damaged message). Each role
+    has its decoder below: the fast path on the raw bytes, else the deserialized message."""
+    handler = _HANDLERS.get(acc.role)
+    if handler is not None:
+        handler(acc, src, ch, log_ns, raw, cfg)
+
+
+def _push(acc: _Acc, header: Any, value: Any, log_ns: int, cfg: LogsConfig) -> None:
+    acc.stamp_ns.append(_stamp(header, log_ns, cfg))
+    acc.items.append(value)
+    acc.frame_id = acc.frame_id or header.frame_id
+
+
+def _handle_scan(acc: _Acc, src: Source, ch: Channel, log_ns: int, raw: bytes, cfg: LogsConfig) -> None:
+    ty = ch.msgtype
+    try:
+        if ty == MULTIECHO:
+            m = decode.multiecho(raw, ch.encoding, cfg.echo)
+        else:
+            m = decode.laserscan(raw, ch.encoding)
+    except decode.FastPathError:
+        acc.fast_fail += 1
+        m = decode.scan_from_object(src.deserialize(raw, ch), ty == MULTIECHO, cfg.echo)
+    _check_scan(m)
+    _push(acc, m.header, m, log_ns, cfg)
+
+
+def _handle_imu(acc: _Acc, src: Source, ch: Channel, log_ns: int, raw: bytes, cfg: LogsConfig) -> None:
+    try:
+        im = decode.imu(raw, ch.encoding)
+        h, v = im.header, im.values
+    except decode.FastPathError:
+        acc.fast_fail += 1
         o = src.deserialize(raw, ch)
-        for tr in o.transforms:
-            if tr.child_frame_id.lstrip("/") in _body_names(cfg):
-                h = decode.header_of(tr)
-                pos, q = _pose_of(tr, TRANSFORM)
-                acc.stamp_ns.append(_stamp(h, log_ns, cfg))
-                acc.items.append((*pos, *q))
-                acc.frame_id = acc.frame_id or h.frame_id
-                # /tf also carries other frames: keep the log time of the body samples apart
-                acc.sample_log_ns.append(log_ns)
-                acc.sample_file_idx.append(acc.file_idx[-1])
-                break
-    elif role == "tf_static":
-        acc.items.extend(_statics_of(src.deserialize(raw, ch)))
-    elif role == "truth_trees":
+        h = decode.header_of(o)
+        v = np.concatenate([
+            [o.orientation.x, o.orientation.y, o.orientation.z, o.orientation.w],
+            np.asarray(o.orientation_covariance, float),
+            [o.angular_velocity.x, o.angular_velocity.y, o.angular_velocity.z],
+            np.asarray(o.angular_velocity_covariance, float),
+            [o.linear_acceleration.x, o.linear_acceleration.y, o.linear_acceleration.z],
+            np.asarray(o.linear_acceleration_covariance, float),
+        ])
+        if v.shape != (37,):
+            raise ValueError("Imu covariance arrays of the wrong size") from None
+    _push(acc, h, v, log_ns, cfg)
+
+
+def _handle_height(acc: _Acc, src: Source, ch: Channel, log_ns: int, raw: bytes, cfg: LogsConfig) -> None:
+    ty = ch.msgtype
+    try:
+        if ty == RANGE:
+            h, rmin, rmax, r = decode.range_(raw, ch.encoding)
+        else:
+            h, p = decode.fluid_pressure(raw, ch.encoding)
+    except decode.FastPathError:
+        acc.fast_fail += 1
         o = src.deserialize(raw, ch)
-        acc.last = [(m.pose.position.x, m.pose.position.y, m.scale.x / 2.0) for m in o.markers
-                    if m.type == CYLINDER and m.action == MARKER_ADD]
-    elif role == "reference":
+        h = decode.header_of(o)
+        if ty == RANGE:
+            rmin, rmax, r = float(o.min_range), float(o.max_range), float(o.range)
+        else:
+            p = float(o.fluid_pressure)
+    value = (r if rmin <= r <= rmax else np.nan) if ty == RANGE else p
+    _push(acc, h, value, log_ns, cfg)
+
+
+def _handle_pose(acc: _Acc, src: Source, ch: Channel, log_ns: int, raw: bytes, cfg: LogsConfig) -> None:
+    ty = ch.msgtype
+    try:
+        h, values = decode.pose(raw, ch.encoding, ty)
+    except decode.FastPathError:
+        acc.fast_fail += 1
         o = src.deserialize(raw, ch)
-        rows, stamps = [], []
-        for ps in o.poses:
-            pos, q = _pose_of(ps, POSE_STAMPED)
-            rows.append(np.concatenate([pos, q]))
-            stamps.append(decode.header_of(ps).stamp_ns)
-        acc.last = (np.asarray(stamps, np.int64), np.asarray(rows, float).reshape(-1, 7), o.header.frame_id)
+        h = decode.header_of(o)
+        pos, q = _pose_of(o, ty)
+        values = (*pos, *q)
+    _push(acc, h, values, log_ns, cfg)
+
+
+def _handle_truth_tf(acc: _Acc, src: Source, ch: Channel, log_ns: int, raw: bytes, cfg: LogsConfig) -> None:
+    o = src.deserialize(raw, ch)
+    for tr in o.transforms:
+        if tr.child_frame_id.lstrip("/") in _body_names(cfg):
+            h = decode.header_of(tr)
+            pos, q = _pose_of(tr, TRANSFORM)
+            _push(acc, h, (*pos, *q), log_ns, cfg)
+            # /tf also carries other frames: keep the log time of the body samples apart
+            acc.sample_log_ns.append(log_ns)
+            acc.sample_file_idx.append(acc.file_idx[-1])
+            break
+
+
+def _handle_tf_static(acc: _Acc, src: Source, ch: Channel, log_ns: int, raw: bytes, cfg: LogsConfig) -> None:
+    acc.items.extend(_statics_of(src.deserialize(raw, ch)))
+
+
+def _handle_truth_trees(acc: _Acc, src: Source, ch: Channel, log_ns: int, raw: bytes, cfg: LogsConfig) -> None:
+    o = src.deserialize(raw, ch)
+    acc.last = [(m.pose.position.x, m.pose.position.y, m.scale.x / 2.0) for m in o.markers
+                if m.type == CYLINDER and m.action == MARKER_ADD]
+
+
+def _handle_reference(acc: _Acc, src: Source, ch: Channel, log_ns: int, raw: bytes, cfg: LogsConfig) -> None:
+    o = src.deserialize(raw, ch)
+    rows, stamps = [], []
+    for ps in o.poses:
+        pos, q = _pose_of(ps, POSE_STAMPED)
+        rows.append(np.concatenate([pos, q]))
+        stamps.append(decode.header_of(ps).stamp_ns)
+    acc.last = (np.asarray(stamps, np.int64), np.asarray(rows, float).reshape(-1, 7), o.header.frame_id)
+
+
+_HANDLERS: dict[str, Callable[[_Acc, Source, Channel, int, bytes, LogsConfig], None]] = {
+    "scan": _handle_scan,
+    "imu": _handle_imu,
+    "height": _handle_height,
+    "truth": _handle_pose,
+    "height_pose": _handle_pose,
+    "truth_tf": _handle_truth_tf,
+    "tf_static": _handle_tf_static,
+    "truth_trees": _handle_truth_trees,
+    "reference": _handle_reference,
+}
 
 
 def _body_names(cfg: LogsConfig) -> tuple[str, ...]:
