@@ -20,6 +20,7 @@ import difflib
 import hashlib
 import json
 import reprlib
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -433,7 +434,10 @@ class Config:
         try:
             text = raw.decode("utf-8")
             if path.suffix == ".toml":
-                import tomllib
+                if sys.version_info >= (3, 11):
+                    import tomllib
+                else:  # Python 3.10 has no tomllib; tomli is its original
+                    import tomli as tomllib
 
                 data = tomllib.loads(text)
             else:
@@ -541,7 +545,7 @@ def _field_names(root: type, path: list[str]) -> list[str]:
     cls = root
     for name in path:
         types = {f.name: f for f in dataclasses.fields(cls)}
-        default = types[name].default_factory()  # type: ignore[misc]
+        default = types[name].default_factory()  # type: ignore[operator]  # every section is a default_factory field
         cls = type(default)
     return [f.name for f in dataclasses.fields(cls)]
 

@@ -19,13 +19,18 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from mapreview.config import Config
 from mapreview.jsonable import jsonable
 from mapreview.types import Flight, FrontEnd, PoseGraph, Solution
+
+if TYPE_CHECKING:
+    from mapreview.backend.solver import GlobalSolver
+    from mapreview.maps.build import MapLayers
+    from mapreview.maps.trust import TrustVerdict
 
 log = logging.getLogger(__name__)
 
@@ -80,7 +85,7 @@ class PipelineResult:
 
     cache: StageCache | None = field(default=None, repr=False)
     _layers: dict[str, tuple[Solution, Any]] = field(default_factory=dict, repr=False)
-    _saved: dict[str, frozenset] = field(default_factory=dict, repr=False)
+    _saved: dict[str, frozenset[str]] = field(default_factory=dict, repr=False)
     _report: dict[str, Any] | None = field(default=None, repr=False)
 
     @property
@@ -105,12 +110,13 @@ class PipelineResult:
                 held = self._layers[kind]
             if held is None or held[0] is not sol:
                 # the maps of the pipeline's own solutions are cached like a stage
-                own = self.cache is not None and mine is sol
-                layers = self.cache.load(f"maps-{kind}") if own else None
+                cache = self.cache if mine is sol else None
+                own = cache is not None
+                layers = cache.load(f"maps-{kind}") if cache is not None else None
                 if layers is None:
                     layers = build_layers(self.flight, self.frontend, self.graph, sol, self.config.maps, trajectory=kind)
-                    if own:
-                        self.cache.save(f"maps-{kind}", layers)
+                    if cache is not None:
+                        cache.save(f"maps-{kind}", layers)
                 else:
                     layers.attach(self.flight, self.frontend, sol.poses)
                 if own:
@@ -330,7 +336,7 @@ def run(
     return result
 
 
-def loop_scans(flight, frontend, config: Config) -> list[np.ndarray] | None:
+def loop_scans(flight: Flight, frontend: FrontEnd, config: Config) -> list[np.ndarray] | None:
     """The keyframes' valid scan points ``(N, 2)`` in the body frame, for the scan-verified
     loops (``backend.scan_loops``), or None when they are not searched."""
     from mapreview.backend.scanloops import scan_loops_wanted
@@ -342,7 +348,10 @@ def loop_scans(flight, frontend, config: Config) -> list[np.ndarray] | None:
     return [p[v] for p, v in zip(pts, valid, strict=True)]
 
 
-def trusted_global(flight, frontend, graph, solver, config, fe_solution, layers_out=None):
+def trusted_global(
+    flight: Flight, frontend: FrontEnd, graph: PoseGraph, solver: GlobalSolver, config: Config, fe_solution: Solution,
+    layers_out: dict[str, tuple[Solution, MapLayers]] | None = None,
+) -> tuple[Solution, dict[str, Any]]:
     """The global solution that is never silently worse than the front-end
     (:mod:`mapreview.maps.trust`): solve, compare the maps; when the global map is worse (and
     ``backend.trust_fallback``), solve again without the landmarks (``solver.landmarks_off``),
@@ -358,7 +367,7 @@ def trusted_global(flight, frontend, graph, solver, config, fe_solution, layers_
 
     layers_out = {} if layers_out is None else layers_out
 
-    def layers_of(kind: str, sol: Solution):
+    def layers_of(kind: str, sol: Solution) -> MapLayers:
         return build_layers(flight, frontend, graph, sol, config.maps, trajectory=kind)
 
     fe_layers = layers_of("frontend", fe_solution)
@@ -402,7 +411,7 @@ def trusted_global(flight, frontend, graph, solver, config, fe_solution, layers_
     return sol, trust
 
 
-def _verdict_dict(verdict, label: str) -> dict[str, Any]:
+def _verdict_dict(verdict: TrustVerdict, label: str) -> dict[str, Any]:
     return {"solution": label, "worse_than_frontend": verdict.worse, "figures": verdict.figures}
 
 

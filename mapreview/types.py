@@ -214,7 +214,7 @@ class ValidationReport:
     """What the validator found. ``stats`` holds the figures (``invalid_range_share`` ...)."""
 
     issues: tuple[ValidationIssue, ...] = ()
-    stats: dict[str, Any] = field(default_factory=dict[str, Any])
+    stats: dict[str, Any] = field(default_factory=dict)
     skipped_messages: int = 0
 
     @property
@@ -329,7 +329,7 @@ class FrontEnd:
     residual_m: np.ndarray
     state_stamp_ns: np.ndarray
     state: np.ndarray
-    timings_s: dict[str, Any] = field(default_factory=dict[str, Any])
+    timings_s: dict[str, Any] = field(default_factory=dict)
 
     def __len__(self) -> int:
         return int(self.stamp_ns.shape[0])

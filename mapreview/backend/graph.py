@@ -8,7 +8,7 @@ front-end's covariances, tree landmarks come from associating the keyframes' tre
 from __future__ import annotations
 
 import logging
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import replace
 from typing import Any
 
@@ -152,7 +152,7 @@ def landmark_groups(graph: PoseGraph, loop_weight: np.ndarray) -> np.ndarray:
 ODOM_FALLBACK_SIGMAS = (0.5, 0.5, 0.2)
 
 
-def odometry_fallback(graph: PoseGraph, edges) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+def odometry_fallback(graph: PoseGraph, edges: Iterable[int]) -> dict[int, tuple[np.ndarray, np.ndarray]]:
     """``{edge: (rel, cov)}``: for each rejected odometry edge the constant-velocity
     prediction — the rates of the nearest edges before and after it that are not rejected
     (their mean), times this edge's duration — with a wide covariance

@@ -85,7 +85,7 @@ def info_dict(flight: Flight) -> dict[str, Any]:
             "count": len(flight.height),
         },
         "odometry": None if flight.odometry is None else {
-            **_pose_summary(flight.odometry), "is_reference": flight.odometry_is_reference},
+            **(_pose_summary(flight.odometry) or {}), "is_reference": flight.odometry_is_reference},
         "truth": _pose_summary(flight.truth),
         "reference": _pose_summary(flight.reference),
         "truth_trees": None if flight.truth_trees is None else {"count": len(flight.truth_trees)},
@@ -101,7 +101,7 @@ def info_dict(flight: Flight) -> dict[str, Any]:
             "stats": flight.report.stats,
         },
     }
-    return jsonable(out)  # type: ignore[return-value]
+    return jsonable(out)
 
 
 def format_info(flight: Flight) -> str:

@@ -397,14 +397,14 @@ class McapSource(Source):
             counts = dict(stats.channel_message_counts) if stats is not None else {}
         self._build(schemas, channels, counts)
 
-    def _scan(self) -> tuple[dict[str, Any], dict[str, Any], dict[str, Any]]:
+    def _scan(self) -> tuple[dict[int, Any], dict[int, Any], dict[int, int]]:
         from mcap.records import Channel as McapChannel
         from mcap.records import Message, Schema
         from mcap.stream_reader import StreamReader
 
         self._file.seek(0)
-        schemas: dict[str, Any] = {}
-        channels: dict[str, Any] = {}
+        schemas: dict[int, Any] = {}
+        channels: dict[int, Any] = {}
         counts: dict[int, int] = {}
         for rec in StreamReader(self._file, skip_magic=False).records:
             if isinstance(rec, Schema):
@@ -415,7 +415,7 @@ class McapSource(Source):
                 counts[rec.channel_id] = counts.get(rec.channel_id, 0) + 1
         return schemas, channels, counts
 
-    def _build(self, schemas: dict[str, Any], channels: dict[str, Any], counts: dict[str, Any]) -> None:
+    def _build(self, schemas: dict[int, Any], channels: dict[int, Any], counts: dict[int, int]) -> None:
         encodings = {ch.message_encoding for ch in channels.values()}
         self.ros1 = "ros1" in encodings and "cdr" not in encodings
         defs: dict[str, tuple[str, str]] = {}

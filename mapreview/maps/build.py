@@ -73,7 +73,7 @@ class MapLayers:
         self._cloud = cloud
         self._grid = grid
         self._source = source
-        self._pending: dict[str, Future] = {}
+        self._pending: dict[str, Future[Any]] = {}
 
     def __getstate__(self) -> dict[str, Any]:
         self._settle(wait=False)  # what is still being computed is cached later

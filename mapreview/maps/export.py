@@ -28,10 +28,13 @@ import logging
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import yaml
+
+if TYPE_CHECKING:
+    import open3d as o3d
 
 from mapreview.atomicio import atomic_path
 from mapreview.atomicio import write_text as _write_text
@@ -105,7 +108,7 @@ def _stamp_s(cloud: MapCloud) -> np.ndarray:
 
 # --------------------------------------------------------------------------------------------
 # point clouds
-def _tensor_cloud(cloud: MapCloud):
+def _tensor_cloud(cloud: MapCloud) -> o3d.t.geometry.PointCloud:
     import open3d as o3d
 
     pcd = o3d.t.geometry.PointCloud(o3d.core.Tensor(np.ascontiguousarray(cloud.xyz_m, np.float32)))
@@ -423,7 +426,7 @@ def export_review(
     out = writable_dir(out_dir if out_dir is not None else folder)  # before the pipeline runs
     result = run([Path(p) for p in logs], config, cache_dir=folder / ".cache")
     solutions = dict(result.solutions)
-    decisions: dict[str, Any] = {}
+    decisions: dict[int, Any] = {}
     db = review if review.suffix == ".sqlite" else Path(config.review.db_path or folder / "review.sqlite")
     if db.is_file():
         store = ReviewStore(db, log_names=[Path(p).name for p in logs])

@@ -9,6 +9,8 @@ plenty for a forest plot surveyed by a small UAV.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 
 from mapreview.errors import ExportError
@@ -18,9 +20,10 @@ _F = 1 / 298.257223563
 _E2 = _F * (2 - _F)
 
 
-def check_origin(origin_lat_lon: list[float] | tuple[float, float] | np.ndarray) -> tuple[float, float]:
+def check_origin(origin_lat_lon: Sequence[float] | np.ndarray | None) -> tuple[float, float]:
+    """``(lat, lon)`` of the map origin; ExportError when it is missing or no WGS84 position."""
     try:
-        lat, lon = (float(v) for v in origin_lat_lon)
+        lat, lon = (float(v) for v in (origin_lat_lon if origin_lat_lon is not None else ()))
     except (TypeError, ValueError) as exc:
         raise ExportError(f"maps.geo_origin_lat_lon must be [latitude, longitude] in degrees, got {origin_lat_lon!r}") from exc
     if not (-90 < lat < 90 and -180 <= lon <= 180):
@@ -37,7 +40,7 @@ def local_to_east_north(xy_m: np.ndarray, heading_deg: float) -> np.ndarray:
     return xy[:, :1] * ex + xy[:, 1:] * ey
 
 
-def local_to_wgs84(xy_m: np.ndarray, origin_lat_lon, heading_deg: float) -> np.ndarray:
+def local_to_wgs84(xy_m: np.ndarray, origin_lat_lon: Sequence[float] | np.ndarray | None, heading_deg: float) -> np.ndarray:
     """``(N, 2)`` map-frame metres → ``(N, 2)`` ``(longitude, latitude)`` degrees (GeoJSON order)."""
     lat0, lon0 = check_origin(origin_lat_lon)
     en = local_to_east_north(xy_m, heading_deg)

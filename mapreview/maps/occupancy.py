@@ -50,7 +50,7 @@ class OccupancyGrid:
 
     @property
     def shape(self) -> tuple[int, int]:
-        return tuple(self.image.shape)  # type: ignore[return-value]
+        return (int(self.image.shape[0]), int(self.image.shape[1]))
 
     @property
     def probability(self) -> np.ndarray:

@@ -9,8 +9,12 @@ or reviewed poses are directly comparable.
 from __future__ import annotations
 
 import logging
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    import open3d as o3d
 
 from mapreview.config import MapsConfig
 from mapreview.errors import ExportError
@@ -109,7 +113,7 @@ def _subset(cloud: MapCloud, index: np.ndarray) -> MapCloud:
     )
 
 
-def _o3d_cloud(cloud: MapCloud):  # -> open3d.geometry.PointCloud
+def _o3d_cloud(cloud: MapCloud) -> o3d.geometry.PointCloud:
     import open3d as o3d
 
     return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud.xyz_m.astype(np.float64)))

@@ -58,7 +58,7 @@ class TrustVerdict:
 
     trajectory: str
     worse: bool
-    figures: dict[str, Any] = field(default_factory=dict[str, Any])
+    figures: dict[str, Any] = field(default_factory=dict)
 
     @property
     def n_worse(self) -> int:
@@ -81,7 +81,7 @@ class TrustVerdict:
         return ", ".join(parts)
 
 
-def _finite(v) -> float | None:
+def _finite(v: object) -> float | None:
     try:
         x = float(v)
     except (TypeError, ValueError):
@@ -89,7 +89,7 @@ def _finite(v) -> float | None:
     return x if math.isfinite(x) else None
 
 
-def compare_figure(name: str, frontend, candidate) -> str:
+def compare_figure(name: str, frontend: object, candidate: object) -> str:
     """"worse", "better", "same" or "n/a" for one figure (lower is better)."""
     a, b = _finite(frontend), _finite(candidate)
     if a is None or b is None:
@@ -126,7 +126,7 @@ def pull_candidates(solution: Solution, limit: int = 30) -> list[int]:
     return order[:limit]
 
 
-def evidence(graph: PoseGraph, solution: Solution, *, pull: dict[str, Any] | None = None, top: int = 5) -> dict[str, Any]:
+def evidence(graph: PoseGraph, solution: Solution, *, pull: dict[int, float] | None = None, top: int = 5) -> dict[str, Any]:
     """What pulls ``solution`` most: the landmarks in the solve that move the trajectory most
     when left out alone (``pull``: landmark → RMS pose shift in m, from
     ``GlobalSolver.landmark_pull``), else those with the largest chi-square of their
@@ -176,7 +176,7 @@ def evidence(graph: PoseGraph, solution: Solution, *, pull: dict[str, Any] | Non
 
 
 def warning_record(
-    verdict: TrustVerdict, graph: PoseGraph, solution: Solution, *, action: str, pull: dict[str, Any] | None = None
+    verdict: TrustVerdict, graph: PoseGraph, solution: Solution, *, action: str, pull: dict[int, float] | None = None
 ) -> dict[str, Any]:
     """The ``report.json`` ``warnings`` entry of a map worse than the front-end's."""
     ev = evidence(graph, solution, pull=pull)

@@ -252,7 +252,7 @@ class ReviewStore:
             " VALUES (?, 'decide', ?, ?, ?, ?, ?, ?, NULL, 'done')",
             (now, si, sj, decision.value, previous.value, comment, client),
         )
-        seq = int(cur.lastrowid)
+        seq = int(cur.lastrowid or 0)
         self._set(db, (si, sj), decision, comment, now, seq)
         return ReviewEvent(seq, now, "decide", si, sj, decision, previous, comment, client)
 
@@ -308,7 +308,7 @@ class ReviewStore:
                 (now, kind, si, sj, new.value, previous.value, client, target),
             )
             db.execute("UPDATE events SET state=? WHERE seq=?", ("undone" if kind == "undo" else "done", target))
-            seq = int(cur.lastrowid)
+            seq = int(cur.lastrowid or 0)
             self._set(db, (si, sj), new, comment if kind == "redo" else "", now, seq)
         return ReviewEvent(seq, now, kind, si, sj, new, previous, "", client, target)
 

@@ -182,7 +182,7 @@ class _OuterLoops:
         self.r_p = frames.world_ned_to_enu(ref["pos"])
         self.r_v = frames.world_ned_to_enu(ref["vel"])
         self.r_a = frames.world_ned_to_enu(ref["acc"])
-        self.r_psi = frames.yaw_ned_to_enu(ref["yaw"])  # the same map takes ENU yaw to NED heading
+        self.r_psi = np.asarray(frames.yaw_ned_to_enu(ref["yaw"]))  # the same map takes ENU yaw to NED heading
         self.r_psi_rate = -ref["yaw_rate"]
         self.dtc, self.drag_per_s, self.max_tilt = dtc, drag_per_s, max_tilt_rad
         self.ctl_n, self.ctl_e = RptXY(**XY_PARAMS), RptXY(**XY_PARAMS)

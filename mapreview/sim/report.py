@@ -19,6 +19,7 @@ def write_report(result: SimResult, out_dir: Path) -> list[Path]:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.patches import Circle
 
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
@@ -51,7 +52,7 @@ def write_report(result: SimResult, out_dir: Path) -> list[Path]:
     ax = fig.add_subplot(grid[:, 1])
     w = result.world
     for (x, y), r in zip(w.trees_xy, w.tree_radius_m, strict=True):
-        ax.add_patch(plt.Circle((x, y), r, color="saddlebrown", alpha=0.8))
+        ax.add_patch(Circle((x, y), r, color="saddlebrown", alpha=0.8))
     for poly, kind in zip(w.blobs, w.blob_kind, strict=True):
         ax.fill(poly[:, 0], poly[:, 1], color="olivedrab" if kind == "bush" else "peru", alpha=0.5, lw=0)
     for p0, p1 in zip(w.seg_p0, w.seg_p1, strict=True):

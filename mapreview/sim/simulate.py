@@ -128,7 +128,7 @@ def _gerono_length(half: np.ndarray) -> float:
     return float(np.sum(0.5 * (sp[1:] + sp[:-1]) * np.diff(u)))
 
 
-def plan_reference(cfg: SimConfig, ground_fn=None) -> Reference:
+def plan_reference(cfg: SimConfig, ground_fn: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None) -> Reference:
     """The figure-eight reference for ``cfg``: as large as the area allows (margin for trees
     around it), flown enough laps to fill the duration at ``speed_mps``."""
     if cfg.scenario == "forest":
@@ -322,7 +322,7 @@ def _frontend_feedback(
     first: Trajectory,
     seed: np.random.SeedSequence,
     estimator: Estimator,
-):
+) -> tuple[Feedback, str]:
     """What the controller sees when fed by an onboard estimator (paper §V-B closed loop).
 
     The estimator runs offline, so the closed loop is approximated in two passes: the flight
@@ -362,7 +362,7 @@ def _frontend_feedback(
         wrap_angle(np.interp(t, t_key, est_yaw) - first.yaw_rad),
     ])
 
-    def feedback(k: int, p: np.ndarray, v: np.ndarray, psi: float):
+    def feedback(k: int, p: np.ndarray, v: np.ndarray, psi: float) -> tuple[np.ndarray, np.ndarray, float]:
         ek = e[min(k, len(e) - 1)]
         # ENU errors into the controllers' NED: (east, north) -> (north, east), yaw sign flips.
         return p + np.array([ek[1], ek[0], 0.0]), v + np.array([ek[3], ek[2], 0.0]), psi - ek[4]

@@ -15,11 +15,13 @@ Every random draw comes from the generator passed in, so a seed fixes the world.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.spatial import cKDTree
 
+from mapreview.config import SimConfig
 from mapreview.sim.laser import Scene
 
 
@@ -126,7 +128,7 @@ def _dart_throw(
     radius_range: tuple[float, float],
     path_tree: cKDTree | None,
     clearance_m: float,
-    radius_sampler,
+    radius_sampler: Callable[[int], np.ndarray],
 ) -> tuple[np.ndarray, np.ndarray]:
     """Random circles with centre spacing ≥ ``min_spacing_m`` (and ≥ the radii sum + 0.2 m),
     surface ≥ ``clearance_m`` from the path; tries a fixed number of candidates (deterministic)."""
@@ -155,7 +157,7 @@ def _dart_throw(
     return np.asarray(xy).reshape(-1, 2), np.asarray(rad, dtype=np.float64)
 
 
-def make_ground(cfg, rng: np.random.Generator) -> Ground:
+def make_ground(cfg: SimConfig, rng: np.random.Generator) -> Ground:
     """Terrain from ``SimConfig`` (slope direction and wave directions drawn from ``rng``)."""
     slope_dir = rng.uniform(0.0, 2.0 * np.pi)
     slope = math.tan(math.radians(cfg.ground_slope_deg)) * np.array([math.cos(slope_dir), math.sin(slope_dir)])
@@ -165,7 +167,7 @@ def make_ground(cfg, rng: np.random.Generator) -> Ground:
     return Ground(slope, float(cfg.ground_amplitude_m), waves, rng.uniform(0.0, 2.0 * np.pi, 2))
 
 
-def _movers(cfg, rng: np.random.Generator, bounds: np.ndarray) -> Movers:
+def _movers(cfg: SimConfig, rng: np.random.Generator, bounds: np.ndarray) -> Movers:
     n = int(cfg.moving_objects)
     speed = rng.uniform(0.4, 1.2, n)
     heading = rng.uniform(0.0, 2.0 * np.pi, n)
@@ -177,7 +179,7 @@ def _movers(cfg, rng: np.random.Generator, bounds: np.ndarray) -> Movers:
     )
 
 
-def make_forest(cfg, rng: np.random.Generator, path_xy: np.ndarray, ground: Ground) -> World:
+def make_forest(cfg: SimConfig, rng: np.random.Generator, path_xy: np.ndarray, ground: Ground) -> World:
     """A forest around ``path_xy`` ``(N, 2)`` (the reference path, kept clear of obstacles)."""
     w, h = float(cfg.area_m[0]), float(cfg.area_m[1])
     bounds = np.array([-w / 2, -h / 2, w / 2, h / 2])
@@ -200,7 +202,7 @@ def make_forest(cfg, rng: np.random.Generator, path_xy: np.ndarray, ground: Grou
         ang = rng.uniform(0.0, 2.0 * np.pi)
         centre = trees_xy[i] + (trees_r[i] + size * 0.8) * np.array([math.cos(ang), math.sin(ang)])
         poly = _blob(rng, centre, size)
-        if path_tree.query(poly)[0].min() < 0.8:
+        if np.min(path_tree.query(poly)[0]) < 0.8:
             continue  # the planner's corridor is free of branches
         z0 = float(ground.height(centre[0], centre[1]))
         lo = z0 + cfg.flight_height_m - rng.uniform(0.2, 0.6)
@@ -214,7 +216,7 @@ def make_forest(cfg, rng: np.random.Generator, path_xy: np.ndarray, ground: Grou
     for c in bush_xy:
         size = rng.uniform(0.3, 1.1)
         poly = _blob(rng, c, size)
-        if path_tree.query(poly)[0].min() < 0.8:
+        if np.min(path_tree.query(poly)[0]) < 0.8:
             continue
         if len(trees_xy) and np.hypot(*(trees_xy - c).T).min() < size + trees_r.max():
             continue
@@ -245,7 +247,7 @@ def make_forest(cfg, rng: np.random.Generator, path_xy: np.ndarray, ground: Grou
     )
 
 
-def make_indoor(cfg, rng: np.random.Generator, path_xy: np.ndarray) -> World:
+def make_indoor(cfg: SimConfig, rng: np.random.Generator, path_xy: np.ndarray) -> World:
     """A room ``cfg.room_m`` around the take-off point with walls, square pillars and poles."""
     w, h = float(cfg.room_m[0]), float(cfg.room_m[1])
     bounds = np.array([-w / 2, -h / 2, w / 2, h / 2])
