@@ -52,6 +52,7 @@ import logging
 import math
 import warnings
 from collections import Counter
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -313,6 +314,89 @@ def read_g2o(path: str | Path) -> PoseGraph:
         reason = exc.strerror if isinstance(exc, OSError) else "not a text file"
         raise LogError(path, f"cannot read the g2o file ({reason})", "check the path") from exc
     rd = _Reader(path, text)
+    _check_tags(rd)
+    pv_ids, pv_xyt, lv_ids, lv_xy = _vertices(rd)
+    e = _pose_edges(rd)
+    o_rows, o_ids, o_nums = rd.table("EDGE_SE2_XY")
+    bad = ~_positive_definite(o_nums[:, 2:], 2)
+    if bad.any():
+        raise rd.fail(int(o_rows[np.argmax(bad)]), "information matrix is not positive definite")
+
+    # ---- which ids are poses
+    has_vertices = len(pv_ids) > 0
+    initial: np.ndarray | None
+    if has_vertices:
+        sort = np.argsort(pv_ids, kind="stable")
+        pose_ids = pv_ids[sort]
+        initial = pv_xyt[sort]
+    else:
+        pose_ids = np.unique(np.concatenate([e.ends.ravel(), o_ids[:, 0]]))
+        if pose_ids.size == 0:
+            raise LogError(
+                path,
+                "no VERTEX_SE2 or EDGE_SE2 line: not a 2D pose graph",
+                "export the graph in g2o SE2 format",
+            )
+        initial = None
+    lm_ids = np.sort(lv_ids)
+    ia, ib, odom, loop_e = _order_pose_edges(rd, e, pose_ids, lm_ids, has_vertices)
+    k_poses = len(pose_ids)
+    if initial is None:
+        initial = _initial_from_edges(rd, k_poses, ia, ib, e.meas, odom)
+    op, ol, lm_ids, lm_xy = _landmarks(rd, o_rows, o_ids, o_nums, pose_ids, lv_ids, lv_xy, lm_ids, initial)
+
+    # ---- mapreview's comment extras
+    stamps, radii, evidence, ties = _extras(rd)
+    stamp_ns = np.arange(k_poses, dtype=np.int64) * DEFAULT_STEP_NS
+    z_m = np.zeros(k_poses)
+    if stamps:
+        sid = np.array([s[0] for s in stamps], dtype=np.int64)
+        k, found = _lookup(sid, pose_ids)
+        stamp_ns[k[found]] = np.array([s[1] for s in stamps], dtype=np.int64)[found]
+        z_m[k[found]] = np.array([s[2] for s in stamps], dtype=float)[found]
+    lm_radius = np.full(len(lm_ids), float("nan"))
+    if radii:
+        rid = np.array([s[0] for s in radii], dtype=np.int64)
+        k, found = _lookup(rid, lm_ids)
+        lm_radius[k[found]] = np.array([s[1] for s in radii], dtype=float)[found]
+    loops = _loops(e, ia, ib, loop_e, initial, stamp_ns, evidence)
+    tie_rows = []
+    for line, i, j, a, b in ties:
+        (ki, kj), fp = _lookup(np.array([i, j]), pose_ids)
+        (ka, kb), fl = _lookup(np.array([a, b]), lm_ids)
+        if not (fp.all() and fl.all()):
+            raise rd.fail(line, "MAPREVIEW_TIE refers to a vertex that is not defined")
+        tie_rows.append((int(ki), int(kj), int(ka), int(kb)))
+    return PoseGraph(
+        stamp_ns=stamp_ns,
+        initial=np.ascontiguousarray(initial, dtype=float),
+        z_m=z_m,
+        odom_from=ia[odom].astype(np.int64),
+        odom_to=ib[odom].astype(np.int64),
+        odom_rel=e.meas[odom].reshape(-1, 3),
+        odom_cov=e.cov[odom].reshape(-1, 3, 3),
+        landmark_xy=np.asarray(lm_xy, float).reshape(-1, 2),
+        landmark_radius_m=lm_radius,
+        obs_pose=np.asarray(op, dtype=np.int64),
+        obs_landmark=np.asarray(ol, dtype=np.int64),
+        obs_xy=o_nums[:, :2].reshape(-1, 2),
+        obs_cov=_covariances(o_nums[:, 2:], 2).reshape(-1, 2, 2),
+        loops=loops,
+        loop_landmark_ties=np.array(tie_rows, dtype=np.int64).reshape(-1, 4),
+        notes=tuple(rd.notes),
+    )
+
+
+def _lookup(ids: np.ndarray, table: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Positions of ``ids`` in the sorted ``table``, and which are there."""
+    if len(table) == 0:
+        return np.zeros(ids.shape, np.int64), np.zeros(ids.shape, bool)
+    k = np.minimum(np.searchsorted(table, ids), len(table) - 1)
+    return k, table[k] == ids
+
+
+def _check_tags(rd: _Reader) -> None:
+    """3D and unknown tags are errors; the tags that are not read get a note."""
     for tag in rd.counts:
         if tag in _3D_TAGS:
             raise rd.fail(
@@ -336,7 +420,10 @@ def read_g2o(path: str | Path) -> PoseGraph:
         if tag in rd.counts:
             rd.note(f"{rd.counts[tag]} {tag} lines ({what}) are not read")
 
-    # ---- vertices
+
+def _vertices(rd: _Reader) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Pose vertices (ids, (x, y, θ)) and landmark vertices (ids, (x, y)); an id defined twice
+    is an error at its second line."""
     vids, vnums = [], []
     for tag in ("VERTEX_SE2", "VERTEX2"):
         _, i, x = rd.table(tag)
@@ -354,8 +441,25 @@ def read_g2o(path: str | Path) -> PoseGraph:
             dup[first] = False
             k = by_line[np.argmax(dup)]
             raise rd.fail(int(all_rows[k]), f"vertex id {int(all_ids[k])} defined twice")
+    return pv_ids, pv_xyt, lv_ids, lv_xy
 
-    # ---- pose edges (g2o's EDGE_SE2 and TORO's EDGE2, in file order)
+
+@dataclass
+class _PoseEdges:
+    """The pose edges (g2o's EDGE_SE2 and TORO's EDGE2) in file order: line ``rows``, ``tags``,
+    vertex ids ``ends`` ``(E, 2)``, measurements ``meas`` ``(E, 3)``, covariances ``cov``
+    ``(E, 3, 3)``."""
+
+    rows: Any
+    tags: np.ndarray
+    ends: np.ndarray
+    meas: np.ndarray
+    cov: np.ndarray
+
+
+def _pose_edges(rd: _Reader) -> _PoseEdges:
+    """Both kinds of pose edge, their information checked positive definite (TORO's order, or
+    g2o's when a file writes EDGE2 lines in it)."""
     e_rows, e_ids, e_nums = rd.table("EDGE_SE2")
     t_rows, t_ids, t_nums = rd.table("EDGE2")
     e_info = e_nums[:, 3:]
@@ -377,6 +481,7 @@ def read_g2o(path: str | Path) -> PoseGraph:
                 "information matrix is not positive definite "
                 "(EDGE2 is TORO's order: I11 I12 I22 I33 I13 I23)",
             )
+    rows: Any
     if len(e_rows) and len(t_rows):  # both kinds: their file order needs the line numbers
         rows = np.concatenate([e_rows.all(), t_rows.all()])
         order = np.argsort(rows, kind="stable")
@@ -384,52 +489,35 @@ def read_g2o(path: str | Path) -> PoseGraph:
     else:
         order = np.arange(len(e_rows) + len(t_rows))
         rows = e_rows if len(e_rows) else t_rows
-    tags = np.where(order < len(e_rows), "EDGE_SE2", "EDGE2")
-    ends = np.concatenate([e_ids, t_ids])[order]
-    meas = np.concatenate([e_nums[:, :3], t_nums[:, :3]])[order]
-    cov = _covariances(np.concatenate([e_info, t_info])[order], 3)
+    return _PoseEdges(
+        rows=rows,
+        tags=np.where(order < len(e_rows), "EDGE_SE2", "EDGE2"),
+        ends=np.concatenate([e_ids, t_ids])[order],
+        meas=np.concatenate([e_nums[:, :3], t_nums[:, :3]])[order],
+        cov=_covariances(np.concatenate([e_info, t_info])[order], 3),
+    )
 
-    o_rows, o_ids, o_nums = rd.table("EDGE_SE2_XY")
-    bad = ~_positive_definite(o_nums[:, 2:], 2)
-    if bad.any():
-        raise rd.fail(int(o_rows[np.argmax(bad)]), "information matrix is not positive definite")
 
-    # ---- which ids are poses
-    has_vertices = len(pv_ids) > 0
-    if has_vertices:
-        sort = np.argsort(pv_ids, kind="stable")
-        pose_ids = pv_ids[sort]
-        initial = pv_xyt[sort]
-    else:
-        pose_ids = np.unique(np.concatenate([ends.ravel(), o_ids[:, 0]]))
-        if pose_ids.size == 0:
-            raise LogError(
-                path,
-                "no VERTEX_SE2 or EDGE_SE2 line: not a 2D pose graph",
-                "export the graph in g2o SE2 format",
-            )
-        initial = None
-    lm_ids = np.sort(lv_ids)
-
-    def lookup(ids: np.ndarray, table: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Positions of ``ids`` in the sorted ``table``, and which are there."""
-        if len(table) == 0:
-            return np.zeros(ids.shape, np.int64), np.zeros(ids.shape, bool)
-        k = np.minimum(np.searchsorted(table, ids), len(table) - 1)
-        return k, table[k] == ids
-
-    idx, found = lookup(ends, pose_ids)
+def _order_pose_edges(
+    rd: _Reader, e: _PoseEdges, pose_ids: np.ndarray, lm_ids: np.ndarray, has_vertices: bool,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Pose indices ``(ia, ib)`` of every edge with ``ia < ib`` (an edge written the other
+    way is inverted in ``e``), the odometry edges (the first between a pose and the next) and
+    the loops (every other edge). Edges to undefined poses, to landmarks or from a pose to
+    itself are errors."""
+    rows, tags = e.rows, e.tags
+    idx, found = _lookup(e.ends, pose_ids)
     if not found.all():
         r = np.argmax(~found.all(axis=1))
-        v = int(ends[r][np.argmax(~found[r])])
+        v = int(e.ends[r][np.argmax(~found[r])])
         what = "which is a VERTEX_XY" if v in set(lm_ids.tolist()) else "which is not defined"
         raise rd.fail(int(rows[r]), f"{tags[r]} refers to pose vertex {v}, {what}")
     if len(lm_ids) and not has_vertices:
-        clash = np.isin(ends, lm_ids).any(axis=1)
+        clash = np.isin(e.ends, lm_ids).any(axis=1)
         if clash.any():
             r = int(np.argmax(clash))
             raise rd.fail(
-                int(rows[r]), f"{tags[r]} refers to vertex {ends[r].tolist()}, a VERTEX_XY"
+                int(rows[r]), f"{tags[r]} refers to vertex {e.ends[r].tolist()}, a VERTEX_XY"
             )
     ia, ib = idx[:, 0], idx[:, 1]
     same = ia == ib
@@ -439,83 +527,76 @@ def read_g2o(path: str | Path) -> PoseGraph:
     # keep i < j: invert the measurement (and its covariance, by the adjoint)
     flip = ia > ib
     if flip.any():
-        cov[flip] = _invert_cov(meas[flip], cov[flip])
-        meas[flip] = inverse(meas[flip])
+        e.cov[flip] = _invert_cov(e.meas[flip], e.cov[flip])
+        e.meas[flip] = inverse(e.meas[flip])
         ia, ib = np.where(flip, ib, ia), np.where(flip, ia, ib)
-        ends = np.where(flip[:, None], ends[:, ::-1], ends)
+        e.ends = np.where(flip[:, None], e.ends[:, ::-1], e.ends)
     # the first edge between a pose and the next one is odometry, every other edge a loop
     consec = np.flatnonzero(ib == ia + 1)
     _, first = np.unique(ia[consec], return_index=True)
     odom = consec[first]  # sorted by ia
     is_loop = np.ones(len(ia), bool)
     is_loop[odom] = False
-    loop_e = np.flatnonzero(is_loop)
-    k_poses = len(pose_ids)
-    if initial is None:
-        initial = _initial_from_edges(rd, k_poses, ia, ib, meas, odom)
+    return ia, ib, odom, np.flatnonzero(is_loop)
 
-    # ---- landmarks
-    if len(o_ids):
-        op, found = lookup(o_ids[:, 0], pose_ids)
+
+def _landmarks(
+    rd: _Reader, o_rows: Any, o_ids: np.ndarray, o_nums: np.ndarray, pose_ids: np.ndarray, lv_ids: np.ndarray,
+    lv_xy: np.ndarray, lm_ids: np.ndarray, initial: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The observations' pose and landmark indices, the landmark ids and their positions
+    (the VERTEX_XY lines', else where each landmark's first observation puts it)."""
+    if not len(o_ids):
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), lm_ids, lv_xy[np.argsort(lv_ids, kind="stable")]
+    op, found = _lookup(o_ids[:, 0], pose_ids)
+    if not found.all():
+        r = int(np.argmax(~found))
+        raise rd.fail(
+            int(o_rows[r]),
+            f"EDGE_SE2_XY refers to pose vertex {int(o_ids[r, 0])}, which is not defined",
+        )
+    if len(lv_ids):
+        ol, found = _lookup(o_ids[:, 1], lm_ids)
         if not found.all():
             r = int(np.argmax(~found))
             raise rd.fail(
                 int(o_rows[r]),
-                f"EDGE_SE2_XY refers to pose vertex {int(o_ids[r, 0])}, which is not defined",
+                f"EDGE_SE2_XY refers to landmark vertex {int(o_ids[r, 1])}, "
+                "which is not a VERTEX_XY",
             )
-        if len(lv_ids):
-            ol, found = lookup(o_ids[:, 1], lm_ids)
-            if not found.all():
-                r = int(np.argmax(~found))
-                raise rd.fail(
-                    int(o_rows[r]),
-                    f"EDGE_SE2_XY refers to landmark vertex {int(o_ids[r, 1])}, "
-                    "which is not a VERTEX_XY",
-                )
-            lm_xy = lv_xy[np.argsort(lv_ids, kind="stable")]
-        else:
-            clash = np.isin(o_ids[:, 1], pose_ids)
-            if clash.any():
-                r = int(np.argmax(clash))
-                raise rd.fail(
-                    int(o_rows[r]),
-                    f"EDGE_SE2_XY refers to landmark vertex {int(o_ids[r, 1])}, which is a pose",
-                )
-            lm_ids, first, ol = np.unique(o_ids[:, 1], return_index=True, return_inverse=True)
-            lm_xy = _to_world(initial[op[first]], o_nums[first, :2])
-            rd.note(
-                f"the file has no VERTEX_XY lines: the {len(lm_ids)} landmarks start where "
-                "their first observation puts them"
-            )
-    else:
-        op = ol = np.zeros(0, np.int64)
-        lm_xy = lv_xy[np.argsort(lv_ids, kind="stable")]
+        return op, ol, lm_ids, lv_xy[np.argsort(lv_ids, kind="stable")]
+    clash = np.isin(o_ids[:, 1], pose_ids)
+    if clash.any():
+        r = int(np.argmax(clash))
+        raise rd.fail(
+            int(o_rows[r]),
+            f"EDGE_SE2_XY refers to landmark vertex {int(o_ids[r, 1])}, which is a pose",
+        )
+    lm_ids, first, ol = np.unique(o_ids[:, 1], return_index=True, return_inverse=True)
+    lm_xy = _to_world(initial[op[first]], o_nums[first, :2])
+    rd.note(
+        f"the file has no VERTEX_XY lines: the {len(lm_ids)} landmarks start where "
+        "their first observation puts them"
+    )
+    return op, ol, lm_ids, lm_xy
 
-    # ---- mapreview's comment extras
-    stamps, radii, evidence, ties = _extras(rd)
-    stamp_ns = np.arange(k_poses, dtype=np.int64) * DEFAULT_STEP_NS
-    z_m = np.zeros(k_poses)
-    if stamps:
-        sid = np.array([s[0] for s in stamps], dtype=np.int64)
-        k, found = lookup(sid, pose_ids)
-        stamp_ns[k[found]] = np.array([s[1] for s in stamps], dtype=np.int64)[found]
-        z_m[k[found]] = np.array([s[2] for s in stamps], dtype=float)[found]
-    lm_radius = np.full(len(lm_ids), float("nan"))
-    if radii:
-        rid = np.array([s[0] for s in radii], dtype=np.int64)
-        k, found = lookup(rid, lm_ids)
-        lm_radius[k[found]] = np.array([s[1] for s in radii], dtype=float)[found]
 
-    # ---- loops with their evidence (written in loop order with the file's vertex ids)
+def _loops(
+    e: _PoseEdges, ia: np.ndarray, ib: np.ndarray, loop_e: np.ndarray, initial: np.ndarray, stamp_ns: np.ndarray,
+    evidence: list[tuple[Any, ...]],
+) -> tuple[LoopCandidate, ...]:
+    """The loop edges as candidates, with the evidence mapreview wrote for them (in loop
+    order, with the file's vertex ids) and their disagreement with the initial poses."""
+    ends, meas, cov = e.ends, e.meas, e.cov
     ev_of: dict[int, tuple[Any, ...]] = {}
     if evidence:
         pending = 0
-        for e in loop_e.tolist():
+        for k in loop_e.tolist():
             if pending < len(evidence) and evidence[pending][:2] == (
-                int(ends[e, 0]),
-                int(ends[e, 1]),
+                int(ends[k, 0]),
+                int(ends[k, 1]),
             ):
-                ev_of[e] = evidence[pending]
+                ev_of[k] = evidence[pending]
                 pending += 1
     li, lj = ia[loop_e], ib[loop_e]
     disagreement = meas[loop_e] - relative(initial[li], initial[lj])
@@ -527,41 +608,15 @@ def read_g2o(path: str | Path) -> PoseGraph:
                strict=True)  # fmt: skip
     if ev_of:
         none = (0, 0, 0, nan, False)
-        evs = [ev_of.get(e, none) for e in loop_e.tolist()]
-        loops = tuple(
+        evs = [ev_of.get(k, none) for k in loop_e.tolist()]
+        return tuple(
             LoopCandidate(cid, i, j, st[i], st[j], rel, c, _NO_MATCHES, v[2], v[3], dis, v[4])
             for cid, ((i, j, rel, c, dis), v) in enumerate(zip(rows, evs, strict=True))
         )  # fmt: skip
-    else:
-        loops = tuple(
-            LoopCandidate(cid, i, j, st[i], st[j], rel, c, _NO_MATCHES, 0, nan, dis, False)
-            for cid, (i, j, rel, c, dis) in enumerate(rows)
-        )  # fmt: skip
-    tie_rows = []
-    for line, i, j, a, b in ties:
-        (ki, kj), fp = lookup(np.array([i, j]), pose_ids)
-        (ka, kb), fl = lookup(np.array([a, b]), lm_ids)
-        if not (fp.all() and fl.all()):
-            raise rd.fail(line, "MAPREVIEW_TIE refers to a vertex that is not defined")
-        tie_rows.append((int(ki), int(kj), int(ka), int(kb)))
-    return PoseGraph(
-        stamp_ns=stamp_ns,
-        initial=np.ascontiguousarray(initial, dtype=float),
-        z_m=z_m,
-        odom_from=ia[odom].astype(np.int64),
-        odom_to=ib[odom].astype(np.int64),
-        odom_rel=meas[odom].reshape(-1, 3),
-        odom_cov=cov[odom].reshape(-1, 3, 3),
-        landmark_xy=np.asarray(lm_xy, float).reshape(-1, 2),
-        landmark_radius_m=lm_radius,
-        obs_pose=np.asarray(op, dtype=np.int64),
-        obs_landmark=np.asarray(ol, dtype=np.int64),
-        obs_xy=o_nums[:, :2].reshape(-1, 2),
-        obs_cov=_covariances(o_nums[:, 2:], 2).reshape(-1, 2, 2),
-        loops=loops,
-        loop_landmark_ties=np.array(tie_rows, dtype=np.int64).reshape(-1, 4),
-        notes=tuple(rd.notes),
-    )
+    return tuple(
+        LoopCandidate(cid, i, j, st[i], st[j], rel, c, _NO_MATCHES, 0, nan, dis, False)
+        for cid, (i, j, rel, c, dis) in enumerate(rows)
+    )  # fmt: skip
 
 
 def _to_world(poses: np.ndarray, xy: np.ndarray) -> np.ndarray:
