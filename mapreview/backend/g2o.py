@@ -347,26 +347,9 @@ def read_g2o(path: str | Path) -> PoseGraph:
 
     # ---- mapreview's comment extras
     stamps, radii, evidence, ties = _extras(rd)
-    stamp_ns = np.arange(k_poses, dtype=np.int64) * DEFAULT_STEP_NS
-    z_m = np.zeros(k_poses)
-    if stamps:
-        sid = np.array([s[0] for s in stamps], dtype=np.int64)
-        k, found = _lookup(sid, pose_ids)
-        stamp_ns[k[found]] = np.array([s[1] for s in stamps], dtype=np.int64)[found]
-        z_m[k[found]] = np.array([s[2] for s in stamps], dtype=float)[found]
-    lm_radius = np.full(len(lm_ids), float("nan"))
-    if radii:
-        rid = np.array([s[0] for s in radii], dtype=np.int64)
-        k, found = _lookup(rid, lm_ids)
-        lm_radius[k[found]] = np.array([s[1] for s in radii], dtype=float)[found]
+    stamp_ns, z_m, lm_radius = _stamps_and_radii(stamps, radii, pose_ids, lm_ids)
     loops = _loops(e, ia, ib, loop_e, initial, stamp_ns, evidence)
-    tie_rows = []
-    for line, i, j, a, b in ties:
-        (ki, kj), fp = _lookup(np.array([i, j]), pose_ids)
-        (ka, kb), fl = _lookup(np.array([a, b]), lm_ids)
-        if not (fp.all() and fl.all()):
-            raise rd.fail(line, "MAPREVIEW_TIE refers to a vertex that is not defined")
-        tie_rows.append((int(ki), int(kj), int(ka), int(kb)))
+    tie_rows = _ties(rd, ties, pose_ids, lm_ids)
     return PoseGraph(
         stamp_ns=stamp_ns,
         initial=np.ascontiguousarray(initial, dtype=float),
@@ -393,6 +376,39 @@ def _lookup(ids: np.ndarray, table: np.ndarray) -> tuple[np.ndarray, np.ndarray]
         return np.zeros(ids.shape, np.int64), np.zeros(ids.shape, bool)
     k = np.minimum(np.searchsorted(table, ids), len(table) - 1)
     return k, table[k] == ids
+
+
+def _stamps_and_radii(
+    stamps: list[tuple[int, int, float]], radii: list[tuple[int, float]], pose_ids: np.ndarray, lm_ids: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per pose its stamp (``DEFAULT_STEP_NS`` apart when the file has none) and height, per
+    landmark its radius (NaN when unknown), from mapreview's comments."""
+    k_poses = len(pose_ids)
+    stamp_ns = np.arange(k_poses, dtype=np.int64) * DEFAULT_STEP_NS
+    z_m = np.zeros(k_poses)
+    if stamps:
+        sid = np.array([s[0] for s in stamps], dtype=np.int64)
+        k, found = _lookup(sid, pose_ids)
+        stamp_ns[k[found]] = np.array([s[1] for s in stamps], dtype=np.int64)[found]
+        z_m[k[found]] = np.array([s[2] for s in stamps], dtype=float)[found]
+    lm_radius = np.full(len(lm_ids), float("nan"))
+    if radii:
+        rid = np.array([s[0] for s in radii], dtype=np.int64)
+        k, found = _lookup(rid, lm_ids)
+        lm_radius[k[found]] = np.array([s[1] for s in radii], dtype=float)[found]
+    return stamp_ns, z_m, lm_radius
+
+
+def _ties(rd: _Reader, ties: list[tuple[int, int, int, int, int]], pose_ids: np.ndarray, lm_ids: np.ndarray) -> list[tuple[int, int, int, int]]:
+    """mapreview's loop-landmark ties as (pose, pose, landmark, landmark) indices."""
+    tie_rows = []
+    for line, i, j, a, b in ties:
+        (ki, kj), fp = _lookup(np.array([i, j]), pose_ids)
+        (ka, kb), fl = _lookup(np.array([a, b]), lm_ids)
+        if not (fp.all() and fl.all()):
+            raise rd.fail(line, "MAPREVIEW_TIE refers to a vertex that is not defined")
+        tie_rows.append((int(ki), int(kj), int(ka), int(kb)))
+    return tie_rows
 
 
 def _check_tags(rd: _Reader) -> None:
