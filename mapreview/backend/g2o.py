@@ -52,6 +52,7 @@ import logging
 import math
 import warnings
 from collections import Counter
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -72,7 +73,7 @@ def _upper(info: np.ndarray) -> list[float]:
     return [float(info[r, c]) for r in range(n) for c in range(r, n)]
 
 
-def _upper_all(cov, n: int) -> list[list[float]]:
+def _upper_all(cov: np.ndarray, n: int) -> list[list[float]]:
     """:func:`_upper` of the inverse of every ``(n, n)`` covariance, inverted in one call."""
     cov = np.asarray(cov, dtype=float).reshape(-1, n, n)
     if cov.shape[0] == 0:
@@ -81,7 +82,7 @@ def _upper_all(cov, n: int) -> list[list[float]]:
     return np.linalg.inv(cov)[:, r, c].tolist()
 
 
-def _fmt(values) -> str:
+def _fmt(values: Iterable[float]) -> str:
     return " ".join(f"{v:.17g}" for v in values)
 
 
@@ -165,7 +166,7 @@ class _Rows:
     def all(self) -> np.ndarray:
         return self.reader.rows_of(self.tag)
 
-    def __getitem__(self, k):
+    def __getitem__(self, k: Any) -> Any:
         return self.all()[k]
 
 
@@ -443,7 +444,8 @@ def _vertices(rd: _Reader) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarr
     vids, vnums = [], []
     for tag in ("VERTEX_SE2", "VERTEX2"):
         _, i, x = rd.table(tag)
-        vids.append(i[:, 0]), vnums.append(x)
+        vids.append(i[:, 0])
+        vnums.append(x)
     pv_ids, pv_xyt = np.concatenate(vids), np.concatenate(vnums)
     _, lv_ids, lv_xy = rd.table("VERTEX_XY")
     lv_ids = lv_ids[:, 0]
@@ -524,7 +526,7 @@ def _order_pose_edges(
     rows, tags = e.rows, e.tags
     idx, found = _lookup(e.ends, pose_ids)
     if not found.all():
-        r = np.argmax(~found.all(axis=1))
+        r = int(np.argmax(~found.all(axis=1)))
         v = int(e.ends[r][np.argmax(~found[r])])
         what = "which is a VERTEX_XY" if v in set(lm_ids.tolist()) else "which is not defined"
         raise rd.fail(int(rows[r]), f"{tags[r]} refers to pose vertex {v}, {what}")
@@ -674,11 +676,11 @@ def _initial_from_edges(
         coo_matrix((weight[uniq], (ia[uniq], ib[uniq])), shape=(k, k)).tocsr()
     )
     # a virtual root (index k) joined to the first pose of every part gives one BFS
-    tree = tree.tocoo()
-    labels = _components(k, tree.row, tree.col)
+    edges = tree.tocoo()
+    labels = _components(k, edges.row, edges.col)
     _, roots = np.unique(labels, return_index=True)
-    rows = np.concatenate([tree.row, np.full(len(roots), k)])
-    cols = np.concatenate([tree.col, roots])
+    rows = np.concatenate([edges.row, np.full(len(roots), k)])
+    cols = np.concatenate([edges.col, roots])
     full = coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(k + 1, k + 1)).tocsr()
     bfs, pred = breadth_first_order(full, k, directed=False, return_predecessors=True)
     # the measurement from each pose's parent to it
@@ -703,7 +705,7 @@ def _initial_from_edges(
             x[c_] = x[p_] + cs * dx - sn * dy
             y[c_] = y[p_] + sn * dx + cs * dy
             t[c_] = t[p_] + dt
-    n_bridges = int(np.sum(tree.data == 2.0))
+    n_bridges = int(np.sum(edges.data == 2.0))
     gaps = k - 1 - len(odom)
     text = (
         f"the file has no VERTEX_SE2 lines and its odometry chain has {gaps} gaps: the initial "
@@ -727,11 +729,16 @@ def _components(k: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return connected_components(graph, directed=False)[1]
 
 
-def _extras(rd: _Reader):
+def _extras(
+    rd: _Reader,
+) -> tuple[list[tuple[int, int, float]], list[tuple[int, float]], list[tuple[int, int, int, float, bool]], list[tuple[int, int, int, int, int]]]:
     """mapreview's trailing ``# MAPREVIEW_*`` comments: stamps ``(id, stamp_ns, z)``, radii
     ``(id, r)``, loop evidence ``(i, j, inliers, rmse, injected)`` and ties
     ``(row, i, j, a, b)``."""
-    stamps, radii, evidence, ties = [], [], [], []
+    stamps: list[tuple[int, int, float]] = []
+    radii: list[tuple[int, float]] = []
+    evidence: list[tuple[int, int, int, float, bool]] = []
+    ties: list[tuple[int, int, int, int, int]] = []
     if "#" not in rd.counts:
         return stamps, radii, evidence, ties
     for n, (line, head) in enumerate(zip(rd.lines, rd.heads, strict=True)):
