@@ -18,7 +18,7 @@ from scipy.optimize import linear_sum_assignment
 from mapreview.backend.covariance import sanitize_covariance
 from mapreview.config import BackendConfig
 from mapreview.geometry import rot2, transform_points
-from mapreview.types import FrontEnd
+from mapreview.types import FrontEnd, PoseGraph
 
 
 @dataclass(frozen=True)
@@ -174,7 +174,7 @@ def observation_sigma(graph, floor_m: float) -> float:
     return max(sigma, float(floor_m))
 
 
-def screen_landmarks(graph, config: BackendConfig) -> LandmarkScreen:
+def screen_landmarks(graph: PoseGraph, config: BackendConfig) -> LandmarkScreen:
     """Test every landmark on the front-end (odometry) poses, before any solve.
 
     Each observation is put in the world with its keyframe's front-end pose. Its variance is
@@ -202,16 +202,7 @@ def screen_landmarks(graph, config: BackendConfig) -> LandmarkScreen:
     from scipy.stats import chi2
 
     poses = np.asarray(graph.initial, float)
-    k_all = len(poses)
-    ct, cy = np.zeros(k_all), np.zeros(k_all)
-    if len(graph.odom_cov):
-        cov = np.asarray(graph.odom_cov, float)
-        to = np.asarray(graph.odom_to, np.int64)
-        step_t = np.zeros(k_all)
-        step_y = np.zeros(k_all)
-        step_t[to] = 0.5 * (cov[:, 0, 0] + cov[:, 1, 1])
-        step_y[to] = cov[:, 2, 2]
-        ct, cy = np.cumsum(step_t), np.cumsum(step_y)
+    ct, cy = _drift_variance(graph, len(poses))
     world = _world(graph, poses)
     obs_var = np.maximum(0.5 * np.trace(np.asarray(graph.obs_cov, float), axis1=1, axis2=2), sigma**2)
     rng_m = np.hypot(*np.asarray(graph.obs_xy, float).T)
@@ -256,6 +247,20 @@ def screen_landmarks(graph, config: BackendConfig) -> LandmarkScreen:
         elif ratio[lm] > float(config.landmark_screen_margin):
             reason[lm] = INCONSISTENT
     return LandmarkScreen(reason, ratio, speed, span, sigma)
+
+
+def _drift_variance(graph: PoseGraph, k_all: int) -> tuple[np.ndarray, np.ndarray]:
+    """The odometry's summed variance up to each keyframe: translation (mean of x and y) and
+    heading, ``(K,)`` each; their differences between two keyframes are the drift between them."""
+    if not len(graph.odom_cov):
+        return np.zeros(k_all), np.zeros(k_all)
+    cov = np.asarray(graph.odom_cov, float)
+    to = np.asarray(graph.odom_to, np.int64)
+    step_t = np.zeros(k_all)
+    step_y = np.zeros(k_all)
+    step_t[to] = 0.5 * (cov[:, 0, 0] + cov[:, 1, 1])
+    step_y[to] = cov[:, 2, 2]
+    return np.cumsum(step_t), np.cumsum(step_y)
 
 
 def residual_scale(chi2_per_obs: np.ndarray) -> float:
