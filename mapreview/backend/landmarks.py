@@ -154,7 +154,7 @@ class LandmarkScreen:
         return self.reason == ""
 
 
-def observation_sigma(graph, floor_m: float) -> float:
+def observation_sigma(graph: PoseGraph, floor_m: float) -> float:
     """Observation std (m) calibrated from the data: a robust scale (median absolute value,
     per axis) of the second difference ``w[k+1] - 2 w[k] + w[k-1]`` of a landmark's world
     positions on the front-end poses over three consecutive keyframes — odometry drift is
@@ -273,7 +273,7 @@ def residual_scale(chi2_per_obs: np.ndarray) -> float:
     return float(np.sqrt(np.median(r2) / (2.0 * np.log(2.0))))
 
 
-def _world(graph, poses: np.ndarray) -> np.ndarray:
+def _world(graph: PoseGraph, poses: np.ndarray) -> np.ndarray:
     """``(O, 2)`` every observation in the world with ``poses`` of its keyframe."""
     p = np.asarray(poses, float)[np.asarray(graph.obs_pose, np.int64)]
     return np.einsum("nij,nj->ni", rot2(p[:, 2]), np.asarray(graph.obs_xy, float)) + p[:, :2]

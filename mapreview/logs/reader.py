@@ -364,11 +364,13 @@ def _choose_scan(lasers: list[_Topic], configured: _Topic | None, cfg: LogsConfi
     ``LEVEL_TILT_DEG`` of level over an unknown one over a tilted one; else the most messages;
     else the first name in alphabetical order."""
     names = sorted(t.name for t in lasers)
+    chosen: _Topic | None = None
+    rule: str | None = None
+    why: str | None = None
     if configured is not None:
         chosen, rule, why = configured, "configured", "given by --scan-topic / logs.scan_topic"
     else:
         pool = sorted(lasers, key=lambda t: t.name)
-        chosen = rule = why = None
         ranks = {t.name: _name_rank(t.name) for t in pool}
         best = max(ranks.values())
         top = [t for t in pool if ranks[t.name] == best]
@@ -405,10 +407,11 @@ def _choose_scan(lasers: list[_Topic], configured: _Topic | None, cfg: LogsConfi
                 else:
                     chosen, rule = top[0], "order"
                     why = "names, mounting and message counts do not tell them apart: the first name is used"
-    others = [n for n in names if n != chosen.name]
+    assert chosen is not None and rule is not None  # every branch above chooses
+    rest = [n for n in names if n != chosen.name]
     reason = (f"{len(lasers)} laser topics ({', '.join(names)}): {chosen.name} is used, {why}; "
-              f"pass --scan-topic {others[0] if others else 'TOPIC'} to use another")
-    return chosen, ScanChoice(chosen.name, rule, reason, (chosen.name, *others))
+              f"pass --scan-topic {rest[0] if rest else 'TOPIC'} to use another")
+    return chosen, ScanChoice(chosen.name, rule, reason, (chosen.name, *rest))
 
 
 def _statics_of(o: Any) -> list[StaticTransform]:

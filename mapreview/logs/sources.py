@@ -13,7 +13,7 @@ boundary, and raised ``from`` the cause.
 from __future__ import annotations
 
 import logging
-from collections.abc import Iterator
+from collections.abc import Generator, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -123,7 +123,8 @@ class Source:
     def close(self) -> None:  # pragma: no cover - overridden
         pass
 
-    def messages(self, channel_ids: set[int] | None = None) -> Iterator[tuple[int, int, bytes]]:
+    def messages(self, channel_ids: set[int] | None = None) -> Generator[tuple[int, int, bytes | None], None, None]:
+        """``(channel id, log time ns, raw bytes)`` in log order; ``None`` for a record that is damaged."""
         raise NotImplementedError
 
     def deserialize(self, raw: bytes, channel: Channel) -> Any:
@@ -297,7 +298,7 @@ class RosbagsSource(Source):
         except Exception:  # closing a half-opened reader must not hide the real error
             pass
 
-    def messages(self, channel_ids: set[int] | None = None) -> Iterator[tuple[int, int, bytes | None]]:
+    def messages(self, channel_ids: set[int] | None = None) -> Generator[tuple[int, int, bytes | None], None, None]:
         ids = sorted(self._conns) if channel_ids is None else sorted(channel_ids)
         if not ids:
             return
@@ -444,7 +445,7 @@ class McapSource(Source):
     def close(self) -> None:
         self._file.close()
 
-    def messages(self, channel_ids: set[int] | None = None) -> Iterator[tuple[int, int, bytes | None]]:
+    def messages(self, channel_ids: set[int] | None = None) -> Generator[tuple[int, int, bytes | None], None, None]:
         topics = None
         if channel_ids is not None:
             topics = sorted({self._topics[i] for i in channel_ids})
