@@ -18,7 +18,7 @@ from scipy.optimize import linear_sum_assignment
 from mapreview.backend.covariance import sanitize_covariance
 from mapreview.config import BackendConfig
 from mapreview.geometry import rot2, transform_points
-from mapreview.types import FrontEnd
+from mapreview.types import FrontEnd, PoseGraph
 
 
 @dataclass(frozen=True)
@@ -154,7 +154,7 @@ class LandmarkScreen:
         return self.reason == ""
 
 
-def observation_sigma(graph, floor_m: float) -> float:
+def observation_sigma(graph: PoseGraph, floor_m: float) -> float:
     """Observation std (m) calibrated from the data: a robust scale (median absolute value,
     per axis) of the second difference ``w[k+1] - 2 w[k] + w[k-1]`` of a landmark's world
     positions on the front-end poses over three consecutive keyframes — odometry drift is
@@ -174,7 +174,7 @@ def observation_sigma(graph, floor_m: float) -> float:
     return max(sigma, float(floor_m))
 
 
-def screen_landmarks(graph, config: BackendConfig) -> LandmarkScreen:
+def screen_landmarks(graph: PoseGraph, config: BackendConfig) -> LandmarkScreen:
     """Test every landmark on the front-end (odometry) poses, before any solve.
 
     Each observation is put in the world with its keyframe's front-end pose. Its variance is
@@ -202,16 +202,7 @@ def screen_landmarks(graph, config: BackendConfig) -> LandmarkScreen:
     from scipy.stats import chi2
 
     poses = np.asarray(graph.initial, float)
-    k_all = len(poses)
-    ct, cy = np.zeros(k_all), np.zeros(k_all)
-    if len(graph.odom_cov):
-        cov = np.asarray(graph.odom_cov, float)
-        to = np.asarray(graph.odom_to, np.int64)
-        step_t = np.zeros(k_all)
-        step_y = np.zeros(k_all)
-        step_t[to] = 0.5 * (cov[:, 0, 0] + cov[:, 1, 1])
-        step_y[to] = cov[:, 2, 2]
-        ct, cy = np.cumsum(step_t), np.cumsum(step_y)
+    ct, cy = _drift_variance(graph, len(poses))
     world = _world(graph, poses)
     obs_var = np.maximum(0.5 * np.trace(np.asarray(graph.obs_cov, float), axis1=1, axis2=2), sigma**2)
     rng_m = np.hypot(*np.asarray(graph.obs_xy, float).T)
@@ -258,6 +249,20 @@ def screen_landmarks(graph, config: BackendConfig) -> LandmarkScreen:
     return LandmarkScreen(reason, ratio, speed, span, sigma)
 
 
+def _drift_variance(graph: PoseGraph, k_all: int) -> tuple[np.ndarray, np.ndarray]:
+    """The odometry's summed variance up to each keyframe: translation (mean of x and y) and
+    heading, ``(K,)`` each; their differences between two keyframes are the drift between them."""
+    if not len(graph.odom_cov):
+        return np.zeros(k_all), np.zeros(k_all)
+    cov = np.asarray(graph.odom_cov, float)
+    to = np.asarray(graph.odom_to, np.int64)
+    step_t = np.zeros(k_all)
+    step_y = np.zeros(k_all)
+    step_t[to] = 0.5 * (cov[:, 0, 0] + cov[:, 1, 1])
+    step_y[to] = cov[:, 2, 2]
+    return np.cumsum(step_t), np.cumsum(step_y)
+
+
 def residual_scale(chi2_per_obs: np.ndarray) -> float:
     """Robust scale of 2-dof whitened residuals: ``sqrt(median(r²) / median of chi²(2))`` —
     1 when the observation covariances are right, above 1 when they are optimistic."""
@@ -268,7 +273,7 @@ def residual_scale(chi2_per_obs: np.ndarray) -> float:
     return float(np.sqrt(np.median(r2) / (2.0 * np.log(2.0))))
 
 
-def _world(graph, poses: np.ndarray) -> np.ndarray:
+def _world(graph: PoseGraph, poses: np.ndarray) -> np.ndarray:
     """``(O, 2)`` every observation in the world with ``poses`` of its keyframe."""
     p = np.asarray(poses, float)[np.asarray(graph.obs_pose, np.int64)]
     return np.einsum("nij,nj->ni", rot2(p[:, 2]), np.asarray(graph.obs_xy, float)) + p[:, :2]

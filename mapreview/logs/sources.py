@@ -13,7 +13,7 @@ boundary, and raised ``from`` the cause.
 from __future__ import annotations
 
 import logging
-from collections.abc import Iterator
+from collections.abc import Generator, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -127,7 +127,8 @@ class Source:
     def close(self) -> None:  # pragma: no cover - overridden
         pass
 
-    def messages(self, channel_ids: set[int] | None = None) -> Iterator[tuple[int, int, bytes]]:
+    def messages(self, channel_ids: set[int] | None = None) -> Generator[tuple[int, int, bytes | None], None, None]:
+        """``(channel id, log time ns, raw bytes)`` in log order; ``None`` for a record that is damaged."""
         raise NotImplementedError
 
     def deserialize(self, raw: bytes, channel: Channel) -> Any:
@@ -375,7 +376,7 @@ class RosbagsSource(Source):
         except Exception:  # closing a half-opened reader must not hide the real error
             pass
 
-    def messages(self, channel_ids: set[int] | None = None) -> Iterator[tuple[int, int, bytes | None]]:
+    def messages(self, channel_ids: set[int] | None = None) -> Generator[tuple[int, int, bytes | None], None, None]:
         ids = sorted(self._conns) if channel_ids is None else sorted(channel_ids)
         if not ids:
             return
@@ -479,14 +480,14 @@ class McapSource(Source):
             counts = dict(stats.channel_message_counts) if stats is not None else {}
         self._build(schemas, channels, counts)
 
-    def _scan(self) -> tuple[dict[str, Any], dict[str, Any], dict[str, Any]]:
+    def _scan(self) -> tuple[dict[int, Any], dict[int, Any], dict[int, int]]:
         from mcap.records import Channel as McapChannel
         from mcap.records import Message, Schema
         from mcap.stream_reader import StreamReader
 
         self._file.seek(0)
-        schemas: dict[str, Any] = {}
-        channels: dict[str, Any] = {}
+        schemas: dict[int, Any] = {}
+        channels: dict[int, Any] = {}
         counts: dict[int, int] = {}
         for rec in StreamReader(self._file, skip_magic=False).records:
             if isinstance(rec, Schema):
@@ -497,7 +498,7 @@ class McapSource(Source):
                 counts[rec.channel_id] = counts.get(rec.channel_id, 0) + 1
         return schemas, channels, counts
 
-    def _build(self, schemas: dict[str, Any], channels: dict[str, Any], counts: dict[str, Any]) -> None:
+    def _build(self, schemas: dict[int, Any], channels: dict[int, Any], counts: dict[int, int]) -> None:
         encodings = {ch.message_encoding for ch in channels.values()}
         self.ros1 = "ros1" in encodings and "cdr" not in encodings
         defs: dict[str, tuple[str, str]] = {}
@@ -526,7 +527,7 @@ class McapSource(Source):
     def close(self) -> None:
         self._file.close()
 
-    def messages(self, channel_ids: set[int] | None = None) -> Iterator[tuple[int, int, bytes | None]]:
+    def messages(self, channel_ids: set[int] | None = None) -> Generator[tuple[int, int, bytes | None], None, None]:
         topics = None
         if channel_ids is not None:
             topics = sorted({self._topics[i] for i in channel_ids})

@@ -46,7 +46,7 @@ from mapreview.geometry import (
     wrap_angle,
 )
 from mapreview.logs.writer import LogWriter, format_for
-from mapreview.sim.flight import Trajectory, fly
+from mapreview.sim.flight import Feedback, Trajectory, fly
 from mapreview.sim.reference import Reference, build_reference, figure_eight
 from mapreview.sim.sensors import ImuModel, LaserModel, pressure_pa, specific_force_flu
 from mapreview.sim.world import World, make_forest, make_ground, make_indoor
@@ -56,8 +56,6 @@ from mapreview.types import FrontEnd, TreeMap
 #: The caller hands it in (:func:`mapreview.pipeline.log_estimator` builds the project's
 #: front-end); the simulator only records the log and measures the estimate against its truth.
 Estimator = Callable[[Path], FrontEnd]
-# what the controller is fed: "truth", "model", or a callable (k, p, v, psi) -> (p, v, psi)
-Feedback = str | Callable[[int, np.ndarray, np.ndarray, float], tuple[np.ndarray, np.ndarray, float]]
 
 log = logging.getLogger(__name__)
 
@@ -130,7 +128,7 @@ def _gerono_length(half: np.ndarray) -> float:
     return float(np.sum(0.5 * (sp[1:] + sp[:-1]) * np.diff(u)))
 
 
-def plan_reference(cfg: SimConfig, ground_fn=None) -> Reference:
+def plan_reference(cfg: SimConfig, ground_fn: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None) -> Reference:
     """The figure-eight reference for ``cfg``: as large as the area allows (margin for trees
     around it), flown enough laps to fill the duration at ``speed_mps``."""
     if cfg.scenario == "forest":
@@ -324,7 +322,7 @@ def _frontend_feedback(
     first: Trajectory,
     seed: np.random.SeedSequence,
     estimator: Estimator,
-):
+) -> tuple[Feedback, str]:
     """What the controller sees when fed by an onboard estimator (paper §V-B closed loop).
 
     The estimator runs offline, so the closed loop is approximated in two passes: the flight
@@ -364,7 +362,7 @@ def _frontend_feedback(
         wrap_angle(np.interp(t, t_key, est_yaw) - first.yaw_rad),
     ])
 
-    def feedback(k: int, p: np.ndarray, v: np.ndarray, psi: float):
+    def feedback(k: int, p: np.ndarray, v: np.ndarray, psi: float) -> tuple[np.ndarray, np.ndarray, float]:
         ek = e[min(k, len(e) - 1)]
         # ENU errors into the controllers' NED: (east, north) -> (north, east), yaw sign flips.
         return p + np.array([ek[1], ek[0], 0.0]), v + np.array([ek[3], ek[2], 0.0]), psi - ek[4]
