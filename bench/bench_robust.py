@@ -11,15 +11,21 @@ Columns: false kept, true dropped, precision, recall, ATE to the reference (the 
 the clean graph's LM optimum), objective on the clean graph's Gaussian factors, wall time
 including reading the file — and the ratios to the baseline.
 
-    python bench/bench_robust.py [--quick] [--seeds N] [--ratios 0.1,0.5] [--graphs a,b]
+    python bench/bench_robust.py [--quick] [--full] [--seeds N] [--ratios 0.1,0.5] [--counts 100]
+                                 [--graphs a,b] [--gnc-cap S]
 
-By default w10000 runs clean only and its first 2000 poses at 10 % with one seed (see LIMITS).
+By default w10000 runs clean only and its first 2000 poses at 10 % with one seed (see LIMITS);
+``--full`` runs them at every ratio and count with one seed (ours takes minutes per case on
+the whole w10000). ``--counts``: cases with exactly that many false loops. GTSAM's GNC runs in
+a subprocess stopped after ``--gnc-cap`` seconds (then reported as not finished: on the whole
+w10000 with thousands of false loops it needs hours).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import subprocess
 import sys
 import tempfile
 import time
@@ -47,6 +53,7 @@ RESULTS = Path(__file__).resolve().parent / "results"
 # cases of the big graphs by default (GTSAM's GNC takes ~7 min on w10000's first 2000 poses with
 # 10 % false loops, and hours on the whole graph): (ratios, seeds); --ratios/--seeds override
 LIMITS = {"w10000_2k": ([0.1], 1), "w10000": ([], 1)}
+FULL_SEEDS = {"w10000_2k": 1, "w10000": 1}  # seeds of the big graphs with --full
 
 
 def _pose(p) -> gtsam.Pose2:
@@ -108,6 +115,21 @@ def run_gnc(path: Path):
     return poses_of(out, graph.n_poses), time.perf_counter() - t0, w > 0.5
 
 
+def run_gnc_capped(path: Path, cap_s: float):
+    """:func:`run_gnc` in a subprocess stopped after ``cap_s`` seconds: (poses, time, kept) or
+    None when it did not finish."""
+    out = path.with_suffix(".gnc.npz")
+    try:
+        subprocess.run(
+            [sys.executable, str(Path(__file__).resolve()), "--gnc-worker", str(path), str(out)],
+            timeout=cap_s, check=True,
+        )
+    except subprocess.TimeoutExpired:
+        return None
+    d = np.load(out)
+    return d["poses"], float(d["time_s"]), d["kept"]
+
+
 def run_ours(path: Path, config: BackendConfig):
     t0 = time.perf_counter()
     graph = read_g2o(path)
@@ -151,17 +173,25 @@ def prepare(name: str, tmp: Path):
 
 
 def main() -> None:
+    if len(sys.argv) == 4 and sys.argv[1] == "--gnc-worker":
+        poses, t, kept = run_gnc(Path(sys.argv[2]))
+        np.savez(sys.argv[3], poses=poses, time_s=t, kept=kept)
+        return
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="w100 at 10 %% and 50 %%, the Manhattan world at 10 %%, one seed")
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--graphs", default="w100,manhattan3500,w10000_2k,w10000")
     ap.add_argument("--ratios", default="0.1,0.2,0.5")
+    ap.add_argument("--counts", default="", help="cases with exactly these numbers of false loops, e.g. 100")
+    ap.add_argument("--full", action="store_true", help="the big graphs at every ratio and count too (one seed)")
+    ap.add_argument("--gnc-cap", type=float, default=600.0, help="seconds after which GNC is stopped")
     ap.add_argument("--no-baseline", action="store_true")
     ap.add_argument("--out", default="", help="JSON file name in bench/results/")
     args = ap.parse_args()
     graphs = args.graphs.split(",")
-    explicit = any(a.startswith(("--ratios", "--seeds")) for a in sys.argv[1:])
+    explicit = any(a.startswith(("--ratios", "--seeds", "--counts")) for a in sys.argv[1:])
     ratios = [float(r) for r in args.ratios.split(",") if r]
+    counts = [int(c) for c in args.counts.split(",") if c]
     seeds = args.seeds
     if args.quick:
         graphs, ratios, seeds = ["w100", "manhattan3500"], [0.1, 0.5], 1
@@ -186,17 +216,21 @@ def main() -> None:
         lm_poses, lm_t, _ = run_lm(path)
         ref = truth if truth is not None else lm_poses
         n_true = len(clean.loops)
-        g_ratios, g_seeds = LIMITS.get(name, (ratios, seeds)) if not explicit else (ratios, seeds)
+        g_ratios, g_seeds, g_counts = ratios, seeds, counts
+        if args.full and name in FULL_SEEDS:
+            g_seeds = FULL_SEEDS[name]
+        elif not explicit and name in LIMITS:
+            (g_ratios, g_seeds), g_counts = LIMITS[name], []
         cases = [("clean", None, 0)] + [
-            (f"{int(r * 100)}%", r, s) for r in g_ratios for s in range(g_seeds)
-        ]
+            (f"{int(r * 100)}%", int(round(r * n_true)), s) for r in g_ratios for s in range(g_seeds)
+        ] + [(f"n{c}", c, s) for c in g_counts for s in range(g_seeds)]
         for case, ratio, seed in cases:
             if ratio is None:
                 p = path
                 injected = np.zeros(n_true, bool)
             else:
                 rng = np.random.default_rng(1000 + seed)
-                false = vertigo_false_loops(clean, int(round(ratio * n_true)), rng)
+                false = vertigo_false_loops(clean, ratio, rng)
                 g = replace(clean, loops=clean.loops + false)
                 p = tmp / f"{name}_{case}_{seed}.g2o"
                 write_g2o(p, g)
@@ -205,15 +239,22 @@ def main() -> None:
                 base = score(np.ones(n_true, bool), injected, lm_poses, ref, clean_fg, lm_t)
                 who_base = "LM"
             elif not args.no_baseline:
-                bp, bt, bk = run_gnc(p)
-                base = score(bk, injected, bp, ref, clean_fg, bt)
                 who_base = "GNC"
+                got = run_gnc_capped(p, args.gnc_cap)
+                if got is None:
+                    base = None
+                    print(f"{name:14} {case + '/' + str(seed):10} GNC   not finished in {args.gnc_cap:.0f} s", flush=True)
+                else:
+                    bp, bt, bk = got
+                    base = score(bk, injected, bp, ref, clean_fg, bt)
             else:
                 base = None
+                who_base = None
             op, ot, ok = run_ours(p, config)
             ours = score(ok, injected, op, ref, clean_fg, ot)
             row = {"graph": name, "case": case, "seed": seed, "n_true": n_true, "ours": ours, "baseline": base,
-                   "baseline_kind": who_base if base else None}
+                   "baseline_kind": who_base if base else None,
+                   "baseline_cap_s": args.gnc_cap if (ratio is not None and base is None and not args.no_baseline) else None}
             if base:
                 row["ratio"] = {
                     # against a reference that is the baseline's own optimum the ratio is moot
@@ -234,9 +275,9 @@ def main() -> None:
                 r = row["ratio"]
                 a = "-" if r["ate"] is None else f"{r['ate']:.2f}x"
                 print(f"{'':14} {'':10} ratio ATE {a}  objective {r['objective']:.4f}x  time {r['time']:.2f}x", flush=True)
-    RESULTS.mkdir(exist_ok=True)
-    out = RESULTS / (args.out or ("robust_quick.json" if args.quick else "robust.json"))
-    out.write_text(json.dumps(rows, indent=1))
+            RESULTS.mkdir(exist_ok=True)
+            out = RESULTS / (args.out or ("robust_quick.json" if args.quick else "robust.json"))
+            out.write_text(json.dumps(rows, indent=1))  # after every case: a long run keeps what it measured
     print(f"wrote {out}")
 
 

@@ -320,8 +320,14 @@ class BackendConfig:
     robust_fit_iterations: Annotated[StrictInt, Field(ge=1, le=100_000)] = 10
     robust_family_probability: OpenProb = 0.99
     robust_scale_min_loops: Annotated[StrictInt, Field(ge=2, le=1_000_000_000)] = 50
-    robust_scale_rounds: Annotated[StrictInt, Field(ge=0, le=100)] = 3
+    robust_scale_rounds: Annotated[StrictInt, Field(ge=0, le=100)] = 6
     robust_scale_trigger: Annotated[StrictFloat, Field(gt=0, le=1)] = 0.5  # the scale is applied when it is below this
+    # DCS in time order (GlobalSolver._classify_sequential) from this many undecided loops on
+    # (pose graphs without tree observations): chunks of robust_sequential_chunk poses, at most
+    # robust_sequential_iterations of LM per chunk
+    robust_sequential_min_loops: Annotated[StrictInt, Field(ge=1, le=1_000_000_000)] = 20_000
+    robust_sequential_chunk: Annotated[StrictInt, Field(ge=1, le=1_000_000_000)] = 250
+    robust_sequential_iterations: Annotated[StrictInt, Field(ge=1, le=100_000)] = 10
     pcm_probability: OpenProb = 0.99  # chi-square quantile of PCM's pairwise test
     max_iterations: Annotated[StrictInt, Field(ge=1, le=100_000)] = 100
     relative_error_tol: OpenProb = 1e-7

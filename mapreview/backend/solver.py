@@ -48,6 +48,9 @@ log = logging.getLogger(__name__)
 
 # Gauge: the first pose is held at its initial value.
 PRIOR_SIGMAS = np.array([1e-4, 1e-4, 1e-5])
+# The loops' noise-scale estimate has settled when a round changes it by less than this factor
+# down (or by less than 1 / robust_scale_trigger up).
+SCALE_SETTLED = 0.8
 # An observation closer than this to the sensor has no defined bearing.
 MIN_RANGE_M = 1e-3
 
@@ -321,16 +324,21 @@ class _Factors:
             lm[i] = values.atPoint2(L(int(i)))
         return np.asarray(poses, dtype=float).reshape(-1, 3), lm
 
+    def odom_r2(self, values: gtsam.Values, edges=None) -> np.ndarray:
+        """Squared whitened residual of every odometry edge, or of ``edges`` (indices): the
+        front-end's, with its Gaussian covariance."""
+        idx = np.arange(len(self.odom)) if edges is None else np.asarray(edges, dtype=np.int64)
+        if idx.size == 0:
+            return np.zeros(0)
+        e = np.array([self.odom_measured[int(n)].unwhitenedError(values) for n in idx])
+        info = np.linalg.inv(np.asarray(self.graph.odom_cov, dtype=float)[idx])
+        return np.maximum(np.einsum("ni,nij,nj->n", e, info, e), 0.0)
+
     def residuals(self, values: gtsam.Values) -> tuple[np.ndarray, np.ndarray]:
         """Whitened residual norms ``sqrt(e^T cov^-1 e)`` of every loop and odometry edge (with
         the Gaussian covariance, also where a Huber loss is applied)."""
         loop = np.array([np.sqrt(2.0 * f.error(values)) for f in self.loops])
-        if not self.odom:
-            return loop, np.zeros(0)
-        e = np.array([f.unwhitenedError(values) for f in self.odom_measured])
-        info = np.linalg.inv(self.graph.odom_cov)
-        odom = np.sqrt(np.maximum(np.einsum("ni,nij,nj->n", e, info, e), 0.0))
-        return loop, odom
+        return loop, np.sqrt(self.odom_r2(values))
 
 
 def _lm_params(config: BackendConfig) -> gtsam.LevenbergMarquardtParams:
@@ -1071,6 +1079,8 @@ class GlobalSolver:
             )
             return sorted(kept), initial, 0
         if self.config.robust == "dcs":
+            if len(undecided) >= int(self.config.robust_sequential_min_loops) and not self.factors.landmarks:
+                return self._classify_sequential(accepted, undecided, initial)
             return self._classify_dcs(accepted, undecided, initial)
         iterations = 0
         if self.config.gnc_seed_pcm and len(undecided) > 1:
@@ -1130,6 +1140,34 @@ class GlobalSolver:
     def _loop_residuals2(self, loops: list[int], values: gtsam.Values) -> np.ndarray:
         """Squared whitened residuals of ``loops`` at ``values``."""
         return np.array([2.0 * self.factors.loops[c].error(values) for c in loops], dtype=float)
+
+    def _variance_factor(self, loops: list[int], values: gtsam.Values, n_odom: int | None = None, n_poses: int | None = None) -> float:
+        """The loops' noise scale at the optimum ``values`` of a solve with ``loops``: the
+        median squared whitened residual of ``loops`` over chi-square's median (3 dof), divided
+        by the mean redundancy of the solve (its measurement dimensions minus its variable
+        dimensions, over its measurement dimensions), capped at 1. Residuals at an optimum are
+        smaller than the noise by about the redundancy (the optimum absorbs the rest): without
+        that factor a graph with correct information is tightened (the generated Manhattan
+        world: 0.31 without, 1.16 with; its loops' noise is right) and ~1.7 % of its true loops
+        dropped. The median keeps it robust to the wrong loops that a loose first test lets
+        in. Near 1 when the covariances are right, below when they are too loose (GTSAM's w100
+        and w10000, identities: about 0.002). ``n_odom`` and ``n_poses``: the size of a
+        partial graph (all of it by default; the tree observations count only then)."""
+        f = self.factors
+        if not loops:
+            return 1.0
+        if n_odom is None:
+            n_odom, n_poses = len(f.odom), self.graph.n_poses
+            obs_dims = 2 * len(f.landmarks)
+            lm_dims = 2 * int(f.observed.sum())
+        else:
+            obs_dims = lm_dims = 0
+        dims = 3 * (len(loops) + int(n_odom) + 1) + obs_dims  # the prior's too
+        dof = dims - 3 * int(n_poses) - lm_dims
+        if dof <= 0:
+            return 1.0
+        r2 = self._loop_residuals2(list(loops), values)
+        return min(1.0, float(np.median(r2)) / float(chi2.median(3)) * dims / dof)
 
     def _all_fit(self, accepted: list[int], undecided: list[int], initial: gtsam.Values):
         """Nothing to reject? One LM with every undecided loop in (a bounded number of
@@ -1214,9 +1252,12 @@ class GlobalSolver:
             for _ in range(int(self.config.robust_scale_rounds)):
                 if kept_mask.sum() < int(self.config.robust_scale_min_loops):
                     break
-                new = min(1.0, float(np.median(r2[kept_mask])) / float(chi2.median(3)))
-                if new > trigger * scale:
-                    break  # settled (a residual is smaller than its noise: no tightening)
+                kept_now = [c for c, k in zip(undecided, kept_mask, strict=True) if k]
+                new = self._variance_factor(accepted + kept_now, values)
+                new = new if new < trigger else 1.0  # consistent with its information
+                log.debug("DCS: %d kept at noise scale %.4g, estimate %.4g", len(kept_now), scale, new)
+                if SCALE_SETTLED * scale <= new < scale / trigger:
+                    break  # settled
                 scale = new
                 thr = self._threshold * scale
                 values, it = self._dcs_solve(accepted, undecided, values, phi_factor * thr)
@@ -1238,7 +1279,122 @@ class GlobalSolver:
             err = float(graph.error(v))
             if best is None or err < best[0]:
                 best = (err, v)
-        return kept, (values if best is None else best[1]), iterations
+        values = values if best is None else best[1]
+        if enough:
+            kept, values, it = self._take_back(accepted, undecided, kept, values, scale)
+            iterations += it
+        return kept, values, iterations
+
+    def _classify_sequential(self, accepted: list[int], undecided: list[int], initial: gtsam.Values):
+        """DCS classification in time order, for graphs with many candidates (at least
+        ``robust_sequential_min_loops``; pose graphs without tree observations): returns (kept,
+        values, iterations).
+
+        Random wrong loops join random pairs of poses; with thousands of them in one linear
+        system its elimination fills in to dense blocks of thousands of poses (on w10000 with
+        10 % false loops a single LM iteration with every loop in takes more than ten minutes).
+        So the poses come in chunks of ``robust_sequential_chunk``, each from the optimized
+        previous one by its odometry, with the accepted loops and the candidates that close at
+        them (their later end in the chunk). The chunk's candidates go in under DCS (``phi`` =
+        ``dcs_phi_factor`` x the threshold at the current noise scale), at most
+        ``robust_sequential_iterations`` of LM on the graph so far, and the chi-square test at
+        that estimate keeps them (Gaussian from then on) or leaves them out for good: only the
+        current chunk's wrong loops are ever in a solve. The noise scale is the variance factor
+        of the kept graph (:meth:`_variance_factor`, applied below ``robust_scale_trigger``):
+        the first chunk with ``robust_scale_min_loops`` kept loops is classified again at it,
+        up to ``robust_scale_rounds`` times until it settles, and it is updated after every
+        chunk. Finally the kept set is optimized fully and the dropped loops that fit there
+        (within the bound) are taken back."""
+        g, f, cfg = self.graph, self.factors, self.config
+        chunk = max(int(cfg.robust_sequential_chunk), 1)
+        trigger = float(cfg.robust_scale_trigger)
+        phi_factor = float(cfg.dcs_phi_factor)
+        min_loops = int(cfg.robust_scale_min_loops)
+        odom_by_to = {int(j): e for e, j in enumerate(g.odom_to)}
+        acc_by: dict[int, list[int]] = {}
+        cand_by: dict[int, list[int]] = {}
+        for c in accepted:
+            acc_by.setdefault(max(g.loops[c].i, g.loops[c].j) // chunk, []).append(c)
+        for c in undecided:
+            cand_by.setdefault(max(g.loops[c].i, g.loops[c].j) // chunk, []).append(c)
+        params = _lm_params(cfg)
+        params.setMaxIterations(int(cfg.robust_sequential_iterations))
+        graph = gtsam.NonlinearFactorGraph()
+        graph.add(f.prior)
+        values = gtsam.Values()
+        odom_in: list[int] = []
+        kept: list[int] = []
+        scale, settled = 1.0, False
+        iterations = 0
+        for b, start in enumerate(range(0, g.n_poses, chunk)):
+            for k in range(start, min(start + chunk, g.n_poses)):
+                e = odom_by_to.get(k)
+                if k == 0:
+                    pose = initial.atPose2(X(0))
+                elif e is not None:
+                    pose = values.atPose2(X(int(g.odom_from[e]))).compose(_pose(g.odom_rel[e]))
+                    graph.add(f.odom[e])
+                    odom_in.append(e)
+                else:  # no odometry into k: keep the initial relative placement
+                    rel = initial.atPose2(X(k - 1)).between(initial.atPose2(X(k)))
+                    pose = values.atPose2(X(k - 1)).compose(rel)
+                values.insert(X(k), pose)
+            for c in acc_by.get(b, []):
+                graph.add(f.loops[c])
+            cand = cand_by.get(b, [])
+            n_poses = min(start + chunk, g.n_poses)
+            for _ in range(int(cfg.robust_scale_rounds) + 1):
+                thr = self._threshold * scale
+                trial = gtsam.NonlinearFactorGraph()
+                trial.push_back(graph)
+                kernel = gtsam.noiseModel.mEstimator.DCS.Create(float(phi_factor * thr))
+                for c in cand:
+                    lf = f.loops[c]
+                    trial.add(lf.cloneWithNewNoiseModel(gtsam.noiseModel.Robust.Create(kernel, lf.noiseModel())))
+                v, it = _optimize_lm(trial, values, cfg, params)
+                iterations += it
+                ok = [c for c, r in zip(cand, self._loop_residuals2(cand, v), strict=True) if r <= thr]
+                if settled or len(kept) + len(ok) < min_loops:
+                    break
+                new = self._variance_factor(accepted + kept + ok, v, len(odom_in), n_poses)
+                new = new if new < trigger else 1.0
+                if SCALE_SETTLED * scale <= new < scale / trigger:
+                    settled = True
+                    break
+                scale = new
+            values = v
+            kept += ok
+            for c in ok:
+                graph.add(f.loops[c])
+            if settled and ok:
+                new = self._variance_factor(accepted + kept, values, len(odom_in), n_poses)
+                scale = new if new < trigger else 1.0
+        values, it = _optimize_lm(graph, values, cfg)
+        iterations += it
+        kept, values, it = self._take_back(accepted, undecided, kept, values, scale)
+        return kept, values, iterations + it
+
+    def _take_back(self, accepted, undecided, kept, values, scale):
+        """The last step of a DCS verdict on many candidates: the dropped loops whose squared
+        residual at the kept set's optimum ``values`` is within the family-wise bound
+        (``robust_family_probability`` over all candidates, Šidák, at the noise ``scale``) are
+        taken back and the set optimized again — the per-loop test at the 99 % quantile drops
+        about 1 % of the true loops by design, a wrong loop is orders of magnitude beyond
+        (w10000: the largest true loop's residual 0.056, the smallest wrong one's 2.1). That
+        bound is then the verdict's (:meth:`_settle`, :meth:`_classes_hold`). Returns (kept,
+        values, iterations)."""
+        p = float(self.config.robust_family_probability)
+        self._bound = float(chi2.ppf(p ** (1.0 / max(len(undecided), 1)), 3)) * scale
+        kept_set = set(kept)
+        dropped = [c for c in undecided if c not in kept_set]
+        r2 = self._loop_residuals2(dropped, values)
+        back = [c for c, r in zip(dropped, r2, strict=True) if r <= self._bound]
+        if not back:
+            return sorted(kept), values, 0
+        log.info("DCS: %d dropped loops fit at the kept set's optimum, taken back", len(back))
+        kept = sorted(kept_set | set(back))
+        values, it = _optimize_lm(self.factors.with_loops(accepted + kept), values, self.config)
+        return kept, values, it
 
     def _sequential_values(self, accepted: list[int]) -> tuple[gtsam.Values, int]:
         """An initial estimate built in time order (see ``BackendConfig.global_init``): each
