@@ -314,7 +314,8 @@ class BackendConfig:
     # DCS classifier: phi = dcs_phi_factor x the chi-square threshold; the nothing-to-reject
     # check (an LM of at most robust_fit_iterations with every loop, passed when all residuals
     # are within the family-wise bound at robust_family_probability); the noise scale of the
-    # loops estimated from robust_scale_min_loops candidates on, in up to robust_scale_rounds
+    # loops estimated from robust_scale_min_loops candidates on (and the dropped loops that fit
+    # at the kept set's optimum taken back), in up to robust_scale_rounds
     dcs_phi_factor: Annotated[StrictFloat, Field(gt=0, le=1e6)] = 1.0
     robust_fast_path: Flag = True
     robust_fit_iterations: Annotated[StrictInt, Field(ge=1, le=100_000)] = 10
@@ -324,10 +325,13 @@ class BackendConfig:
     robust_scale_trigger: Annotated[StrictFloat, Field(gt=0, le=1)] = 0.5  # the scale is applied when it is below this
     # DCS in time order (GlobalSolver._classify_sequential) from this many undecided loops on
     # (pose graphs without tree observations): chunks of robust_sequential_chunk poses, at most
-    # robust_sequential_iterations of LM per chunk
+    # robust_sequential_iterations of LM per chunk; when the loops dropped in the chunks with
+    # the first robust_sequential_probe of the candidates are all within the family-wise bound,
+    # the nothing-to-reject check is tried on the whole graph
     robust_sequential_min_loops: Annotated[StrictInt, Field(ge=1, le=1_000_000_000)] = 20_000
     robust_sequential_chunk: Annotated[StrictInt, Field(ge=1, le=1_000_000_000)] = 250
     robust_sequential_iterations: Annotated[StrictInt, Field(ge=1, le=100_000)] = 10
+    robust_sequential_probe: Annotated[StrictFloat, Field(ge=0, le=1)] = 0.1
     pcm_probability: OpenProb = 0.99  # chi-square quantile of PCM's pairwise test
     max_iterations: Annotated[StrictInt, Field(ge=1, le=100_000)] = 100
     relative_error_tol: OpenProb = 1e-7

@@ -1045,7 +1045,8 @@ class GlobalSolver:
     def _settle(self, accepted, undecided, kept, values, graph):
         """Check the classifier's verdict once at the optimum it leads to: kept loops beyond
         the chi-square threshold are dropped and the rest optimized again. (Taking dropped loops
-        back when they fit is not done: with optimistic odometry covariances that walks towards
+        back when they fit is done only by the DCS verdict on many candidates,
+        :meth:`_take_back`: with few loops and optimistic odometry covariances it walks towards
         a worse set.)"""
         thr = self._loop_threshold()
         bad = {c for c in kept if 2.0 * self.factors.loops[c].error(values) > thr}
@@ -1217,17 +1218,18 @@ class GlobalSolver:
            (odometry and accepted loops: the spanning tree start), and the verdict by the
            chi-square test at its optimum. (Scaled from the start when the residuals of step 1
            already give a scale below ``robust_scale_trigger``.) With at least ``robust_scale_min_loops``
-           candidates, the loops' noise scale is estimated as the median squared residual of
-           the kept loops over chi-square's median (capped at 1: covariances are only ever
-           tightened, for graphs with nominal information such as w10000's identities); when it
-           is below ``robust_scale_trigger`` (residuals at an optimum are smaller than the noise,
-           so a scale near 1 is no reason to tighten), the DCS solve and the test are repeated
-           at the scaled threshold, up to ``robust_scale_rounds`` times, until it settles.
+           candidates, the loops' noise scale is estimated from the kept loops
+           (:meth:`_variance_factor`: capped at 1, covariances are only ever tightened, for
+           graphs with nominal information such as w10000's identities); when it is below
+           ``robust_scale_trigger`` the DCS solve and the test are repeated at the scaled
+           threshold, up to ``robust_scale_rounds`` times, until it settles (changes by less
+           than ``SCALE_SETTLED``).
         3. The kept set is optimized from the DCS estimate and from ``initial``; the lower
-           optimum is returned.
+           optimum is returned — with at least ``robust_scale_min_loops`` candidates after the
+           dropped loops that fit there are taken back (:meth:`_take_back`).
 
-        The bound of the verdict (the family-wise one after step 1) is kept for the checks that
-        follow it (:meth:`_settle`, and the warm start's :meth:`_classes_hold`)."""
+        The bound of the verdict (the family-wise one after step 1 or 3) is kept for the checks
+        that follow it (:meth:`_settle`, and the warm start's :meth:`_classes_hold`)."""
         iterations = 0
         scale = 1.0
         enough = len(undecided) >= int(self.config.robust_scale_min_loops)
@@ -1304,7 +1306,13 @@ class GlobalSolver:
         the first chunk with ``robust_scale_min_loops`` kept loops is classified again at it,
         up to ``robust_scale_rounds`` times until it settles, and it is updated after every
         chunk. Finally the kept set is optimized fully and the dropped loops that fit there
-        (within the bound) are taken back."""
+        are taken back (:meth:`_take_back`).
+
+        With ``robust_fast_path``, when the loops dropped in the chunks that hold the first
+        ``robust_sequential_probe`` of the candidates are all within the family-wise bound
+        (``robust_family_probability`` over all candidates, at the noise scale), the direct path's
+        nothing-to-reject check (:meth:`_all_fit`) is tried once on the whole graph: a clean
+        graph then costs one LM (wrong loops spread over the flight show in those chunks)."""
         g, f, cfg = self.graph, self.factors, self.config
         chunk = max(int(cfg.robust_sequential_chunk), 1)
         trigger = float(cfg.robust_scale_trigger)
@@ -1326,6 +1334,9 @@ class GlobalSolver:
         kept: list[int] = []
         scale, settled = 1.0, False
         iterations = 0
+        seen: list[int] = []
+        probe = bool(cfg.robust_fast_path)
+        probe_share = float(cfg.robust_sequential_probe)
         for b, start in enumerate(range(0, g.n_poses, chunk)):
             for k in range(start, min(start + chunk, g.n_poses)):
                 e = odom_by_to.get(k)
@@ -1366,6 +1377,20 @@ class GlobalSolver:
             kept += ok
             for c in ok:
                 graph.add(f.loops[c])
+            seen.extend(cand)
+            if probe and len(seen) >= probe_share * len(undecided):
+                probe = False
+                kept_set = set(kept)
+                dropped = [c for c in seen if c not in kept_set]
+                family = float(chi2.ppf(float(cfg.robust_family_probability) ** (1.0 / len(undecided)), 3))
+                if float(self._loop_residuals2(dropped, values).max(initial=0.0)) <= family * scale:
+                    # nothing beyond the family-wise bound so far: perhaps nothing to drop — the
+                    # one-LM check of the direct path (cheap on a clean graph: no fill-in)
+                    fits, v_all, it, bound, _ = self._all_fit(accepted, undecided, initial)
+                    iterations += it
+                    if fits:
+                        self._bound = bound
+                        return list(undecided), v_all, iterations
             if settled and ok:
                 new = self._variance_factor(accepted + kept, values, len(odom_in), n_poses)
                 scale = new if new < trigger else 1.0
