@@ -328,7 +328,7 @@ class BackendConfig:
     # robust_sequential_iterations of LM per chunk; when the loops dropped in the chunks with
     # the first robust_sequential_probe of the candidates are all within the family-wise bound,
     # the nothing-to-reject check is tried on the whole graph
-    robust_sequential_min_loops: Annotated[StrictInt, Field(ge=1, le=1_000_000_000)] = 20_000
+    robust_sequential_min_loops: Annotated[StrictInt, Field(ge=1, le=1_000_000_000)] = 5_000
     robust_sequential_chunk: Annotated[StrictInt, Field(ge=1, le=1_000_000_000)] = 250
     robust_sequential_iterations: Annotated[StrictInt, Field(ge=1, le=100_000)] = 10
     robust_sequential_probe: Annotated[StrictFloat, Field(ge=0, le=1)] = 0.1

@@ -99,3 +99,51 @@ def test_clean_city_subgraph_reaches_lm_objective(tmp_path):
     sol = GlobalSolver(graph, BackendConfig()).solve()
     assert np.all(sol.loop_weight == 1.0)
     assert fg.error(_values(sol.poses)) <= 1.01 * lm
+
+
+@pytest.mark.parametrize(("ratio", "seed"), [(0.2, 1), (0.5, 2)])
+def test_sequential_classifier_drops_false_loops(w100, clean_lm, ratio, seed):
+    """The time-ordered DCS classifier (the one for graphs with many candidates), forced on
+    w100 in two chunks of 50 poses: the false loops are dropped, every true one kept."""
+    _, lm_poses = clean_lm
+    false = vertigo_false_loops(w100, int(round(ratio * len(w100.loops))), np.random.default_rng(seed))
+    g = replace(w100, loops=w100.loops + false)
+    injected = np.array([lp.injected for lp in g.loops])
+    config = BackendConfig(robust_sequential_min_loops=1, robust_sequential_chunk=50)
+    sol = GlobalSolver(g, config).solve()
+    kept = sol.loop_weight > 0.5
+    assert int(np.sum(kept & injected)) <= 1  # one false loop of 20 % seed 1 fits the truth
+    assert int(np.sum(~kept & ~injected)) == 0
+    assert ate(sol.poses, lm_poses) < 0.3
+
+
+def test_sequential_classifier_keeps_a_clean_graph(w100, clean_lm):
+    """On a clean graph the time-ordered classifier ends in the nothing-to-reject check: every
+    loop kept, LM's objective."""
+    fg, lm_poses = clean_lm
+    config = BackendConfig(robust_sequential_min_loops=1, robust_sequential_chunk=50)
+    sol = GlobalSolver(w100, config).solve()
+    assert np.all(sol.loop_weight == 1.0)
+    assert fg.error(_values(sol.poses)) <= 1.01 * fg.error(_values(lm_poses))
+
+
+def test_correct_information_is_not_tightened(tmp_path):
+    """A generated Manhattan world (correct information, known truth) with 10 % Vertigo false
+    loops: the noise-scale estimate stays at the nominal information, so no true loop is
+    dropped (the median residual alone, which ignores what the optimum absorbs, tightened the
+    test and dropped ~1.7 % of them), and no false loop is kept."""
+    from robust_graphs import manhattan_g2o
+
+    path = tmp_path / "manhattan.g2o"
+    truth = manhattan_g2o(path, 1200, seed=3)
+    clean = read_g2o(path)
+    false = vertigo_false_loops(clean, int(round(0.1 * len(clean.loops))), np.random.default_rng(0))
+    g = replace(clean, loops=clean.loops + false)
+    injected = np.array([lp.injected for lp in g.loops])
+    sol = GlobalSolver(g, BackendConfig()).solve()
+    kept = sol.loop_weight > 0.5
+    assert len(clean.loops) >= 50  # enough candidates for the noise-scale estimate
+    assert int(np.sum(kept & injected)) == 0
+    assert int(np.sum(~kept & ~injected)) <= 0.005 * len(clean.loops)
+    clean_sol = GlobalSolver(clean, BackendConfig()).solve()
+    assert ate(sol.poses, truth) <= 1.05 * ate(clean_sol.poses, truth)
