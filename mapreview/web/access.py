@@ -172,9 +172,11 @@ class AccessPolicy:
         return None
 
     # ------------------------------------------------------------------------------ websockets glue
-    def wrap(self, inner: Callable | None) -> Callable:
+    def wrap(self, inner: Callable | None, page: Any = None) -> Callable:
         """A ``process_request`` for ``websockets`` that applies :meth:`refusal` before ``inner``
-        (viser's page server) and hands the token to the page as a cookie."""
+        (viser's page server) and hands the token to the page as a cookie. ``page``
+        (:class:`mapreview.web.page.PageAdditions`) answers its alive requests and adds its
+        script to the page, behind the same checks."""
         from websockets.datastructures import Headers
         from websockets.http11 import Response
 
@@ -186,9 +188,13 @@ class AccessPolicy:
                 log.warning("refused %s %s from %s: %s", "WebSocket" if request.headers.get("Upgrade") else "HTTP", urlsplit(request.path).path, getattr(connection, "remote_address", "?"), reason)
                 body = f"{status} {http.HTTPStatus(status).phrase}: {reason}\n".encode()
                 return Response(status, http.HTTPStatus(status).phrase, Headers({"Content-Type": "text/plain; charset=utf-8", "Content-Length": str(len(body))}), body)
+            if page is not None and page.answers(request):
+                return page.alive_response()
             response = inner(connection, request) if inner is not None else None
             if inspect.isawaitable(response):
                 response = await response
+            if page is not None:
+                response = page.rewrite(request, response)
             if response is not None and self.token and self._token_of(request)[1]:
                 response.headers["Set-Cookie"] = f"{self.cookie_name}={self.token}; Path=/; HttpOnly; SameSite=Strict"
             return response
@@ -196,9 +202,10 @@ class AccessPolicy:
         return process_request
 
 
-def start_guarded(make_server: Callable[[], T], policy: AccessPolicy, stop: Callable[[T], None]) -> T:
+def start_guarded(make_server: Callable[[], T], policy: AccessPolicy, stop: Callable[[T], None], page: Any = None) -> T:
     """Call ``make_server()`` (which builds and starts a ``viser.ViserServer``) with ``policy``
-    in front of every request of the server it starts; see the module's docstring."""
+    in front of every request of the server it starts (and ``page``'s additions, see
+    :meth:`AccessPolicy.wrap`); see the module's docstring."""
     import websockets.asyncio.server as ws_server
 
     original = ws_server.serve
@@ -207,7 +214,7 @@ def start_guarded(make_server: Callable[[], T], policy: AccessPolicy, stop: Call
     class GuardedServe(original):  # type: ignore[misc, valid-type]
         def __init__(self, handler, *args, process_request=None, **kwargs) -> None:
             installed.append(True)
-            super().__init__(handler, *args, process_request=policy.wrap(process_request), **kwargs)
+            super().__init__(handler, *args, process_request=policy.wrap(process_request, page), **kwargs)
 
     with _PATCH_LOCK:
         ws_server.serve = GuardedServe

@@ -34,6 +34,7 @@ from mapreview.review.session import ReviewSession
 from mapreview.review.store import ReviewStore
 from mapreview.types import Decision, LoopStatus, Solution
 from mapreview.web import plots
+from mapreview.web.page import PageAdditions
 from mapreview.web.scene import TRAJECTORY_LABELS, MapScene, fly_to
 
 log = logging.getLogger(__name__)
@@ -148,6 +149,7 @@ class ReviewApp:
         self._clouds: dict = {}  # full-resolution MapClouds: frontend, window, reviewed
         self.last_export: Path | None = None
         self.access = None  # AccessPolicy once started
+        self.page: PageAdditions | None = None  # the page's script and alive answer once started
         self._view_lock = threading.RLock()  # one scene/panel redraw at a time (GUI callbacks run concurrently)
         self.campaign_dir, self.campaign = _campaign_of(self.paths)
         if self.campaign is not None:  # a campaign folder: open the flight that needs a person most
@@ -191,7 +193,8 @@ class ReviewApp:
         # Off loopback a token is always required; on loopback only when one is given.
         token = web.token or (None if is_loopback(host) else new_token())
         self.access = AccessPolicy(host, port, token, web.allowed_origins or ())
-        self.server = start_guarded(lambda: viser.ViserServer(host=host, port=port, label="mapreview", verbose=False), self.access, stop=lambda srv: srv.stop())
+        self.page = PageAdditions()  # the connection banner and keys (mapreview.web.page)
+        self.server = start_guarded(lambda: viser.ViserServer(host=host, port=port, label="mapreview", verbose=False), self.access, stop=lambda srv: srv.stop(), page=self.page)
         if int(self.server.get_port()) != port:  # taken between the check and viser's bind
             self.server.stop()
             self.server = None
@@ -948,6 +951,16 @@ class ReviewApp:
 
     def _render_view(self, view: _View) -> None:
         """One browser's panel: its loop in the list, its buttons, its evidence."""
+        try:
+            self._render_view_of(view)
+        except RuntimeError:  # viser: a handle of a browser that went away meanwhile
+            if self._connected(view):
+                raise
+
+    def _connected(self, view: _View) -> bool:
+        return view.client is None or (self.server is not None and view.client.client_id in self.server.get_clients())
+
+    def _render_view_of(self, view: _View) -> None:
         s, v = self.session, view.g
         if not v:
             return
