@@ -65,7 +65,7 @@ def test_a_tab_survives_a_server_restart(forest_log, browser, tmp_path):  # noqa
             assert app.page.boot_id != boot
             boot = app.page.boot_id
             t1 = time.monotonic()
-            _until(lambda: len(app.server.get_clients()) >= 1, 120.0)
+            _until(lambda a=app: len(a.server.get_clients()) >= 1, 120.0)
             page.get_by_text("Reviewing").first.wait_for(timeout=180_000)
             _until(lambda: "lost" not in _banner(page), 120.0)
             back = time.monotonic() - t1
@@ -76,7 +76,7 @@ def test_a_tab_survives_a_server_restart(forest_log, browser, tmp_path):  # noqa
             # the page works again: its buttons reach the new server
             _dismiss_notifications(page)
             page.get_by_role("button", name="Next ▶").click()
-            _until(lambda: app.selected is not None, 120.0)
+            _until(lambda a=app: a.selected is not None, 120.0)
     finally:
         page.close()
         app.stop()

@@ -35,7 +35,15 @@ from mapreview.review.store import ReviewStore
 from mapreview.types import Decision, LoopStatus, Solution
 from mapreview.web import plots
 from mapreview.web.page import PageAdditions
-from mapreview.web.scene import TRAJECTORY_LABELS, MapScene, fly_to
+from mapreview.web.scene import (
+    DEFAULT_POINT_SIZE,
+    DEFAULT_VISIBLE,
+    LAYERS,
+    MapScene,
+    fly_to,
+    layer_groups,
+    remove_node,
+)
 
 log = logging.getLogger(__name__)
 
@@ -331,6 +339,10 @@ class ReviewApp:
             self.selected = None
             if self.scene is not None:
                 self.scene.clear()
+            for view in list(self._views.values()):  # a browser's own clouds are of this log
+                for h in view.clouds.values():
+                    remove_node(h)
+                view.clouds = {}
 
     def _notify(self, title: str, body: str, *, color: str = "blue") -> None:
         if self.server is None:
@@ -359,14 +371,8 @@ class ReviewApp:
         with tabs.add_tab("Edit graph"):
             self._build_edit_tab(gui)
         with tabs.add_tab("Layers"):
-            for key, label in TRAJECTORY_LABELS.items():
-                g[f"show_traj/{key}"] = gui.add_checkbox(f"Trajectory {label}", True)
-            for key in ("frontend", "window", "global"):
-                g[f"show_points/{key}"] = gui.add_checkbox(f"Scans on {key}", key == "global")
-            g["show_trees"] = gui.add_checkbox("Tree landmarks", True)
-            g["show_loops"] = gui.add_checkbox("Loop closures", True)
-            g["colour_by"] = gui.add_dropdown("Colour points by", ["trajectory", "time", "height"], initial_value="trajectory")
-            g["point_size"] = gui.add_slider("Point size (m)", min=0.01, max=0.3, step=0.01, initial_value=0.06)
+            gui.add_markdown("What **this browser** shows (each reviewer chooses their own):")
+            g["layers_box"] = gui.add_folder("Your layers", expand_by_default=True)  # see _add_view
             g["top_view"] = gui.add_button("Top view")
             gui.add_markdown("Edges: teal accepted, magenta rejected, orange kept by the solver, grey dropped; yellow: selected.")
         with tabs.add_tab("Trees"):
@@ -401,14 +407,6 @@ class ReviewApp:
             self._build_flights_tab(tabs)
 
         g["undoredo"].on_click(lambda ev: self.undo(client=str(ev.client.client_id)) if ev.target.value == "Undo" else self.redo(client=str(ev.client.client_id)))
-        for key in TRAJECTORY_LABELS:
-            g[f"show_traj/{key}"].on_update(lambda ev, key=key: self.scene and self.scene.set_visible(f"traj/{key}", ev.target.value))
-        for key in ("frontend", "window", "global"):
-            g[f"show_points/{key}"].on_update(lambda ev, key=key: self.scene and self.scene.set_visible(f"points/{key}", ev.target.value))
-        g["show_trees"].on_update(lambda ev: self.scene and self.scene.set_visible("trees", ev.target.value))
-        g["show_loops"].on_update(lambda ev: self.scene and self.scene.set_loops_visible(ev.target.value))
-        g["colour_by"].on_update(lambda ev: self.scene and self.scene.restyle(colour_by=ev.target.value))
-        g["point_size"].on_update(lambda ev: self.scene and self.scene.restyle(point_size=ev.target.value))
         g["top_view"].on_click(lambda ev: self._top_view(ev.client))
         g["tree"].on_update(lambda ev: self._on_tree_dropdown(ev))
         g["tree_sort"].on_update(lambda ev: self._update_tree_list())
@@ -444,6 +442,16 @@ class ReviewApp:
         v["accept"].on_click(lambda ev: self._decide_clicked(Decision.ACCEPTED, ev))
         v["reject"].on_click(lambda ev: self._decide_clicked(Decision.REJECTED, ev))
         v["reset"].on_click(lambda ev: self._decide_clicked(Decision.UNDECIDED, ev))
+        with self._view_lock, self._gui["layers_box"]:
+            for key, label in LAYERS.items():
+                v[f"show/{key}"] = gui.add_checkbox(label, view.visible[key])
+            v["colour_by"] = gui.add_dropdown("Colour points by", ["trajectory", "time", "height"], initial_value=view.colour_by)
+            v["point_size"] = gui.add_slider("Point size (m)", min=0.01, max=0.3, step=0.01, initial_value=view.point_size)
+            view.layers = layer_groups(client, view.visible)
+        for key in LAYERS:
+            v[f"show/{key}"].on_update(lambda ev, key=key: self.set_layer(key, bool(ev.target.value), client=ev.client))
+        v["colour_by"].on_update(lambda ev: self.style_points(colour_by=str(ev.target.value), client=ev.client))
+        v["point_size"].on_update(lambda ev: self.style_points(point_size=float(ev.target.value), client=ev.client))
         self._views[client.client_id] = view
         with self._view_lock:
             self._render_view(view)
@@ -469,6 +477,52 @@ class ReviewApp:
     def selected(self, loop_id: int | None) -> None:
         for view in self._views.values():
             view.selected = loop_id
+
+    # ---------------------------------------------------------------------------- per-browser layers
+    def set_layer(self, key: str, visible: bool, *, client) -> None:
+        """Show or hide map layer ``key`` (:data:`~mapreview.web.scene.LAYERS`) in ``client``'s
+        browser only."""
+        view = self._views.get(getattr(client, "client_id", None))
+        if view is None or key not in LAYERS:
+            return
+        with self._view_lock:
+            view.visible[key] = bool(visible)
+            if key in view.layers:
+                view.layers[key].visible = bool(visible)
+
+    def style_points(self, *, colour_by: str | None = None, point_size: float | None = None, client) -> None:
+        """Colour the scans by trajectory, time or height, and their point size, in ``client``'s
+        browser only."""
+        view = self._views.get(getattr(client, "client_id", None))
+        if view is None:
+            return
+        with self._view_lock:
+            if colour_by is not None:
+                view.colour_by = colour_by
+            if point_size is not None:
+                view.point_size = float(point_size)
+            self._draw_client_points(view)
+
+    def _draw_client_points(self, view: _View, names: Sequence[str] | None = None) -> None:
+        """A browser's own point clouds when its style is not the shared one (removed when it is)."""
+        sc = self.scene
+        if view.client is None or sc is None:
+            return
+        if view.colour_by == sc.colour_by and view.point_size == sc.point_size:
+            for h in view.clouds.values():
+                remove_node(h)
+            view.clouds = {}
+            return
+        view.clouds.update(sc.client_points(view.client, view.colour_by, view.point_size, names))
+
+    def _draw_all_client_points(self, names: Sequence[str] | None = None) -> None:
+        for view in list(self._views.values()):
+            if view.clouds or (self.scene is not None and (view.colour_by, view.point_size) != (self.scene.colour_by, self.scene.point_size)):
+                try:
+                    self._draw_client_points(view, names)
+                except RuntimeError:  # a browser that went away meanwhile
+                    if self._connected(view):
+                        raise
 
     def _comment(self, client) -> str:
         """The comment typed in ``client``'s panel, cleared once read."""
@@ -768,10 +822,6 @@ class ReviewApp:
         if self.scene is None:
             self.scene = MapScene(self.server, fe.stamp_ns, fe.z_m)
         sc = self.scene
-        for key in TRAJECTORY_LABELS:
-            sc.visible[f"traj/{key}"] = bool(self._gui[f"show_traj/{key}"].value)
-        for key in ("frontend", "window", "global"):
-            sc.visible[f"points/{key}"] = bool(self._gui[f"show_points/{key}"].value)
         with self.server.atomic():
             for name in ("frontend", "window"):
                 poses = r.solutions[name].poses
@@ -781,6 +831,7 @@ class ReviewApp:
                 sc.points(name, cloud.xyz_m, cloud.keyframe)
             if self._truth is not None:
                 sc.trajectory("truth", self._truth)
+            self._draw_all_client_points(["frontend", "window"])
         n = len(fe)
         g = self._gui
         g["time"].max = max(n - 1, 1)
@@ -832,6 +883,7 @@ class ReviewApp:
         with self.server.atomic():
             sc.trajectory("global", sol.poses)
             sc.points("global", cloud.xyz_m, cloud.keyframe)
+            self._draw_all_client_points(["global"])
             # a row is one stem; a click shows the contour of its first landmark
             ids = inv.landmark_ids or tuple(np.arange(len(inv))[:, None])
             lm_status = np.asarray(sol.landmark_status, dtype=object)
@@ -1436,6 +1488,10 @@ class _View:
         self.g: dict[str, object] = {}
         self.highlight = None
         self.plotted: int | None = None
+        self.visible: dict[str, bool] = dict(DEFAULT_VISIBLE)  # its layers (LAYERS) shown or hidden
+        self.layers: dict[str, object] = {}  # its groups of the layers (scene.layer_groups)
+        self.colour_by, self.point_size = "trajectory", DEFAULT_POINT_SIZE
+        self.clouds: dict[str, object] = {}  # its own point clouds when its style is not the shared one
 
 
 def trust_markdown(warnings: Sequence[dict], fallback: str | None, what: str, *, verdict: dict | None = None) -> str:

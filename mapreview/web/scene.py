@@ -1,9 +1,17 @@
 """The 3D scene of the review app: trajectories, projected scans, trees, loop closures.
 
-:class:`MapScene` owns the scene nodes under stable names (``/map/traj/<name>``,
-``/map/points/<name>``, ``/map/trees/<id>``, ``/map/loops``, ``/timeline/...``) so a redraw
-replaces a node instead of piling up new ones. It holds no review logic; the app tells it what
-to draw. Every method may be called from any thread: one lock serializes them, so a handle
+:class:`MapScene` owns the scene nodes under stable names (``/map/traj/<name>/line``,
+``/map/points/<name>/cloud``, ``/map/trees/discs``, ``/map/loops/<status>``, ``/timeline/...``)
+so a redraw replaces a node instead of piling up new ones. It holds no review logic; the app
+tells it what to draw.
+
+Per-browser layers: the map nodes are the server's (drawn once for every browser); each
+layer (:data:`LAYERS`) hangs below a group ``/map/<layer>`` that every browser creates in its
+own scope (:func:`layer_groups`). viser renders a browser's own node of a name in place of the
+server's and hides the children of a hidden node, so a browser's group decides whether that
+browser sees the layer — B's toggles never reach A. A browser's own point style (colour by
+time or height, point size) is a point cloud of the same name in its scope
+(:meth:`MapScene.client_points`), which viser shows instead of the shared one. Every method may be called from any thread: one lock serializes them, so a handle
 is never touched after another call replaced or removed it (viser raises on a removed handle).
 """
 
@@ -30,7 +38,16 @@ POINT_COLOURS = {"frontend": (120, 175, 120), "window": (125, 150, 205), "global
 #: line widths (px): the lower a trajectory is drawn, the wider, so each stays visible as a band
 TRAJ_THICKNESS = {"frontend": 10.0, "truth": 7.5, "window": 5.5, "global": 3.0}
 POSE_COLOUR = (255, 200, 0)
-TRAJECTORY_LABELS = {"frontend": "front-end (green)", "window": "windowed (blue)", "global": "global / reviewed (red)", "truth": "ground truth (black)"}
+#: the layers a browser can show or hide (its own choice): key -> label in the Layers tab
+LAYERS = {
+    "traj/frontend": "Trajectory front-end (green)", "traj/window": "Trajectory windowed (blue)",
+    "traj/global": "Trajectory global / reviewed (red)", "traj/truth": "Trajectory ground truth (black)",
+    "points/frontend": "Scans on front-end", "points/window": "Scans on windowed", "points/global": "Scans on reviewed",
+    "trees": "Tree landmarks", "loops": "Loop closures",
+}
+#: what a browser shows when it connects
+DEFAULT_VISIBLE = {key: key not in ("points/frontend", "points/window") for key in LAYERS}
+DEFAULT_POINT_SIZE = 0.06
 
 
 def colormap(values: np.ndarray, name: str = "viridis") -> np.ndarray:
@@ -85,7 +102,7 @@ class MapScene:
         self.stamp_ns = np.asarray(stamp_ns)
         self.z_m = np.asarray(z_m, float)
         self.visible: dict[str, bool] = {}
-        self.point_size = 0.06
+        self.point_size = DEFAULT_POINT_SIZE
         self.colour_by = "trajectory"
         self._clouds: dict[str, np.ndarray] = {}
         self._cloud_kf: dict[str, np.ndarray] = {}
@@ -110,7 +127,7 @@ class MapScene:
     @_locked
     def clear(self) -> None:
         for h in list(self._handles.values()) + self._tree_handles:
-            _remove(h)
+            remove_node(h)
         self._handles.clear()
         self._tree_handles = []
         self._clouds.clear()
@@ -128,7 +145,7 @@ class MapScene:
         seg = np.stack([p[:-1], p[1:]], axis=1)
         key = f"traj/{name}"
         self._set(key, self.server.scene.add_line_segments(
-            f"/map/traj/{name}", seg.astype(np.float32), TRAJ_COLOURS.get(name, (90, 90, 90)), thickness=TRAJ_THICKNESS.get(name, 4.0), thickness_units="screen"))
+            f"/map/traj/{name}/line", seg.astype(np.float32), TRAJ_COLOURS.get(name, (90, 90, 90)), thickness=TRAJ_THICKNESS.get(name, 4.0), thickness_units="screen"))
 
     # ---------------------------------------------------------------------------- points
     @_locked
@@ -141,17 +158,25 @@ class MapScene:
         self._draw_points(name)
 
     def _draw_points(self, name: str) -> None:
+        self._set(f"points/{name}", self._point_cloud(self.server.scene, name, self.colour_by, self.point_size))
+
+    def _point_cloud(self, scene_api, name: str, colour_by: str, point_size: float):
         xyz = self._clouds[name]
-        if self.colour_by == "time":
+        if colour_by == "time":
             colours = colormap(self.stamp_ns[self._cloud_kf[name]].astype(float))
-        elif self.colour_by == "height":
+        elif colour_by == "height":
             colours = colormap(xyz[:, 2], "plasma")
         else:
             colours = np.asarray(POINT_COLOURS.get(name, (90, 90, 90)), np.uint8)
-        key = f"points/{name}"
-        self._set(key, self.server.scene.add_point_cloud(
-            f"/map/points/{name}", xyz if len(xyz) else np.zeros((0, 3), np.float32), colours if len(xyz) else (0, 0, 0),
-            point_size=self.point_size, point_shape="circle", precision="float32", point_shading="flat"))
+        return scene_api.add_point_cloud(
+            f"/map/points/{name}/cloud", xyz if len(xyz) else np.zeros((0, 3), np.float32), colours if len(xyz) else (0, 0, 0),
+            point_size=float(point_size), point_shape="circle", precision="float32", point_shading="flat")
+
+    @_locked
+    def client_points(self, client, colour_by: str, point_size: float, names=None) -> dict[str, object]:
+        """The scan layers ``names`` (default: all drawn) in one browser's own style, in its
+        scope (shown there instead of the shared clouds); ``{name: handle}``."""
+        return {name: self._point_cloud(client.scene, name, colour_by, point_size) for name in (names or list(self._clouds)) if name in self._clouds}
 
     @_locked
     def restyle(self, *, point_size: float | None = None, colour_by: str | None = None) -> None:
@@ -185,7 +210,7 @@ class MapScene:
         self._tree_ids = idx
         self._tree_xy = np.asarray(xy_m, float)[idx]
         for h in self._tree_handles:
-            _remove(h)
+            remove_node(h)
         self._tree_handles = []
         if not len(idx):
             return
@@ -197,7 +222,7 @@ class MapScene:
         if rejected is not None:
             colours[np.asarray(rejected, bool)[idx]] = REJECTED_TREE_COLOUR
         h = self.server.scene.add_batched_meshes_simple(
-            "/map/trees", vertices, faces, np.tile([1.0, 0.0, 0.0, 0.0], (len(idx), 1)), pos,
+            "/map/trees/discs", vertices, faces, np.tile([1.0, 0.0, 0.0, 0.0], (len(idx), 1)), pos,
             batched_scales=scales, batched_colors=colours, flat_shading=True, cast_shadow=False, receive_shadow=False)
         h.visible = self.visible.get("trees", True)
         if on_click is not None:
@@ -224,7 +249,7 @@ class MapScene:
             idx = [c for c, s in enumerate(status) if s == st]
             key = f"loops/{st}"
             if not idx:
-                _remove(self._handles.pop(key, None))
+                remove_node(self._handles.pop(key, None))
                 continue
             a = np.column_stack([poses[pairs[idx, 0], :2], z[pairs[idx, 0]] + 0.05])
             b = np.column_stack([poses[pairs[idx, 1], :2], z[pairs[idx, 1]] + 0.05])
@@ -237,7 +262,7 @@ class MapScene:
             self._handles["loops/selected"] = self.server.scene.add_line_segments(
                 "/map/loops/selected", seg, (255, 220, 0), thickness=8.0, thickness_units="screen")
         else:
-            _remove(self._handles.pop("loops/selected", None))
+            remove_node(self._handles.pop("loops/selected", None))
 
     @_locked
     def set_loops_visible(self, visible: bool) -> None:
@@ -264,6 +289,13 @@ class MapScene:
             point_size=max(self.point_size * 1.5, 0.08), point_shape="circle", precision="float32", point_shading="flat")
 
 
+def layer_groups(client, visible: Mapping[str, bool] | None = None) -> dict[str, object]:
+    """One browser's groups of the map layers (:data:`LAYERS`), in its own scope, shown or
+    hidden as ``visible`` says (default :data:`DEFAULT_VISIBLE`); ``{layer: frame handle}``."""
+    shown = {**DEFAULT_VISIBLE, **(visible or {})}
+    return {key: client.scene.add_frame(f"/map/{key}", show_axes=False, visible=bool(shown[key])) for key in LAYERS}
+
+
 def legend_html(counts: Mapping[str, int | str]) -> str:
     """The map's legend: every colour of the 3D view with what it stands for and how many
     there are (``counts`` keyed like the layers: ``traj/<name>``, ``points/<name>``, ``trees``,
@@ -284,7 +316,7 @@ def legend_html(counts: Mapping[str, int | str]) -> str:
     return "<div style='font-size:11px;line-height:1.7'>" + " ".join(parts) + "</div>"
 
 
-def _remove(handle) -> None:
+def remove_node(handle) -> None:
     """Remove a scene node; one already gone (with its parent, or replaced) is no error."""
     if handle is None:
         return
