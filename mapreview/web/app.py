@@ -358,6 +358,7 @@ class ReviewApp:
         g["status"] = gui.add_markdown("**Starting…**")
         g["progress"] = gui.add_progress_bar(0.0, animated=True)
         g["legend"] = gui.add_html("")  # the 3D view's colours, always in sight
+        g["saved"] = gui.add_markdown("")  # the last decision and the solve after it, seen from every tab
         tabs = gui.add_tab_group()
         with tabs.add_tab("Review"):
             g["trust"] = gui.add_markdown("")
@@ -366,7 +367,6 @@ class ReviewApp:
             # each browser's own selection, decision buttons and evidence (see _add_view)
             g["view_box"] = gui.add_folder("Your loop closure", expand_by_default=True)
             g["undoredo"] = gui.add_button_group("History", ["Undo", "Redo"])
-            g["saved"] = gui.add_markdown("")
             g["history"] = gui.add_markdown("")
         with tabs.add_tab("Edit graph"):
             self._build_edit_tab(gui)
@@ -697,7 +697,7 @@ class ReviewApp:
         rows = [f"| {e} | {float(s.solution.odom_residual[e]):.1f} | {fe.matcher[int(self.result.graph.odom_to[e])]} | {int(fe.inliers[int(self.result.graph.odom_to[e])])} | {s.odometry_decision(e).value} |" for e in shown[:8]]
         g["odom_info"].content = "| edge | residual | matcher | inliers | decision |\n| ---: | ---: | --- | ---: | --- |\n" + "\n".join(rows) if rows else "No odometry edges."
         for key in ("odom_reject", "odom_reset"):
-            g[key].disabled = self.state != "ready"
+            g[key].disabled = s is None  # (set while loading too: the state turns "ready" after the first draw)
 
     def _odom_clicked(self, decision: Decision, ev) -> None:
         value = str(self._gui["odom_edge"].value)
@@ -1025,7 +1025,7 @@ class ReviewApp:
         finally:
             self._syncing = False
         for key in ("accept", "reject", "reset"):
-            v[key].disabled = view.selected is None or s is None or self.state != "ready"
+            v[key].disabled = view.selected is None or s is None
         self._update_evidence(view)
         self._highlight(view)
 
