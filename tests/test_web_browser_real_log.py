@@ -67,8 +67,21 @@ def test_reject_an_odometry_edge_and_a_landmark_on_a_real_log(real_data, browser
         page = _open(browser, app)
         page.get_by_text("Reviewing").first.wait_for(timeout=180_000)
         _dismiss_notifications(page)
+        # the long review path is shortened to the panel's width, the full path in its tooltip
+        path = page.locator("code.mapreview-path").first
+        assert path.get_attribute("title") == str(out / "review.sqlite")
+        assert path.inner_text().startswith("…") and path.inner_text().endswith("/out/review.sqlite")
+        fits = page.evaluate("""() => { const c = document.querySelector('code.mapreview-path');
+            const panel = c.closest('.mantine-Paper-root') || c.parentElement.parentElement;
+            return c.getBoundingClientRect().right <= panel.getBoundingClientRect().right + 1 && c.scrollWidth <= c.clientWidth + 1; }""")
+        assert fits
 
+        # an alignment drawn while the Edit graph tab is hidden: its plot has the panel's size once shown
+        app.align_pair(0, min(12, len(r.frontend) - 1))
         page.get_by_role("tab", name="Edit graph").click()
+        plot = page.locator(".js-plotly-plot:visible").first
+        plot.wait_for()
+        _until(lambda: (b := plot.bounding_box()) is not None and 0.8 < b["height"] / b["width"] < 0.9, 60.0)  # the panel's aspect, 0.85
         before = s.solution.poses.copy()
         _pick(page, "Odometry edge", app._odom_label(edge))
         page.get_by_role("button", name="Reject edge").click()

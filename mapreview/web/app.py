@@ -16,6 +16,7 @@ session's worker; GUI callbacks only record a decision (one SQLite commit) and r
 
 from __future__ import annotations
 
+import html
 import io
 import logging
 import re
@@ -60,6 +61,31 @@ TREE_SORTS = {
     "observations (most first)": lambda inv, k: -int(inv.n_obs[k]),
     "contour spread (worst first)": lambda inv, k: -np.nan_to_num(float(inv.contour_spread_m[k]), nan=-1.0),
 }
+
+
+def path_html(path: str | Path, max_chars: int = 44) -> str:
+    """A path as a panel shows it: at most ``max_chars`` characters (the start elided, so the
+    folder and file name stay: ``…/out/review.sqlite``), the full path as its tooltip, and never
+    wider than the panel (a long path used to run off its edge)."""
+    full = str(path)
+    shown = full
+    if len(full) > max_chars:
+        tail = full[-(max_chars - 1):]
+        cut = tail.find("/")
+        shown = "…" + (tail[cut:] if 0 <= cut < max_chars // 2 else tail)
+    style = "display:inline-block;max-width:100%;overflow:hidden;text-overflow:ellipsis;white-space:nowrap;vertical-align:bottom"
+    return f"<code class='mapreview-path' title='{html.escape(full, quote=True)}' style='{style}'>{html.escape(shown)}</code>"
+
+
+def _set_figure(handle, fig, *, show: bool = True) -> None:
+    """Give a plot its figure (and show it), with the panel's aspect in the figure's
+    ``layout.meta``: the page script (mapreview.web.page) re-lays out a plot whose height does
+    not match it — viser drew a figure that arrived while its tab was hidden at Plotly's
+    default 450 px height until the tab was opened again."""
+    fig.update_layout(meta={"aspect": float(handle.aspect)})
+    handle.figure = fig
+    if show:
+        handle.visible = True
 
 
 def default_out_dir(paths: Sequence[Path]) -> Path:
@@ -284,7 +310,7 @@ class ReviewApp:
             session.on_change(self._on_session_change)
             self.state = "ready"
             self._gui["progress"].visible = False
-            self._gui["status"].content = f"**Reviewing** {', '.join(p.name for p in self.paths)} — {len(result.frontend)} keyframes, {result.flight.duration_s:.0f} s; decisions are saved to `{db_path}`."
+            self._gui["status"].content = f"**Reviewing** {', '.join(p.name for p in self.paths)} — {len(result.frontend)} keyframes, {result.flight.duration_s:.0f} s; decisions are saved to {path_html(db_path)}."
             restored = len(session.decisions)
             msg = f"{len(result.graph.loops)} loop closures, {restored} decision(s) restored from {db_path.name}" + (f", {len(session.unmatched)} stored decisions match no loop closure of this run" if session.unmatched else "")
             self._notify("Review ready", f"{msg} ({time.perf_counter() - t0:.1f} s).", color="green")
@@ -636,7 +662,7 @@ class ReviewApp:
             f"**Keyframes {i} ↔ {j}** (t {self._t_s[i]:.1f} s ↔ {self._t_s[j]:.1f} s, {float(np.hypot(*guess[:2])):.2f} m apart now): "
             + a.summary() + (". *Add loop* makes it an accepted loop closure." if a.ok else ". Try another pair, or move the timeline to a pose nearer the first pass.")
         )
-        g["add_plot"].figure = plots.loop_evidence(shown, self._scans_body[i], self._scans_body[j], guess, fe.features[i], fe.features[j], before="before: current solution", after=f"after: {a.method or 'no'} alignment")
+        _set_figure(g["add_plot"], plots.loop_evidence(shown, self._scans_body[i], self._scans_body[j], guess, fe.features[i], fe.features[j], before="before: current solution", after=f"after: {a.method or 'no'} alignment"))
         g["add_plot"].visible = True
         g["add_loop"].disabled = not a.ok
         return a
@@ -937,15 +963,14 @@ class ReviewApp:
         else:
             fig = plots.trajectory_differences(self._t_s, {k: v for k, v in trajs.items() if k != "reviewed"}, sol.poses, "reviewed trajectory")
         g = self._gui
-        g["plot_diff"].figure, g["plot_diff"].visible = fig, True
+        _set_figure(g["plot_diff"], fig)
         ids = np.array([lp.id for lp in self.session.loops], int)
         if len(ids):
             n = min(len(ids), len(sol.loop_residual))
-            g["plot_loops"].figure = plots.loop_residuals(ids[:n], sol.loop_residual[:n], sol.loop_weight[:n], self._loop_statuses()[:n])
-            g["plot_loops"].visible = True
+            _set_figure(g["plot_loops"], plots.loop_residuals(ids[:n], sol.loop_residual[:n], sol.loop_weight[:n], self._loop_statuses()[:n]))
         if len(sol.odom_residual):
             t_edge = self._t_s[np.asarray(r.graph.odom_to, int)]
-            g["plot_odom"].figure, g["plot_odom"].visible = plots.odometry_residuals(t_edge, sol.odom_residual), True
+            _set_figure(g["plot_odom"], plots.odometry_residuals(t_edge, sol.odom_residual))
 
     def _top_view(self, client) -> None:
         if self.result is None or self.session is None:
@@ -1069,7 +1094,7 @@ class ReviewApp:
             r = self.result
             fe = r.frontend
             fig = plots.loop_evidence(lp, self._scans_body[lp.i], self._scans_body[lp.j], relative(fe.poses[lp.i], fe.poses[lp.j]), fe.features[lp.i], fe.features[lp.j])
-            g["evidence_plot"].figure = fig
+            _set_figure(g["evidence_plot"], fig, show=False)
             view.plotted = lp.id
         g["evidence_plot"].visible = True
 
@@ -1346,7 +1371,7 @@ class ReviewApp:
         for key in ("tree_restore", "tree_reject", "tree_reset"):
             g[key].disabled = False
         g["tree_info"].content = info
-        g["tree_plot"].figure, g["tree_plot"].visible = plots.tree_contour(lm, centre, radius, clouds, truth), True
+        _set_figure(g["tree_plot"], plots.tree_contour(lm, centre, radius, clouds, truth))
         self._syncing = True
         try:
             if row >= 0:
@@ -1467,7 +1492,7 @@ class ReviewApp:
             fmts = [f for f in EXTRA_FORMATS if g[f"fmt/{f}"].value]
             zpath = self.export(fmts, trajectory=str(g["export_traj"].value), progress=step)
             client.send_file_download(f"{self.out_dir.name}_reviewed.zip", zpath.read_bytes(), save_immediately=True)
-            g["export_info"].content = f"Written to `{zpath.parent / 'reviewed'}` and sent as {zpath.name} ({zpath.stat().st_size / 1e6:.1f} MB)."
+            g["export_info"].content = f"Written to {path_html(zpath.parent / 'reviewed')} and sent as {zpath.name} ({zpath.stat().st_size / 1e6:.1f} MB)."
         except MapReviewError as exc:
             g["export_info"].content = f"**Export failed:** {exc}"
         except Exception as exc:  # keep serving

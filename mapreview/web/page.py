@@ -15,6 +15,8 @@ of :mod:`mapreview.web.access` to every page it serves):
   reloads unless viser has reconnected by itself (a restarted server's page state is the new
   server's either way); a 401/403 says the restarted server wants another address (a new
   access token);
+- a plot drawn at the wrong height (a figure that reached a hidden tab) is laid out again
+  at its panel's aspect (the app puts it in the figure's ``layout.meta``);
 - keys (outside text fields): ``a`` accept, ``r`` reject, ``n`` / ``p`` next / previous loop,
   ``u`` undo, ``y`` redo — they press the page's own buttons, so a key does exactly what the
   click does, for the browser that pressed it.
@@ -108,6 +110,17 @@ PAGE_SCRIPT = r"""
   }
   setInterval(() => tick(), 1000);
   tick();
+  // a plot whose height is not its panel's aspect (layout.meta.aspect, set by the app): viser drew
+  // a figure that arrived while its tab was hidden at Plotly's default height; lay it out again
+  setInterval(() => {
+    if (!window.Plotly) return;
+    document.querySelectorAll(".js-plotly-plot").forEach((el) => {
+      const fl = el._fullLayout, aspect = fl && fl.meta && fl.meta.aspect;
+      if (!aspect || el.offsetParent === null) return;
+      const w = el.getBoundingClientRect().width, want = Math.round(w * aspect);
+      if (w > 0 && Math.abs(fl.height - want) > 2) window.Plotly.relayout(el, { width: w, height: want });
+    });
+  }, 1000);
   // keyboard keys: press the page's own buttons (the browser's own panel)
   const KEYS = { a: ["Accept"], r: ["Reject"], n: ["Next ▶"], p: ["◀ Previous"], u: ["Undo"], y: ["Redo"] };
   document.addEventListener("keydown", (e) => {
