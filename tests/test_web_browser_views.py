@@ -1,6 +1,6 @@
 """Two reviewers in headless Chromium on one server: each hides or shows layers and colours
 the scans in their own browser only, each selects their own loop, and a decision made in one
-shows in both. What the canvas shows is compared, not only the server's state: hiding every
+shows in both; keys (n, u) press the buttons of the browser they are typed in. What the canvas shows is compared, not only the server's state: hiding every
 layer in A changes A's picture and leaves B's as it was."""
 
 from __future__ import annotations
@@ -32,7 +32,10 @@ pytestmark = [
 
 def _canvas(page) -> np.ndarray:
     """The 3D view's pixels (the canvas element), as an RGB array."""
-    png = page.locator("canvas").first.screenshot()
+    box = None
+    while box is None:  # the canvas may be re-created while the scene loads: take its area of the page
+        box = page.locator("canvas").first.bounding_box()
+    png = page.screenshot(clip=box)
     return np.asarray(Image.open(io.BytesIO(png)).convert("RGB"), dtype=np.int16)
 
 
@@ -111,5 +114,12 @@ def test_two_reviewers_own_layers_and_selection_shared_decisions(forest_log, bro
         pb.get_by_text(f"loop #{mine}: rejected").first.wait_for(timeout=180_000)  # B's history shows A's decision
         assert vb.selected == theirs  # and B's panel stayed on B's loop
         assert not va.visible["trees"] and vb.visible["trees"]
+
+        # keys press the page's own buttons, in the browser that has them: n = Next ▶, u = Undo
+        pb.keyboard.press("n")
+        _until(lambda: vb.selected not in (None, theirs))
+        assert va.selected != mine or app.session.decision(mine) is Decision.REJECTED
+        pa.keyboard.press("u")
+        _until(lambda: app.session.decision(mine) is Decision.UNDECIDED)
     finally:
         app.stop()

@@ -300,7 +300,7 @@ def loop_rows_from_graph(graph: PoseGraph, solution: Solution | None = None) -> 
     rows = []
     for c, loop in enumerate(graph.loops):
         rows.append({
-            "id": loop.id, "from_t": loop.stamp_i_ns * 1e-9, "to_t": loop.stamp_j_ns * 1e-9,
+            "id": loop.id, "from_t": loop.stamp_i_ns / 1e9, "to_t": loop.stamp_j_ns / 1e9,  # / (not * 1e-9): the double nearest the stamp, written as 1700000053.8
             "dx": float(loop.rel_pose[0]), "dy": float(loop.rel_pose[1]), "dyaw": float(loop.rel_pose[2]),
             "inliers": int(loop.inliers), "rmse": float(loop.rmse_m),
             "gnc_weight": float(solution.loop_weight[c]) if solution is not None and c < len(solution.loop_weight) else float("nan"),
