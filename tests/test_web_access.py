@@ -183,3 +183,25 @@ def test_the_token_stays_out_of_written_configs(tmp_path):
     text = (tmp_path / "config.yaml").read_text()
     assert "never-in-a-file" not in text
     assert Config.load(tmp_path / "config.yaml").web.token is None
+
+
+def test_page_script_and_alive_answer_behind_the_guard(tmp_path):
+    """The page carries mapreview's script (gzip or not); the alive answer is the server's start
+    id, and like the page it needs the token."""
+    import gzip
+
+    from mapreview.web.page import ALIVE_PATH
+
+    app = _app(tmp_path, token="s3cret-review-token")
+    try:
+        assert _get(app, ALIVE_PATH)[0] == 401
+        status, headers, body = _get(app, ALIVE_PATH, {"Authorization": "Bearer s3cret-review-token"})
+        assert status == 200 and body.decode() == app.page.boot_id and headers["cache-control"] == "no-store"
+        for enc in ("identity", "gzip"):
+            status, headers, body = _get(app, "/?token=s3cret-review-token", {"Accept-Encoding": enc})
+            html = gzip.decompress(body) if headers.get("content-encoding") == "gzip" else body
+            assert status == 200 and int(headers["content-length"]) == len(body)
+            assert html.index(b"mapreview-connection") < html.index(b"</head>")  # before viser's own scripts
+            assert html.count(b"mapreview-connection") == 1
+    finally:
+        app.stop()
