@@ -83,14 +83,16 @@ PAGE_SCRIPT = r"""
       return { boot: (await r.text()).trim() };
     } catch (e) { return null; } finally { clearTimeout(timer); }
   }
+  let quietUntil = 0;  // after a refusal: ask every 10 s, not every second (each refusal is logged)
   async function tick() {
-    if (busy) return;
+    if (busy || Date.now() < quietUntil) return;
     busy = true;
     try {
       const res = await alive();
       if (res === null) { onLost(); return; }
       if (res.refused) {
         lost = true;
+        quietUntil = Date.now() + 10000;
         show("The review server is back but refuses this page (it was restarted with another access token): open the address it printed.", "#c92a2a");
         return;
       }
