@@ -42,7 +42,7 @@ STEPS = 6
 PRESS_AND_TIME = r"""
 async ([loopId, decision, button]) => {
   const saved = new RegExp(`Saved: loop #${loopId} → ${decision}`);
-  const done = new RegExp(`Saved: loop #${loopId} → ${decision}[\s\S]*?Re-optimized in`);
+  const done = new RegExp(`Saved: loop #${loopId} → ${decision}[^]*?Re-optimized in`);
   const b = [...document.querySelectorAll("button")].find((x) => x.textContent.trim() === button && x.offsetParent !== null && !x.disabled);
   if (!b) return null;
   const t0 = performance.now();
@@ -108,7 +108,7 @@ def main(argv: list[str]) -> int:
                     button, decision = ("Reject", "rejected") if k % 2 == 0 else ("Accept", "accepted")
                     got = page.evaluate(PRESS_AND_TIME, [loop_id, decision, button])
                     if got is None or got[1] < 0:
-                        print(f"step {k}: the page did not show the re-optimization of loop #{loop_id}", file=sys.stderr)
+                        print(f"step {k}: the page did not show the re-optimization of loop #{loop_id} ({got})", file=sys.stderr)
                         return 1
                     _until(lambda: getattr(app, "last_redraw_s", None) is not None and s.up_to_date)
                     redraw = dict(app.last_redraw_s)
