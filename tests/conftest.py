@@ -45,3 +45,21 @@ def browser():
         b = p.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS, headless=True, timeout=60_000)
         yield b
         b.close()
+
+
+@pytest.fixture(scope="module")
+def app(sample_logs: Path, tmp_path_factory: pytest.TempPathFactory):
+    """The review app on the sample forest log, ready (one per test module)."""
+    from mapreview.config import Config
+    from mapreview.web.app import ReviewApp
+
+    log = sample_logs / "forest_loop.mcap"
+    if not log.exists():
+        pytest.skip(f"sample log {log} is missing (make it with `mapreview simulate --out {log}`)")
+    a = ReviewApp([log], Config().with_overrides("web", port=0), out_dir=tmp_path_factory.mktemp("review") / "out").start()
+    try:
+        assert a.wait_ready(900), a.error
+        assert len(a.session.loops) >= 6
+        yield a
+    finally:
+        a.stop()

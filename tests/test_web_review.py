@@ -7,27 +7,9 @@ from __future__ import annotations
 import logging
 import threading
 
-import pytest
 from webtools import Browsers, until
 
-from mapreview.config import Config
 from mapreview.types import Decision
-
-
-@pytest.fixture(scope="module")
-def app(sample_logs, tmp_path_factory):
-    from mapreview.web.app import ReviewApp
-
-    log = sample_logs / "forest_loop.mcap"
-    if not log.exists():
-        pytest.skip(f"sample log {log} is missing (make it with `mapreview simulate --out {log}`)")
-    a = ReviewApp([log], Config().with_overrides("web", port=0), out_dir=tmp_path_factory.mktemp("review") / "out").start()
-    try:
-        assert a.wait_ready(900), a.error
-        assert len(a.session.loops) >= 6
-        yield a
-    finally:
-        a.stop()
 
 
 def _clear(app) -> None:

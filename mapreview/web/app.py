@@ -16,6 +16,7 @@ session's worker; GUI callbacks only record a decision (one SQLite commit) and r
 
 from __future__ import annotations
 
+import html
 import io
 import logging
 import re
@@ -34,7 +35,16 @@ from mapreview.review.session import ReviewSession
 from mapreview.review.store import ReviewStore
 from mapreview.types import Decision, LoopStatus, Solution
 from mapreview.web import plots
-from mapreview.web.scene import TRAJECTORY_LABELS, MapScene, fly_to
+from mapreview.web.page import PageAdditions
+from mapreview.web.scene import (
+    DEFAULT_POINT_SIZE,
+    DEFAULT_VISIBLE,
+    LAYERS,
+    MapScene,
+    fly_to,
+    layer_groups,
+    remove_node,
+)
 
 log = logging.getLogger(__name__)
 
@@ -51,6 +61,31 @@ TREE_SORTS = {
     "observations (most first)": lambda inv, k: -int(inv.n_obs[k]),
     "contour spread (worst first)": lambda inv, k: -np.nan_to_num(float(inv.contour_spread_m[k]), nan=-1.0),
 }
+
+
+def path_html(path: str | Path, max_chars: int = 44) -> str:
+    """A path as a panel shows it: at most ``max_chars`` characters (the start elided, so the
+    folder and file name stay: ``…/out/review.sqlite``), the full path as its tooltip, and never
+    wider than the panel (a long path used to run off its edge)."""
+    full = str(path)
+    shown = full
+    if len(full) > max_chars:
+        tail = full[-(max_chars - 1):]
+        cut = tail.find("/")
+        shown = "…" + (tail[cut:] if 0 <= cut < max_chars // 2 else tail)
+    style = "display:inline-block;max-width:100%;overflow:hidden;text-overflow:ellipsis;white-space:nowrap;vertical-align:bottom"
+    return f"<code class='mapreview-path' title='{html.escape(full, quote=True)}' style='{style}'>{html.escape(shown)}</code>"
+
+
+def _set_figure(handle, fig, *, show: bool = True) -> None:
+    """Give a plot its figure (and show it), with the panel's aspect in the figure's
+    ``layout.meta``: the page script (mapreview.web.page) re-lays out a plot whose height does
+    not match it — viser drew a figure that arrived while its tab was hidden at Plotly's
+    default 450 px height until the tab was opened again."""
+    fig.update_layout(meta={"aspect": float(handle.aspect)})
+    handle.figure = fig
+    if show:
+        handle.visible = True
 
 
 def default_out_dir(paths: Sequence[Path]) -> Path:
@@ -148,6 +183,7 @@ class ReviewApp:
         self._clouds: dict = {}  # full-resolution MapClouds: frontend, window, reviewed
         self.last_export: Path | None = None
         self.access = None  # AccessPolicy once started
+        self.page: PageAdditions | None = None  # the page's script and alive answer once started
         self._view_lock = threading.RLock()  # one scene/panel redraw at a time (GUI callbacks run concurrently)
         self.campaign_dir, self.campaign = _campaign_of(self.paths)
         if self.campaign is not None:  # a campaign folder: open the flight that needs a person most
@@ -191,7 +227,8 @@ class ReviewApp:
         # Off loopback a token is always required; on loopback only when one is given.
         token = web.token or (None if is_loopback(host) else new_token())
         self.access = AccessPolicy(host, port, token, web.allowed_origins or ())
-        self.server = start_guarded(lambda: viser.ViserServer(host=host, port=port, label="mapreview", verbose=False), self.access, stop=lambda srv: srv.stop())
+        self.page = PageAdditions()  # the connection banner and keys (mapreview.web.page)
+        self.server = start_guarded(lambda: viser.ViserServer(host=host, port=port, label="mapreview", verbose=False), self.access, stop=lambda srv: srv.stop(), page=self.page)
         if int(self.server.get_port()) != port:  # taken between the check and viser's bind
             self.server.stop()
             self.server = None
@@ -273,7 +310,7 @@ class ReviewApp:
             session.on_change(self._on_session_change)
             self.state = "ready"
             self._gui["progress"].visible = False
-            self._gui["status"].content = f"**Reviewing** {', '.join(p.name for p in self.paths)} — {len(result.frontend)} keyframes, {result.flight.duration_s:.0f} s; decisions are saved to `{db_path}`."
+            self._gui["status"].content = f"**Reviewing** {', '.join(p.name for p in self.paths)} — {len(result.frontend)} keyframes, {result.flight.duration_s:.0f} s; decisions are saved to {path_html(db_path)}."
             restored = len(session.decisions)
             msg = f"{len(result.graph.loops)} loop closures, {restored} decision(s) restored from {db_path.name}" + (f", {len(session.unmatched)} stored decisions match no loop closure of this run" if session.unmatched else "")
             self._notify("Review ready", f"{msg} ({time.perf_counter() - t0:.1f} s).", color="green")
@@ -328,6 +365,10 @@ class ReviewApp:
             self.selected = None
             if self.scene is not None:
                 self.scene.clear()
+            for view in list(self._views.values()):  # a browser's own clouds are of this log
+                for h in view.clouds.values():
+                    remove_node(h)
+                view.clouds = {}
 
     def _notify(self, title: str, body: str, *, color: str = "blue") -> None:
         if self.server is None:
@@ -343,6 +384,7 @@ class ReviewApp:
         g["status"] = gui.add_markdown("**Starting…**")
         g["progress"] = gui.add_progress_bar(0.0, animated=True)
         g["legend"] = gui.add_html("")  # the 3D view's colours, always in sight
+        g["saved"] = gui.add_markdown("")  # the last decision and the solve after it, seen from every tab
         tabs = gui.add_tab_group()
         with tabs.add_tab("Review"):
             g["trust"] = gui.add_markdown("")
@@ -351,19 +393,12 @@ class ReviewApp:
             # each browser's own selection, decision buttons and evidence (see _add_view)
             g["view_box"] = gui.add_folder("Your loop closure", expand_by_default=True)
             g["undoredo"] = gui.add_button_group("History", ["Undo", "Redo"])
-            g["saved"] = gui.add_markdown("")
             g["history"] = gui.add_markdown("")
         with tabs.add_tab("Edit graph"):
             self._build_edit_tab(gui)
         with tabs.add_tab("Layers"):
-            for key, label in TRAJECTORY_LABELS.items():
-                g[f"show_traj/{key}"] = gui.add_checkbox(f"Trajectory {label}", True)
-            for key in ("frontend", "window", "global"):
-                g[f"show_points/{key}"] = gui.add_checkbox(f"Scans on {key}", key == "global")
-            g["show_trees"] = gui.add_checkbox("Tree landmarks", True)
-            g["show_loops"] = gui.add_checkbox("Loop closures", True)
-            g["colour_by"] = gui.add_dropdown("Colour points by", ["trajectory", "time", "height"], initial_value="trajectory")
-            g["point_size"] = gui.add_slider("Point size (m)", min=0.01, max=0.3, step=0.01, initial_value=0.06)
+            gui.add_markdown("What **this browser** shows (each reviewer chooses their own):")
+            g["layers_box"] = gui.add_folder("Your layers", expand_by_default=True)  # see _add_view
             g["top_view"] = gui.add_button("Top view")
             gui.add_markdown("Edges: teal accepted, magenta rejected, orange kept by the solver, grey dropped; yellow: selected.")
         with tabs.add_tab("Trees"):
@@ -398,14 +433,6 @@ class ReviewApp:
             self._build_flights_tab(tabs)
 
         g["undoredo"].on_click(lambda ev: self.undo(client=str(ev.client.client_id)) if ev.target.value == "Undo" else self.redo(client=str(ev.client.client_id)))
-        for key in TRAJECTORY_LABELS:
-            g[f"show_traj/{key}"].on_update(lambda ev, key=key: self.scene and self.scene.set_visible(f"traj/{key}", ev.target.value))
-        for key in ("frontend", "window", "global"):
-            g[f"show_points/{key}"].on_update(lambda ev, key=key: self.scene and self.scene.set_visible(f"points/{key}", ev.target.value))
-        g["show_trees"].on_update(lambda ev: self.scene and self.scene.set_visible("trees", ev.target.value))
-        g["show_loops"].on_update(lambda ev: self.scene and self.scene.set_loops_visible(ev.target.value))
-        g["colour_by"].on_update(lambda ev: self.scene and self.scene.restyle(colour_by=ev.target.value))
-        g["point_size"].on_update(lambda ev: self.scene and self.scene.restyle(point_size=ev.target.value))
         g["top_view"].on_click(lambda ev: self._top_view(ev.client))
         g["tree"].on_update(lambda ev: self._on_tree_dropdown(ev))
         g["tree_sort"].on_update(lambda ev: self._update_tree_list())
@@ -441,6 +468,16 @@ class ReviewApp:
         v["accept"].on_click(lambda ev: self._decide_clicked(Decision.ACCEPTED, ev))
         v["reject"].on_click(lambda ev: self._decide_clicked(Decision.REJECTED, ev))
         v["reset"].on_click(lambda ev: self._decide_clicked(Decision.UNDECIDED, ev))
+        with self._view_lock, self._gui["layers_box"]:
+            for key, label in LAYERS.items():
+                v[f"show/{key}"] = gui.add_checkbox(label, view.visible[key])
+            v["colour_by"] = gui.add_dropdown("Colour points by", ["trajectory", "time", "height"], initial_value=view.colour_by)
+            v["point_size"] = gui.add_slider("Point size (m)", min=0.01, max=0.3, step=0.01, initial_value=view.point_size)
+            view.layers = layer_groups(client, view.visible)
+        for key in LAYERS:
+            v[f"show/{key}"].on_update(lambda ev, key=key: self.set_layer(key, bool(ev.target.value), client=ev.client))
+        v["colour_by"].on_update(lambda ev: self.style_points(colour_by=str(ev.target.value), client=ev.client))
+        v["point_size"].on_update(lambda ev: self.style_points(point_size=float(ev.target.value), client=ev.client))
         self._views[client.client_id] = view
         with self._view_lock:
             self._render_view(view)
@@ -466,6 +503,52 @@ class ReviewApp:
     def selected(self, loop_id: int | None) -> None:
         for view in self._views.values():
             view.selected = loop_id
+
+    # ---------------------------------------------------------------------------- per-browser layers
+    def set_layer(self, key: str, visible: bool, *, client) -> None:
+        """Show or hide map layer ``key`` (:data:`~mapreview.web.scene.LAYERS`) in ``client``'s
+        browser only."""
+        view = self._views.get(getattr(client, "client_id", None))
+        if view is None or key not in LAYERS:
+            return
+        with self._view_lock:
+            view.visible[key] = bool(visible)
+            if key in view.layers:
+                view.layers[key].visible = bool(visible)
+
+    def style_points(self, *, colour_by: str | None = None, point_size: float | None = None, client) -> None:
+        """Colour the scans by trajectory, time or height, and their point size, in ``client``'s
+        browser only."""
+        view = self._views.get(getattr(client, "client_id", None))
+        if view is None:
+            return
+        with self._view_lock:
+            if colour_by is not None:
+                view.colour_by = colour_by
+            if point_size is not None:
+                view.point_size = float(point_size)
+            self._draw_client_points(view)
+
+    def _draw_client_points(self, view: _View, names: Sequence[str] | None = None) -> None:
+        """A browser's own point clouds when its style is not the shared one (removed when it is)."""
+        sc = self.scene
+        if view.client is None or sc is None:
+            return
+        if view.colour_by == sc.colour_by and view.point_size == sc.point_size:
+            for h in view.clouds.values():
+                remove_node(h)
+            view.clouds = {}
+            return
+        view.clouds.update(sc.client_points(view.client, view.colour_by, view.point_size, names))
+
+    def _draw_all_client_points(self, names: Sequence[str] | None = None) -> None:
+        for view in list(self._views.values()):
+            if view.clouds or (self.scene is not None and (view.colour_by, view.point_size) != (self.scene.colour_by, self.scene.point_size)):
+                try:
+                    self._draw_client_points(view, names)
+                except RuntimeError:  # a browser that went away meanwhile
+                    if self._connected(view):
+                        raise
 
     def _comment(self, client) -> str:
         """The comment typed in ``client``'s panel, cleared once read."""
@@ -579,7 +662,7 @@ class ReviewApp:
             f"**Keyframes {i} ↔ {j}** (t {self._t_s[i]:.1f} s ↔ {self._t_s[j]:.1f} s, {float(np.hypot(*guess[:2])):.2f} m apart now): "
             + a.summary() + (". *Add loop* makes it an accepted loop closure." if a.ok else ". Try another pair, or move the timeline to a pose nearer the first pass.")
         )
-        g["add_plot"].figure = plots.loop_evidence(shown, self._scans_body[i], self._scans_body[j], guess, fe.features[i], fe.features[j], before="before: current solution", after=f"after: {a.method or 'no'} alignment")
+        _set_figure(g["add_plot"], plots.loop_evidence(shown, self._scans_body[i], self._scans_body[j], guess, fe.features[i], fe.features[j], before="before: current solution", after=f"after: {a.method or 'no'} alignment"))
         g["add_plot"].visible = True
         g["add_loop"].disabled = not a.ok
         return a
@@ -640,7 +723,7 @@ class ReviewApp:
         rows = [f"| {e} | {float(s.solution.odom_residual[e]):.1f} | {fe.matcher[int(self.result.graph.odom_to[e])]} | {int(fe.inliers[int(self.result.graph.odom_to[e])])} | {s.odometry_decision(e).value} |" for e in shown[:8]]
         g["odom_info"].content = "| edge | residual | matcher | inliers | decision |\n| ---: | ---: | --- | ---: | --- |\n" + "\n".join(rows) if rows else "No odometry edges."
         for key in ("odom_reject", "odom_reset"):
-            g[key].disabled = self.state != "ready"
+            g[key].disabled = s is None  # (set while loading too: the state turns "ready" after the first draw)
 
     def _odom_clicked(self, decision: Decision, ev) -> None:
         value = str(self._gui["odom_edge"].value)
@@ -765,10 +848,6 @@ class ReviewApp:
         if self.scene is None:
             self.scene = MapScene(self.server, fe.stamp_ns, fe.z_m)
         sc = self.scene
-        for key in TRAJECTORY_LABELS:
-            sc.visible[f"traj/{key}"] = bool(self._gui[f"show_traj/{key}"].value)
-        for key in ("frontend", "window", "global"):
-            sc.visible[f"points/{key}"] = bool(self._gui[f"show_points/{key}"].value)
         with self.server.atomic():
             for name in ("frontend", "window"):
                 poses = r.solutions[name].poses
@@ -778,6 +857,7 @@ class ReviewApp:
                 sc.points(name, cloud.xyz_m, cloud.keyframe)
             if self._truth is not None:
                 sc.trajectory("truth", self._truth)
+            self._draw_all_client_points(["frontend", "window"])
         n = len(fe)
         g = self._gui
         g["time"].max = max(n - 1, 1)
@@ -829,6 +909,7 @@ class ReviewApp:
         with self.server.atomic():
             sc.trajectory("global", sol.poses)
             sc.points("global", cloud.xyz_m, cloud.keyframe)
+            self._draw_all_client_points(["global"])
             # a row is one stem; a click shows the contour of its first landmark
             ids = inv.landmark_ids or tuple(np.arange(len(inv))[:, None])
             lm_status = np.asarray(sol.landmark_status, dtype=object)
@@ -882,15 +963,14 @@ class ReviewApp:
         else:
             fig = plots.trajectory_differences(self._t_s, {k: v for k, v in trajs.items() if k != "reviewed"}, sol.poses, "reviewed trajectory")
         g = self._gui
-        g["plot_diff"].figure, g["plot_diff"].visible = fig, True
+        _set_figure(g["plot_diff"], fig)
         ids = np.array([lp.id for lp in self.session.loops], int)
         if len(ids):
             n = min(len(ids), len(sol.loop_residual))
-            g["plot_loops"].figure = plots.loop_residuals(ids[:n], sol.loop_residual[:n], sol.loop_weight[:n], self._loop_statuses()[:n])
-            g["plot_loops"].visible = True
+            _set_figure(g["plot_loops"], plots.loop_residuals(ids[:n], sol.loop_residual[:n], sol.loop_weight[:n], self._loop_statuses()[:n]))
         if len(sol.odom_residual):
             t_edge = self._t_s[np.asarray(r.graph.odom_to, int)]
-            g["plot_odom"].figure, g["plot_odom"].visible = plots.odometry_residuals(t_edge, sol.odom_residual), True
+            _set_figure(g["plot_odom"], plots.odometry_residuals(t_edge, sol.odom_residual))
 
     def _top_view(self, client) -> None:
         if self.result is None or self.session is None:
@@ -948,6 +1028,16 @@ class ReviewApp:
 
     def _render_view(self, view: _View) -> None:
         """One browser's panel: its loop in the list, its buttons, its evidence."""
+        try:
+            self._render_view_of(view)
+        except RuntimeError:  # viser: a handle of a browser that went away meanwhile
+            if self._connected(view):
+                raise
+
+    def _connected(self, view: _View) -> bool:
+        return view.client is None or (self.server is not None and view.client.client_id in self.server.get_clients())
+
+    def _render_view_of(self, view: _View) -> None:
         s, v = self.session, view.g
         if not v:
             return
@@ -960,7 +1050,7 @@ class ReviewApp:
         finally:
             self._syncing = False
         for key in ("accept", "reject", "reset"):
-            v[key].disabled = view.selected is None or s is None or self.state != "ready"
+            v[key].disabled = view.selected is None or s is None
         self._update_evidence(view)
         self._highlight(view)
 
@@ -1004,7 +1094,7 @@ class ReviewApp:
             r = self.result
             fe = r.frontend
             fig = plots.loop_evidence(lp, self._scans_body[lp.i], self._scans_body[lp.j], relative(fe.poses[lp.i], fe.poses[lp.j]), fe.features[lp.i], fe.features[lp.j])
-            g["evidence_plot"].figure = fig
+            _set_figure(g["evidence_plot"], fig, show=False)
             view.plotted = lp.id
         g["evidence_plot"].visible = True
 
@@ -1281,7 +1371,7 @@ class ReviewApp:
         for key in ("tree_restore", "tree_reject", "tree_reset"):
             g[key].disabled = False
         g["tree_info"].content = info
-        g["tree_plot"].figure, g["tree_plot"].visible = plots.tree_contour(lm, centre, radius, clouds, truth), True
+        _set_figure(g["tree_plot"], plots.tree_contour(lm, centre, radius, clouds, truth))
         self._syncing = True
         try:
             if row >= 0:
@@ -1402,7 +1492,7 @@ class ReviewApp:
             fmts = [f for f in EXTRA_FORMATS if g[f"fmt/{f}"].value]
             zpath = self.export(fmts, trajectory=str(g["export_traj"].value), progress=step)
             client.send_file_download(f"{self.out_dir.name}_reviewed.zip", zpath.read_bytes(), save_immediately=True)
-            g["export_info"].content = f"Written to `{zpath.parent / 'reviewed'}` and sent as {zpath.name} ({zpath.stat().st_size / 1e6:.1f} MB)."
+            g["export_info"].content = f"Written to {path_html(zpath.parent / 'reviewed')} and sent as {zpath.name} ({zpath.stat().st_size / 1e6:.1f} MB)."
         except MapReviewError as exc:
             g["export_info"].content = f"**Export failed:** {exc}"
         except Exception as exc:  # keep serving
@@ -1423,6 +1513,10 @@ class _View:
         self.g: dict[str, object] = {}
         self.highlight = None
         self.plotted: int | None = None
+        self.visible: dict[str, bool] = dict(DEFAULT_VISIBLE)  # its layers (LAYERS) shown or hidden
+        self.layers: dict[str, object] = {}  # its groups of the layers (scene.layer_groups)
+        self.colour_by, self.point_size = "trajectory", DEFAULT_POINT_SIZE
+        self.clouds: dict[str, object] = {}  # its own point clouds when its style is not the shared one
 
 
 def trust_markdown(warnings: Sequence[dict], fallback: str | None, what: str, *, verdict: dict | None = None) -> str:
