@@ -1,8 +1,9 @@
 """Occupancy grid of a flight on one trajectory: log-odds ray casting, ROS map_server convention.
 
-Each keyframe's scan is rasterised with OpenCV: every beam is a line from the laser to one cell
-short of its return (all beams of a scan in one ``cv2.polylines`` call); the cells it crosses
-are free, the cell of the return occupied. Beams without a return (``+inf``) clear space up to
+Each keyframe's scan is rasterised: every beam is a line from the laser to one cell short of its
+return (OpenCV's 8-connected ``cv2.line``, compiled with numba in
+:func:`mapreview.maps.kernels.cast_rays`; :func:`grid_counts_reference` is the OpenCV version it
+is tested against); the cells it crosses are free, the cell of the return occupied. Beams without a return (``+inf``) clear space up to
 the free range; erroneous beams (NaN, too close) clear nothing. Each scan counts at most once per cell, then the log-odds of a cell is
 ``hits · l_hit + passes · l_free`` (clamped).
 """
@@ -18,6 +19,7 @@ import numpy as np
 from mapreview.config import MapsConfig
 from mapreview.errors import ExportError
 from mapreview.geometry import compose
+from mapreview.maps.kernels import cast_rays
 from mapreview.maps.project import _check_poses, laser_in_body
 from mapreview.types import Flight, FrontEnd
 
@@ -133,7 +135,9 @@ def hit_cell_count(flight: Flight, frontend: FrontEnd, poses: np.ndarray, config
     """Number of cells of :func:`occupancy_grid` that any scan hits (``count_nonzero(hits)``),
     without casting the rays."""
     b = _beams(flight, frontend, poses, config or MapsConfig())
-    return int(np.unique(b["hc"][:, 1] * b["w"] + b["hc"][:, 0]).size)
+    hit = np.zeros(b["h"] * b["w"], bool)
+    hit[b["hc"][:, 1] * b["w"] + b["hc"][:, 0]] = True
+    return int(np.count_nonzero(hit))
 
 
 def occupancy_grid(
@@ -157,34 +161,13 @@ def occupancy_grid(
     ends = laser_pose[:, None, :2] + reach[..., None] * np.stack([np.cos(ang), np.sin(ang)], -1)
 
     # Work in a y-up raster (row 0 at the bottom), flip to the image convention at the end.
-    passes = np.zeros((h, w), np.int32)
     cells_ends = np.floor((ends - lo) / res).astype(np.int64)  # (K, B, 2) col,row
     cells_origin = np.floor((laser_pose[:, :2] - lo) / res).astype(np.int64)
 
-    # Hits: each (scan, cell) pair once.
+    # each (scan, cell) pair counts once, as a hit or else as a pass
     k_idx, _ = np.nonzero(hit)
-    flat = np.unique(k_idx * (h * w) + hc[:, 1] * w + hc[:, 0])
-    hits = np.bincount(flat % (h * w), minlength=h * w).astype(np.int32).reshape(h, w)
-
-    reaches = reach > 0
     hit_bounds = np.searchsorted(k_idx, np.arange(poses.shape[0] + 1))  # k_idx is sorted
-    for k in range(poses.shape[0]):
-        ends_k = cells_ends[k][reaches[k]]
-        if ends_k.size == 0:
-            continue
-        box = np.vstack([cells_origin[k : k + 1], ends_k])
-        c0, r0 = np.maximum(box.min(0), 0)
-        c1, r1 = np.minimum(box.max(0), [w - 1, h - 1])
-        if c1 < c0 or r1 < r0:
-            continue
-        mask = np.zeros((r1 - r0 + 1, c1 - c0 + 1), np.uint8)
-        # one straight ray per beam (OpenCV rasterises all of them in one call)
-        rays = np.stack([np.broadcast_to(cells_origin[k], ends_k.shape), ends_k], axis=1) - [c0, r0]
-        cv2.polylines(mask, rays.astype(np.int32), False, 1)
-        own = hc[hit_bounds[k] : hit_bounds[k + 1]] - [c0, r0]
-        inside = (own[:, 0] >= 0) & (own[:, 1] >= 0) & (own[:, 0] < mask.shape[1]) & (own[:, 1] < mask.shape[0])
-        mask[own[inside, 1], own[inside, 0]] = 0  # a cell hit by this scan is not free in it
-        passes[r0 : r1 + 1, c0 : c1 + 1] += mask
+    hits, passes = cast_rays(cells_origin, cells_ends, reach > 0, hc, hit_bounds, w, h)
 
     lodds = np.clip(
         hits * config.grid_log_odds_hit + passes * config.grid_log_odds_free,
@@ -206,3 +189,33 @@ def occupancy_grid(
         trajectory=trajectory,
     )
 
+
+def grid_counts_reference(
+    cells_origin: np.ndarray, cells_ends: np.ndarray, reaches: np.ndarray, hc: np.ndarray,
+    hit_bounds: np.ndarray, w: int, h: int,
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`mapreview.maps.kernels.cast_rays` with NumPy and OpenCV: the hits by ``unique`` of
+    the (scan, cell) pairs; per scan, all its rays in one ``cv2.polylines`` call on a mask of the
+    scan's bounding box (kept as the reference the kernel is tested against)."""
+    k_idx = np.repeat(np.arange(cells_origin.shape[0]), np.diff(hit_bounds))
+    flat = np.unique(k_idx * (h * w) + hc[:, 1] * w + hc[:, 0])
+    hits = np.bincount(flat % (h * w), minlength=h * w).astype(np.int32).reshape(h, w)
+    passes = np.zeros((h, w), np.int32)
+    for k in range(cells_origin.shape[0]):
+        ends_k = cells_ends[k][reaches[k]]
+        if ends_k.size == 0:
+            continue
+        box = np.vstack([cells_origin[k : k + 1], ends_k])
+        c0, r0 = np.maximum(box.min(0), 0)
+        c1, r1 = np.minimum(box.max(0), [w - 1, h - 1])
+        if c1 < c0 or r1 < r0:
+            continue
+        mask = np.zeros((r1 - r0 + 1, c1 - c0 + 1), np.uint8)
+        # one straight ray per beam (OpenCV rasterises all of them in one call)
+        rays = np.stack([np.broadcast_to(cells_origin[k], ends_k.shape), ends_k], axis=1) - [c0, r0]
+        cv2.polylines(mask, rays.astype(np.int32), False, 1)
+        own = hc[hit_bounds[k] : hit_bounds[k + 1]] - [c0, r0]
+        inside = (own[:, 0] >= 0) & (own[:, 1] >= 0) & (own[:, 0] < mask.shape[1]) & (own[:, 1] < mask.shape[0])
+        mask[own[inside, 1], own[inside, 0]] = 0  # a cell hit by this scan is not free in it
+        passes[r0 : r1 + 1, c0 : c1 + 1] += mask
+    return hits, passes
