@@ -68,8 +68,20 @@ def cast_rays(
     to its end, both included, clipped to the grid.
     """
     hits = np.zeros((h, w), np.int32)
+    n_scans, n_beams = reaches.shape
+    if n_scans < 32767:  # half the memory traffic
+        p16 = np.zeros((h, w), np.int16)
+        _cast(origin, ends, reaches, hit_cells, hit_bounds, w, h, hits, p16, np.full((h, w), -1, np.int16))
+        return hits, p16.astype(np.int32)
     passes = np.zeros((h, w), np.int32)
-    seen = np.full((h, w), -1, np.int32)  # last scan that crossed or hit the cell
+    _cast(origin, ends, reaches, hit_cells, hit_bounds, w, h, hits, passes, np.full((h, w), -1, np.int32))
+    return hits, passes
+
+
+@njit(cache=True, error_model="numpy")
+def _cast(origin, ends, reaches, hit_cells, hit_bounds, w, h, hits, passes, seen):  # type: ignore[no-untyped-def]
+    """:func:`cast_rays` into ``hits``, ``passes`` and ``seen`` (the last scan that crossed or
+    hit each cell, -1 at first), whose integer type holds the number of scans."""
     n_scans, n_beams = reaches.shape
     for k in range(n_scans):
         for i in range(hit_bounds[k], hit_bounds[k + 1]):
@@ -102,18 +114,23 @@ def cast_rays(
             plus = dx + dx
             minus = -(dy + dy)
             x, y = x1, y1
-            for _ in range(dx + 1):
-                if seen[y, x] != k:
-                    seen[y, x] = k
-                    passes[y, x] += 1
-                step = err < 0
-                err += minus + (plus if step else 0)
-                if vert:
-                    y += sy
-                    if step:
+            if vert:  # one step in y per cell, in x where the error term says
+                for _ in range(dx + 1):
+                    if seen[y, x] != k:
+                        seen[y, x] = k
+                        passes[y, x] += 1
+                    if err < 0:
+                        err += plus
                         x += 1
-                else:
-                    x += 1
-                    if step:
+                    err += minus
+                    y += sy
+            else:
+                for _ in range(dx + 1):
+                    if seen[y, x] != k:
+                        seen[y, x] = k
+                        passes[y, x] += 1
+                    if err < 0:
+                        err += plus
                         y += sy
-    return hits, passes
+                    err += minus
+                    x += 1
