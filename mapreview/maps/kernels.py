@@ -79,7 +79,18 @@ def cast_rays(
 
 
 @njit(cache=True, error_model="numpy")
-def _cast(origin, ends, reaches, hit_cells, hit_bounds, w, h, hits, passes, seen):  # type: ignore[no-untyped-def]
+def _cast(
+    origin: np.ndarray,
+    ends: np.ndarray,
+    reaches: np.ndarray,
+    hit_cells: np.ndarray,
+    hit_bounds: np.ndarray,
+    w: int,
+    h: int,
+    hits: np.ndarray,
+    passes: np.ndarray,
+    seen: np.ndarray,
+) -> None:
     """:func:`cast_rays` into ``hits``, ``passes`` and ``seen`` (the last scan that crossed or
     hit each cell, -1 at first), whose integer type holds the number of scans."""
     n_scans, n_beams = reaches.shape
