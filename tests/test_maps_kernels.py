@@ -1,15 +1,17 @@
-"""The compiled ray casting of the occupancy grid against the OpenCV version it replaces."""
+"""The maps' fast paths against the versions they replace: the compiled ray casting of the
+occupancy grid (OpenCV lines), the stems' circle refit (SciPy's public ``least_squares``)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
-from synthetic.maps import make_world
+from synthetic.maps import make_world, with_poses
 
 from mapreview.config import MapsConfig
-from mapreview.maps import occupancy_grid
+from mapreview.maps import occupancy_grid, project_scans, tree_inventory, trees
 from mapreview.maps.kernels import cast_rays
 from mapreview.maps.occupancy import _beams, grid_counts_reference
+from mapreview.maps.trees import fit_circle
 
 
 @pytest.mark.parametrize("seed", range(6))
@@ -49,3 +51,37 @@ def test_grid_of_a_flight_matches_the_opencv_reference() -> None:
     assert passes.sum() > 0 and hits.sum() > 0
     np.testing.assert_array_equal(grid.hits, np.flipud(hits))
     np.testing.assert_array_equal(grid.passes, np.flipud(passes))
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_circle_refit_is_scipys_least_squares_exactly(seed: int) -> None:
+    """Arcs with noise, branch-like outliers and a poor start: the same circle, covariance and
+    residual, to the last bit, as the public ``least_squares`` call."""
+    rng = np.random.default_rng(seed)
+    close = 0
+    for _ in range(25):
+        r = rng.uniform(0.05, 0.5)
+        c = rng.uniform(-20, 20, 2)
+        a = rng.uniform(0, 2 * np.pi) + np.linspace(0, rng.uniform(0.3, 3.0), int(rng.integers(5, 80)))
+        pts = c + r * np.column_stack([np.cos(a), np.sin(a)]) + rng.normal(0, 0.01, (a.size, 2))
+        pts[: a.size // 6] += rng.uniform(-0.3, 0.3, (a.size // 6, 2))
+        start = c + rng.normal(0, 0.1, 2)
+        r0 = r * rng.uniform(0.5, 1.5)
+        got, ref = fit_circle(pts, start, r0), fit_circle(pts, start, r0, reference=True)
+        np.testing.assert_array_equal(got[0], ref[0])
+        np.testing.assert_array_equal(got[1], ref[1])
+        assert got[2] == ref[2] or (np.isnan(got[2]) and np.isnan(ref[2]))
+        close += bool(np.hypot(*(got[0][:2] - c)) < 0.05)
+    assert close >= 5, close  # and they are fits (short arcs with outliers may be off)
+
+
+def test_tree_inventory_is_the_same_with_the_public_least_squares(monkeypatch: pytest.MonkeyPatch) -> None:
+    world = make_world(seed=5)
+    frontend, sol = with_poses(world, world.truth_poses, "truth")
+    cloud = project_scans(world.flight, frontend, sol.poses, trajectory="truth")
+    fast = tree_inventory(world.graph, sol, cloud)
+    monkeypatch.setattr(trees, "_trf_no_bounds", None)
+    public = tree_inventory(world.graph, sol, cloud)
+    assert np.isfinite(fast.contour_spread_m).sum() > 3  # stems were refitted
+    for field in ("xy_m", "radius_m", "radius_std_m", "xy_cov", "n_obs", "contour_spread_m"):
+        np.testing.assert_array_equal(getattr(fast, field), getattr(public, field))

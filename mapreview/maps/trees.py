@@ -15,6 +15,7 @@ height (the forester's DBH proxy) is ``2 r``.
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 
 import numpy as np
 from scipy.optimize import least_squares
@@ -26,6 +27,12 @@ from mapreview.geometry import rot2
 from mapreview.types import MapCloud, PoseGraph, Solution, TreeInventory
 
 log = logging.getLogger(__name__)
+
+try:  # SciPy's trust-region loop itself (see _trf_cauchy)
+    from scipy.optimize._lsq.least_squares import construct_loss_function as _construct_loss
+    from scipy.optimize._lsq.trf import trf_no_bounds as _trf_no_bounds
+except ImportError:  # pragma: no cover - another SciPy layout
+    _construct_loss = _trf_no_bounds = None
 
 
 def observations_world(graph: PoseGraph, solution: Solution) -> np.ndarray:
@@ -71,37 +78,70 @@ def support_points(
     return out
 
 
+def _trf_cauchy(
+    residual: Callable[[np.ndarray], np.ndarray],
+    jacobian: Callable[[np.ndarray], np.ndarray],
+    start: np.ndarray,
+    scale_m: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``least_squares(residual, start, jac=jacobian, loss="cauchy", f_scale=scale_m,
+    method="trf")``: the same trust-region iterations (SciPy's own ``trf_no_bounds`` and loss,
+    with its defaults), without the argument checks and function wrappers around them, which
+    cost a stem's refit about as much as the iterations. Returns ``x``, ``fun`` and ``jac``."""
+    if _trf_no_bounds is None or _construct_loss is None:  # another SciPy: the public call
+        sol = least_squares(residual, start, jac=jacobian, loss="cauchy", f_scale=scale_m, method="trf")
+        return sol.x, sol.fun, sol.jac
+    f0 = residual(start)
+    loss = _construct_loss(f0.size, "cauchy", scale_m)
+    sol = _trf_no_bounds(
+        residual, jacobian, start.astype(float), f0, jacobian(start), 1e-8, 1e-8, 1e-8, None,
+        np.ones(start.size), loss, "exact", {}, 0,
+    )
+    return sol.x, sol.fun, sol.jac
+
+
 def fit_circle(
-    xy: np.ndarray, centre0: np.ndarray, radius0: float, *, scale_m: float = 0.02
+    xy: np.ndarray, centre0: np.ndarray, radius0: float, *, scale_m: float = 0.02, reference: bool = False
 ) -> tuple[np.ndarray, np.ndarray, float]:
     """Robust geometric circle through points ``(N, 2)``: Cauchy loss of scale ``scale_m`` on
     the distances to the circle (branches, mixed pixels and a neighbour's returns inside the
     gate must not pull it), then the covariance from the points within 3 robust sigmas.
 
     Returns ``(cx, cy, r)``, its ``(3, 3)`` covariance and the RMS residual of those points (m).
+    ``reference`` fits with SciPy's public ``least_squares`` (what :func:`_trf_cauchy` is
+    tested against).
     """
     xy = np.asarray(xy, float)
+    px, py = np.ascontiguousarray(xy[:, 0]), np.ascontiguousarray(xy[:, 1])
 
     def residual(p: np.ndarray) -> np.ndarray:
-        return np.hypot(xy[:, 0] - p[0], xy[:, 1] - p[1]) - p[2]
+        return np.hypot(px - p[0], py - p[1]) - p[2]
 
     def jacobian(p: np.ndarray) -> np.ndarray:
-        d = np.maximum(np.hypot(xy[:, 0] - p[0], xy[:, 1] - p[1]), 1e-9)
-        return np.column_stack([(p[0] - xy[:, 0]) / d, (p[1] - xy[:, 1]) / d, -np.ones(len(xy))])
+        ex, ey = p[0] - px, p[1] - py
+        d = np.maximum(np.hypot(ex, ey), 1e-9)
+        J = np.empty((px.size, 3))
+        J[:, 0] = ex / d
+        J[:, 1] = ey / d
+        J[:, 2] = -1.0
+        return J
 
     start = np.array([centre0[0], centre0[1], max(radius0, 1e-3)])
-    sol = least_squares(residual, start, jac=jacobian, loss="cauchy", f_scale=scale_m, method="trf")
-    res = sol.fun
+    if reference:
+        sol = least_squares(residual, start, jac=jacobian, loss="cauchy", f_scale=scale_m, method="trf")
+        x, res, jac = sol.x, sol.fun, sol.jac
+    else:
+        x, res, jac = _trf_cauchy(residual, jacobian, start, scale_m)
     sigma = max(1.4826 * float(np.median(np.abs(res - np.median(res)))), 1e-3)
     inl = np.abs(res) <= 3 * sigma
-    J, r_in = sol.jac[inl], res[inl]
+    J, r_in = jac[inl], res[inl]
     dof = max(int(inl.sum()) - 3, 1)
     s2 = float(r_in @ r_in) / dof
     try:
         cov = s2 * np.linalg.inv(J.T @ J)
     except np.linalg.LinAlgError:
         cov = np.full((3, 3), np.nan)
-    return sol.x, cov, float(np.sqrt(np.mean(r_in * r_in))) if r_in.size else float("nan")
+    return x, cov, float(np.sqrt(np.mean(r_in * r_in))) if r_in.size else float("nan")
 
 
 def stem_groups(graph: PoseGraph, solution: Solution) -> np.ndarray:
