@@ -14,8 +14,10 @@ height (the forester's DBH proxy) is ``2 r``.
 
 from __future__ import annotations
 
+import importlib
 import logging
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 from scipy.optimize import least_squares
@@ -28,10 +30,14 @@ from mapreview.types import MapCloud, PoseGraph, Solution, TreeInventory
 
 log = logging.getLogger(__name__)
 
-try:  # SciPy's trust-region loop itself (see _trf_cauchy)
-    from scipy.optimize._lsq.least_squares import construct_loss_function as _construct_loss
-    from scipy.optimize._lsq.trf import trf_no_bounds as _trf_no_bounds
-except ImportError:  # pragma: no cover - another SciPy layout
+# SciPy's trust-region loop itself and its loss (see _trf_cauchy); private, so looked up
+# defensively: without them the public least_squares runs
+_construct_loss: Any = None
+_trf_no_bounds: Any = None
+try:
+    _construct_loss = importlib.import_module("scipy.optimize._lsq.least_squares").construct_loss_function
+    _trf_no_bounds = importlib.import_module("scipy.optimize._lsq.trf").trf_no_bounds
+except (ImportError, AttributeError):  # pragma: no cover - another SciPy layout
     _construct_loss = _trf_no_bounds = None
 
 
@@ -90,14 +96,14 @@ def _trf_cauchy(
     cost a stem's refit about as much as the iterations. Returns ``x``, ``fun`` and ``jac``."""
     if _trf_no_bounds is None or _construct_loss is None:  # another SciPy: the public call
         sol = least_squares(residual, start, jac=jacobian, loss="cauchy", f_scale=scale_m, method="trf")
-        return sol.x, sol.fun, sol.jac
+        return np.asarray(sol.x), np.asarray(sol.fun), np.asarray(sol.jac)
     f0 = residual(start)
     loss = _construct_loss(f0.size, "cauchy", scale_m)
     sol = _trf_no_bounds(
         residual, jacobian, start.astype(float), f0, jacobian(start), 1e-8, 1e-8, 1e-8, None,
         np.ones(start.size), loss, "exact", {}, 0,
     )
-    return sol.x, sol.fun, sol.jac
+    return np.asarray(sol.x), np.asarray(sol.fun), np.asarray(sol.jac)
 
 
 def fit_circle(
