@@ -94,15 +94,19 @@ def _trf_cauchy(
     method="trf")``: the same trust-region iterations (SciPy's own ``trf_no_bounds`` and loss,
     with its defaults), without the argument checks and function wrappers around them, which
     cost a stem's refit about as much as the iterations. Returns ``x``, ``fun`` and ``jac``."""
-    if _trf_no_bounds is None or _construct_loss is None:  # another SciPy: the public call
-        sol = least_squares(residual, start, jac=jacobian, loss="cauchy", f_scale=scale_m, method="trf")
-        return np.asarray(sol.x), np.asarray(sol.fun), np.asarray(sol.jac)
-    f0 = residual(start)
-    loss = _construct_loss(f0.size, "cauchy", scale_m)
-    sol = _trf_no_bounds(
-        residual, jacobian, start.astype(float), f0, jacobian(start), 1e-8, 1e-8, 1e-8, None,
-        np.ones(start.size), loss, "exact", {}, 0,
-    )
+    global _trf_no_bounds
+    if _trf_no_bounds is not None and _construct_loss is not None:
+        f0 = residual(start)
+        try:
+            sol = _trf_no_bounds(
+                residual, jacobian, start.astype(float), f0, jacobian(start), 1e-8, 1e-8, 1e-8, None,
+                np.ones(start.size), _construct_loss(f0.size, "cauchy", scale_m), "exact", {}, 0,
+            )
+            return np.asarray(sol.x), np.asarray(sol.fun), np.asarray(sol.jac)
+        except TypeError:  # another SciPy whose private signature differs: the public call from now on
+            log.debug("SciPy's trf_no_bounds has another signature; using least_squares", exc_info=True)
+            _trf_no_bounds = None
+    sol = least_squares(residual, start, jac=jacobian, loss="cauchy", f_scale=scale_m, method="trf")
     return np.asarray(sol.x), np.asarray(sol.fun), np.asarray(sol.jac)
 
 
