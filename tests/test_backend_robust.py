@@ -9,7 +9,13 @@ import numpy as np
 import pytest
 from gtsam.symbol_shorthand import X
 
-from bench.robust_graphs import ate, gtsam_data_file, toro_to_g2o, vertigo_false_loops
+from bench.robust_graphs import (
+    ate,
+    gtsam_data_file,
+    manhattan_g2o,
+    toro_to_g2o,
+    vertigo_false_loops,
+)
 from mapreview.backend.g2o import read_g2o
 from mapreview.backend.solver import GlobalSolver
 from mapreview.config import BackendConfig
@@ -128,7 +134,6 @@ def test_correct_information_is_not_tightened(tmp_path):
     loops: the noise-scale estimate stays at the nominal information, so no true loop is
     dropped (the median residual alone, which ignores what the optimum absorbs, tightened the
     test and dropped ~1.7 % of them), and no false loop is kept."""
-    from robust_graphs import manhattan_g2o
 
     path = tmp_path / "manhattan.g2o"
     truth = manhattan_g2o(path, 1200, seed=3)
