@@ -43,7 +43,7 @@ import numpy as np
 from mapreview import geometry as geo
 from mapreview.config import FrontendConfig
 from mapreview.errors import ConfigError, LogError
-from mapreview.frontend import icp
+from mapreview.frontend import icp, submap
 from mapreview.frontend.features import preprocess, trees_from_clean
 from mapreview.frontend.kalman import GRAVITY_ENU, VelocityKF
 from mapreview.frontend.matching import LocalTreeMap, MatchResult, match_features
@@ -468,7 +468,7 @@ def run_frontend(flight: Flight, config: FrontendConfig | None = None) -> FrontE
                     target = icp.merge_clouds([clouds[i] for i in range(max(k - map_scans, 0), k)],
                                               [_relative(poses[ref], poses[i]) for i in range(max(k - map_scans, 0), k)],
                                               voxel_m=cfg.icp_voxel_m)
-                    res = icp.register_search(
+                    res = submap.register_submap(
                         target, clouds[k], priors=[_relative(poses[ref], pred), np.zeros(3)],
                         distances_m=list(cfg.icp_search_distances_m), iterations=cfg.icp_iterations,
                         sigma_m=cfg.range_sigma_m, window_m=cfg.icp_search_window_m, yaw_window_rad=search_yaw,
