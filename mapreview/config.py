@@ -205,6 +205,14 @@ class FrontendConfig:
     icp_search_distances_m: Annotated[list[Pos], Field(min_length=1, max_length=10)] = field(default_factory=lambda: [0.3, 0.15])
     icp_search_degenerate_ratio: Annotated[StrictFloat, Field(ge=1, le=_BIG)] = 30.0  # a corridor: the prediction gives the translation along it
     icp_search_prior_cost: Annotated[list[NonNeg], Field(min_length=2, max_length=2)] = field(default_factory=lambda: [0.1, 0.1])  # overlap lost per m, per rad off the prediction
+    # without IMU or wheel odometry the prediction is the last step, stretched to the median
+    # length of the last icp_search_step_history steps when shorter (0: the last step as it is)
+    icp_search_step_history: NonNegInt = 5
+    # the covariance of a search step as if the scan held this many independent points (its
+    # point-to-line information, mapreview.frontend.submap.line_covariance): 5 makes the
+    # steps' errors against the CARMEN logs' reference poses about chi-square (20 left them
+    # ~2x overconfident in sd: median NEES 5-7 for 2.4)
+    icp_search_effective_points: Count = 5
     # ... and against a local map of the last icp_map_scans registered scans
     icp_map_scans: Annotated[StrictInt, Field(ge=1, le=100)] = 3
     # wheel odometry (Flight.odometry) as the motion prior between scans when there is no IMU:
@@ -232,6 +240,10 @@ class BackendConfig:
     # scaling with a noise-scale estimate; see GlobalSolver._classify_dcs), "gnc" (PCM seed,
     # then GTSAM's GNC), "pcm" or "none"
     robust: Literal["dcs", "gnc", "pcm", "none"] = "dcs"
+    # ... and when scan-verified loops are searched (scan_loops; the indoor robot logs), this
+    # one instead ("same": robust): there DCS from the front-end's estimate rejects nearly every
+    # true loop of a drift of a metre (intel: 6 of 146 kept), PCM-seeded GNC keeps them
+    scan_loop_robust: Literal["same", "dcs", "gnc", "pcm", "none"] = "gnc"
     use_landmarks: Flag = True
     # fixed-lag smoother of the replay: "incremental" (iSAM2-based) or "batch" (LM)
     window_smoother: Literal["incremental", "batch"] = "incremental"
@@ -289,12 +301,15 @@ class BackendConfig:
     scan_loop_distances_m: Annotated[list[Pos], Field(min_length=1, max_length=10)] = field(default_factory=lambda: [0.3, 0.15])
     scan_loop_icp_iterations: Annotated[StrictInt, Field(ge=1, le=1000)] = 30
     scan_loop_sigma_m: Pos = 0.02  # floor of the ICP residual std in the covariance
-    scan_loop_effective_points: Count = 20  # covariance as if the scan held this many independent points
+    scan_loop_effective_points: Count = 5  # covariance as if the scan held this many independent points (as frontend.icp_search_effective_points)
     # acceptance: overlap both ways, inlier RMSE, and no corridor (translation variance ratio)
     scan_loop_min_overlap: Annotated[StrictFloat, Field(gt=0, le=1)] = 0.7
     scan_loop_min_map_overlap: Annotated[StrictFloat, Field(ge=0, le=1)] = 0.4
     scan_loop_max_rmse_m: Pos = 0.08
     scan_loop_max_degeneracy: Annotated[StrictFloat, Field(ge=1, le=_BIG)] = 30.0
+    # search rounds: after each, the graph is solved and the search runs again on the solution's
+    # poses (mapreview.backend.scanloops.research_scan_loops); 1 = the front-end's poses only
+    scan_loop_rounds: Annotated[StrictInt, Field(ge=1, le=10)] = 2
     loop_tie_sigma_m: Pos = 0.005
     # robust classification of undecided loops
     gnc_inlier_probability: OpenProb = 0.99  # chi-square quantile of the GNC inlier threshold

@@ -267,7 +267,6 @@ def run(
 ) -> PipelineResult:
     """Read the log and run every stage; each stage's result comes from the cache when the log
     and the settings it depends on are unchanged."""
-    from mapreview.backend import build_graph
     from mapreview.backend.solver import GlobalSolver, frontend_solution, solve_window
     from mapreview.frontend import run_frontend
     from mapreview.logs import open_flight
@@ -297,9 +296,9 @@ def run(
 
     flight = stage("read", lambda: open_flight(path_list, config.logs))
     frontend = stage("frontend", lambda: run_frontend(flight, config.frontend))
-    graph = stage("graph", lambda: build_graph(frontend, config.backend, scans=loop_scans(flight, frontend, config)))
+    graph = stage("graph", lambda: loop_graph(flight, frontend, config))
     window = stage("window", lambda: solve_window(graph, config.backend))
-    solver = GlobalSolver(graph, config.backend)
+    solver = GlobalSolver(graph, solver_config(frontend, config))
     fe_solution = frontend_solution(graph)
     fresh: dict[str, tuple[Solution, Any]] = {}
     global_, trust = stage(
@@ -340,6 +339,40 @@ def loop_scans(flight, frontend, config: Config) -> list[np.ndarray] | None:
         return None
     pts, valid = scan_points_body(flight, frontend)
     return [p[v] for p, v in zip(pts, valid, strict=True)]
+
+
+def loop_graph(flight, frontend, config: Config) -> PoseGraph:
+    """The pose graph with its loop candidates; with scan-verified loops, in
+    ``backend.scan_loop_rounds`` rounds: each solves the graph (``solver_config``) and searches
+    again on the solution's poses (:func:`mapreview.backend.scanloops.research_scan_loops`)."""
+    from mapreview.backend import build_graph
+    from mapreview.backend.graph import with_loops
+    from mapreview.backend.scanloops import research_scan_loops
+    from mapreview.backend.solver import GlobalSolver
+
+    scans = loop_scans(flight, frontend, config)
+    graph = build_graph(frontend, config.backend, scans=scans)
+    for _ in range(1, config.backend.scan_loop_rounds if scans is not None else 1):
+        poses = GlobalSolver(graph, solver_config(frontend, config)).solve().poses
+        more = research_scan_loops(frontend, scans, config.backend, poses, graph.loops)
+        log.info("scan loops: %d more on the global solution's poses", len(more))
+        if not more:
+            break
+        graph = with_loops(graph, graph.loops + more)
+    return graph
+
+
+def solver_config(frontend, config: Config):
+    """The back-end settings of the global solver: ``backend.scan_loop_robust`` replaces
+    ``backend.robust`` when scan-verified loops are searched on this front-end."""
+    from dataclasses import replace
+
+    from mapreview.backend.scanloops import scan_loops_wanted
+
+    b = config.backend
+    if b.scan_loop_robust == "same" or not scan_loops_wanted(frontend, b, config.frontend.min_trees_for_features):
+        return b
+    return replace(b, robust=b.scan_loop_robust)
 
 
 def trusted_global(flight, frontend, graph, solver, config, fe_solution, layers_out=None):

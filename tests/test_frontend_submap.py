@@ -7,6 +7,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 from scipy.spatial import cKDTree
 
 from mapreview import geometry as geo
@@ -110,3 +111,19 @@ def test_ad_inverse_moves_a_left_perturbation_to_the_right() -> None:
     left = geo.compose(eta, pose)  # exp(eta) ∘ pose to first order
     right = geo.compose(pose, submap.ad_inverse(pose) @ eta)
     np.testing.assert_allclose(left, right, atol=1e-7)
+
+
+def test_sparse_prediction_keeps_the_typical_step() -> None:
+    from mapreview.frontend.odometry import _sparse_prediction
+
+    rel = np.zeros((8, 3))
+    rel[1:6] = [1.0, 0.0, 0.0]
+    rel[6] = [0.2, 0.1, 0.5]  # a short step (a turn, or a corridor step that came out short)
+    pred = _sparse_prediction(rel, 7, 5)
+    # its direction and turn, the typical length of the recent steps
+    assert np.hypot(*pred[:2]) == pytest.approx(1.0)
+    assert math.atan2(pred[1], pred[0]) == pytest.approx(math.atan2(0.1, 0.2))
+    assert pred[2] == pytest.approx(0.5)
+    np.testing.assert_array_equal(_sparse_prediction(rel, 7, 0), rel[6])  # 0: the last step
+    rel[6] = [1.5, 0.0, 0.1]  # a longer step is predicted as it is
+    np.testing.assert_array_equal(_sparse_prediction(rel, 7, 5), rel[6])

@@ -22,7 +22,8 @@ corridor the translation's information is nearly singular, the match aliased, so
 the translation variances must stay below ``scan_loop_max_degeneracy``. The robust classifier
 of the solver decides about the rest.
 
-The candidate's evidence: ``rel_pose``, ``cov`` (from the ICP information, in GTSAM's Pose2
+The candidate's evidence: ``rel_pose``, ``cov`` (from the point-to-line information of the
+ICP's correspondences, :func:`mapreview.frontend.submap.line_covariance`, in GTSAM's Pose2
 tangent convention), ``inliers`` (point correspondences), ``rmse_m``; ``matches`` is empty (a
 scan-verified loop matches no trees).
 """
@@ -39,7 +40,7 @@ from scipy.spatial import cKDTree
 from mapreview.backend.loops import _one_per_pass, odom_disagreement
 from mapreview.config import BackendConfig
 from mapreview.errors import SolverError
-from mapreview.frontend import icp
+from mapreview.frontend import icp, submap
 from mapreview.geometry import compose, relative, wrap_angle
 from mapreview.types import FrontEnd, LoopCandidate
 
@@ -68,14 +69,6 @@ def drift_sigma(frontend: FrontEnd, j: int) -> np.ndarray:
     term = cov[:, 0, 0] + cov[:, 1, 1] + cov[:, 2, 2] * d2
     term = np.where(np.isfinite(term), term, 0.0)
     return np.sqrt(np.cumsum(term[::-1])[::-1])
-
-
-def _ad_inverse(pose: np.ndarray) -> np.ndarray:
-    """``(3, 3)`` adjoint of ``pose⁻¹`` in Pose2's ``(x, y, yaw)`` tangent: a left perturbation
-    ``exp(η) T`` equals ``T exp(Ad(T⁻¹) η)``."""
-    inv = relative(pose, np.zeros(3))
-    c, s = math.cos(inv[2]), math.sin(inv[2])
-    return np.array([[c, -s, inv[1]], [s, c, -inv[0]], [0.0, 0.0, 1.0]])
 
 
 def detect_scan_loops(
@@ -190,31 +183,19 @@ def _verify(frontend, poses, cloud, i: int, j: int, sigma: float, config: Backen
     if src_share < config.scan_loop_min_overlap or map_share < config.scan_loop_min_map_overlap:
         return None
     # a corridor: the point-to-line information of the translation is nearly singular
-    w = np.linalg.eigvalsh(np.linalg.inv(_line_information(target, source, res) + np.eye(3) * 1e-6)[:2, :2])
+    info = submap.line_information(target, source, res.rel_pose, res.matches)
+    w = np.linalg.eigvalsh(np.linalg.inv(info + np.eye(3) * 1e-6)[:2, :2])
     if w[1] > config.scan_loop_max_degeneracy * max(w[0], 1e-12):
         return None
     delta = res.rel_pose
     rel = compose(relative(poses[i], poses[j]), delta)
     rel[2] = float(wrap_angle(rel[2]))
-    # the covariance (Open3D's information, as the front-end's ICP steps) is of a left
-    # perturbation in the target (predicted-j) frame; GTSAM's Pose2 perturbs on the right: rel ∘ exp(ξ) = prior ∘ delta ∘ exp(ξ)
-    ad = _ad_inverse(delta)
-    cov = ad @ res.cov @ ad.T
-    return rel, 0.5 * (cov + cov.T), int(res.inliers), float(res.rmse_m)
-
-
-def _line_information(target: icp.ScanCloud, source: icp.ScanCloud, res) -> np.ndarray:
-    """``(3, 3)`` point-to-line information (unit noise) of ICP's correspondences, rows/cols
-    ``(x, y, yaw)`` of a left perturbation in the target's frame. Open3D's own information
-    matrix is point-to-point: it sees the translation along a corridor as well as across it,
-    where only the walls' normals constrain it."""
-    corr = np.asarray(res.matches, dtype=np.int64).reshape(-1, 2)  # (source, target)
-    normals = np.asarray(target.cloud.normals)[corr[:, 1], :2]
-    p = source.xy[corr[:, 0]]
-    c, s = math.cos(res.rel_pose[2]), math.sin(res.rel_pose[2])
-    q = np.column_stack([c * p[:, 0] - s * p[:, 1], s * p[:, 0] + c * p[:, 1]]) + res.rel_pose[:2]
-    jac = np.column_stack([normals, normals[:, 1] * q[:, 0] - normals[:, 0] * q[:, 1]])
-    return jac.T @ jac
+    # the covariance from the point-to-line information, as the front-end's steps on sparse
+    # logs, in GTSAM's Pose2 convention (on the right of delta, so on the right of rel too:
+    # rel ∘ exp(ξ) = prior ∘ delta ∘ exp(ξ))
+    cov = submap.line_covariance(target, source, res, sigma_m=config.scan_loop_sigma_m,
+                                 effective_points=config.scan_loop_effective_points)
+    return rel, cov, int(res.inliers), float(res.rmse_m)
 
 
 def _yaw_var(frontend: FrontEnd, i: int, j: int) -> float:
@@ -234,3 +215,23 @@ def _overlap(target: icp.ScanCloud, source: icp.ScanCloud, pose: np.ndarray, dis
         return float(np.mean(np.isfinite(d_src))), 0.0
     d_tgt, _ = cKDTree(moved).query(seen, distance_upper_bound=dist)
     return float(np.mean(np.isfinite(d_src))), float(np.mean(np.isfinite(d_tgt)))
+
+
+def research_scan_loops(
+    frontend: FrontEnd,
+    scans: Sequence[np.ndarray],
+    config: BackendConfig,
+    poses: np.ndarray,
+    loops: Sequence[LoopCandidate],
+) -> tuple[LoopCandidate, ...]:
+    """The scan-verified loops found again on improved ``poses`` ``(K, 3)`` (a global solution):
+    the revisits the front-end's drift put outside the search come within it, and a submap
+    placed on the corrected poses matches where the drifted one did not. Pairs ``(i, j)``
+    already among ``loops`` are left out; the new ones are numbered after them."""
+    from dataclasses import replace
+
+    moved = replace(frontend, poses=np.asarray(poses, float))
+    have = {(lp.i, lp.j) for lp in loops}
+    more = detect_scan_loops(moved, scans, config, first_id=len(loops))
+    new = [lp for lp in more if (lp.i, lp.j) not in have]
+    return tuple(replace(lp, id=len(loops) + n) for n, lp in enumerate(new))

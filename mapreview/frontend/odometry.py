@@ -422,7 +422,7 @@ def run_frontend(flight: Flight, config: FrontendConfig | None = None) -> FrontE
             # whatever the time between them: the last step, not velocity x time, is the
             # prediction, and the search window bounds its uncertainty (a long gap would
             # otherwise extrapolate the velocity over tens of seconds)
-            prior_rel = last_rel.copy()
+            prior_rel = _sparse_prediction(rel, k, cfg.icp_search_step_history)
             sig_t = cfg.icp_search_window_m
         pred = _compose(prev, prior_rel)
         gate = max(cfg.gate_m, 3.0 * sig_t)
@@ -473,7 +473,7 @@ def run_frontend(flight: Flight, config: FrontendConfig | None = None) -> FrontE
                         distances_m=list(cfg.icp_search_distances_m), iterations=cfg.icp_iterations,
                         sigma_m=cfg.range_sigma_m, window_m=cfg.icp_search_window_m, yaw_window_rad=search_yaw,
                         yaw_step_rad=math.radians(cfg.icp_search_yaw_step_deg), grid_m=cfg.icp_search_grid_m,
-                        n_best=cfg.icp_search_candidates, effective_points=cfg.icp_effective_points,
+                        n_best=cfg.icp_search_candidates, effective_points=cfg.icp_search_effective_points,
                         prior_cost=tuple(cfg.icp_search_prior_cost), degenerate_ratio=cfg.icp_search_degenerate_ratio,
                     )
                 for ref in ([] if search else dict.fromkeys([k - 1 if icp_ref is None else icp_ref, k - 1])):
@@ -626,6 +626,26 @@ def wheel_steps(flight: Flight, cfg: FrontendConfig, stamps: np.ndarray) -> np.n
         return None
     at = geo.interpolate_poses(t, p, np.clip(stamps, t[0], t[-1]))
     return geo.relative(at[:-1], at[1:])
+
+
+def _sparse_prediction(rel: np.ndarray, k: int, history: int) -> np.ndarray:
+    """The predicted step ``(3,)`` to scan ``k`` on a sparse log without IMU or wheel odometry:
+    the last step ``rel[k-1]``, its translation stretched to the median length of the last
+    ``history`` steps when it is shorter (0: the last step as it is). A log kept by distance
+    moves about as far at every scan; a short step (a turn, or a corridor step that came out
+    short) predicted as the next would hold the following steps short as well, the search's
+    cost of straying from the prediction pulling them to it."""
+    last = rel[k - 1].copy()
+    if history <= 0 or k < 2:
+        return last
+    recent = rel[max(k - history, 1):k, :2]
+    typical = float(np.median(np.hypot(recent[:, 0], recent[:, 1])))
+    length = math.hypot(last[0], last[1])
+    if length >= typical:
+        return last
+    heading = (last[0] / length, last[1] / length) if length > 0.05 else (1.0, 0.0)
+    last[0], last[1] = typical * heading[0], typical * heading[1]
+    return last
 
 
 def _use_search(cfg: FrontendConfig, stamps: np.ndarray) -> bool:
