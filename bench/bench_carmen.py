@@ -11,8 +11,13 @@ Methods:
   constant-velocity prediction, 0.5 m correspondence distance, no search, no local map, no trees
   (the front-end's dense path forced on every scan with ``icp_search=off``);
 * ``frontend`` — the front-end as configured by default (on these logs: ICP from several initial
-  guesses against a local map of the last scans, see ``mapreview.frontend.icp.register_search``);
-* ``global`` — the global GraphSLAM solution of ``mapreview.pipeline.run`` on that front-end.
+  guesses against a submap of the last scans, scored where the scan sees the submap, with
+  point-to-line covariances, see ``mapreview.frontend.submap.register_submap``);
+* ``global`` — the global GraphSLAM solution of ``mapreview.pipeline.run`` on that front-end
+  (scan-verified loops in ``backend.scan_loop_rounds`` rounds, classified by
+  ``backend.scan_loop_robust``), after the never-worse rule (``fallback`` says when it took over);
+* ``global-raw`` — the same graph solved again without the never-worse rule;
+* ``global-dcs`` — the same graph under ``backend.robust`` (DCS, the forest logs' classifier).
 
 Errors (``mapreview.geometry.trajectory_errors`` at the keyframe stamps): ATE = SE(2)-aligned
 position RMSE; RPE = mean translation error over 10 m of path, % of 10 m (the drift); yaw RMSE.
@@ -24,21 +29,29 @@ Run: ``.venv/bin/python bench/bench_carmen.py [--logs intel aces freiburg-101]``
 
 from __future__ import annotations
 
-import argparse
-import dataclasses
-import json
 import os
-import time
-from pathlib import Path
 
-import numpy as np
+# one OpenMP thread: Open3D's ICP sums its correspondences in parallel, so that its result (and
+# the front-end, which chains 300-900 of them) is not bit-for-bit repeatable between runs with
+# several threads; the figures here are of one thread (set OMP_NUM_THREADS to override)
+os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-from mapreview import geometry as geo
-from mapreview.config import Config, FrontendConfig
-from mapreview.frontend import run_frontend
-from mapreview.logs import open_flight
-from mapreview.maps.metrics import truth_at
-from mapreview.pipeline import run
+import argparse  # noqa: E402
+import dataclasses  # noqa: E402
+import json  # noqa: E402
+import time  # noqa: E402
+from dataclasses import replace  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from mapreview import geometry as geo  # noqa: E402
+from mapreview.backend.solver import GlobalSolver  # noqa: E402
+from mapreview.config import Config, FrontendConfig  # noqa: E402
+from mapreview.frontend import run_frontend  # noqa: E402
+from mapreview.logs import open_flight  # noqa: E402
+from mapreview.maps.metrics import truth_at  # noqa: E402
+from mapreview.pipeline import run, solver_config  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "bench" / "results"
@@ -76,7 +89,19 @@ def bench_log(name: str) -> dict:
     out["global"] = errors(flight, res.graph.stamp_ns, res.solutions["global"].poses) | {
         "time_s": total, "loops": len(res.graph.loops),
         "loops_kept": int(np.sum(res.solutions["global"].loop_weight > 0.5)) if len(res.graph.loops) else 0,
+        "fallback": res.trust.get("fallback"),
     }
+    # the raw global solution (before the never-worse rule) and the same graph under the
+    # classifier of the forest logs (backend.robust, DCS), in the same run
+    cfg = solver_config(res.frontend, res.config)
+    for label, bcfg in (("global-raw", cfg), ("global-dcs", replace(cfg, robust=res.config.backend.robust))):
+        t0 = time.perf_counter()
+        sol = GlobalSolver(res.graph, bcfg).solve()
+        out[label] = errors(flight, res.graph.stamp_ns, sol.poses) | {
+            "time_s": time.perf_counter() - t0, "loops": len(res.graph.loops),
+            "loops_kept": int(np.sum(sol.loop_weight > 0.5)) if len(res.graph.loops) else 0,
+            "robust": bcfg.robust,
+        }
     return out
 
 
@@ -87,14 +112,15 @@ def main() -> None:
     rows = [bench_log(n) for n in args.logs]
     print(f"{'log':<32} {'method':<18} {'ATE m':>8} {'RPE %/10m':>10} {'yaw °':>7} {'time s':>7}")
     for r in rows:
-        for m in ("icp-scan-to-scan", "frontend", "global"):
+        for m in ("icp-scan-to-scan", "frontend", "global", "global-raw", "global-dcs"):
             e = r[m]
             print(f"{r['log']:<32} {m:<18} {e['ate_m']:8.3f} {e['rpe_pct']:10.2f} {e['yaw_rmse_deg']:7.2f} {e['time_s']:7.1f}")
         g, f, p = r["global"], r["frontend"], r["icp-scan-to-scan"]
         print(f"  path {g['path_m']:.0f} m; frontend/icp ATE {f['ate_m'] / p['ate_m']:.2f}x; "
               f"global <= frontend: {'met' if g['ate_m'] <= f['ate_m'] + 1e-9 else 'NOT MET'}; "
               f"global drift <= 1 %: {'met' if g['rpe_pct'] <= 1.0 else 'NOT MET'}; matchers {f['matchers']}; "
-              f"loops {g['loops']} ({g['loops_kept']} kept)")
+              f"loops {g['loops']} ({g['loops_kept']} kept; DCS keeps {r['global-dcs']['loops_kept']}); "
+              f"never-worse fall-back: {g['fallback']}")
     RESULTS.mkdir(parents=True, exist_ok=True)
     name = "bench_carmen.json" if args.logs == LOGS else f"bench_carmen-{'-'.join(args.logs)}.json"
     (RESULTS / name).write_text(json.dumps(rows, indent=2))
