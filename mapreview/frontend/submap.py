@@ -224,4 +224,3 @@ def register_submap(
             t = res.rel_pose[:2] + u * float(u @ (p0[:2] - res.rel_pose[:2]))
             res = dataclasses.replace(res, rel_pose=np.array([t[0], t[1], res.rel_pose[2]]))
     return res
-
