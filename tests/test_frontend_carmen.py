@@ -1,7 +1,7 @@
 """The front-end on CARMEN logs: wheel odometry as the motion prior (never the reference of a
 corrected log), ICP from several initial guesses on sparse scans, and ``process`` on the
 smallest shared log writes the output contract with global ≤ front-end ≪ plain ICP, the global
-drift corrected by scan-verified loops."""
+drift corrected by scan-verified loops to within 1 % of distance."""
 
 from __future__ import annotations
 
@@ -86,6 +86,8 @@ def test_process_freiburg(freiburg: Path, tmp_path_factory: pytest.TempPathFacto
     counts = report["counts"]
     assert counts["scan_loop_candidates"] >= 1 and counts["scan_loops_kept"] >= 1, counts
     assert gl_ate < 0.8 * fe_ate, (gl_ate, fe_ate)
+    # the goal: the global drift within 1 % of distance
+    assert truth["global"]["trajectory"]["rpe_per_10m"] <= 0.01, truth["global"]["trajectory"]
     rows = (out / "loop_closures.csv").read_text().splitlines()
     assert len(rows) == 1 + counts["loop_candidates"]
     # plain Open3D scan-to-scan ICP on the same log, same run: the front-end is far better
