@@ -309,7 +309,7 @@ class BackendConfig:
     scan_loop_max_degeneracy: Annotated[StrictFloat, Field(ge=1, le=_BIG)] = 30.0
     # search rounds: after each, the graph is solved and the search runs again on the solution's
     # poses (mapreview.backend.scanloops.research_scan_loops); 1 = the front-end's poses only
-    scan_loop_rounds: Annotated[StrictInt, Field(ge=1, le=10)] = 2
+    scan_loop_rounds: Annotated[StrictInt, Field(ge=1, le=10)] = 1
     loop_tie_sigma_m: Pos = 0.005
     # robust classification of undecided loops
     gnc_inlier_probability: OpenProb = 0.99  # chi-square quantile of the GNC inlier threshold
