@@ -48,6 +48,9 @@ log = logging.getLogger(__name__)
 
 # Gauge: the first pose is held at its initial value.
 PRIOR_SIGMAS = np.array([1e-4, 1e-4, 1e-5])
+# The loops' noise-scale estimate has settled when a round changes it by less than this factor
+# down (or by less than 1 / robust_scale_trigger up).
+SCALE_SETTLED = 0.8
 # An observation closer than this to the sensor has no defined bearing.
 MIN_RANGE_M = 1e-3
 
@@ -321,16 +324,21 @@ class _Factors:
             lm[i] = values.atPoint2(L(int(i)))
         return np.asarray(poses, dtype=float).reshape(-1, 3), lm
 
+    def odom_r2(self, values: gtsam.Values, edges=None) -> np.ndarray:
+        """Squared whitened residual of every odometry edge, or of ``edges`` (indices): the
+        front-end's, with its Gaussian covariance."""
+        idx = np.arange(len(self.odom)) if edges is None else np.asarray(edges, dtype=np.int64)
+        if idx.size == 0:
+            return np.zeros(0)
+        e = np.array([self.odom_measured[int(n)].unwhitenedError(values) for n in idx])
+        info = np.linalg.inv(np.asarray(self.graph.odom_cov, dtype=float)[idx])
+        return np.maximum(np.einsum("ni,nij,nj->n", e, info, e), 0.0)
+
     def residuals(self, values: gtsam.Values) -> tuple[np.ndarray, np.ndarray]:
         """Whitened residual norms ``sqrt(e^T cov^-1 e)`` of every loop and odometry edge (with
         the Gaussian covariance, also where a Huber loss is applied)."""
         loop = np.array([np.sqrt(2.0 * f.error(values)) for f in self.loops])
-        if not self.odom:
-            return loop, np.zeros(0)
-        e = np.array([f.unwhitenedError(values) for f in self.odom_measured])
-        info = np.linalg.inv(self.graph.odom_cov)
-        odom = np.sqrt(np.maximum(np.einsum("ni,nij,nj->n", e, info, e), 0.0))
-        return loop, odom
+        return loop, np.sqrt(self.odom_r2(values))
 
 
 def _lm_params(config: BackendConfig) -> gtsam.LevenbergMarquardtParams:
@@ -1037,7 +1045,8 @@ class GlobalSolver:
     def _settle(self, accepted, undecided, kept, values, graph):
         """Check the classifier's verdict once at the optimum it leads to: kept loops beyond
         the chi-square threshold are dropped and the rest optimized again. (Taking dropped loops
-        back when they fit is not done: with optimistic odometry covariances that walks towards
+        back when they fit is done only by the DCS verdict on many candidates,
+        :meth:`_take_back`: with few loops and optimistic odometry covariances it walks towards
         a worse set.)"""
         thr = self._loop_threshold()
         bad = {c for c in kept if 2.0 * self.factors.loops[c].error(values) > thr}
@@ -1071,6 +1080,8 @@ class GlobalSolver:
             )
             return sorted(kept), initial, 0
         if self.config.robust == "dcs":
+            if len(undecided) >= int(self.config.robust_sequential_min_loops) and not self.factors.landmarks:
+                return self._classify_sequential(accepted, undecided, initial)
             return self._classify_dcs(accepted, undecided, initial)
         iterations = 0
         if self.config.gnc_seed_pcm and len(undecided) > 1:
@@ -1131,6 +1142,34 @@ class GlobalSolver:
         """Squared whitened residuals of ``loops`` at ``values``."""
         return np.array([2.0 * self.factors.loops[c].error(values) for c in loops], dtype=float)
 
+    def _variance_factor(self, loops: list[int], values: gtsam.Values, n_odom: int | None = None, n_poses: int | None = None) -> float:
+        """The loops' noise scale at the optimum ``values`` of a solve with ``loops``: the
+        median squared whitened residual of ``loops`` over chi-square's median (3 dof), divided
+        by the mean redundancy of the solve (its measurement dimensions minus its variable
+        dimensions, over its measurement dimensions), capped at 1. Residuals at an optimum are
+        smaller than the noise by about the redundancy (the optimum absorbs the rest): without
+        that factor a graph with correct information is tightened (the generated Manhattan
+        world: 0.31 without, 1.16 with; its loops' noise is right) and ~1.7 % of its true loops
+        dropped. The median keeps it robust to the wrong loops that a loose first test lets
+        in. Near 1 when the covariances are right, below when they are too loose (GTSAM's w100
+        and w10000, identities: about 0.002). ``n_odom`` and ``n_poses``: the size of a
+        partial graph (all of it by default; the tree observations count only then)."""
+        f = self.factors
+        if not loops:
+            return 1.0
+        if n_odom is None:
+            n_odom, n_poses = len(f.odom), self.graph.n_poses
+            obs_dims = 2 * len(f.landmarks)
+            lm_dims = 2 * int(f.observed.sum())
+        else:
+            obs_dims = lm_dims = 0
+        dims = 3 * (len(loops) + int(n_odom) + 1) + obs_dims  # the prior's too
+        dof = dims - 3 * int(n_poses) - lm_dims
+        if dof <= 0:
+            return 1.0
+        r2 = self._loop_residuals2(list(loops), values)
+        return min(1.0, float(np.median(r2)) / float(chi2.median(3)) * dims / dof)
+
     def _all_fit(self, accepted: list[int], undecided: list[int], initial: gtsam.Values):
         """Nothing to reject? One LM with every undecided loop in (a bounded number of
         iterations: a graph with outliers converges slowly, and its wrong loops are far beyond
@@ -1179,17 +1218,18 @@ class GlobalSolver:
            (odometry and accepted loops: the spanning tree start), and the verdict by the
            chi-square test at its optimum. (Scaled from the start when the residuals of step 1
            already give a scale below ``robust_scale_trigger``.) With at least ``robust_scale_min_loops``
-           candidates, the loops' noise scale is estimated as the median squared residual of
-           the kept loops over chi-square's median (capped at 1: covariances are only ever
-           tightened, for graphs with nominal information such as w10000's identities); when it
-           is below ``robust_scale_trigger`` (residuals at an optimum are smaller than the noise,
-           so a scale near 1 is no reason to tighten), the DCS solve and the test are repeated
-           at the scaled threshold, up to ``robust_scale_rounds`` times, until it settles.
+           candidates, the loops' noise scale is estimated from the kept loops
+           (:meth:`_variance_factor`: capped at 1, covariances are only ever tightened, for
+           graphs with nominal information such as w10000's identities); when it is below
+           ``robust_scale_trigger`` the DCS solve and the test are repeated at the scaled
+           threshold, up to ``robust_scale_rounds`` times, until it settles (changes by less
+           than ``SCALE_SETTLED``).
         3. The kept set is optimized from the DCS estimate and from ``initial``; the lower
-           optimum is returned.
+           optimum is returned — with at least ``robust_scale_min_loops`` candidates after the
+           dropped loops that fit there are taken back (:meth:`_take_back`).
 
-        The bound of the verdict (the family-wise one after step 1) is kept for the checks that
-        follow it (:meth:`_settle`, and the warm start's :meth:`_classes_hold`)."""
+        The bound of the verdict (the family-wise one after step 1 or 3) is kept for the checks
+        that follow it (:meth:`_settle`, and the warm start's :meth:`_classes_hold`)."""
         iterations = 0
         scale = 1.0
         enough = len(undecided) >= int(self.config.robust_scale_min_loops)
@@ -1214,9 +1254,12 @@ class GlobalSolver:
             for _ in range(int(self.config.robust_scale_rounds)):
                 if kept_mask.sum() < int(self.config.robust_scale_min_loops):
                     break
-                new = min(1.0, float(np.median(r2[kept_mask])) / float(chi2.median(3)))
-                if new > trigger * scale:
-                    break  # settled (a residual is smaller than its noise: no tightening)
+                kept_now = [c for c, k in zip(undecided, kept_mask, strict=True) if k]
+                new = self._variance_factor(accepted + kept_now, values)
+                new = new if new < trigger else 1.0  # consistent with its information
+                log.debug("DCS: %d kept at noise scale %.4g, estimate %.4g", len(kept_now), scale, new)
+                if SCALE_SETTLED * scale <= new < scale / trigger:
+                    break  # settled
                 scale = new
                 thr = self._threshold * scale
                 values, it = self._dcs_solve(accepted, undecided, values, phi_factor * thr)
@@ -1238,7 +1281,145 @@ class GlobalSolver:
             err = float(graph.error(v))
             if best is None or err < best[0]:
                 best = (err, v)
-        return kept, (values if best is None else best[1]), iterations
+        values = values if best is None else best[1]
+        if enough:
+            kept, values, it = self._take_back(accepted, undecided, kept, values, scale)
+            iterations += it
+        return kept, values, iterations
+
+    def _classify_sequential(self, accepted: list[int], undecided: list[int], initial: gtsam.Values):
+        """DCS classification in time order, for graphs with many candidates (at least
+        ``robust_sequential_min_loops``; pose graphs without tree observations): returns (kept,
+        values, iterations).
+
+        Random wrong loops join random pairs of poses; with thousands of them in one linear
+        system its elimination fills in to dense blocks of thousands of poses (on w10000 with
+        10 % false loops a single LM iteration with every loop in takes more than ten minutes).
+        So the poses come in chunks of ``robust_sequential_chunk``, each from the optimized
+        previous one by its odometry, with the accepted loops and the candidates that close at
+        them (their later end in the chunk). The chunk's candidates go in under DCS (``phi`` =
+        ``dcs_phi_factor`` x the threshold at the current noise scale), at most
+        ``robust_sequential_iterations`` of LM on the graph so far, and the chi-square test at
+        that estimate keeps them (Gaussian from then on) or leaves them out for good: only the
+        current chunk's wrong loops are ever in a solve. The noise scale is the variance factor
+        of the kept graph (:meth:`_variance_factor`, applied below ``robust_scale_trigger``):
+        the first chunk with ``robust_scale_min_loops`` kept loops is classified again at it,
+        up to ``robust_scale_rounds`` times until it settles, and it is updated after every
+        chunk. Finally the kept set is optimized fully and the dropped loops that fit there
+        are taken back (:meth:`_take_back`).
+
+        With ``robust_fast_path``, when the loops dropped in the chunks that hold the first
+        ``robust_sequential_probe`` of the candidates are all within the family-wise bound
+        (``robust_family_probability`` over all candidates, at the noise scale), the direct path's
+        nothing-to-reject check (:meth:`_all_fit`) is tried once on the whole graph: a clean
+        graph then costs one LM (wrong loops spread over the flight show in those chunks)."""
+        g, f, cfg = self.graph, self.factors, self.config
+        chunk = max(int(cfg.robust_sequential_chunk), 1)
+        trigger = float(cfg.robust_scale_trigger)
+        phi_factor = float(cfg.dcs_phi_factor)
+        min_loops = int(cfg.robust_scale_min_loops)
+        odom_by_to = {int(j): e for e, j in enumerate(g.odom_to)}
+        acc_by: dict[int, list[int]] = {}
+        cand_by: dict[int, list[int]] = {}
+        for c in accepted:
+            acc_by.setdefault(max(g.loops[c].i, g.loops[c].j) // chunk, []).append(c)
+        for c in undecided:
+            cand_by.setdefault(max(g.loops[c].i, g.loops[c].j) // chunk, []).append(c)
+        params = _lm_params(cfg)
+        params.setMaxIterations(int(cfg.robust_sequential_iterations))
+        graph = gtsam.NonlinearFactorGraph()
+        graph.add(f.prior)
+        values = gtsam.Values()
+        odom_in: list[int] = []
+        kept: list[int] = []
+        scale, settled = 1.0, False
+        iterations = 0
+        seen: list[int] = []
+        probe = bool(cfg.robust_fast_path)
+        probe_share = float(cfg.robust_sequential_probe)
+        for b, start in enumerate(range(0, g.n_poses, chunk)):
+            for k in range(start, min(start + chunk, g.n_poses)):
+                e = odom_by_to.get(k)
+                if k == 0:
+                    pose = initial.atPose2(X(0))
+                elif e is not None:
+                    pose = values.atPose2(X(int(g.odom_from[e]))).compose(_pose(g.odom_rel[e]))
+                    graph.add(f.odom[e])
+                    odom_in.append(e)
+                else:  # no odometry into k: keep the initial relative placement
+                    rel = initial.atPose2(X(k - 1)).between(initial.atPose2(X(k)))
+                    pose = values.atPose2(X(k - 1)).compose(rel)
+                values.insert(X(k), pose)
+            for c in acc_by.get(b, []):
+                graph.add(f.loops[c])
+            cand = cand_by.get(b, [])
+            n_poses = min(start + chunk, g.n_poses)
+            for _ in range(int(cfg.robust_scale_rounds) + 1):
+                thr = self._threshold * scale
+                trial = gtsam.NonlinearFactorGraph()
+                trial.push_back(graph)
+                kernel = gtsam.noiseModel.mEstimator.DCS.Create(float(phi_factor * thr))
+                for c in cand:
+                    lf = f.loops[c]
+                    trial.add(lf.cloneWithNewNoiseModel(gtsam.noiseModel.Robust.Create(kernel, lf.noiseModel())))
+                v, it = _optimize_lm(trial, values, cfg, params)
+                iterations += it
+                ok = [c for c, r in zip(cand, self._loop_residuals2(cand, v), strict=True) if r <= thr]
+                if settled or len(kept) + len(ok) < min_loops:
+                    break
+                new = self._variance_factor(accepted + kept + ok, v, len(odom_in), n_poses)
+                new = new if new < trigger else 1.0
+                if SCALE_SETTLED * scale <= new < scale / trigger:
+                    settled = True
+                    break
+                scale = new
+            values = v
+            kept += ok
+            for c in ok:
+                graph.add(f.loops[c])
+            seen.extend(cand)
+            if probe and len(seen) >= probe_share * len(undecided):
+                probe = False
+                kept_set = set(kept)
+                dropped = [c for c in seen if c not in kept_set]
+                family = float(chi2.ppf(float(cfg.robust_family_probability) ** (1.0 / len(undecided)), 3))
+                if float(self._loop_residuals2(dropped, values).max(initial=0.0)) <= family * scale:
+                    # nothing beyond the family-wise bound so far: perhaps nothing to drop — the
+                    # one-LM check of the direct path (cheap on a clean graph: no fill-in)
+                    fits, v_all, it, bound, _ = self._all_fit(accepted, undecided, initial)
+                    iterations += it
+                    if fits:
+                        self._bound = bound
+                        return list(undecided), v_all, iterations
+            if settled and ok:
+                new = self._variance_factor(accepted + kept, values, len(odom_in), n_poses)
+                scale = new if new < trigger else 1.0
+        values, it = _optimize_lm(graph, values, cfg)
+        iterations += it
+        kept, values, it = self._take_back(accepted, undecided, kept, values, scale)
+        return kept, values, iterations + it
+
+    def _take_back(self, accepted, undecided, kept, values, scale):
+        """The last step of a DCS verdict on many candidates: the dropped loops whose squared
+        residual at the kept set's optimum ``values`` is within the family-wise bound
+        (``robust_family_probability`` over all candidates, Šidák, at the noise ``scale``) are
+        taken back and the set optimized again — the per-loop test at the 99 % quantile drops
+        about 1 % of the true loops by design, a wrong loop is orders of magnitude beyond
+        (w10000: the largest true loop's residual 0.056, the smallest wrong one's 2.1). That
+        bound is then the verdict's (:meth:`_settle`, :meth:`_classes_hold`). Returns (kept,
+        values, iterations)."""
+        p = float(self.config.robust_family_probability)
+        self._bound = float(chi2.ppf(p ** (1.0 / max(len(undecided), 1)), 3)) * scale
+        kept_set = set(kept)
+        dropped = [c for c in undecided if c not in kept_set]
+        r2 = self._loop_residuals2(dropped, values)
+        back = [c for c, r in zip(dropped, r2, strict=True) if r <= self._bound]
+        if not back:
+            return sorted(kept), values, 0
+        log.info("DCS: %d dropped loops fit at the kept set's optimum, taken back", len(back))
+        kept = sorted(kept_set | set(back))
+        values, it = _optimize_lm(self.factors.with_loops(accepted + kept), values, self.config)
+        return kept, values, it
 
     def _sequential_values(self, accepted: list[int]) -> tuple[gtsam.Values, int]:
         """An initial estimate built in time order (see ``BackendConfig.global_init``): each

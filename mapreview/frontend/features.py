@@ -20,6 +20,8 @@ the body frame with ``T_body_laser``.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from mapreview.config import FrontendConfig
@@ -104,8 +106,7 @@ def trees_from_clean(
     """Segmentation and extraction on preprocessed ranges ``(N, B)`` (NaN = invalid), as
     :func:`preprocess` returns them → N :class:`TreeFeatures`, in the laser frame or, with
     ``laser_pose`` ``(3,)`` (the laser's planar pose in the body), in the body frame."""
-    clusters = _segment(r2, geometry, config)
-    fit = _fit_clusters(clusters, geometry, config)
+    fit = _fit_compiled(r2, geometry, config)
     if laser_pose is not None and np.any(laser_pose):
         c, s = np.cos(laser_pose[2]), np.sin(laser_pose[2])
         rot = np.array([[c, -s], [s, c]])
@@ -114,12 +115,37 @@ def trees_from_clean(
     return _split_by_scan(fit, r2.shape[0])
 
 
+def _fit_compiled(r2: np.ndarray, geometry: LaserGeometry, cfg: FrontendConfig) -> dict[str, Any]:
+    """Segmentation and extraction compiled (:func:`mapreview.frontend.kernels.segment_beams`,
+    :func:`~mapreview.frontend.kernels.fit_clusters`): the arithmetic of :func:`_segment` and
+    :func:`_fit_clusters`, which stay as their reference, in one pass over the beams and one
+    over the clusters instead of array operations whose fixed cost per call dominated."""
+    from mapreview.frontend import kernels
+
+    ang = np.ascontiguousarray(geometry.angles_rad, dtype=np.float64)
+    dth = abs(float(geometry.angle_increment_rad))
+    scan, beam, r, x, y, start, end, occluded = kernels.segment_beams(
+        np.ascontiguousarray(r2, dtype=np.float64), np.cos(ang), np.sin(ang), float(cfg.jump_base_m),
+        float(cfg.jump_beam_factor), dth, int(cfg.max_gap_beams),
+    )
+    first, xy, radius, cov, n_points, span = kernels.fit_clusters(
+        x, y, r, beam, start, end, occluded, ang, int(cfg.min_points), int(cfg.max_points), float(cfg.min_radius_m),
+        float(cfg.max_radius_m), float(cfg.max_circle_rms_m), float(cfg.range_sigma_m), dth,
+    )
+    return dict(scan=scan[first], xy=xy, radius=radius, cov=cov, n_points=n_points, span=span)
+
+
+def _fit_reference(r2: np.ndarray, geometry: LaserGeometry, cfg: FrontendConfig) -> dict[str, Any]:
+    """:func:`_fit_compiled` in NumPy, vectorised over all beams (the reference)."""
+    return _fit_clusters(_segment(r2, geometry, cfg), geometry, cfg)
+
+
 # --------------------------------------------------------------------------------------------
 # segmentation
 # --------------------------------------------------------------------------------------------
 
 
-def _segment(r2: np.ndarray, geometry: LaserGeometry, cfg: FrontendConfig) -> dict:
+def _segment(r2: np.ndarray, geometry: LaserGeometry, cfg: FrontendConfig) -> dict[str, Any]:
     """Cluster the valid beams of ``r2`` ``(N, B)`` (NaN = invalid) by jump distance."""
     angles = geometry.angles_rad
     n_scans, n_beams = r2.shape
@@ -187,7 +213,7 @@ class _Members:
         return _Members(self.px[pm], self.py[pm], self.pr[pm], self.n[mask])
 
 
-def _fit_clusters(c: dict, geometry: LaserGeometry, cfg: FrontendConfig) -> dict:
+def _fit_clusters(c: dict[str, Any], geometry: LaserGeometry, cfg: FrontendConfig) -> dict[str, Any]:
     start, end = c["start"], c["end"]
     x, y, r, beam = c["x"], c["y"], c["r"], c["beam"]
     n = end - start + 1
@@ -331,7 +357,7 @@ def _inv_sym3(m: np.ndarray) -> np.ndarray:
     return out * inv_det[:, None, None]
 
 
-def _no_fit() -> dict:
+def _no_fit() -> dict[str, Any]:
     return dict(
         scan=_EMPTY_I,
         xy=np.zeros((0, 2)),
@@ -342,7 +368,7 @@ def _no_fit() -> dict:
     )
 
 
-def _split_by_scan(fit: dict, n_scans: int) -> list[TreeFeatures]:
+def _split_by_scan(fit: dict[str, Any], n_scans: int) -> list[TreeFeatures]:
     bounds = np.searchsorted(fit["scan"], np.arange(n_scans + 1))
     out = []
     for a, b in zip(bounds[:-1], bounds[1:], strict=True):

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -84,7 +85,74 @@ def match_features(
 
     ``prior_cov`` ``(3, 3)``: when given, the prior is also a measurement (e.g. the IMU's heading
     change, tight on yaw and loose on x, y), fused with the match by information weighting.
+
+    The rounds run compiled (:func:`mapreview.frontend.kernels.match_trees`, the arithmetic of
+    :func:`match_features_reference`, which stays as the reference and the fallback for a
+    singular information matrix).
     """
+    a, b = _points(a_xy), _points(b_xy)
+    pose0 = np.zeros(3) if prior is None else np.asarray(prior, dtype=float).reshape(3)
+    need = max(min_inliers, 2)
+    if len(a) < need or len(b) < need:
+        return _failed(pose0)
+    var_a = np.ascontiguousarray(_variances(a_cov, len(a), sigma_m), dtype=float)
+    var_b = np.ascontiguousarray(_variances(b_cov, len(b), 0.0 if a_cov is not None else sigma_m), dtype=float)
+    from mapreview.frontend.kernels import match_trees
+
+    fuse = prior_cov is not None and prior is not None
+    p_info = _ZERO3 if prior_cov is None or prior is None else _prior_information(prior_cov)
+    status, pose, cov, pairs, rmse = match_trees(
+        a, b, var_a, var_b, pose0, float(gate_m), float(consistency_m), need, int(iterations), fuse, p_info
+    )
+    if status == 0:
+        return _failed(pose)
+    if status == 2:
+        return match_features_reference(
+            a_xy, b_xy, prior=prior, prior_cov=prior_cov, a_cov=a_cov, b_cov=b_cov, gate_m=gate_m,
+            consistency_m=consistency_m, min_inliers=min_inliers, sigma_m=sigma_m, iterations=iterations,
+        )
+    return MatchResult(pose, cov, pairs, len(pairs), float(rmse), True)
+
+
+_ZERO3 = np.zeros((3, 3))
+_P_INFO: dict[bytes, np.ndarray] = {}
+
+
+def _points(xy: np.ndarray) -> np.ndarray:
+    """``(N, 2)`` C-contiguous float64 (no copy when it already is)."""
+    if isinstance(xy, np.ndarray) and xy.dtype == np.float64 and xy.ndim == 2 and xy.flags.c_contiguous:
+        return xy
+    return np.ascontiguousarray(xy, dtype=float).reshape(-1, 2)
+
+
+def _prior_information(prior_cov: np.ndarray) -> np.ndarray:
+    """The inverse of a prior covariance ``(3, 3)`` (the front-end passes the same one for every
+    scan: kept by value)."""
+    c = np.asarray(prior_cov, float)
+    key = c.tobytes()
+    out = _P_INFO.get(key)
+    if out is None:
+        if len(_P_INFO) > 64:
+            _P_INFO.clear()
+        out = _P_INFO[key] = np.array(_inv3_list(c.tolist()))
+    return out
+
+
+def match_features_reference(
+    a_xy: np.ndarray,
+    b_xy: np.ndarray,
+    *,
+    prior: np.ndarray | None = None,
+    prior_cov: np.ndarray | None = None,
+    a_cov: np.ndarray | None = None,
+    b_cov: np.ndarray | None = None,
+    gate_m: float = 0.6,
+    consistency_m: float = 0.2,
+    min_inliers: int = 3,
+    sigma_m: float = 0.02,
+    iterations: int = 1,
+) -> MatchResult:
+    """:func:`match_features` in NumPy (the reference of the compiled rounds)."""
     # Points as complex numbers x + iy: a rotation is one multiplication, a distance one abs,
     # so a scan costs a few dozen array operations on these small sets.
     az = _as_complex(a_xy)
@@ -194,7 +262,7 @@ def _consistent_c(a: np.ndarray, b: np.ndarray, tol: float) -> np.ndarray:
     return _greedy_consistent(ok)
 
 
-def _inv3_list(m: list) -> list:
+def _inv3_list(m: list[Any]) -> list[Any]:
     """Inverse of a 3x3 matrix given as nested lists (adjugate; pseudo-inverse when singular)."""
     (a, b, c), (d, e, f), (g, h, i) = m
     A, B, C = e * i - f * h, f * g - d * i, d * h - e * g
@@ -313,7 +381,30 @@ class LocalTreeMap:
     ) -> None:
         """Add the features ``(F, 2)`` (variances ``(F,)``) seen from world ``pose`` ``(3,)``;
         ``matches`` ``(P, 2)`` pairs (map index, feature index) are fused into their trees, the
-        others become new trees unless one already lies within the gate."""
+        others become new trees unless one already lies within the gate (compiled:
+        :func:`mapreview.frontend.kernels.tree_map_update`)."""
+        f = len(xy_body)
+        if self._n + f > len(self._z):
+            self._alloc(2 * (self._n + f))
+        from mapreview.frontend.kernels import tree_map_update
+
+        self._n = int(tree_map_update(
+            self._z, self._var, self._radius, self._n_obs, self._last, self._n, np.asarray(pose, float),
+            np.ascontiguousarray(xy_body, dtype=float).reshape(-1, 2), np.ascontiguousarray(var, dtype=float),
+            np.ascontiguousarray(radius, dtype=float), np.ascontiguousarray(matches, dtype=np.int64).reshape(-1, 2),
+            int(scan_index), float(self.gate), float(self.floor), int(self.horizon),
+        ))
+
+    def update_reference(
+        self,
+        pose: np.ndarray,
+        xy_body: np.ndarray,
+        var: np.ndarray,
+        radius: np.ndarray,
+        matches: np.ndarray,
+        scan_index: int,
+    ) -> None:
+        """:meth:`update` in NumPy (the reference of the compiled one)."""
         n = self._n
         yaw = float(pose[2])
         world = _as_complex(xy_body) * complex(math.cos(yaw), math.sin(yaw)) + complex(float(pose[0]), float(pose[1]))

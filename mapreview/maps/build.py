@@ -54,8 +54,8 @@ class MapLayers:
         trajectory: str,
         raw: MapCloud,
         inventory: TreeInventory,
-        quality: dict,
-        truth: dict,
+        quality: dict[str, Any],
+        truth: dict[str, Any],
         *,
         config: MapsConfig,
         cloud: MapCloud | None = None,
@@ -73,7 +73,7 @@ class MapLayers:
         self._cloud = cloud
         self._grid = grid
         self._source = source
-        self._pending: dict[str, Future] = {}
+        self._pending: dict[str, Future[Any]] = {}
 
     def __getstate__(self) -> dict[str, Any]:
         self._settle(wait=False)  # what is still being computed is cached later

@@ -28,9 +28,13 @@ import logging
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import yaml
+
+if TYPE_CHECKING:
+    import open3d as o3d
 
 from mapreview.atomicio import atomic_path
 from mapreview.atomicio import write_text as _write_text
@@ -104,7 +108,7 @@ def _stamp_s(cloud: MapCloud) -> np.ndarray:
 
 # --------------------------------------------------------------------------------------------
 # point clouds
-def _tensor_cloud(cloud: MapCloud):
+def _tensor_cloud(cloud: MapCloud) -> o3d.t.geometry.PointCloud:
     import open3d as o3d
 
     pcd = o3d.t.geometry.PointCloud(o3d.core.Tensor(np.ascontiguousarray(cloud.xyz_m, np.float32)))
@@ -239,7 +243,7 @@ def write_trees_geojson(
             "geometry": {"type": "Point", "coordinates": [float(coords[i, 0]), float(coords[i, 1])]},
             "properties": props,
         })
-    doc: dict = {"type": "FeatureCollection", "features": features}
+    doc: dict[str, Any] = {"type": "FeatureCollection", "features": features}
     if geo:
         doc["properties"] = {
             "coordinates": "WGS84 longitude, latitude (degrees)",
@@ -295,12 +299,12 @@ def _value(v: object) -> str:
     return str(getattr(v, "value", v))
 
 
-def loop_rows_from_graph(graph: PoseGraph, solution: Solution | None = None) -> list[dict]:
+def loop_rows_from_graph(graph: PoseGraph, solution: Solution | None = None) -> list[dict[str, Any]]:
     """The loop-closure table rows (``loop_closures.csv``'s columns) from a graph and solution."""
     rows = []
     for c, loop in enumerate(graph.loops):
         rows.append({
-            "id": loop.id, "from_t": loop.stamp_i_ns * 1e-9, "to_t": loop.stamp_j_ns * 1e-9,
+            "id": loop.id, "from_t": loop.stamp_i_ns / 1e9, "to_t": loop.stamp_j_ns / 1e9,  # / (not * 1e-9): the double nearest the stamp, written as 1700000053.8
             "dx": float(loop.rel_pose[0]), "dy": float(loop.rel_pose[1]), "dyaw": float(loop.rel_pose[2]),
             "inliers": int(loop.inliers), "rmse": float(loop.rmse_m),
             "gnc_weight": float(solution.loop_weight[c]) if solution is not None and c < len(solution.loop_weight) else float("nan"),
@@ -422,7 +426,7 @@ def export_review(
     out = writable_dir(out_dir if out_dir is not None else folder)  # before the pipeline runs
     result = run([Path(p) for p in logs], config, cache_dir=folder / ".cache")
     solutions = dict(result.solutions)
-    decisions: dict = {}
+    decisions: dict[int, Any] = {}
     db = review if review.suffix == ".sqlite" else Path(config.review.db_path or folder / "review.sqlite")
     if db.is_file():
         store = ReviewStore(db, log_names=[Path(p).name for p in logs])

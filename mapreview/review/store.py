@@ -36,6 +36,7 @@ from collections.abc import Iterable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from mapreview.errors import ReviewError
 from mapreview.types import Decision, LoopCandidate
@@ -251,7 +252,7 @@ class ReviewStore:
             " VALUES (?, 'decide', ?, ?, ?, ?, ?, ?, NULL, 'done')",
             (now, si, sj, decision.value, previous.value, comment, client),
         )
-        seq = int(cur.lastrowid)
+        seq = int(cur.lastrowid or 0)
         self._set(db, (si, sj), decision, comment, now, seq)
         return ReviewEvent(seq, now, "decide", si, sj, decision, previous, comment, client)
 
@@ -307,7 +308,7 @@ class ReviewStore:
                 (now, kind, si, sj, new.value, previous.value, client, target),
             )
             db.execute("UPDATE events SET state=? WHERE seq=?", ("undone" if kind == "undo" else "done", target))
-            seq = int(cur.lastrowid)
+            seq = int(cur.lastrowid or 0)
             self._set(db, (si, sj), new, comment if kind == "redo" else "", now, seq)
         return ReviewEvent(seq, now, kind, si, sj, new, previous, "", client, target)
 
@@ -333,7 +334,7 @@ class ReviewStore:
     def history(self, limit: int | None = None) -> list[ReviewEvent]:
         """Events, oldest first (the newest ``limit`` when given)."""
         sql = "SELECT seq, time_s, kind, stamp_i_ns, stamp_j_ns, decision, previous, comment, client, target, state FROM events ORDER BY seq DESC"
-        args: tuple = ()
+        args: tuple[Any, ...] = ()
         if limit is not None:
             sql += " LIMIT ?"
             args = (int(limit),)
