@@ -55,10 +55,15 @@ def dismiss_notifications(page: Any) -> None:
 
 
 class Browsers:
-    """``n`` WebSocket clients that keep reading what the server sends, on their own loop."""
+    """``n`` WebSocket clients that keep reading what the server sends, on their own loop.
+    ``client(k)`` is the server's handle of the ``k``-th; ``send(k, message)`` sends a viser
+    message from it, as its browser would (a GUI input's new value, a click in the scene)."""
 
     def __init__(self, app: Any, n: int) -> None:
         self.app, self.n, self.received = app, n, [0] * n
+        self.ids: list[int] = []  # the server's client id of each, in order
+        self._ws: dict[int, Any] = {}
+        self._loop: asyncio.AbstractEventLoop | None = None
         self._stop = threading.Event()
         self._thread = threading.Thread(target=lambda: asyncio.run(self._run()), daemon=True)
 
@@ -76,6 +81,7 @@ class Browsers:
                 wxyz=(1.0, 0.0, 0.0, 0.0), position=(0.0, 0.0, 30.0), fov=1.0, near=0.01, far=1000.0,
                 image_height=600, image_width=800, look_at=(0.0, 0.0, 0.0), up_direction=(0.0, 0.0, 1.0))
             await ws.send(msgspec.msgpack.encode(camera.as_serializable_dict()))
+            self._ws[k] = ws
             while not self._stop.is_set():
                 try:
                     await asyncio.wait_for(ws.recv(), 0.2)
@@ -86,12 +92,33 @@ class Browsers:
                     return
 
     async def _run(self) -> None:
-        await asyncio.gather(*(self._client(k) for k in range(self.n)))
+        self._loop = asyncio.get_running_loop()
+        tasks = []
+        for k in range(self.n):  # one after the other, to know which server client each is
+            before = set(self.app.server.get_clients())
+            tasks.append(asyncio.create_task(self._client(k)))
+            deadline = time.monotonic() + 120
+            while not (new := set(self.app.server.get_clients()) - before) and not tasks[-1].done() and time.monotonic() < deadline:
+                await asyncio.sleep(0.05)
+            self.ids.append(min(new) if new else -1)
+        await asyncio.gather(*tasks)
+
+    def client(self, k: int) -> Any:
+        """The server's ClientHandle of the ``k``-th client."""
+        return self.app.server.get_clients()[self.ids[k]]
+
+    def send(self, k: int, message: Any) -> None:
+        """Send viser ``message`` (a ``viser._messages`` message) from the ``k``-th client."""
+        import msgspec
+
+        assert self._loop is not None and k in self._ws, "client not connected"
+        data = msgspec.msgpack.encode(message.as_serializable_dict())
+        asyncio.run_coroutine_threadsafe(self._ws[k].send(data), self._loop).result(60)
 
     def __enter__(self) -> Browsers:
         self._thread.start()
         deadline = time.monotonic() + 120
-        while len(self.app.server.get_clients()) < self.n:
+        while len(self.ids) < self.n or len(self.app.server.get_clients()) < self.n:
             assert time.monotonic() < deadline, "clients did not connect"
             time.sleep(0.05)
         return self

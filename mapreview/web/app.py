@@ -61,6 +61,14 @@ TREE_SORTS = {
     "observations (most first)": lambda inv, k: -int(inv.n_obs[k]),
     "contour spread (worst first)": lambda inv, k: -np.nan_to_num(float(inv.contour_spread_m[k]), nan=-1.0),
 }
+#: the Review panel's filters of the loop list (and of Next ▶ / ◀ Previous): name -> the
+#: reviewer's decisions it keeps; "undecided" shows every loop once all are decided
+LOOP_FILTERS: dict[str, tuple[Decision, ...]] = {
+    "undecided": (Decision.UNDECIDED,),
+    "all": (Decision.UNDECIDED, Decision.ACCEPTED, Decision.REJECTED),
+    "accepted": (Decision.ACCEPTED,),
+    "rejected": (Decision.REJECTED,),
+}
 
 
 def path_html(path: str | Path, max_chars: int = 44) -> str:
@@ -455,7 +463,8 @@ class ReviewApp:
         gui = client.gui
         with self._view_lock, self._gui["view_box"]:
             v = view.g
-            v["loop"] = gui.add_dropdown("Loop closure", ["(none)"], hint="sorted most suspicious first")
+            v["filter"] = gui.add_dropdown("Show loops", list(LOOP_FILTERS), initial_value=view.loop_filter, hint="which loops the list and Next ▶ / ◀ Previous go over; undecided: all of them once every loop is decided")
+            v["loop"] = gui.add_dropdown("Loop closure", ["(none)"], hint="sorted most suspicious first: solver status and suspicion score")
             v["nav"] = gui.add_button_group("Go to", ["◀ Previous", "Next ▶"])
             v["accept"] = gui.add_button("Accept", color="teal", hint="keep this loop closure in the graph")
             v["reject"] = gui.add_button("Reject", color="grape", hint="remove this loop closure from the graph")
@@ -464,6 +473,7 @@ class ReviewApp:
             v["evidence"] = gui.add_markdown("")
             v["evidence_plot"] = gui.add_plotly(plots.go.Figure(), aspect=0.85, visible=False)  # height / width: two square panels, title and legend
         v["loop"].on_update(lambda ev: self._on_loop_dropdown(ev))
+        v["filter"].on_update(lambda ev: None if self._syncing else self.set_loop_filter(str(ev.target.value), client=ev.client))
         v["nav"].on_click(lambda ev: self.step_selection(-1 if "Previous" in ev.target.value else 1, client=ev.client))
         v["accept"].on_click(lambda ev: self._decide_clicked(Decision.ACCEPTED, ev))
         v["reject"].on_click(lambda ev: self._decide_clicked(Decision.REJECTED, ev))
@@ -993,9 +1003,39 @@ class ReviewApp:
         st = list(s.solution.loop_status) if s is not None else []
         return [str(getattr(st[k], "value", st[k])) if k < len(st) else s.decision(lp.id).value for k, lp in enumerate(s.loops)] if s is not None else []
 
-    def _loop_label(self, loop_id: int) -> str:
+    def _loop_label(self, loop_id: int, status: str | None = None, score: float | None = None) -> str:
+        """A loop's entry in the list: id, times, and its solver status and suspicion score
+        when given."""
         lp = self.session.loop(loop_id)
-        return f"#{lp.id}  t {self._t_s[lp.i]:.0f}s ↔ {self._t_s[lp.j]:.0f}s"
+        label = f"#{lp.id}  t {self._t_s[lp.i]:.0f}s ↔ {self._t_s[lp.j]:.0f}s"
+        if status is not None:
+            label += f" · {status}"
+        if score is not None:
+            label += f" · score {score:.2f}"
+        return label
+
+    def filtered_loops(self, loop_filter: str = "undecided") -> list[int]:
+        """The loops a filter (:data:`LOOP_FILTERS`) keeps, most suspicious first; the
+        "undecided" filter keeps every loop once all are decided."""
+        s = self.session
+        if s is None:
+            return []
+        if loop_filter not in LOOP_FILTERS:
+            raise MapReviewError(f"unknown loop filter {loop_filter!r} (one of {', '.join(LOOP_FILTERS)})")
+        order = list(self._suspicion_order)
+        keep = LOOP_FILTERS[loop_filter]
+        kept = [i for i in order if s.decision(i) in keep]
+        return kept or (order if loop_filter == "undecided" else [])
+
+    def set_loop_filter(self, loop_filter: str, *, client: object = None) -> None:
+        """Filter ``client``'s loop list and its Next ▶ / ◀ Previous (None: the programmatic
+        view). The selection stays (listed even when the filter leaves it out)."""
+        if loop_filter not in LOOP_FILTERS:
+            raise MapReviewError(f"unknown loop filter {loop_filter!r} (one of {', '.join(LOOP_FILTERS)})")
+        with self._view_lock:
+            view = self._view(client)
+            view.loop_filter = loop_filter
+            self._render_view(view)
 
     def _update_review_panel(self) -> None:
         s = self.session
@@ -1043,10 +1083,19 @@ class ReviewApp:
             return
         if view.selected is not None and (s is None or view.selected not in self._suspicion_order):
             view.selected = None
+        listed = self.filtered_loops(view.loop_filter)
+        if view.selected is not None and view.selected not in listed:
+            listed = [i for i in self._suspicion_order if i in listed or i == view.selected]
+        status = dict(zip([lp.id for lp in s.loops], self._loop_statuses(), strict=True)) if s is not None else {}
+        score = {x.loop_id: x.score for x in s.suspicion()} if s is not None else {}
+        labels = {i: self._loop_label(i, status.get(i), score.get(i)) for i in listed}
+        placeholder = f"(select one of {len(listed)} loop closures)" if listed else f"(no {view.loop_filter} loop closures)"
         self._syncing = True
         try:
-            v["loop"].options = ["(select a loop closure)"] + ([self._loop_label(i) for i in self._suspicion_order] if s is not None else [])
-            v["loop"].value = self._loop_label(view.selected) if view.selected is not None else "(select a loop closure)"
+            if "filter" in v and v["filter"].value != view.loop_filter:
+                v["filter"].value = view.loop_filter
+            v["loop"].options = [placeholder] + [labels[i] for i in listed]
+            v["loop"].value = labels[view.selected] if view.selected is not None else placeholder
         finally:
             self._syncing = False
         for key in ("accept", "reject", "reset"):
@@ -1133,11 +1182,12 @@ class ReviewApp:
             self._gui["time"].value = int(lp.j)
 
     def step_selection(self, step: int, *, client=None) -> None:
-        """Select the next (``step`` > 0) or previous undecided loop closure in suspicion order
-        from the selected one; every loop when all are decided."""
+        """Select the next (``step`` > 0) or previous loop closure of the view's filter
+        (:meth:`set_loop_filter`; by default the undecided ones, every loop when all are
+        decided) in suspicion order from the selected one."""
         with self._view_lock:
             view = self._view(client)
-            nxt = self._next_loop(step, view.selected)
+            nxt = self._next_loop(step, view.selected, view.loop_filter)
             if nxt is None:
                 return
             if client is not None:
@@ -1154,12 +1204,13 @@ class ReviewApp:
         pairs = np.array([[x.i, x.j] for x in s.loops], int).reshape(-1, 2)
         self.scene.loops(s.solution.poses, pairs, self._loop_statuses(), s.index(loop_id))
 
-    def _next_loop(self, step: int, selected: int | None) -> int | None:
+    def _next_loop(self, step: int, selected: int | None, loop_filter: str = "undecided") -> int | None:
         s, order = self.session, list(self._suspicion_order)
         if s is None or not order:
             return None
-        undecided = [i for i in order if s.decision(i) is Decision.UNDECIDED]
-        pool = set(undecided or order)
+        pool = set(self.filtered_loops(loop_filter))
+        if not pool:
+            return None
         if selected not in order:
             ring = order if step > 0 else order[::-1]
         else:
@@ -1510,6 +1561,7 @@ class _View:
     def __init__(self, client) -> None:
         self.client = client
         self.selected: int | None = None
+        self.loop_filter = "undecided"  # which loops its list and Next ▶ / ◀ Previous go over (LOOP_FILTERS)
         self.g: dict[str, object] = {}
         self.highlight = None
         self.plotted: int | None = None

@@ -1,0 +1,110 @@
+"""Triage and measuring in the review app on the sample log, without a browser: WebSocket
+clients send what a browser sends (the loop filter's new value, clicks in the 3D view) and the
+server's panels and scene answer.
+
+- the filter of the loop list (undecided / all / accepted / rejected): the list shows the loops
+  it keeps with status and score, Next ▶ / ◀ Previous visit those only, per browser;
+- the measuring tool: two clicks on the ground plane give the distance between the points."""
+
+from __future__ import annotations
+
+from viser import _messages
+from webtools import Browsers, until
+
+from mapreview.types import Decision
+
+
+def _clear(app) -> None:
+    s = app.session
+    for lp in s.loops:
+        s.decide(lp.id, Decision.UNDECIDED)
+    assert s.wait_idle(300)
+
+
+def _listed(view) -> list[int]:
+    """The loop ids in a view's dropdown (after the placeholder)."""
+    return [int(o[1:].split()[0]) for o in view.g["loop"].options if o.startswith("#")]
+
+
+def _visits(app, client, step: int, n: int) -> list[int]:
+    seen = []
+    for _ in range(n):
+        app.step_selection(step, client=client)
+        seen.append(app._views[client.client_id].selected)
+    return seen
+
+
+def test_loop_filter_sets_the_list_and_next(app):
+    s = app.session
+    _clear(app)
+    order = list(app._suspicion_order)
+    accepted, rejected = set(order[0:2]), set(order[2:5])
+    for lid in accepted:
+        s.decide(lid, Decision.ACCEPTED)
+    for lid in rejected:
+        s.decide(lid, Decision.REJECTED)
+    assert s.wait_idle(300)
+    undecided = set(order) - accepted - rejected
+    with Browsers(app, 2) as browsers:
+        a, b = browsers.client(0), browsers.client(1)
+        until(lambda: a.client_id in app._views and b.client_id in app._views)
+        va, vb = app._views[a.client_id], app._views[b.client_id]
+        until(lambda: set(_listed(va)) == undecided, what="the default filter (undecided)")
+        assert va.loop_filter == "undecided" and va.g["filter"].value == "undecided"
+        # each entry shows the solver status and the suspicion score
+        score = {x.loop_id: x.score for x in s.suspicion()}
+        status = dict(zip([lp.id for lp in s.loops], app._loop_statuses(), strict=True))
+        for o in va.g["loop"].options[1:]:
+            i = int(o[1:].split()[0])
+            assert status[i].startswith("undecided") and o.endswith(f" · {status[i]} · score {score[i]:.2f}")
+        assert set(_visits(app, a, 1, 2 * len(order))) == undecided
+
+        # A picks "rejected" in its dropdown, as its browser would send it
+        browsers.send(0, _messages.GuiUpdateMessage(va.g["filter"]._impl.uuid, {"value": "rejected"}))
+        until(lambda: va.loop_filter == "rejected", what="the filter update")
+        app.select_loop(None, client=a)
+        assert _listed(va) == [i for i in app._suspicion_order if i in rejected]  # most suspicious first
+        labels = [o for o in va.g["loop"].options if o.startswith("#")]
+        assert all("· rejected · score " in o for o in labels)
+        for o in labels:
+            i = int(o[1:].split()[0])
+            assert o.endswith(f"score {score[i]:.2f}")
+        seen = _visits(app, a, 1, 2 * len(rejected))
+        assert set(seen) == rejected and seen[: len(rejected)] == [i for i in app._suspicion_order if i in rejected]
+        back = _visits(app, a, -1, len(rejected))
+        assert set(back) == rejected and back[0] != seen[-1]
+        # B's list and Next are still the undecided ones
+        assert vb.loop_filter == "undecided" and set(_listed(vb)) == undecided
+        assert set(_visits(app, b, 1, len(order))) <= undecided
+
+        app.set_loop_filter("accepted", client=a)
+        assert set(_listed(va)) == accepted | {va.selected}  # and the selection, kept
+        assert set(_visits(app, a, 1, 4)) == accepted
+        app.set_loop_filter("all", client=a)
+        assert _listed(va) == list(app._suspicion_order)
+        assert set(_visits(app, a, 1, len(order))) == set(order)
+
+        # rejecting under the "rejected" filter moves on to the next rejected loop
+        app.set_loop_filter("rejected", client=a)
+        lid = sorted(undecided)[0]
+        app.select_loop(lid, client=a)
+        assert lid in _listed(va)  # the selection stays listed though the filter leaves it out
+        app.decide_selected(Decision.REJECTED, client=a)
+        assert va.selected in rejected and s.decision(lid) is Decision.REJECTED
+        assert s.wait_idle(300)
+        until(lambda: set(_listed(va)) == rejected | {lid})
+
+        # with nothing left to show Next does nothing; "undecided" shows every loop once all are decided
+        app.set_loop_filter("accepted", client=b)
+        for lid in accepted:
+            s.decide(lid, Decision.UNDECIDED)
+        assert s.wait_idle(300)
+        until(lambda: _listed(vb) == [] or _listed(vb) == [vb.selected])
+        app.select_loop(None, client=b)
+        assert _listed(vb) == [] and _visits(app, b, 1, 1) == [None]
+        assert "(no accepted loop closures)" in vb.g["loop"].options
+    for lp in s.loops:
+        s.decide(lp.id, Decision.REJECTED)
+    assert s.wait_idle(300)
+    assert app.filtered_loops("undecided") == list(app._suspicion_order)
+    _clear(app)
