@@ -8,6 +8,8 @@ server's panels and scene answer.
 
 from __future__ import annotations
 
+import numpy as np
+import pytest
 from viser import _messages
 from webtools import Browsers, until
 
@@ -108,3 +110,48 @@ def test_loop_filter_sets_the_list_and_next(app):
     assert s.wait_idle(300)
     assert app.filtered_loops("undecided") == list(app._suspicion_order)
     _clear(app)
+
+
+def _click(browsers: Browsers, k: int, origin, target) -> None:
+    """Client ``k`` clicks where the ray from ``origin`` through ``target`` goes, as viser's
+    page reports a click in the 3D view."""
+    d = np.asarray(target, float) - np.asarray(origin, float)
+    d /= np.linalg.norm(d)
+    browsers.send(k, _messages.ScenePointerMessage(
+        event_type="click", ray_origin=tuple(map(float, origin)), ray_direction=tuple(map(float, d)), screen_pos=((0.5, 0.5),), modifier=None))
+
+
+def test_measure_two_clicks_on_the_ground(app):
+    z0 = app.scene.ground_z
+    with Browsers(app, 2) as browsers:
+        a, b = browsers.client(0), browsers.client(1)
+        until(lambda: a.client_id in app._views and b.client_id in app._views)
+        va, vb = app._views[a.client_id], app._views[b.client_id]
+        browsers.send(0, _messages.GuiUpdateMessage(va.g["measure"]._impl.uuid, {"value": True}))  # A ticks "Measure"
+        until(lambda: va.measuring, what="the Measure toggle")
+        assert not vb.measuring and "first point" in va.g["measure_info"].content
+        # A clicks straight down on (10, -4), then obliquely from a camera 30 m up onto (13, 0)
+        _click(browsers, 0, (10.0, -4.0, z0 + 40.0), (10.0, -4.0, z0))
+        until(lambda: len(va.measure_pts) == 1, what="the first point")
+        np.testing.assert_allclose(va.measure_pts[0][:2], (10.0, -4.0), atol=1e-6)
+        assert "a" in va.measure_nodes and "line" not in va.measure_nodes
+        _click(browsers, 0, (-5.0, 20.0, z0 + 30.0), (13.0, 0.0, z0))
+        until(lambda: "Distance" in va.g["measure_info"].content, what="the distance")
+        assert "**Distance: 5.00 m**" in va.g["measure_info"].content  # |(3, 4)|
+        line = va.measure_nodes["line"]
+        np.testing.assert_allclose(np.asarray(line.points)[0, :, :2], [(10.0, -4.0), (13.0, 0.0)], atol=1e-4)
+        # B's clicks measure nothing (its tool is off), and B has no marks
+        _click(browsers, 1, (0.0, 0.0, z0 + 30.0), (1.0, 1.0, z0))
+        # a ray that misses the plane is refused; a third click starts a new measurement
+        _click(browsers, 0, (0.0, 0.0, z0 + 30.0), (1.0, 0.0, z0 + 31.0))
+        until(lambda: "does not meet" in va.g["measure_info"].content, what="the refused click")
+        assert vb.measure_pts == [] and vb.measure_nodes == {} and vb.g["measure_info"].content == ""
+        assert len(va.measure_pts) == 2
+        _click(browsers, 0, (2.0, 2.0, z0 + 30.0), (2.0, 2.0, z0))
+        until(lambda: len(va.measure_pts) == 1, what="a new measurement")
+        assert "line" not in va.measure_nodes
+        assert app.measure_click((2.0, 2.0, z0 + 10.0), (0.6, 0.8, -1.0), client=a) == pytest.approx(10.0)  # (6, 8) m further
+        # off: the marks go and clicks do nothing
+        app.set_measuring(False, client=a)
+        assert va.measure_nodes == {} and va.measure_pts == [] and not va.g["measure"].value
+        assert app.measure_click((0.0, 0.0, z0 + 10.0), (0.0, 0.0, -1.0), client=a) is None and va.measure_pts == []

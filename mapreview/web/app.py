@@ -27,6 +27,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
+import viser
 
 from mapreview.config import Config
 from mapreview.errors import MapReviewError, ServerError
@@ -42,6 +43,7 @@ from mapreview.web.scene import (
     LAYERS,
     MapScene,
     fly_to,
+    ground_hit,
     layer_groups,
     remove_node,
 )
@@ -61,6 +63,8 @@ TREE_SORTS = {
     "observations (most first)": lambda inv, k: -int(inv.n_obs[k]),
     "contour spread (worst first)": lambda inv, k: -np.nan_to_num(float(inv.contour_spread_m[k]), nan=-1.0),
 }
+#: the measuring tool's marks in a browser's scene (a colour no layer uses)
+MEASURE_COLOUR = (0, 200, 255)
 #: the Review panel's filters of the loop list (and of Next ▶ / ◀ Previous): name -> the
 #: reviewer's decisions it keeps; "undecided" shows every loop once all are decided
 LOOP_FILTERS: dict[str, tuple[Decision, ...]] = {
@@ -483,11 +487,14 @@ class ReviewApp:
                 v[f"show/{key}"] = gui.add_checkbox(label, view.visible[key])
             v["colour_by"] = gui.add_dropdown("Colour points by", ["trajectory", "time", "height"], initial_value=view.colour_by)
             v["point_size"] = gui.add_slider("Point size (m)", min=0.01, max=0.3, step=0.01, initial_value=view.point_size)
+            v["measure"] = gui.add_checkbox("Measure", False, hint="click two points on the ground plane of the 3D view: their distance")
+            v["measure_info"] = gui.add_markdown("")
             view.layers = layer_groups(client, view.visible)
         for key in LAYERS:
             v[f"show/{key}"].on_update(lambda ev, key=key: self.set_layer(key, bool(ev.target.value), client=ev.client))
         v["colour_by"].on_update(lambda ev: self.style_points(colour_by=str(ev.target.value), client=ev.client))
         v["point_size"].on_update(lambda ev: self.style_points(point_size=float(ev.target.value), client=ev.client))
+        v["measure"].on_update(lambda ev: self.set_measuring(bool(ev.target.value), client=ev.client))
         self._views[client.client_id] = view
         with self._view_lock:
             self._render_view(view)
@@ -559,6 +566,72 @@ class ReviewApp:
                 except RuntimeError:  # a browser that went away meanwhile
                     if self._connected(view):
                         raise
+
+    # ---------------------------------------------------------------------------- measuring
+    def set_measuring(self, on: bool, *, client: object) -> None:
+        """Turn ``client``'s measuring tool on or off: while on, each two clicks on the map's
+        ground plane (:attr:`MapScene.ground_z`) draw a segment in that browser's scene and show
+        its length in its Layers panel; off removes the marks."""
+        view = self._views.get(getattr(client, "client_id", None))
+        if view is None or view.client is None:
+            return
+        scene_api = view.client.scene
+        with self._view_lock:
+            if bool(on) == view.measuring:
+                return
+            view.measuring = bool(on)
+            self._clear_measure(view)
+            if on:
+                def clicked(event: viser.SceneClickEvent) -> None:
+                    self.measure_click(event.ray_origin, event.ray_direction, client=event.client)
+
+                view.measure_cb = scene_api.on_click()(clicked)
+                view.g["measure_info"].content = "Click the first point on the ground."
+            else:
+                if view.measure_cb is not None:
+                    scene_api.remove_click_callback(view.measure_cb)
+                view.measure_cb = None
+                view.g["measure_info"].content = ""
+            if "measure" in view.g and view.g["measure"].value != view.measuring:
+                view.g["measure"].value = view.measuring
+
+    def measure_click(self, ray_origin: Sequence[float], ray_direction: Sequence[float], *, client: object) -> float | None:
+        """A click of ``client``'s measuring tool (viser's click ray): the first point of a
+        measurement, or the second, which returns the distance between the two (m) on the
+        ground plane. A third click starts a new measurement."""
+        view = self._views.get(getattr(client, "client_id", None))
+        if view is None or view.client is None or not view.measuring or self.scene is None:
+            return None
+        z0 = self.scene.ground_z
+        hit = ground_hit(ray_origin, ray_direction, z0)
+        info = view.g["measure_info"]
+        scene_api = view.client.scene
+        with self._view_lock:
+            if hit is None:
+                info.content = "That click does not meet the ground plane; click on the map."
+                return None
+            p = np.array([hit[0], hit[1], z0 + 0.2])
+            if len(view.measure_pts) != 1:
+                self._clear_measure(view)
+                view.measure_pts = [p]
+                view.measure_nodes["a"] = scene_api.add_icosphere("/measure/a", radius=0.3, color=MEASURE_COLOUR, position=tuple(p), subdivisions=2)
+                info.content = f"First point ({p[0]:.2f}, {p[1]:.2f}) m; click the second."
+                return None
+            a = view.measure_pts[0]
+            view.measure_pts.append(p)
+            d = float(np.hypot(*(p[:2] - a[:2])))
+            view.measure_nodes["b"] = scene_api.add_icosphere("/measure/b", radius=0.3, color=MEASURE_COLOUR, position=tuple(p), subdivisions=2)
+            view.measure_nodes["line"] = scene_api.add_line_segments(
+                "/measure/line", np.array([[a, p]], np.float32), MEASURE_COLOUR, thickness=5.0, thickness_units="screen")
+            info.content = (
+                f"**Distance: {d:.2f} m** from ({a[0]:.2f}, {a[1]:.2f}) to ({p[0]:.2f}, {p[1]:.2f}) m "
+                f"(Δx {p[0] - a[0]:+.2f}, Δy {p[1] - a[1]:+.2f}). Click again for a new measurement.")
+            return d
+
+    def _clear_measure(self, view: _View) -> None:
+        for h in view.measure_nodes.values():
+            remove_node(h)
+        view.measure_nodes, view.measure_pts = {}, []
 
     def _comment(self, client) -> str:
         """The comment typed in ``client``'s panel, cleared once read."""
@@ -1569,6 +1642,10 @@ class _View:
         self.layers: dict[str, object] = {}  # its groups of the layers (scene.layer_groups)
         self.colour_by, self.point_size = "trajectory", DEFAULT_POINT_SIZE
         self.clouds: dict[str, object] = {}  # its own point clouds when its style is not the shared one
+        self.measuring = False  # its measuring tool (ReviewApp.set_measuring)
+        self.measure_pts: list[np.ndarray] = []  # the points clicked so far (0, 1 or 2)
+        self.measure_nodes: dict[str, object] = {}  # their marks in its scene
+        self.measure_cb: object = None  # its scene click callback while measuring
 
 
 def trust_markdown(warnings: Sequence[dict], fallback: str | None, what: str, *, verdict: dict | None = None) -> str:

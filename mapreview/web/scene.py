@@ -62,6 +62,16 @@ def colormap(values: np.ndarray, name: str = "viridis") -> np.ndarray:
     return (colormaps[name](u)[:, :3] * 255).astype(np.uint8)
 
 
+def ground_hit(ray_origin: Sequence[float], ray_direction: Sequence[float], z0: float) -> np.ndarray | None:
+    """Where a click's ray (viser's ``ray_origin``, ``ray_direction``, world frame) meets the
+    horizontal plane ``z = z0``: ``(3,)``, or None for a ray parallel to it or pointing away."""
+    o, d = np.asarray(ray_origin, float), np.asarray(ray_direction, float)
+    if abs(d[2]) < 1e-9:
+        return None
+    t = (z0 - o[2]) / d[2]
+    return o + d * t if t >= 0 else None
+
+
 def _disc_mesh(height_m: float, segments: int = 16) -> tuple[np.ndarray, np.ndarray]:
     """A unit-radius closed cylinder along z, ``height_m`` tall, centred on the origin:
     ``vertices`` ``(2S + 2, 3)``, ``faces`` ``(4S, 3)``."""
@@ -197,6 +207,12 @@ class MapScene:
             for name in self._clouds:
                 self._draw_points(name)
 
+    @property
+    def ground_z(self) -> float:
+        """The height of the map's plane: the median keyframe height (the trees' discs sit on
+        it; the measuring tool and a tree click meet it)."""
+        return float(np.nanmedian(self.z_m)) if self.z_m.size else 0.0
+
     # ---------------------------------------------------------------------------- trees
     @_locked
     def trees(
@@ -210,7 +226,7 @@ class MapScene:
         hundreds of trees); ``rejected`` ``(N,)`` bool marks trees left out of the solve, drawn
         violet (:data:`REJECTED_TREE_COLOUR`). A click picks the tree: viser's instance index, or
         else the tree nearest to where the click ray meets the scan plane."""
-        z0 = float(np.nanmedian(self.z_m)) if self.z_m.size else 0.0
+        z0 = self.ground_z
         ok = np.isfinite(xy_m).all(1) & np.isfinite(radius_m)
         idx = np.flatnonzero(ok)
         self._tree_ids = idx
@@ -238,10 +254,9 @@ class MapScene:
     def _tree_clicked(self, event: viser.SceneNodePointerEvent[Any], z0: float, on_click: Callable[[int], None]) -> None:
         k = getattr(event, "instance_index", None)
         if k is None or not 0 <= int(k) < len(self._tree_ids):
-            o, d = np.asarray(event.ray_origin, float), np.asarray(event.ray_direction, float)
-            if abs(d[2]) < 1e-9:
+            hit = ground_hit(event.ray_origin, event.ray_direction, z0)
+            if hit is None:
                 return
-            hit = o + d * ((z0 - o[2]) / d[2])
             k = int(np.argmin(np.hypot(*(self._tree_xy - hit[:2]).T)))
         on_click(int(self._tree_ids[int(k)]))
 
