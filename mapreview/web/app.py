@@ -483,12 +483,12 @@ class ReviewApp:
         v["reject"].on_click(lambda ev: self._decide_clicked(Decision.REJECTED, ev))
         v["reset"].on_click(lambda ev: self._decide_clicked(Decision.UNDECIDED, ev))
         with self._view_lock, self._gui["layers_box"]:
+            v["measure"] = gui.add_checkbox("Measure", False, hint="click two points on the ground plane of the 3D view: their distance")
+            v["measure_info"] = gui.add_markdown("")
             for key, label in LAYERS.items():
                 v[f"show/{key}"] = gui.add_checkbox(label, view.visible[key])
             v["colour_by"] = gui.add_dropdown("Colour points by", ["trajectory", "time", "height"], initial_value=view.colour_by)
             v["point_size"] = gui.add_slider("Point size (m)", min=0.01, max=0.3, step=0.01, initial_value=view.point_size)
-            v["measure"] = gui.add_checkbox("Measure", False, hint="click two points on the ground plane of the 3D view: their distance")
-            v["measure_info"] = gui.add_markdown("")
             view.layers = layer_groups(client, view.visible)
         for key in LAYERS:
             v[f"show/{key}"].on_update(lambda ev, key=key: self.set_layer(key, bool(ev.target.value), client=ev.client))
