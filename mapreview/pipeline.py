@@ -358,7 +358,9 @@ def loop_graph(flight: Flight, frontend: FrontEnd, config: Config) -> PoseGraph:
 
     scans = loop_scans(flight, frontend, config)
     graph = build_graph(frontend, config.backend, scans=scans)
-    for _ in range(1, config.backend.scan_loop_rounds if scans is not None else 1):
+    if scans is None:
+        return graph
+    for _ in range(1, config.backend.scan_loop_rounds):
         poses = GlobalSolver(graph, solver_config(frontend, config)).solve().poses
         more = research_scan_loops(frontend, scans, config.backend, poses, graph.loops)
         log.info("scan loops: %d more on the global solution's poses", len(more))
