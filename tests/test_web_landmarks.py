@@ -44,7 +44,11 @@ def test_warning_evidence_and_landmark_decisions_in_the_browser(real_data, brows
         page.get_by_role("button", name="Reject landmark").click()
         until(lambda: app.session.landmark_decision(worst) is Decision.REJECTED)
         assert app.session.wait_idle(60)
-        until(lambda: f"landmark {worst}: reviewer" in page.inner_text("body"))
+        # the Trees tab's list says why (server side first, then in the page, the tab shown
+        # again: a page that reconnected under load opens on its first tab)
+        until(lambda: f"landmark {worst}: reviewer" in app._gui["landmarks"].content, 300.0)
+        page.get_by_role("tab", name="Trees").click()
+        until(lambda: f"landmark {worst}: reviewer" in page.inner_text("body"), 300.0)
         assert app.session.solution.landmark_reason[worst] == "reviewer"
         page.screenshot(path=str(RESULTS / "review_landmarks.png"))
 
