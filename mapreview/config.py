@@ -462,7 +462,7 @@ class Config:
                 if sys.version_info >= (3, 11):
                     import tomllib
                 else:  # Python 3.10 has no tomllib; tomli is its original
-                    import tomli as tomllib
+                    import tomli as tomllib  # type: ignore[import-not-found,unused-ignore]  # only where tomli is installed
 
                 data = tomllib.loads(text)
             else:
