@@ -95,6 +95,9 @@ def test_review_in_the_browser(forest_log, browser, tmp_path):
         dismiss_notifications(page)
         page.screenshot(path=str(RESULTS / "review_loop.png"))
         reviewed = app.session.solution.poses.copy()
+        # the two pages of the stopped server would go on drawing (software WebGL) and polling
+        page.close()
+        other.close()
     finally:
         app.stop()
 
