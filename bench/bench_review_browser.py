@@ -47,15 +47,126 @@ async ([loopId, decision, button]) => {
     const check = () => {
       const text = document.body.textContent;
       if (tSaved < 0 && saved.test(text)) tSaved = performance.now() - t0;
-      if (done.test(text)) { resolve([tSaved, performance.now() - t0]); return true; }
+      if (done.test(text)) { resolve([tSaved, performance.now() - t0, t0]); return true; }
       return false;
     };
     const obs = new MutationObserver(() => { if (check()) obs.disconnect(); });
     obs.observe(document.body, { subtree: true, childList: true, characterData: true });
-    setTimeout(() => { obs.disconnect(); resolve([tSaved, -1]); }, 120000);
+    setTimeout(() => { obs.disconnect(); resolve([tSaved, -1, t0]); }, 120000);
   });
 }
 """
+
+
+#: resolve once the page has painted with no gap over 250 ms for 1.5 s (done loading and drawing), or after timeoutMs; the ms waited
+SETTLE = r"""
+async (timeoutMs) => {
+  const t0 = performance.now();
+  let last = t0, since = t0;
+  await new Promise((resolve) => {
+    const frame = () => {
+      const t = performance.now();
+      if (t - last > 250) since = t;
+      last = t;
+      if (t - since >= 1500 || t - t0 > timeoutMs) resolve(); else requestAnimationFrame(frame);
+    };
+    requestAnimationFrame(frame);
+  });
+  return performance.now() - t0;
+}
+"""
+
+
+def _nbytes(value: object, depth: int = 0) -> int:
+    """Payload bytes of a viser message: its arrays, bytes and strings (an estimate of what it weighs on the wire)."""
+    import dataclasses
+
+    import numpy as np
+
+    if isinstance(value, np.ndarray):
+        return int(value.nbytes)
+    if isinstance(value, (bytes, str)):
+        return len(value)
+    if depth > 4:
+        return 8
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return sum(_nbytes(getattr(value, f.name), depth + 1) for f in dataclasses.fields(value))
+    if isinstance(value, (list, tuple)):
+        return sum(_nbytes(v, depth + 1) for v in value)
+    if isinstance(value, dict):
+        return sum(_nbytes(v, depth + 1) for v in value.values())
+    return 8
+
+
+class MessageTap:
+    """Every message the viser server queues (type, payload bytes) and every WebSocket frame it
+    sends (bytes), with ``time.perf_counter()`` stamps: what a decision costs the page to receive."""
+
+    def __init__(self) -> None:
+        self.queued: list[tuple[float, str, int]] = []
+        self.sent: list[tuple[float, int]] = []
+        #: when the acknowledgement's two texts were queued: ``[(time, "saved" | "re-optimized")]``
+        self.marks: list[tuple[float, str]] = []
+
+    def install(self) -> None:
+        from viser.infra import _async_message_buffer, _infra
+
+        tap = self
+        push = _async_message_buffer.AsyncMessageBuffer.push
+
+        def counted_push(buffer: object, message: object) -> None:
+            t = time.perf_counter()
+            tap.queued.append((t, type(message).__name__, _nbytes(message)))
+            content = str(getattr(message, "updates", "")) if type(message).__name__ == "GuiUpdateMessage" else ""
+            if "Saved: loop" in content:
+                tap.marks.append((t, "re-optimized" if "Re-optimized in" in content else "saved"))
+            push(buffer, message)  # type: ignore[arg-type]
+
+        _async_message_buffer.AsyncMessageBuffer.push = counted_push  # type: ignore[method-assign]
+        producer = _infra._message_producer
+
+        class _Counted:
+            def __init__(self, websocket: object) -> None:
+                self._ws = websocket
+
+            async def send(self, data: bytes) -> None:
+                tap.sent.append((time.perf_counter(), len(data)))
+                await self._ws.send(data)  # type: ignore[attr-defined]
+
+            def __getattr__(self, name: str) -> object:
+                return getattr(self._ws, name)
+
+        async def counted_producer(websocket: object, *args: object, **kwargs: object) -> None:
+            await producer(_Counted(websocket), *args, **kwargs)  # type: ignore[arg-type]
+
+        _infra._message_producer = counted_producer  # type: ignore[assignment]
+
+    def wrap(self, obj: object, method: str, label: str) -> None:
+        """Mark ``label`` when ``obj.method`` is called and ``label end`` when it returns."""
+        inner = getattr(obj, method)
+
+        def marked(*args: object, **kwargs: object) -> object:
+            self.marks.append((time.perf_counter(), label))
+            try:
+                return inner(*args, **kwargs)
+            finally:
+                self.marks.append((time.perf_counter(), f"{label} end"))
+
+        setattr(obj, method, marked)
+
+    def first_mark(self, label: str, t0: float) -> float | None:
+        """When the first ``label`` text after ``t0`` was queued."""
+        return next((t for t, x in self.marks if x == label and t >= t0), None)
+
+    def between(self, t0: float, t1: float) -> tuple[int, int, dict[str, tuple[int, int]]]:
+        """Frames sent and their bytes in ``[t0, t1)``, and the queued messages by type: ``{type: (count, bytes)}``."""
+        frames = [n for t, n in self.sent if t0 <= t < t1]
+        by_type: dict[str, tuple[int, int]] = {}
+        for t, name, n in self.queued:
+            if t0 <= t < t1:
+                c, b = by_type.get(name, (0, 0))
+                by_type[name] = (c + 1, b + n)
+        return len(frames), sum(frames), by_type
 
 
 def _until(condition, timeout_s: float = 300.0) -> None:
@@ -66,18 +177,37 @@ def _until(condition, timeout_s: float = 300.0) -> None:
         time.sleep(0.05)
 
 
+def _page_clock(page) -> float:
+    """``time.perf_counter()`` minus the page's ``performance.now()`` (s), from the quickest of three round trips."""
+    best = (float("inf"), 0.0)
+    for _ in range(3):
+        a = time.perf_counter()
+        now_ms = page.evaluate("performance.now()")
+        b = time.perf_counter()
+        best = min(best, (b - a, (a + b) / 2 - now_ms / 1000))
+    return best[1]
+
+
+def _settle(page, timeout_ms: float = 60_000) -> float:
+    """Wait until the page paints with no gap over 250 ms for 1.5 s (done loading and drawing); seconds waited."""
+    return float(page.evaluate(SETTLE, timeout_ms)) / 1000
+
+
 def main(argv: list[str]) -> int:
     from playwright.sync_api import sync_playwright
 
     from mapreview.web.app import ReviewApp
 
-    log = Path(argv[1]) if len(argv) > 1 else ROOT / "sample_logs" / "forest_loop.mcap"
+    args = [a for a in argv[1:] if not a.startswith("--")]
+    log = Path(args[0]) if args else ROOT / "sample_logs" / "forest_loop.mcap"
     if not log.exists():
         print(f"{log}: no such log; make it with `mapreview simulate --out {log}`", file=sys.stderr)
         return 1
     out = ROOT / "bench" / "results" / "bench_review_browser"
     for name in ("review.sqlite", "review.sqlite-wal", "review.sqlite-shm"):
         (out / name).unlink(missing_ok=True)
+    tap = MessageTap()
+    tap.install()
     app = ReviewApp([log], Config().with_overrides("web", port=0), out_dir=out).start()
     rows = []
     try:
@@ -85,13 +215,17 @@ def main(argv: list[str]) -> int:
             print(f"the log did not load: {app.error}", file=sys.stderr)
             return 1
         s = app.session
+        tap.wrap(s, "decide", "decided")  # the click reached the server and was saved
+        tap.wrap(s._solver, "solve", "solve")  # the GTSAM solve: "solve" at its start, "solve end" at its end
         with sync_playwright() as p:
             browser = p.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS, headless=True, timeout=60_000)
             try:
                 page = browser.new_page(viewport={"width": 1280, "height": 800})
                 page.set_default_timeout(180_000)
+                t_open = time.perf_counter()
                 page.goto(app.url)
                 page.get_by_text("Reviewing").first.wait_for()
+                t_reviewing = time.perf_counter() - t_open
                 _until(lambda: len(app.server.get_clients()) == 1)
                 client = next(iter(app.server.get_clients().values()))
                 page.get_by_role("button", name="Next ▶").click()
@@ -100,34 +234,69 @@ def main(argv: list[str]) -> int:
                 for k in range(STEPS):
                     loop_id = view.selected
                     page.get_by_text(f"Loop #{loop_id}").first.wait_for()
+                    settle_s = _settle(page)
+                    if k == 0:
+                        t_settled = time.perf_counter() - t_open
                     button, decision = ("Reject", "rejected") if k % 2 == 0 else ("Accept", "accepted")
+                    offset = _page_clock(page)
+                    before = getattr(app, "last_redraw_s", None)
+                    t_press = time.perf_counter()
                     got = page.evaluate(PRESS_AND_TIME, [loop_id, decision, button])
+                    t_shown = time.perf_counter()
                     if got is None or got[1] < 0:
                         print(f"step {k}: the page did not show the re-optimization of loop #{loop_id} ({got})", file=sys.stderr)
                         return 1
-                    _until(lambda: getattr(app, "last_redraw_s", None) is not None and s.up_to_date)
+                    _until(lambda b=before: getattr(app, "last_redraw_s", None) is not b and s.up_to_date)
                     redraw = dict(app.last_redraw_s)
+                    t_click = got[2] / 1000 + offset  # the click on the server's clock
+                    marks = {x: tap.first_mark(x, t_press) for x in ("decided", "saved", "solve", "solve end", "re-optimized")}
+                    at = {f"{x.replace(' ', '_')}_at_s": (t - t_click if t is not None else None) for x, t in marks.items()}
                     rows.append({"loop": loop_id, "decision": decision, "saved_s": got[0] / 1000, "visible_s": got[1] / 1000,
-                                 "solve_s": float(s.last_solve_s), "redraw_scene_s": redraw["scene"], "redraw_review_s": redraw["review"],
-                                 "panels_after_s": redraw["panels"]})
+                                 "settle_s": settle_s, "solve_s": float(s.last_solve_s), "redraw_scene_s": redraw["scene"],
+                                 "redraw_review_s": redraw["review"], "panels_after_s": redraw["panels"],
+                                 **at})
                     _until(lambda lid=loop_id: view.selected != lid)  # moved on to the next undecided loop
                     page.wait_for_timeout(500)  # the plots and lists after the acknowledgement
+                    frames, sent, by_type = tap.between(t_press, t_shown)
+                    frames_after, sent_after, _ = tap.between(t_shown, time.perf_counter())
+                    rows[-1].update({"frames": frames, "sent_bytes": sent, "sent_after_bytes": sent_after, "frames_after": frames_after,
+                                     "queued": {k: list(v) for k, v in sorted(by_type.items(), key=lambda kv: -kv[1][1])}})
             finally:
                 browser.close()
     finally:
         app.stop()
 
-    print(f"{log.name}: {STEPS} decisions pressed in headless Chromium (software WebGL)")
+    print(f"{log.name}: {STEPS} decisions pressed in headless Chromium (software WebGL); "
+          f"'Reviewing' shown {t_reviewing:.1f} s after opening the page, the page settled (frames ≤ 250 ms apart for 1.5 s) after {t_settled:.1f} s")
+    def at(r: dict, key: str) -> str:
+        return f"{r[key]:.2f}" if r.get(key) is not None else "–"
+
     print("| decision | click → saved shown | click → re-optimized shown | solve (baseline) | 3D redraw | panel redraw | shown / solve |")
     print("| --- | ---: | ---: | ---: | ---: | ---: | ---: |")
     for r in rows:
         print(f"| loop #{r['loop']} {r['decision']} | {r['saved_s']:.2f} s | {r['visible_s']:.2f} s | {r['solve_s']:.2f} s | "
               f"{r['redraw_scene_s']:.2f} s | {r['redraw_review_s']:.2f} s | {r['visible_s'] / max(r['solve_s'], 1e-3):.1f}× |")
-    med = statistics.median(r["visible_s"] for r in rows)
-    worst = max(r["visible_s"] for r in rows)
-    print(f"median click → re-optimized shown {med:.2f} s, worst {worst:.2f} s (target ≤ {TARGET_S:.1f} s: {'met' if worst <= TARGET_S else 'NOT met'})")
+    print("On the server's clock, seconds after the click (page settled before it, s): the click saved, 'Saved' queued, "
+          "the solve's start and end, 'Re-optimized' queued, and the page's share (shown − queued)")
+    print("| decision | settle | saved | 'Saved' queued | solve starts | solve ends | 'Re-optimized' queued | page's share |")
+    print("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
+    for r in rows:
+        q = r.get("re-optimized_at_s")
+        print(f"| loop #{r['loop']} | {r['settle_s']:.1f} | {at(r, 'decided_at_s')} | {at(r, 'saved_at_s')} | {at(r, 'solve_at_s')} | "
+              f"{at(r, 'solve_end_at_s')} | {at(r, 're-optimized_at_s')} | {r['visible_s'] - q:.2f} |" if q is not None else f"| loop #{r['loop']} | (no mark) |")
+    print("| decision | frames, MB until shown | frames, MB after | largest queued messages until shown (count, kB) |")
+    print("| --- | ---: | ---: | --- |")
+    for r in rows:
+        top = ", ".join(f"{k} {c}× {b / 1e3:.0f}" for k, (c, b) in list(r["queued"].items())[:4])
+        print(f"| loop #{r['loop']} | {r['frames']}, {r['sent_bytes'] / 1e6:.2f} | {r['frames_after']}, {r['sent_after_bytes'] / 1e6:.2f} | {top} |")
+    vis = [r["visible_s"] for r in rows]
+    med, lo, worst = statistics.median(vis), min(vis), max(vis)
+    print(f"click → re-optimized shown: median {med:.2f} s, range {lo:.2f}–{worst:.2f} s (target ≤ {TARGET_S:.1f} s: "
+          f"{'met' if worst <= TARGET_S else 'median met, worst not' if med <= TARGET_S else 'NOT met'})")
     (ROOT / "bench" / "results").mkdir(parents=True, exist_ok=True)
-    (ROOT / "bench" / "results" / "bench_review_browser.json").write_text(json.dumps({"log": log.name, "rows": rows, "median_visible_s": med, "worst_visible_s": worst, "target_s": TARGET_S}, indent=2))
+    (ROOT / "bench" / "results" / "bench_review_browser.json").write_text(json.dumps(
+        {"log": log.name, "rows": rows, "median_visible_s": med, "worst_visible_s": worst, "target_s": TARGET_S,
+         "reviewing_s": t_reviewing, "settled_s": t_settled}, indent=2))
     return 0
 
 

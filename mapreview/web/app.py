@@ -915,12 +915,13 @@ class ReviewApp:
     # ---------------------------------------------------------------------------- scene
     def _load_scene(self) -> None:
         from mapreview.maps.metrics import truth_at
-        from mapreview.maps.project import project_scans, scan_points_body
+        from mapreview.maps.project import laser_in_body, project_scans, scan_points_body
 
         r = self.result
         fe = r.frontend
         self._t_s = (np.asarray(fe.stamp_ns) - int(fe.stamp_ns[0])) * 1e-9
         self._scans_body, _ = scan_points_body(r.flight, fe)
+        self._scan_z = np.asarray(fe.z_m, float) + laser_in_body(r.flight)[1]  # the scan plane's height per keyframe
         self._truth = truth_at(r.flight, fe.stamp_ns)
         self._T_map_truth = np.zeros(3)
         if self._truth is not None and len(self._truth):
@@ -937,7 +938,7 @@ class ReviewApp:
                 sc.trajectory(name, poses)
                 cloud = project_scans(r.flight, fe, poses, trajectory=name, config=self.config.maps)
                 self._clouds[name] = cloud
-                sc.points(name, cloud.xyz_m, cloud.keyframe)
+                sc.scans(name, poses, self._scans_body, self._scan_z)
             if self._truth is not None:
                 sc.trajectory("truth", self._truth)
             self._draw_all_client_points(["frontend", "window"])
@@ -970,14 +971,12 @@ class ReviewApp:
         """Redraw every layer that depends on the reviewed solution (``panels``: and the
         plots and lists, see :meth:`_draw_panels`)."""
         from mapreview.maps import tree_inventory
-        from mapreview.maps.project import project_scans
 
         session, r, sc = self.session, self.result, self.scene
         if session is None or sc is None:
             return
         sol = session.solution
-        cloud = project_scans(r.flight, r.frontend, sol.poses, trajectory="global", config=self.config.maps)
-        self._clouds["reviewed"] = cloud
+        # the 3D view places the scans itself; the full cloud on the new poses follows in _draw_panels
         # the rows of trees.csv (the stems: groups of landmarks, by the smallest index); the
         # refit radii and spreads of the list come after the acknowledgement (_draw_panels)
         inv = tree_inventory(r.graph, sol)
@@ -991,7 +990,7 @@ class ReviewApp:
         sel = session.index(api) if api is not None else None
         with self.server.atomic():
             sc.trajectory("global", sol.poses)
-            sc.points("global", cloud.xyz_m, cloud.keyframe)
+            sc.scans("global", sol.poses, self._scans_body, self._scan_z)
             self._draw_all_client_points(["global"])
             # a row is one stem; a click shows the contour of its first landmark
             ids = inv.landmark_ids or tuple(np.arange(len(inv))[:, None])
@@ -1014,7 +1013,9 @@ class ReviewApp:
         if session is None or self.scene is None:
             return
         from mapreview.maps import tree_inventory
+        from mapreview.maps.project import project_scans
 
+        self._clouds["reviewed"] = project_scans(self.result.flight, self.result.frontend, session.solution.poses, trajectory="global", config=self.config.maps)
         self._draw_plots()
         # with the cloud, as the exported trees.csv: the same rows, radii and spreads
         self._inventory = tree_inventory(self.result.graph, session.solution, self._clouds["reviewed"], config=self.config.maps)
@@ -1030,8 +1031,9 @@ class ReviewApp:
         if self._truth is not None:
             counts["traj/truth"] = ""
         for name, cloud_name in (("frontend", "frontend"), ("window", "window"), ("global", "reviewed")):
-            if cloud_name in self._clouds:
-                counts[f"points/{name}"] = f"{len(self._clouds[cloud_name].xyz_m):,}".replace(",", " ")
+            cloud = self._clouds.get(cloud_name, self._clouds.get("frontend"))  # every layer holds the same scans
+            if cloud is not None:
+                counts[f"points/{name}"] = f"{len(cloud.xyz_m):,}".replace(",", " ")
         n_out = int(np.count_nonzero(rejected)) if rejected is not None else 0
         counts["trees"], counts["trees_out"] = len(inv) - n_out, n_out
         for st in plots.STATUS_COLOURS:

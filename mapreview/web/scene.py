@@ -17,6 +17,7 @@ is never touched after another call replaced or removed it (viser raises on a re
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import logging
 import threading
@@ -26,13 +27,23 @@ from typing import Any, Concatenate, ParamSpec, TypeVar
 import numpy as np
 import viser
 
-from mapreview.geometry import quat_from_yaw, transform_points
+from mapreview.geometry import compose, inverse, quat_from_yaw, transform_points, wrap_angle
 from mapreview.web.plots import STATUS_COLOURS, TRAJ_COLOURS
 
 log = logging.getLogger(__name__)
 
 #: at most this many points per projected-scan layer go to the browser
 MAX_LAYER_POINTS = 50_000
+#: keyframes per scan chunk. A chunk is one point cloud in the frame of one of its keyframes,
+#: under a frame node at that keyframe's pose: after a re-optimization the frames move (a pose
+#: each, a few bytes) and only a chunk whose keyframes moved relative to each other by more than
+#: :data:`CHUNK_TOLERANCE_M` is sent again. 0: each layer is one cloud in the world frame, sent
+#: whole after every solve (the drawing before chunks; ``bench.bench_review_browser --drawing single``).
+SCAN_CHUNK_KEYFRAMES = 20
+#: how far (m) a drawn scan point may be from where the newest poses put it before its chunk is sent again
+CHUNK_TOLERANCE_M = 0.02
+#: a frame, line or disc that moved less than this (m) is not sent again
+MOVE_EPS_M = 1e-3
 TREE_COLOUR = (150, 100, 50)  # a tree landmark in the solve: brown
 REJECTED_TREE_COLOUR = (140, 60, 220)  # left out (moving, inconsistent, by the reviewer...): violet
 #: the scans projected on each trajectory: muted tints of their own, never a trajectory's colour
@@ -109,6 +120,222 @@ def _quat_wxyz(yaw: float) -> np.ndarray:
     return np.array([w, x, y, z])
 
 
+def _rotation(wxyz: np.ndarray) -> np.ndarray:
+    """``(3, 3)`` rotation of a unit quaternion ``(w, x, y, z)``."""
+    w, x, y, z = np.asarray(wxyz, float) / np.linalg.norm(wxyz)
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+@dataclasses.dataclass
+class _Chunk:
+    """Consecutive keyframes of a scan layer drawn as one cloud in the frame of ``anchor``."""
+
+    points: slice  # its points in the layer's arrays
+    first: int  # its first keyframe
+    count: int  # how many keyframes
+    anchor: int  # the keyframe whose pose its frame node takes; -1: the world frame, no frame node
+    pose: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(3))  # the frame's drawn pose (x, y, yaw)
+    rel: np.ndarray | None = None  # (count, 3) the keyframes' poses in the frame its points were drawn with
+    local: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 3), np.float32))  # (n, 3) its points in the frame
+    reach: float = 0.0  # the largest distance (m) of a point from the frame's origin
+    version: int = 0  # counts the clouds sent
+    frame: Any = None
+    cloud: Any = None
+
+
+class _ScanLayer:
+    """The display points of one scan layer (subsampled, in the keyframes' body frames) and its
+    chunks as drawn."""
+
+    def __init__(self, name: str, kf: np.ndarray, xy: np.ndarray, z: np.ndarray, z_kf: np.ndarray, chunks: list[_Chunk], *, body: bool, source: object = None) -> None:
+        self.name, self.kf, self.xy, self.z, self.z_kf, self.chunks = name, kf, xy, z, z_kf, chunks
+        self.body = body  # xy in the keyframes' body frames (else: in the world frame, drawn as given)
+        self.source = source  # the array the points came from (a new one builds a new layer)
+        self.chunk_keyframes = 0
+        n_kf = int(kf.max()) + 1 if len(kf) else 0
+        self.reach_kf = np.zeros(n_kf)  # per keyframe, the farthest point from the body origin (m)
+        if len(kf):
+            np.maximum.at(self.reach_kf, kf, np.hypot(xy[:, 0], xy[:, 1]))
+
+    @staticmethod
+    def _subsample(n: int) -> slice:
+        return slice(None, None, max(1, int(np.ceil(n / MAX_LAYER_POINTS))))
+
+    @classmethod
+    def of_scans(cls, name: str, scans_body: np.ndarray, z_m: np.ndarray, chunk_keyframes: int) -> _ScanLayer:
+        pts = np.asarray(scans_body, float)
+        kf, beam = np.nonzero(np.isfinite(pts).all(-1))  # row-major: the order of project_scans
+        step = cls._subsample(len(kf))
+        kf, beam = kf[step], beam[step]
+        z_kf = np.asarray(z_m, float).copy()
+        n_kf = pts.shape[0]
+        size = chunk_keyframes if chunk_keyframes > 0 else max(n_kf, 1)
+        chunks = []
+        for first in range(0, n_kf, size):
+            count = min(size, n_kf - first)
+            lo, hi = np.searchsorted(kf, [first, first + count])
+            chunks.append(_Chunk(slice(int(lo), int(hi)), first, count, first + count // 2 if chunk_keyframes > 0 else -1))
+        layer = cls(name, kf, pts[kf, beam], z_kf[kf].astype(np.float32), z_kf, chunks, body=True, source=scans_body)
+        layer.chunk_keyframes = chunk_keyframes
+        return layer
+
+    @classmethod
+    def of_world(cls, name: str, xyz_m: np.ndarray, keyframe: np.ndarray) -> _ScanLayer:
+        step = cls._subsample(len(xyz_m))
+        xyz = np.asarray(xyz_m, np.float32)[step]
+        kf = np.asarray(keyframe, np.int64)[step]
+        layer = cls(name, kf, xyz[:, :2].astype(float), xyz[:, 2].copy(), np.zeros(0), [_Chunk(slice(0, len(xyz)), 0, 0, -1)], body=False)
+        layer.chunks[0].local = xyz
+        return layer
+
+    def frame_name(self, c: int) -> str:
+        return f"/map/points/{self.name}/c{c:03d}"
+
+    def cloud_name(self, c: int) -> str:
+        ch = self.chunks[c]
+        return f"{self.frame_name(c)}/cloud" if ch.anchor >= 0 else f"/map/points/{self.name}/cloud"
+
+    def place(self, poses: np.ndarray | None) -> tuple[list[int], list[int]]:
+        """Put the chunks on ``poses`` ``(K, 3)``: rebuild the points of a chunk whose keyframes
+        moved relative to its frame by more than :data:`CHUNK_TOLERANCE_M` (or that is in the world
+        frame), move the frame of one whose anchor moved. Returns the chunks to send again and the
+        frames to move."""
+        stale, moved = [], []
+        for c, ch in enumerate(self.chunks):
+            if not self.body:  # given in the world frame: sent as given
+                ch.version += 1
+                stale.append(c)
+                continue
+            assert poses is not None
+            kfs = slice(ch.first, ch.first + ch.count)
+            if ch.anchor < 0:  # one cloud in the world frame: projected and sent whole, always
+                rel = poses[kfs]
+                ch.pose = np.zeros(3)
+            else:
+                rel = compose(inverse(poses[ch.anchor]), poses[kfs])
+            if ch.anchor < 0 or ch.rel is None or self._deviation(ch, rel) > CHUNK_TOLERANCE_M:
+                k = self.kf[ch.points] - ch.first
+                xy = self.xy[ch.points]
+                c_, s_ = np.cos(rel[k, 2]), np.sin(rel[k, 2])
+                x = c_ * xy[:, 0] - s_ * xy[:, 1] + rel[k, 0]
+                y = s_ * xy[:, 0] + c_ * xy[:, 1] + rel[k, 1]
+                ch.local = np.column_stack([x, y, self.z[ch.points]]).astype(np.float32)
+                ch.reach = float(np.hypot(x, y).max()) if len(x) else 0.0
+                ch.rel = rel
+                ch.version += 1
+                stale.append(c)
+            if ch.anchor >= 0:
+                new = np.asarray(poses[ch.anchor], float)
+                d = new - ch.pose
+                if (stale and stale[-1] == c) or np.hypot(d[0], d[1]) + abs(float(wrap_angle(d[2]))) * max(ch.reach, 1.0) > MOVE_EPS_M:
+                    ch.pose = new.copy()
+                    moved.append(c)
+        return stale, moved
+
+    def _deviation(self, ch: _Chunk, rel: np.ndarray) -> float:
+        """How far (m) at most a point of the chunk is from where ``rel`` puts it, drawn with ``ch.rel``."""
+        assert ch.rel is not None
+        d = rel - ch.rel
+        reach = self.reach_kf[ch.first:ch.first + ch.count] if len(self.reach_kf) >= ch.first + ch.count else np.zeros(ch.count)
+        return float(np.max(np.hypot(d[:, 0], d[:, 1]) + np.abs(wrap_angle(d[:, 2])) * reach)) if ch.count else 0.0
+
+    def remove(self) -> None:
+        for ch in self.chunks:
+            remove_node(ch.cloud)
+            remove_node(ch.frame)
+            ch.cloud = ch.frame = None
+
+
+@dataclasses.dataclass
+class _OwnLayer:
+    """One browser's own clouds of a scan layer (its colouring or point size)."""
+
+    client: Any
+    layer: _ScanLayer
+    colour_by: str
+    point_size: float
+    handles: dict[int, Any] = dataclasses.field(default_factory=dict)
+    drawn: dict[int, tuple[int, str, float]] = dataclasses.field(default_factory=dict)  # chunk -> (version, colour_by, point size)
+    removed: bool = False
+
+    def remove(self) -> None:
+        for h in self.handles.values():
+            remove_node(h)
+        self.handles.clear()
+        self.drawn.clear()
+        self.removed = True
+
+
+class LayerCloud:
+    """A drawn scan layer as one handle: the shared chunks (``own`` None) or one browser's own
+    clouds of them. ``points``, ``colors`` read back what the scene nodes hold (``points`` in the
+    world frame: each cloud's points through its frame's pose), ``visible`` and ``point_size`` set
+    every chunk, ``remove()`` takes them away."""
+
+    def __init__(self, layer: _ScanLayer, own: _OwnLayer | None, *, lock: threading.RLock | None = None) -> None:
+        self.layer, self.own = layer, own
+        self._lock = lock or threading.RLock()
+        self._visible = True
+
+    def _clouds(self) -> list[tuple[_Chunk, Any]]:
+        if self.own is None:
+            return [(ch, ch.cloud) for ch in self.layer.chunks if ch.cloud is not None]
+        return [(self.layer.chunks[c], h) for c, h in sorted(self.own.handles.items())]
+
+    @property
+    def visible(self) -> bool:
+        return self._visible
+
+    @visible.setter
+    def visible(self, visible: bool) -> None:
+        with self._lock:
+            self._visible = bool(visible)
+            for ch, h in self._clouds():
+                node = ch.frame if self.own is None and ch.frame is not None else h
+                node.visible = self._visible
+
+    @property
+    def point_size(self) -> float:
+        clouds = self._clouds()
+        return float(clouds[0][1].point_size) if clouds else float("nan")
+
+    @point_size.setter
+    def point_size(self, size: float) -> None:
+        with self._lock:
+            for _, h in self._clouds():
+                h.point_size = float(size)
+
+    @property
+    def points(self) -> np.ndarray:
+        """``(N, 3)`` the drawn points in the world frame."""
+        with self._lock:
+            out = []
+            for ch, h in self._clouds():
+                pts = np.asarray(h.points, float)
+                if ch.frame is not None:
+                    pts = pts @ _rotation(ch.frame.wxyz).T + np.asarray(ch.frame.position, float)
+                out.append(pts)
+            return np.vstack(out) if out else np.zeros((0, 3))
+
+    @property
+    def colors(self) -> np.ndarray:
+        """``(N, 3)`` uint8 the drawn points' colours."""
+        with self._lock:
+            out = [np.broadcast_to(np.asarray(h.colors, np.uint8), (len(h.points), 3)) for _, h in self._clouds()]
+            return np.vstack(out) if out else np.zeros((0, 3), np.uint8)
+
+    def remove(self) -> None:
+        with self._lock:
+            if self.own is not None:
+                self.own.remove()
+            else:
+                self.layer.remove()
+
+
 class MapScene:
     """Scene layers on a viser server. ``z_m`` ``(K,)`` is the keyframes' height (trajectories
     are drawn at it); ``stamp_ns`` ``(K,)`` for colouring by time."""
@@ -120,9 +347,10 @@ class MapScene:
         self.visible: dict[str, bool] = {}
         self.point_size = DEFAULT_POINT_SIZE
         self.colour_by = "trajectory"
-        self._clouds: dict[str, np.ndarray] = {}
-        self._cloud_kf: dict[str, np.ndarray] = {}
-        self._handles: dict[str, viser.SceneNodeHandle] = {}
+        self._layers: dict[str, _ScanLayer] = {}
+        #: each browser's own clouds of a layer: (client id, layer) -> what was sent to it
+        self._own: dict[tuple[int, str], _OwnLayer] = {}
+        self._handles: dict[str, Any] = {}  # scene nodes by layer key (a scan layer: its LayerCloud)
         self._tree_handles: list[viser.SceneNodeHandle] = []
         self._lock = threading.RLock()
 
@@ -144,9 +372,14 @@ class MapScene:
     def clear(self) -> None:
         for h in list(self._handles.values()) + self._tree_handles:
             remove_node(h)
+        for layer in self._layers.values():
+            layer.remove()
+        for own in self._own.values():
+            own.remove()
         self._handles.clear()
         self._tree_handles = []
-        self._clouds.clear()
+        self._layers.clear()
+        self._own.clear()
 
     # ---------------------------------------------------------------------------- trajectories
     @_locked
@@ -165,47 +398,144 @@ class MapScene:
 
     # ---------------------------------------------------------------------------- points
     @_locked
+    def scans(self, name: str, poses: np.ndarray, scans_body: np.ndarray, z_m: np.ndarray) -> None:
+        """Every keyframe's scan ``scans_body`` ``(K, B, 2)`` (body frame, NaN where a beam has
+        no return) placed on ``poses`` ``(K, 3)`` at the heights ``z_m`` ``(K,)``: the map of one
+        trajectory. The same points as ``project_scans`` on those poses, subsampled by the same
+        fixed stride as :meth:`points`. Drawn in chunks of :data:`SCAN_CHUNK_KEYFRAMES`
+        keyframes; called again with new poses it moves the chunks' frames and sends again only
+        the chunks that changed shape (and, for every browser with its own style, those)."""
+        layer = self._layers.get(name)
+        chunk = SCAN_CHUNK_KEYFRAMES
+        if (layer is None or layer.source is not scans_body or len(layer.z_kf) != len(poses) or not np.array_equal(layer.z_kf, z_m)
+                or layer.chunk_keyframes != chunk):
+            self._drop_layer(name)
+            layer = self._layers[name] = _ScanLayer.of_scans(name, scans_body, z_m, chunk)
+        self._place(layer, np.asarray(poses, float))
+
+    @_locked
     def points(self, name: str, xyz_m: np.ndarray, keyframe: np.ndarray) -> None:
-        """The scans projected on one trajectory, ``xyz_m`` ``(N, 3)``; subsampled by a
-        fixed stride so every layer keeps the same beams and layers stay comparable."""
-        stride = max(1, int(np.ceil(len(xyz_m) / MAX_LAYER_POINTS)))
-        self._clouds[name] = np.asarray(xyz_m[::stride], np.float32)
-        self._cloud_kf[name] = np.asarray(keyframe[::stride])
-        self._draw_points(name)
+        """The scans projected on one trajectory, ``xyz_m`` ``(N, 3)`` world frame, as one cloud
+        (sent whole on every call); subsampled by a fixed stride so every layer keeps the same
+        beams and layers stay comparable."""
+        self._drop_layer(name)
+        layer = self._layers[name] = _ScanLayer.of_world(name, xyz_m, keyframe)
+        self._place(layer, None)
 
-    def _draw_points(self, name: str) -> None:
-        self._set(f"points/{name}", self._point_cloud(self.server.scene, name, self.colour_by, self.point_size))
+    def _drop_layer(self, name: str) -> None:
+        """Remove a scan layer's nodes, the shared ones and every browser's own."""
+        layer = self._layers.pop(name, None)
+        if layer is None:
+            return
+        for key, own in list(self._own.items()):
+            if own.layer is layer:
+                try:
+                    own.remove()
+                except Exception:  # a browser that went away
+                    pass
+                del self._own[key]
+        layer.remove()
 
-    def _point_cloud(self, scene_api: Any, name: str, colour_by: str, point_size: float) -> Any:
-        xyz = self._clouds[name]
+    def _place(self, layer: _ScanLayer, poses: np.ndarray | None) -> None:
+        """Move ``layer``'s chunks to ``poses`` (None: the world frame) and send again the shared
+        clouds that changed shape (a browser's own clouds follow in :meth:`client_points`)."""
+        stale, moved = layer.place(poses)
+        colours = self._colours(layer, self.colour_by) if stale else None
+        with self.server.atomic():
+            for c in moved:
+                ch = layer.chunks[c]
+                if ch.frame is not None:
+                    ch.frame.position = (float(ch.pose[0]), float(ch.pose[1]), 0.0)
+                    ch.frame.wxyz = _quat_wxyz(float(ch.pose[2]))
+            for c in stale:
+                self._draw_chunk(self.server.scene, layer, c, colours, self.point_size, shared=True)
+        key = f"points/{layer.name}"
+        handle = self._handles.get(key)
+        if not isinstance(handle, LayerCloud) or handle.layer is not layer:
+            handle = self._handles[key] = LayerCloud(layer, None, lock=self._lock)
+            handle._visible = self.visible.get(key, True)
+
+    def _colours(self, layer: _ScanLayer, colour_by: str) -> np.ndarray | None:
+        """``(N, 3)`` colours of the layer's points, scaled over the whole layer; None: its single colour."""
         if colour_by == "time":
-            colours = colormap(self.stamp_ns[self._cloud_kf[name]].astype(float))
-        elif colour_by == "height":
-            colours = colormap(xyz[:, 2], "plasma")
-        else:
-            colours = np.asarray(POINT_COLOURS.get(name, (90, 90, 90)), np.uint8)
-        return scene_api.add_point_cloud(
-            f"/map/points/{name}/cloud", xyz if len(xyz) else np.zeros((0, 3), np.float32), colours if len(xyz) else (0, 0, 0),
-            point_size=float(point_size), point_shape="circle", precision="float32", point_shading="flat")
+            return colormap(self.stamp_ns[layer.kf].astype(float)) if len(layer.kf) else None
+        if colour_by == "height":
+            return colormap(layer.z, "plasma") if len(layer.z) else None
+        return None
+
+    def _draw_chunk(self, scene_api: Any, layer: _ScanLayer, c: int, colours: np.ndarray | None, point_size: float, *, shared: bool) -> Any:
+        """Send chunk ``c``'s cloud (and, for the shared scope, its frame's pose) to ``scene_api``."""
+        ch = layer.chunks[c]
+        shown = self.visible.get(f"points/{layer.name}", True) if shared else True
+        if shared and ch.anchor >= 0 and ch.frame is None:
+            ch.frame = self.server.scene.add_frame(
+                layer.frame_name(c), show_axes=False, position=(float(ch.pose[0]), float(ch.pose[1]), 0.0), wxyz=_quat_wxyz(float(ch.pose[2])), visible=shown)
+        rgb: Any = colours[ch.points] if colours is not None else np.asarray(POINT_COLOURS.get(layer.name, (90, 90, 90)), np.uint8)
+        n = len(ch.local)
+        handle = scene_api.add_point_cloud(
+            layer.cloud_name(c), ch.local if n else np.zeros((0, 3), np.float32), rgb if n else (0, 0, 0),
+            point_size=float(point_size), point_shape="circle", precision="float32", point_shading="flat", visible=shown or ch.anchor >= 0)
+        if shared:
+            ch.cloud = handle
+        return handle
+
+    def _update_own(self, own: _OwnLayer) -> None:
+        """Bring a browser's own clouds of a layer up to date: chunks drawn from older points or in
+        another colouring are sent again, a new point size is set."""
+        layer = own.layer
+        colours = None
+        for c, ch in enumerate(layer.chunks):
+            drawn = own.drawn.get(c)
+            if drawn is not None and drawn[0] == ch.version and drawn[1] == own.colour_by:
+                if drawn[2] != own.point_size:
+                    own.handles[c].point_size = own.point_size
+                    own.drawn[c] = (ch.version, own.colour_by, own.point_size)
+                continue
+            if colours is None:
+                colours = self._colours(layer, own.colour_by)
+            own.handles[c] = self._draw_chunk(own.client.scene, layer, c, colours, own.point_size, shared=False)
+            own.drawn[c] = (ch.version, own.colour_by, own.point_size)
 
     @_locked
     def client_points(self, client: Any, colour_by: str, point_size: float, names: Sequence[str] | None = None) -> dict[str, object]:
         """The scan layers ``names`` (default: all drawn) in one browser's own style, in its
-        scope (shown there instead of the shared clouds); ``{name: handle}``."""
-        return {name: self._point_cloud(client.scene, name, colour_by, point_size) for name in (names or list(self._clouds)) if name in self._clouds}
+        scope (shown there instead of the shared clouds, in the shared chunks' frames, so they
+        move with them); ``{name: handle}`` (:class:`LayerCloud`; ``remove()`` takes them away).
+        Chunks this browser already has in this style are not sent again."""
+        out: dict[str, object] = {}
+        connected = set(self.server.get_clients())
+        for key in [k for k in self._own if k[0] not in connected and k[0] != client.client_id]:
+            del self._own[key]  # a browser that went away
+        with self.server.atomic():
+            for name in names or list(self._layers):
+                layer = self._layers.get(name)
+                if layer is None:
+                    continue
+                key = (client.client_id, name)
+                own = self._own.get(key)
+                if own is None or own.layer is not layer or own.removed:
+                    own = self._own[key] = _OwnLayer(client, layer, colour_by, float(point_size))
+                own.colour_by, own.point_size = colour_by, float(point_size)
+                self._update_own(own)
+                out[name] = LayerCloud(layer, own, lock=self._lock)
+        return out
 
     @_locked
     def restyle(self, *, point_size: float | None = None, colour_by: str | None = None) -> None:
         if point_size is not None:
             self.point_size = float(point_size)
-            for name in self._clouds:
-                h = self._handles.get(f"points/{name}")
-                if isinstance(h, viser.PointCloudHandle) and colour_by is None:
-                    h.point_size = self.point_size
+            if colour_by is None:
+                for layer in self._layers.values():
+                    for ch in layer.chunks:
+                        if ch.cloud is not None:
+                            ch.cloud.point_size = self.point_size
         if colour_by is not None:
             self.colour_by = colour_by
-            for name in self._clouds:
-                self._draw_points(name)
+            for layer in self._layers.values():
+                colours = self._colours(layer, colour_by)
+                with self.server.atomic():
+                    for c in range(len(layer.chunks)):
+                        self._draw_chunk(self.server.scene, layer, c, colours, self.point_size, shared=True)
 
     @property
     def ground_z(self) -> float:
