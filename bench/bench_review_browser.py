@@ -12,9 +12,15 @@ script) until
 and the server's shares of the same decision are read back: the warm GTSAM solve
 (``ReviewSession.last_solve_s``, the baseline of this run) and the redraw of the 3D view and the
 review panel (``ReviewApp.last_redraw_s``). Target: click → re-optimized visible ≤ 1 s.
-Writes bench/results/bench_review_browser.json.
+Writes bench/results/bench_review_browser.json and a screenshot after the last decision of each
+drawing (bench/results/bench_review_browser_<drawing>.png).
 
-    .venv/bin/python -m bench.bench_review_browser [LOG]
+    .venv/bin/python -m bench.bench_review_browser [LOG] [--drawing=single,chunks]
+
+``--drawing`` lists how the scans are drawn, one review each, in this run: ``single`` (one cloud
+per layer in the world frame, sent whole after every solve: the drawing before chunks),
+``chunks`` (:data:`mapreview.web.scene.SCAN_CHUNK_KEYFRAMES` keyframes per chunk, each under a
+frame node that a solve moves) or ``chunks:N``. Default: both, for a comparison on the same load.
 """
 
 from __future__ import annotations
@@ -32,6 +38,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 TARGET_S = 1.0
 STEPS = 6
+DEFAULT_CHUNK = 20
 
 #: press a button and time, in the page, until the acknowledgement and then the re-optimization show
 PRESS_AND_TIME = r"""
@@ -58,19 +65,24 @@ async ([loopId, decision, button]) => {
 """
 
 
-#: resolve once the page has painted with no gap over 250 ms for 1.5 s (done loading and drawing), or after timeoutMs; the ms waited
+#: resolve once the page's main thread has run no long task (≥ 50 ms) for 1.5 s (done loading
+#: and drawing), or after timeoutMs; the ms waited
 SETTLE = r"""
 async (timeoutMs) => {
+  if (!window.__mapreviewLongTasks) {
+    window.__mapreviewLongTasks = [];
+    new PerformanceObserver((list) => {
+      for (const e of list.getEntries()) window.__mapreviewLongTasks.push(e.startTime + e.duration);
+    }).observe({ type: "longtask", buffered: true });
+  }
   const t0 = performance.now();
-  let last = t0, since = t0;
   await new Promise((resolve) => {
-    const frame = () => {
+    const check = () => {
       const t = performance.now();
-      if (t - last > 250) since = t;
-      last = t;
-      if (t - since >= 1500 || t - t0 > timeoutMs) resolve(); else requestAnimationFrame(frame);
+      const last = Math.max(0, ...window.__mapreviewLongTasks.slice(-20));
+      if (t - Math.max(last, t0 - 1500) >= 1500 || t - t0 > timeoutMs) resolve(); else setTimeout(check, 100);
     };
-    requestAnimationFrame(frame);
+    check();
   });
   return performance.now() - t0;
 }
@@ -189,31 +201,29 @@ def _page_clock(page) -> float:
 
 
 def _settle(page, timeout_ms: float = 60_000) -> float:
-    """Wait until the page paints with no gap over 250 ms for 1.5 s (done loading and drawing); seconds waited."""
+    """Wait until the page's main thread has run no long task for 1.5 s (done loading and drawing); seconds waited."""
     return float(page.evaluate(SETTLE, timeout_ms)) / 1000
 
 
-def main(argv: list[str]) -> int:
+def run(log: Path, drawing: str, tap: MessageTap) -> dict | None:
+    """One review of ``log`` in Chromium with the scans drawn as ``drawing`` ("single": one cloud
+    per layer in the world frame, sent whole after each solve; "chunks" or "chunks:N": chunks of N
+    keyframes under frame nodes, moved after each solve); its rows and figures, None on a failure."""
     from playwright.sync_api import sync_playwright
 
+    from mapreview.web import scene
     from mapreview.web.app import ReviewApp
 
-    args = [a for a in argv[1:] if not a.startswith("--")]
-    log = Path(args[0]) if args else ROOT / "sample_logs" / "forest_loop.mcap"
-    if not log.exists():
-        print(f"{log}: no such log; make it with `mapreview simulate --out {log}`", file=sys.stderr)
-        return 1
+    scene.SCAN_CHUNK_KEYFRAMES = 0 if drawing == "single" else int(drawing.partition(":")[2] or DEFAULT_CHUNK)
     out = ROOT / "bench" / "results" / "bench_review_browser"
     for name in ("review.sqlite", "review.sqlite-wal", "review.sqlite-shm"):
         (out / name).unlink(missing_ok=True)
-    tap = MessageTap()
-    tap.install()
     app = ReviewApp([log], Config().with_overrides("web", port=0), out_dir=out).start()
     rows = []
     try:
         if not app.wait_ready(1800):
             print(f"the log did not load: {app.error}", file=sys.stderr)
-            return 1
+            return None
         s = app.session
         tap.wrap(s, "decide", "decided")  # the click reached the server and was saved
         tap.wrap(s._solver, "solve", "solve")  # the GTSAM solve: "solve" at its start, "solve end" at its end
@@ -234,7 +244,7 @@ def main(argv: list[str]) -> int:
                 for k in range(STEPS):
                     loop_id = view.selected
                     page.get_by_text(f"Loop #{loop_id}").first.wait_for()
-                    settle_s = _settle(page)
+                    settle_s = _settle(page, 60_000 if k == 0 else 20_000)
                     if k == 0:
                         t_settled = time.perf_counter() - t_open
                     button, decision = ("Reject", "rejected") if k % 2 == 0 else ("Accept", "accepted")
@@ -245,7 +255,7 @@ def main(argv: list[str]) -> int:
                     t_shown = time.perf_counter()
                     if got is None or got[1] < 0:
                         print(f"step {k}: the page did not show the re-optimization of loop #{loop_id} ({got})", file=sys.stderr)
-                        return 1
+                        return None
                     _until(lambda b=before: getattr(app, "last_redraw_s", None) is not b and s.up_to_date)
                     redraw = dict(app.last_redraw_s)
                     t_click = got[2] / 1000 + offset  # the click on the server's clock
@@ -261,13 +271,23 @@ def main(argv: list[str]) -> int:
                     frames_after, sent_after, _ = tap.between(t_shown, time.perf_counter())
                     rows[-1].update({"frames": frames, "sent_bytes": sent, "sent_after_bytes": sent_after, "frames_after": frames_after,
                                      "queued": {k: list(v) for k, v in sorted(by_type.items(), key=lambda kv: -kv[1][1])}})
+                page.wait_for_timeout(3000)
+                page.screenshot(path=str(ROOT / "bench" / "results" / f"bench_review_browser_{drawing.replace(':', '')}.png"))
             finally:
                 browser.close()
     finally:
         app.stop()
+    vis = [r["visible_s"] for r in rows]
+    return {"drawing": drawing, "chunk_keyframes": scene.SCAN_CHUNK_KEYFRAMES, "rows": rows, "median_visible_s": statistics.median(vis),
+            "min_visible_s": min(vis), "worst_visible_s": max(vis), "reviewing_s": t_reviewing, "settled_s": t_settled}
 
-    print(f"{log.name}: {STEPS} decisions pressed in headless Chromium (software WebGL); "
-          f"'Reviewing' shown {t_reviewing:.1f} s after opening the page, the page settled (frames ≤ 250 ms apart for 1.5 s) after {t_settled:.1f} s")
+
+def report(log: Path, res: dict) -> None:
+    rows = res["rows"]
+    print(f"\n## {log.name}, scans drawn as {res['drawing']!r}: {STEPS} decisions pressed in headless Chromium (software WebGL); "
+          f"'Reviewing' shown {res['reviewing_s']:.1f} s after opening the page, the page settled (no long task for 1.5 s, "
+          f"or 60 s) {res['settled_s']:.1f} s after")
+
     def at(r: dict, key: str) -> str:
         return f"{r[key]:.2f}" if r.get(key) is not None else "–"
 
@@ -289,14 +309,41 @@ def main(argv: list[str]) -> int:
     for r in rows:
         top = ", ".join(f"{k} {c}× {b / 1e3:.0f}" for k, (c, b) in list(r["queued"].items())[:4])
         print(f"| loop #{r['loop']} | {r['frames']}, {r['sent_bytes'] / 1e6:.2f} | {r['frames_after']}, {r['sent_after_bytes'] / 1e6:.2f} | {top} |")
-    vis = [r["visible_s"] for r in rows]
-    med, lo, worst = statistics.median(vis), min(vis), max(vis)
+    med, lo, worst = res["median_visible_s"], res["min_visible_s"], res["worst_visible_s"]
     print(f"click → re-optimized shown: median {med:.2f} s, range {lo:.2f}–{worst:.2f} s (target ≤ {TARGET_S:.1f} s: "
           f"{'met' if worst <= TARGET_S else 'median met, worst not' if med <= TARGET_S else 'NOT met'})")
+
+
+def main(argv: list[str]) -> int:
+    args = [a for a in argv[1:] if not a.startswith("--")]
+    opts = dict(a[2:].partition("=")[::2] for a in argv[1:] if a.startswith("--"))
+    log = Path(args[0]) if args else ROOT / "sample_logs" / "forest_loop.mcap"
+    if not log.exists():
+        print(f"{log}: no such log; make it with `mapreview simulate --out {log}`", file=sys.stderr)
+        return 1
+    tap = MessageTap()
+    tap.install()
+    results = []
+    for drawing in (opts.get("drawing") or "single,chunks").split(","):
+        res = run(log, drawing, tap)
+        if res is None:
+            return 1
+        report(log, res)
+        results.append(res)
+    if len(results) > 1:
+        print("\n| scans drawn as | click → saved shown (median) | click → re-optimized shown: median | range | solve (median) | 3D redraw (median) | MB sent per decision (median) |")
+        print("| --- | ---: | ---: | ---: | ---: | ---: | ---: |")
+        for res in results:
+            rows = res["rows"]
+
+            def med(key: str, rows: list = rows) -> float:
+                return statistics.median(r[key] for r in rows)
+
+            print(f"| {res['drawing']} | {med('saved_s'):.2f} s | {res['median_visible_s']:.2f} s | {res['min_visible_s']:.2f}–{res['worst_visible_s']:.2f} s | "
+                  f"{med('solve_s'):.2f} s | {med('redraw_scene_s'):.2f} s | {med('sent_bytes') / 1e6:.2f} |")
     (ROOT / "bench" / "results").mkdir(parents=True, exist_ok=True)
     (ROOT / "bench" / "results" / "bench_review_browser.json").write_text(json.dumps(
-        {"log": log.name, "rows": rows, "median_visible_s": med, "worst_visible_s": worst, "target_s": TARGET_S,
-         "reviewing_s": t_reviewing, "settled_s": t_settled}, indent=2))
+        {"log": log.name, "target_s": TARGET_S, "runs": results}, indent=2))
     return 0
 
 

@@ -120,6 +120,18 @@ def _quat_wxyz(yaw: float) -> np.ndarray:
     return np.array([w, x, y, z])
 
 
+def _same(a: Any, b: Any) -> bool:
+    """Equal content: float arrays within :data:`MOVE_EPS_M` (NaN where NaN), others exactly."""
+    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        a, b = np.asarray(a), np.asarray(b)
+        if a.shape != b.shape or a.dtype.kind != b.dtype.kind:
+            return False
+        if a.dtype.kind == "f":
+            return a is b or bool(np.allclose(a, b, rtol=0.0, atol=MOVE_EPS_M, equal_nan=True))
+        return bool(np.array_equal(a, b))
+    return bool(a == b)
+
+
 def _rotation(wxyz: np.ndarray) -> np.ndarray:
     """``(3, 3)`` rotation of a unit quaternion ``(w, x, y, z)``."""
     w, x, y, z = np.asarray(wxyz, float) / np.linalg.norm(wxyz)
@@ -351,13 +363,26 @@ class MapScene:
         #: each browser's own clouds of a layer: (client id, layer) -> what was sent to it
         self._own: dict[tuple[int, str], _OwnLayer] = {}
         self._handles: dict[str, Any] = {}  # scene nodes by layer key (a scan layer: its LayerCloud)
+        self._drawn: dict[str, tuple[Any, ...]] = {}  # what each node was drawn from (nothing is sent again for the same)
+        self._tree_click: Callable[[int], None] | None = None
         self._tree_handles: list[viser.SceneNodeHandle] = []
         self._lock = threading.RLock()
 
     # ---------------------------------------------------------------------------- helpers
     def _set(self, key: str, handle: viser.SceneNodeHandle) -> None:
         self._handles[key] = handle
-        handle.visible = self.visible.get(key, True)
+        if not self.visible.get(key, True):
+            handle.visible = False
+
+    def _unchanged(self, key: str, *content: Any) -> bool:
+        """Whether node ``key`` was last drawn with this ``content`` (float arrays equal within
+        :data:`MOVE_EPS_M`, anything else equal); records it as drawn when not."""
+        old = self._drawn.get(key)
+        present = bool(self._tree_handles) if key == "trees" else key in self._handles
+        if old is not None and present and len(old) == len(content) and all(_same(a, b) for a, b in zip(old, content, strict=True)):
+            return True
+        self._drawn[key] = content
+        return False
 
     @_locked
     def set_visible(self, key: str, visible: bool) -> None:
@@ -380,6 +405,7 @@ class MapScene:
         self._tree_handles = []
         self._layers.clear()
         self._own.clear()
+        self._drawn.clear()
 
     # ---------------------------------------------------------------------------- trajectories
     @_locked
@@ -393,6 +419,8 @@ class MapScene:
             return
         seg = np.stack([p[:-1], p[1:]], axis=1)
         key = f"traj/{name}"
+        if self._unchanged(key, seg):
+            return
         self._set(key, self.server.scene.add_line_segments(
             f"/map/traj/{name}/line", seg.astype(np.float32), TRAJ_COLOURS.get(name, (90, 90, 90)), thickness=TRAJ_THICKNESS.get(name, 4.0), thickness_units="screen"))
 
@@ -561,10 +589,15 @@ class MapScene:
         idx = np.flatnonzero(ok)
         self._tree_ids = idx
         self._tree_xy = np.asarray(xy_m, float)[idx]
+        self._tree_click = on_click
+        out = np.zeros(len(idx), bool) if rejected is None else np.asarray(rejected, bool)[idx]
+        if self._unchanged("trees", self._tree_xy, np.asarray(radius_m, float)[idx], idx, out, on_click is None, z0):
+            return  # the same discs: a click still reaches the newest on_click
         for h in self._tree_handles:
             remove_node(h)
         self._tree_handles = []
         if not len(idx):
+            self._drawn.pop("trees", None)
             return
         vertices, faces = _disc_mesh(0.25)
         pos = np.column_stack([self._tree_xy, np.full(len(idx), z0)]).astype(np.float32)
@@ -578,7 +611,7 @@ class MapScene:
             batched_scales=scales, batched_colors=colours, flat_shading=True, cast_shadow=False, receive_shadow=False)
         h.visible = self.visible.get("trees", True)
         if on_click is not None:
-            h.on_click(lambda event: self._tree_clicked(event, z0, on_click))
+            h.on_click(lambda event: self._tree_clicked(event, z0, self._tree_click or on_click))
         self._tree_handles.append(h)
 
     def _tree_clicked(self, event: viser.SceneNodePointerEvent[Any], z0: float, on_click: Callable[[int], None]) -> None:
@@ -601,19 +634,25 @@ class MapScene:
             key = f"loops/{st}"
             if not idx:
                 remove_node(self._handles.pop(key, None))
+                self._drawn.pop(key, None)
                 continue
             a = np.column_stack([poses[pairs[idx, 0], :2], z[pairs[idx, 0]] + 0.05])
             b = np.column_stack([poses[pairs[idx, 1], :2], z[pairs[idx, 1]] + 0.05])
+            if self._unchanged(key, a, b):
+                continue
             self._set(key, self.server.scene.add_line_segments(
                 f"/map/loops/{st}", np.stack([a, b], 1).astype(np.float32), rgb, thickness=2.5, thickness_units="screen"))
             self._handles[key].visible = self.visible.get("loops", True)
         if selected is not None and len(pairs) > selected:
             i, j = pairs[selected]
             seg = np.array([[[*poses[i, :2], z[i] + 0.1], [*poses[j, :2], z[j] + 0.1]]], np.float32)
+            if self._unchanged("loops/selected", seg.astype(float)):
+                return
             self._handles["loops/selected"] = self.server.scene.add_line_segments(
                 "/map/loops/selected", seg, (255, 220, 0), thickness=8.0, thickness_units="screen")
         else:
             remove_node(self._handles.pop("loops/selected", None))
+            self._drawn.pop("loops/selected", None)
 
     @_locked
     def set_loops_visible(self, visible: bool) -> None:
@@ -627,6 +666,8 @@ class MapScene:
     def current(self, pose: np.ndarray, z: float, scan_body: np.ndarray) -> None:
         """The pose of the timeline's keyframe and its live scan ``(B, 2)`` body frame."""
         pos = (float(pose[0]), float(pose[1]), float(z))
+        if self._unchanged("timeline/pose", np.asarray(pose, float) * (1.0, 1.0, 30.0), float(z), scan_body, self.point_size):  # yaw: 30 m along
+            return
         self._handles["timeline/pose"] = self.server.scene.add_frame(
             "/timeline/pose", axes_length=2.5, axes_radius=0.12, position=pos, wxyz=_quat_wxyz(float(pose[2])))
         # a disc around the pose, large enough to find in the overview
