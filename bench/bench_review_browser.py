@@ -26,6 +26,7 @@ frame node that a solve moves) or ``chunks:N``. Default: both, for a comparison 
 from __future__ import annotations
 
 import json
+import os
 import statistics
 import sys
 import time
@@ -218,6 +219,7 @@ def run(log: Path, drawing: str, tap: MessageTap) -> dict | None:
     out = ROOT / "bench" / "results" / "bench_review_browser"
     for name in ("review.sqlite", "review.sqlite-wal", "review.sqlite-shm"):
         (out / name).unlink(missing_ok=True)
+    load0 = os.getloadavg()[0]
     app = ReviewApp([log], Config().with_overrides("web", port=0), out_dir=out).start()
     rows = []
     try:
@@ -279,14 +281,15 @@ def run(log: Path, drawing: str, tap: MessageTap) -> dict | None:
         app.stop()
     vis = [r["visible_s"] for r in rows]
     return {"drawing": drawing, "chunk_keyframes": scene.SCAN_CHUNK_KEYFRAMES, "rows": rows, "median_visible_s": statistics.median(vis),
-            "min_visible_s": min(vis), "worst_visible_s": max(vis), "reviewing_s": t_reviewing, "settled_s": t_settled}
+            "min_visible_s": min(vis), "worst_visible_s": max(vis), "reviewing_s": t_reviewing, "settled_s": t_settled,
+            "load_average": [load0, os.getloadavg()[0]]}
 
 
 def report(log: Path, res: dict) -> None:
     rows = res["rows"]
     print(f"\n## {log.name}, scans drawn as {res['drawing']!r}: {STEPS} decisions pressed in headless Chromium (software WebGL); "
           f"'Reviewing' shown {res['reviewing_s']:.1f} s after opening the page, the page settled (no long task for 1.5 s, "
-          f"or 60 s) {res['settled_s']:.1f} s after")
+          f"or 60 s) {res['settled_s']:.1f} s after; load average {res['load_average'][0]:.1f} → {res['load_average'][1]:.1f} on {os.cpu_count()} cores")
 
     def at(r: dict, key: str) -> str:
         return f"{r[key]:.2f}" if r.get(key) is not None else "–"
