@@ -81,7 +81,7 @@ async (timeoutMs) => {
     const check = () => {
       const t = performance.now();
       const last = Math.max(0, ...window.__mapreviewLongTasks.slice(-20));
-      if (t - Math.max(last, t0 - 1500) >= 1500 || t - t0 > timeoutMs) resolve(); else setTimeout(check, 100);
+      if (t - Math.max(last, t0) >= 1500 || t - t0 > timeoutMs) resolve(); else setTimeout(check, 100);
     };
     check();
   });
