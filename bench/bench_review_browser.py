@@ -334,6 +334,20 @@ def main(argv: list[str]) -> int:
         report(log, res)
         results.append(res)
     if len(results) > 1:
+        print("\nThe first decision (the page may still be drawing the loaded scene in software WebGL) apart; medians and ranges of the next ones:")
+        print("\n| scans drawn as | first decision: re-optimized shown | next: saved shown | next: re-optimized shown, median | range | solve | 3D redraw | page's share | MB sent per decision |")
+        print("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
+        for res in results:
+            rows = res["rows"][1:]
+            vis = [r["visible_s"] for r in rows]
+            share = [r["visible_s"] - r["re-optimized_at_s"] for r in rows if r.get("re-optimized_at_s") is not None]
+
+            def med(key: str, rows: list = rows) -> float:
+                return statistics.median(r[key] for r in rows)
+
+            print(f"| {res['drawing']} | {res['rows'][0]['visible_s']:.2f} s | {med('saved_s'):.2f} s | {statistics.median(vis):.2f} s | {min(vis):.2f}–{max(vis):.2f} s | "
+                  f"{med('solve_s'):.2f} s | {med('redraw_scene_s'):.2f} s | {statistics.median(share):.2f} s | {med('sent_bytes') / 1e6:.2f} |")
+        print("\nAll decisions:")
         print("\n| scans drawn as | click → saved shown (median) | click → re-optimized shown: median | range | solve (median) | 3D redraw (median) | MB sent per decision (median) |")
         print("| --- | ---: | ---: | ---: | ---: | ---: | ---: |")
         for res in results:
