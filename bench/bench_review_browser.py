@@ -33,13 +33,14 @@ import time
 from pathlib import Path
 
 from mapreview.config import Config
+from mapreview.web import scene
 from tests.webtools import CHROMIUM, CHROMIUM_ARGS
 
 ROOT = Path(__file__).resolve().parents[1]
 
 TARGET_S = 1.0
 STEPS = 6
-DEFAULT_CHUNK = 20
+DEFAULT_CHUNK = scene.SCAN_CHUNK_KEYFRAMES
 
 #: press a button and time, in the page, until the acknowledgement and then the re-optimization show
 PRESS_AND_TIME = r"""
@@ -212,7 +213,6 @@ def run(log: Path, drawing: str, tap: MessageTap) -> dict | None:
     keyframes under frame nodes, moved after each solve); its rows and figures, None on a failure."""
     from playwright.sync_api import sync_playwright
 
-    from mapreview.web import scene
     from mapreview.web.app import ReviewApp
 
     scene.SCAN_CHUNK_KEYFRAMES = 0 if drawing == "single" else int(drawing.partition(":")[2] or DEFAULT_CHUNK)

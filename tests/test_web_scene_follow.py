@@ -40,7 +40,8 @@ def server():
     srv.stop()
 
 
-def test_chunks_follow_new_poses_and_only_reshaped_ones_are_sent_again(server):
+def test_chunks_follow_new_poses_and_only_reshaped_ones_are_sent_again(server, monkeypatch):
+    monkeypatch.setattr(scene_mod, "SCAN_CHUNK_KEYFRAMES", 20)  # five chunks
     rng = np.random.default_rng(3)
     k, b = 95, 40
     ang = np.linspace(-2.0, 2.0, b)
@@ -55,6 +56,7 @@ def test_chunks_follow_new_poses_and_only_reshaped_ones_are_sent_again(server):
     scene = MapScene(server, np.arange(k) * 10**8, z)
     scene.scans("global", poses, scans, z)
     layer = scene._layers["global"]
+    assert len(layer.chunks) == 5
     drawn = scene._handles["points/global"]
     np.testing.assert_allclose(drawn.points, _drawn_on(poses, scans, z), atol=1e-4)
     versions = [ch.version for ch in layer.chunks]

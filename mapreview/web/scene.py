@@ -39,7 +39,7 @@ MAX_LAYER_POINTS = 50_000
 #: each, a few bytes) and only a chunk whose keyframes moved relative to each other by more than
 #: :data:`CHUNK_TOLERANCE_M` is sent again. 0: each layer is one cloud in the world frame, sent
 #: whole after every solve (the drawing before chunks; ``bench.bench_review_browser --drawing single``).
-SCAN_CHUNK_KEYFRAMES = 20
+SCAN_CHUNK_KEYFRAMES = 100
 #: how far (m) a drawn scan point may be from where the newest poses put it before its chunk is sent again
 CHUNK_TOLERANCE_M = 0.02
 #: a frame, line or disc that moved less than this (m) is not sent again
