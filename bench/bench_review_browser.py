@@ -19,8 +19,8 @@ drawing (bench/results/bench_review_browser_<drawing>.png).
 
 ``--drawing`` lists how the scans are drawn, one review each, in this run: ``single`` (one cloud
 per layer in the world frame, sent whole after every solve: the drawing before chunks),
-``chunks`` (:data:`mapreview.web.scene.SCAN_CHUNK_KEYFRAMES` keyframes per chunk, each under a
-frame node that a solve moves) or ``chunks:N``. Default: both, for a comparison on the same load.
+``chunks`` (100 keyframes per chunk, each under a frame node that a solve moves; see
+:data:`mapreview.web.scene.SCAN_CHUNK_KEYFRAMES`) or ``chunks:N``. Default: both, for a comparison on the same load.
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 TARGET_S = 1.0
 STEPS = 6
-DEFAULT_CHUNK = scene.SCAN_CHUNK_KEYFRAMES
+DEFAULT_CHUNK = scene.SCAN_CHUNK_KEYFRAMES or 100
 
 #: press a button and time, in the page, until the acknowledgement and then the re-optimization show
 PRESS_AND_TIME = r"""

@@ -34,12 +34,14 @@ log = logging.getLogger(__name__)
 
 #: at most this many points per projected-scan layer go to the browser
 MAX_LAYER_POINTS = 50_000
-#: keyframes per scan chunk. A chunk is one point cloud in the frame of one of its keyframes,
-#: under a frame node at that keyframe's pose: after a re-optimization the frames move (a pose
-#: each, a few bytes) and only a chunk whose keyframes moved relative to each other by more than
-#: :data:`CHUNK_TOLERANCE_M` is sent again. 0: each layer is one cloud in the world frame, sent
-#: whole after every solve (the drawing before chunks; ``bench.bench_review_browser --drawing single``).
-SCAN_CHUNK_KEYFRAMES = 100
+#: keyframes per scan chunk; 0: each scan layer is one cloud in the world frame, sent whole
+#: after every solve (the default: in software WebGL the page applies it as fast as chunks and
+#: draws the first scene sooner, ``bench.bench_review_browser``). With N > 0 a chunk is one point
+#: cloud in the frame of one of its keyframes, under a frame node at that keyframe's pose: after a
+#: re-optimization the frames move (a pose each, a few bytes) and only a chunk whose keyframes
+#: moved relative to each other by more than :data:`CHUNK_TOLERANCE_M` is sent again — 9–30 times
+#: fewer bytes per decision, for a reviewer on a slow network.
+SCAN_CHUNK_KEYFRAMES = 0
 #: how far (m) a drawn scan point may be from where the newest poses put it before its chunk is sent again
 CHUNK_TOLERANCE_M = 0.02
 #: a frame, line or disc that moved less than this (m) is not sent again
