@@ -2,9 +2,10 @@
 scene's own handles (each chunk's points through its frame's pose, as the browser composes
 them) and compared with the scans projected on the solution's keyframe poses.
 
-The 3D view draws a layer's scans in chunks of keyframes, each in the frame of one of its
-keyframes (mapreview.web.scene.SCAN_CHUNK_KEYFRAMES); a re-optimization moves the frames and
-sends again only the chunks that changed shape by more than CHUNK_TOLERANCE_M."""
+The 3D view draws a layer's scans as one world-frame cloud (the default) or in chunks of
+keyframes, each in the frame of one of its keyframes (mapreview.web.scene.SCAN_CHUNK_KEYFRAMES);
+then a re-optimization moves the frames and sends again only the chunks that changed shape by
+more than CHUNK_TOLERANCE_M."""
 
 from __future__ import annotations
 
@@ -95,7 +96,8 @@ def test_one_cloud_in_the_world_frame_when_chunking_is_off(server, monkeypatch):
     np.testing.assert_allclose(scene._handles["points/global"].points, _drawn_on(poses, scans, z), atol=1e-4)
 
 
-def test_reviewed_scans_follow_a_decision(app, monkeypatch):  # noqa: F811
+@pytest.mark.parametrize("chunk", [0, 100])
+def test_reviewed_scans_follow_a_decision(app, monkeypatch, chunk):  # noqa: F811
     from webtools import Browsers, until
 
     from mapreview.maps.project import laser_in_body, project_scans
@@ -103,6 +105,7 @@ def test_reviewed_scans_follow_a_decision(app, monkeypatch):  # noqa: F811
     # decisions move this log's keyframes by millimetres (the trees hold the map): a tolerance
     # below that, so the chunks must be sent again and the check compares real changes
     tol = 1e-3
+    monkeypatch.setattr(scene_mod, "SCAN_CHUNK_KEYFRAMES", chunk)  # the next solve draws the layer so
     monkeypatch.setattr(scene_mod, "CHUNK_TOLERANCE_M", tol)
     monkeypatch.setattr(scene_mod, "MOVE_EPS_M", 1e-4)
     s = app.session
@@ -127,6 +130,7 @@ def test_reviewed_scans_follow_a_decision(app, monkeypatch):  # noqa: F811
         sol = s.solution
         print(f"{len(decided)} loop(s) rejected moved the reviewed scans 20 m from their keyframes by up to {moved * 1000:.1f} mm")
         assert moved > 5 * tol  # the map changed, or the check says nothing
+        assert len(app.scene._layers["global"].chunks) == (1 if chunk == 0 else int(np.ceil(len(r.frontend) / chunk)))
         full = project_scans(r.flight, r.frontend, sol.poses, trajectory="global")
         step = max(1, int(np.ceil(len(full) / MAX_LAYER_POINTS)))
         expect = full.xyz_m[::step].astype(float)
