@@ -20,7 +20,8 @@ the body frame with ``T_body_laser``.
 
 from __future__ import annotations
 
-from typing import Any
+from collections.abc import Callable
+from typing import NamedTuple, TypedDict
 
 import numpy as np
 
@@ -28,6 +29,33 @@ from mapreview.config import FrontendConfig
 from mapreview.types import LaserGeometry, TreeFeatures
 
 _EMPTY_I = np.zeros(0, dtype=np.int64)
+
+
+class _Fit(TypedDict):
+    """The trees of many scans, concatenated in scan order: ``scan`` ``(T,)`` the scan of each,
+    ``xy`` ``(T, 2)``, ``radius`` ``(T,)``, ``cov`` ``(T, 2, 2)``, ``n_points`` ``(T,)``,
+    ``span`` ``(T, 2)`` first and last beam."""
+
+    scan: np.ndarray
+    xy: np.ndarray
+    radius: np.ndarray
+    cov: np.ndarray
+    n_points: np.ndarray
+    span: np.ndarray
+
+
+class _Segments(TypedDict):
+    """The valid beams of many scans, flattened (``scan``, ``beam``, range ``r``, laser-frame
+    ``x``, ``y``), and their clusters: ``start``, ``end`` indices into them, ``occluded``."""
+
+    scan: np.ndarray
+    beam: np.ndarray
+    r: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    start: np.ndarray
+    end: np.ndarray
+    occluded: np.ndarray
 
 
 def preprocess(
@@ -115,7 +143,7 @@ def trees_from_clean(
     return _split_by_scan(fit, r2.shape[0])
 
 
-def _fit_compiled(r2: np.ndarray, geometry: LaserGeometry, cfg: FrontendConfig) -> dict[str, Any]:
+def _fit_compiled(r2: np.ndarray, geometry: LaserGeometry, cfg: FrontendConfig) -> _Fit:
     """Segmentation and extraction compiled (:func:`mapreview.frontend.kernels.segment_beams`,
     :func:`~mapreview.frontend.kernels.fit_clusters`): the arithmetic of :func:`_segment` and
     :func:`_fit_clusters`, which stay as their reference, in one pass over the beams and one
@@ -132,10 +160,10 @@ def _fit_compiled(r2: np.ndarray, geometry: LaserGeometry, cfg: FrontendConfig) 
         x, y, r, beam, start, end, occluded, ang, int(cfg.min_points), int(cfg.max_points), float(cfg.min_radius_m),
         float(cfg.max_radius_m), float(cfg.max_circle_rms_m), float(cfg.range_sigma_m), dth,
     )
-    return dict(scan=scan[first], xy=xy, radius=radius, cov=cov, n_points=n_points, span=span)
+    return _Fit(scan=scan[first], xy=xy, radius=radius, cov=cov, n_points=n_points, span=span)
 
 
-def _fit_reference(r2: np.ndarray, geometry: LaserGeometry, cfg: FrontendConfig) -> dict[str, Any]:
+def _fit_reference(r2: np.ndarray, geometry: LaserGeometry, cfg: FrontendConfig) -> _Fit:
     """:func:`_fit_compiled` in NumPy, vectorised over all beams (the reference)."""
     return _fit_clusters(_segment(r2, geometry, cfg), geometry, cfg)
 
@@ -145,7 +173,7 @@ def _fit_reference(r2: np.ndarray, geometry: LaserGeometry, cfg: FrontendConfig)
 # --------------------------------------------------------------------------------------------
 
 
-def _segment(r2: np.ndarray, geometry: LaserGeometry, cfg: FrontendConfig) -> dict[str, Any]:
+def _segment(r2: np.ndarray, geometry: LaserGeometry, cfg: FrontendConfig) -> _Segments:
     """Cluster the valid beams of ``r2`` ``(N, B)`` (NaN = invalid) by jump distance."""
     angles = geometry.angles_rad
     n_scans, n_beams = r2.shape
@@ -168,7 +196,7 @@ def _segment(r2: np.ndarray, geometry: LaserGeometry, cfg: FrontendConfig) -> di
     start = np.flatnonzero(new)
     end = np.append(start[1:], m) - 1 if m else start.copy()
     if m == 0:
-        return dict(scan=scan, beam=beam, r=r, x=x, y=y, start=start, end=end, occluded=np.zeros(0, bool))
+        return _Segments(scan=scan, beam=beam, r=r, x=x, y=y, start=start, end=end, occluded=np.zeros(0, bool))
     # Occlusion at the ends: the neighbouring valid return, if adjacent in the same scan, is
     # nearer than the cluster's end point, so part of the stem may be hidden behind it. The edge
     # of the field of view hides as much.
@@ -184,7 +212,7 @@ def _segment(r2: np.ndarray, geometry: LaserGeometry, cfg: FrontendConfig) -> di
     ai = after[ok]
     adj = (scan[ai] == scan[end[ok]]) & (beam[ai] - beam[end[ok]] <= cfg.max_gap_beams + 2)
     occl_r[ok] |= adj & (r[ai] < r[end[ok]])
-    return dict(
+    return _Segments(
         scan=scan, beam=beam, r=r, x=x, y=y, start=start, end=end, occluded=occl_l | occl_r
     )
 
@@ -213,7 +241,21 @@ class _Members:
         return _Members(self.px[pm], self.py[pm], self.pr[pm], self.n[mask])
 
 
-def _fit_clusters(c: dict[str, Any], geometry: LaserGeometry, cfg: FrontendConfig) -> dict[str, Any]:
+class _Circles(NamedTuple):
+    """Circle fits of ``m`` clusters: which were accepted, centres, radii, covariances ``(m, 2, 2)``."""
+
+    ok: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    radius: np.ndarray
+    cov: np.ndarray
+
+
+def _fit_clusters(c: _Segments, geometry: LaserGeometry, cfg: FrontendConfig) -> _Fit:
+    """Validation and circle fits of the clusters of :func:`_segment` (the NumPy reference of
+    :func:`mapreview.frontend.kernels.fit_clusters`): size and width checks, an algebraic fit of
+    every candidate, a geometric fit where it is plausible, a constrained fit of the other,
+    unoccluded silhouettes."""
     start, end = c["start"], c["end"]
     x, y, r, beam = c["x"], c["y"], c["r"], c["beam"]
     n = end - start + 1
@@ -225,10 +267,27 @@ def _fit_clusters(c: dict[str, Any], geometry: LaserGeometry, cfg: FrontendConfi
     off = np.concatenate([[0], np.cumsum(n)[:-1]])
     idx = np.repeat(start - off, n) + np.arange(n.sum())
     pts = _Members(x[idx], y[idx], r[idx], n)
-    m = len(n)
+    kasa = _kasa_fit(pts, cfg)
+    geo = _geometric_fit(pts, kasa, cfg)
+    con = _constrained_fit(pts, beam[start], beam[end], ~geo.ok & ~occluded, geometry, cfg)
+    use = geo.ok | con.ok
+    g = geo.ok[use]
+    floor = (cfg.range_sigma_m**2 / 4) * np.eye(2)
+    return _Fit(
+        scan=c["scan"][start[use]],
+        xy=np.column_stack([np.where(g, geo.x[use], con.x[use]), np.where(g, geo.y[use], con.y[use])]),
+        radius=np.where(g, geo.radius[use], con.radius[use]),
+        cov=np.where(g[:, None, None], geo.cov[use], con.cov[use]) + floor,
+        n_points=n[use].astype(np.int32),
+        span=np.column_stack([beam[start[use]], beam[end[use]]]).astype(np.int32),
+    )
 
-    # --- Kasa algebraic fit on centred points, for all clusters (cheap): minimise
-    # sum (u²+v² + D u + E v + F)², with sum u = sum v = 0 after centring.
+
+def _kasa_fit(pts: _Members, cfg: FrontendConfig) -> _Circles:
+    """Kasa algebraic fit on centred points, for all clusters (cheap): minimise
+    sum (u²+v² + D u + E v + F)², with sum u = sum v = 0 after centring. ``ok``: the circle is
+    plausible (finite, radius at most 1.5 ``max_radius_m``); no covariance (zeros)."""
+    n = pts.n
     mx, my = pts.sum(pts.px) / n, pts.sum(pts.py) / n
     u, v = pts.px - pts.rep(mx), pts.py - pts.rep(my)
     z = u * u + v * v
@@ -242,17 +301,23 @@ def _fit_clusters(c: dict[str, Any], geometry: LaserGeometry, cfg: FrontendConfi
         kx, ky = mx - d_ / 2, my - e_ / 2
         krad = np.sqrt(np.maximum((d_ * d_ + e_ * e_) / 4 - f_, 0.0))
         plausible = np.isfinite(kx) & np.isfinite(ky) & (krad <= 1.5 * cfg.max_radius_m)
+    return _Circles(plausible, kx, ky, krad, np.zeros((len(n), 2, 2)))
 
-    # --- geometric fit (Gauss-Newton on sum (|p - c| - r)²) on the clusters with enough points
-    # whose algebraic circle is plausible; walls (huge radius) never get here.
+
+def _geometric_fit(pts: _Members, kasa: _Circles, cfg: FrontendConfig) -> _Circles:
+    """Geometric fit (Gauss-Newton on sum (|p - c| - r)², from the algebraic circle) of the
+    clusters with enough points whose algebraic circle is plausible; walls (huge radius) never
+    get here. The others keep the algebraic circle, not accepted."""
+    n = pts.n
+    m = len(n)
     geo_ok = np.zeros(m, bool)
-    cx, cy, rad = kx.copy(), ky.copy(), krad.copy()
+    cx, cy, rad = kasa.x.copy(), kasa.y.copy(), kasa.radius.copy()
     cov_geo = np.zeros((m, 2, 2))
-    sel_mask = (n >= 8) & plausible
+    sel_mask = (n >= 8) & kasa.ok
     sel = np.flatnonzero(sel_mask)
     if sel.size:
         g = pts.subset(sel_mask)
-        gx, gy, gr = kx[sel], ky[sel], np.maximum(krad[sel], 1e-3)
+        gx, gy, gr = kasa.x[sel], kasa.y[sel], np.maximum(kasa.radius[sel], 1e-3)
         for _ in range(2):
             jtj, jtr, res = _gn_system(g.px, g.py, gx, gy, gr, g.sum, g.rep, g.n)
             step = -np.einsum("nij,nj->ni", _inv_sym3(jtj), jtr)
@@ -273,11 +338,18 @@ def _fit_clusters(c: dict[str, Any], geometry: LaserGeometry, cfg: FrontendConfi
             )
         geo_ok[sel] = ok
         cx[sel], cy[sel], rad[sel], cov_geo[sel] = gx, gy, gr, cg
+    return _Circles(geo_ok, cx, cy, rad, cov_geo)
 
-    # --- constrained fit for the other, unoccluded silhouettes: bearing = middle of the
-    # angular extent, radius from the tangent geometry sin(beta) = r / (rho_min + r), distance
-    # of the centre from the near-side points.
-    con_mask = ~geo_ok & ~occluded
+
+def _constrained_fit(
+    pts: _Members, beam0: np.ndarray, beam1: np.ndarray, con_mask: np.ndarray, geometry: LaserGeometry,
+    cfg: FrontendConfig,
+) -> _Circles:
+    """Constrained fit of the clusters in ``con_mask`` (first and last beams ``beam0``,
+    ``beam1``): bearing = middle of the angular extent, radius from the tangent geometry
+    sin(beta) = r / (rho_min + r), distance of the centre from the near-side points. Accepted
+    when the residual's RMS is within ``max_circle_rms_m``; zeros elsewhere."""
+    m = len(pts.n)
     con = np.flatnonzero(con_mask)
     use_c = np.zeros(m, bool)
     ccx, ccy, rad_t = np.zeros(m), np.zeros(m), np.zeros(m)
@@ -285,8 +357,8 @@ def _fit_clusters(c: dict[str, Any], geometry: LaserGeometry, cfg: FrontendConfi
     if con.size:
         h = pts.subset(con_mask)
         dth = abs(geometry.angle_increment_rad)
-        th0 = geometry.angles_rad[beam[start[con]]]
-        th1 = geometry.angles_rad[beam[end[con]]]
+        th0 = geometry.angles_rad[beam0[con]]
+        th1 = geometry.angles_rad[beam1[con]]
         phi = 0.5 * (th0 + th1)
         beta = 0.5 * (np.abs(th1 - th0) + dth)
         rho_min = np.minimum.reduceat(h.pr, h.off)
@@ -309,20 +381,13 @@ def _fit_clusters(c: dict[str, Any], geometry: LaserGeometry, cfg: FrontendConfi
         cc[:, 1, 1] = s_al2 * uy * uy + s_ac2 * ux * ux
         cc[:, 0, 1] = cc[:, 1, 0] = (s_al2 - s_ac2) * ux * uy
         ccx[con], ccy[con], rad_t[con], cov_c[con] = qx, qy, rt, cc
-    use = geo_ok | use_c
-    g = geo_ok[use]
-    floor = (cfg.range_sigma_m**2 / 4) * np.eye(2)
-    return dict(
-        scan=c["scan"][start[use]],
-        xy=np.column_stack([np.where(g, cx[use], ccx[use]), np.where(g, cy[use], ccy[use])]),
-        radius=np.where(g, rad[use], rad_t[use]),
-        cov=np.where(g[:, None, None], cov_geo[use], cov_c[use]) + floor,
-        n_points=n[use].astype(np.int32),
-        span=np.column_stack([beam[start[use]], beam[end[use]]]).astype(np.int32),
-    )
+    return _Circles(use_c, ccx, ccy, rad_t, cov_c)
 
 
-def _gn_system(px, py, cx, cy, rad, csum, rep, n):
+def _gn_system(
+    px: np.ndarray, py: np.ndarray, cx: np.ndarray, cy: np.ndarray, rad: np.ndarray,
+    csum: Callable[[np.ndarray], np.ndarray], rep: Callable[[np.ndarray], np.ndarray], n: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     dx, dy = px - rep(cx), py - rep(cy)
     # sqrt of the sum of squares: np.hypot's overflow care is not needed at these ranges
     d = np.maximum(np.sqrt(dx * dx + dy * dy), 1e-12)
@@ -357,8 +422,8 @@ def _inv_sym3(m: np.ndarray) -> np.ndarray:
     return out * inv_det[:, None, None]
 
 
-def _no_fit() -> dict[str, Any]:
-    return dict(
+def _no_fit() -> _Fit:
+    return _Fit(
         scan=_EMPTY_I,
         xy=np.zeros((0, 2)),
         radius=np.zeros(0),
@@ -368,7 +433,7 @@ def _no_fit() -> dict[str, Any]:
     )
 
 
-def _split_by_scan(fit: dict[str, Any], n_scans: int) -> list[TreeFeatures]:
+def _split_by_scan(fit: _Fit, n_scans: int) -> list[TreeFeatures]:
     bounds = np.searchsorted(fit["scan"], np.arange(n_scans + 1))
     out = []
     for a, b in zip(bounds[:-1], bounds[1:], strict=True):
