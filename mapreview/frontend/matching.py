@@ -206,13 +206,13 @@ def match_features_reference(
         pr = np.asarray(prior, float).tolist()
         d_prior = [pr[0] - pose[0], pr[1] - pose[1], (pr[2] - pose[2] + math.pi) % (2 * math.pi) - math.pi]
         info = [[info[i][j] + p_info[i][j] for j in range(3)] for i in range(3)]
-        cov = _inv3_list(info)
+        cov_l = _inv3_list(info)
         g = [sum(p_info[i][j] * d_prior[j] for j in range(3)) for i in range(3)]
-        pose = tuple(pose[i] + sum(cov[i][j] * g[j] for j in range(3)) for i in range(3))
+        pose = tuple(pose[i] + sum(cov_l[i][j] * g[j] for j in range(3)) for i in range(3))
         err = b_in * complex(math.cos(pose[2]), math.sin(pose[2])) + complex(pose[0], pose[1]) - a_in
     else:
-        cov = _inv3_list(info)
-    cov = np.array(cov)
+        cov_l = _inv3_list(info)
+    cov = np.array(cov_l)
     cov = 0.5 * (cov + cov.T)
     rmse = math.sqrt(np.vdot(err, err).real / len(err))
     return MatchResult(np.array(pose), cov, np.column_stack([ia, ib]), len(ia), rmse, True)
@@ -281,7 +281,7 @@ def _failed(pose: np.ndarray) -> MatchResult:
     return MatchResult(pose.copy(), np.diag([1e6, 1e6, 1e3]), np.zeros((0, 2), int), 0, np.nan, False)
 
 
-def _variances(cov, n: int, sigma_m: float) -> np.ndarray:
+def _variances(cov: np.ndarray | None, n: int, sigma_m: float) -> np.ndarray:
     """Per-point isotropic variance ``(n,)`` from ``(n, 2, 2)`` covariances or ``(n,)``."""
     if cov is None:
         return np.full(n, sigma_m**2)
@@ -323,6 +323,12 @@ class LocalTreeMap:
     updated in place instead of re-allocated), centres as complex numbers ``x + iy``; the
     attributes above are views of the ``L`` trees in use.
     """
+
+    _z: np.ndarray
+    _var: np.ndarray
+    _radius: np.ndarray
+    _n_obs: np.ndarray
+    _last: np.ndarray
 
     def __init__(self, *, horizon_scans: int, gate_m: float, var_floor_m2: float = 1e-4) -> None:
         self.horizon = horizon_scans
