@@ -22,10 +22,14 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from mapreview.frontend.matching import MatchResult
+
+if TYPE_CHECKING:
+    import open3d as o3d
 
 
 @dataclass(frozen=True)
@@ -35,7 +39,7 @@ class ScanCloud:
     plane (taken from the cloud when not given)."""
 
     xy: np.ndarray
-    cloud: object  # open3d.geometry.PointCloud
+    cloud: o3d.geometry.PointCloud
     normals: np.ndarray | None = None
 
     def normals2d(self) -> np.ndarray:
