@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -111,43 +111,20 @@ def detect_scan_loops(
             continue
         if last_t is not None and (stamps[j] - last_t < every or step[j] - last_s < config.scan_loop_every_m):
             continue
-        older = np.flatnonzero(stamps[j] - stamps[:j] >= min_sep)
-        if len(older) == 0:
+        found = _proposals(frontend, tree, j, min_sep, config)
+        if found is None:
             continue
-        sigma = drift_sigma(frontend, j)
-        radius = np.clip(3.0 * sigma, config.loop_search_radius_m, config.scan_loop_max_radius_m)
-        near = np.asarray(tree.query_ball_point(poses[j, :2], float(radius[older].max())), dtype=np.int64)
-        near = near[(near < j) & (stamps[j] - stamps[np.minimum(near, j)] >= min_sep)]
-        dist = np.linalg.norm(poses[near, :2] - poses[j, :2], axis=1)
-        near, dist = near[dist <= radius[near]], dist[dist <= radius[near]]
-        if len(near) == 0:
-            continue
+        near, sigma = found
         last_t, last_s = stamps[j], step[j]
         n_found = 0
-        for i in _one_per_pass(near[np.argsort(dist)], stamps, min_sep, config.loop_max_tries):
+        for i in _one_per_pass(near, stamps, min_sep, config.loop_max_tries):
             if len(scans[i]) < config.scan_loop_min_points:
                 continue
             n_tried += 1
             cand = _verify(frontend, poses, cloud, i, j, float(sigma[i]), config)
             if cand is None:
                 continue
-            rel, cov, inliers, rmse = cand
-            prior = relative(poses[i], poses[j])
-            loops.append(
-                LoopCandidate(
-                    id=first_id + len(loops),
-                    i=int(i),
-                    j=int(j),
-                    stamp_i_ns=int(stamps[i]),
-                    stamp_j_ns=int(stamps[j]),
-                    rel_pose=rel,
-                    cov=cov,
-                    matches=np.zeros((0, 2), dtype=np.int64),
-                    inliers=inliers,
-                    rmse_m=rmse,
-                    odom_disagreement=odom_disagreement(rel, prior),
-                )
-            )
+            loops.append(_candidate(first_id + len(loops), frontend, i, j, cand))
             n_found += 1
             if n_found >= config.scan_loop_passes:
                 break
@@ -155,7 +132,55 @@ def detect_scan_loops(
     return tuple(loops)
 
 
-def _verify(frontend, poses, cloud, i: int, j: int, sigma: float, config: BackendConfig):
+def _proposals(
+    frontend: FrontEnd, tree: cKDTree, j: int, min_sep: int, config: BackendConfig
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """The earlier keyframes within the drift's search radius of ``j`` (``tree``: a KD-tree of
+    the keyframe positions), at least ``min_sep`` ns before it, nearest first, and the drift's
+    std ``(j,)`` relative to each earlier keyframe; None when there are none."""
+    poses = np.asarray(frontend.poses, float)
+    stamps = np.asarray(frontend.stamp_ns, dtype=np.int64)
+    older = np.flatnonzero(stamps[j] - stamps[:j] >= min_sep)
+    if len(older) == 0:
+        return None
+    sigma = drift_sigma(frontend, j)
+    radius = np.clip(3.0 * sigma, config.loop_search_radius_m, config.scan_loop_max_radius_m)
+    near = np.asarray(tree.query_ball_point(poses[j, :2], float(radius[older].max())), dtype=np.int64)
+    near = near[(near < j) & (stamps[j] - stamps[np.minimum(near, j)] >= min_sep)]
+    dist = np.linalg.norm(poses[near, :2] - poses[j, :2], axis=1)
+    near, dist = near[dist <= radius[near]], dist[dist <= radius[near]]
+    if len(near) == 0:
+        return None
+    return near[np.argsort(dist)], sigma
+
+
+def _candidate(
+    loop_id: int, frontend: FrontEnd, i: int, j: int, verified: tuple[np.ndarray, np.ndarray, int, float]
+) -> LoopCandidate:
+    """The loop candidate of a verified match ``(rel_pose, cov, inliers, rmse)`` of ``j`` in
+    ``i``'s frame, with its disagreement with the front-end's relative pose."""
+    rel, cov, inliers, rmse = verified
+    poses = np.asarray(frontend.poses, float)
+    prior = relative(poses[i], poses[j])
+    return LoopCandidate(
+        id=loop_id,
+        i=int(i),
+        j=int(j),
+        stamp_i_ns=int(frontend.stamp_ns[i]),
+        stamp_j_ns=int(frontend.stamp_ns[j]),
+        rel_pose=rel,
+        cov=cov,
+        matches=np.zeros((0, 2), dtype=np.int64),
+        inliers=inliers,
+        rmse_m=rmse,
+        odom_disagreement=odom_disagreement(rel, prior),
+    )
+
+
+def _verify(
+    frontend: FrontEnd, poses: np.ndarray, cloud: Callable[[int], icp.ScanCloud], i: int, j: int, sigma: float,
+    config: BackendConfig,
+) -> tuple[np.ndarray, np.ndarray, int, float] | None:
     """``(rel_pose, cov, inliers, rmse)`` of ``j`` in ``i``'s frame, or None when rejected."""
     n = len(frontend)
     h = config.scan_loop_submap_scans
