@@ -217,7 +217,9 @@ def _mutual_pairs(tree_a: cKDTree, b: np.ndarray, pose: np.ndarray, gate: float)
     """``(P, 2)`` pairs ``(i-feature, j-feature)`` that are mutual nearest neighbours within
     ``gate`` once j's trees are moved by ``pose``."""
     moved = b @ rot2(pose[2]).T + pose[:2]
-    d, ia = tree_a.query(moved, distance_upper_bound=gate)
+    # scipy-stubs type the query's result as scalar-or-array; a (P, 2) query gives arrays
+    d_q, ia_q = tree_a.query(moved, distance_upper_bound=gate)
+    d, ia = np.asarray(d_q), np.asarray(ia_q)
     ok = np.isfinite(d)
     if not ok.any():
         return np.zeros((0, 2), dtype=np.int64)
