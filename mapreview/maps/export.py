@@ -111,9 +111,10 @@ def _stamp_s(cloud: MapCloud) -> np.ndarray:
 def _tensor_cloud(cloud: MapCloud) -> o3d.t.geometry.PointCloud:
     import open3d as o3d
 
-    pcd = o3d.t.geometry.PointCloud(o3d.core.Tensor(np.ascontiguousarray(cloud.xyz_m, np.float32)))
-    pcd.point["stamp_s"] = o3d.core.Tensor(_stamp_s(cloud).reshape(-1, 1))
-    pcd.point["keyframe"] = o3d.core.Tensor(cloud.keyframe.astype(np.int32).reshape(-1, 1))
+    cpu = o3d.core.Device("CPU:0")
+    pcd = o3d.t.geometry.PointCloud(o3d.core.Tensor(np.ascontiguousarray(cloud.xyz_m, np.float32), o3d.core.float32, cpu))
+    pcd.point["stamp_s"] = o3d.core.Tensor(_stamp_s(cloud).reshape(-1, 1), o3d.core.float64, cpu)
+    pcd.point["keyframe"] = o3d.core.Tensor(cloud.keyframe.astype(np.int32).reshape(-1, 1), o3d.core.int32, cpu)
     return pcd
 
 
@@ -125,7 +126,7 @@ def write_point_cloud(cloud: MapCloud, path: str | Path) -> Path:
     if len(cloud) == 0:
         raise ExportError(f"{path}: the map has no points — the scans have no valid returns")
     with atomic_path(path) as tmp:
-        if not o3d.t.io.write_point_cloud(str(tmp), _tensor_cloud(cloud)):
+        if not o3d.t.io.write_point_cloud(tmp, _tensor_cloud(cloud)):
             raise ExportError(f"{path}: Open3D could not write the point cloud")
     return path
 
@@ -181,8 +182,8 @@ def write_occupancy(grid: OccupancyGrid, pgm_path: str | Path) -> tuple[Path, Pa
 TREE_COLUMNS = ["id", "x", "y", "radius", "n_obs", "diameter_m", "radius_std_m", "x_std_m", "y_std_m", "contour_spread_m", "landmarks"]
 
 
-def _tree_rows(inventory: TreeInventory) -> list[list[object]]:
-    rows = []
+def _tree_rows(inventory: TreeInventory) -> list[list[float | str]]:
+    rows: list[list[float | str]] = []
     for i in range(len(inventory)):
         cov = inventory.xy_cov[i]
         # the graph's landmarks merged into this stem, space-separated (one stem, two passes)
@@ -233,9 +234,12 @@ def write_trees_geojson(
     coords = local_to_wgs84(inventory.xy_m, config.geo_origin_lat_lon, config.geo_heading_deg) if geo and len(inventory) else inventory.xy_m
     features = []
     for i, row in enumerate(_tree_rows(inventory)):
-        props = {k: (None if isinstance(v, float) and not np.isfinite(v) else (float(v) if isinstance(v, (float, np.floating)) else int(v))) for k, v in zip(TREE_COLUMNS[:-1], row[:-1], strict=True)}
-        props["landmarks"] = [int(v) for v in row[-1].split()]
-        props["diameter_cm"] = None if props["diameter_m"] is None else round(100 * props["diameter_m"], 1)
+        values = {k: (None if isinstance(v, float) and not np.isfinite(v) else (float(v) if isinstance(v, (float, np.floating)) else int(v))) for k, v in zip(TREE_COLUMNS[:-1], row[:-1], strict=True)}
+        diameter = values["diameter_m"]
+        props: dict[str, float | list[int] | None] = {
+            **values, "landmarks": [int(v) for v in str(row[-1]).split()],
+            "diameter_cm": None if diameter is None else round(100 * diameter, 1),
+        }
         if geo:
             props["x_local_m"], props["y_local_m"] = float(inventory.xy_m[i, 0]), float(inventory.xy_m[i, 1])
         features.append({
@@ -244,7 +248,7 @@ def write_trees_geojson(
             "properties": props,
         })
     doc: dict[str, Any] = {"type": "FeatureCollection", "features": features}
-    if geo:
+    if config.geo_origin_lat_lon is not None:
         doc["properties"] = {
             "coordinates": "WGS84 longitude, latitude (degrees)",
             "geo_origin_lat_lon": [float(v) for v in config.geo_origin_lat_lon],
