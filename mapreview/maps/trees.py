@@ -139,7 +139,8 @@ def fit_circle(
     start = np.array([centre0[0], centre0[1], max(radius0, 1e-3)])
     if reference:
         sol = least_squares(residual, start, jac=jacobian, loss="cauchy", f_scale=scale_m, method="trf")
-        x, res, jac = sol.x, sol.fun, sol.jac
+        # scipy-stubs type jac as dense, sparse or a LinearOperator; a dense jac callable gives dense
+        x, res, jac = sol.x, sol.fun, np.asarray(sol.jac)
     else:
         x, res, jac = _trf_cauchy(residual, jacobian, start, scale_m)
     sigma = max(1.4826 * float(np.median(np.abs(res - np.median(res)))), 1e-3)
@@ -197,7 +198,8 @@ def tree_inventory(
     # a landmark never observed still counts once, so its own centre is kept
     w = np.maximum(lm_obs, 1).astype(float)
     wsum = np.bincount(row_of, w, minlength=m)
-    xy = np.stack([np.bincount(row_of, w * centres[:, i], minlength=m) for i in range(2)], -1)
+    # weighted counts are floats (numpy's stubs type bincount as integer whatever the weights)
+    xy: np.ndarray = np.stack([np.bincount(row_of, w * centres[:, i], minlength=m) for i in range(2)], -1)
     xy = xy / wsum[:, None] if m else np.zeros((0, 2))
     radius = np.bincount(row_of, w * radii, minlength=m) / wsum if m else np.zeros(0)
     start_xy, start_r = xy.copy(), radius.copy()
