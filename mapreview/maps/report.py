@@ -14,7 +14,7 @@ import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from string import Template
-from typing import Any
+from typing import Any, SupportsFloat, SupportsIndex
 
 import cv2
 import numpy as np
@@ -159,6 +159,15 @@ QUALITY_ROWS = [
 ]
 
 
+def _figure(v: object) -> float:
+    """A quality figure as a float, NaN for None (figures are numbers)."""
+    if v is None:
+        return float("nan")
+    if not isinstance(v, (SupportsFloat, SupportsIndex, str, bytes, bytearray, memoryview)):
+        raise TypeError(f"a quality figure must be a number, not {v!r}")
+    return float(v)
+
+
 def quality_table(quality: Mapping[str, Mapping[str, object]]) -> str:
     """Figures (rows) by trajectory (columns), best of each row marked."""
     kinds = list(quality)
@@ -169,7 +178,7 @@ def quality_table(quality: Mapping[str, Mapping[str, object]]) -> str:
         vals = [quality[k].get(key, float("nan")) for k in kinds]
         if all(v is None or (isinstance(v, float) and math.isnan(v)) for v in vals):
             continue
-        num = np.array([float(v) if v is not None else np.nan for v in vals])
+        num = np.array([_figure(v) for v in vals])
         best = np.nanmin(num) if np.isfinite(num).any() else np.nan
         rows.append([name, *vals])
         classes.append([""] + ["best" if len(kinds) > 1 and v == best else "" for v in num])

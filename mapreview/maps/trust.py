@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, SupportsFloat, SupportsIndex
 
 import numpy as np
 
@@ -82,6 +82,8 @@ class TrustVerdict:
 
 
 def _finite(v: object) -> float | None:
+    if not isinstance(v, (SupportsFloat, SupportsIndex, str, bytes, bytearray, memoryview)):
+        return None  # float() refuses it
     try:
         x = float(v)
     except (TypeError, ValueError):
