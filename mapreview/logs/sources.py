@@ -274,6 +274,8 @@ class _Typestore:
 
     def knows(self, msgtype: str) -> bool:
         """True when ``msgtype`` and every type it uses are defined."""
+        from rosbags.interfaces import Nodetype
+
         todo, seen = [msgtype], set()
         while todo:
             name = todo.pop()
@@ -282,11 +284,12 @@ class _Typestore:
             seen.add(name)
             if name in self.failed or name not in self.store.fielddefs:
                 return False
-            for _fname, (nodetype, desc) in self.store.fielddefs[name][1]:
-                if nodetype == 2:  # a nested message
-                    todo.append(desc)
-                elif nodetype in (3, 4) and desc[0][0] == 2:  # array / sequence of messages
-                    todo.append(desc[0][1])
+            for _fname, desc in self.store.fielddefs[name][1]:
+                match desc:
+                    case (Nodetype.NAME, str(nested)):  # a nested message
+                        todo.append(nested)
+                    case (Nodetype.ARRAY | Nodetype.SEQUENCE, ((Nodetype.NAME, str(nested)), _)):  # of messages
+                        todo.append(nested)
         return True
 
 
