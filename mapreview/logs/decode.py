@@ -30,6 +30,17 @@ class Header:
     frame_id: str
 
 
+# a scan's geometry in ScanMsg's order: angle_min, angle_max, angle_increment, time_increment,
+# scan_time, range_min, range_max
+_Geometry = tuple[float, float, float, float, float, float, float]
+
+
+def _geometry(v: tuple[Any, ...] | list[float]) -> _Geometry:
+    """The 7 floats of a scan's geometry as one tuple of that length (for ``ScanMsg(h, *geo, ...)``)."""
+    a, b, c, d, e, f, g = v
+    return a, b, c, d, e, f, g
+
+
 @dataclass
 class ScanMsg:
     """One decoded scan: 7 floats of geometry and the ``(n,)`` float32 arrays."""
@@ -115,7 +126,7 @@ def laserscan(raw: bytes | memoryview, encoding: str) -> ScanMsg:
     """Decode ``sensor_msgs/LaserScan`` bytes."""
     w = _Wire(raw, encoding)
     header = w.header()
-    geo = w.unpack("7f", 28, 4)
+    geo = _geometry(w.unpack("7f", 28, 4))
     ranges = w.array("f4", 4)
     intens = w.array("f4", 4)
     w.finish()
@@ -176,7 +187,7 @@ def multiecho(raw: bytes | memoryview, encoding: str, echo: str) -> ScanMsg:
     has no intensities)."""
     w = _Wire(raw, encoding)
     header = w.header()
-    geo = w.unpack("7f", 28, 4)
+    geo = _geometry(w.unpack("7f", 28, 4))
     w.align(4)
     body = w.buf[w.pos :]
     nwords = len(body) // 4
@@ -269,7 +280,7 @@ def header_of(msg: object) -> Header:
 def scan_from_object(msg: object, multi: bool, echo: str) -> ScanMsg:
     """The slow path: a deserialized LaserScan / MultiEchoLaserScan object."""
     m = msg
-    geo = [float(getattr(m, k)) for k in ("angle_min", "angle_max", "angle_increment", "time_increment", "scan_time", "range_min", "range_max")]
+    geo = _geometry([float(getattr(m, k)) for k in ("angle_min", "angle_max", "angle_increment", "time_increment", "scan_time", "range_min", "range_max")])
     if not multi:
         r = np.asarray(m.ranges, np.float32)  # type: ignore[attr-defined]
         i = np.asarray(m.intensities, np.float32)  # type: ignore[attr-defined]
