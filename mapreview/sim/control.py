@@ -19,13 +19,29 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import TypedDict
 
 import numpy as np
 
+
+class HYParams(TypedDict):
+    """The parameters of a height or yaw loop (:class:`RptHY`)."""
+
+    omega_n: float
+    zeta: float
+    eps: float
+
+
+class XYParams(HYParams):
+    """The parameters of an x/y loop (:class:`RptXY`): those of a height loop and ``k_i``."""
+
+    k_i: float
+
+
 # The paper's parameters, eqs. (5), (9) and (10).
-XY_PARAMS = {"omega_n": 0.4, "zeta": 1.2, "eps": 1.0, "k_i": 0.8}
-HEIGHT_PARAMS = {"omega_n": 0.5, "zeta": 1.1, "eps": 1.0}
-YAW_PARAMS = {"omega_n": 1.0, "zeta": 1.0, "eps": 1.0}
+XY_PARAMS: XYParams = {"omega_n": 0.4, "zeta": 1.2, "eps": 1.0, "k_i": 0.8}
+HEIGHT_PARAMS: HYParams = {"omega_n": 0.5, "zeta": 1.1, "eps": 1.0}
+YAW_PARAMS: HYParams = {"omega_n": 1.0, "zeta": 1.0, "eps": 1.0}
 
 
 def augmented_xy() -> tuple[np.ndarray, np.ndarray]:
