@@ -323,7 +323,6 @@ class Scene:
         n_beams = np.asarray(angles_rad).shape[0]
         best = np.full(n_beams, np.inf)
         label = np.full(n_beams, -1, dtype=np.int64)
-        z = {"beam_z0_m": beam_z0_m, "beam_dz_per_m": beam_dz_per_m}
 
         def merge(r: np.ndarray, i: np.ndarray, offset: int) -> None:
             better = r < best
@@ -337,19 +336,19 @@ class Scene:
                 bands = None if self.circle_bands_m is None else np.asarray(self.circle_bands_m)[near]
                 r, i = raycast_circles(
                     o, yaw_rad, angles_rad, self.centres_xy[near], self.radii_m[near], max_range_m,
-                    return_index=True, z_bands_m=bands, **z,
+                    return_index=True, z_bands_m=bands, beam_z0_m=beam_z0_m, beam_dz_per_m=beam_dz_per_m,
                 )
                 merge(r, np.where(i >= 0, near[np.maximum(i, 0)], -1), 0)
         if self.n_segments:
             r, i = raycast_segments(
                 o, yaw_rad, angles_rad, self.seg_p0, self.seg_p1, max_range_m,
-                return_index=True, z_bands_m=self.segment_bands_m, **z,
+                return_index=True, z_bands_m=self.segment_bands_m, beam_z0_m=beam_z0_m, beam_dz_per_m=beam_dz_per_m,
             )
             merge(r, i, self.n_circles)
         if self._poly_p0.shape[0]:
             r, i = raycast_segments(
                 o, yaw_rad, angles_rad, self._poly_p0, self._poly_p1, max_range_m,
-                return_index=True, z_bands_m=self._poly_seg_bands, **z,
+                return_index=True, z_bands_m=self._poly_seg_bands, beam_z0_m=beam_z0_m, beam_dz_per_m=beam_dz_per_m,
             )
             merge(r, np.where(i >= 0, self._poly_owner[np.maximum(i, 0)], -1), self.n_circles + self.n_segments)
         if extra_circles is not None and len(extra_circles[0]):
