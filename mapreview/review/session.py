@@ -13,7 +13,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -25,6 +25,7 @@ from mapreview.review.store import (
     ReviewEvent,
     ReviewStore,
     StampKey,
+    StampSpan,
     is_landmark_key,
     is_loop_key,
     is_odometry_key,
@@ -41,12 +42,18 @@ Listener = Callable[[str], None]
 
 class Solver(Protocol):
     """What the session needs of a solver: a (warm-started) solve under given decisions,
-    keyed by loop-candidate id. :class:`mapreview.backend.solver.GlobalSolver` is one."""
+    keyed by loop-candidate id (and by landmark index for tree landmarks, passed only when the
+    reviewer made some), the loop closures the reviewer adds, and replacements of the odometry
+    edges the reviewer rejected. :class:`mapreview.backend.solver.GlobalSolver` is one. (The
+    session still checks for the last two, as a solver handed in untyped may lack them.)"""
 
-    def solve(self, decisions: Mapping[int, Decision]) -> Solution: ...
+    def solve(
+        self, decisions: Mapping[int, Decision], landmark_decisions: Mapping[int, Decision] | None = None
+    ) -> Solution: ...
 
-    # a solver with tree landmarks also takes ``landmark_decisions`` (landmark index ->
-    # decision) as a keyword; it is passed only when the reviewer made some
+    def add_loop(self, loop: LoopCandidate) -> None: ...
+
+    def set_odometry_overrides(self, overrides: Mapping[int, tuple[np.ndarray, np.ndarray]]) -> None: ...
 
 
 @dataclass(frozen=True)
@@ -84,7 +91,7 @@ def suspicion(loops: tuple[LoopCandidate, ...], solution: Solution | None) -> li
     return out
 
 
-def _landmark_spans(graph: PoseGraph):
+def _landmark_spans(graph: PoseGraph) -> Sequence[StampSpan]:
     """Each landmark as a stamp span (first and last observation), keyed as the store keeps it."""
     n = len(graph.landmark_xy)
     if n == 0:
@@ -245,7 +252,7 @@ class ReviewSession:
         return self._record(key, decision, comment, client)
 
     # ---------------------------------------------------------------------------- added loops
-    def add_loop(self, i: int, j: int, rel_pose, cov, *, inliers: int = 0, rmse_m: float = float("nan"), method: str = "", comment: str = "", client: str = "") -> tuple[int, ReviewEvent | None]:
+    def add_loop(self, i: int, j: int, rel_pose: np.ndarray, cov: np.ndarray, *, inliers: int = 0, rmse_m: float = float("nan"), method: str = "", comment: str = "", client: str = "") -> tuple[int, ReviewEvent | None]:
         """Add the loop closure keyframe ``i`` ↔ ``j`` the detector missed (``rel_pose`` the
         pose of ``j`` in ``i``'s frame, ``cov`` its covariance) as an accepted decision:
         persisted with its alignment, undoable (undo takes it out of the graph), restored on
@@ -257,6 +264,9 @@ class ReviewSession:
             raise ReviewError(f"a loop closure needs two different keyframes in 0..{n - 1}, got {i} and {j}")
         if not hasattr(self._solver, "add_loop"):
             raise ReviewError("this solver cannot take a loop closure added by hand")
+        rel = tuple(float(v) for v in np.ravel(rel_pose))
+        if len(rel) != 3:
+            raise ReviewError(f"a loop closure's pose is (x, y, yaw), got {len(rel)} values")
         stamps = np.asarray(self.graph.stamp_ns, dtype=np.int64)
         key = (int(stamps[i]), int(stamps[j]))
         # the solver's graph changes: not during a solve (solve lock first, as the worker)
@@ -264,11 +274,12 @@ class ReviewSession:
             for lp in self.loops:
                 if (lp.i, lp.j) == (i, j) and lp.id not in self.manual:
                     raise ReviewError(f"keyframes {i} and {j} are loop closure #{lp.id} already: accept that one")
-            m = ManualLoop(key[0], key[1], tuple(float(v) for v in np.ravel(rel_pose)), tuple(tuple(float(v) for v in row) for row in np.asarray(cov, float)),
+            m = ManualLoop(key[0], key[1], rel, tuple(tuple(float(v) for v in row) for row in np.asarray(cov, float)),
                            int(inliers), float(rmse_m), str(method), time.time(), client)
             event = self.store.add_manual_loop(m, comment=comment)
             existing = next((lid for lid, x in self.manual.items() if x.key == key), None)
             loop_id = existing if existing is not None else self._attach_manual(m)
+            assert loop_id is not None  # its stamps are keyframes of this graph
             self._refresh()
         if event is not None:
             self._announce()
@@ -455,8 +466,8 @@ class ReviewSession:
             self._landmark_decisions = lm_decisions
             self._landmark_key_of = {i: k for k, i in lm_matched.items()}
             self._landmark_of = dict(lm_matched)
-            for sp in self._spans:
-                self._landmark_of.setdefault((sp.stamp_i_ns, sp.stamp_j_ns), sp.id)
+            for lm_sp in self._spans:
+                self._landmark_of.setdefault((lm_sp.stamp_i_ns, lm_sp.stamp_j_ns), lm_sp.id)
             self._key_of = {lid: k for k, lid in matched.items()}
             self._loop_of = dict(matched)
             for loop in self.loops:

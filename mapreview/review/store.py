@@ -36,7 +36,7 @@ from collections.abc import Iterable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 from mapreview.errors import ReviewError
 from mapreview.types import Decision, LoopCandidate
@@ -408,6 +408,20 @@ def landmark_stamps(key: StampKey) -> StampKey:
     return (-1 - int(key[0]), -1 - int(key[1]))
 
 
+class StampSpan(Protocol):
+    """What :func:`match_keys` matches stamp keys to: an id and two stamps (a loop candidate,
+    a landmark's observations, an odometry edge)."""
+
+    @property
+    def id(self) -> int: ...
+
+    @property
+    def stamp_i_ns(self) -> int: ...
+
+    @property
+    def stamp_j_ns(self) -> int: ...
+
+
 @dataclass(frozen=True)
 class _Span:
     """A landmark as something :func:`match_keys` matches: its observation stamps, its index."""
@@ -429,7 +443,7 @@ def landmark_spans(first_ns: Sequence[int], last_ns: Sequence[int]) -> list[_Spa
     ]
 
 
-def match_keys(keys: Iterable[StampKey], loops: Sequence[LoopCandidate], *, tolerance_ns: int) -> dict[StampKey, int]:
+def match_keys(keys: Iterable[StampKey], loops: Sequence[StampSpan], *, tolerance_ns: int) -> dict[StampKey, int]:
     """One-to-one matching of stamp keys to loop candidates: ``{key: loop.id}``.
 
     A key matches a candidate whose ``stamp_i_ns`` and ``stamp_j_ns`` are both within
