@@ -215,12 +215,21 @@ def register_submap(
     cov = line_covariance(target, source, res, sigma_m=sigma_m, effective_points=effective_points)
     res = dataclasses.replace(res, cov=cov)
     if degenerate_ratio > 0:
-        # along a corridor the scans do not see the translation: there the prior's stands
-        # (the ratio in the target's frame, where the translation is estimated)
-        info = line_information(target, source, res.rel_pose, res.matches)
-        w, v = np.linalg.eigh(np.linalg.inv(info + np.eye(3) * 1e-6)[:2, :2])
-        if w[1] > degenerate_ratio * max(w[0], 1e-12):
-            u = v[:, 1]
-            t = res.rel_pose[:2] + u * float(u @ (p0[:2] - res.rel_pose[:2]))
-            res = dataclasses.replace(res, rel_pose=np.array([t[0], t[1], res.rel_pose[2]]))
+        res = _prior_along_corridor(target, source, res, p0, degenerate_ratio)
+    return res
+
+
+def _prior_along_corridor(
+    target: icp.ScanCloud, source: icp.ScanCloud, res: MatchResult, prior: np.ndarray, degenerate_ratio: float
+) -> MatchResult:
+    """Along a corridor the scans do not see the translation: there the prior's stands. When
+    the translation's variance along one direction exceeds ``degenerate_ratio`` times the
+    other's (in the target's frame, where the translation is estimated), ``res``'s translation
+    along it is replaced by ``prior``'s."""
+    info = line_information(target, source, res.rel_pose, res.matches)
+    w, v = np.linalg.eigh(np.linalg.inv(info + np.eye(3) * 1e-6)[:2, :2])
+    if w[1] > degenerate_ratio * max(w[0], 1e-12):
+        u = v[:, 1]
+        t = res.rel_pose[:2] + u * float(u @ (prior[:2] - res.rel_pose[:2]))
+        res = dataclasses.replace(res, rel_pose=np.array([t[0], t[1], res.rel_pose[2]]))
     return res
