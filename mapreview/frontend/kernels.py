@@ -347,21 +347,18 @@ def _vec3(a: float, b: float, c: float) -> np.ndarray:
 
 
 @njit(cache=True, error_model="numpy")
-def match_trees(
+def _match_rounds(
     a: np.ndarray, b: np.ndarray, var_a: np.ndarray, var_b: np.ndarray, pose0: np.ndarray, gate: float,
-    consistency: float, need: int, iterations: int, fuse: bool, p_info: np.ndarray,
-) -> tuple[int, np.ndarray, np.ndarray, np.ndarray, float]:
-    """The association, solve and rejection rounds of ``matching.match_features`` and its
-    covariance (with the prior's information ``p_info`` fused when ``fuse``): ``status`` (0
-    failed, 1 ok, 2 a singular information matrix, left to the caller), the pose, its
-    covariance, the pairs ``(P, 2)`` (a, b) and the RMSE."""
+    consistency: float, need: int, iterations: int,
+) -> tuple[bool, np.ndarray, np.ndarray, float, float, float]:
+    """The association, solve and rejection rounds of :func:`match_trees`: whether a round
+    succeeded, its pairs (a indices, b indices) and pose (the prior when none did)."""
     px, py, pyaw = pose0[0], pose0[1], pose0[2]
     have = False
     best_a = np.empty(0, np.int64)
     best_b = np.empty(0, np.int64)
     key_a = np.empty(0, np.int64)
     key_b = np.empty(0, np.int64)
-    cov = np.zeros((3, 3))
     for _ in range(iterations + 1):
         ia, ib = _associate(a, b, px, py, pyaw, gate)
         n = ia.shape[0]
@@ -386,9 +383,16 @@ def match_trees(
         best_a, best_b = ia[:n], ib[:n]
         have = True
         px, py, pyaw = tx, ty, tyaw
-    if not have:
-        return 0, _vec3(px, py, pyaw), cov, np.zeros((0, 2), np.int64), np.nan
-    ia, ib = best_a, best_b
+    return have, best_a, best_b, px, py, pyaw
+
+
+@njit(cache=True, error_model="numpy")
+def _match_information(
+    a: np.ndarray, b: np.ndarray, ia: np.ndarray, ib: np.ndarray, var_a: np.ndarray, var_b: np.ndarray, px: float,
+    py: float, pyaw: float,
+) -> np.ndarray:
+    """The Gauss-Newton information ``(3, 3)`` of the pose ``(px, py, pyaw)`` from the pairs,
+    inflated by the residual's chi² per degree of freedom when above 1."""
     n = ia.shape[0]
     c, s = math.cos(pyaw), math.sin(pyaw)
     sw = swx = swy = swr = chi2 = 0.0
@@ -408,6 +412,40 @@ def match_trees(
     info[0, 0], info[0, 1], info[0, 2] = sw * scale, 0.0, -swy * scale
     info[1, 0], info[1, 1], info[1, 2] = 0.0, sw * scale, swx * scale
     info[2, 0], info[2, 1], info[2, 2] = -swy * scale, swx * scale, swr * scale
+    return info
+
+
+@njit(cache=True, error_model="numpy")
+def _fuse_prior(
+    pose0: np.ndarray, p_info: np.ndarray, cov: np.ndarray, px: float, py: float, pyaw: float
+) -> tuple[float, float, float]:
+    """The pose after one Gauss-Newton step towards the prior ``pose0`` with its information
+    ``p_info`` (``cov``: the inverse of the fused information)."""
+    d0, d1 = pose0[0] - px, pose0[1] - py
+    d2 = (pose0[2] - pyaw + math.pi) % (2 * math.pi) - math.pi
+    g0 = p_info[0, 0] * d0 + p_info[0, 1] * d1 + p_info[0, 2] * d2
+    g1 = p_info[1, 0] * d0 + p_info[1, 1] * d1 + p_info[1, 2] * d2
+    g2 = p_info[2, 0] * d0 + p_info[2, 1] * d1 + p_info[2, 2] * d2
+    qx = px + (cov[0, 0] * g0 + cov[0, 1] * g1 + cov[0, 2] * g2)
+    qy = py + (cov[1, 0] * g0 + cov[1, 1] * g1 + cov[1, 2] * g2)
+    qyaw = pyaw + (cov[2, 0] * g0 + cov[2, 1] * g1 + cov[2, 2] * g2)
+    return qx, qy, qyaw
+
+
+@njit(cache=True, error_model="numpy")
+def match_trees(
+    a: np.ndarray, b: np.ndarray, var_a: np.ndarray, var_b: np.ndarray, pose0: np.ndarray, gate: float,
+    consistency: float, need: int, iterations: int, fuse: bool, p_info: np.ndarray,
+) -> tuple[int, np.ndarray, np.ndarray, np.ndarray, float]:
+    """The association, solve and rejection rounds of ``matching.match_features`` and its
+    covariance (with the prior's information ``p_info`` fused when ``fuse``): ``status`` (0
+    failed, 1 ok, 2 a singular information matrix, left to the caller), the pose, its
+    covariance, the pairs ``(P, 2)`` (a, b) and the RMSE."""
+    have, ia, ib, px, py, pyaw = _match_rounds(a, b, var_a, var_b, pose0, gate, consistency, need, iterations)
+    if not have:
+        return 0, _vec3(px, py, pyaw), np.zeros((3, 3)), np.zeros((0, 2), np.int64), np.nan
+    n = ia.shape[0]
+    info = _match_information(a, b, ia, ib, var_a, var_b, px, py, pyaw)
     if fuse:
         for i in range(3):
             for j in range(3):
@@ -419,16 +457,8 @@ def match_trees(
     if not ok:
         return 2, _vec3(px, py, pyaw), cov, pairs, np.nan
     if fuse:
-        d0, d1 = pose0[0] - px, pose0[1] - py
-        d2 = (pose0[2] - pyaw + math.pi) % (2 * math.pi) - math.pi
-        g0 = p_info[0, 0] * d0 + p_info[0, 1] * d1 + p_info[0, 2] * d2
-        g1 = p_info[1, 0] * d0 + p_info[1, 1] * d1 + p_info[1, 2] * d2
-        g2 = p_info[2, 0] * d0 + p_info[2, 1] * d1 + p_info[2, 2] * d2
-        qx = px + (cov[0, 0] * g0 + cov[0, 1] * g1 + cov[0, 2] * g2)
-        qy = py + (cov[1, 0] * g0 + cov[1, 1] * g1 + cov[1, 2] * g2)
-        pyaw = pyaw + (cov[2, 0] * g0 + cov[2, 1] * g1 + cov[2, 2] * g2)
-        px, py = qx, qy
-        c, s = math.cos(pyaw), math.sin(pyaw)
+        px, py, pyaw = _fuse_prior(pose0, p_info, cov, px, py, pyaw)
+    c, s = math.cos(pyaw), math.sin(pyaw)
     e2 = 0.0
     for k in range(n):
         ex = c * b[ib[k], 0] - s * b[ib[k], 1] + px - a[ia[k], 0]
@@ -593,6 +623,108 @@ def _adj_sym3(a: float, b: float, c: float, d: float, e: float, f: float) -> tup
 
 
 @njit(cache=True, error_model="numpy")
+def _kasa(px: np.ndarray, py: np.ndarray, max_radius: float) -> tuple[float, float, float, bool]:
+    """Kasa algebraic fit of one cluster on centred points: centre, radius and whether the
+    circle is plausible (``features._kasa_fit``)."""
+    n = px.shape[0]
+    sx = sy = 0.0
+    for q in range(n):
+        sx += px[q]
+        sy += py[q]
+    mx, my = sx / n, sy / n
+    suu = svv = suv = suz = svz = sz = 0.0
+    for q in range(n):
+        u, v = px[q] - mx, py[q] - my
+        z = u * u + v * v
+        suu += u * u
+        svv += v * v
+        suv += u * v
+        suz += u * z
+        svz += v * z
+        sz += z
+    det = suu * svv - suv * suv
+    d_ = -(svv * suz - suv * svz) / det
+    e_ = -(suu * svz - suv * suz) / det
+    f_ = -sz / n
+    kx, ky = mx - d_ / 2, my - e_ / 2
+    krad = math.sqrt(max((d_ * d_ + e_ * e_) / 4 - f_, 0.0))
+    plausible = math.isfinite(kx) and math.isfinite(ky) and krad <= 1.5 * max_radius
+    return kx, ky, krad, plausible
+
+
+@njit(cache=True, error_model="numpy")
+def _geometric(
+    px: np.ndarray, py: np.ndarray, pr: np.ndarray, kx: float, ky: float, krad: float, min_radius: float,
+    max_radius: float, max_rms: float, sig2_floor: float,
+) -> tuple[bool, float, float, float, float, float, float]:
+    """Geometric fit of one cluster from its algebraic circle (``features._geometric_fit``):
+    accepted, centre, radius and the centre's covariance entries c00, c01, c11 (no floor)."""
+    n = px.shape[0]
+    gx, gy, gr = kx, ky, max(krad, 1e-3)
+    for _ in range(2):
+        a, b, cc, d, ee, f, j0, j1, j2, _rr = _gn(px, py, gx, gy, gr)
+        A, B, C, D, E, F, inv_det = _adj_sym3(a, b, cc, d, ee, f)
+        m00, m01, m02 = A * inv_det, B * inv_det, C * inv_det
+        m10, m11, m12 = B * inv_det, D * inv_det, E * inv_det
+        m20, m21, m22 = C * inv_det, E * inv_det, F * inv_det
+        st0 = -(m00 * j0 + m01 * j1 + m02 * j2)
+        st1 = -(m10 * j0 + m11 * j1 + m12 * j2)
+        st2 = -(m20 * j0 + m21 * j1 + m22 * j2)
+        gx, gy, gr = gx + st0, gy + st1, abs(gr + st2)
+    a, b, cc, d, ee, f, j0, j1, j2, rr = _gn(px, py, gx, gy, gr)
+    rms_geo = math.sqrt(rr / n)
+    sig2 = max(rms_geo * rms_geo * n / max(n - 3, 1), sig2_floor)
+    A, B, C, D, E, F, inv_det = _adj_sym3(a, b, cc, d, ee, f)
+    c00, c01, c11 = sig2 * (A * inv_det), sig2 * (B * inv_det), sig2 * (D * inv_det)
+    v = c00 + c11
+    sd = math.nan if v != v else math.sqrt(v if v > 0.0 else 0.0)
+    spr = 0.0
+    for q in range(n):
+        spr += pr[q]
+    ok = (math.isfinite(gr) and gr >= min_radius and gr <= max_radius and rms_geo <= max_rms
+          and math.hypot(gx, gy) > spr / n and sd < 0.5 * gr)
+    return ok, gx, gy, gr, c00, c01, c11
+
+
+@njit(cache=True, error_model="numpy")
+def _constrained(
+    px: np.ndarray, py: np.ndarray, pr: np.ndarray, th0: float, th1: float, dth: float, min_radius: float,
+    max_radius: float, max_rms: float, sig2_floor: float,
+) -> tuple[bool, float, float, float, float, float, float]:
+    """Constrained fit of one silhouette seen from bearing ``th0`` to ``th1``
+    (``features._constrained_fit``): accepted, centre, radius and the centre's covariance
+    entries c00, c01, c11 (no floor)."""
+    n = px.shape[0]
+    phi = 0.5 * (th0 + th1)
+    beta = 0.5 * (abs(th1 - th0) + dth)
+    rho_min = pr[0]
+    for q in range(1, n):
+        rho_min = min(rho_min, pr[q])
+    sb = math.sin(min(beta, 1.2))
+    rt = min(max(rho_min * sb / (1.0 - sb), min_radius), max_radius)
+    ux, uy = math.cos(phi), math.sin(phi)
+    sd_ = 0.0
+    for q in range(n):
+        along = px[q] * ux + py[q] * uy
+        across = -px[q] * uy + py[q] * ux
+        sd_ += along + math.sqrt(max(rt * rt - across * across, 0.0))
+    dist = sd_ / n
+    qx, qy = dist * ux, dist * uy
+    s2 = 0.0
+    for q in range(n):
+        res_c = math.hypot(px[q] - qx, py[q] - qy) - rt
+        s2 += res_c * res_c
+    rms_c = math.sqrt(s2 / n)
+    if not rms_c <= max_rms:
+        return False, qx, qy, rt, 0.0, 0.0, 0.0
+    s_al2 = (rho_min * dth / 2) ** 2 + max(rms_c * rms_c, sig2_floor) / n
+    s_ac2 = (dist * dth) ** 2 / 12 + sig2_floor / n
+    c00 = s_al2 * ux * ux + s_ac2 * uy * uy
+    c11 = s_al2 * uy * uy + s_ac2 * ux * ux
+    return True, qx, qy, rt, c00, (s_al2 - s_ac2) * ux * uy, c11
+
+
+@njit(cache=True, error_model="numpy")
 def fit_clusters(
     x: np.ndarray, y: np.ndarray, r: np.ndarray, beam: np.ndarray, start: np.ndarray, end: np.ndarray,
     occluded: np.ndarray, angles: np.ndarray, min_points: int, max_points: int, min_radius: float, max_radius: float,
@@ -618,95 +750,22 @@ def fit_clusters(
         if not (n >= min_points and n <= max_points and width <= 2.2 * max_radius):
             continue
         px, py, pr = x[s:e + 1], y[s:e + 1], r[s:e + 1]
-        # Kasa algebraic fit on centred points
-        sx = sy = 0.0
-        for q in range(n):
-            sx += px[q]
-            sy += py[q]
-        mx, my = sx / n, sy / n
-        suu = svv = suv = suz = svz = sz = 0.0
-        for q in range(n):
-            u, v = px[q] - mx, py[q] - my
-            z = u * u + v * v
-            suu += u * u
-            svv += v * v
-            suv += u * v
-            suz += u * z
-            svz += v * z
-            sz += z
-        det = suu * svv - suv * suv
-        d_ = -(svv * suz - suv * svz) / det
-        e_ = -(suu * svz - suv * suz) / det
-        f_ = -sz / n
-        kx, ky = mx - d_ / 2, my - e_ / 2
-        krad = math.sqrt(max((d_ * d_ + e_ * e_) / 4 - f_, 0.0))
-        plausible = math.isfinite(kx) and math.isfinite(ky) and krad <= 1.5 * max_radius
-        geo_ok = False
-        gx, gy, gr = kx, ky, krad
-        c00 = c01 = c11 = 0.0
+        kx, ky, krad, plausible = _kasa(px, py, max_radius)
+        ok = False
+        cx = cy = rad = c00 = c01 = c11 = 0.0
         if n >= 8 and plausible:
-            gr = max(krad, 1e-3)
-            for _ in range(2):
-                a, b, cc, d, ee, f, j0, j1, j2, _rr = _gn(px, py, gx, gy, gr)
-                A, B, C, D, E, F, inv_det = _adj_sym3(a, b, cc, d, ee, f)
-                m00, m01, m02 = A * inv_det, B * inv_det, C * inv_det
-                m10, m11, m12 = B * inv_det, D * inv_det, E * inv_det
-                m20, m21, m22 = C * inv_det, E * inv_det, F * inv_det
-                st0 = -(m00 * j0 + m01 * j1 + m02 * j2)
-                st1 = -(m10 * j0 + m11 * j1 + m12 * j2)
-                st2 = -(m20 * j0 + m21 * j1 + m22 * j2)
-                gx, gy, gr = gx + st0, gy + st1, abs(gr + st2)
-            a, b, cc, d, ee, f, j0, j1, j2, rr = _gn(px, py, gx, gy, gr)
-            rms_geo = math.sqrt(rr / n)
-            sig2 = max(rms_geo * rms_geo * n / max(n - 3, 1), sig2_floor)
-            A, B, C, D, E, F, inv_det = _adj_sym3(a, b, cc, d, ee, f)
-            c00, c01, c11 = sig2 * (A * inv_det), sig2 * (B * inv_det), sig2 * (D * inv_det)
-            v = c00 + c11
-            sd = math.nan if v != v else math.sqrt(v if v > 0.0 else 0.0)
-            spr = 0.0
-            for q in range(n):
-                spr += pr[q]
-            geo_ok = (math.isfinite(gr) and gr >= min_radius and gr <= max_radius and rms_geo <= max_rms
-                      and math.hypot(gx, gy) > spr / n and sd < 0.5 * gr)
-        if geo_ok:
-            out_xy[k_out, 0], out_xy[k_out, 1], out_rad[k_out] = gx, gy, gr
-            out_cov[k_out, 0, 0], out_cov[k_out, 0, 1] = c00 + floor, c01
-            out_cov[k_out, 1, 0], out_cov[k_out, 1, 1] = c01, c11 + floor
-        elif not occluded[c]:
-            # constrained fit of the silhouette
-            th0, th1 = angles[beam[s]], angles[beam[e]]
-            phi = 0.5 * (th0 + th1)
-            beta = 0.5 * (abs(th1 - th0) + dth)
-            rho_min = pr[0]
-            for q in range(1, n):
-                rho_min = min(rho_min, pr[q])
-            sb = math.sin(min(beta, 1.2))
-            rt = min(max(rho_min * sb / (1.0 - sb), min_radius), max_radius)
-            ux, uy = math.cos(phi), math.sin(phi)
-            sd_ = 0.0
-            for q in range(n):
-                along = px[q] * ux + py[q] * uy
-                across = -px[q] * uy + py[q] * ux
-                sd_ += along + math.sqrt(max(rt * rt - across * across, 0.0))
-            dist = sd_ / n
-            qx, qy = dist * ux, dist * uy
-            s2 = 0.0
-            for q in range(n):
-                res_c = math.hypot(px[q] - qx, py[q] - qy) - rt
-                s2 += res_c * res_c
-            rms_c = math.sqrt(s2 / n)
-            if not rms_c <= max_rms:
+            ok, cx, cy, rad, c00, c01, c11 = _geometric(px, py, pr, kx, ky, krad, min_radius, max_radius, max_rms,
+                                                        sig2_floor)
+        if not ok:
+            if occluded[c]:
                 continue
-            s_al2 = (rho_min * dth / 2) ** 2 + max(rms_c * rms_c, sig2_floor) / n
-            s_ac2 = (dist * dth) ** 2 / 12 + sig2_floor / n
-            out_xy[k_out, 0], out_xy[k_out, 1], out_rad[k_out] = qx, qy, rt
-            off = (s_al2 - s_ac2) * ux * uy
-            out_cov[k_out, 0, 0] = s_al2 * ux * ux + s_ac2 * uy * uy + floor
-            out_cov[k_out, 1, 1] = s_al2 * uy * uy + s_ac2 * ux * ux + floor
-            out_cov[k_out, 0, 1] = off
-            out_cov[k_out, 1, 0] = off
-        else:
-            continue
+            ok, cx, cy, rad, c00, c01, c11 = _constrained(px, py, pr, angles[beam[s]], angles[beam[e]], dth,
+                                                          min_radius, max_radius, max_rms, sig2_floor)
+            if not ok:
+                continue
+        out_xy[k_out, 0], out_xy[k_out, 1], out_rad[k_out] = cx, cy, rad
+        out_cov[k_out, 0, 0], out_cov[k_out, 0, 1] = c00 + floor, c01
+        out_cov[k_out, 1, 0], out_cov[k_out, 1, 1] = c01, c11 + floor
         out_first[k_out] = s
         out_n[k_out] = n
         out_span[k_out, 0], out_span[k_out, 1] = beam[s], beam[e]
