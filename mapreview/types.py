@@ -438,7 +438,10 @@ class Solution:
     kept one; "moving", "inconsistent", "residual", "reviewer", "fallback", "restored" — see
     :mod:`mapreview.backend.landmarks`), ``landmark_cost`` the chi-square of its observation
     residuals at the solution (NaN when left out); ``landmark_noise_scale`` the factor applied
-    to the observation standard deviations, calibrated from the residuals.
+    to the observation standard deviations, calibrated from the residuals; ``landmark_stem``
+    the stem (tree) of each landmark as the solver tied them — the loop ties in the solve and
+    the reviewer's merges and splits (:func:`mapreview.backend.graph.stem_labels`), numbered
+    by the stem's smallest landmark index (empty: the solver did not say).
     """
 
     kind: str
@@ -456,6 +459,7 @@ class Solution:
     landmark_reason: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=object))
     landmark_cost: np.ndarray = field(default_factory=lambda: np.zeros(0))
     landmark_noise_scale: float = 1.0
+    landmark_stem: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
 
 
 # --------------------------------------------------------------------------------------------

@@ -8,7 +8,7 @@ front-end's covariances, tree landmarks come from associating the keyframes' tre
 from __future__ import annotations
 
 import logging
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import replace
 from typing import Any
 
@@ -20,7 +20,7 @@ from mapreview.backend.loops import detect_loops
 from mapreview.backend.scanloops import detect_scan_loops
 from mapreview.config import BackendConfig
 from mapreview.errors import SolverError
-from mapreview.types import FrontEnd, LoopCandidate, PoseGraph
+from mapreview.types import Decision, FrontEnd, LoopCandidate, PoseGraph
 
 log = logging.getLogger(__name__)
 
@@ -119,11 +119,54 @@ def with_loops(graph: PoseGraph, loops: tuple[Any, ...]) -> PoseGraph:
     return replace(graph, loops=tuple(loops))
 
 
-def landmark_groups(graph: PoseGraph, loop_weight: np.ndarray) -> np.ndarray:
+#: the reviewer's word on two landmarks, ``(a, b)`` with ``a < b``: accepted = one stem
+#: (merged), rejected = two stems (split apart)
+LandmarkLinks = Mapping[tuple[int, int], Decision]
+
+
+def stem_labels(n: int, ties: Iterable[tuple[int, int]], links: LandmarkLinks | None = None) -> np.ndarray:
+    """``(n,)`` stem of each of ``n`` landmarks, numbered by their smallest landmark index.
+
+    The reviewer's merges (``links`` accepted) join their two landmarks whatever else says;
+    then each tie ``(a, b)`` (two landmarks of one stem on two passes, of a loop in the solve)
+    joins theirs unless the joined stem would hold the two landmarks of a split (``links``
+    rejected) — so a split keeps its landmark apart from the other one's whole stem, however
+    many ties lead there. Ties are taken in sorted order."""
+    parent = list(range(n))
+
+    def find(x: int) -> int:
+        while parent[x] != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
+
+    merged = sorted((min(a, b), max(a, b)) for (a, b), d in (links or {}).items() if Decision(d) is Decision.ACCEPTED)
+    apart = [(int(a), int(b)) for (a, b), d in (links or {}).items() if Decision(d) is Decision.REJECTED]
+    for a, b in merged:
+        if 0 <= a < n and 0 <= b < n:
+            parent[find(b)] = find(a)
+    for a, b in sorted((min(int(x), int(y)), max(int(x), int(y))) for x, y in ties):
+        if not (0 <= a < n and 0 <= b < n):
+            continue
+        ra, rb = find(a), find(b)
+        if ra == rb:
+            continue
+        if any({find(x), find(y)} == {ra, rb} for x, y in apart if 0 <= x < n and 0 <= y < n):
+            continue
+        parent[rb] = ra
+    root = np.array([find(i) for i in range(n)], dtype=np.int64)
+    first = np.full(n, n, dtype=np.int64)
+    np.minimum.at(first, root, np.arange(n))
+    return first[root] if n else np.zeros(0, dtype=np.int64)
+
+
+def landmark_groups(graph: PoseGraph, loop_weight: np.ndarray, links: LandmarkLinks | None = None) -> np.ndarray:
     """``(L,)`` group of each landmark: landmarks tied by a loop that is in the solution
     (``loop_weight`` ``(C,)`` > 0.5, in ``graph.loops`` order, e.g. ``Solution.loop_weight``)
-    share a group, numbered by their smallest landmark index; untied landmarks are their own.
-    This is one stem per group, for inventories that should list a tree once."""
+    share a group, and so do those the reviewer merged; a split keeps its two landmarks in
+    two groups (:func:`stem_labels`). Groups are numbered by their smallest landmark index;
+    untied landmarks are their own. This is one stem per group, for inventories that should
+    list a tree once."""
     n = len(graph.landmark_xy)
     ties = np.asarray(graph.loop_landmark_ties, dtype=np.int64).reshape(-1, 4)
     weight = np.asarray(loop_weight, dtype=float).reshape(-1)
@@ -134,16 +177,7 @@ def landmark_groups(graph: PoseGraph, loop_weight: np.ndarray) -> np.ndarray:
     active = {(lp.i, lp.j) for lp, w in zip(graph.loops, weight, strict=True) if w > 0.5}
     keep = np.array([(int(i), int(j)) in active for i, j in ties[:, :2]], dtype=bool)
     ties = ties[keep] if len(ties) else ties
-    if n == 0:
-        return np.zeros(0, dtype=np.int64)
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
-    adj = coo_matrix((np.ones(len(ties)), (ties[:, 2], ties[:, 3])), shape=(n, n))
-    _, label = connected_components(adj, directed=False)
-    first = np.full(label.max() + 1, n, dtype=np.int64)
-    np.minimum.at(first, label, np.arange(n))
-    return first[label]
+    return stem_labels(n, [(int(a), int(b)) for a, b in ties[:, 2:4]], links)
 
 
 #: standard deviations of a rejected odometry edge's stand-in: this much plus the predicted

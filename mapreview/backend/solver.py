@@ -28,6 +28,7 @@ import numpy as np
 from gtsam.symbol_shorthand import L, X
 from scipy.stats import chi2
 
+from mapreview.backend.graph import landmark_groups, stem_labels
 from mapreview.backend.landmarks import (
     FALLBACK,
     KEPT,
@@ -108,6 +109,7 @@ class _Factors:
         tie_sigma_m: float = 0.0,
         landmark_mask: np.ndarray | None = None,
         landmark_noise_scale: float = 1.0,
+        link_sigma_m: float = 0.005,
     ) -> None:
         self.graph = graph
         self.prior = gtsam.PriorFactorPose2(
@@ -155,6 +157,37 @@ class _Factors:
                         self.tie_factors[(a, b)] = gtsam.BetweenFactorPoint2(
                             L(a), L(b), gtsam.Point2(0.0, 0.0), noise
                         )
+
+        # the reviewer's merges and splits of landmarks (GlobalSolver.set_landmark_links): a
+        # merge is a zero-offset tie like a loop's, always in the solve; a split takes out the
+        # loop ties that would join its two landmarks' stems
+        self.links: dict[tuple[int, int], Decision] = {}
+        self.link_factors: dict[tuple[int, int], gtsam.NonlinearFactor] = {}
+        link_noise = gtsam.noiseModel.Isotropic.Sigma(2, float(link_sigma_m))
+        if landmark_huber_k > 0:
+            link_noise = gtsam.noiseModel.Robust.Create(
+                gtsam.noiseModel.mEstimator.Huber.Create(landmark_huber_k), link_noise
+            )
+        self._link_noise = link_noise
+
+    def set_links(self, links: Mapping[tuple[int, int], Decision]) -> bool:
+        """The reviewer's links ``{(a, b): accepted (merged) or rejected (split)}``, ``a < b``;
+        returns whether they changed (the variables stay the same)."""
+        links = {(min(a, b), max(a, b)): Decision(d) for (a, b), d in links.items() if Decision(d) is not Decision.UNDECIDED}
+        if links == self.links:
+            return False
+        self.links = links
+        for a, b in links:
+            if (a, b) not in self.link_factors:
+                self.link_factors[(a, b)] = gtsam.BetweenFactorPoint2(
+                    L(a), L(b), gtsam.Point2(0.0, 0.0), self._link_noise
+                )
+        return True
+
+    def merge_ties(self) -> list[tuple[int, int]]:
+        """The reviewer's merges whose two landmarks are both in the solve."""
+        obs = self.observed
+        return [t for t, d in sorted(self.links.items()) if d is Decision.ACCEPTED and obs[t[0]] and obs[t[1]]]
 
     def set_landmarks(self, mask: np.ndarray | None = None, noise_scale: float = 1.0) -> bool:
         """Put the landmarks of ``mask`` ``(L,)`` (None: all) in the base factors, their
@@ -266,9 +299,14 @@ class _Factors:
         return out
 
     def ties_of(self, loops) -> list[tuple[int, int]]:
-        """The landmark pairs tied by any of ``loops`` (sorted, each once), both in the solve."""
+        """The landmark pairs tied by any of ``loops`` (sorted, each once), both in the solve,
+        without those a reviewer's split keeps apart (:func:`stem_labels`)."""
         obs = self.observed
-        return sorted({t for c in loops for t in self.loop_ties[c] if obs[t[0]] and obs[t[1]]})
+        ties = sorted({t for c in loops for t in self.loop_ties[c] if obs[t[0]] and obs[t[1]]})
+        if not ties or not any(d is Decision.REJECTED for d in self.links.values()):
+            return ties
+        stem = stem_labels(len(obs), ties, self.links)
+        return [t for t in ties if stem[t[0]] == stem[t[1]]]
 
     def with_loops(
         self, loops: list[int], untied: list[int] = (), base: gtsam.NonlinearFactorGraph | None = None
@@ -281,6 +319,8 @@ class _Factors:
             g.add(self.loops[c])
         for t in self.ties_of(loops):
             g.add(self.tie_factors[t])
+        for t in self.merge_ties():
+            g.add(self.link_factors[t])
         for c in untied:
             g.add(self.loops[c])
         return g
@@ -672,6 +712,7 @@ class GlobalSolver:
             odom_huber_k=float(self.config.odom_huber_k),
             landmark_huber_k=float(self.config.landmark_huber_k),
             tie_sigma_m=float(self.config.loop_tie_sigma_m) if self.config.loop_landmark_ties else 0.0,
+            link_sigma_m=float(self.config.loop_tie_sigma_m),
         )
         self._index = {lp.id: c for c, lp in enumerate(graph.loops)}
         self._values: gtsam.Values | None = None
@@ -902,6 +943,7 @@ class GlobalSolver:
             landmark_reason=reason,
             landmark_cost=cost,
             landmark_noise_scale=float(self._noise_scale),
+            landmark_stem=landmark_groups(self.graph, sol.loop_weight, self.factors.links),
             time_s=time_s,
         )
         self.last_solution = sol
@@ -1001,6 +1043,18 @@ class GlobalSolver:
         self._index[loop.id] = len(self.graph.loops) - 1
         if self._kept is not None:
             self._kept = np.append(self._kept, False)
+
+    def set_landmark_links(self, links: Mapping[tuple[int, int], Decision]) -> None:
+        """The reviewer's word on pairs of landmarks, ``{(a, b): decision}``: accepted merges
+        them (one stem: a zero-offset ``BetweenFactorPoint2`` of ``loop_tie_sigma_m`` between
+        their positions, in every later solve while both are in it), rejected splits them (the
+        loop ties that would join their stems are left out, and ``Solution.landmark_stem``
+        keeps them apart); pairs not given are the loops' business again."""
+        n = len(self.graph.landmark_xy)
+        for a, b in links:
+            if not (0 <= int(a) < n and 0 <= int(b) < n) or int(a) == int(b):
+                raise SolverError(f"landmark link {a}-{b}: needs two different landmarks in 0..{n - 1}")
+        self.factors.set_links({(int(a), int(b)): Decision(d) for (a, b), d in links.items()})
 
     def set_odometry_overrides(self, overrides: Mapping[int, tuple[np.ndarray, np.ndarray]]) -> None:
         """Odometry edges the reviewer rejected, ``{edge index: (rel, cov)}``: each replaces
@@ -1111,7 +1165,7 @@ class GlobalSolver:
             accepted, untied=undecided, base=self.factors.frozen_base(initial)
         )
         n_base = self.factors.base.size()
-        known = list(range(n_base + len(accepted) + len(self.factors.ties_of(accepted))))
+        known = list(range(n_base + len(accepted) + len(self.factors.ties_of(accepted)) + len(self.factors.merge_ties())))
         # the inner LM runs once per step of GNC's continuation: a loose tolerance suffices
         # there, the LM polish on the kept set converges fully afterwards
         inner = _lm_params(self.config)

@@ -155,10 +155,15 @@ def fit_circle(
 
 
 def stem_groups(graph: PoseGraph, solution: Solution) -> np.ndarray:
-    """``(L,)`` stem of each landmark (see :func:`mapreview.backend.graph.landmark_groups`):
-    landmarks tied by a loop that ``solution`` keeps share one. Without usable loop weights
-    (none, or not one per loop candidate) every landmark is its own stem."""
+    """``(L,)`` stem of each landmark: the solver's (``Solution.landmark_stem``: the loop ties
+    in its solve and the reviewer's merges and splits) when it says, else
+    :func:`mapreview.backend.graph.landmark_groups` — landmarks tied by a loop that
+    ``solution`` keeps share one. Without usable loop weights (none, or not one per loop
+    candidate) every landmark is its own stem."""
     n = np.asarray(graph.landmark_xy).reshape(-1, 2).shape[0]
+    stem = np.asarray(solution.landmark_stem, dtype=np.int64).reshape(-1)
+    if stem.shape[0] == n and n:
+        return stem
     weight = np.asarray(solution.loop_weight, float).reshape(-1)
     if len(graph.loop_landmark_ties) == 0 or weight.shape[0] != len(graph.loops):
         return np.arange(n, dtype=np.int64)

@@ -13,7 +13,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -21,11 +21,13 @@ import numpy as np
 
 from mapreview.errors import MapReviewError, ReviewError
 from mapreview.review.store import (
+    LandmarkRef,
     ManualLoop,
     ReviewEvent,
     ReviewStore,
     StampKey,
     is_landmark_key,
+    is_link_key,
     is_loop_key,
     is_odometry_key,
     landmark_spans,
@@ -37,6 +39,8 @@ from mapreview.types import Decision, LoopCandidate, PoseGraph, Solution
 log = logging.getLogger(__name__)
 
 Listener = Callable[[str], None]
+#: how far (m) a landmark of a re-run may lie from where a stored merge or split saw it
+LINK_GATE_M = 2.0
 
 
 class Solver(Protocol):
@@ -144,6 +148,11 @@ class ReviewSession:
         self._odom_decisions: dict[int, Decision] = {}
         self._odom_key_of: dict[int, StampKey] = {}
         self._odom_of: dict[StampKey, int] = {}
+        # the reviewer's merges and splits of trees: per stored link its landmarks of this
+        # run (the one merged or split off first), its decision, and what they add up to
+        self._link_rows: dict[StampKey, tuple[int, ...]] = {}
+        self._link_decisions: dict[StampKey, Decision] = {}
+        self._links: dict[tuple[int, int], Decision] = {}
         self.manual: dict[int, ManualLoop] = {}  # loop id -> the reviewer's loop closure
         self._key_of: dict[int, StampKey] = {}
         self._loop_of: dict[StampKey, int] = {}
@@ -211,6 +220,95 @@ class ReviewSession:
 
     def reset_landmark(self, landmark: int, **kw: str) -> ReviewEvent | None:
         return self.decide_landmark(landmark, Decision.UNDECIDED, **kw)
+
+    # ---------------------------------------------------------------------------- tree links
+    @property
+    def landmark_links(self) -> dict[tuple[int, int], Decision]:
+        """``{(a, b): decision}`` (``a < b``, landmark indices): the reviewer's merges
+        (accepted: one tree) and splits (rejected: two) pair by pair, the newest decision on a
+        pair winning (see :meth:`merge_landmarks`, :meth:`split_landmark`)."""
+        with self._lock:
+            return dict(self._links)
+
+    def link_rows(self) -> list[tuple[tuple[int, ...], Decision]]:
+        """The merges and splits in force, oldest first: ``(landmarks, decision)``, the
+        landmark merged or split off first."""
+        with self._lock:
+            return [(self._link_rows[k], d) for k, d in self._link_decisions.items()]
+
+    def link_of_event(self, event: ReviewEvent) -> tuple[int, ...] | None:
+        """The landmarks of a merge's or split's event (None for other events, or when they
+        are not all landmarks of this run)."""
+        with self._lock:
+            return self._link_rows.get(event.key) if is_link_key(event.key) else None
+
+    def _landmark_ref(self, landmark: int) -> LandmarkRef:
+        span = self._spans[landmark]
+        key = self._landmark_key_of.get(landmark, (span.stamp_i_ns, span.stamp_j_ns))
+        x, y = (float(v) for v in np.asarray(self.graph.landmark_xy, dtype=float)[landmark])
+        return (key[0], key[1], x, y)
+
+    def _match_link(self, members: Sequence[LandmarkRef]) -> tuple[int, ...] | None:
+        """This run's landmarks of a stored link: per member the landmark whose first and last
+        observations are within the tolerance of its stamps and whose initial position is
+        nearest its own (within :data:`LINK_GATE_M`); None unless every member has one."""
+        out: list[int] = []
+        xy = np.asarray(self.graph.landmark_xy, dtype=float).reshape(-1, 2)
+        for ki, kj, x, y in members:
+            best, best_d = -1, LINK_GATE_M
+            for sp in self._spans:
+                if max(abs(sp.stamp_i_ns - ki), abs(sp.stamp_j_ns - kj)) <= self._tolerance_ns and sp.id not in out:
+                    d = float(np.hypot(xy[sp.id, 0] - x, xy[sp.id, 1] - y))
+                    if d <= best_d:
+                        best, best_d = sp.id, d
+            if best < 0:
+                return None
+            out.append(best)
+        return tuple(out)
+
+    def decide_link(self, landmark: int, others: Sequence[int], decision: Decision | str, *, comment: str = "", client: str = "") -> ReviewEvent | None:
+        """Record that tree landmark ``landmark`` is one tree with ``others`` (accepted: a
+        merge) or not (rejected: a split; undecided: back to the loops' ties). Stored by the
+        landmarks' stamps, so a re-run applies it; a repeated decision is a no-op (``None``)."""
+        decision = Decision(decision)
+        x = int(landmark)
+        rest = sorted({int(o) for o in others} - {x})
+        n = len(self._spans)
+        if not rest or not all(0 <= i < n for i in [x, *rest]):
+            raise ReviewError(f"a merge or split needs two or more different tree landmarks in 0..{n - 1}, got {x} and {list(others)}")
+        members = (x, *rest)
+        with self._lock:
+            key = next((k for k, m in self._link_rows.items() if m == members), None)
+            if key is not None:
+                event = self.store.decide(key, decision, comment=comment, client=client, skip_same=not comment)
+            else:
+                event = self.store.link_landmarks([self._landmark_ref(i) for i in members], decision, comment=comment, client=client, skip_same=not comment)
+            if event is None:
+                return None
+            self._refresh()
+        self._announce()
+        return event
+
+    def merge_landmarks(self, tree_a: Sequence[int], tree_b: Sequence[int], *, comment: str = "", client: str = "") -> ReviewEvent | None:
+        """Merge two trees (their landmarks ``tree_a`` and ``tree_b``) into one. A split that
+        keeps them apart is taken back (the newest one between them, decided again as
+        accepted); otherwise their landmarks with the most observations are linked."""
+        a, b = {int(i) for i in tree_a}, {int(i) for i in tree_b}
+        if not a or not b or a & b:
+            raise ReviewError(f"merging needs two different trees, got landmarks {sorted(a)} and {sorted(b)}")
+        split = next((m for m, d in reversed(self.link_rows()) if d is Decision.REJECTED and set(m) <= a | b and set(m) & a and set(m) & b), None)
+        if split is not None:
+            return self.decide_link(split[0], split[1:], Decision.ACCEPTED, comment=comment, client=client)
+        n_obs = np.bincount(np.asarray(self.graph.obs_landmark, dtype=np.int64), minlength=len(self._spans))
+        rep_a = max(sorted(a), key=lambda i: int(n_obs[i]))
+        rep_b = max(sorted(b), key=lambda i: int(n_obs[i]))
+        return self.decide_link(rep_a, [rep_b], Decision.ACCEPTED, comment=comment, client=client)
+
+    def split_landmark(self, landmark: int, tree: Sequence[int], *, comment: str = "", client: str = "") -> ReviewEvent | None:
+        """Separate tree landmark ``landmark`` from the other landmarks of its tree (``tree``,
+        as the inventory pooled them: by a kept loop's ties or a merge): they stay apart
+        whatever the loops tie."""
+        return self.decide_link(int(landmark), [int(i) for i in tree if int(i) != int(landmark)], Decision.REJECTED, comment=comment, client=client)
 
     # ---------------------------------------------------------------------------- odometry
     @property
@@ -444,8 +542,25 @@ class ReviewSession:
         decisions = {lid: stored[k].decision for k, lid in matched.items() if stored[k].decision is not Decision.UNDECIDED}
         lm_matched = match_keys(lm_stored, self._spans, tolerance_ns=self._tolerance_ns)
         lm_decisions = {i: lm_stored[k].decision for k, i in lm_matched.items() if lm_stored[k].decision is not Decision.UNDECIDED}
+        # merges and splits: a row applies when all its landmarks are of this run
+        link_rows: dict[StampKey, tuple[int, ...]] = {}
+        link_unmatched: list[StampKey] = []
+        for k, refs in self.store.landmark_links().items():
+            found = self._match_link(refs)
+            if found is not None:
+                link_rows[k] = found
+            elif k in every:
+                link_unmatched.append(k)
+        link_decisions = {k: every[k].decision for k in sorted(link_rows, key=lambda k: every[k].seq if k in every else -1)
+                          if k in every and every[k].decision is not Decision.UNDECIDED}
+        links: dict[tuple[int, int], Decision] = {}
+        for k, d in link_decisions.items():  # in the order decided: the newest word on a pair wins
+            x, *rest = link_rows[k]
+            for o in rest:
+                links[(min(x, o), max(x, o))] = d
         with self._lock:
-            changed = decisions != self._decisions or lm_decisions != self._landmark_decisions or od_decisions != self._odom_decisions
+            changed = decisions != self._decisions or lm_decisions != self._landmark_decisions or od_decisions != self._odom_decisions or links != self._links
+            self._link_rows, self._link_decisions, self._links = link_rows, link_decisions, links
             self._decisions = decisions
             self._odom_decisions = od_decisions
             self._odom_key_of = {e: k for k, e in od_matched.items()}
@@ -461,7 +576,7 @@ class ReviewSession:
             self._loop_of = dict(matched)
             for loop in self.loops:
                 self._loop_of.setdefault((int(loop.stamp_i_ns), int(loop.stamp_j_ns)), loop.id)
-            self.unmatched = [k for k in stored if k not in matched] + [k for k in lm_stored if k not in lm_matched] + [k for k in od_stored if k not in od_matched]
+            self.unmatched = [k for k in stored if k not in matched] + [k for k in lm_stored if k not in lm_matched] + [k for k in od_stored if k not in od_matched] + link_unmatched
             if changed:
                 self._decision_version += 1
 
@@ -502,6 +617,7 @@ class ReviewSession:
                         decisions[lid] = Decision.REJECTED
                 lm_decisions = dict(self._landmark_decisions)
                 od_rejected = sorted(e for e, d in self._odom_decisions.items() if d is Decision.REJECTED)
+                links = dict(self._links)
                 self._solving_version = version
             t0 = time.perf_counter()
             try:
@@ -509,6 +625,8 @@ class ReviewSession:
                     from mapreview.backend.graph import odometry_fallback
 
                     self._solver.set_odometry_overrides(odometry_fallback(self.graph, od_rejected))
+                if hasattr(self._solver, "set_landmark_links"):
+                    self._solver.set_landmark_links(links)
                 if lm_decisions:
                     solution = self._solver.solve(decisions, landmark_decisions=lm_decisions)
                 else:

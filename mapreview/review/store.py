@@ -17,7 +17,12 @@ observation, stored negated (:func:`landmark_key`; log stamps are never negative
 undo/redo cover both kinds of decision in one order. An odometry edge is keyed by its two
 keyframes' stamps, the second negated (:func:`odometry_key`). A loop closure the reviewer
 added by hand keeps its alignment in ``manual_loops`` (same stamp key); its decisions are
-those of any loop closure (accepted when added; undo takes it out of the graph).
+those of any loop closure (accepted when added; undo takes it out of the graph). A merge or a
+split of tree landmarks (:meth:`ReviewStore.link_landmarks`) is a row of ``landmark_links``:
+its landmarks by their landmark keys and initial positions (:data:`LandmarkRef`: several
+landmarks of one flight can share their first and last stamps) — the one merged or split off
+first, then the other side —, and its decisions (accepted = merged, rejected = split) are keyed by the row's id
+(:func:`link_key`: first negative, second not), in the same history.
 
 Durability: WAL journal with ``synchronous=FULL`` and one ``BEGIN IMMEDIATE`` transaction per
 event, so SQLite has fsync'd an event before :meth:`ReviewStore.decide` returns — a decision
@@ -45,6 +50,9 @@ log = logging.getLogger(__name__)
 
 SCHEMA_VERSION = 1
 StampKey = tuple[int, int]
+#: a tree landmark as a link stores it: its landmark key (:func:`landmark_key`) and its
+#: initial position (x, y in metres, the front-end's frame)
+LandmarkRef = tuple[int, int, float, float]
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
@@ -83,6 +91,13 @@ CREATE TABLE IF NOT EXISTS manual_loops (
     time_s REAL NOT NULL,
     client TEXT NOT NULL DEFAULT '',
     PRIMARY KEY (stamp_i_ns, stamp_j_ns)
+);
+CREATE TABLE IF NOT EXISTS landmark_links (
+    id INTEGER PRIMARY KEY AUTOINCREMENT,
+    -- JSON [[i, j, x, y], ...]: landmark keys and initial positions (mm), the one merged or split off first
+    members TEXT NOT NULL UNIQUE,
+    time_s REAL NOT NULL,
+    client TEXT NOT NULL DEFAULT ''
 );
 """
 
@@ -280,6 +295,26 @@ class ReviewStore:
             for r in rows
         ]
 
+    def link_landmarks(self, members: Sequence[LandmarkRef], decision: Decision | str, *, comment: str = "", client: str = "", skip_same: bool = False) -> ReviewEvent | None:
+        """Record a decision on a link of tree landmarks (``members``: the landmark merged or
+        split off first, then those of the other side): accepted = one tree, rejected =
+        apart. The row is made once (the same members reuse it) and the decision is one event
+        of the history, in one transaction."""
+        decision = Decision(decision)
+        if len(members) < 2 or not all(is_landmark_key((m[0], m[1])) for m in members):
+            raise ReviewError(f"a landmark link needs two or more landmarks, got {list(members)}")
+        text = json.dumps([[int(m[0]), int(m[1]), round(float(m[2]) * 1000), round(float(m[3]) * 1000)] for m in members])
+        with self._transaction() as db:
+            db.execute("INSERT OR IGNORE INTO landmark_links (members, time_s, client) VALUES (?, ?, ?)", (text, time.time(), client))
+            row = db.execute("SELECT id FROM landmark_links WHERE members=?", (text,)).fetchone()
+            return self._decide(db, link_key(int(row[0])), decision, comment, client, skip_same)
+
+    def landmark_links(self) -> dict[StampKey, tuple[LandmarkRef, ...]]:
+        """``{event key: members}`` of every landmark link ever recorded (see
+        :meth:`link_landmarks`; its current decision is in :meth:`decisions`)."""
+        rows = self._connect().execute("SELECT id, members FROM landmark_links ORDER BY id").fetchall()
+        return {link_key(int(r[0])): tuple((int(a), int(b), x / 1000, y / 1000) for a, b, x, y in json.loads(r[1])) for r in rows}
+
     def undo(self, *, client: str = "") -> ReviewEvent | None:
         """Revert the latest decision that is not undone; ``None`` when there is none."""
         return self._undo_redo("undo", client)
@@ -386,7 +421,17 @@ def landmark_key(first_ns: int, last_ns: int) -> StampKey:
 
 
 def is_landmark_key(key: StampKey) -> bool:
-    return int(key[0]) < 0
+    return int(key[0]) < 0 and int(key[1]) < 0
+
+
+def link_key(link_id: int) -> StampKey:
+    """The event key of landmark link ``link_id`` (a row of ``landmark_links``): first
+    negative, second not — no loop's, landmark's or odometry edge's key."""
+    return (-1 - int(link_id), int(link_id))
+
+
+def is_link_key(key: StampKey) -> bool:
+    return int(key[0]) < 0 <= int(key[1])
 
 
 def odometry_key(stamp_from_ns: int, stamp_to_ns: int) -> StampKey:

@@ -31,10 +31,10 @@ import viser
 
 from mapreview.config import Config
 from mapreview.errors import MapReviewError, ServerError
-from mapreview.geometry import compose, inverse, relative, transform_points
+from mapreview.geometry import compose, inverse, relative
 from mapreview.review.session import ReviewSession
 from mapreview.review.store import ReviewStore
-from mapreview.types import Decision, LoopStatus, Solution
+from mapreview.types import Decision, LoopStatus
 from mapreview.web import plots
 from mapreview.web.page import PageAdditions
 from mapreview.web.scene import (
@@ -47,6 +47,7 @@ from mapreview.web.scene import (
     layer_groups,
     remove_node,
 )
+from mapreview.web.trees import TreesPanel
 
 log = logging.getLogger(__name__)
 
@@ -56,13 +57,6 @@ STAGE_LABELS = {"read": "reading the log", "frontend": "laser odometry (front-en
 EXTRA_FORMATS = ("pcd", "geojson", "kitti", "las")
 #: what the Log tab opens besides ROS2 bag folders
 LOG_SUFFIXES = (".bag", ".mcap", ".db3")
-#: the Trees tab's orders: name -> sort key of an inventory row
-TREE_SORTS = {
-    "id": lambda inv, k: k,
-    "radius (largest first)": lambda inv, k: -float(inv.radius_m[k]),
-    "observations (most first)": lambda inv, k: -int(inv.n_obs[k]),
-    "contour spread (worst first)": lambda inv, k: -np.nan_to_num(float(inv.contour_spread_m[k]), nan=-1.0),
-}
 #: the measuring tool's marks in a browser's scene (a colour no layer uses)
 MEASURE_COLOUR = (0, 200, 255)
 #: the Review panel's filters of the loop list (and of Next ▶ / ◀ Previous): name -> the
@@ -181,7 +175,7 @@ class ReviewApp:
         self.store: ReviewStore | None = None
         self._views: dict[int | None, _View] = {None: _View(None)}  # per browser (None: the API's)
         self._active: int | None = None  # the view that selected last
-        self.selected_tree: int | None = None
+        self.trees = TreesPanel(self)  # the Trees tab (mapreview.web.trees)
         self.server = None
         self.scene: MapScene | None = None
         self._ready = threading.Event()
@@ -357,6 +351,7 @@ class ReviewApp:
     ACTIONS = ("tree_restore", "tree_reject", "tree_reset", "add_align", "add_loop", "odom_reject", "odom_reset", "export", "trust_check")
 
     def _disable_actions(self) -> None:
+        self.trees.disable()
         for key in self.ACTIONS:
             if key in self._gui:
                 self._gui[key].disabled = True
@@ -414,14 +409,8 @@ class ReviewApp:
             g["top_view"] = gui.add_button("Top view")
             gui.add_markdown("Edges: teal accepted, magenta rejected, orange kept by the solver, grey dropped; yellow: selected.")
         with tabs.add_tab("Trees"):
-            g["tree_sort"] = gui.add_dropdown("Sort trees by", list(TREE_SORTS), initial_value="id")
-            g["tree"] = gui.add_dropdown("Tree", ["(none)"], hint="numbered as the rows of trees.csv; or click a tree in the 3D view")
-            g["tree_info"] = gui.add_markdown("Click a tree to compare its contour on the initial and the reviewed trajectory.")
-            g["tree_restore"] = gui.add_button("Restore landmark", color="teal", hint="put this landmark in the solve whatever its tests say", disabled=True)
-            g["tree_reject"] = gui.add_button("Reject landmark", color="grape", hint="leave this landmark out of the solve", disabled=True)
-            g["tree_reset"] = gui.add_button("Reset landmark", color="gray", hint="leave it to the landmark tests", disabled=True)
-            g["tree_plot"] = gui.add_plotly(plots.go.Figure(), aspect=1.0, visible=False)
-            g["landmarks"] = gui.add_markdown("")
+            self.trees.build(self.server)
+            g["landmarks"] = self.trees.landmarks
         with tabs.add_tab("Timeline"):
             g["time"] = gui.add_slider("Keyframe", min=0, max=1, step=1, initial_value=0)
             g["time_info"] = gui.add_markdown("")
@@ -446,11 +435,6 @@ class ReviewApp:
 
         g["undoredo"].on_click(lambda ev: self.undo(client=str(ev.client.client_id)) if ev.target.value == "Undo" else self.redo(client=str(ev.client.client_id)))
         g["top_view"].on_click(lambda ev: self._top_view(ev.client))
-        g["tree"].on_update(lambda ev: self._on_tree_dropdown(ev))
-        g["tree_sort"].on_update(lambda ev: self._update_tree_list())
-        g["tree_restore"].on_click(lambda ev: self._landmark_clicked(Decision.ACCEPTED, ev))
-        g["tree_reject"].on_click(lambda ev: self._landmark_clicked(Decision.REJECTED, ev))
-        g["tree_reset"].on_click(lambda ev: self._landmark_clicked(Decision.UNDECIDED, ev))
         g["trust_check"].on_click(lambda ev: threading.Thread(target=self.check_trust, daemon=True).start())
         g["time"].on_update(lambda ev: self.show_time(int(ev.target.value)))
         g["export"].on_click(lambda ev: threading.Thread(target=self._export_clicked, args=(ev.client,), daemon=True).start())
@@ -944,11 +928,7 @@ class ReviewApp:
         n = len(fe)
         g = self._gui
         g["time"].max = max(n - 1, 1)
-        self._syncing = True  # setting options resets the value, which fires on_update
-        try:
-            g["tree"].options = ["(none)"]
-        finally:
-            self._syncing = False
+        self.trees.reset()
         g["validation"].content = plots.validation_table(r.flight.report) + "\n\n" + self._report_md()
         self._suspicion_order = [s.loop_id for s in self.session.suspicion()]
         self._trust_md = trust_markdown(r.trust.get("warnings", []), r.trust.get("fallback"), "pipeline")
@@ -1000,7 +980,7 @@ class ReviewApp:
                 np.array([bool(len(m)) and all(lm_status[int(i)] == "rejected" for i in m) for m in ids], bool)
                 if lm_status.size == r.graph.landmark_xy.shape[0] else None
             )
-            sc.trees(inv.xy_m, inv.radius_m, on_click=lambda row: self.select_tree(int(ids[row][0])), rejected=rejected)
+            sc.trees(inv.xy_m, inv.radius_m, on_pick=lambda row, client: self.select_tree(int(ids[row][0]), client=client), rejected=rejected)
             sc.loops(sol.poses, pairs, status, sel)
         self._draw_legend(inv, rejected, status)
         self.show_time(int(self._gui["time"].value))
@@ -1013,15 +993,9 @@ class ReviewApp:
         session = self.session
         if session is None or self.scene is None:
             return
-        from mapreview.maps import tree_inventory
 
         self._draw_plots()
-        # with the cloud, as the exported trees.csv: the same rows, radii and spreads
-        self._inventory = tree_inventory(self.result.graph, session.solution, self._clouds["reviewed"], config=self.config.maps)
-        self._update_tree_list()
-        self._gui["landmarks"].content = landmarks_markdown(session.solution, session.landmark_decisions)
-        if self.selected_tree is not None:
-            self.select_tree(self.selected_tree)
+        self.trees.redraw()  # with the cloud, as the exported trees.csv: the same rows, radii and spreads
 
     def _draw_legend(self, inv, rejected, status) -> None:
         from mapreview.web.scene import legend_html
@@ -1133,7 +1107,7 @@ class ReviewApp:
         for ev in reversed(hist):
             lid = s.loop_of_event(ev)
             what = {"decide": "", "undo": "undo → ", "redo": "redo → "}[ev.kind]
-            item = self._event_item(ev) if lid is not None or s.landmark_of_event(ev) is not None or s.odometry_of_event(ev) is not None else "loop #?"
+            item = self._event_item(ev) if lid is not None or s.landmark_of_event(ev) is not None or s.odometry_of_event(ev) is not None or s.link_of_event(ev) is not None else "loop #?"
             if lid is not None and s.is_manual(lid):
                 item += " (added)"
             lines.append(f"- {time.strftime('%H:%M:%S', time.localtime(ev.time_s))} {item}: {what}{ev.decision.value}" + (f" — {ev.comment}" if ev.comment else ""))
@@ -1347,26 +1321,16 @@ class ReviewApp:
         self._show_saved()
 
     def _event_item(self, ev) -> str:
+        tree = self.trees.event_item(ev)
+        if tree is not None:
+            return tree
         lm = self.session.landmark_of_event(ev)
         od = self.session.odometry_of_event(ev)
         return f"landmark {lm}" if lm is not None else f"odometry edge {od}" if od is not None else f"loop #{self.session.loop_of_event(ev)}"
 
-    def _landmark_clicked(self, decision: Decision, ev) -> None:
-        if self.selected_tree is None:
-            return
-        self.decide_landmark(self.selected_tree, decision, comment=self._comment(ev.client), client=str(ev.client.client_id))
-
     def decide_landmark(self, landmark: int, decision: Decision | str, *, comment: str = "", client: str = "") -> None:
-        """Restore (accepted), reject or reset a tree landmark (committed when this returns);
-        re-optimization follows in the background."""
-        if self.session is None:
-            raise MapReviewError("no review is loaded yet")
-        ev = self.session.decide_landmark(landmark, decision, comment=comment, client=client)
-        if ev is None:
-            self._last_saved = f"Landmark {landmark} is already **{Decision(decision).value}**: nothing to save."
-        else:
-            self._last_saved = f"Saved: landmark {landmark} → **{ev.decision.value}** at {time.strftime('%H:%M:%S', time.localtime(ev.time_s))} (event {ev.seq})"
-        self._show_saved()
+        """Restore (accepted), reject or reset a tree landmark (see :class:`TreesPanel`)."""
+        self.trees.decide_landmark(landmark, decision, comment=comment, client=client)
 
     def check_trust(self) -> dict:
         """The never-worse rule on the reviewed map against the front-end map; the verdict
@@ -1411,97 +1375,15 @@ class ReviewApp:
 
     # ---------------------------------------------------------------------------- trees, time
     def tree_landmarks(self, row: int) -> np.ndarray:
-        """The graph's landmarks of tree ``row`` (a row of trees.csv)."""
-        inv = self._inventory
-        return np.asarray(inv.landmark_ids[row] if inv.landmark_ids else [row], dtype=np.int64)
+        """The graph's landmarks of tree ``row`` (a row of trees.csv; see :class:`TreesPanel`)."""
+        return self.trees.tree_landmarks(row)
 
     def _tree_label(self, row: int) -> str:
-        inv = self._inventory
-        spread = float(inv.contour_spread_m[row])
-        return (f"tree {row} — r {float(inv.radius_m[row]):.2f} m, {int(inv.n_obs[row])} obs"
-                + (f", spread {100 * spread:.1f} cm" if np.isfinite(spread) else ""))
+        return self.trees.label(row)
 
-    def _update_tree_list(self) -> None:
-        inv = getattr(self, "_inventory", None)
-        if inv is None or "tree" not in self._gui:
-            return
-        key = TREE_SORTS.get(str(self._gui["tree_sort"].value), TREE_SORTS["id"])
-        order = sorted(range(len(inv)), key=lambda k: key(inv, k))
-        g = self._gui
-        self._syncing = True
-        try:
-            g["tree"].options = [self._tree_label(k) for k in order] or ["(none)"]
-            if self.selected_tree is not None and self._row_of[self.selected_tree] >= 0:
-                g["tree"].value = self._tree_label(int(self._row_of[self.selected_tree]))
-        finally:
-            self._syncing = False
-
-    def _on_tree_dropdown(self, ev) -> None:
-        if self._syncing:
-            return
-        value = str(ev.target.value)
-        if value.startswith("tree "):
-            self.select_tree(int(self.tree_landmarks(int(value.split()[1]))[0]))
-
-    def select_tree(self, lm: int) -> None:
-        """Show one tree's contour: its scan points on the initial and the reviewed trajectory."""
-        with self._view_lock:
-            self._select_tree(lm)
-
-    def _select_tree(self, lm: int) -> None:
-        from mapreview.maps.trees import fit_circle
-
-        r, s = self.result, self.session
-        if r is None or s is None or lm >= r.graph.landmark_xy.shape[0]:
-            return
-        self.selected_tree = lm
-        sol = s.solution
-        centre = np.asarray(sol.landmark_xy[lm], float)
-        radius = float(r.graph.landmark_radius_m[lm])
-        window = radius + 1.0
-        clouds = {}
-        for name in ("frontend", "reviewed"):
-            cloud = self._clouds[name]
-            kfs = np.unique(np.asarray(r.graph.obs_pose)[np.asarray(r.graph.obs_landmark) == lm])
-            xy = cloud.xyz_m[:, :2].astype(float)
-            near = np.isin(cloud.keyframe, kfs) & (np.hypot(*(xy - centre).T) < window)
-            clouds[name] = xy[near]
-        fitted = clouds["reviewed"]
-        row = int(self._row_of[lm]) if getattr(self, "_row_of", None) is not None and lm < len(self._row_of) else -1
-        lms = ", ".join(str(int(x)) for x in self.tree_landmarks(row)) if row >= 0 else str(lm)
-        head = f"**Tree {row}** (row of trees.csv; graph landmark {lms})" if row >= 0 else f"**Landmark {lm}**"
-        info = f"{head}: graph radius {radius:.2f} m, {len(clouds['reviewed'])} contour points"
-        if len(fitted) >= 5:
-            p, _, rms = fit_circle(fitted, centre, radius)
-            if np.hypot(*(p[:2] - centre)) < window and 0 < p[2] < 2 * window:
-                centre, radius = p[:2], float(p[2])
-                info += f"; refit r = {radius:.2f} m, RMS {rms:.3f} m"
-        truth = None
-        tt = r.flight.truth_trees
-        if tt is not None and len(tt):
-            xy_true = transform_points(self._T_map_truth, tt.xy_m)
-            near = np.hypot(*(xy_true - centre).T) < window + 1.0
-            truth = (xy_true[near], tt.radius_m[near])
-        status = np.asarray(sol.landmark_status, dtype=object)
-        if status.size > lm:
-            reason = str(sol.landmark_reason[lm]) or "passes its tests"
-            cost = float(sol.landmark_cost[lm]) if len(sol.landmark_cost) > lm else float("nan")
-            info += f"\n\nLandmark status: **{status[lm]}** ({reason})"
-            if np.isfinite(cost):
-                n_obs = int(np.count_nonzero(np.asarray(r.graph.obs_landmark) == lm))
-                info += f"; chi-square {cost:.1f} over {n_obs} observations"
-            info += f"; reviewer: {s.landmark_decision(lm).value}"
-        g = self._gui
-        for key in ("tree_restore", "tree_reject", "tree_reset"):
-            g[key].disabled = False
-        g["tree_info"].content = info
-        _set_figure(g["tree_plot"], plots.tree_contour(lm, centre, radius, clouds, truth))
-        self._syncing = True
-        try:
-            if row >= 0:
-                g["tree"].value = self._tree_label(row)
-        finally:
-            self._syncing = False
+    def select_tree(self, lm: int, *, client=None) -> None:
+        """Show one tree's contour in ``client``'s Trees tab (every browser's when None)."""
+        self.trees.select_tree(lm, client=client)
 
     def show_time(self, k: int) -> None:
         """Move the timeline to keyframe ``k``: pose, live scan, KF state."""
@@ -1675,29 +1557,6 @@ def trust_markdown(warnings: Sequence[dict], fallback: str | None, what: str, *,
 
 def _fig(v) -> str:
     return "–" if v is None else f"{float(v):.4g}"
-
-
-def landmarks_markdown(solution: Solution, decisions: dict) -> str:
-    """The Trees tab's list: how many landmarks are in the solve, and each one left out with
-    its reason (violet discs in the 3D view)."""
-    status = np.asarray(solution.landmark_status, dtype=object)
-    if status.size == 0:
-        return ""
-    reason = np.asarray(solution.landmark_reason, dtype=object)
-    out = np.flatnonzero(status != "kept")
-    counts = {}
-    for i in out:
-        counts[str(reason[i])] = counts.get(str(reason[i]), 0) + 1
-    head = f"**Landmarks**: {int((status == 'kept').sum())} in the solve, {len(out)} left out" + (
-        " (" + ", ".join(f"{n} {k}" for k, n in sorted(counts.items())) + ")" if counts else ""
-    ) + f"; observation noise × {solution.landmark_noise_scale:.2f}. Left-out trees are violet."
-    rows = [f"- landmark {int(i)}: {reason[i]}" for i in out[:40]]
-    if len(out) > 40:
-        rows.append(f"- … and {len(out) - 40} more")
-    restored = [int(k) for k, d in decisions.items() if getattr(d, "value", d) == "accepted"]
-    if restored:
-        rows.append("Restored by the reviewer: " + ", ".join(f"landmark {k}" for k in sorted(restored)))
-    return head + ("\n\n" + "\n".join(rows) if rows else "")
 
 
 def serve(paths: Sequence[str | Path], config: Config | None = None, out_dir: str | Path | None = None, *, announce=None) -> None:

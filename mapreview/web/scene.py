@@ -221,6 +221,7 @@ class MapScene:
         radius_m: np.ndarray,
         on_click: Callable[[int], None] | None = None,
         rejected: np.ndarray | None = None,
+        on_pick: Callable[[int, Any], None] | None = None,
     ) -> None:
         """Tree landmarks as discs at their fitted radius, one batched mesh (one draw call for
         hundreds of trees); ``rejected`` ``(N,)`` bool marks trees left out of the solve, drawn
@@ -249,6 +250,8 @@ class MapScene:
         h.visible = self.visible.get("trees", True)
         if on_click is not None:
             h.on_click(lambda event: self._tree_clicked(event, z0, on_click))
+        if on_pick is not None:  # the click's tree and the browser that clicked
+            h.on_click(lambda event: self._tree_clicked(event, z0, lambda k: on_pick(k, event.client)))
         self._tree_handles.append(h)
 
     def _tree_clicked(self, event: viser.SceneNodePointerEvent[Any], z0: float, on_click: Callable[[int], None]) -> None:
