@@ -20,7 +20,14 @@ from mapreview.config import BackendConfig, MapsConfig
 from mapreview.geometry import relative
 from mapreview.maps import project_scans, tree_inventory
 from mapreview.review.session import ReviewSession
-from mapreview.review.store import ReviewStore, is_landmark_key, is_link_key, is_loop_key, is_odometry_key, link_key
+from mapreview.review.store import (
+    ReviewStore,
+    is_landmark_key,
+    is_link_key,
+    is_loop_key,
+    is_odometry_key,
+    link_key,
+)
 from mapreview.types import Decision
 
 MAPS = MapsConfig()

@@ -18,7 +18,7 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Callable
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 import plotly.graph_objects as go
@@ -31,6 +31,8 @@ from mapreview.types import Decision, Solution, TreeInventory
 from mapreview.web import plots
 
 if TYPE_CHECKING:
+    from mapreview.pipeline import PipelineResult
+    from mapreview.review.session import ReviewSession
     from mapreview.web.app import ReviewApp
 
 #: the Trees tab's orders: name -> sort key of an inventory row
@@ -43,6 +45,11 @@ TREE_SORTS: dict[str, Callable[[TreeInventory, int], float]] = {
 #: how many trees the "Merge with" list offers: the nearest to the selected one
 MERGE_CHOICES = 12
 NONE = "(none)"
+
+
+def _set(handle: Any, value: object) -> None:
+    """Set a GUI input's value (viser's generic property setter is read-only to mypy)."""
+    handle.value = value
 
 
 class TreeView:
@@ -78,6 +85,14 @@ class TreesPanel:
         self._syncing = threading.local()
         self._enabled = False
 
+    @property
+    def result(self) -> PipelineResult | None:
+        return cast("PipelineResult | None", self.app.result)
+
+    @property
+    def session(self) -> ReviewSession | None:
+        return self.app.session
+
     # ---------------------------------------------------------------------------- building
     def build(self, server: viser.ViserServer) -> None:
         """The shared part of the tab (call inside its ``add_tab`` context): the folder that
@@ -85,8 +100,14 @@ class TreesPanel:
         gui = server.gui
         self._folder = gui.add_folder("Your tree", expand_by_default=True)
         self.landmarks = gui.add_markdown("")
-        server.on_client_connect(self._add_client)
-        server.on_client_disconnect(lambda client: self.views.pop(client.client_id, None))
+        server.on_client_connect(self._on_connect)
+        server.on_client_disconnect(self._on_disconnect)
+
+    def _on_connect(self, client: viser.ClientHandle) -> None:
+        self._add_client(client)
+
+    def _on_disconnect(self, client: viser.ClientHandle) -> None:
+        self.views.pop(client.client_id, None)
 
     def _add_client(self, client: viser.ClientHandle) -> TreeView:
         view = TreeView(client)
@@ -149,7 +170,7 @@ class TreesPanel:
         list and selected tree, the landmark list."""
         from mapreview.maps import tree_inventory
 
-        app, s, r = self.app, self.app.session, self.app.result
+        app, s, r = self.app, self.session, self.result
         if s is None or r is None or s.solution is None:
             return
         inv = tree_inventory(s.graph, s.solution, app._clouds["reviewed"], config=app.config.maps)
@@ -191,14 +212,14 @@ class TreesPanel:
         return [self.label(k) for k in sorted(range(len(inv)), key=lambda k: key(inv, k))]
 
     def links_text(self) -> str:
-        s = self.app.session
+        s = self.session
         rows = s.link_rows() if s is not None else []
         parts = [f"landmark {m[0]} {'merged with' if d is Decision.ACCEPTED else 'split from'} {', '.join(str(i) for i in m[1:])}" for m, d in rows]
         return ("Merges and splits by the reviewer: " + "; ".join(parts)) if parts else ""
 
     def event_item(self, event: ReviewEvent) -> str | None:
         """A merge's or split's event as the history names it (None: not one)."""
-        s = self.app.session
+        s = self.session
         m = s.link_of_event(event) if s is not None else None
         if m is None:
             return None
@@ -209,8 +230,8 @@ class TreesPanel:
         """Show one tree's contour (the tree of graph landmark ``landmark``) in ``client``'s
         panel, or in every panel when None."""
         with self.app._view_lock:
-            r = self.app.result
-            if r is None or self.app.session is None or not 0 <= int(landmark) < r.graph.landmark_xy.shape[0]:
+            r = self.result
+            if r is None or self.session is None or not 0 <= int(landmark) < r.graph.landmark_xy.shape[0]:
                 return
             views = [self.view(client)] if client is not None else list(self.views.values())
             for view in views:
@@ -236,7 +257,7 @@ class TreesPanel:
         if view.comment is None:
             return ""
         text = str(view.comment.value).strip()
-        view.comment.value = ""
+        _set(view.comment, "")
         return text
 
     def _who(self, view: TreeView) -> str:
@@ -258,7 +279,7 @@ class TreesPanel:
     def decide_landmark(self, landmark: int, decision: Decision | str, *, comment: str = "", client: str = "") -> None:
         """Restore (accepted), reject or reset a tree landmark (committed when this returns);
         re-optimization follows in the background."""
-        s = self.app.session
+        s = self.session
         if s is None:
             raise MapReviewError("no review is loaded yet")
         ev = s.decide_landmark(landmark, decision, comment=comment, client=client)
@@ -271,7 +292,7 @@ class TreesPanel:
         """Merge inventory rows ``row_a`` and ``row_b`` (trees.csv ids) into one tree: their
         landmarks are tied as one in the graph (re-optimized in the background) and the
         inventory lists them once. Committed when this returns."""
-        s = self.app.session
+        s = self.session
         if s is None or self.inventory is None:
             raise MapReviewError("no review is loaded yet")
         if row_a == row_b or not (0 <= row_a < len(self.inventory) and 0 <= row_b < len(self.inventory)):
@@ -287,7 +308,7 @@ class TreesPanel:
     def split_landmark(self, landmark: int, *, comment: str = "", client: str = "") -> ReviewEvent | None:
         """Split graph landmark ``landmark`` off the tree the inventory pools it into: it
         stays a tree of its own (re-optimized in the background). Committed when this returns."""
-        s = self.app.session
+        s = self.session
         if s is None or self.inventory is None:
             raise MapReviewError("no review is loaded yet")
         row = self.row(int(landmark))
@@ -336,9 +357,9 @@ class TreesPanel:
             if view.tree is not None:
                 view.tree.options = view.labels or [NONE]
                 if row >= 0:
-                    view.tree.value = self.label(row)
+                    _set(view.tree, self.label(row))
             if view.sort_box is not None and view.sort_box.value != view.sort:
-                view.sort_box.value = view.sort
+                _set(view.sort_box, view.sort)
             if view.merge_with is not None:
                 view.merge_with.options = self._merge_choices(row) or [NONE]
             if view.split_off is not None:
@@ -369,7 +390,7 @@ class TreesPanel:
         return [f"{self.label(k)} · {d[k]:.2f} m away" for k in near]
 
     def _contour_clouds(self, lm: int, centre: np.ndarray, window: float) -> dict[str, np.ndarray]:
-        r = self.app.result
+        r = self.result
         assert r is not None
         out = {}
         kfs = np.unique(np.asarray(r.graph.obs_pose)[np.asarray(r.graph.obs_landmark) == lm])
@@ -385,7 +406,7 @@ class TreesPanel:
         its contour points per trajectory and the refit's words."""
         from mapreview.maps.trees import fit_circle
 
-        r, s = self.app.result, self.app.session
+        r, s = self.result, self.session
         assert r is not None and s is not None and s.solution is not None
         centre = np.asarray(s.solution.landmark_xy[lm], float)
         radius = float(r.graph.landmark_radius_m[lm])
@@ -400,7 +421,7 @@ class TreesPanel:
         return centre, radius, clouds, words
 
     def _tree_info(self, lm: int, fit: tuple[np.ndarray, float, dict[str, np.ndarray], str]) -> str:
-        r, s = self.app.result, self.app.session
+        r, s = self.result, self.session
         if r is None or s is None or s.solution is None:
             return ""
         sol = s.solution
@@ -425,8 +446,8 @@ class TreesPanel:
         return info
 
     def _contour(self, lm: int, fit: tuple[np.ndarray, float, dict[str, np.ndarray], str]) -> go.Figure | None:
-        r = self.app.result
-        if r is None or self.app.session is None:
+        r = self.result
+        if r is None or self.session is None:
             return None
         centre, radius, clouds, _ = fit
         truth = None
