@@ -148,16 +148,17 @@ def test_each_browser_has_its_own_selection_and_tree_numbers_match_trees_csv(sam
         zpath = app.export([])
         with open(zpath.parent / "reviewed" / "trees.csv") as f:
             rows = list(csv.DictReader(f))
-        inv = app._inventory
+        inv = app.trees.inventory
         assert len(rows) == len(inv)
-        labels = app._gui["tree"].options
+        api = app.trees.view(None)  # the programmatic view's list and panel text
+        labels = api.labels
         for row in rows[:: max(len(rows) // 25, 1)]:
             k = int(row["id"])
             ids = [int(v) for v in row["landmarks"].split()]
             assert [int(v) for v in app.tree_landmarks(k)] == ids
             assert any(lab.startswith(f"tree {k} ") for lab in labels)
             app.select_tree(ids[0])
-            assert app._gui["tree_info"].content.startswith(f"**Tree {k}**")
+            assert api.info.startswith(f"**Tree {k}**")
             assert float(row["radius"]) == pytest.approx(float(inv.radius_m[k]), abs=1e-3)
     finally:
         app.stop()
