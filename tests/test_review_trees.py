@@ -163,3 +163,52 @@ def test_merge_split_undo_redo_restart_and_rerun(world: World, tmp_path) -> None
     inv3 = tree_inventory(rerun, s3.solution)
     assert len(inv3) == n0 - 1 and sorted(inv3.landmark_ids[_row(inv3, pa)].tolist()) == sorted([pa, pb])
     s3.store.close()
+
+
+def test_merging_duplicate_trees_on_the_sample_log(forest_log, tmp_path) -> None:
+    """On ``forest_loop.mcap`` reviewed with loop detection off (each pass over a tree is a
+    landmark of its own): the 20 true stems listed twice whose two rows are furthest apart,
+    merged one at a time (undone after each). Distances are to the simulator's true stems."""
+    from mapreview.config import Config
+    from mapreview.geometry import compose, inverse, transform_points
+    from mapreview.maps.metrics import truth_at
+    from mapreview.pipeline import run
+
+    cfg = Config().with_overrides("backend", loop_min_separation_s=1e6)
+    r = run([forest_log], cfg, cache_dir=tmp_path / "cache")
+    truth = truth_at(r.flight, r.frontend.stamp_ns)
+    true_xy = transform_points(compose(r.frontend.poses[0], inverse(truth[0])), r.flight.truth_trees.xy_m)
+    s = ReviewSession(r.graph, r.solver, ReviewStore(tmp_path / "review.sqlite"), solution=r.solutions["global"], background=False)
+
+    def inventory():
+        cloud = project_scans(r.flight, r.frontend, s.solution.poses, trajectory="global", config=cfg.maps)
+        return tree_inventory(s.graph, s.solution, cloud, config=cfg.maps)
+
+    inv0 = inventory()
+    d = np.hypot(*(inv0.xy_m[:, None, :] - true_xy[None]).transpose(2, 0, 1))
+    owner, err = d.argmin(1), d.min(1)
+    pairs = []
+    for t in np.unique(owner[err < 0.3]):
+        rows = sorted(np.flatnonzero((owner == t) & (err < 0.3)).tolist(), key=lambda k: -int(inv0.n_obs[k]))
+        if len(rows) >= 2:
+            pairs.append((float(np.hypot(*(inv0.xy_m[rows[0]] - inv0.xy_m[rows[1]]))), int(t), rows[0], rows[1]))
+    pairs = sorted(pairs, reverse=True)[:20]
+    assert len(pairs) == 20
+    figures = []
+    for gap, t, ra, rb in pairs:
+        a, b = inv0.landmark_ids[ra].tolist(), inv0.landmark_ids[rb].tolist()
+        s.merge_landmarks(a, b)
+        inv = inventory()
+        assert len(inv) == len(inv0) - 1
+        merged = float(np.hypot(*(inv.xy_m[_row(inv, a[0])] - true_xy[t])))
+        figures.append((err[ra], err[rb], merged))
+        print(f"rows {ra} + {rb}, {gap * 100:.1f} cm apart: {err[ra] * 100:.2f} / {err[rb] * 100:.2f} cm from the true stem -> {merged * 100:.2f} cm merged")
+        s.undo()
+    f = np.array(figures)
+    better, worse = np.minimum(f[:, 0], f[:, 1]), np.maximum(f[:, 0], f[:, 1])
+    n_both, n_worse = int(np.sum(f[:, 2] < better)), int(np.sum(f[:, 2] < worse))
+    print(f"merged closer than both parts {n_both}/20, than the worse part {n_worse}/20; median: better part {np.median(better) * 100:.2f} cm, "
+          f"worse part {np.median(worse) * 100:.2f} cm, merged {np.median(f[:, 2]) * 100:.2f} cm")
+    assert n_worse >= 18 and n_both >= 10
+    assert np.median(f[:, 2]) < np.median(better)
+    assert len(inventory()) == len(inv0) and s.landmark_links == {}
