@@ -50,7 +50,8 @@ class Solver(Protocol):
     def solve(self, decisions: Mapping[int, Decision]) -> Solution: ...
 
     # a solver with tree landmarks also takes ``landmark_decisions`` (landmark index ->
-    # decision) as a keyword; it is passed only when the reviewer made some
+    # decision) as a keyword; it is passed only when the reviewer made some. One with
+    # ``set_landmark_links`` is told the reviewer's merges and splits before each solve.
 
 
 @dataclass(frozen=True)

@@ -348,7 +348,7 @@ class ReviewApp:
         self._notify("Cannot review this log", message, color="red")
 
     #: buttons that act on a loaded review (disabled while none is)
-    ACTIONS = ("tree_restore", "tree_reject", "tree_reset", "add_align", "add_loop", "odom_reject", "odom_reset", "export", "trust_check")
+    ACTIONS = ("add_align", "add_loop", "odom_reject", "odom_reset", "export", "trust_check")
 
     def _disable_actions(self) -> None:
         self.trees.disable()

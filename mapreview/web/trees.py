@@ -156,6 +156,9 @@ class TreesPanel:
         for view in list(self.views.values()):
             view.selected = None
             view.labels = []
+            view.info = TreeView(None).info
+            if view.plot is not None:
+                view.plot.visible = False
             self._render(view)
 
     def disable(self) -> None:
