@@ -41,7 +41,9 @@ from mapreview.campaign import (
     write_summary,
 )
 from mapreview.config import Config
-from mapreview.errors import BatchError
+from mapreview.errors import BatchError, LogError
+from mapreview.maps.export import writable_dir
+from mapreview.pipeline import process
 
 if TYPE_CHECKING:
     from distributed import Client
@@ -117,8 +119,6 @@ def _flight_log(folder: Path) -> Iterator[None]:
 def process_flight(job: FlightJob, out_dir: str, config: Config, use_cache: bool = True) -> dict[str, Any]:
     """Run one flight into ``out_dir/<job.name>`` and return its row; the flight's own failure
     (any exception) is recorded in its folder and returned as a failed row, never raised."""
-    from mapreview.pipeline import process
-
     folder = Path(out_dir) / job.name
     t0, c0 = time.perf_counter(), time.process_time()
     try:
@@ -205,8 +205,6 @@ def run_batch(
     false every flight is recomputed."""
     from distributed import as_completed
 
-    from mapreview.maps.export import writable_dir
-
     config = (config or Config()).checked()
     out = writable_dir(out_dir).resolve()
     logs = find_logs(inputs, exclude=[out])
@@ -218,8 +216,6 @@ def run_batch(
     for job in jobs:
         folder = out / job.name
         if not job.paths[0].exists():
-            from mapreview.errors import LogError
-
             rows[job.name] = failed_row(failure_record(job, config, LogError(job.paths[0], "no such file or folder", "check the path of the log")))
         elif use_cache and (done := finished(folder, job, config)) is not None:
             rows[job.name] = flight_row(job.name, done, reused=True)

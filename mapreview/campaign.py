@@ -11,6 +11,7 @@ No Dask here, so the review app can read a campaign without it.
 from __future__ import annotations
 
 import csv
+import gzip
 import html
 import io
 import json
@@ -25,6 +26,9 @@ from typing import Any
 from mapreview import atomicio
 from mapreview.config import Config
 from mapreview.errors import LogError, MapReviewError
+from mapreview.logs.carmen import GZIP_MAGIC, KEYWORDS
+from mapreview.logs.sources import detect_kind
+from mapreview.pipeline import code_digest, log_digest
 
 #: files whose name says "flight log": when their content is no known log they are still
 #: flights (failed ones, with the reader's error), not silently skipped
@@ -58,8 +62,6 @@ class FlightJob:
 
 
 def _is_log(path: Path) -> bool:
-    from mapreview.logs.sources import detect_kind
-
     try:
         kind = detect_kind(path)
     except LogError:
@@ -71,10 +73,6 @@ def _carmen_messages(path: Path) -> bool:
     """Whether a text file taken for CARMEN holds a CARMEN message line near its start: the
     reader also accepts a file that starts with a ``#`` comment, which in a folder search would
     take every Markdown README for a flight."""
-    import gzip
-
-    from mapreview.logs.carmen import GZIP_MAGIC, KEYWORDS
-
     try:
         with open(path, "rb") as f:
             gz = f.read(2) == GZIP_MAGIC
@@ -177,8 +175,6 @@ def finished(folder: Path, job: FlightJob, config: Config) -> dict[str, Any] | N
     """The flight's ``report.json`` when ``folder`` holds a finished run of this log under
     these settings: ``report.json`` is written last, so its presence means complete; the log's
     digest and the settings (``config.yaml``) must match too. None otherwise."""
-    from mapreview.pipeline import log_digest
-
     report = _read_json(folder / "report.json")
     if report is None or not job.paths[0].exists():
         return None
@@ -196,8 +192,6 @@ def failure_record(job: FlightJob, config: Config, exc: BaseException) -> dict[s
     """What a failed flight's row says: the error's problem and remedy (a
     :class:`~mapreview.errors.MapReviewError` names both) or, for anything else, its type and
     message with "report a bug" as the remedy."""
-    from mapreview.pipeline import code_digest, log_digest
-
     if isinstance(exc, MapReviewError):
         problem = getattr(exc, "problem", None) or " ".join(str(exc).split())
         remedy = getattr(exc, "remedy", "") or ""
@@ -223,8 +217,6 @@ def failure_record(job: FlightJob, config: Config, exc: BaseException) -> dict[s
 def known_failure(folder: Path, job: FlightJob, config: Config) -> dict[str, Any] | None:
     """The failure recorded in ``folder`` when it would happen again: an input error (not a
     bug, not a lost worker) of the same log under the same settings and code."""
-    from mapreview.pipeline import code_digest, log_digest
-
     rec = _read_json(folder / FAILURE_FILE)
     if rec is None or rec.get("error_kind") != "input":
         return None

@@ -14,8 +14,16 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from tqdm import tqdm
+
+from mapreview.batch import run_batch
 from mapreview.config import Config
 from mapreview.errors import MapReviewError
+from mapreview.logs import open_flight
+from mapreview.logs.report import format_info, info_dict
+from mapreview.pipeline import export_review, log_estimator, process
+from mapreview.sim import simulate
+from mapreview.web.app import serve
 
 log = logging.getLogger("mapreview")
 
@@ -52,9 +60,6 @@ def _positive_int(text: str) -> int:
 
 
 def _cmd_info(args: argparse.Namespace) -> int:
-    from mapreview.logs import open_flight
-    from mapreview.logs.report import format_info, info_dict
-
     config = _load_config(args)
     # info describes a log whatever it holds: a role with several candidates is reported, not refused
     flight = open_flight(args.logs, config.logs, progress=not args.json and sys.stderr.isatty(), lenient=True)
@@ -66,9 +71,6 @@ def _cmd_info(args: argparse.Namespace) -> int:
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
-    from mapreview.pipeline import log_estimator
-    from mapreview.sim import simulate
-
     config = _load_config(args)
     # The output's suffix chooses the container unless --format says otherwise.
     fmt = args.format or {".bag": "bag", ".mcap": "mcap"}.get(Path(args.out).suffix)
@@ -89,8 +91,6 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def _cmd_process(args: argparse.Namespace) -> int:
-    from mapreview.pipeline import process
-
     config = _load_config(args)
     result = process(args.logs, config, out_dir=args.out, progress=True, use_cache=not args.no_cache)
     print(result.summary())
@@ -102,10 +102,6 @@ EXIT_FAILED_FLIGHTS = 3
 
 
 def _cmd_batch(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
-
-    from mapreview.batch import run_batch
-
     config = _load_config(args)
     if not args.verbose:  # Dask's own start/stop chatter; the bar and the summary say what matters
         for handler in logging.getLogger().handlers:
@@ -135,8 +131,6 @@ def _cmd_batch(args: argparse.Namespace) -> int:
 
 
 def _cmd_serve(args: argparse.Namespace) -> int:
-    from mapreview.web.app import serve
-
     config = _load_config(args)
     config = config.with_overrides(
         "web", host=args.host, port=args.port, token=args.token,
@@ -149,8 +143,6 @@ def _cmd_serve(args: argparse.Namespace) -> int:
 
 
 def _cmd_export(args: argparse.Namespace) -> int:
-    from mapreview.maps.export import export_review
-
     written = export_review(args.review, formats=args.format, out_dir=args.out, trajectory=args.trajectory)
     for path in written:
         print(path)

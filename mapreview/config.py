@@ -38,6 +38,7 @@ from pydantic import (
     with_config,
 )
 
+from mapreview.atomicio import write_text
 from mapreview.errors import ConfigError
 
 # ---- what a field accepts ------------------------------------------------------------------
@@ -481,8 +482,6 @@ class Config:
         return yaml.safe_dump(data, sort_keys=False)
 
     def dump(self, path: str | Path) -> None:
-        from mapreview.atomicio import write_text
-
         write_text(path, self.dumps())
 
     def digest(self, *sections: str) -> str:

@@ -5,10 +5,16 @@ the config sections that stage (and the stages before it) read, so that a second
 log is near-instant and a re-run with other back-end settings reuses the front-end.
 Progress goes to a callback ``(stage, fraction)``; the CLI shows it as a bar, the web app in
 the page.
+
+This module is the orchestration: :func:`process` (``mapreview process``), :func:`export_review`
+(``mapreview export``: the reviewer's decisions replayed, then the maps), and what the web app's
+re-solve and export call (:func:`solutions_with`, :func:`write_outputs`, :func:`trust_report`).
+It imports the stages; no stage imports it.
 """
 
 from __future__ import annotations
 
+import csv
 import functools
 import hashlib
 import json
@@ -17,20 +23,31 @@ import os
 import pickle
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
+from mapreview import atomicio
+from mapreview.backend import build_graph
+from mapreview.backend.graph import with_loops
+from mapreview.backend.landmarks import FALLBACK, REJECTED
+from mapreview.backend.scanloops import research_scan_loops, scan_loops_wanted
+from mapreview.backend.solver import GlobalSolver, frontend_solution, solve_window
 from mapreview.config import BackendConfig, Config
+from mapreview.errors import ExportError
+from mapreview.frontend import run_frontend
 from mapreview.jsonable import jsonable
+from mapreview.logs import open_flight
+from mapreview.maps import MapLayers, build_layers, export_maps
+from mapreview.maps.export import loop_rows_from_graph, writable_dir
+from mapreview.maps.project import scan_points_body
+from mapreview.maps.trust import TrustVerdict, assess, pull_candidates, warning_record
+from mapreview.review.session import ReviewSession, suspicion
+from mapreview.review.store import ReviewStore
 from mapreview.types import Flight, FrontEnd, PoseGraph, Solution
-
-if TYPE_CHECKING:
-    from mapreview.backend.solver import GlobalSolver
-    from mapreview.maps.build import MapLayers
-    from mapreview.maps.trust import TrustVerdict
 
 log = logging.getLogger(__name__)
 
@@ -75,7 +92,7 @@ class PipelineResult:
     frontend: FrontEnd
     graph: PoseGraph
     solutions: dict[str, Solution]
-    solver: Any
+    solver: GlobalSolver
     timings_s: dict[str, float] = field(default_factory=dict)
     cached: dict[str, bool] = field(default_factory=dict)
     log_digest: str = ""
@@ -97,8 +114,6 @@ class PipelineResult:
 
     def layers(self, solutions: dict[str, Solution] | None = None) -> dict[str, Any]:
         """:class:`~mapreview.maps.MapLayers` per trajectory, computed once per solution."""
-        from mapreview.maps import build_layers
-
         out = {}
         for kind, sol in (solutions or self.solutions).items():
             # one entry per kind: a new reviewed solution replaces the previous one's maps
@@ -273,10 +288,6 @@ def run(
 ) -> PipelineResult:
     """Read the log and run every stage; each stage's result comes from the cache when the log
     and the settings it depends on are unchanged."""
-    from mapreview.backend.solver import GlobalSolver, frontend_solution, solve_window
-    from mapreview.frontend import run_frontend
-    from mapreview.logs import open_flight
-
     config = config or Config()
     path_list = [Path(paths)] if isinstance(paths, (str, Path)) else [Path(p) for p in paths]
     report = progress or (lambda stage, fraction: None)
@@ -338,9 +349,6 @@ def run(
 def loop_scans(flight: Flight, frontend: FrontEnd, config: Config) -> list[np.ndarray] | None:
     """The keyframes' valid scan points ``(N, 2)`` in the body frame, for the scan-verified
     loops (``backend.scan_loops``), or None when they are not searched."""
-    from mapreview.backend.scanloops import scan_loops_wanted
-    from mapreview.maps.project import scan_points_body
-
     if not scan_loops_wanted(frontend, config.backend, config.frontend.min_trees_for_features):
         return None
     pts, valid = scan_points_body(flight, frontend)
@@ -351,11 +359,6 @@ def loop_graph(flight: Flight, frontend: FrontEnd, config: Config) -> PoseGraph:
     """The pose graph with its loop candidates; with scan-verified loops, in
     ``backend.scan_loop_rounds`` rounds: each solves the graph (``solver_config``) and searches
     again on the solution's poses (:func:`mapreview.backend.scanloops.research_scan_loops`)."""
-    from mapreview.backend import build_graph
-    from mapreview.backend.graph import with_loops
-    from mapreview.backend.scanloops import research_scan_loops
-    from mapreview.backend.solver import GlobalSolver
-
     scans = loop_scans(flight, frontend, config)
     graph = build_graph(frontend, config.backend, scans=scans)
     if scans is None:
@@ -373,10 +376,6 @@ def loop_graph(flight: Flight, frontend: FrontEnd, config: Config) -> PoseGraph:
 def solver_config(frontend: FrontEnd, config: Config) -> BackendConfig:
     """The back-end settings of the global solver: ``backend.scan_loop_robust`` replaces
     ``backend.robust`` when scan-verified loops are searched on this front-end."""
-    from dataclasses import replace
-
-    from mapreview.backend.scanloops import scan_loops_wanted
-
     b = config.backend
     if b.scan_loop_robust == "same" or not scan_loops_wanted(frontend, b, config.frontend.min_trees_for_features):
         return b
@@ -394,12 +393,6 @@ def trusted_global(
     ``trust`` holding the verdicts, the fall-back taken ("landmarks", "frontend" or None) and
     the ``warnings`` with their evidence. The maps built on the way go into ``layers_out``
     (kind → (solution, layers))."""
-    from dataclasses import replace
-
-    from mapreview.backend.landmarks import FALLBACK, REJECTED
-    from mapreview.maps import build_layers
-    from mapreview.maps.trust import assess, warning_record
-
     layers_out = {} if layers_out is None else layers_out
 
     def layers_of(kind: str, sol: Solution) -> MapLayers:
@@ -412,8 +405,6 @@ def trusted_global(
     verdict = assess(fe_layers.quality, layers.quality, trajectory="global")
     trust: dict[str, Any] = {"rule": "maps.trust", "verdicts": [_verdict_dict(verdict, "global")], "fallback": None, "warnings": []}
     if verdict.worse:
-        from mapreview.maps.trust import pull_candidates
-
         pull = solver.landmark_pull(pull_candidates(sol))
         first = sol  # the evidence is of the solution that was worse
         if not config.backend.trust_fallback:
@@ -457,8 +448,6 @@ def _verdict_dict(verdict: TrustVerdict, label: str) -> dict[str, Any]:
 def loop_rows(graph: PoseGraph, solution: Solution, decisions: dict[int, Any] | None = None) -> list[dict[str, Any]]:
     """One row per loop candidate: the columns of ``loop_closures.csv`` then the reviewer's
     decision, the solver's residual and the disagreement with odometry."""
-    from mapreview.maps.export import loop_rows_from_graph
-
     decisions = decisions or {}
     rows = loop_rows_from_graph(graph, solution)
     for c, (row, loop) in enumerate(zip(rows, graph.loops, strict=True)):
@@ -537,10 +526,6 @@ def path_length(solution: Solution) -> float:
 def loop_suspicion(graph: PoseGraph, solution: Solution, *, top: int = 20) -> list[dict[str, Any]]:
     """The ``top`` most suspicious loop closures, most suspicious first, as the review app
     orders them (:func:`mapreview.review.session.suspicion`): what a campaign's triage sorts by."""
-    from dataclasses import asdict
-
-    from mapreview.review.session import suspicion
-
     return [asdict(s) for s in suspicion(graph.loops, solution)[:top]]
 
 
@@ -561,8 +546,6 @@ def landmark_counts(solution: Solution) -> dict[str, Any]:
 def trust_report(result: PipelineResult, solution: Solution | None, layers: dict[str, Any]) -> dict[str, Any]:
     """``trust`` and ``warnings`` of ``report.json``: the pipeline's own (with its fall-back)
     for its global solution; for a reviewed ``solution`` the rule applied to the reviewed map."""
-    from mapreview.maps.trust import assess, warning_record
-
     if solution is None:
         trust = dict(result.trust)
         warnings = trust.pop("warnings", [])
@@ -607,9 +590,6 @@ def write_outputs(
     Each file is written under a temporary name and renamed into place (symlinks at the final
     names are replaced, not written through); ``report.json`` is removed first and written
     last, so a folder holding ``report.json`` is a finished one (see :mod:`mapreview.atomicio`)."""
-    from mapreview import atomicio
-    from mapreview.maps import export_maps
-
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     atomicio.unlink(out / "report.json")  # the completion marker goes first and comes back last
@@ -643,12 +623,8 @@ LOOP_COLUMNS = ("id", "from_t", "to_t", "dx", "dy", "dyaw", "inliers", "rmse", "
 
 
 def _write_loop_csv(path: Path, rows: list[dict[str, Any]]) -> Path:
-    import csv
-
-    from mapreview.atomicio import atomic_path
-
     extra = [k for k in (rows[0] if rows else {}) if k not in LOOP_COLUMNS]
-    with atomic_path(path) as tmp, open(tmp, "w", newline="") as f:
+    with atomicio.atomic_path(path) as tmp, open(tmp, "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=[*LOOP_COLUMNS, *extra])
         writer.writeheader()
         writer.writerows(rows)
@@ -659,9 +635,6 @@ def log_estimator(config: Config | None = None) -> Callable[[Path], FrontEnd]:
     """The project's front-end as an estimator of a recorded log (``open_flight`` then
     ``run_frontend``), handed to :func:`mapreview.sim.simulate` for
     ``controller_feedback="frontend"``. ``config``: the logs and front-end settings (defaults)."""
-    from mapreview.frontend import run_frontend
-    from mapreview.logs import open_flight
-
     config = config or Config()
 
     def estimate(path: Path) -> FrontEnd:
@@ -681,8 +654,6 @@ def process(
 ) -> ProcessResult:
     """``mapreview process``: run the pipeline and write the output contract (``formats`` may
     add any of ``mapreview.maps.FORMATS``, e.g. ``"html"`` for ``report.html``)."""
-    from mapreview.maps.export import writable_dir
-
     config = (config or Config()).checked()
     out = writable_dir(out_dir)  # fail now, not after the whole pipeline has run
     bar = _ProgressBar() if progress else None
@@ -696,18 +667,69 @@ def process(
         bar.close()
     report = json.loads((out / "report.json").read_text())
     report["timings_s"] = dict(result.timings_s)
-    from mapreview.atomicio import write_text
-
-    write_text(out / "report.json", json.dumps(report, indent=2))
+    atomicio.write_text(out / "report.json", json.dumps(report, indent=2))
     return ProcessResult(out_dir=out, files=files, report=report)
+
+
+def export_review(
+    review: str | Path,
+    *,
+    formats: Sequence[str] | str,
+    out_dir: str | Path | None = None,
+    trajectory: str = "reviewed",
+) -> list[Path]:
+    """``mapreview export``: the maps of a processed (and possibly reviewed) flight.
+
+    ``review`` is the output folder of ``mapreview process``/``serve`` (it holds
+    ``report.json``, ``config.yaml`` and the pipeline cache) or its ``review.sqlite``. The
+    pipeline is re-run from its cache; the reviewer's stored decisions are replayed onto the
+    global solve to give the ``"reviewed"`` trajectory (the global one when there is no review
+    database). Writes into ``out_dir`` (default: the review's folder).
+    """
+    review = Path(review)
+    folder = review.parent if review.suffix == ".sqlite" else review
+    report_path = folder / "report.json"
+    if not report_path.is_file():
+        raise ExportError(
+            f"{folder}: no report.json here — pass the output folder of `mapreview process` "
+            "(or of the app's export) or the review.sqlite inside it"
+        )
+    try:
+        logs = json.loads(report_path.read_text())["logs"]
+    except (ValueError, KeyError) as exc:
+        raise ExportError(f"{report_path}: not a mapreview report (no 'logs' entry) — re-run `mapreview process`") from exc
+    config = Config.load(folder / "config.yaml") if (folder / "config.yaml").is_file() else Config()
+    out = writable_dir(out_dir if out_dir is not None else folder)  # before the pipeline runs
+    result = run([Path(p) for p in logs], config, cache_dir=folder / ".cache")
+    solutions = dict(result.solutions)
+    decisions: dict[int, Any] = {}
+    db = review if review.suffix == ".sqlite" else Path(config.review.db_path or folder / "review.sqlite")
+    if db.is_file():
+        store = ReviewStore(db, log_names=[Path(p).name for p in logs])
+        try:
+            session = ReviewSession(result.graph, result.solver, store, solution=result.solutions["global"], background=False)
+            decisions = dict(session.decisions)
+            solutions["reviewed"] = session.solution or result.solutions["global"]
+            session.close()
+        finally:
+            store.close()
+    else:
+        log.warning("%s: no review database; the reviewed trajectory is the global one", db)
+        solutions["reviewed"] = result.solutions["global"]
+    if trajectory not in solutions:
+        raise ExportError(f"no {trajectory!r} trajectory; choose one of {', '.join(solutions)}")
+    return export_maps(
+        out,
+        flight=result.flight, frontend=result.frontend, graph=result.graph, solutions=solutions,
+        formats=formats, config=config, loop_rows=loop_rows(result.graph, solutions[trajectory], decisions),
+        trajectory=trajectory,
+    )
 
 
 class _ProgressBar:
     """A tqdm bar over the stages, on stderr."""
 
     def __init__(self) -> None:
-        from tqdm import tqdm
-
         self.names = [*STAGES, "write"]
         self.bar = tqdm(total=len(self.names), unit="stage", leave=False)
 

@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from mapreview.config import FrontendConfig
+from mapreview.frontend import kernels
 from mapreview.types import LaserGeometry, TreeFeatures
 
 _EMPTY_I = np.zeros(0, dtype=np.int64)
@@ -120,8 +121,6 @@ def _fit_compiled(r2: np.ndarray, geometry: LaserGeometry, cfg: FrontendConfig) 
     :func:`~mapreview.frontend.kernels.fit_clusters`): the arithmetic of :func:`_segment` and
     :func:`_fit_clusters`, which stay as their reference, in one pass over the beams and one
     over the clusters instead of array operations whose fixed cost per call dominated."""
-    from mapreview.frontend import kernels
-
     ang = np.ascontiguousarray(geometry.angles_rad, dtype=np.float64)
     dth = abs(float(geometry.angle_increment_rad))
     scan, beam, r, x, y, start, end, occluded = kernels.segment_beams(

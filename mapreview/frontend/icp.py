@@ -25,6 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mapreview.frontend import kernels
 from mapreview.frontend.matching import MatchResult
 
 
@@ -127,9 +128,7 @@ def register(
     if len(target) < max(min_points, 1) or len(source) < max(min_points, 1):
         return fail
     if point_to_line:
-        from mapreview.frontend.kernels import icp_point_to_line
-
-        pose, corr, rmse = icp_point_to_line(
+        pose, corr, rmse = kernels.icp_point_to_line(
             source.xy, target.xy, target.normals2d(), np.asarray(prior, float), float(max_distance_m),
             int(iterations), _REL_FITNESS, _REL_RMSE, _STEP_TOL,
         )

@@ -23,6 +23,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from mapreview.frontend import kernels
+
 GRAVITY_ENU = np.array([0.0, 0.0, -9.80665])
 # x_ned = NED_FROM_ENU @ x_enu for any vector (it is its own inverse)
 NED_FROM_ENU = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
@@ -175,12 +177,10 @@ class VelocityKF:
         # F = [[I, dt I, -dt²/2 R], [0, I, -dt R], [0, 0, I]]; Q from a white acceleration
         # (variance rate q): [[dt³/3, dt²/2], [dt²/2, dt]] q per axis, plus the bias walk.
         # Compiled (kernels.kf_propagate): NumPy's cost per call on 9x9 matrices dominated.
-        from mapreview.frontend.kernels import kf_propagate
-
         Q3, Q2, Q1 = self._Q
         use_R = self.with_bias and R_wb is not None
         R = np.ascontiguousarray(R_wb, dtype=float) if use_R else _NO_R
-        self.P = kf_propagate(self.P, float(dt), R, use_R, self._E_pv, self._eye, Q3, Q2, Q1)
+        self.P = kernels.kf_propagate(self.P, float(dt), R, use_R, self._E_pv, self._eye, Q3, Q2, Q1)
 
     def update_eq12(self, z_m: float | None, v_xy: np.ndarray | None, cov_v: np.ndarray | None, sigma_z_m: float) -> float:
         """Eq. (12): measure the height ``p_U`` and/or the horizontal velocity ``(v_E, v_N)``
@@ -213,9 +213,7 @@ class VelocityKF:
         unit vector): the same maths with the products by H done as indexing, compiled
         (:func:`mapreview.frontend.kernels.kf_update_rows`); :meth:`update` when the
         innovation covariance is singular."""
-        from mapreview.frontend.kernels import kf_update_rows
-
-        ok, x, P, d2 = kf_update_rows(self.x, self.P, rows, np.asarray(y, dtype=float), np.asarray(R, dtype=float))
+        ok, x, P, d2 = kernels.kf_update_rows(self.x, self.P, rows, np.asarray(y, dtype=float), np.asarray(R, dtype=float))
         if not ok:
             return self.update(self._eye[rows], np.asarray(y, float), np.asarray(R, float))
         self.x, self.P = x, P

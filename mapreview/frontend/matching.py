@@ -12,6 +12,8 @@ from typing import Any
 
 import numpy as np
 
+from mapreview.frontend import kernels
+
 
 @dataclass(frozen=True)
 class MatchResult:
@@ -97,11 +99,9 @@ def match_features(
         return _failed(pose0)
     var_a = np.ascontiguousarray(_variances(a_cov, len(a), sigma_m), dtype=float)
     var_b = np.ascontiguousarray(_variances(b_cov, len(b), 0.0 if a_cov is not None else sigma_m), dtype=float)
-    from mapreview.frontend.kernels import match_trees
-
     fuse = prior_cov is not None and prior is not None
     p_info = _ZERO3 if prior_cov is None or prior is None else _prior_information(prior_cov)
-    status, pose, cov, pairs, rmse = match_trees(
+    status, pose, cov, pairs, rmse = kernels.match_trees(
         a, b, var_a, var_b, pose0, float(gate_m), float(consistency_m), need, int(iterations), fuse, p_info
     )
     if status == 0:
@@ -386,9 +386,7 @@ class LocalTreeMap:
         f = len(xy_body)
         if self._n + f > len(self._z):
             self._alloc(2 * (self._n + f))
-        from mapreview.frontend.kernels import tree_map_update
-
-        self._n = int(tree_map_update(
+        self._n = int(kernels.tree_map_update(
             self._z, self._var, self._radius, self._n_obs, self._last, self._n, np.asarray(pose, float),
             np.ascontiguousarray(xy_body, dtype=float).reshape(-1, 2), np.ascontiguousarray(var, dtype=float),
             np.ascontiguousarray(radius, dtype=float), np.ascontiguousarray(matches, dtype=np.int64).reshape(-1, 2),

@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from mapreview.errors import LogError
+from mapreview.logs.carmen import sniff
 
 log = logging.getLogger(__name__)
 
@@ -97,8 +98,6 @@ def detect_kind(path: Path) -> str:
         return "mcap"
     if head.startswith(SQLITE_MAGIC):
         return "db3"
-    from mapreview.logs.carmen import sniff
-
     if sniff(path, head):
         return "carmen"
     raise LogError(

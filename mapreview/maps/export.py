@@ -38,12 +38,15 @@ if TYPE_CHECKING:
 
 from mapreview.atomicio import atomic_path
 from mapreview.atomicio import write_text as _write_text
+from mapreview.backend.g2o import write_g2o
 from mapreview.config import Config, MapsConfig
 from mapreview.errors import ExportError
 from mapreview.geometry import quat_from_yaw
 from mapreview.maps.build import MapLayers, build_layers
 from mapreview.maps.geo import local_to_wgs84
+from mapreview.maps.mcap_export import write_mcap
 from mapreview.maps.occupancy import OccupancyGrid
+from mapreview.maps.report import render_report
 from mapreview.types import Flight, FrontEnd, MapCloud, PoseGraph, Solution, TreeInventory
 
 log = logging.getLogger(__name__)
@@ -287,8 +290,6 @@ def write_kitti(path: str | Path, poses: np.ndarray, z_m: np.ndarray) -> Path:
 
 
 def _write_g2o(path: Path, graph: PoseGraph, solution: Solution) -> Path:
-    from mapreview.backend.g2o import write_g2o
-
     with atomic_path(path) as tmp:
         write_g2o(tmp, graph, solution)
     return path
@@ -367,8 +368,6 @@ def export_maps(
         elif fmt == "g2o":
             written.append(_write_g2o(out / "graph.g2o", graph, sol))
         elif fmt == "mcap":
-            from mapreview.maps.mcap_export import write_mcap
-
             lay = layer(trajectory)
             trajs = {k: (graph.stamp_ns, s.poses, graph.z_m) for k, s in solutions.items()}
             height = float(np.median(graph.z_m)) if len(graph.z_m) else 0.0
@@ -376,8 +375,6 @@ def export_maps(
                 write_mcap(tmp, trajectories=trajs, cloud=lay.cloud, inventory=lay.inventory, start_ns=flight.start_ns, flight_height_m=height)
             written.append(out / "maps.mcap")
         elif fmt == "html":
-            from mapreview.maps.report import render_report
-
             maps = {k: (layer(k).raw, s.poses, layer(k).inventory) for k, s in solutions.items()}
             text = render_report(
                 flight=flight, maps=maps,
@@ -389,62 +386,3 @@ def export_maps(
             written.append(_write_text(out / "report.html", text))
     log.info("exported %d file(s) to %s", len(written), out)
     return written
-
-
-def export_review(
-    review: str | Path,
-    *,
-    formats: Sequence[str] | str,
-    out_dir: str | Path | None = None,
-    trajectory: str = "reviewed",
-) -> list[Path]:
-    """``mapreview export``: the maps of a processed (and possibly reviewed) flight.
-
-    ``review`` is the output folder of ``mapreview process``/``serve`` (it holds
-    ``report.json``, ``config.yaml`` and the pipeline cache) or its ``review.sqlite``. The
-    pipeline is re-run from its cache; the reviewer's stored decisions are replayed onto the
-    global solve to give the ``"reviewed"`` trajectory (the global one when there is no review
-    database). Writes into ``out_dir`` (default: the review's folder).
-    """
-    from mapreview.pipeline import loop_rows, run
-    from mapreview.review.session import ReviewSession
-    from mapreview.review.store import ReviewStore
-
-    review = Path(review)
-    folder = review.parent if review.suffix == ".sqlite" else review
-    report_path = folder / "report.json"
-    if not report_path.is_file():
-        raise ExportError(
-            f"{folder}: no report.json here — pass the output folder of `mapreview process` "
-            "(or of the app's export) or the review.sqlite inside it"
-        )
-    try:
-        logs = json.loads(report_path.read_text())["logs"]
-    except (ValueError, KeyError) as exc:
-        raise ExportError(f"{report_path}: not a mapreview report (no 'logs' entry) — re-run `mapreview process`") from exc
-    config = Config.load(folder / "config.yaml") if (folder / "config.yaml").is_file() else Config()
-    out = writable_dir(out_dir if out_dir is not None else folder)  # before the pipeline runs
-    result = run([Path(p) for p in logs], config, cache_dir=folder / ".cache")
-    solutions = dict(result.solutions)
-    decisions: dict[int, Any] = {}
-    db = review if review.suffix == ".sqlite" else Path(config.review.db_path or folder / "review.sqlite")
-    if db.is_file():
-        store = ReviewStore(db, log_names=[Path(p).name for p in logs])
-        try:
-            session = ReviewSession(result.graph, result.solver, store, solution=result.solutions["global"], background=False)
-            decisions = dict(session.decisions)
-            solutions["reviewed"] = session.solution or result.solutions["global"]
-            session.close()
-        finally:
-            store.close()
-    else:
-        log.warning("%s: no review database; the reviewed trajectory is the global one", db)
-        solutions["reviewed"] = result.solutions["global"]
-    if trajectory not in solutions:
-        raise ExportError(f"no {trajectory!r} trajectory; choose one of {', '.join(solutions)}")
-    return export_maps(
-        out,
-        flight=result.flight, frontend=result.frontend, graph=result.graph, solutions=solutions,
-        formats=formats, config=config, loop_rows=loop_rows(result.graph, solutions[trajectory], decisions),
-        trajectory=trajectory,
-    )

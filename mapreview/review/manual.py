@@ -15,6 +15,7 @@ import numpy as np
 
 from mapreview.backend.loops import odom_disagreement, verify_loop
 from mapreview.config import BackendConfig, FrontendConfig
+from mapreview.frontend import icp
 from mapreview.frontend.matching import MatchResult
 from mapreview.types import TreeFeatures
 
@@ -62,8 +63,6 @@ def align_keyframes(
     """Align keyframe ``j`` to ``i`` from ``guess`` ``(3,)`` (pose of j in i, e.g. from the
     current solution or the reviewer's drag); ``scan_*`` ``(B, 2)`` body-frame points (NaN
     where no return). Trees first (with the loop detector's thresholds), then ICP."""
-    from mapreview.frontend import icp
-
     guess = np.asarray(guess, dtype=float)
     m = verify_loop(features_i, features_j, guess, backend, np.random.default_rng(backend.loop_seed))
     method = "features" if m.ok else ""

@@ -14,12 +14,15 @@ import logging
 import threading
 import time
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Protocol
 
 import numpy as np
 
+from mapreview.backend.graph import odometry_fallback
+from mapreview.backend.loops import odom_disagreement
 from mapreview.errors import MapReviewError, ReviewError
+from mapreview.geometry import relative
 from mapreview.review.store import (
     ManualLoop,
     ReviewEvent,
@@ -277,11 +280,6 @@ class ReviewSession:
     def _attach_manual(self, m: ManualLoop) -> int | None:
         """Put a stored manual loop into the graph and the solver (None: no keyframes of
         this run at its stamps)."""
-        from dataclasses import replace
-
-        from mapreview.backend.loops import odom_disagreement
-        from mapreview.geometry import relative
-
         stamps = np.asarray(self.graph.stamp_ns, dtype=np.int64)
         idx = []
         for st in m.key:
@@ -506,8 +504,6 @@ class ReviewSession:
             t0 = time.perf_counter()
             try:
                 if hasattr(self._solver, "set_odometry_overrides"):
-                    from mapreview.backend.graph import odometry_fallback
-
                     self._solver.set_odometry_overrides(odometry_fallback(self.graph, od_rejected))
                 if lm_decisions:
                     solution = self._solver.solve(decisions, landmark_decisions=lm_decisions)

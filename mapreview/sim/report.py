@@ -1,16 +1,74 @@
-"""The tracking report of a simulated flight, like the paper's Fig. 8: reference vs true
-position in x and y over time and the tracking error, as a PNG (matplotlib, Agg) and JSON."""
+"""What a simulated flight produced (:class:`SimResult`: its summary), and its tracking report
+like the paper's Fig. 8: reference vs true position in x and y over time and the tracking
+error, as a PNG (matplotlib, Agg) and JSON."""
 
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING
 
+import numpy as np
+
+from mapreview.config import SimConfig
 from mapreview.errors import ExportError
+from mapreview.logs.writer import format_for
+from mapreview.sim.reference import Reference
+from mapreview.sim.world import World
+from mapreview.types import TreeMap
 
-if TYPE_CHECKING:
-    from mapreview.sim.simulate import SimResult
+
+@dataclass(frozen=True)
+class SimResult:
+    """What :func:`simulate` produced. Arrays are at the truth rate; times in seconds from take-off
+    (``stamp_ns`` on the log's clock); positions ENU in the ``map`` frame."""
+
+    path: Path
+    config: SimConfig
+    world: World
+    reference: Reference
+    t_s: np.ndarray
+    stamp_ns: np.ndarray
+    position_m: np.ndarray
+    yaw_rad: np.ndarray
+    ref_position_m: np.ndarray
+    tracking_error_m: np.ndarray  # (N, 2): true − reference, x and y
+    tracking: dict[str, float]
+    topics: dict[str, int]
+    size_bytes: int
+    feedback_note: str = ""
+    report_files: list[Path] = field(default_factory=list)
+
+    @property
+    def trees(self) -> TreeMap:
+        return TreeMap(self.world.trees_xy.copy(), self.world.tree_radius_m.copy())
+
+    @property
+    def poses2d(self) -> np.ndarray:
+        """``(N, 3)`` true ``(x, y, yaw)`` of base_link in map."""
+        return np.column_stack([self.position_m[:, :2], self.yaw_rad])
+
+    def summary(self) -> str:
+        c = self.config
+        w = self.world.counts()
+        lines = [
+            f"{self.path} ({self.size_bytes / 1e6:.2f} MB, {format_for(self.path, c.format)}, {c.compression}): "
+            f"{c.scenario}, seed {c.seed}, {c.duration_s:.0f} s",
+            f"controller fed by {self.feedback_note or c.controller_feedback}",
+            "world: " + ", ".join(f"{v} {k.replace('_', ' ')}" for k, v in w.items() if v),
+            f"path: {self.reference.path_length_m:.1f} m at {self.reference.cruise_speed_mps:.2f} m/s "
+            f"(figure-eight through the take-off point)",
+            "topics: " + ", ".join(f"{k} x{v}" for k, v in self.topics.items()),
+            (
+                f"tracking error after take-off: x rms {self.tracking['rms_x_m']:.3f} m, max "
+                f"{self.tracking['max_x_m']:.3f} m; y rms {self.tracking['rms_y_m']:.3f} m, max "
+                f"{self.tracking['max_y_m']:.3f} m (paper Fig. 8, real flight: 0.2 m and 0.5 m)"
+            ),
+        ]
+        for p in self.report_files:
+            lines.append(f"report: {p}")
+        return "\n".join(lines)
+
 
 
 def write_report(result: SimResult, out_dir: Path) -> list[Path]:

@@ -29,7 +29,7 @@ import logging
 import math
 import tempfile
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -45,12 +45,13 @@ from mapreview.geometry import (
     transform_points,
     wrap_angle,
 )
-from mapreview.logs.writer import LogWriter, format_for
+from mapreview.logs.writer import LogWriter
 from mapreview.sim.flight import Feedback, Trajectory, fly
 from mapreview.sim.reference import Reference, build_reference, figure_eight
+from mapreview.sim.report import SimResult, write_report
 from mapreview.sim.sensors import ImuModel, LaserModel, pressure_pa, specific_force_flu
 from mapreview.sim.world import World, make_forest, make_ground, make_indoor
-from mapreview.types import FrontEnd, TreeMap
+from mapreview.types import FrontEnd
 
 #: Estimates a recorded log: the onboard estimator behind ``controller_feedback="frontend"``.
 #: The caller hands it in (:func:`mapreview.pipeline.log_estimator` builds the project's
@@ -65,58 +66,6 @@ HOVER_S = 3.0
 RANGE_LINK_Z_M = -0.03
 SITE_ALTITUDE_M = 30.0  # barometer: altitude of the take-off point above sea level
 _QUAT_DOWN = (0.0, math.sqrt(0.5), 0.0, math.sqrt(0.5))  # x axis pointing down (Range's axis)
-
-
-@dataclass(frozen=True)
-class SimResult:
-    """What :func:`simulate` produced. Arrays are at the truth rate; times in seconds from take-off
-    (``stamp_ns`` on the log's clock); positions ENU in the ``map`` frame."""
-
-    path: Path
-    config: SimConfig
-    world: World
-    reference: Reference
-    t_s: np.ndarray
-    stamp_ns: np.ndarray
-    position_m: np.ndarray
-    yaw_rad: np.ndarray
-    ref_position_m: np.ndarray
-    tracking_error_m: np.ndarray  # (N, 2): true − reference, x and y
-    tracking: dict[str, float]
-    topics: dict[str, int]
-    size_bytes: int
-    feedback_note: str = ""
-    report_files: list[Path] = field(default_factory=list)
-
-    @property
-    def trees(self) -> TreeMap:
-        return TreeMap(self.world.trees_xy.copy(), self.world.tree_radius_m.copy())
-
-    @property
-    def poses2d(self) -> np.ndarray:
-        """``(N, 3)`` true ``(x, y, yaw)`` of base_link in map."""
-        return np.column_stack([self.position_m[:, :2], self.yaw_rad])
-
-    def summary(self) -> str:
-        c = self.config
-        w = self.world.counts()
-        lines = [
-            f"{self.path} ({self.size_bytes / 1e6:.2f} MB, {format_for(self.path, c.format)}, {c.compression}): "
-            f"{c.scenario}, seed {c.seed}, {c.duration_s:.0f} s",
-            f"controller fed by {self.feedback_note or c.controller_feedback}",
-            "world: " + ", ".join(f"{v} {k.replace('_', ' ')}" for k, v in w.items() if v),
-            f"path: {self.reference.path_length_m:.1f} m at {self.reference.cruise_speed_mps:.2f} m/s "
-            f"(figure-eight through the take-off point)",
-            "topics: " + ", ".join(f"{k} x{v}" for k, v in self.topics.items()),
-            (
-                f"tracking error after take-off: x rms {self.tracking['rms_x_m']:.3f} m, max "
-                f"{self.tracking['max_x_m']:.3f} m; y rms {self.tracking['rms_y_m']:.3f} m, max "
-                f"{self.tracking['max_y_m']:.3f} m (paper Fig. 8, real flight: 0.2 m and 0.5 m)"
-            ),
-        ]
-        for p in self.report_files:
-            lines.append(f"report: {p}")
-        return "\n".join(lines)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -229,8 +178,6 @@ def simulate(
         feedback_note=note,
     )
     if report_dir is not None:
-        from mapreview.sim.report import write_report
-
         result = dataclasses.replace(result, report_files=write_report(result, Path(report_dir)))
     return result
 
