@@ -12,18 +12,22 @@ import logging
 import os
 import sys
 from pathlib import Path
-from typing import Any
-
-from tqdm import tqdm
+from typing import TYPE_CHECKING, Any
 
 from mapreview.batch import run_batch
 from mapreview.config import Config
 from mapreview.errors import MapReviewError
+from mapreview.lazy import lazy_module
 from mapreview.logs import open_flight
 from mapreview.logs.report import format_info, info_dict
 from mapreview.pipeline import export_review, log_estimator, process
 from mapreview.sim import simulate
 from mapreview.web.app import serve
+
+if TYPE_CHECKING:
+    import tqdm
+else:
+    tqdm = lazy_module("tqdm")
 
 log = logging.getLogger("mapreview")
 
@@ -111,7 +115,7 @@ def _cmd_batch(args: argparse.Namespace) -> int:
     def progress(row: dict[str, Any], done: int, failed: int, total: int) -> None:
         nonlocal bar
         if bar is None:
-            bar = tqdm(total=total, unit="flight", desc="campaign", dynamic_ncols=True)
+            bar = tqdm.tqdm(total=total, unit="flight", desc="campaign", dynamic_ncols=True)
         bar.update(1)
         bar.set_postfix_str(f"done {done}, failed {failed}")
         if row["status"] == "failed" and not row.get("reused"):

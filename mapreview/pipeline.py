@@ -25,10 +25,9 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from tqdm import tqdm
 
 from mapreview import atomicio
 from mapreview.backend import build_graph
@@ -40,6 +39,7 @@ from mapreview.config import BackendConfig, Config
 from mapreview.errors import ExportError
 from mapreview.frontend import run_frontend
 from mapreview.jsonable import jsonable
+from mapreview.lazy import lazy_module
 from mapreview.logs import open_flight
 from mapreview.maps import MapLayers, build_layers, export_maps
 from mapreview.maps.export import loop_rows_from_graph, writable_dir
@@ -48,6 +48,11 @@ from mapreview.maps.trust import TrustVerdict, assess, pull_candidates, warning_
 from mapreview.review.session import ReviewSession, suspicion
 from mapreview.review.store import ReviewStore
 from mapreview.types import Flight, FrontEnd, PoseGraph, Solution
+
+if TYPE_CHECKING:
+    import tqdm
+else:
+    tqdm = lazy_module("tqdm")
 
 log = logging.getLogger(__name__)
 
@@ -731,7 +736,7 @@ class _ProgressBar:
 
     def __init__(self) -> None:
         self.names = [*STAGES, "write"]
-        self.bar = tqdm(total=len(self.names), unit="stage", leave=False)
+        self.bar = tqdm.tqdm(total=len(self.names), unit="stage", leave=False)
 
     def __call__(self, stage: str, fraction: float) -> None:
         self.bar.set_description(stage)

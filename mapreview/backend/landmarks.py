@@ -11,14 +11,21 @@ revisit is the loop detector's job, where a wrong association can still be revie
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
 from mapreview.backend.covariance import sanitize_covariance
 from mapreview.config import BackendConfig
 from mapreview.geometry import rot2, transform_points
+from mapreview.lazy import lazy_module
 from mapreview.types import FrontEnd, PoseGraph
+
+if TYPE_CHECKING:
+    from scipy import optimize, stats
+else:
+    optimize = lazy_module("scipy.optimize")
+    stats = lazy_module("scipy.stats")
 
 
 @dataclass(frozen=True)
@@ -61,7 +68,7 @@ def associate_landmarks(frontend: FrontEnd, config: BackendConfig) -> LandmarkTr
             # gated optimal one-to-one assignment: pairs beyond the gate cost more than any
             # in-gate pair so that the solver never trades a valid pair for them
             cost = np.where(d <= gate, d, 1e6)
-            rows, cols = linear_sum_assignment(cost)
+            rows, cols = optimize.linear_sum_assignment(cost)
             ok = d[rows, cols] <= gate
             assigned[rows[ok]] = np.asarray(active)[cols[ok]]
         for f in range(len(feats)):
@@ -199,7 +206,6 @@ def screen_landmarks(graph: PoseGraph, config: BackendConfig) -> LandmarkScreen:
     sigma = observation_sigma(graph, float(config.landmark_sigma_floor_m))
     if n_lm == 0:
         return LandmarkScreen(reason, ratio, speed, span, sigma)
-    from scipy.stats import chi2
 
     poses = np.asarray(graph.initial, float)
     ct, cy = _drift_variance(graph, len(poses))
@@ -208,7 +214,7 @@ def screen_landmarks(graph: PoseGraph, config: BackendConfig) -> LandmarkScreen:
     rng_m = np.hypot(*np.asarray(graph.obs_xy, float).T)
     t_s = (np.asarray(graph.stamp_ns, np.int64) - int(graph.stamp_ns[0])) * 1e-9
     p_test = float(config.landmark_screen_probability)
-    lr_limit = float(chi2.ppf(p_test, 2))
+    lr_limit = float(stats.chi2.ppf(p_test, 2))
     order = np.argsort(graph.obs_landmark, kind="stable")
     bounds = np.searchsorted(np.asarray(graph.obs_landmark)[order], np.arange(n_lm + 1))
     for lm in range(n_lm):
@@ -224,7 +230,7 @@ def screen_landmarks(graph: PoseGraph, config: BackendConfig) -> LandmarkScreen:
         xy = world[idx]
         mu = (w[:, None] * xy).sum(0) / w.sum()
         chi_static = float((w * ((xy - mu) ** 2).sum(1)).sum())
-        ratio[lm] = chi_static / float(chi2.ppf(p_test, 2 * (m - 1)))
+        ratio[lm] = chi_static / float(stats.chi2.ppf(p_test, 2 * (m - 1)))
         tt = t_s[k]
         span[lm] = float(tt[-1] - tt[0]) if m else 0.0
         moving = False

@@ -12,14 +12,20 @@ refit in closed form (:func:`mapreview.frontend.matching.rigid_transform_2d`) on
 from __future__ import annotations
 
 import logging
+from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from mapreview.config import BackendConfig
 from mapreview.frontend.matching import MatchResult, rigid_transform_2d
 from mapreview.geometry import relative, rot2, wrap_angle
+from mapreview.lazy import lazy_module
 from mapreview.types import FrontEnd, LoopCandidate, TreeFeatures
+
+if TYPE_CHECKING:
+    from scipy import spatial
+else:
+    spatial = lazy_module("scipy.spatial")
 
 log = logging.getLogger(__name__)
 
@@ -46,7 +52,7 @@ def detect_loops(frontend: FrontEnd, config: BackendConfig) -> tuple[LoopCandida
     usable = np.flatnonzero(n_feat >= config.loop_min_inliers)
     if len(usable) < 2:
         return ()
-    tree = cKDTree(poses[usable, :2])
+    tree = spatial.cKDTree(poses[usable, :2])
     rng = np.random.default_rng(config.loop_seed)
     loops: list[LoopCandidate] = []
     last_found = None
@@ -131,7 +137,7 @@ def verify_loop(
     hyp = _hypotheses(a, b, feats_i.radius_m, feats_j.radius_m, prior_rel, config, rng)
     if len(hyp) == 0:
         return fail
-    tree_a = cKDTree(a)
+    tree_a = spatial.cKDTree(a)
     # score every hypothesis at once: transform j's trees, count those near one of i's trees
     moved = np.einsum("hij,nj->hni", rot2(hyp[:, 2]), b) + hyp[:, None, :2]
     d, _ = tree_a.query(moved.reshape(-1, 2), distance_upper_bound=gate)
@@ -213,7 +219,7 @@ def _hypotheses(
     return np.concatenate(out) if out else np.zeros((0, 3))
 
 
-def _mutual_pairs(tree_a: cKDTree, b: np.ndarray, pose: np.ndarray, gate: float) -> np.ndarray:
+def _mutual_pairs(tree_a: spatial.cKDTree, b: np.ndarray, pose: np.ndarray, gate: float) -> np.ndarray:
     """``(P, 2)`` pairs ``(i-feature, j-feature)`` that are mutual nearest neighbours within
     ``gate`` once j's trees are moved by ``pose``."""
     moved = b @ rot2(pose[2]).T + pose[:2]

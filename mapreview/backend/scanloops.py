@@ -33,16 +33,22 @@ from __future__ import annotations
 import logging
 import math
 from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from mapreview.backend.loops import _one_per_pass, odom_disagreement
 from mapreview.config import BackendConfig
 from mapreview.errors import SolverError
 from mapreview.frontend import icp, submap
 from mapreview.geometry import compose, relative, wrap_angle
+from mapreview.lazy import lazy_module
 from mapreview.types import FrontEnd, LoopCandidate
+
+if TYPE_CHECKING:
+    from scipy import spatial
+else:
+    spatial = lazy_module("scipy.spatial")
 
 log = logging.getLogger(__name__)
 
@@ -95,7 +101,7 @@ def detect_scan_loops(
     min_sep = int(config.loop_min_separation_s * 1e9)
     every = int(config.loop_every_s * 1e9)
     step = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(poses[:, :2], axis=0), axis=1))]
-    tree = cKDTree(poses[:, :2])
+    tree = spatial.cKDTree(poses[:, :2])
     clouds: dict[int, icp.ScanCloud] = {}
 
     def cloud(i: int) -> icp.ScanCloud:
@@ -208,12 +214,12 @@ def _overlap(target: icp.ScanCloud, source: icp.ScanCloud, pose: np.ndarray, dis
     ``pose``, and share of the target's points within the source's reach (its bounding
     radius) that have a source point within ``dist``."""
     moved = source.xy @ np.array([[math.cos(pose[2]), math.sin(pose[2])], [-math.sin(pose[2]), math.cos(pose[2])]]) + pose[:2]
-    d_src, _ = cKDTree(target.xy).query(moved, distance_upper_bound=dist)
+    d_src, _ = spatial.cKDTree(target.xy).query(moved, distance_upper_bound=dist)
     reach = float(np.max(np.linalg.norm(source.xy, axis=1))) if len(source) else 0.0
     seen = target.xy[np.linalg.norm(target.xy - pose[:2], axis=1) <= reach]
     if len(seen) == 0:
         return float(np.mean(np.isfinite(d_src))), 0.0
-    d_tgt, _ = cKDTree(moved).query(seen, distance_upper_bound=dist)
+    d_tgt, _ = spatial.cKDTree(moved).query(seen, distance_upper_bound=dist)
     return float(np.mean(np.isfinite(d_src))), float(np.mean(np.isfinite(d_tgt)))
 
 

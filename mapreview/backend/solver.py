@@ -22,11 +22,9 @@ import logging
 import threading
 import time
 from collections.abc import Mapping
+from typing import TYPE_CHECKING
 
-import gtsam
 import numpy as np
-from gtsam.symbol_shorthand import L, X
-from scipy.stats import chi2
 
 from mapreview.backend.landmarks import (
     FALLBACK,
@@ -42,7 +40,17 @@ from mapreview.backend.landmarks import (
 from mapreview.backend.pcm import pcm_consistent_set
 from mapreview.config import BackendConfig
 from mapreview.errors import ConfigError, SolverError
+from mapreview.lazy import lazy_module
 from mapreview.types import Decision, LoopCandidate, LoopStatus, PoseGraph, Solution
+
+if TYPE_CHECKING:
+    import gtsam
+    from gtsam import symbol_shorthand as shorthand
+    from scipy import stats
+else:
+    gtsam = lazy_module("gtsam")
+    shorthand = lazy_module("gtsam.symbol_shorthand")
+    stats = lazy_module("scipy.stats")
 
 log = logging.getLogger(__name__)
 
@@ -75,7 +83,7 @@ def _between(
         noise = gtsam.noiseModel.Robust.Create(
             gtsam.noiseModel.mEstimator.Huber.Create(huber_k), noise
         )
-    return gtsam.BetweenFactorPose2(X(int(i)), X(int(j)), _pose(rel), noise)
+    return gtsam.BetweenFactorPose2(shorthand.X(int(i)), shorthand.X(int(j)), _pose(rel), noise)
 
 
 def _bearing_range(
@@ -111,7 +119,7 @@ class _Factors:
     ) -> None:
         self.graph = graph
         self.prior = gtsam.PriorFactorPose2(
-            X(0), _pose(graph.initial[0]), gtsam.noiseModel.Diagonal.Sigmas(PRIOR_SIGMAS)
+            shorthand.X(0), _pose(graph.initial[0]), gtsam.noiseModel.Diagonal.Sigmas(PRIOR_SIGMAS)
         )
         self.odom = [
             _between(i, j, r, c, odom_huber_k)
@@ -153,7 +161,7 @@ class _Factors:
                 for a, b in pairs:
                     if (a, b) not in self.tie_factors:
                         self.tie_factors[(a, b)] = gtsam.BetweenFactorPoint2(
-                            L(a), L(b), gtsam.Point2(0.0, 0.0), noise
+                            shorthand.L(a), shorthand.L(b), gtsam.Point2(0.0, 0.0), noise
                         )
 
     def set_landmarks(self, mask: np.ndarray | None = None, noise_scale: float = 1.0) -> bool:
@@ -171,7 +179,7 @@ class _Factors:
         if scale != self.noise_scale:
             self._all_landmarks = (
                 [
-                    _bearing_range(X(int(k)), L(int(lm)), xy, cov * scale**2, self._landmark_huber_k)
+                    _bearing_range(shorthand.X(int(k)), shorthand.L(int(lm)), xy, cov * scale**2, self._landmark_huber_k)
                     for k, lm, xy, cov in zip(g.obs_pose, g.obs_landmark, g.obs_xy, g.obs_cov, strict=True)
                 ]
                 if self._use_landmarks
@@ -225,8 +233,8 @@ class _Factors:
         poses = np.asarray(gtsam.utilities.extractPose2(values), dtype=float).reshape(-1, 3)
         lm = np.array(self.graph.landmark_xy, dtype=float, copy=True)
         for i in range(len(lm)):
-            if values.exists(L(i)):
-                lm[i] = values.atPoint2(L(i))
+            if values.exists(shorthand.L(i)):
+                lm[i] = values.atPoint2(shorthand.L(i))
         return poses, lm
 
     def landmark_chi2(self, values: gtsam.Values) -> np.ndarray:
@@ -307,9 +315,9 @@ class _Factors:
     def values(self, poses: np.ndarray, landmark_xy: np.ndarray) -> gtsam.Values:
         v = gtsam.Values()
         for k, p in enumerate(poses):
-            v.insert(X(k), _pose(p))
+            v.insert(shorthand.X(k), _pose(p))
         for lm in np.flatnonzero(self.observed):
-            v.insert(L(int(lm)), gtsam.Point2(*map(float, landmark_xy[lm])))
+            v.insert(shorthand.L(int(lm)), gtsam.Point2(*map(float, landmark_xy[lm])))
         return v
 
     def arrays(
@@ -321,7 +329,7 @@ class _Factors:
         # extractPose2 returns poses in key order, which is index order for X(k)
         lm = np.array(landmark_fallback, dtype=float, copy=True)
         for i in np.flatnonzero(self.observed):
-            lm[i] = values.atPoint2(L(int(i)))
+            lm[i] = values.atPoint2(shorthand.L(int(i)))
         return np.asarray(poses, dtype=float).reshape(-1, 3), lm
 
     def odom_r2(self, values: gtsam.Values, edges=None) -> np.ndarray:
@@ -517,7 +525,7 @@ def solve_window(graph: PoseGraph, config: BackendConfig | None = None) -> Solut
     new_v = gtsam.Values()
     stamps: dict[int, float] = {}
     for k in range(k_all):
-        stamps[X(k)] = float(t_s[k])
+        stamps[shorthand.X(k)] = float(t_s[k])
         if k == 0:
             new_f.add(factors.prior)
             guess = graph.initial[0]
@@ -531,7 +539,7 @@ def solve_window(graph: PoseGraph, config: BackendConfig | None = None) -> Solut
             prev = int(graph.odom_from[e])
             guess = _compose(current[prev], graph.odom_rel[e])
         current[k] = guess
-        new_v.insert(X(k), _pose(guess))
+        new_v.insert(shorthand.X(k), _pose(guess))
         for n in obs_by_pose.get(k, []):
             if n not in factor_of_obs:
                 continue  # a landmark left out (or an observation with no bearing)
@@ -547,7 +555,7 @@ def solve_window(graph: PoseGraph, config: BackendConfig | None = None) -> Solut
             if m is not None:  # the global factor's measurement and noise, on the window's key
                 new_f.add(
                     gtsam.BearingRangeFactor2D(
-                        X(k), lm_key[lm], bearings[m], float(ranges[m]), noises[m]
+                        shorthand.X(k), lm_key[lm], bearings[m], float(ranges[m]), noises[m]
                     )
                 )
             lm_last_t[lm] = float(t_s[k])
@@ -577,11 +585,11 @@ def solve_window(graph: PoseGraph, config: BackendConfig | None = None) -> Solut
             # a pose that came in with this batch after a time gap longer than the window
             # already left with this update: its estimate is the odometry's
             out_poses[next_to_leave] = _estimate_or(
-                smoother.calculateEstimatePose2, X(next_to_leave), current[next_to_leave]
+                smoother.calculateEstimatePose2, shorthand.X(next_to_leave), current[next_to_leave]
             )
             next_to_leave += 1
         if k + 1 < k_all:
-            current[k] = _pose_array(smoother.calculateEstimatePose2(X(k)))
+            current[k] = _pose_array(smoother.calculateEstimatePose2(shorthand.X(k)))
         for lm, key in list(lm_key.items()):
             if lm_last_t[lm] < t_next - lag or k + 1 == k_all:
                 out_lm[lm] = _estimate_or(smoother.calculateEstimatePoint2, key, out_lm[lm])
@@ -680,7 +688,7 @@ class GlobalSolver:
         self._initial_values: gtsam.Values | None = None
         self._last_graph: gtsam.NonlinearFactorGraph | None = None
         self._marginals: gtsam.Marginals | None = None
-        self._threshold = float(chi2.ppf(self.config.gnc_inlier_probability, 3))
+        self._threshold = float(stats.chi2.ppf(self.config.gnc_inlier_probability, 3))
         # the DCS classifier's bound on a kept loop's squared residual (its last verdict's)
         self._bound: float | None = None
         self.last_solution: Solution | None = None
@@ -800,7 +808,7 @@ class GlobalSolver:
         for _ in range(max(int(self.config.landmark_gate_rounds), 0)):
             _, cost, count = self._landmark_cost(self._values)
             dof = np.maximum(2 * count - 2, 1)
-            ratio = np.where(count >= 2, cost / chi2.ppf(threshold_p, dof), 0.0)
+            ratio = np.where(count >= 2, cost / stats.chi2.ppf(threshold_p, dof), 0.0)
             for lm, d in lm_decided.items():
                 if d is Decision.ACCEPTED:
                     ratio[lm] = 0.0
@@ -874,7 +882,7 @@ class GlobalSolver:
             xy = np.array(g.landmark_xy, dtype=float, copy=True)
             xy[lm] = (w[:, None] * world[idx]).sum(0) / w.sum()
             chi = float(np.nansum(self.factors.landmark_chi2_at(poses, xy, idx)))
-            if chi <= chi2.ppf(threshold_p, 2 * idx.size - 2):
+            if chi <= stats.chi2.ppf(threshold_p, 2 * idx.size - 2):
                 out.add(int(lm))
         return out
 
@@ -1028,7 +1036,7 @@ class GlobalSolver:
                 )
             except RuntimeError as exc:
                 raise SolverError(f"marginal covariances failed: {exc}") from exc
-        cov = _run(lambda: self._marginals.marginalCovariance(X(int(index))), self._values.size())
+        cov = _run(lambda: self._marginals.marginalCovariance(shorthand.X(int(index))), self._values.size())
         return np.asarray(cov, dtype=float)
 
     # ----------------------------------------------------------------------------------------
@@ -1168,7 +1176,7 @@ class GlobalSolver:
         if dof <= 0:
             return 1.0
         r2 = self._loop_residuals2(list(loops), values)
-        return min(1.0, float(np.median(r2)) / float(chi2.median(3)) * dims / dof)
+        return min(1.0, float(np.median(r2)) / float(stats.chi2.median(3)) * dims / dof)
 
     def _all_fit(self, accepted: list[int], undecided: list[int], initial: gtsam.Values):
         """Nothing to reject? One LM with every undecided loop in (a bounded number of
@@ -1188,14 +1196,14 @@ class GlobalSolver:
             )
         except SolverError:
             return False, None, 0, 0.0, None
-        loop_bound = float(chi2.ppf(p ** (1.0 / max(n, 1)), 3))
+        loop_bound = float(stats.chi2.ppf(p ** (1.0 / max(n, 1)), 3))
         r2 = self._loop_residuals2(undecided, values)
         # not yet converged is no reason to reject: the LM on the kept set continues from here
         # and _settle checks the optimum
         fits = float(r2.max()) <= loop_bound
         if fits and self.factors.odom:
             _, odom = self.factors.residuals(values)
-            odom_bound = float(chi2.ppf(p ** (1.0 / len(odom)), 3))
+            odom_bound = float(stats.chi2.ppf(p ** (1.0 / len(odom)), 3))
             fits = float(np.max(odom) ** 2) <= odom_bound
         return fits, values, it, loop_bound, r2
 
@@ -1242,7 +1250,7 @@ class GlobalSolver:
             if enough and r2 is not None:
                 # a first scale from the residuals with every loop in (an upper bound: the
                 # wrong loops inflate them), so that the first DCS solve is near the right phi
-                est = min(1.0, float(np.median(r2)) / float(chi2.median(3)))
+                est = min(1.0, float(np.median(r2)) / float(stats.chi2.median(3)))
                 scale = est if est < trigger else 1.0
         phi_factor = float(self.config.dcs_phi_factor)
         thr = self._threshold * scale
@@ -1341,15 +1349,15 @@ class GlobalSolver:
             for k in range(start, min(start + chunk, g.n_poses)):
                 e = odom_by_to.get(k)
                 if k == 0:
-                    pose = initial.atPose2(X(0))
+                    pose = initial.atPose2(shorthand.X(0))
                 elif e is not None:
-                    pose = values.atPose2(X(int(g.odom_from[e]))).compose(_pose(g.odom_rel[e]))
+                    pose = values.atPose2(shorthand.X(int(g.odom_from[e]))).compose(_pose(g.odom_rel[e]))
                     graph.add(f.odom[e])
                     odom_in.append(e)
                 else:  # no odometry into k: keep the initial relative placement
-                    rel = initial.atPose2(X(k - 1)).between(initial.atPose2(X(k)))
-                    pose = values.atPose2(X(k - 1)).compose(rel)
-                values.insert(X(k), pose)
+                    rel = initial.atPose2(shorthand.X(k - 1)).between(initial.atPose2(shorthand.X(k)))
+                    pose = values.atPose2(shorthand.X(k - 1)).compose(rel)
+                values.insert(shorthand.X(k), pose)
             for c in acc_by.get(b, []):
                 graph.add(f.loops[c])
             cand = cand_by.get(b, [])
@@ -1382,7 +1390,7 @@ class GlobalSolver:
                 probe = False
                 kept_set = set(kept)
                 dropped = [c for c in seen if c not in kept_set]
-                family = float(chi2.ppf(float(cfg.robust_family_probability) ** (1.0 / len(undecided)), 3))
+                family = float(stats.chi2.ppf(float(cfg.robust_family_probability) ** (1.0 / len(undecided)), 3))
                 if float(self._loop_residuals2(dropped, values).max(initial=0.0)) <= family * scale:
                     # nothing beyond the family-wise bound so far: perhaps nothing to drop — the
                     # one-LM check of the direct path (cheap on a clean graph: no fill-in)
@@ -1409,7 +1417,7 @@ class GlobalSolver:
         bound is then the verdict's (:meth:`_settle`, :meth:`_classes_hold`). Returns (kept,
         values, iterations)."""
         p = float(self.config.robust_family_probability)
-        self._bound = float(chi2.ppf(p ** (1.0 / max(len(undecided), 1)), 3)) * scale
+        self._bound = float(stats.chi2.ppf(p ** (1.0 / max(len(undecided), 1)), 3)) * scale
         kept_set = set(kept)
         dropped = [c for c in undecided if c not in kept_set]
         r2 = self._loop_residuals2(dropped, values)
@@ -1448,15 +1456,15 @@ class GlobalSolver:
                 if k == 0:
                     pose = _pose(g.initial[0])
                 elif e is not None:
-                    pose = values.atPose2(X(int(g.odom_from[e]))).compose(_pose(g.odom_rel[e]))
+                    pose = values.atPose2(shorthand.X(int(g.odom_from[e]))).compose(_pose(g.odom_rel[e]))
                     graph.add(f.odom[e])
                 else:  # no odometry into k: keep the initial relative placement
                     rel = _pose(g.initial[k - 1]).between(_pose(g.initial[k]))
-                    pose = values.atPose2(X(k - 1)).compose(rel)
-                values.insert(X(k), pose)
+                    pose = values.atPose2(shorthand.X(k - 1)).compose(rel)
+                values.insert(shorthand.X(k), pose)
                 for m in by_pose.get(k, []):
                     n = f.landmark_obs[m]
-                    key = L(int(g.obs_landmark[n]))
+                    key = shorthand.L(int(g.obs_landmark[n]))
                     if not values.exists(key):
                         xy = g.obs_xy[n]
                         values.insert(
@@ -1466,7 +1474,7 @@ class GlobalSolver:
                 for c in loops_by_j.get(k, []):
                     graph.add(f.loops[c])
                     for t in f.loop_ties[c]:
-                        if t not in tied and all(values.exists(L(m)) for m in t):
+                        if t not in tied and all(values.exists(shorthand.L(m)) for m in t):
                             graph.add(f.tie_factors[t])
                             tied.add(t)
             try:

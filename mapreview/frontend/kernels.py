@@ -3,7 +3,8 @@
 Where a loop's work per call is small (a scan's 1000 points, a few hundred clusters) NumPy's
 and Open3D's fixed cost per call is what remains of the time; these kernels do the same
 arithmetic in one compiled pass. The first call of a process loads the compiled code from
-numba's cache (``__pycache__``), or compiles it once when there is none. Division follows
+numba's cache (``__pycache__``), or compiles it once when there is none. numba itself is
+imported then, not with this module (:func:`mapreview.lazy.lazy_njit`). Division follows
 NumPy's rules (``error_model="numpy"``: inf and NaN, no exception), as the code they replace.
 
 :func:`icp_point_to_line` is the planar form of Open3D's ``registration_icp`` with
@@ -17,12 +18,13 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+
+from mapreview.lazy import lazy_njit
 
 _MAX_CELLS = 1 << 20
 
 
-@njit(cache=True, error_model="numpy")
+@lazy_njit(cache=True, error_model="numpy")
 def _grid(tgt: np.ndarray, cell: float) -> tuple[float, float, float, int, int, np.ndarray, np.ndarray]:
     """Target points ``(M, 2)`` binned in square cells of at least ``cell`` metres: the
     origin, the cell size, the grid shape, each cell's first index into ``order`` and
@@ -56,7 +58,7 @@ def _grid(tgt: np.ndarray, cell: float) -> tuple[float, float, float, int, int, 
     return lo0, lo1, cell, nx, ny, start, order
 
 
-@njit(cache=True, error_model="numpy")
+@lazy_njit(cache=True, error_model="numpy")
 def _correspond(
     src: np.ndarray, tgt: np.ndarray, x: np.ndarray, lo0: float, lo1: float, cell: float, nx: int, ny: int,
     start: np.ndarray, order: np.ndarray, sx_: np.ndarray, sy_: np.ndarray, max_d: float, moved: np.ndarray,
@@ -117,7 +119,7 @@ def _correspond(
     return n, err2
 
 
-@njit(cache=True, error_model="numpy")
+@lazy_njit(cache=True, error_model="numpy")
 def icp_point_to_line(
     src: np.ndarray, tgt: np.ndarray, tgt_normal: np.ndarray, x0: np.ndarray, max_d: float, max_iter: int,
     rel_fitness: float, rel_rmse: float, step_tol: float,
@@ -194,7 +196,7 @@ def icp_point_to_line(
 # ---- feature matching (mapreview.frontend.matching.match_features) ------------------------
 
 
-@njit(cache=True, error_model="numpy")
+@lazy_njit(cache=True, error_model="numpy")
 def _rigid(
     a: np.ndarray, b: np.ndarray, ia: np.ndarray, ib: np.ndarray, n: int, var_a: np.ndarray, var_b: np.ndarray
 ) -> tuple[float, float, float, float]:
@@ -232,7 +234,7 @@ def _rigid(
     return tx, ty, yaw, resid
 
 
-@njit(cache=True, error_model="numpy")
+@lazy_njit(cache=True, error_model="numpy")
 def _associate(a: np.ndarray, b: np.ndarray, px: float, py: float, pyaw: float, gate: float) -> tuple[np.ndarray, np.ndarray]:
     """Mutually nearest pairs within ``gate`` after moving ``b`` by the pose (``_associate_c``;
     nearest by squared distance, the first of equals as ``argmin``)."""
@@ -271,7 +273,7 @@ def _associate(a: np.ndarray, b: np.ndarray, px: float, py: float, pyaw: float, 
     return ia[:n], ib[:n]
 
 
-@njit(cache=True, error_model="numpy")
+@lazy_njit(cache=True, error_model="numpy")
 def _consistent(a: np.ndarray, b: np.ndarray, ia: np.ndarray, ib: np.ndarray, n: int, tol: float) -> int:
     """Keep (compacted in ``ia``, ``ib``; the new count returned) the greedy largest set of
     pairs whose mutual distances agree within ``tol`` (``_consistent_c``: pairs by decreasing
@@ -320,7 +322,7 @@ def _consistent(a: np.ndarray, b: np.ndarray, ia: np.ndarray, ib: np.ndarray, n:
     return m
 
 
-@njit(cache=True, error_model="numpy")
+@lazy_njit(cache=True, error_model="numpy")
 def _inv3(m: np.ndarray) -> tuple[bool, np.ndarray]:
     """Inverse of a 3x3 matrix by its adjugate (``matching._inv3_list``'s arithmetic); false
     when singular."""
@@ -339,14 +341,14 @@ def _inv3(m: np.ndarray) -> tuple[bool, np.ndarray]:
     return True, out
 
 
-@njit(cache=True, error_model="numpy")
+@lazy_njit(cache=True, error_model="numpy")
 def _vec3(a: float, b: float, c: float) -> np.ndarray:
     out = np.empty(3)
     out[0], out[1], out[2] = a, b, c
     return out
 
 
-@njit(cache=True, error_model="numpy")
+@lazy_njit(cache=True, error_model="numpy")
 def match_trees(
     a: np.ndarray, b: np.ndarray, var_a: np.ndarray, var_b: np.ndarray, pose0: np.ndarray, gate: float,
     consistency: float, need: int, iterations: int, fuse: bool, p_info: np.ndarray,
@@ -441,7 +443,7 @@ def match_trees(
     return 1, _vec3(px, py, pyaw), sym, pairs, math.sqrt(e2 / n)
 
 
-@njit(cache=True, error_model="numpy")
+@lazy_njit(cache=True, error_model="numpy")
 def tree_map_update(
     z: np.ndarray, var: np.ndarray, radius: np.ndarray, n_obs: np.ndarray, last: np.ndarray, n: int, pose: np.ndarray,
     xy_body: np.ndarray, fvar: np.ndarray, fradius: np.ndarray, matches: np.ndarray, scan_index: int, gate: float,
@@ -502,7 +504,7 @@ def tree_map_update(
 # ---- tree extraction (mapreview.frontend.features) -----------------------------------------
 
 
-@njit(cache=True, error_model="numpy")
+@lazy_njit(cache=True, error_model="numpy")
 def segment_beams(
     r2: np.ndarray, cos_a: np.ndarray, sin_a: np.ndarray, jump_base: float, jump_factor: float, angle_step: float,
     max_gap: int,
@@ -558,7 +560,7 @@ def segment_beams(
     return scan, beam, r, x, y, start, end, occluded
 
 
-@njit(cache=True, error_model="numpy")
+@lazy_njit(cache=True, error_model="numpy")
 def _gn(px: np.ndarray, py: np.ndarray, cx: float, cy: float, rad: float) -> tuple[float, float, float, float, float, float, float, float, float, float]:
     """Gauss-Newton system of ``sum (|p - c| - r)²`` (``features._gn_system`` for one
     cluster): J^T J's six entries, J^T r and the sum of squared residuals."""
@@ -581,7 +583,7 @@ def _gn(px: np.ndarray, py: np.ndarray, cx: float, cy: float, rad: float) -> tup
     return s_xx, s_xy, s_x, s_yy, s_y, float(px.shape[0]), -r_x, -r_y, -r_1, rr
 
 
-@njit(cache=True, error_model="numpy")
+@lazy_njit(cache=True, error_model="numpy")
 def _adj_sym3(a: float, b: float, c: float, d: float, e: float, f: float) -> tuple[float, float, float, float, float, float, float]:
     """``features._inv_sym3`` for one matrix [[a, b, c], [b, d, e], [c, e, f]]: the adjugate's
     entries (A, B, C, D, E, F) and 1 / det."""
@@ -592,7 +594,7 @@ def _adj_sym3(a: float, b: float, c: float, d: float, e: float, f: float) -> tup
     return A, B, C, D, E, F, inv_det
 
 
-@njit(cache=True, error_model="numpy")
+@lazy_njit(cache=True, error_model="numpy")
 def fit_clusters(
     x: np.ndarray, y: np.ndarray, r: np.ndarray, beam: np.ndarray, start: np.ndarray, end: np.ndarray,
     occluded: np.ndarray, angles: np.ndarray, min_points: int, max_points: int, min_radius: float, max_radius: float,
@@ -720,7 +722,7 @@ def fit_clusters(
 # time its BLAS/LAPACK bindings take.
 
 
-@njit(cache=True, error_model="numpy")
+@lazy_njit(cache=True, error_model="numpy")
 def _mul(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     n, m, q = A.shape[0], A.shape[1], B.shape[1]
     out = np.zeros((n, q))
@@ -733,7 +735,7 @@ def _mul(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     return out
 
 
-@njit(cache=True, error_model="numpy")
+@lazy_njit(cache=True, error_model="numpy")
 def _mul_t(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     """``A @ B.T``."""
     n, m, q = A.shape[0], A.shape[1], B.shape[0]
@@ -747,7 +749,7 @@ def _mul_t(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     return out
 
 
-@njit(cache=True, error_model="numpy")
+@lazy_njit(cache=True, error_model="numpy")
 def kf_propagate(
     P: np.ndarray, dt: float, R_wb: np.ndarray, use_R: bool, E_pv: np.ndarray, eye: np.ndarray, Q3: np.ndarray,
     Q2: np.ndarray, Q1: np.ndarray,
@@ -769,7 +771,7 @@ def kf_propagate(
     return out
 
 
-@njit(cache=True, error_model="numpy")
+@lazy_njit(cache=True, error_model="numpy")
 def kf_update_rows(
     x: np.ndarray, P: np.ndarray, rows: np.ndarray, y: np.ndarray, R: np.ndarray
 ) -> tuple[bool, np.ndarray, np.ndarray, float]:

@@ -26,12 +26,18 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from mapreview.frontend import icp
 from mapreview.frontend.matching import MatchResult
+from mapreview.lazy import lazy_module
+
+if TYPE_CHECKING:
+    from scipy import spatial
+else:
+    spatial = lazy_module("scipy.spatial")
 
 #: the failure result's covariance: the edge says nothing
 _FAIL_COV = np.diag([1e6, 1e6, 1e3])
@@ -58,7 +64,7 @@ def smooth_normals(xy: np.ndarray, idx: np.ndarray, k: int = 8) -> np.ndarray:
     hold."""
     if len(xy) < 3 or len(idx) == 0:
         return np.tile([1.0, 0.0], (len(idx), 1))
-    _, nb = cKDTree(xy).query(xy[idx], k=min(k, len(xy)))
+    _, nb = spatial.cKDTree(xy).query(xy[idx], k=min(k, len(xy)))
     pts = xy[nb]  # (M, k, 2)
     d = pts - pts.mean(axis=1, keepdims=True)
     c = np.einsum("mki,mkj->mij", d, d)
@@ -101,7 +107,7 @@ def line_covariance(
 
 def visible_overlap(
     target_xy: np.ndarray,
-    target_tree: cKDTree,
+    target_tree: spatial.cKDTree,
     source_xy: np.ndarray,
     pose: np.ndarray,
     dist: float,
@@ -124,7 +130,7 @@ def visible_overlap(
     seen = target_xy[(r <= reach) & (b >= lo) & (b <= hi)]
     hit_tgt = 0
     if len(seen):
-        d_tgt, _ = cKDTree(moved).query(seen, distance_upper_bound=dist)
+        d_tgt, _ = spatial.cKDTree(moved).query(seen, distance_upper_bound=dist)
         hit_tgt = int(np.sum(np.isfinite(d_tgt)))
     return (hit_src + hit_tgt) / max(len(source_xy) + len(seen), 1)
 
@@ -181,7 +187,7 @@ def register_submap(
     est = reg.TransformationEstimationPointToPlane()
     crit = reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=iterations)
     fine = distances_m[-1]
-    tree = cKDTree(target.xy)
+    tree = spatial.cKDTree(target.xy)
     view = scan_view(source.xy)
 
     def as_pose(t: np.ndarray) -> np.ndarray:

@@ -6,11 +6,17 @@ Rotations are quaternions ``(x, y, z, w)`` handled by SciPy's ``Rotation`` (same
 from __future__ import annotations
 
 from collections import deque
+from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
+from mapreview.lazy import lazy_module
 from mapreview.types import StaticTransform
+
+if TYPE_CHECKING:
+    from scipy.spatial import transform
+else:
+    transform = lazy_module("scipy.spatial.transform")
 
 BODY_NAMES = ("base_link", "base_footprint", "body", "base", "base_frame")
 
@@ -22,7 +28,7 @@ def from_xyz_yaw(parent: str, child: str, values: list[float] | tuple[float, ...
         v = [v[0], v[1], 0.0, v[2]]
     if len(v) != 4:
         raise ValueError(f"expected [x, y, z, yaw] (4 numbers), got {len(v)}")
-    q = Rotation.from_euler("z", v[3]).as_quat()
+    q = transform.Rotation.from_euler("z", v[3]).as_quat()
     return StaticTransform(parent, child, np.array(v[:3]), np.asarray(q, float))
 
 
@@ -32,13 +38,13 @@ def identity(parent: str, child: str) -> StaticTransform:
 
 def _compose(a: StaticTransform, b: StaticTransform) -> StaticTransform:
     """``T_a.parent_b.child = T_a * T_b`` (requires ``a.child == b.parent``)."""
-    ra, rb = Rotation.from_quat(a.rotation_xyzw), Rotation.from_quat(b.rotation_xyzw)
+    ra, rb = transform.Rotation.from_quat(a.rotation_xyzw), transform.Rotation.from_quat(b.rotation_xyzw)
     t = a.translation_m + ra.apply(b.translation_m)
     return StaticTransform(a.parent, b.child, t, (ra * rb).as_quat())
 
 
 def _inverse(a: StaticTransform) -> StaticTransform:
-    r = Rotation.from_quat(a.rotation_xyzw).inv()
+    r = transform.Rotation.from_quat(a.rotation_xyzw).inv()
     return StaticTransform(a.child, a.parent, -r.apply(a.translation_m), r.as_quat())
 
 

@@ -6,16 +6,17 @@ pass over all scans: the same 8-connected
 lines (OpenCV's ``LineIterator``: drawn from the left end point, the same error term and the same
 clipping to the grid as ``clipLine``), each scan counted at most once per cell and not in the
 cells it hits. Without a mask per scan and the Python loop around it, the cost is the cells the
-rays cross.
+rays cross. Compiled at the first call (numba imported then: :func:`mapreview.lazy.lazy_njit`).
 """
 
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+
+from mapreview.lazy import lazy_njit
 
 
-@njit(cache=True, error_model="numpy")
+@lazy_njit(cache=True, error_model="numpy")
 def _clip_line(w: int, h: int, x1: int, y1: int, x2: int, y2: int) -> tuple[bool, int, int, int, int]:
     """OpenCV's ``clipLine`` on a ``w × h`` image: the segment's end points moved onto the image
     border (integer arithmetic as OpenCV's, truncating toward zero), and whether any is left."""
@@ -48,7 +49,7 @@ def _clip_line(w: int, h: int, x1: int, y1: int, x2: int, y2: int) -> tuple[bool
     return (c1 | c2) == 0, x1, y1, x2, y2
 
 
-@njit(cache=True, error_model="numpy")
+@lazy_njit(cache=True, error_model="numpy")
 def cast_rays(
     origin: np.ndarray,
     ends: np.ndarray,
@@ -78,7 +79,7 @@ def cast_rays(
     return hits, passes
 
 
-@njit(cache=True, error_model="numpy")
+@lazy_njit(cache=True, error_model="numpy")
 def _cast(
     origin: np.ndarray,
     ends: np.ndarray,

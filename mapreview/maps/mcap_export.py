@@ -16,22 +16,28 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from mcap.writer import CompressionType, Writer
-from rosbags.typesys import Stores, get_typestore
-from rosbags.typesys.store import Typestore
 
 from mapreview.geometry import quat_from_yaw
+from mapreview.lazy import lazy_module
 from mapreview.types import MapCloud, TreeInventory
+
+if TYPE_CHECKING:
+    import mcap.writer as mcap_writer
+    import rosbags.typesys as typesys
+    from rosbags.typesys.store import Typestore
+else:
+    mcap_writer = lazy_module("mcap.writer")
+    typesys = lazy_module("rosbags.typesys")
 
 FRAME = "map"
 TREE_HEIGHT_M = 3.0
 
 
 def _store() -> Typestore:
-    return get_typestore(Stores.ROS2_HUMBLE)
+    return typesys.get_typestore(typesys.Stores.ROS2_HUMBLE)
 
 
 def _header(ts: Typestore, stamp_ns: int, frame: str = FRAME) -> Any:
@@ -119,7 +125,7 @@ def write_mcap(
     messages.append(("/mapreview/map", "sensor_msgs/msg/PointCloud2", cloud_msg(ts, cloud, start_ns)))
     messages.append(("/mapreview/trees", "visualization_msgs/msg/MarkerArray", trees_msg(ts, inventory, flight_height_m, start_ns)))
     with path.open("wb") as f:
-        writer = Writer(f, compression=CompressionType.ZSTD)
+        writer = mcap_writer.Writer(f, compression=mcap_writer.CompressionType.ZSTD)
         writer.start(profile="ros2", library="mapreview")
         schemas: dict[str, int] = {}
         for topic, typename, msg in messages:

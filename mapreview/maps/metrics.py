@@ -20,16 +20,21 @@ reviewed maps of one flight can be compared side by side (lower is better for al
 from __future__ import annotations
 
 import logging
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
-from scipy.spatial import cKDTree
 
 from mapreview.config import MapsConfig
 from mapreview.geometry import align_se2, interpolate_poses, trajectory_errors, transform_points
+from mapreview.lazy import lazy_module
 from mapreview.maps.occupancy import OccupancyGrid
 from mapreview.types import Flight, FrontEnd, MapCloud, PoseGraph, Solution, TreeInventory
+
+if TYPE_CHECKING:
+    from scipy import optimize, spatial
+else:
+    optimize = lazy_module("scipy.optimize")
+    spatial = lazy_module("scipy.spatial")
 
 log = logging.getLogger(__name__)
 
@@ -37,7 +42,7 @@ _NN_SAMPLES = 20_000
 _NN_K = 48
 
 
-def contour_spreads(cloud: MapCloud, inventory: TreeInventory, *, gate_m: float, kdtree: cKDTree | None = None) -> np.ndarray:
+def contour_spreads(cloud: MapCloud, inventory: TreeInventory, *, gate_m: float, kdtree: spatial.cKDTree | None = None) -> np.ndarray:
     """``(L,)`` RMS distance (m) of the cloud's points within ``gate_m`` of each tree's circle to
     that circle (NaN for a tree with fewer than 3 such points). All keyframes count.
     ``kdtree`` may pass the ``cKDTree`` of the cloud's x-y already built."""
@@ -46,7 +51,7 @@ def contour_spreads(cloud: MapCloud, inventory: TreeInventory, *, gate_m: float,
     if n == 0 or len(cloud) == 0:
         return out
     xy = cloud.xyz_m[:, :2].astype(np.float64)
-    near = (kdtree if kdtree is not None else cKDTree(xy)).query_ball_point(inventory.xy_m, r=inventory.radius_m + gate_m)
+    near = (kdtree if kdtree is not None else spatial.cKDTree(xy)).query_ball_point(inventory.xy_m, r=inventory.radius_m + gate_m)
     for i, idx in enumerate(near):
         if len(idx) < 3:
             continue
@@ -65,7 +70,7 @@ def duplicate_pairs(inventory: TreeInventory, *, gap_m: float) -> tuple[np.ndarr
     if n < 2:
         return np.zeros((0, 2), int), np.zeros((0, 2), int)
     r = inventory.radius_m
-    pairs = cKDTree(inventory.xy_m).query_pairs(r=2 * float(np.max(r)) + gap_m, output_type="ndarray")
+    pairs = spatial.cKDTree(inventory.xy_m).query_pairs(r=2 * float(np.max(r)) + gap_m, output_type="ndarray")
     if pairs.size == 0:
         return np.zeros((0, 2), int), np.zeros((0, 2), int)
     i, j = pairs[:, 0], pairs[:, 1]
@@ -77,7 +82,7 @@ def duplicate_pairs(inventory: TreeInventory, *, gap_m: float) -> tuple[np.ndarr
 
 def revisit_nn(
     cloud: MapCloud, *, min_gap_s: float = 10.0, samples: int = _NN_SAMPLES, seed: int = 0,
-    kdtree: cKDTree | None = None,
+    kdtree: spatial.cKDTree | None = None,
 ) -> float:
     """Mean distance (m, in the x-y plane) from a sample of points to the nearest point of a
     scan taken at least ``min_gap_s`` earlier or later (points with none among their
@@ -92,7 +97,7 @@ def revisit_nn(
     rng = np.random.default_rng(seed)
     q = rng.choice(len(cloud), size=min(samples, len(cloud)), replace=False)
     k = min(_NN_K, len(cloud))
-    dist, nbr = (kdtree if kdtree is not None else cKDTree(xy)).query(xy[q], k=k)
+    dist, nbr = (kdtree if kdtree is not None else spatial.cKDTree(xy)).query(xy[q], k=k)
     gap_ns = np.abs(cloud.stamp_ns[nbr] - cloud.stamp_ns[q][:, None])
     other = gap_ns >= int(min_gap_s * 1e9)
     first = np.argmax(other, axis=1)
@@ -121,7 +126,7 @@ def map_quality(
     grid: OccupancyGrid | None = None,
     config: MapsConfig | None = None,
     hit_cells: int | None = None,
-    kdtree: cKDTree | None = None,
+    kdtree: spatial.cKDTree | None = None,
 ) -> dict[str, Any]:
     """The figures of the module docstring for one map (a JSON-ready dict; lower is better).
 
@@ -208,7 +213,7 @@ def truth_errors(
     ok = d <= np.maximum(trees.radius_m[nearest], gate_m)
     d, which = d[ok], nearest[ok]
     dr = radius[ok] - trees.radius_m[which]
-    rows, cols = linear_sum_assignment(cost)
+    rows, cols = optimize.linear_sum_assignment(cost)
     one = cost[rows, cols]
     one = one[one <= np.maximum(trees.radius_m[cols], gate_m)]
     out["trees"] = {

@@ -11,17 +11,22 @@ the free range; erroneous beams (NaN, too close) clear nothing. Each scan counts
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import cv2
 import numpy as np
 
 from mapreview.config import MapsConfig
 from mapreview.errors import ExportError
 from mapreview.geometry import compose
+from mapreview.lazy import lazy_module
 from mapreview.maps.kernels import cast_rays
 from mapreview.maps.project import _check_poses, laser_in_body
 from mapreview.types import Flight, FrontEnd
+
+if TYPE_CHECKING:
+    import cv2
+else:
+    cv2 = lazy_module("cv2")
 
 # map_server's pixel values (negate: 0) and thresholds on the occupancy probability
 OCCUPIED = 0

@@ -14,13 +14,18 @@ import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from string import Template
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import cv2
 import numpy as np
 
 from mapreview.assets import read_asset
+from mapreview.lazy import lazy_module
 from mapreview.types import Flight, MapCloud, TreeInventory
+
+if TYPE_CHECKING:
+    import cv2
+else:
+    cv2 = lazy_module("cv2")
 
 # BGR colours per trajectory kind (the app uses the same hues)
 COLOURS = {

@@ -17,28 +17,37 @@ from __future__ import annotations
 import importlib
 import logging
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from scipy.optimize import least_squares
-from scipy.spatial import cKDTree
 
 from mapreview.backend.graph import landmark_groups
 from mapreview.config import MapsConfig
 from mapreview.geometry import rot2
+from mapreview.lazy import lazy_module
 from mapreview.types import MapCloud, PoseGraph, Solution, TreeInventory
+
+if TYPE_CHECKING:
+    from scipy import optimize, spatial
+else:
+    optimize = lazy_module("scipy.optimize")
+    spatial = lazy_module("scipy.spatial")
 
 log = logging.getLogger(__name__)
 
 # SciPy's trust-region loop itself and its loss (see _trf_cauchy); private, so looked up
-# defensively: without them the public least_squares runs
-_construct_loss: Any = None
-_trf_no_bounds: Any = None
-try:
-    _construct_loss = importlib.import_module("scipy.optimize._lsq.least_squares").construct_loss_function
-    _trf_no_bounds = importlib.import_module("scipy.optimize._lsq.trf").trf_no_bounds
-except (ImportError, AttributeError):  # pragma: no cover - another SciPy layout
-    _construct_loss = _trf_no_bounds = None
+# defensively at the first fit (SciPy's optimize loads then, not with this module): without
+# them (None) the public least_squares runs
+_UNSET: Any = object()
+_construct_loss: Any = _UNSET
+_trf_no_bounds: Any = _UNSET
+
+
+def _private(module: str, name: str) -> Any:
+    try:
+        return getattr(importlib.import_module(module), name)
+    except (ImportError, AttributeError):  # pragma: no cover - another SciPy layout
+        return None
 
 
 def observations_world(graph: PoseGraph, solution: Solution) -> np.ndarray:
@@ -56,7 +65,7 @@ def support_points(
     radii_m: np.ndarray,
     *,
     gate_m: float,
-    kdtree: cKDTree | None = None,
+    kdtree: spatial.cKDTree | None = None,
 ) -> list[np.ndarray]:
     """Per landmark, the indices into ``cloud`` of its supporting contour points (see module).
 
@@ -67,7 +76,7 @@ def support_points(
     if len(cloud) == 0 or n == 0:
         return [np.zeros(0, np.int64) for _ in range(n)]
     xy = cloud.xyz_m[:, :2].astype(np.float64)
-    tree = kdtree if kdtree is not None else cKDTree(xy)
+    tree = kdtree if kdtree is not None else spatial.cKDTree(xy)
     near = tree.query_ball_point(centres_xy, r=radii_m + gate_m)
     order = np.argsort(graph.obs_landmark, kind="stable")
     bounds = np.searchsorted(graph.obs_landmark[order], np.arange(n + 1))
@@ -94,7 +103,11 @@ def _trf_cauchy(
     method="trf")``: the same trust-region iterations (SciPy's own ``trf_no_bounds`` and loss,
     with its defaults), without the argument checks and function wrappers around them, which
     cost a stem's refit about as much as the iterations. Returns ``x``, ``fun`` and ``jac``."""
-    global _trf_no_bounds
+    global _construct_loss, _trf_no_bounds
+    if _construct_loss is _UNSET:
+        _construct_loss = _private("scipy.optimize._lsq.least_squares", "construct_loss_function")
+    if _trf_no_bounds is _UNSET:
+        _trf_no_bounds = _private("scipy.optimize._lsq.trf", "trf_no_bounds")
     if _trf_no_bounds is not None and _construct_loss is not None:
         f0 = residual(start)
         try:
@@ -106,7 +119,7 @@ def _trf_cauchy(
         except TypeError:  # another SciPy whose private signature differs: the public call from now on
             log.debug("SciPy's trf_no_bounds has another signature; using least_squares", exc_info=True)
             _trf_no_bounds = None
-    sol = least_squares(residual, start, jac=jacobian, loss="cauchy", f_scale=scale_m, method="trf")
+    sol = optimize.least_squares(residual, start, jac=jacobian, loss="cauchy", f_scale=scale_m, method="trf")
     return np.asarray(sol.x), np.asarray(sol.fun), np.asarray(sol.jac)
 
 
@@ -138,7 +151,7 @@ def fit_circle(
 
     start = np.array([centre0[0], centre0[1], max(radius0, 1e-3)])
     if reference:
-        sol = least_squares(residual, start, jac=jacobian, loss="cauchy", f_scale=scale_m, method="trf")
+        sol = optimize.least_squares(residual, start, jac=jacobian, loss="cauchy", f_scale=scale_m, method="trf")
         x, res, jac = sol.x, sol.fun, sol.jac
     else:
         x, res, jac = _trf_cauchy(residual, jacobian, start, scale_m)
@@ -171,7 +184,7 @@ def tree_inventory(
     cloud: MapCloud | None = None,
     *,
     config: MapsConfig | None = None,
-    kdtree: cKDTree | None = None,
+    kdtree: spatial.cKDTree | None = None,
 ) -> TreeInventory:
     """One row per stem, in the world frame of ``solution``; ``landmark_ids`` maps each row to
     the graph's landmarks it merges (landmarks tied by a loop the solution keeps, see

@@ -12,8 +12,16 @@ ENU (x east, y north, z up), body FLU (x forward, y left, z up).
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
-from scipy.spatial.transform import Rotation
+
+from mapreview.lazy import lazy_module
+
+if TYPE_CHECKING:
+    from scipy.spatial import transform
+else:
+    transform = lazy_module("scipy.spatial.transform")
 
 P_WORLD = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])  # NED -> ENU (own inverse)
 P_BODY = np.diag([1.0, -1.0, -1.0])  # FRD -> FLU (own inverse)
@@ -38,7 +46,7 @@ def yaw_ned_to_enu(psi: np.ndarray | float) -> np.ndarray | float:
 
 def rotation_ned_frd(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np.ndarray:
     """``(N, 3, 3)`` ``R_ned_frd`` from ZYX Euler angles (rad)."""
-    return Rotation.from_euler("ZYX", np.column_stack([yaw, pitch, roll])).as_matrix()
+    return transform.Rotation.from_euler("ZYX", np.column_stack([yaw, pitch, roll])).as_matrix()
 
 
 def rotation_enu_flu(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np.ndarray:
@@ -48,5 +56,5 @@ def rotation_enu_flu(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np
 
 def quat_enu_flu(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np.ndarray:
     """``(N, 4)`` quaternions ``(x, y, z, w)`` of ``R_enu_flu`` (w ≥ 0 for a stable sign)."""
-    q = Rotation.from_matrix(rotation_enu_flu(roll, pitch, yaw)).as_quat()
+    q = transform.Rotation.from_matrix(rotation_enu_flu(roll, pitch, yaw)).as_quat()
     return np.where(q[:, 3:4] < 0.0, -q, q)

@@ -18,11 +18,17 @@ only looks at the circles within range.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from mapreview.geometry import wrap_angle
+from mapreview.lazy import lazy_module
+
+if TYPE_CHECKING:
+    from scipy import spatial
+else:
+    spatial = lazy_module("scipy.spatial")
 
 _TWO_PI = 2.0 * np.pi
 _EDGE_RAD = 1e-9  # widen angular windows a hair so beams exactly on an edge are kept
@@ -290,7 +296,7 @@ class Scene:
         self._poly_seg_bands = (
             None if polygon_bands_m is None else np.asarray(polygon_bands_m, float).reshape(-1, 2)[self._poly_owner]
         )
-        self._tree = cKDTree(self.centres_xy) if len(self.centres_xy) else None
+        self._tree = spatial.cKDTree(self.centres_xy) if len(self.centres_xy) else None
         self._max_radius = float(self.radii_m.max()) if self.radii_m.size else 0.0
 
     @property

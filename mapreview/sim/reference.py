@@ -13,9 +13,16 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy.interpolate import CubicSpline
+
+from mapreview.lazy import lazy_module
+
+if TYPE_CHECKING:
+    from scipy import interpolate
+else:
+    interpolate = lazy_module("scipy.interpolate")
 
 
 @dataclass(frozen=True)
@@ -27,8 +34,8 @@ class Reference:
     """
 
     t_s: np.ndarray
-    pos: CubicSpline  # t -> (3,) m
-    yaw: CubicSpline  # t -> unwrapped yaw, rad
+    pos: interpolate.CubicSpline  # t -> (3,) m
+    yaw: interpolate.CubicSpline  # t -> unwrapped yaw, rad
     waypoints_xy: np.ndarray
     duration_s: float
     path_length_m: float
@@ -95,7 +102,7 @@ def build_reference(
     else:
         pts = wp
     chord = np.r_[0.0, np.cumsum(np.hypot(*np.diff(pts, axis=0).T))]
-    shape = CubicSpline(chord, pts, bc_type="periodic" if closed else "not-a-knot")
+    shape = interpolate.CubicSpline(chord, pts, bc_type="periodic" if closed else "not-a-knot")
     # Arc length of one lap, tabulated finely so that time -> path parameter is accurate.
     u = np.linspace(0.0, chord[-1], 4000)
     d = shape(u, 1)
@@ -136,8 +143,8 @@ def build_reference(
         raise ValueError(f"yaw_mode must be 'tangent' or 'fixed', not {yaw_mode!r}")
     return Reference(
         t_s=t,
-        pos=CubicSpline(t, pos),
-        yaw=CubicSpline(t, yaw),
+        pos=interpolate.CubicSpline(t, pos),
+        yaw=interpolate.CubicSpline(t, yaw),
         waypoints_xy=wp,
         duration_s=float(duration_s),
         path_length_m=float(total_len),

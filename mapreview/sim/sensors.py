@@ -15,11 +15,17 @@ rest the accelerometer reads +9.81 m/s² on z.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
+from mapreview.lazy import lazy_module
 from mapreview.sim.world import World
+
+if TYPE_CHECKING:
+    from scipy.spatial import transform
+else:
+    transform = lazy_module("scipy.spatial.transform")
 
 GROUND_LABEL = -2
 
@@ -165,8 +171,8 @@ class ImuModel:
         )
         tilt_err = rng.normal(0.0, self.attitude_noise_rad, (n, 2))
         # Errors applied in the world frame: the yaw error turns about world z.
-        err = Rotation.from_euler("ZYX", np.column_stack([yaw_err, tilt_err[:, 1], tilt_err[:, 0]]))
-        q = (err * Rotation.from_matrix(R_enu_flu)).as_quat()
+        err = transform.Rotation.from_euler("ZYX", np.column_stack([yaw_err, tilt_err[:, 1], tilt_err[:, 0]]))
+        q = (err * transform.Rotation.from_matrix(R_enu_flu)).as_quat()
         q = np.where(q[:, 3:4] < 0.0, -q, q)
         g_bias = rng.normal(0.0, self.gyro_bias_radps, 3)
         a_bias = rng.normal(0.0, self.accel_bias_mps2, 3)

@@ -20,9 +20,17 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy import linalg, signal
+
+from mapreview.lazy import lazy_module
+
+if TYPE_CHECKING:
+    from scipy import linalg, signal
+else:
+    linalg = lazy_module("scipy.linalg")
+    signal = lazy_module("scipy.signal")
 
 GRAVITY_MPS2 = 9.81
 

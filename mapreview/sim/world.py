@@ -17,12 +17,18 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from mapreview.config import SimConfig
+from mapreview.lazy import lazy_module
 from mapreview.sim.laser import Scene
+
+if TYPE_CHECKING:
+    from scipy import spatial
+else:
+    spatial = lazy_module("scipy.spatial")
 
 
 @dataclass(frozen=True)
@@ -126,7 +132,7 @@ def _dart_throw(
     bounds: np.ndarray,
     min_spacing_m: float,
     radius_range: tuple[float, float],
-    path_tree: cKDTree | None,
+    path_tree: spatial.cKDTree | None,
     clearance_m: float,
     radius_sampler: Callable[[int], np.ndarray],
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -183,7 +189,7 @@ def make_forest(cfg: SimConfig, rng: np.random.Generator, path_xy: np.ndarray, g
     """A forest around ``path_xy`` ``(N, 2)`` (the reference path, kept clear of obstacles)."""
     w, h = float(cfg.area_m[0]), float(cfg.area_m[1])
     bounds = np.array([-w / 2, -h / 2, w / 2, h / 2])
-    path_tree = cKDTree(path_xy)
+    path_tree = spatial.cKDTree(path_xy)
     r_lo, r_hi = float(cfg.tree_radius_m[0]), float(cfg.tree_radius_m[1])
 
     def radii(n: int) -> np.ndarray:  # most stems are thin, a few are thick
@@ -251,7 +257,7 @@ def make_indoor(cfg: SimConfig, rng: np.random.Generator, path_xy: np.ndarray) -
     """A room ``cfg.room_m`` around the take-off point with walls, square pillars and poles."""
     w, h = float(cfg.room_m[0]), float(cfg.room_m[1])
     bounds = np.array([-w / 2, -h / 2, w / 2, h / 2])
-    path_tree = cKDTree(path_xy)
+    path_tree = spatial.cKDTree(path_xy)
     corners = np.array([[-w / 2, -h / 2], [w / 2, -h / 2], [w / 2, h / 2], [-w / 2, h / 2]])
     walls_p0, walls_p1 = corners, np.roll(corners, -1, axis=0)
     # Pillars on a regular structural grid, where the path leaves room for them.
@@ -271,7 +277,7 @@ def make_indoor(cfg: SimConfig, rng: np.random.Generator, path_xy: np.ndarray) -
         lambda n: np.full(n, r),
     )
     if len(pillars_xy) and len(xy):  # keep poles off the pillars
-        keep = cKDTree(pillars_xy).query(xy)[0] > half * math.sqrt(2.0) + r + 0.3
+        keep = spatial.cKDTree(pillars_xy).query(xy)[0] > half * math.sqrt(2.0) + r + 0.3
         xy, rad = xy[keep], rad[keep]
     scene = Scene(xy, rad, segments=(seg_p0, seg_p1))
     return World(

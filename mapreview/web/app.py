@@ -25,13 +25,14 @@ import time
 import zipfile
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import viser
 
 from mapreview.config import Config
 from mapreview.errors import MapReviewError, ServerError
 from mapreview.geometry import compose, inverse, relative, transform_points
+from mapreview.lazy import lazy_module
 from mapreview.review.session import ReviewSession
 from mapreview.review.store import ReviewStore
 from mapreview.types import Decision, LoopStatus, Solution
@@ -47,6 +48,11 @@ from mapreview.web.scene import (
     layer_groups,
     remove_node,
 )
+
+if TYPE_CHECKING:
+    import viser
+else:
+    viser = lazy_module("viser")
 
 log = logging.getLogger(__name__)
 

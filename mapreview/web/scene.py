@@ -21,13 +21,18 @@ import functools
 import logging
 import threading
 from collections.abc import Callable, Mapping, Sequence
-from typing import Any, Concatenate, ParamSpec, TypeVar
+from typing import TYPE_CHECKING, Any, Concatenate, ParamSpec, TypeVar
 
 import numpy as np
-import viser
 
 from mapreview.geometry import quat_from_yaw, transform_points
+from mapreview.lazy import lazy_module
 from mapreview.web.plots import STATUS_COLOURS, TRAJ_COLOURS
+
+if TYPE_CHECKING:
+    import viser
+else:
+    viser = lazy_module("viser")
 
 log = logging.getLogger(__name__)
 
