@@ -1,7 +1,9 @@
 """``mapreview simulate|info|process|serve|export`` — the only place errors become exit codes.
 
 Each command is a parser plus a ``_cmd_*`` function that unpacks options into a
-:class:`~mapreview.config.Config` and calls the stage; the stages never print or exit.
+:class:`~mapreview.config.Config` and calls the stage; the stages never print or exit. The
+modules a command calls are named at the top and loaded when that command runs
+(:func:`mapreview.lazy.lazy_module`): ``--help`` loads the parser alone, ``info`` the log readers.
 """
 
 from __future__ import annotations
@@ -14,20 +16,26 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from mapreview.batch import run_batch
 from mapreview.config import Config
 from mapreview.errors import MapReviewError
 from mapreview.lazy import lazy_module
-from mapreview.logs import open_flight
-from mapreview.logs.report import format_info, info_dict
-from mapreview.pipeline import export_review, log_estimator, process
-from mapreview.sim import simulate
-from mapreview.web.app import serve
 
+# The commands' modules, loaded when their command runs: `mapreview --help` and `mapreview
+# info` (and a typo's error) start without the pipeline, the simulator, Dask or the app.
 if TYPE_CHECKING:
     import tqdm
+
+    from mapreview import batch, logs, pipeline, sim
+    from mapreview.logs import report as log_report
+    from mapreview.web import app
 else:
     tqdm = lazy_module("tqdm")
+    batch = lazy_module("mapreview.batch")
+    logs = lazy_module("mapreview.logs")
+    log_report = lazy_module("mapreview.logs.report")
+    pipeline = lazy_module("mapreview.pipeline")
+    sim = lazy_module("mapreview.sim")
+    app = lazy_module("mapreview.web.app")
 
 log = logging.getLogger("mapreview")
 
@@ -66,11 +74,11 @@ def _positive_int(text: str) -> int:
 def _cmd_info(args: argparse.Namespace) -> int:
     config = _load_config(args)
     # info describes a log whatever it holds: a role with several candidates is reported, not refused
-    flight = open_flight(args.logs, config.logs, progress=not args.json and sys.stderr.isatty(), lenient=True)
+    flight = logs.open_flight(args.logs, config.logs, progress=not args.json and sys.stderr.isatty(), lenient=True)
     if args.json:
-        print(json.dumps(info_dict(flight), indent=2))
+        print(json.dumps(log_report.info_dict(flight), indent=2))
     else:
-        print(format_info(flight))
+        print(log_report.format_info(flight))
     return 0
 
 
@@ -88,15 +96,15 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     }
     config = config.with_overrides("sim", **overrides)
     # The simulator records; the front-end that feeds its controller comes from the pipeline.
-    estimator = log_estimator() if config.sim.controller_feedback == "frontend" else None
-    result = simulate(config.sim, args.out, report_dir=args.report, estimator=estimator)
+    estimator = pipeline.log_estimator() if config.sim.controller_feedback == "frontend" else None
+    result = sim.simulate(config.sim, args.out, report_dir=args.report, estimator=estimator)
     print(result.summary())
     return 0
 
 
 def _cmd_process(args: argparse.Namespace) -> int:
     config = _load_config(args)
-    result = process(args.logs, config, out_dir=args.out, progress=True, use_cache=not args.no_cache)
+    result = pipeline.process(args.logs, config, out_dir=args.out, progress=True, use_cache=not args.no_cache)
     print(result.summary())
     return 0
 
@@ -122,7 +130,7 @@ def _cmd_batch(args: argparse.Namespace) -> int:
             bar.write(f"FAILED {row['flight']}: {row['error']} — {row['remedy']}", file=sys.stderr)
 
     try:
-        result = run_batch(
+        result = batch.run_batch(
             args.logs, args.out, config, scheduler=args.scheduler, workers=args.workers,
             use_cache=not args.no_cache, retry_failed=args.retry_failed, progress=progress,
             announce=lambda text: print(text, file=sys.stderr, flush=True),
@@ -142,12 +150,12 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     )
     if args.review_db:
         config = config.with_overrides("review", db_path=str(args.review_db))
-    serve(args.logs, config, out_dir=args.out, announce=lambda text: print(text, file=sys.stderr, flush=True))
+    app.serve(args.logs, config, out_dir=args.out, announce=lambda text: print(text, file=sys.stderr, flush=True))
     return 0
 
 
 def _cmd_export(args: argparse.Namespace) -> int:
-    written = export_review(args.review, formats=args.format, out_dir=args.out, trajectory=args.trajectory)
+    written = pipeline.export_review(args.review, formats=args.format, out_dir=args.out, trajectory=args.trajectory)
     for path in written:
         print(path)
     return 0

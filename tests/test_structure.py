@@ -8,6 +8,7 @@
 * No circle between modules.
 * ``mapreview --help`` and ``mapreview info LOG`` load none of the heavy libraries (they are
   bound lazily, :mod:`mapreview.lazy`); neither does importing the orchestration or the app.
+  Only the command line binds modules of the package lazily (its commands' modules).
 """
 
 from __future__ import annotations
@@ -31,6 +32,10 @@ SAMPLE_LOG = ROOT / "sample_logs" / "forest_loop.mcap"
 #: Folders whose function-level imports of the package's own modules are not moved yet.
 #: Empty this list when they are; the test says so once a folder listed has none left.
 FUNCTION_LEVEL_IMPORTS_NOT_YET_MOVED: list[str] = ["mapreview/web/"]
+
+#: The one module that may bind the package's own modules lazily (``lazy_module("mapreview…")``):
+#: the command line, whose commands' modules load when their command runs.
+DEFERS_OWN_MODULES = ("mapreview/cli.py",)
 
 #: Layers, lowest first: a module may import its own folder's modules and any lower layer's.
 LAYERS: list[set[str]] = [
@@ -120,6 +125,20 @@ def test_no_function_level_import_of_the_package_own_modules() -> None:
     assert not wrong, "imports of the package's own modules inside functions (move them to the top):\n" + "\n".join(wrong)
     done = [p for p in FUNCTION_LEVEL_IMPORTS_NOT_YET_MOVED if not any(f.startswith(p) for f in pending)]
     assert not done, f"{done} have no function-level imports left: empty FUNCTION_LEVEL_IMPORTS_NOT_YET_MOVED"
+
+
+def test_only_the_command_line_defers_the_package_modules() -> None:
+    found = []
+    for path in MODULES.values():
+        rel = path.relative_to(ROOT).as_posix()
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if (
+                isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and node.func.id == "lazy_module"
+                and node.args and isinstance(node.args[0], ast.Constant) and str(node.args[0].value).startswith("mapreview")
+                and rel not in DEFERS_OWN_MODULES
+            ):
+                found.append(f"{rel}:{node.lineno}: {ast.unparse(node)}")
+    assert not found, "modules of the package bound lazily outside the command line (import them at the top):\n" + "\n".join(found)
 
 
 def test_layers_import_downwards_only() -> None:
