@@ -14,13 +14,18 @@ import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from string import Template
-from typing import Any, SupportsFloat, SupportsIndex
+from typing import TYPE_CHECKING, Any, SupportsFloat, SupportsIndex
 
-import cv2
 import numpy as np
 
 from mapreview.assets import read_asset
+from mapreview.lazy import lazy_module
 from mapreview.types import Flight, MapCloud, TreeInventory
+
+if TYPE_CHECKING:
+    import cv2
+else:
+    cv2 = lazy_module("cv2")
 
 # BGR colours per trajectory kind (the app uses the same hues)
 COLOURS = {

@@ -25,13 +25,14 @@ import time
 import zipfile
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import viser
 
 from mapreview.config import Config
 from mapreview.errors import MapReviewError, ServerError
 from mapreview.geometry import compose, inverse, relative
+from mapreview.lazy import lazy_module
 from mapreview.review.session import ReviewSession
 from mapreview.review.store import ReviewStore
 from mapreview.types import Decision, LoopStatus
@@ -48,6 +49,11 @@ from mapreview.web.scene import (
     remove_node,
 )
 from mapreview.web.trees import TreesPanel
+
+if TYPE_CHECKING:
+    import viser
+else:
+    viser = lazy_module("viser")
 
 log = logging.getLogger(__name__)
 

@@ -22,18 +22,24 @@ from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 import plotly.graph_objects as go
-import viser
 
 from mapreview.errors import MapReviewError
 from mapreview.geometry import transform_points
+from mapreview.lazy import lazy_module
+from mapreview.maps import tree_inventory
+from mapreview.maps.trees import fit_circle
 from mapreview.review.store import ReviewEvent
 from mapreview.types import Decision, Solution, TreeInventory
 from mapreview.web import plots
 
 if TYPE_CHECKING:
+    import viser
+
     from mapreview.pipeline import PipelineResult
     from mapreview.review.session import ReviewSession
     from mapreview.web.app import ReviewApp
+else:
+    viser = lazy_module("viser")
 
 #: the Trees tab's orders: name -> sort key of an inventory row
 TREE_SORTS: dict[str, Callable[[TreeInventory, int], float]] = {
@@ -171,8 +177,6 @@ class TreesPanel:
     def redraw(self) -> None:
         """After a solve: the exported inventory (with the reviewed cloud), every browser's
         list and selected tree, the landmark list."""
-        from mapreview.maps import tree_inventory
-
         app, s, r = self.app, self.session, self.result
         if s is None or r is None or s.solution is None:
             return
@@ -407,8 +411,6 @@ class TreesPanel:
     def _fit(self, lm: int) -> tuple[np.ndarray, float, dict[str, np.ndarray], str]:
         """The landmark's centre and radius (refit to its reviewed contour when it pins them),
         its contour points per trajectory and the refit's words."""
-        from mapreview.maps.trees import fit_circle
-
         r, s = self.result, self.session
         assert r is not None and s is not None and s.solution is not None
         centre = np.asarray(s.solution.landmark_xy[lm], float)
