@@ -18,7 +18,8 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Any, cast
+from contextlib import AbstractContextManager
+from typing import TYPE_CHECKING, Any, Protocol, cast
 
 import numpy as np
 import plotly.graph_objects as go
@@ -35,11 +36,39 @@ from mapreview.web import plots
 if TYPE_CHECKING:
     import viser
 
+    from mapreview.config import Config
     from mapreview.pipeline import PipelineResult
     from mapreview.review.session import ReviewSession
-    from mapreview.web.app import ReviewApp
 else:
     viser = lazy_module("viser")
+
+class TreesHost(Protocol):
+    """What the Trees panel needs of the app that holds it (:class:`mapreview.web.app.ReviewApp`):
+    its result and session, the full-resolution clouds, the lock of its redraws, the truth's
+    alignment and the acknowledgement line it shows."""
+
+    _last_saved: str
+
+    @property
+    def config(self) -> Config: ...
+
+    @property
+    def result(self) -> Any: ...
+
+    @property
+    def session(self) -> ReviewSession | None: ...
+
+    @property
+    def _clouds(self) -> dict[str, Any]: ...
+
+    @property
+    def _view_lock(self) -> AbstractContextManager[Any]: ...
+
+    @property
+    def _T_map_truth(self) -> np.ndarray: ...
+
+    def _show_saved(self) -> None: ...
+
 
 #: the Trees tab's orders: name -> sort key of an inventory row
 TREE_SORTS: dict[str, Callable[[TreeInventory, int], float]] = {
@@ -81,7 +110,7 @@ class TreeView:
 class TreesPanel:
     """The Trees tab of a :class:`~mapreview.web.app.ReviewApp` (see the module)."""
 
-    def __init__(self, app: ReviewApp) -> None:
+    def __init__(self, app: TreesHost) -> None:
         self.app = app
         self.inventory: TreeInventory | None = None
         self.row_of = np.zeros(0, dtype=np.int64)  # graph landmark -> inventory row
