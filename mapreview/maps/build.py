@@ -13,10 +13,9 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from mapreview.config import MapsConfig
-from mapreview.maps.metrics import map_quality, truth_errors
+from mapreview.maps.metrics import map_kdtree, map_quality, truth_errors
 from mapreview.maps.occupancy import OccupancyGrid, hit_cell_count, occupancy_grid
 from mapreview.maps.project import clean_cloud, project_scans
 from mapreview.maps.trees import tree_inventory
@@ -147,7 +146,7 @@ def build_layers(
     config = config or MapsConfig()
     kind = trajectory or solution.kind
     raw = project_scans(flight, frontend, solution.poses, trajectory=kind, config=config)
-    tree = cKDTree(raw.xyz_m[:, :2].astype(np.float64)) if len(raw) else None
+    tree = map_kdtree(raw)
     inventory = tree_inventory(graph, solution, raw, config=config, kdtree=tree)
     hits = hit_cell_count(flight, frontend, solution.poses, config) if with_grid else None
     return MapLayers(

@@ -35,6 +35,30 @@ log = logging.getLogger(__name__)
 
 _NN_SAMPLES = 20_000
 _NN_K = 48
+_NN_K_FIRST = 8  # most samples find a point of another pass among their 8 nearest
+
+
+def map_kdtree(cloud: MapCloud) -> cKDTree | None:
+    """The ``cKDTree`` of the cloud's x-y that the tree refits and the figures share (None for
+    an empty cloud). Built unbalanced and without shrinking the nodes to their points, which
+    halves the build on a map's ~10^6 points; the queries answer the same (exact searches)."""
+    if len(cloud) == 0:
+        return None
+    return cKDTree(cloud.xyz_m[:, :2].astype(np.float64), balanced_tree=False, compact_nodes=False)
+
+
+def _first_other(
+    tree: cKDTree, xy: np.ndarray, stamp_ns: np.ndarray, q: np.ndarray, k: int, gap_ns: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Distance to the nearest of the ``k`` nearest neighbours of each ``xy[q]`` whose stamp is
+    at least ``gap_ns`` away (NaN when none is), and whether there was one."""
+    dist_q, nbr = tree.query(xy[q], k=k)
+    dist = np.asarray(dist_q).reshape(q.size, k)  # scipy-stubs: scalar-or-array
+    nbr = np.asarray(nbr).reshape(q.size, k)
+    other = np.abs(stamp_ns[nbr] - stamp_ns[q][:, None]) >= gap_ns
+    first = np.argmax(other, axis=1)
+    has = other.any(axis=1)
+    return np.where(has, dist[np.arange(q.size), first], np.nan), has
 
 
 def contour_spreads(cloud: MapCloud, inventory: TreeInventory, *, gate_m: float, kdtree: cKDTree | None = None) -> np.ndarray:
@@ -92,15 +116,17 @@ def revisit_nn(
     rng = np.random.default_rng(seed)
     q = rng.choice(len(cloud), size=min(samples, len(cloud)), replace=False)
     k = min(_NN_K, len(cloud))
-    dist_q, nbr = (kdtree if kdtree is not None else cKDTree(xy)).query(xy[q], k=k)
-    dist = np.asarray(dist_q)  # scipy-stubs: scalar-or-array; a (Q, 2) query with k > 1 gives (Q, k)
-    gap_ns = np.abs(cloud.stamp_ns[nbr] - cloud.stamp_ns[q][:, None])
-    other = gap_ns >= int(min_gap_s * 1e9)
-    first = np.argmax(other, axis=1)
-    has = other.any(axis=1)
+    tree = kdtree if kdtree is not None else cKDTree(xy)
+    gap_ns = int(min_gap_s * 1e9)
+    # the same answer as one query of k neighbours: the nearest point of another pass among the
+    # first few is the nearest among the k; only the samples without one ask for all k
+    dist, has = _first_other(tree, xy, cloud.stamp_ns, q, min(_NN_K_FIRST, k), gap_ns)
+    if k > _NN_K_FIRST and not has.all():
+        rest = np.flatnonzero(~has)
+        dist[rest], has[rest] = _first_other(tree, xy, cloud.stamp_ns, q[rest], k, gap_ns)
     if not has.any():
         return float("nan")
-    return float(np.mean(dist[np.arange(q.size), first][has]))
+    return float(np.mean(dist[has]))
 
 
 def point_entropy(cloud: MapCloud, cell_m: float) -> float:
