@@ -12,6 +12,7 @@ from mapreview.config import MapsConfig
 from mapreview.errors import ExportError
 from mapreview.maps import downsample, occupancy_grid, project_scans, remove_outliers
 from mapreview.maps.occupancy import FREE, OCCUPIED, UNKNOWN
+from mapreview.maps.project import downsample_reference
 from mapreview.types import MapCloud
 
 
@@ -83,6 +84,21 @@ def test_downsample_keeps_real_attributes(world: World) -> None:
     # one point per 5 cm voxel
     cells = np.floor((down.xyz_m - cloud.xyz_m.min(0)) / 0.05).astype(int)  # Open3D's voxel grid starts at the min bound
     assert np.unique(cells, axis=0).shape[0] >= 0.9 * len(down)
+
+
+def _rows(cloud: MapCloud) -> np.ndarray:
+    """The cloud's points with their stamp and keyframe, as sorted records (order-free)."""
+    xyz = cloud.xyz_m
+    return np.sort(np.rec.fromarrays([xyz[:, 0], xyz[:, 1], xyz[:, 2], cloud.stamp_ns, cloud.keyframe]))
+
+
+@pytest.mark.parametrize("voxel_m", [0.05, 0.13])
+def test_downsample_is_open3ds_voxel_grid(world: World, voxel_m: float) -> None:
+    cloud = project_scans(world.flight, world.frontend, world.truth_poses, trajectory="truth")
+    down, ref = downsample(cloud, voxel_m), downsample_reference(cloud, voxel_m)
+    # the same centroids (bit for bit), stamps and keyframes as Open3D's trace, in another order
+    assert len(down) == len(ref) > 0
+    np.testing.assert_array_equal(_rows(down), _rows(ref))
 
 
 @pytest.mark.parametrize("method", ["statistical", "radius"])

@@ -10,6 +10,7 @@ import pickle
 
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 
 from mapreview.config import Config
 from mapreview.maps import (
@@ -20,7 +21,8 @@ from mapreview.maps import (
     project_scans,
     tree_inventory,
 )
-from mapreview.maps.metrics import point_entropy
+from mapreview.maps.metrics import point_entropy, revisit_nn
+from mapreview.maps.project import downsample_reference, remove_outliers
 from mapreview.pipeline import process, run
 
 
@@ -104,6 +106,38 @@ def test_point_entropy_counts_cells_like_unique_rows(result) -> None:
     _, counts = np.unique(cells, axis=0, return_counts=True)
     p = counts / counts.sum()
     assert point_entropy(raw, 0.1) == float(-(p * np.log2(p)).sum())
+
+
+def _rows(cloud) -> np.ndarray:
+    xyz = cloud.xyz_m
+    return np.sort(np.rec.fromarrays([xyz[:, 0], xyz[:, 1], xyz[:, 2], cloud.stamp_ns, cloud.keyframe]))
+
+
+def test_cleaned_cloud_is_open3ds_voxel_grid_and_outlier_removal(result) -> None:
+    """The NumPy voxel grid feeds the statistical outlier removal the same points as Open3D's
+    ``voxel_down_sample_and_trace``: the exported cloud holds the same points (their order is
+    the voxels' first points', no longer Open3D's hash order)."""
+    cfg = result.config.maps
+    layers = result.layers()["global"]
+    ref = remove_outliers(
+        downsample_reference(layers.raw, cfg.voxel_m),
+        method=cfg.outlier_method, neighbors=cfg.outlier_neighbors, std_ratio=cfg.outlier_std,
+    )
+    assert len(layers.cloud) == len(ref) > 0
+    np.testing.assert_array_equal(_rows(layers.cloud), _rows(ref))
+
+
+def test_revisit_distance_is_one_query_of_48_neighbours(result) -> None:
+    """Asking 8 neighbours first and 48 only where needed gives the one-query figure exactly."""
+    raw = result.layers()["frontend"].raw
+    xy = raw.xyz_m[:, :2].astype(np.float64)
+    q = np.random.default_rng(0).choice(len(raw), size=20_000, replace=False)
+    dist, nbr = cKDTree(xy).query(xy[q], k=48)
+    other = np.abs(raw.stamp_ns[nbr] - raw.stamp_ns[q][:, None]) >= 10_000_000_000
+    has = other.any(axis=1)
+    assert 0.5 < has.mean() < 1.0  # some samples need more than 8 neighbours, some have none
+    one = float(np.mean(dist[np.arange(q.size), np.argmax(other, axis=1)][has]))
+    assert revisit_nn(raw) == one == result.layers()["frontend"].quality["revisit_nn_m"]
 
 
 def test_a_warm_process_writes_the_same_files(sample_logs, processed, tmp_path) -> None:
