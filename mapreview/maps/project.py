@@ -92,10 +92,14 @@ def project_scans(
     poses = _check_poses(frontend, poses)
     pts_body, valid = scan_points_body(flight, frontend)
     _, z_laser = laser_in_body(flight)
-    R = rot2(poses[:, 2])  # (K, 2, 2)
-    world = np.einsum("kij,kbj->kbi", R, pts_body) + poses[:, None, :2]
     kf, _ = np.nonzero(valid)
-    xy = world[valid]
+    # only the valid returns are placed (the same products and sums as one einsum over all beams)
+    p = pts_body[valid]
+    R = rot2(poses[:, 2])[kf]  # (N, 2, 2)
+    xy = np.column_stack([
+        R[:, 0, 0] * p[:, 0] + R[:, 0, 1] * p[:, 1] + poses[kf, 0],
+        R[:, 1, 0] * p[:, 0] + R[:, 1, 1] * p[:, 1] + poses[kf, 1],
+    ])
     z = np.asarray(frontend.z_m, dtype=np.float64)[kf] + z_laser
     xyz = np.column_stack([xy, z]).astype(np.float32)
     stamp = np.asarray(frontend.stamp_ns, dtype=np.int64)[kf]
