@@ -116,14 +116,21 @@ def revisit_nn(
     rng = np.random.default_rng(seed)
     q = rng.choice(len(cloud), size=min(samples, len(cloud)), replace=False)
     k = min(_NN_K, len(cloud))
-    tree = kdtree if kdtree is not None else cKDTree(xy)
     gap_ns = int(min_gap_s * 1e9)
-    # the same answer as one query of k neighbours: the nearest point of another pass among the
-    # first few is the nearest among the k; only the samples without one ask for all k
-    dist, has = _first_other(tree, xy, cloud.stamp_ns, q, min(_NN_K_FIRST, k), gap_ns)
-    if k > _NN_K_FIRST and not has.all():
-        rest = np.flatnonzero(~has)
-        dist[rest], has[rest] = _first_other(tree, xy, cloud.stamp_ns, q[rest], k, gap_ns)
+    dist = np.full(q.size, np.nan)
+    has = np.zeros(q.size, bool)
+    # a sample closer than the gap to both ends of the flight has no point of another pass at
+    # all (every sample of a flight shorter than the gap): it is not queried
+    t = cloud.stamp_ns[q]
+    ask = np.flatnonzero((t - cloud.stamp_ns.min() >= gap_ns) | (cloud.stamp_ns.max() - t >= gap_ns))
+    if ask.size:
+        tree = kdtree if kdtree is not None else cKDTree(xy)
+        # the same answer as one query of k neighbours: the nearest point of another pass among
+        # the first few is the nearest among the k; only the samples without one ask for all k
+        dist[ask], has[ask] = _first_other(tree, xy, cloud.stamp_ns, q[ask], min(_NN_K_FIRST, k), gap_ns)
+        rest = ask[~has[ask]]
+        if k > _NN_K_FIRST and rest.size:
+            dist[rest], has[rest] = _first_other(tree, xy, cloud.stamp_ns, q[rest], k, gap_ns)
     if not has.any():
         return float("nan")
     return float(np.mean(dist[has]))
