@@ -138,6 +138,11 @@ def test_revisit_distance_is_one_query_of_48_neighbours(result) -> None:
     assert 0.5 < has.mean() < 1.0  # some samples need more than 8 neighbours, some have none
     one = float(np.mean(dist[np.arange(q.size), np.argmax(other, axis=1)][has]))
     assert revisit_nn(raw) == one == result.layers()["frontend"].quality["revisit_nn_m"]
+    # the first 8 s of the flight: no two scans 10 s apart, no figure
+    first = raw.stamp_ns < raw.stamp_ns.min() + 8_000_000_000
+    short = type(raw)(trajectory="frontend", xyz_m=raw.xyz_m[first], stamp_ns=raw.stamp_ns[first], keyframe=raw.keyframe[first])
+    assert len(short) > 1000 and np.isnan(revisit_nn(short))
+    assert revisit_nn(short, min_gap_s=4.0) > 0
 
 
 def test_a_warm_process_writes_the_same_files(sample_logs, processed, tmp_path) -> None:
