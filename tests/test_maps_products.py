@@ -10,6 +10,7 @@ import pickle
 
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 
 from mapreview.config import Config
 from mapreview.maps import (
@@ -20,7 +21,7 @@ from mapreview.maps import (
     project_scans,
     tree_inventory,
 )
-from mapreview.maps.metrics import point_entropy
+from mapreview.maps.metrics import point_entropy, revisit_nn
 from mapreview.pipeline import process, run
 
 
@@ -104,6 +105,24 @@ def test_point_entropy_counts_cells_like_unique_rows(result) -> None:
     _, counts = np.unique(cells, axis=0, return_counts=True)
     p = counts / counts.sum()
     assert point_entropy(raw, 0.1) == float(-(p * np.log2(p)).sum())
+
+
+def test_revisit_distance_is_one_query_of_48_neighbours(result) -> None:
+    """Asking 8 neighbours first and 48 only where needed gives the one-query figure exactly."""
+    raw = result.layers()["frontend"].raw
+    xy = raw.xyz_m[:, :2].astype(np.float64)
+    q = np.random.default_rng(0).choice(len(raw), size=20_000, replace=False)
+    dist, nbr = cKDTree(xy).query(xy[q], k=48)
+    other = np.abs(raw.stamp_ns[nbr] - raw.stamp_ns[q][:, None]) >= 10_000_000_000
+    has = other.any(axis=1)
+    assert 0.5 < has.mean() < 1.0  # some samples need more than 8 neighbours, some have none
+    one = float(np.mean(dist[np.arange(q.size), np.argmax(other, axis=1)][has]))
+    assert revisit_nn(raw) == one == result.layers()["frontend"].quality["revisit_nn_m"]
+    # the first 8 s of the flight: no two scans 10 s apart, no figure
+    first = raw.stamp_ns < raw.stamp_ns.min() + 8_000_000_000
+    short = type(raw)(trajectory="frontend", xyz_m=raw.xyz_m[first], stamp_ns=raw.stamp_ns[first], keyframe=raw.keyframe[first])
+    assert len(short) > 1000 and np.isnan(revisit_nn(short))
+    assert revisit_nn(short, min_gap_s=4.0) > 0
 
 
 def test_a_warm_process_writes_the_same_files(sample_logs, processed, tmp_path) -> None:
