@@ -211,6 +211,8 @@ def screen_landmarks(graph: PoseGraph, config: BackendConfig) -> LandmarkScreen:
     lr_limit = float(chi2.ppf(p_test, 2))
     order = np.argsort(graph.obs_landmark, kind="stable")
     bounds = np.searchsorted(np.asarray(graph.obs_landmark)[order], np.arange(n_lm + 1))
+    # the static test's quantile for every landmark's 2(m - 1) dof, in one call
+    quantile = chi2.ppf(p_test, 2 * np.maximum(np.diff(bounds) - 1, 1))
     for lm in range(n_lm):
         idx = order[bounds[lm] : bounds[lm + 1]]
         m = idx.size
@@ -224,7 +226,7 @@ def screen_landmarks(graph: PoseGraph, config: BackendConfig) -> LandmarkScreen:
         xy = world[idx]
         mu = (w[:, None] * xy).sum(0) / w.sum()
         chi_static = float((w * ((xy - mu) ** 2).sum(1)).sum())
-        ratio[lm] = chi_static / float(chi2.ppf(p_test, 2 * (m - 1)))
+        ratio[lm] = chi_static / float(quantile[lm])
         tt = t_s[k]
         span[lm] = float(tt[-1] - tt[0]) if m else 0.0
         moving = False

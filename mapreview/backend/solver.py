@@ -78,22 +78,38 @@ def _between(
     return gtsam.BetweenFactorPose2(X(int(i)), X(int(j)), _pose(rel), noise)
 
 
-def _bearing_range(
-    key_pose: int, key_lm: int, xy: np.ndarray, cov: np.ndarray, huber_k: float = 0.0
-):
-    """A tree observed at ``xy`` (body frame) with covariance ``cov`` ``(2, 2)`` as a
-    bearing–range factor; the covariance is propagated with the Jacobian of (bearing, range)."""
-    x, y = float(xy[0]), float(xy[1])
-    r = float(np.hypot(x, y))
-    if r < MIN_RANGE_M:
-        return None
-    jac = np.array([[-y / r**2, x / r**2], [x / r, y / r]])
-    noise = _gaussian(jac @ np.asarray(cov, dtype=float) @ jac.T)
-    if huber_k > 0:
-        noise = gtsam.noiseModel.Robust.Create(
-            gtsam.noiseModel.mEstimator.Huber.Create(huber_k), noise
-        )
-    return gtsam.BearingRangeFactor2D(key_pose, key_lm, gtsam.Rot2(np.arctan2(y, x)), r, noise)
+def _keys(char: str, index: np.ndarray) -> list[int]:
+    """GTSAM's symbol keys ``char`` + ``index`` (``gtsam.symbol``: the character in the top
+    byte), for many indices at once."""
+    return (np.asarray(index, dtype=np.uint64) | np.uint64(ord(char) << 56)).tolist()
+
+
+def _huber(k: float) -> gtsam.noiseModel.mEstimator.Huber | None:
+    return gtsam.noiseModel.mEstimator.Huber.Create(k) if k > 0 else None
+
+
+def _bearing_range_noises(
+    xy: np.ndarray, cov: np.ndarray, huber_k: float = 0.0
+) -> tuple[np.ndarray, np.ndarray, list[gtsam.noiseModel.Base | None]]:
+    """Trees observed at ``xy`` ``(O, 2)`` (body frame) with covariances ``cov`` ``(O, 2, 2)``
+    as bearing–range measurements: bearings, ranges, and the noise models, the covariance
+    propagated with the Jacobian of (bearing, range) (None where the range is below
+    ``MIN_RANGE_M``: no defined bearing)."""
+    xy = np.asarray(xy, dtype=float).reshape(-1, 2)
+    x, y = xy[:, 0], xy[:, 1]
+    r = np.hypot(x, y)
+    ok = r >= MIN_RANGE_M
+    rs = np.where(ok, r, 1.0)
+    jac = np.empty((len(xy), 2, 2))
+    jac[:, 0, 0], jac[:, 0, 1] = -y / rs**2, x / rs**2
+    jac[:, 1, 0], jac[:, 1, 1] = x / rs, y / rs
+    c = jac @ np.asarray(cov, dtype=float).reshape(-1, 2, 2) @ jac.transpose(0, 2, 1)
+    huber = _huber(huber_k)
+    noises: list[gtsam.noiseModel.Base | None] = [None] * len(xy)
+    for n in np.flatnonzero(ok).tolist():
+        noise = gtsam.noiseModel.Gaussian.Covariance(c[n])
+        noises[n] = noise if huber is None else gtsam.noiseModel.Robust.Create(huber, noise)
+    return np.arctan2(y, x), r, noises
 
 
 class _Factors:
@@ -169,28 +185,45 @@ class _Factors:
         if scale == self.noise_scale and np.array_equal(mask, self.landmark_mask):
             return False
         if scale != self.noise_scale:
-            self._all_landmarks = (
-                [
-                    _bearing_range(X(int(k)), L(int(lm)), xy, cov * scale**2, self._landmark_huber_k)
-                    for k, lm, xy, cov in zip(g.obs_pose, g.obs_landmark, g.obs_xy, g.obs_cov, strict=True)
-                ]
-                if self._use_landmarks
-                else []
-            )
+            self._build_landmarks(scale)
         self.noise_scale = scale
         self.landmark_mask = mask
-        self.landmarks = []
-        self.landmark_obs = []  # observation index of each landmark factor
+        lm_of = np.asarray(g.obs_landmark, dtype=np.int64)
+        sel = np.flatnonzero(self._obs_valid & mask[lm_of]) if self._use_landmarks else np.zeros(0, np.int64)
+        self.landmark_obs = sel.tolist()  # observation index of each landmark factor
+        every = self._all_landmarks
+        self.landmarks = [every[n] for n in self.landmark_obs]
         observed = np.zeros(n_lm, dtype=bool)
-        for n, f in enumerate(self._all_landmarks):
-            lm = int(g.obs_landmark[n])
-            if f is not None and mask[lm]:
-                self.landmarks.append(f)
-                self.landmark_obs.append(n)
-                observed[lm] = True
+        observed[lm_of[sel]] = True
         self.observed = observed
         self._build_base()
         return True
+
+    def _build_landmarks(self, scale: float) -> None:
+        """Every observation's bearing–range factor (None without a bearing) with its
+        standard deviations times ``scale``; their measurements and noise models are kept for
+        the window's factors (the same on other keys)."""
+        g = self.graph
+        if not self._use_landmarks or len(g.obs_pose) == 0:
+            self._all_landmarks, self.obs_rot, self.obs_range, self.obs_noise = [], [], np.zeros(0), []
+            self.obs_range_list = []
+            self._obs_valid = np.zeros(len(g.obs_pose), dtype=bool)
+            return
+        bearing, rng, noises = _bearing_range_noises(
+            g.obs_xy, np.asarray(g.obs_cov, dtype=float) * scale**2, self._landmark_huber_k
+        )
+        pose_keys = _keys("x", np.asarray(g.obs_pose, dtype=np.int64))
+        lm_keys = _keys("l", np.asarray(g.obs_landmark, dtype=np.int64))
+        rot: list[gtsam.Rot2 | None] = [None] * len(noises)
+        every: list[gtsam.BearingRangeFactor2D | None] = [None] * len(noises)
+        ranges = rng.tolist()
+        for n, (b, noise) in enumerate(zip(bearing.tolist(), noises, strict=True)):
+            if noise is not None:
+                rot[n] = gtsam.Rot2(b)
+                every[n] = gtsam.BearingRangeFactor2D(pose_keys[n], lm_keys[n], rot[n], ranges[n], noise)
+        self._all_landmarks, self.obs_rot, self.obs_range, self.obs_noise = every, rot, rng, noises
+        self.obs_range_list: list[float] = ranges
+        self._obs_valid = np.array([f is not None for f in every], dtype=bool)
 
     def _build_base(self) -> None:
         self.base = gtsam.NonlinearFactorGraph()
@@ -395,6 +428,20 @@ def _optimize_lm(
     return values, int(opt.iterations())
 
 
+def _optimize_gnc(
+    graph: gtsam.NonlinearFactorGraph,
+    initial: gtsam.Values,
+    params: gtsam.GncLMParams,
+    inlier_probability: float,
+) -> gtsam.Values:
+    opt = gtsam.GncLMOptimizer(graph, initial, params)
+    opt.setInlierCostThresholdsAtProbability(inlier_probability)
+    try:
+        return _run(opt.optimize, initial.size())
+    except RuntimeError as exc:
+        raise SolverError(f"GNC failed: {exc}") from exc
+
+
 def _statuses(weights: np.ndarray, decided: dict[int, Decision]) -> np.ndarray:
     out = []
     for c, w in enumerate(weights):
@@ -445,6 +492,25 @@ def _estimate_or(read, key: int, fallback: np.ndarray) -> np.ndarray:
     return _pose_array(est) if isinstance(est, gtsam.Pose2) else np.asarray(est, dtype=float)
 
 
+def _window_smoother(config: BackendConfig) -> gtsam.FixedLagSmoother:
+    """GTSAM's fixed-lag smoother of ``config.window_smoother`` over ``config.window_s``."""
+    lag = float(config.window_s)
+    if config.window_smoother == "incremental":
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(0.01)
+        # relinearize as often per keyframe as with one update per keyframe (GTSAM's default
+        # is every 10th update)
+        params.relinearizeSkip = max(1, 10 // max(int(config.window_batch), 1))
+        # reuse the slots of marginalized factors: the smoother's graph stays the window's size
+        params.findUnusedFactorSlots = True
+        return gtsam.IncrementalFixedLagSmoother(lag, params)
+    if config.window_smoother == "batch":
+        return gtsam.BatchFixedLagSmoother(lag, _lm_params(config))
+    raise ConfigError(
+        f"backend.window_smoother: unknown value {config.window_smoother!r}; use 'incremental' or 'batch'"
+    )
+
+
 def solve_window(graph: PoseGraph, config: BackendConfig | None = None) -> Solution:
     """Replay the flight through GTSAM's fixed-lag smoother over the last ``window_s`` seconds.
 
@@ -462,23 +528,7 @@ def solve_window(graph: PoseGraph, config: BackendConfig | None = None) -> Solut
     """
     config = config or BackendConfig()
     t_start = time.perf_counter()
-    k_all = graph.n_poses
-    lag = float(config.window_s)
-    if config.window_smoother == "incremental":
-        params = gtsam.ISAM2Params()
-        params.setRelinearizeThreshold(0.01)
-        # relinearize as often per keyframe as with one update per keyframe (GTSAM's default
-        # is every 10th update)
-        params.relinearizeSkip = max(1, 10 // max(int(config.window_batch), 1))
-        # reuse the slots of marginalized factors: the smoother's graph stays the window's size
-        params.findUnusedFactorSlots = True
-        smoother = gtsam.IncrementalFixedLagSmoother(lag, params)
-    elif config.window_smoother == "batch":
-        smoother = gtsam.BatchFixedLagSmoother(lag, _lm_params(config))
-    else:
-        raise ConfigError(
-            f"backend.window_smoother: unknown value {config.window_smoother!r}; use 'incremental' or 'batch'"
-        )
+    smoother = _window_smoother(config)
     screen = (
         screen_landmarks(graph, config) if config.landmark_gating and config.use_landmarks else None
     )
@@ -489,108 +539,156 @@ def solve_window(graph: PoseGraph, config: BackendConfig | None = None) -> Solut
         landmark_huber_k=float(config.landmark_huber_k),
         landmark_mask=screen.kept if screen is not None else None,
     )
-    t_s = (np.asarray(graph.stamp_ns, dtype=np.int64) - int(graph.stamp_ns[0])) * 1e-9
-    obs_by_pose: dict[int, list[int]] = {}
-    if config.use_landmarks:
-        for n, k in enumerate(graph.obs_pose):
-            obs_by_pose.setdefault(int(k), []).append(n)
-    odom_by_to = {int(j): e for e, j in enumerate(graph.odom_to)}
-    loops_by_j: dict[int, list[int]] = {}
-    for c, lp in enumerate(graph.loops):
-        loops_by_j.setdefault(lp.j, []).append(c)
-    factor_of_obs = {n: m for m, n in enumerate(factors.landmark_obs)}
-    bearings = [f.measured().bearing() for f in factors.landmarks]
-    ranges = [f.measured().range() for f in factors.landmarks]
-    noises = [f.noiseModel() for f in factors.landmarks]
+    replay = _WindowReplay(graph, config, factors, smoother)
+    for k in range(graph.n_poses):
+        replay.add_keyframe(k)
+        if replay.due(k):
+            replay.update(k)
+    return _window_solution(graph, factors, screen, replay, time.perf_counter() - t_start)
 
-    out_poses = np.array(graph.initial, dtype=float, copy=True)
-    out_lm = np.array(graph.landmark_xy, dtype=float, copy=True)
-    lm_key: dict[int, int] = {}  # graph landmark -> current smoother key
-    lm_last_t: dict[int, float] = {}
-    lm_generation = 0
-    current = np.array(graph.initial, dtype=float, copy=True)  # latest estimates
-    next_to_leave = 0
-    first_pending = 0  # the oldest keyframe not yet given to the smoother
-    used_loops: set[int] = set()
-    batch = max(int(config.window_batch), 1)
-    new_f = gtsam.NonlinearFactorGraph()
-    new_v = gtsam.Values()
-    stamps: dict[int, float] = {}
-    for k in range(k_all):
-        stamps[X(k)] = float(t_s[k])
+
+class _WindowReplay:
+    """The state of :func:`solve_window`'s replay: the factors and values waiting for the next
+    smoother update, the latest estimates, and the estimates taken as variables leave."""
+
+    def __init__(
+        self, graph: PoseGraph, config: BackendConfig, factors: _Factors, smoother: gtsam.FixedLagSmoother
+    ) -> None:
+        self.graph, self.factors, self.smoother = graph, factors, smoother
+        self.lag = float(config.window_s)
+        self.batch = max(int(config.window_batch), 1)
+        self.t_s = (np.asarray(graph.stamp_ns, dtype=np.int64) - int(graph.stamp_ns[0])) * 1e-9
+        self.times = self.t_s.tolist()
+        # the observations in the solve by keyframe, in observation order (a landmark left
+        # out, or an observation with no bearing, is not)
+        obs = np.asarray(factors.landmark_obs, dtype=np.int64)
+        pose_of = np.asarray(graph.obs_pose, dtype=np.int64)[obs]
+        bounds = np.searchsorted(pose_of, np.arange(graph.n_poses + 1)) if np.all(np.diff(pose_of) >= 0) else None
+        if bounds is None:  # observations not in keyframe order
+            order = np.argsort(pose_of, kind="stable")
+            obs, pose_of = obs[order], pose_of[order]
+            bounds = np.searchsorted(pose_of, np.arange(graph.n_poses + 1))
+        obs_list, b = obs.tolist(), bounds.tolist()
+        self.obs_by_pose = [obs_list[b[k] : b[k + 1]] for k in range(graph.n_poses)]
+        self.obs_landmark = np.asarray(graph.obs_landmark, dtype=np.int64).tolist()
+        self.odom_by_to = {int(j): e for e, j in enumerate(graph.odom_to)}
+        self.loops_by_j: dict[int, list[int]] = {}
+        for c, lp in enumerate(graph.loops):
+            self.loops_by_j.setdefault(lp.j, []).append(c)
+        self.out_poses = np.array(graph.initial, dtype=float, copy=True)
+        self.out_lm = np.array(graph.landmark_xy, dtype=float, copy=True)
+        self.current = np.array(graph.initial, dtype=float, copy=True)  # latest estimates
+        self.lm_key: dict[int, int] = {}  # graph landmark -> current smoother key
+        self.lm_last_t: dict[int, float] = {}
+        self.lm_generation = 0
+        self.next_to_leave = 0
+        self.first_pending = 0  # the oldest keyframe not yet given to the smoother
+        self.used_loops: set[int] = set()
+        self._pending()
+
+    def _pending(self) -> None:
+        self.new_f = gtsam.NonlinearFactorGraph()
+        self.new_v = gtsam.Values()
+        self.stamps: dict[int, float] = {}
+
+    def add_keyframe(self, k: int) -> None:
+        """Keyframe ``k``'s pose (seeded by its odometry from the latest estimates), odometry
+        edge, tree observations and loops into the pending update."""
+        g, t = self.graph, self.times[k]
+        self.stamps[X(k)] = t
         if k == 0:
-            new_f.add(factors.prior)
-            guess = graph.initial[0]
+            self.new_f.add(self.factors.prior)
+            guess = np.asarray(g.initial[0], dtype=float)
         else:
-            e = odom_by_to.get(k)
+            e = self.odom_by_to.get(k)
             if e is None:
                 raise SolverError(
                     f"pose {k} has no odometry edge from pose {k - 1}: the window replay needs a chain"
                 )
-            new_f.add(factors.odom[e])
-            prev = int(graph.odom_from[e])
-            guess = _compose(current[prev], graph.odom_rel[e])
-        current[k] = guess
-        new_v.insert(X(k), _pose(guess))
-        for n in obs_by_pose.get(k, []):
-            if n not in factor_of_obs:
-                continue  # a landmark left out (or an observation with no bearing)
-            lm = int(graph.obs_landmark[n])
-            if lm in lm_key and lm_last_t[lm] < t_s[k] - lag:
+            self.new_f.add(self.factors.odom[e])
+            guess = _compose(self.current[int(g.odom_from[e])], g.odom_rel[e])
+        self.current[k] = guess
+        self.new_v.insert(X(k), _pose(guess))
+        if self.obs_by_pose[k]:
+            self._add_observations(k, guess)
+        for c in self.loops_by_j.get(k, []):
+            if g.loops[c].i >= self.next_to_leave:  # its older end is still inside the window
+                self.new_f.add(self.factors.loops[c])
+                self.used_loops.add(c)
+
+    def _add_observations(self, k: int, guess: np.ndarray) -> None:
+        """Keyframe ``k``'s tree observations: the global factor's measurement and noise on
+        the window's landmark key (a new one when the landmark left the window)."""
+        f, t = self.factors, self.times[k]
+        lm_key, lm_last_t = self.lm_key, self.lm_last_t
+        xk = X(k)
+        for n in self.obs_by_pose[k]:
+            lm = self.obs_landmark[n]
+            if lm in lm_key and lm_last_t[lm] < t - self.lag:
                 del lm_key[lm]  # it left the window: start a new variable
-            if lm not in lm_key:
-                lm_key[lm] = gtsam.symbol("m", lm_generation)
-                lm_generation += 1
-                seed = _transform(guess, graph.obs_xy[n]) if lm not in lm_last_t else out_lm[lm]
-                new_v.insert(lm_key[lm], gtsam.Point2(*map(float, seed)))
-            m = factor_of_obs.get(n)
-            if m is not None:  # the global factor's measurement and noise, on the window's key
-                new_f.add(
-                    gtsam.BearingRangeFactor2D(
-                        X(k), lm_key[lm], bearings[m], float(ranges[m]), noises[m]
-                    )
-                )
-            lm_last_t[lm] = float(t_s[k])
-            stamps[lm_key[lm]] = float(t_s[k])
-        for c in loops_by_j.get(k, []):
-            lp = graph.loops[c]
-            if lp.i >= next_to_leave:  # its older end is still inside the window
-                new_f.add(factors.loops[c])
-                used_loops.add(c)
-        if (k + 1) % batch and k + 1 < k_all and t_s[k + 1] - lag < t_s[first_pending]:
-            continue  # the batch goes to the smoother at its last keyframe, or earlier when
-            # the next keyframe would push its first pose out of the window (a gap in the log,
-            # keyframes farther apart than window_s / window_batch): the smoother would
-            # marginalize that pose in the very update that adds it, before its estimate is taken
-        first_pending = k + 1
+            key = lm_key.get(lm)
+            if key is None:
+                key = lm_key[lm] = gtsam.symbol("m", self.lm_generation)
+                self.lm_generation += 1
+                seed = _transform(guess, self.graph.obs_xy[n]) if lm not in lm_last_t else self.out_lm[lm]
+                self.new_v.insert(key, gtsam.Point2(*map(float, seed)))
+            self.new_f.add(gtsam.BearingRangeFactor2D(xk, key, f.obs_rot[n], f.obs_range_list[n], f.obs_noise[n]))
+            lm_last_t[lm] = t
+            self.stamps[key] = t
+
+    def due(self, k: int) -> bool:
+        """Whether the pending batch goes to the smoother after keyframe ``k``: at its last
+        keyframe, or earlier when the next keyframe would push its first pose out of the
+        window (a gap in the log, keyframes farther apart than window_s / window_batch): the
+        smoother would marginalize that pose in the very update that adds it, before its
+        estimate is taken."""
+        n = self.graph.n_poses
+        if not (k + 1) % self.batch or k + 1 >= n:
+            return True
+        return bool(self.times[k + 1] - self.lag >= self.times[self.first_pending])
+
+    def update(self, k: int) -> None:
+        """The pending batch into the smoother, then the estimates of what the next update
+        will marginalize."""
+        self.first_pending = k + 1
         try:
-            smoother.update(new_f, new_v, stamps)
+            self.smoother.update(self.new_f, self.new_v, self.stamps)
         except RuntimeError as exc:
             raise SolverError(f"fixed-lag smoother failed at keyframe {k}: {exc}") from exc
-        new_f = gtsam.NonlinearFactorGraph()
-        new_v = gtsam.Values()
-        stamps = {}
-        # record the poses that the next update (at the end of the next batch) will
-        # marginalize out
-        t_next = t_s[min(k + batch, k_all - 1)] if k + 1 < k_all else np.inf
-        while next_to_leave <= k and t_s[next_to_leave] < t_next - lag:
+        self._pending()
+        self._take_estimates(k)
+
+    def _take_estimates(self, k: int) -> None:
+        """After the update at keyframe ``k``: the estimates of the poses and landmarks that the
+        next update (at the end of the next batch) will marginalize, and the latest pose."""
+        n, lag, t_s, sm = self.graph.n_poses, self.lag, self.times, self.smoother
+        last = k + 1 == n
+        t_next = t_s[min(k + self.batch, n - 1)] if not last else np.inf
+        while self.next_to_leave <= k and t_s[self.next_to_leave] < t_next - lag:
             # a pose that came in with this batch after a time gap longer than the window
             # already left with this update: its estimate is the odometry's
-            out_poses[next_to_leave] = _estimate_or(
-                smoother.calculateEstimatePose2, X(next_to_leave), current[next_to_leave]
-            )
-            next_to_leave += 1
-        if k + 1 < k_all:
-            current[k] = _pose_array(smoother.calculateEstimatePose2(X(k)))
-        for lm, key in list(lm_key.items()):
-            if lm_last_t[lm] < t_next - lag or k + 1 == k_all:
-                out_lm[lm] = _estimate_or(smoother.calculateEstimatePoint2, key, out_lm[lm])
-                if k + 1 < k_all:
-                    del lm_key[lm]
+            i = self.next_to_leave
+            self.out_poses[i] = _estimate_or(sm.calculateEstimatePose2, X(i), self.current[i])
+            self.next_to_leave += 1
+        if not last:
+            self.current[k] = _pose_array(sm.calculateEstimatePose2(X(k)))
+        for lm, key in list(self.lm_key.items()):
+            if self.lm_last_t[lm] < t_next - lag or last:
+                self.out_lm[lm] = _estimate_or(sm.calculateEstimatePoint2, key, self.out_lm[lm])
+                if not last:
+                    del self.lm_key[lm]
+
+
+def _window_solution(
+    graph: PoseGraph, factors: _Factors, screen: LandmarkScreen | None, replay: _WindowReplay, time_s: float
+) -> Solution:
+    """The window's estimates as a Solution, with the residuals and errors of the global
+    factors there."""
+    out_poses, out_lm = replay.out_poses, replay.out_lm
     values = factors.values(out_poses, out_lm)
     loop_res, odom_res = factors.residuals(values)
     n = len(graph.loops)
-    weights = np.array([1.0 if c in used_loops else 0.0 for c in range(n)])
+    weights = np.array([1.0 if c in replay.used_loops else 0.0 for c in range(n)])
     return Solution(
         landmark_status=np.where(factors.landmark_mask, KEPT, REJECTED).astype(object),
         landmark_reason=screen.reason.copy() if screen is not None else np.full(len(out_lm), "", dtype=object),
@@ -603,8 +701,8 @@ def solve_window(graph: PoseGraph, config: BackendConfig | None = None) -> Solut
         odom_residual=odom_res,
         initial_error=float(factors.base.error(factors.values(graph.initial, graph.landmark_xy))),
         final_error=float(factors.base.error(values)),
-        iterations=k_all,
-        time_s=time.perf_counter() - t_start,
+        iterations=graph.n_poses,
+        time_s=time_s,
     )
 
 
@@ -1125,12 +1223,7 @@ class GlobalSolver:
             )
         params.setLossType(loss)
         params.setKnownInliers(known)
-        opt = gtsam.GncLMOptimizer(graph, initial, params)
-        opt.setInlierCostThresholdsAtProbability(float(self.config.gnc_inlier_probability))
-        try:
-            values = _run(opt.optimize, initial.size())
-        except RuntimeError as exc:
-            raise SolverError(f"GNC failed: {exc}") from exc
+        values = _optimize_gnc(graph, initial, params, float(self.config.gnc_inlier_probability))
         # GM's weights are soft (a loop at the threshold keeps only a quarter of its weight),
         # so the verdict is the chi-square test at the robust estimate, not weight > 0.5
         kept = [
