@@ -21,7 +21,8 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from typing import SupportsFloat, SupportsIndex, SupportsInt, TypeVar, cast
 
 import gtsam
 import numpy as np
@@ -84,6 +85,17 @@ def _keys(char: str, index: np.ndarray) -> list[int]:
     return (np.asarray(index, dtype=np.uint64) | np.uint64(ord(char) << 56)).tolist()
 
 
+def _landmark_points(values: gtsam.Values) -> tuple[np.ndarray, np.ndarray]:
+    """The landmarks ``L(i)`` in ``values``: their indices ``i`` and ``(n, 2)`` positions (the
+    only 2-D points of the global solve's values; GTSAM keeps keys sorted, so
+    ``extractPoint2`` returns them in index order)."""
+    keys = np.asarray(values.keys(), dtype=np.uint64)
+    index = (keys[(keys >> np.uint64(56)) == np.uint64(ord("l"))] & np.uint64((1 << 56) - 1)).astype(np.int64)
+    if index.size == 0:
+        return index, np.zeros((0, 2))
+    return index, np.asarray(gtsam.utilities.extractPoint2(values), dtype=float).reshape(-1, 2)
+
+
 def _huber(k: float) -> gtsam.noiseModel.mEstimator.Huber | None:
     return gtsam.noiseModel.mEstimator.Huber.Create(k) if k > 0 else None
 
@@ -139,7 +151,8 @@ class _Factors:
         self.n_odom_factors = 1 + len(self.odom)  # prior and odometry come first in base
         self._use_landmarks = bool(use_landmarks)
         self._landmark_huber_k = float(landmark_huber_k)
-        self._all_landmarks: list = []  # per observation: its factor at noise_scale, or None
+        # per observation: its factor at noise_scale, or None
+        self._all_landmarks: list[gtsam.BearingRangeFactor2D | None] = []
         self.noise_scale = float("nan")
         self.landmark_mask = np.zeros(len(graph.landmark_xy), dtype=bool)
         self.set_landmarks(landmark_mask, landmark_noise_scale)
@@ -158,7 +171,7 @@ class _Factors:
                 if a != b and 0 <= min(a, b) and max(a, b) < len(has_obs):
                     if has_obs[a] and has_obs[b]:
                         by_ij.setdefault((i, j), []).append((min(a, b), max(a, b)))
-            noise = gtsam.noiseModel.Isotropic.Sigma(2, float(tie_sigma_m))
+            noise: gtsam.noiseModel.Base = gtsam.noiseModel.Isotropic.Sigma(2, float(tie_sigma_m))
             if landmark_huber_k > 0:
                 noise = gtsam.noiseModel.Robust.Create(
                     gtsam.noiseModel.mEstimator.Huber.Create(landmark_huber_k), noise
@@ -169,7 +182,7 @@ class _Factors:
                 for a, b in pairs:
                     if (a, b) not in self.tie_factors:
                         self.tie_factors[(a, b)] = gtsam.BetweenFactorPoint2(
-                            L(a), L(b), gtsam.Point2(0.0, 0.0), noise
+                            L(a), L(b), np.zeros(2), noise
                         )
 
     def set_landmarks(self, mask: np.ndarray | None = None, noise_scale: float = 1.0) -> bool:
@@ -192,7 +205,7 @@ class _Factors:
         sel = np.flatnonzero(self._obs_valid & mask[lm_of]) if self._use_landmarks else np.zeros(0, np.int64)
         self.landmark_obs = sel.tolist()  # observation index of each landmark factor
         every = self._all_landmarks
-        self.landmarks = [every[n] for n in self.landmark_obs]
+        self.landmarks = [f for n in self.landmark_obs if (f := every[n]) is not None]
         observed = np.zeros(n_lm, dtype=bool)
         observed[lm_of[sel]] = True
         self.observed = observed
@@ -206,7 +219,7 @@ class _Factors:
         g = self.graph
         if not self._use_landmarks or len(g.obs_pose) == 0:
             self._all_landmarks, self.obs_rot, self.obs_range, self.obs_noise = [], [], np.zeros(0), []
-            self.obs_range_list = []
+            self.obs_range_list: list[float] = []
             self._obs_valid = np.zeros(len(g.obs_pose), dtype=bool)
             return
         bearing, rng, noises = _bearing_range_noises(
@@ -219,18 +232,16 @@ class _Factors:
         ranges = rng.tolist()
         for n, (b, noise) in enumerate(zip(bearing.tolist(), noises, strict=True)):
             if noise is not None:
-                rot[n] = gtsam.Rot2(b)
-                every[n] = gtsam.BearingRangeFactor2D(pose_keys[n], lm_keys[n], rot[n], ranges[n], noise)
+                rot[n] = bearing_n = gtsam.Rot2(b)
+                every[n] = gtsam.BearingRangeFactor2D(pose_keys[n], lm_keys[n], bearing_n, ranges[n], noise)
         self._all_landmarks, self.obs_rot, self.obs_range, self.obs_noise = every, rot, rng, noises
-        self.obs_range_list: list[float] = ranges
+        self.obs_range_list = ranges
         self._obs_valid = np.array([f is not None for f in every], dtype=bool)
 
     def _build_base(self) -> None:
+        self.base_factors: list[gtsam.NoiseModelFactor] = [self.prior, *self.odom, *self.landmarks]
         self.base = gtsam.NonlinearFactorGraph()
-        self.base.add(self.prior)
-        for f in self.odom:
-            self.base.add(f)
-        for f in self.landmarks:
+        for f in self.base_factors:
             self.base.add(f)
 
     def override_odometry(self, overrides: Mapping[int, tuple[np.ndarray, np.ndarray]]) -> bool:
@@ -257,9 +268,8 @@ class _Factors:
         """Like :meth:`arrays`, for values of any earlier landmark set."""
         poses = np.asarray(gtsam.utilities.extractPose2(values), dtype=float).reshape(-1, 3)
         lm = np.array(self.graph.landmark_xy, dtype=float, copy=True)
-        for i in range(len(lm)):
-            if values.exists(L(i)):
-                lm[i] = values.atPoint2(L(i))
+        index, xy = _landmark_points(values)
+        lm[index] = xy
         return poses, lm
 
     def landmark_chi2(self, values: gtsam.Values) -> np.ndarray:
@@ -298,13 +308,13 @@ class _Factors:
         out[obs] = np.einsum("ni,nij,nj->n", e, info[obs], e) / self.noise_scale**2
         return out
 
-    def ties_of(self, loops) -> list[tuple[int, int]]:
+    def ties_of(self, loops: Iterable[int]) -> list[tuple[int, int]]:
         """The landmark pairs tied by any of ``loops`` (sorted, each once), both in the solve."""
         obs = self.observed
         return sorted({t for c in loops for t in self.loop_ties[c] if obs[t[0]] and obs[t[1]]})
 
     def with_loops(
-        self, loops: list[int], untied: list[int] = (), base: gtsam.NonlinearFactorGraph | None = None
+        self, loops: Sequence[int], untied: Sequence[int] = (), base: gtsam.NonlinearFactorGraph | None = None
     ) -> gtsam.NonlinearFactorGraph:
         """Base factors, then the loops with their landmark ties, then ``untied`` loops alone
         (the robust classifier's candidates, whose ties wait for its verdict)."""
@@ -326,23 +336,29 @@ class _Factors:
         every true loop was dropped). The odometry keeps GNC's Gaussian: freezing it at an
         optimum bent by an accepted wrong loop would keep that bend."""
         g = gtsam.NonlinearFactorGraph()
-        for n in range(self.base.size()):
-            f = self.base.at(n)
+        for n, f in enumerate(self.base_factors):
             model = f.noiseModel()
             if n >= self.n_odom_factors and isinstance(model, gtsam.noiseModel.Robust):
-                gauss = model.noise()
+                # the models built here: a Gaussian under a Huber kernel (the stubs type
+                # both parts as their base classes, which lack covariance() and weight())
+                gauss = cast(gtsam.noiseModel.Gaussian, model.noise())
                 r = float(np.linalg.norm(gauss.whiten(f.unwhitenedError(values))))
-                w = max(float(model.robust().weight(r)), 1e-6)  # Huber: min(1, k / r)
-                f = f.cloneWithNewNoiseModel(gtsam.noiseModel.Gaussian.Covariance(gauss.covariance() / w))
-            g.add(f)
+                huber = cast(gtsam.noiseModel.mEstimator.Huber, model.robust())
+                w = max(float(huber.weight(r)), 1e-6)  # Huber: min(1, k / r)
+                g.add(f.cloneWithNewNoiseModel(gtsam.noiseModel.Gaussian.Covariance(gauss.covariance() / w)))
+            else:
+                g.add(f)
         return g
 
     def values(self, poses: np.ndarray, landmark_xy: np.ndarray) -> gtsam.Values:
         v = gtsam.Values()
-        for k, p in enumerate(poses):
-            v.insert(X(k), _pose(p))
-        for lm in np.flatnonzero(self.observed):
-            v.insert(L(int(lm)), gtsam.Point2(*map(float, landmark_xy[lm])))
+        p = np.asarray(poses, dtype=float).reshape(-1, 3)
+        for key, (x, y, t) in zip(_keys("x", np.arange(len(p))), p.tolist(), strict=True):
+            v.insert(key, gtsam.Pose2(x, y, t))
+        lms = np.flatnonzero(self.observed)
+        xy = np.asarray(landmark_xy, dtype=float)[lms].tolist()
+        for key, (x, y) in zip(_keys("l", lms), xy, strict=True):
+            v.insert(key, np.array([x, y]))
         return v
 
     def arrays(
@@ -353,11 +369,12 @@ class _Factors:
         poses = gtsam.utilities.extractPose2(values)
         # extractPose2 returns poses in key order, which is index order for X(k)
         lm = np.array(landmark_fallback, dtype=float, copy=True)
-        for i in np.flatnonzero(self.observed):
-            lm[i] = values.atPoint2(L(int(i)))
+        index, xy = _landmark_points(values)
+        keep = self.observed[index]
+        lm[index[keep]] = xy[keep]
         return np.asarray(poses, dtype=float).reshape(-1, 3), lm
 
-    def odom_r2(self, values: gtsam.Values, edges=None) -> np.ndarray:
+    def odom_r2(self, values: gtsam.Values, edges: Sequence[int] | np.ndarray | None = None) -> np.ndarray:
         """Squared whitened residual of every odometry edge, or of ``edges`` (indices): the
         front-end's, with its Gaussian covariance."""
         idx = np.arange(len(self.odom)) if edges is None else np.asarray(edges, dtype=np.int64)
@@ -389,11 +406,14 @@ BIG_STACK_BYTES = 1 << 30
 BIG_PROBLEM_KEYS = 20_000
 
 
-def _run(fn, n_keys: int):
+_T = TypeVar("_T")
+
+
+def _run(fn: Callable[[], _T], n_keys: int) -> _T:
     """``fn()`` — in a thread with a 1 GiB stack when the problem has many variables."""
     if n_keys < BIG_PROBLEM_KEYS:
         return fn()
-    box: dict = {}
+    box: dict[str, object] = {}
 
     def target() -> None:
         try:
@@ -409,9 +429,10 @@ def _run(fn, n_keys: int):
     finally:
         threading.stack_size(old)
     worker.join()
-    if "error" in box:
-        raise box["error"]
-    return box["value"]
+    error = box.get("error")
+    if isinstance(error, BaseException):
+        raise error
+    return cast(_T, box["value"])
 
 
 def _optimize_lm(
@@ -419,7 +440,7 @@ def _optimize_lm(
     initial: gtsam.Values,
     config: BackendConfig,
     params: gtsam.LevenbergMarquardtParams | None = None,
-):
+) -> tuple[gtsam.Values, int]:
     opt = gtsam.LevenbergMarquardtOptimizer(graph, initial, params or _lm_params(config))
     try:
         values = _run(opt.optimize, initial.size())
@@ -440,6 +461,46 @@ def _optimize_gnc(
         return _run(opt.optimize, initial.size())
     except RuntimeError as exc:
         raise SolverError(f"GNC failed: {exc}") from exc
+
+
+def _with_dcs(
+    graph: gtsam.NonlinearFactorGraph, loops: list[gtsam.BetweenFactorPose2], phi: float
+) -> gtsam.NonlinearFactorGraph:
+    """``graph`` and ``loops`` under dynamic covariance scaling of ``phi``."""
+    out = gtsam.NonlinearFactorGraph()
+    out.push_back(graph)
+    kernel = gtsam.noiseModel.mEstimator.DCS.Create(float(phi))
+    for f in loops:
+        out.add(f.cloneWithNewNoiseModel(gtsam.noiseModel.Robust.Create(kernel, f.noiseModel())))
+    return out
+
+
+def _extend_chain(
+    g: PoseGraph,
+    f: _Factors,
+    graph: gtsam.NonlinearFactorGraph,
+    values: gtsam.Values,
+    initial: gtsam.Values,
+    keyframes: range,
+    odom_by_to: dict[int, int],
+) -> list[int]:
+    """Poses ``keyframes`` into ``values``, each from the optimized previous one by its
+    odometry (added to ``graph``; the first from ``initial``; without odometry into it, the
+    initial relative placement). Returns the odometry edges added."""
+    added: list[int] = []
+    for k in keyframes:
+        e = odom_by_to.get(k)
+        if k == 0:
+            pose = initial.atPose2(X(0))
+        elif e is not None:
+            pose = values.atPose2(X(int(g.odom_from[e]))).compose(_pose(g.odom_rel[e]))
+            graph.add(f.odom[e])
+            added.append(e)
+        else:  # no odometry into k: keep the initial relative placement
+            rel = initial.atPose2(X(k - 1)).between(initial.atPose2(X(k)))
+            pose = values.atPose2(X(k - 1)).compose(rel)
+        values.insert(X(k), pose)
+    return added
 
 
 def _statuses(weights: np.ndarray, decided: dict[int, Decision]) -> np.ndarray:
@@ -483,7 +544,7 @@ def frontend_solution(graph: PoseGraph) -> Solution:
     )
 
 
-def _estimate_or(read, key: int, fallback: np.ndarray) -> np.ndarray:
+def _estimate_or(read: Callable[[int], gtsam.Pose2 | np.ndarray], key: int, fallback: np.ndarray) -> np.ndarray:
     """The smoother's estimate of ``key``, or ``fallback`` when it was marginalized already."""
     try:
         est = read(key)
@@ -492,7 +553,13 @@ def _estimate_or(read, key: int, fallback: np.ndarray) -> np.ndarray:
     return _pose_array(est) if isinstance(est, gtsam.Pose2) else np.asarray(est, dtype=float)
 
 
-def _window_smoother(config: BackendConfig) -> gtsam.FixedLagSmoother:
+# GTSAM's fixed-lag smoothers (their common base class lacks calculateEstimatePose2 in the stubs)
+_Smoother = gtsam.IncrementalFixedLagSmoother | gtsam.BatchFixedLagSmoother
+# keyframe and landmark keys -> timestamps (s), with the key type the stubs give update()
+_Stamps = dict[SupportsInt | SupportsIndex, SupportsFloat | SupportsIndex]
+
+
+def _window_smoother(config: BackendConfig) -> _Smoother:
     """GTSAM's fixed-lag smoother of ``config.window_smoother`` over ``config.window_s``."""
     lag = float(config.window_s)
     if config.window_smoother == "incremental":
@@ -552,7 +619,7 @@ class _WindowReplay:
     smoother update, the latest estimates, and the estimates taken as variables leave."""
 
     def __init__(
-        self, graph: PoseGraph, config: BackendConfig, factors: _Factors, smoother: gtsam.FixedLagSmoother
+        self, graph: PoseGraph, config: BackendConfig, factors: _Factors, smoother: _Smoother
     ) -> None:
         self.graph, self.factors, self.smoother = graph, factors, smoother
         self.lag = float(config.window_s)
@@ -589,7 +656,7 @@ class _WindowReplay:
     def _pending(self) -> None:
         self.new_f = gtsam.NonlinearFactorGraph()
         self.new_v = gtsam.Values()
-        self.stamps: dict[int, float] = {}
+        self.stamps: _Stamps = {}
 
     def add_keyframe(self, k: int) -> None:
         """Keyframe ``k``'s pose (seeded by its odometry from the latest estimates), odometry
@@ -631,7 +698,7 @@ class _WindowReplay:
                 key = lm_key[lm] = gtsam.symbol("m", self.lm_generation)
                 self.lm_generation += 1
                 seed = _transform(guess, self.graph.obs_xy[n]) if lm not in lm_last_t else self.out_lm[lm]
-                self.new_v.insert(key, gtsam.Point2(*map(float, seed)))
+                self.new_v.insert(key, np.asarray(seed, dtype=float).copy())
             self.new_f.add(gtsam.BearingRangeFactor2D(xk, key, f.obs_rot[n], f.obs_range_list[n], f.obs_noise[n]))
             lm_last_t[lm] = t
             self.stamps[key] = t
@@ -724,7 +791,7 @@ def _compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def _transform(pose: np.ndarray, xy: np.ndarray) -> np.ndarray:
     return np.asarray(
-        _pose(pose).transformFrom(gtsam.Point2(float(xy[0]), float(xy[1]))), dtype=float
+        _pose(pose).transformFrom(np.array([float(xy[0]), float(xy[1])])), dtype=float
     )
 
 
@@ -764,13 +831,6 @@ class GlobalSolver:
             )
         if graph.n_poses == 0:
             raise SolverError("the pose graph has no poses")
-        self.factors = _Factors(
-            graph,
-            use_landmarks=self.config.use_landmarks,
-            odom_huber_k=float(self.config.odom_huber_k),
-            landmark_huber_k=float(self.config.landmark_huber_k),
-            tie_sigma_m=float(self.config.loop_tie_sigma_m) if self.config.loop_landmark_ties else 0.0,
-        )
         self._index = {lp.id: c for c, lp in enumerate(graph.loops)}
         self._values: gtsam.Values | None = None
         self._kept: np.ndarray | None = None  # per loop: kept by the robust classifier
@@ -781,6 +841,8 @@ class GlobalSolver:
         self._threshold = float(chi2.ppf(self.config.gnc_inlier_probability, 3))
         # the DCS classifier's bound on a kept loop's squared residual (its last verdict's)
         self._bound: float | None = None
+        # the values at which the nothing-to-reject check's LM converged (see _all_fit)
+        self._optimum: gtsam.Values | None = None
         self.last_solution: Solution | None = None
         # landmark gating (see _gate_landmarks): the front-end screen once, the post-solve
         # rejections and the calibrated noise scale of the current solve
@@ -794,8 +856,15 @@ class GlobalSolver:
         self.landmarks_off = False
         self._landmark_reason = np.full(n_lm, "", dtype=object)
         if self.screen is not None:
-            self.factors.set_landmarks(self.screen.kept, 1.0)
             self._landmark_reason = self.screen.reason.copy()
+        self.factors = _Factors(
+            graph,
+            use_landmarks=self.config.use_landmarks,
+            odom_huber_k=float(self.config.odom_huber_k),
+            landmark_huber_k=float(self.config.landmark_huber_k),
+            tie_sigma_m=float(self.config.loop_tie_sigma_m) if self.config.loop_landmark_ties else 0.0,
+            landmark_mask=self.screen.kept if self.screen is not None else None,
+        )
 
     # ----------------------------------------------------------------------------------------
     def solve(
@@ -869,7 +938,7 @@ class GlobalSolver:
         return per_obs, cost, count
 
     def _gate_landmarks(
-        self, sol: Solution, decisions, lm_decided: dict[int, Decision]
+        self, sol: Solution, decisions: Mapping[int, Decision] | None, lm_decided: dict[int, Decision]
     ) -> Solution:
         """Landmarks earn their place after the solve. First the observation noise is
         calibrated: the robust scale of the whitened residuals
@@ -888,7 +957,7 @@ class GlobalSolver:
             self._apply_landmarks(lm_decided)
             sol = self._solve_loops(decisions)
         if self.config.landmark_calibrate_noise and self.factors.landmarks:
-            per_obs, _, _ = self._landmark_cost(self._values)
+            per_obs, _, _ = self._landmark_cost(self._solved()[0])
             scale = max(self._noise_scale * residual_scale(per_obs), 1.0)
             if abs(scale - self._noise_scale) > 0.1 * self._noise_scale:
                 log.info("landmark observation noise calibrated: std x %.2f", scale)
@@ -896,7 +965,7 @@ class GlobalSolver:
                 self._apply_landmarks(lm_decided)
                 sol = self._solve_loops(decisions)
         for _ in range(max(int(self.config.landmark_gate_rounds), 0)):
-            _, cost, count = self._landmark_cost(self._values)
+            _, cost, count = self._landmark_cost(self._solved()[0])
             dof = np.maximum(2 * count - 2, 1)
             ratio = np.where(count >= 2, cost / chi2.ppf(threshold_p, dof), 0.0)
             for lm, d in lm_decided.items():
@@ -912,13 +981,11 @@ class GlobalSolver:
             sol = self._solve_loops(decisions)
         return sol
 
-    def landmark_pull(self, landmarks) -> dict[int, float]:
+    def landmark_pull(self, landmarks: Iterable[int]) -> dict[int, float]:
         """How much each of ``landmarks`` (indices in the last solve) pulls the trajectory: the
         RMS shift (m) of the poses when it alone is left out, from the last solution, with the
         same loops. The solver's state is unchanged afterwards."""
-        if self._values is None or self._last_graph is None:
-            self.solve()
-        base_values, base_graph = self._values, self._last_graph
+        base_values, base_graph = self._solved()
         mask0, scale = self.factors.landmark_mask.copy(), self.factors.noise_scale
         poses0 = self.factors.arrays(base_values, self.graph.landmark_xy)[0]
         # the loops in the last solve: the factors of the last graph past the base ones
@@ -951,7 +1018,7 @@ class GlobalSolver:
             return bool(self.factors.observed[int(sym.index())])
         return True
 
-    def _readmit(self, poses: np.ndarray, threshold_p: float, lm_decided) -> set[int]:
+    def _readmit(self, poses: np.ndarray, threshold_p: float, lm_decided: Mapping[int, Decision]) -> set[int]:
         """The landmarks left out by an earlier post-solve test that pass it at ``poses``: the
         chi-square of their observations (bearing–range, as in the solve) at the weighted mean
         of their world positions, at the current noise scale — never below the optimum's, so
@@ -976,12 +1043,12 @@ class GlobalSolver:
                 out.add(int(lm))
         return out
 
-    def _with_landmarks(self, sol: Solution, lm_decided, time_s: float) -> Solution:
+    def _with_landmarks(self, sol: Solution, lm_decided: Mapping[int, Decision], time_s: float) -> Solution:
         from dataclasses import replace
 
         reason = self._landmark_reason.copy()
         status = np.where(self.factors.landmark_mask, KEPT, REJECTED).astype(object)
-        _, cost, count = self._landmark_cost(self._values)
+        _, cost, count = self._landmark_cost(self._solved()[0])
         cost = np.where(count > 0, cost, np.nan)
         # a landmark left out is drawn where its observations put it on the solved poses
         out = ~self.factors.landmark_mask
@@ -1010,6 +1077,7 @@ class GlobalSolver:
         """One optimization under the loop ``decisions`` with the current landmark set."""
         t0 = time.perf_counter()
         decided = self._decided(decisions or {})
+        self._optimum = None
         n = len(self.graph.loops)
         accepted = [c for c in range(n) if decided.get(c) is Decision.ACCEPTED]
         undecided = [c for c in range(n) if c not in decided]
@@ -1049,8 +1117,11 @@ class GlobalSolver:
             kept, initial, iterations = self._classify(accepted, undecided, initial)
         if values is None:
             graph = self.factors.with_loops(accepted + kept)
-            values, it = _optimize_lm(graph, initial, self.config)
-            iterations += it
+            if self._is_optimum(initial) and len(kept) == len(undecided):
+                values = initial  # the nothing-to-reject check's LM converged on this graph
+            else:
+                values, it = _optimize_lm(graph, initial, self.config)
+                iterations += it
             if self.config.robust != "none":
                 kept, values, graph, it = self._settle(accepted, undecided, kept, values, graph)
                 iterations += it
@@ -1082,6 +1153,10 @@ class GlobalSolver:
         )
         self.last_solution = sol
         return sol
+
+    def _is_optimum(self, values: gtsam.Values) -> bool:
+        """Whether ``values`` are where this solve's nothing-to-reject check converged."""
+        return values is self._optimum
 
     def add_loop(self, loop: LoopCandidate) -> None:
         """Add a loop candidate (one the reviewer found): a later ``solve`` takes it as any
@@ -1115,19 +1190,25 @@ class GlobalSolver:
     def marginal_covariance(self, index: int) -> np.ndarray:
         """``(3, 3)`` marginal covariance of pose ``index`` (x, y, yaw; GTSAM's tangent
         convention: translation in the pose's own frame) at the last solution."""
-        if self._values is None or self._last_graph is None:
-            self.solve()
+        values, graph = self._solved()
         if not 0 <= index < self.graph.n_poses:
             raise SolverError(f"pose index {index} out of range 0..{self.graph.n_poses - 1}")
-        if self._marginals is None:
+        marginals = self._marginals
+        if marginals is None:
             try:
-                self._marginals = _run(
-                    lambda: gtsam.Marginals(self._last_graph, self._values), self._values.size()
-                )
+                marginals = self._marginals = _run(lambda: gtsam.Marginals(graph, values), values.size())
             except RuntimeError as exc:
                 raise SolverError(f"marginal covariances failed: {exc}") from exc
-        cov = _run(lambda: self._marginals.marginalCovariance(X(int(index))), self._values.size())
+        cov = _run(lambda: marginals.marginalCovariance(X(int(index))), values.size())
         return np.asarray(cov, dtype=float)
+
+    def _solved(self) -> tuple[gtsam.Values, gtsam.NonlinearFactorGraph]:
+        """The last solve's values and graph (solving first when there was none)."""
+        if self._values is None or self._last_graph is None:
+            self.solve()
+        if self._values is None or self._last_graph is None:
+            raise SolverError("the global solve left no solution")
+        return self._values, self._last_graph
 
     # ----------------------------------------------------------------------------------------
     def _decided(self, decisions: Mapping[int, Decision]) -> dict[int, Decision]:
@@ -1140,7 +1221,14 @@ class GlobalSolver:
                 out[self._index[loop_id]] = d
         return out
 
-    def _settle(self, accepted, undecided, kept, values, graph):
+    def _settle(
+        self,
+        accepted: list[int],
+        undecided: list[int],
+        kept: list[int],
+        values: gtsam.Values,
+        graph: gtsam.NonlinearFactorGraph,
+    ) -> tuple[list[int], gtsam.Values, gtsam.NonlinearFactorGraph, int]:
         """Check the classifier's verdict once at the optimum it leads to: kept loops beyond
         the chi-square threshold are dropped and the rest optimized again. (Taking dropped loops
         back when they fit is done only by the DCS verdict on many candidates,
@@ -1170,13 +1258,13 @@ class GlobalSolver:
             return self._bound
         return self._threshold
 
-    def _classify(self, accepted: list[int], undecided: list[int], initial: gtsam.Values):
+    def _classify(self, accepted: list[int], undecided: list[int], initial: gtsam.Values) -> tuple[list[int], gtsam.Values, int]:
         """Robust classification of the undecided loops: returns (kept, values, iterations)."""
         if self.config.robust == "pcm":
-            kept = pcm_consistent_set(
+            consistent = pcm_consistent_set(
                 self.graph, undecided, self._reference_poses(accepted, initial), self.config
             )
-            return sorted(kept), initial, 0
+            return sorted(consistent), initial, 0
         if self.config.robust == "dcs":
             if len(undecided) >= int(self.config.robust_sequential_min_loops) and not self.factors.landmarks:
                 return self._classify_sequential(accepted, undecided, initial)
@@ -1235,7 +1323,7 @@ class GlobalSolver:
         """Squared whitened residuals of ``loops`` at ``values``."""
         return np.array([2.0 * self.factors.loops[c].error(values) for c in loops], dtype=float)
 
-    def _variance_factor(self, loops: list[int], values: gtsam.Values, n_odom: int | None = None, n_poses: int | None = None) -> float:
+    def _variance_factor(self, loops: list[int], values: gtsam.Values, size: tuple[int, int] | None = None) -> float:
         """The loops' noise scale at the optimum ``values`` of a solve with ``loops``: the
         median squared whitened residual of ``loops`` over chi-square's median (3 dof), divided
         by the mean redundancy of the solve (its measurement dimensions minus its variable
@@ -1245,17 +1333,17 @@ class GlobalSolver:
         world: 0.31 without, 1.16 with; its loops' noise is right) and ~1.7 % of its true loops
         dropped. The median keeps it robust to the wrong loops that a loose first test lets
         in. Near 1 when the covariances are right, below when they are too loose (GTSAM's w100
-        and w10000, identities: about 0.002). ``n_odom`` and ``n_poses``: the size of a
-        partial graph (all of it by default; the tree observations count only then)."""
+        and w10000, identities: about 0.002). ``size``: (odometry edges, poses) of a partial
+        graph (all of it by default; the tree observations count only then)."""
         f = self.factors
         if not loops:
             return 1.0
-        if n_odom is None:
+        if size is None:
             n_odom, n_poses = len(f.odom), self.graph.n_poses
             obs_dims = 2 * len(f.landmarks)
             lm_dims = 2 * int(f.observed.sum())
         else:
-            obs_dims = lm_dims = 0
+            (n_odom, n_poses), obs_dims, lm_dims = size, 0, 0
         dims = 3 * (len(loops) + int(n_odom) + 1) + obs_dims  # the prior's too
         dof = dims - 3 * int(n_poses) - lm_dims
         if dof <= 0:
@@ -1263,7 +1351,9 @@ class GlobalSolver:
         r2 = self._loop_residuals2(list(loops), values)
         return min(1.0, float(np.median(r2)) / float(chi2.median(3)) * dims / dof)
 
-    def _all_fit(self, accepted: list[int], undecided: list[int], initial: gtsam.Values):
+    def _all_fit(
+        self, accepted: list[int], undecided: list[int], initial: gtsam.Values
+    ) -> tuple[bool, gtsam.Values | None, int, float, np.ndarray | None]:
         """Nothing to reject? One LM with every undecided loop in (a bounded number of
         iterations: a graph with outliers converges slowly, and its wrong loops are far beyond
         their bound anyway); the answer is yes when every loop's squared residual is within the
@@ -1281,6 +1371,9 @@ class GlobalSolver:
             )
         except SolverError:
             return False, None, 0, 0.0, None
+        # converged within the bounded iterations: the optimum of the graph with every loop,
+        # which the solve of a verdict keeping them all need not polish again
+        self._optimum = values if it < int(self.config.robust_fit_iterations) else None
         loop_bound = float(chi2.ppf(p ** (1.0 / max(n, 1)), 3))
         r2 = self._loop_residuals2(undecided, values)
         # not yet converged is no reason to reject: the LM on the kept set continues from here
@@ -1292,18 +1385,16 @@ class GlobalSolver:
             fits = float(np.max(odom) ** 2) <= odom_bound
         return fits, values, it, loop_bound, r2
 
-    def _dcs_solve(self, accepted, undecided, initial, phi):
+    def _dcs_solve(
+        self, accepted: list[int], undecided: list[int], initial: gtsam.Values, phi: float
+    ) -> tuple[gtsam.Values, int]:
         """LM with the undecided loops under dynamic covariance scaling (Agarwal et al. 2013:
         a loop of squared residual ``r2 > phi`` is scaled by ``(2 phi / (phi + r2))^2``); the
         accepted loops and their ties stay Gaussian."""
-        graph = self.factors.with_loops(accepted)
-        kernel = gtsam.noiseModel.mEstimator.DCS.Create(float(phi))
-        for c in undecided:
-            f = self.factors.loops[c]
-            graph.add(f.cloneWithNewNoiseModel(gtsam.noiseModel.Robust.Create(kernel, f.noiseModel())))
+        graph = _with_dcs(self.factors.with_loops(accepted), [self.factors.loops[c] for c in undecided], phi)
         return _optimize_lm(graph, initial, self.config)
 
-    def _classify_dcs(self, accepted: list[int], undecided: list[int], initial: gtsam.Values):
+    def _classify_dcs(self, accepted: list[int], undecided: list[int], initial: gtsam.Values) -> tuple[list[int], gtsam.Values, int]:
         """DCS classification (see ``BackendConfig.robust``): returns (kept, values, iterations).
 
         1. Nothing to reject (:meth:`_all_fit`): every loop is kept, at the cost of one LM.
@@ -1329,7 +1420,7 @@ class GlobalSolver:
         trigger = float(self.config.robust_scale_trigger)
         if self.config.robust_fast_path:
             fits, values, iterations, bound, r2 = self._all_fit(accepted, undecided, initial)
-            if fits:
+            if fits and values is not None:
                 self._bound = bound
                 return list(undecided), values, iterations
             if enough and r2 is not None:
@@ -1380,7 +1471,7 @@ class GlobalSolver:
             iterations += it
         return kept, values, iterations
 
-    def _classify_sequential(self, accepted: list[int], undecided: list[int], initial: gtsam.Values):
+    def _classify_sequential(self, accepted: list[int], undecided: list[int], initial: gtsam.Values) -> tuple[list[int], gtsam.Values, int]:
         """DCS classification in time order, for graphs with many candidates (at least
         ``robust_sequential_min_loops``; pose graphs without tree observations): returns (kept,
         values, iterations).
@@ -1409,8 +1500,6 @@ class GlobalSolver:
         g, f, cfg = self.graph, self.factors, self.config
         chunk = max(int(cfg.robust_sequential_chunk), 1)
         trigger = float(cfg.robust_scale_trigger)
-        phi_factor = float(cfg.dcs_phi_factor)
-        min_loops = int(cfg.robust_scale_min_loops)
         odom_by_to = {int(j): e for e, j in enumerate(g.odom_to)}
         acc_by: dict[int, list[int]] = {}
         cand_by: dict[int, list[int]] = {}
@@ -1431,41 +1520,15 @@ class GlobalSolver:
         probe = bool(cfg.robust_fast_path)
         probe_share = float(cfg.robust_sequential_probe)
         for b, start in enumerate(range(0, g.n_poses, chunk)):
-            for k in range(start, min(start + chunk, g.n_poses)):
-                e = odom_by_to.get(k)
-                if k == 0:
-                    pose = initial.atPose2(X(0))
-                elif e is not None:
-                    pose = values.atPose2(X(int(g.odom_from[e]))).compose(_pose(g.odom_rel[e]))
-                    graph.add(f.odom[e])
-                    odom_in.append(e)
-                else:  # no odometry into k: keep the initial relative placement
-                    rel = initial.atPose2(X(k - 1)).between(initial.atPose2(X(k)))
-                    pose = values.atPose2(X(k - 1)).compose(rel)
-                values.insert(X(k), pose)
+            n_poses = min(start + chunk, g.n_poses)
+            odom_in += _extend_chain(g, f, graph, values, initial, range(start, n_poses), odom_by_to)
             for c in acc_by.get(b, []):
                 graph.add(f.loops[c])
             cand = cand_by.get(b, [])
-            n_poses = min(start + chunk, g.n_poses)
-            for _ in range(int(cfg.robust_scale_rounds) + 1):
-                thr = self._threshold * scale
-                trial = gtsam.NonlinearFactorGraph()
-                trial.push_back(graph)
-                kernel = gtsam.noiseModel.mEstimator.DCS.Create(float(phi_factor * thr))
-                for c in cand:
-                    lf = f.loops[c]
-                    trial.add(lf.cloneWithNewNoiseModel(gtsam.noiseModel.Robust.Create(kernel, lf.noiseModel())))
-                v, it = _optimize_lm(trial, values, cfg, params)
-                iterations += it
-                ok = [c for c, r in zip(cand, self._loop_residuals2(cand, v), strict=True) if r <= thr]
-                if settled or len(kept) + len(ok) < min_loops:
-                    break
-                new = self._variance_factor(accepted + kept + ok, v, len(odom_in), n_poses)
-                new = new if new < trigger else 1.0
-                if SCALE_SETTLED * scale <= new < scale / trigger:
-                    settled = True
-                    break
-                scale = new
+            ok, v, scale, settled, it = self._classify_chunk(
+                (accepted, kept), cand, graph, values, params, scale, settled, (len(odom_in), n_poses)
+            )
+            iterations += it
             values = v
             kept += ok
             for c in ok:
@@ -1481,18 +1544,56 @@ class GlobalSolver:
                     # one-LM check of the direct path (cheap on a clean graph: no fill-in)
                     fits, v_all, it, bound, _ = self._all_fit(accepted, undecided, initial)
                     iterations += it
-                    if fits:
+                    if fits and v_all is not None:
                         self._bound = bound
                         return list(undecided), v_all, iterations
             if settled and ok:
-                new = self._variance_factor(accepted + kept, values, len(odom_in), n_poses)
+                new = self._variance_factor(accepted + kept, values, (len(odom_in), n_poses))
                 scale = new if new < trigger else 1.0
         values, it = _optimize_lm(graph, values, cfg)
         iterations += it
         kept, values, it = self._take_back(accepted, undecided, kept, values, scale)
         return kept, values, iterations + it
 
-    def _take_back(self, accepted, undecided, kept, values, scale):
+    def _classify_chunk(
+        self,
+        loops: tuple[list[int], list[int]],
+        cand: list[int],
+        graph: gtsam.NonlinearFactorGraph,
+        values: gtsam.Values,
+        params: gtsam.LevenbergMarquardtParams,
+        scale: float,
+        settled: bool,
+        size: tuple[int, int],
+    ) -> tuple[list[int], gtsam.Values, float, bool, int]:
+        """One chunk of :meth:`_classify_sequential`: its candidates ``cand`` under DCS on
+        ``graph`` (with ``loops``: the accepted ones and those kept so far) from ``values``,
+        kept when within the chi-square threshold at the noise ``scale``; until the scale has
+        ``settled``, classified again at the kept graph's variance factor (``size``: its
+        odometry edges and poses). Returns (kept candidates, values, scale, settled,
+        iterations)."""
+        cfg = self.config
+        accepted, kept = loops
+        trigger, iterations = float(cfg.robust_scale_trigger), 0
+        for _ in range(int(cfg.robust_scale_rounds) + 1):
+            thr = self._threshold * scale
+            trial = _with_dcs(graph, [self.factors.loops[c] for c in cand], float(cfg.dcs_phi_factor) * thr)
+            v, it = _optimize_lm(trial, values, cfg, params)
+            iterations += it
+            ok = [c for c, r in zip(cand, self._loop_residuals2(cand, v), strict=True) if r <= thr]
+            if settled or len(kept) + len(ok) < int(cfg.robust_scale_min_loops):
+                break
+            new = self._variance_factor(accepted + kept + ok, v, size)
+            new = new if new < trigger else 1.0
+            if SCALE_SETTLED * scale <= new < scale / trigger:
+                settled = True
+                break
+            scale = new
+        return ok, v, scale, settled, iterations
+
+    def _take_back(
+        self, accepted: list[int], undecided: list[int], kept: list[int], values: gtsam.Values, scale: float
+    ) -> tuple[list[int], gtsam.Values, int]:
         """The last step of a DCS verdict on many candidates: the dropped loops whose squared
         residual at the kept set's optimum ``values`` is within the family-wise bound
         (``robust_family_probability`` over all candidates, Šidák, at the noise ``scale``) are
@@ -1553,7 +1654,7 @@ class GlobalSolver:
                     if not values.exists(key):
                         xy = g.obs_xy[n]
                         values.insert(
-                            key, pose.transformFrom(gtsam.Point2(float(xy[0]), float(xy[1])))
+                            key, pose.transformFrom(np.array([float(xy[0]), float(xy[1])]))
                         )
                     graph.add(f.landmarks[m])
                 for c in loops_by_j.get(k, []):
