@@ -25,6 +25,7 @@ import numpy as np
 
 from mapreview.config import BackendConfig, Config
 from mapreview.jsonable import jsonable
+from mapreview.memory import return_large_frees
 from mapreview.types import Flight, FrontEnd, PoseGraph, Solution
 
 if TYPE_CHECKING:
@@ -278,6 +279,7 @@ def run(
     from mapreview.logs import open_flight
 
     config = config or Config()
+    return_large_frees()  # the stages' large arrays back to the system when freed
     path_list = [Path(paths)] if isinstance(paths, (str, Path)) else [Path(p) for p in paths]
     report = progress or (lambda stage, fraction: None)
 

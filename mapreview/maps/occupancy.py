@@ -99,7 +99,8 @@ def _beams(flight: Flight, frontend: FrontEnd, poses: np.ndarray, config: MapsCo
     geo = flight.scan.geometry
     free_range = float(config.grid_free_range_m or geo.range_max_m)
 
-    ranges = np.asarray(flight.scan.ranges_m, np.float64)[np.asarray(frontend.scan_index, np.int64)]
+    # the keyframes' scans, then float64 (one copy of the keyframes' ranges, not of all scans)
+    ranges = np.asarray(flight.scan.ranges_m)[np.asarray(frontend.scan_index, np.int64)].astype(np.float64, copy=False)
     with np.errstate(invalid="ignore"):
         hit = np.isfinite(ranges) & (ranges >= geo.range_min_m) & (ranges < geo.range_max_m)
         no_return = (ranges == np.inf) | (np.isfinite(ranges) & (ranges >= geo.range_max_m))
@@ -112,11 +113,19 @@ def _beams(flight: Flight, frontend: FrontEnd, poses: np.ndarray, config: MapsCo
     # the returns, beam by beam as the full (K, B) arrays below would give them
     k_idx, b_idx = np.nonzero(hit)
     ang_hit = geo.angles_rad[b_idx] + laser_pose[k_idx, 2]
-    r_hit = ranges[k_idx, b_idx]
-    hit_xy = laser_pose[k_idx, :2] + r_hit[:, None] * np.column_stack([np.cos(ang_hit), np.sin(ang_hit)])
-    extent = np.vstack([laser_pose[:, :2], hit_xy]) if hit_xy.size else laser_pose[:, :2]
-    lo = extent.min(0) - config.grid_margin_m
-    hi = extent.max(0) + config.grid_margin_m
+    # laser_pose[k_idx, :2] + r_hit[:, None] * (cos, sin)(ang_hit), in one buffer
+    hit_xy = np.empty((len(k_idx), 2))
+    np.cos(ang_hit, out=hit_xy[:, 0])
+    np.sin(ang_hit, out=hit_xy[:, 1])
+    del ang_hit
+    hit_xy *= ranges[k_idx, b_idx][:, None]
+    hit_xy += laser_pose[k_idx, :2]
+    del b_idx
+    lo, hi = laser_pose[:, :2].min(0), laser_pose[:, :2].max(0)
+    if hit_xy.size:
+        lo, hi = np.minimum(lo, hit_xy.min(0)), np.maximum(hi, hit_xy.max(0))
+    lo = lo - config.grid_margin_m
+    hi = hi + config.grid_margin_m
     w, h = (np.ceil((hi - lo) / res).astype(int) + 1).tolist()
     if w * h > 200_000_000:
         raise ExportError(
@@ -124,11 +133,32 @@ def _beams(flight: Flight, frontend: FrontEnd, poses: np.ndarray, config: MapsCo
             f"(now {res} m)"
         )
     lo = np.floor(lo / res) * res  # cells aligned on multiples of the resolution
-    hc = np.floor((hit_xy - lo) / res).astype(np.int64)  # (N, 2) col,row of the returns
+    hit_xy -= lo
+    hit_xy /= res
+    hc = np.floor(hit_xy, out=hit_xy).astype(np.int64)  # (N, 2) col,row of the returns
+    del hit_xy
     return {
         "poses": poses, "res": res, "hit": hit, "reach": reach, "laser_pose": laser_pose,
         "angles": geo.angles_rad, "hc": hc, "lo": lo, "w": w, "h": h,
     }
+
+
+def _end_cells(laser_pose: np.ndarray, angles: np.ndarray, reach: np.ndarray, lo: np.ndarray, res: float) -> np.ndarray:
+    """``(K, B, 2)`` col,row of the cell where each beam's free extent ``reach`` ends, in a
+    y-up raster (row 0 at the bottom; the grid flips to the image convention at the end):
+    ``floor((origin + reach * (cos, sin)(angle) - lo) / res)``, computed in one float buffer
+    (the same operations in the same order as with temporaries, so the same cells)."""
+    ang = angles[None, :] + laser_pose[:, 2:3]  # (K, B) world beam directions
+    ends = np.empty(ang.shape + (2,))
+    np.cos(ang, out=ends[..., 0])
+    np.sin(ang, out=ends[..., 1])
+    del ang
+    ends *= reach[..., None]
+    ends += laser_pose[:, None, :2]
+    ends -= lo
+    ends /= res
+    np.floor(ends, out=ends)
+    return ends.astype(np.int64)
 
 
 def hit_cell_count(flight: Flight, frontend: FrontEnd, poses: np.ndarray, config: MapsConfig | None = None) -> int:
@@ -157,11 +187,7 @@ def occupancy_grid(
     b = _beams(flight, frontend, poses, config)
     poses, res, hit, reach, laser_pose = b["poses"], b["res"], b["hit"], b["reach"], b["laser_pose"]
     lo, w, h, hc = b["lo"], b["w"], b["h"], b["hc"]
-    ang = b["angles"][None, :] + laser_pose[:, 2:3]  # (K, B) world beam directions
-    ends = laser_pose[:, None, :2] + reach[..., None] * np.stack([np.cos(ang), np.sin(ang)], -1)
-
-    # Work in a y-up raster (row 0 at the bottom), flip to the image convention at the end.
-    cells_ends = np.floor((ends - lo) / res).astype(np.int64)  # (K, B, 2) col,row
+    cells_ends = _end_cells(laser_pose, b["angles"], reach, lo, res)
     cells_origin = np.floor((laser_pose[:, :2] - lo) / res).astype(np.int64)
 
     # each (scan, cell) pair counts once, as a hit or else as a pass

@@ -45,14 +45,25 @@ def scan_points_body(flight: Flight, frontend: FrontEnd) -> tuple[np.ndarray, np
     ``valid`` ``(K, B)`` bool. Valid: finite and within ``[range_min_m, range_max_m)``;
     REP-117 ``+inf``/``-inf``/NaN and readings at the maximum range are not points.
     """
-    geo = flight.scan.geometry
+    idx = _scan_index(flight, frontend)
+    return _points_body(flight, idx)
+
+
+def _scan_index(flight: Flight, frontend: FrontEnd) -> np.ndarray:
     idx = np.asarray(frontend.scan_index, dtype=np.int64)
     if idx.size and (idx.min() < 0 or idx.max() >= len(flight.scan)):
         raise ExportError(
             f"keyframe scan_index out of range (0..{len(flight.scan) - 1}): the front-end result "
             "does not belong to this flight — re-run the front-end on it"
         )
-    ranges = np.asarray(flight.scan.ranges_m, dtype=np.float64)[idx]
+    return idx
+
+
+def _points_body(flight: Flight, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`scan_points_body` of the scans ``idx``."""
+    geo = flight.scan.geometry
+    # the scans of idx, then float64 (a copy of these scans only, not of the whole log)
+    ranges = np.asarray(flight.scan.ranges_m)[idx].astype(np.float64, copy=False)
     with np.errstate(invalid="ignore"):
         valid = np.isfinite(ranges) & (ranges >= geo.range_min_m) & (ranges < geo.range_max_m)
     ang = geo.angles_rad
@@ -61,6 +72,10 @@ def scan_points_body(flight: Flight, frontend: FrontEnd) -> tuple[np.ndarray, np
     T_bl, _ = laser_in_body(flight)
     pts_body = pts_laser @ rot2(T_bl[2]).T + T_bl[:2]
     return pts_body, valid
+
+
+# keyframes per block of project_scans
+PROJECT_BLOCK = 256
 
 
 def _check_poses(frontend: FrontEnd, poses: np.ndarray) -> np.ndarray:
@@ -90,12 +105,21 @@ def project_scans(
     """
     del config
     poses = _check_poses(frontend, poses)
-    pts_body, valid = scan_points_body(flight, frontend)
+    idx = _scan_index(flight, frontend)
     _, z_laser = laser_in_body(flight)
-    R = rot2(poses[:, 2])  # (K, 2, 2)
-    world = np.einsum("kij,kbj->kbi", R, pts_body) + poses[:, None, :2]
-    kf, _ = np.nonzero(valid)
-    xy = world[valid]
+    # in blocks of keyframes: the (k, B, 2) temporaries stay small; every step works per
+    # keyframe (or per point), so the points are those of one pass over all keyframes
+    xy_parts, kf_parts = [np.zeros((0, 2))], [np.zeros(0, np.int64)]
+    for k0 in range(0, len(poses), PROJECT_BLOCK):
+        k1 = min(k0 + PROJECT_BLOCK, len(poses))
+        pts_body, valid = _points_body(flight, idx[k0:k1])
+        R = rot2(poses[k0:k1, 2])  # (k, 2, 2)
+        world = np.einsum("kij,kbj->kbi", R, pts_body) + poses[k0:k1, None, :2]
+        kf_block, _ = np.nonzero(valid)
+        xy_parts.append(world[valid])
+        kf_parts.append(kf_block + k0)
+    xy = np.concatenate(xy_parts)
+    kf = np.concatenate(kf_parts)
     z = np.asarray(frontend.z_m, dtype=np.float64)[kf] + z_laser
     xyz = np.column_stack([xy, z]).astype(np.float32)
     stamp = np.asarray(frontend.stamp_ns, dtype=np.int64)[kf]

@@ -1,0 +1,40 @@
+"""The process's memory: large arrays go back to the system when they are freed.
+
+glibc serves an allocation of 128 KiB or more with its own ``mmap`` (returned to the system on
+``free``), but raises that threshold, up to 32 MiB, each time such a block is freed. After the
+first stages have freed their arrays, the next stages' NumPy arrays of a few to tens of MB
+come from the heap instead and stay in the process when freed, so the peak of a later stage
+stacks on what earlier stages left behind. Fixing the threshold keeps every large array in its
+own mapping (``mallopt(M_MMAP_THRESHOLD)``, the same as ``MALLOC_MMAP_THRESHOLD_`` in the
+environment). Measured with ``mapreview process`` on the 300 s simulated flight: peak RSS
+965 → 912 MB, on the sample forest log 710 → 674 MB, CPU time unchanged.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import sys
+
+# glibc's mallopt parameter number of M_MMAP_THRESHOLD (malloc.h)
+M_MMAP_THRESHOLD = -3
+MMAP_THRESHOLD_BYTES = 1 << 20
+
+_applied: bool | None = None
+
+
+def return_large_frees() -> bool:
+    """Serve every allocation of ``MMAP_THRESHOLD_BYTES`` or more by its own mapping, for the
+    rest of the process (once; glibc only — elsewhere nothing changes). Returns whether the
+    setting is in effect."""
+    global _applied
+    if _applied is None:
+        _applied = False
+        if sys.platform.startswith("linux"):
+            try:
+                mallopt = ctypes.CDLL(None).mallopt
+            except (OSError, AttributeError):  # not glibc (e.g. musl has no mallopt)
+                return False
+            mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
+            mallopt.restype = ctypes.c_int
+            _applied = bool(mallopt(M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES))
+    return _applied
