@@ -22,7 +22,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
-from typing import SupportsFloat, SupportsIndex, SupportsInt, TypeVar, cast
+from typing import SupportsFloat, SupportsIndex, SupportsInt, TypeAlias, TypeVar, cast
 
 import gtsam
 import numpy as np
@@ -554,9 +554,9 @@ def _estimate_or(read: Callable[[int], gtsam.Pose2 | np.ndarray], key: int, fall
 
 
 # GTSAM's fixed-lag smoothers (their common base class lacks calculateEstimatePose2 in the stubs)
-_Smoother = gtsam.IncrementalFixedLagSmoother | gtsam.BatchFixedLagSmoother
+_Smoother: TypeAlias = "gtsam.IncrementalFixedLagSmoother | gtsam.BatchFixedLagSmoother"
 # keyframe and landmark keys -> timestamps (s), with the key type the stubs give update()
-_Stamps = dict[SupportsInt | SupportsIndex, SupportsFloat | SupportsIndex]
+_Stamps: TypeAlias = dict[SupportsInt | SupportsIndex, SupportsFloat | SupportsIndex]
 
 
 def _window_smoother(config: BackendConfig) -> _Smoother:
@@ -1536,17 +1536,10 @@ class GlobalSolver:
             seen.extend(cand)
             if probe and len(seen) >= probe_share * len(undecided):
                 probe = False
-                kept_set = set(kept)
-                dropped = [c for c in seen if c not in kept_set]
-                family = float(chi2.ppf(float(cfg.robust_family_probability) ** (1.0 / len(undecided)), 3))
-                if float(self._loop_residuals2(dropped, values).max(initial=0.0)) <= family * scale:
-                    # nothing beyond the family-wise bound so far: perhaps nothing to drop — the
-                    # one-LM check of the direct path (cheap on a clean graph: no fill-in)
-                    fits, v_all, it, bound, _ = self._all_fit(accepted, undecided, initial)
-                    iterations += it
-                    if fits and v_all is not None:
-                        self._bound = bound
-                        return list(undecided), v_all, iterations
+                v_all, it = self._probe_clean(accepted, undecided, (seen, kept), values, initial, scale)
+                iterations += it
+                if v_all is not None:
+                    return list(undecided), v_all, iterations
             if settled and ok:
                 new = self._variance_factor(accepted + kept, values, (len(odom_in), n_poses))
                 scale = new if new < trigger else 1.0
@@ -1554,6 +1547,32 @@ class GlobalSolver:
         iterations += it
         kept, values, it = self._take_back(accepted, undecided, kept, values, scale)
         return kept, values, iterations + it
+
+    def _probe_clean(
+        self,
+        accepted: list[int],
+        undecided: list[int],
+        so_far: tuple[list[int], list[int]],
+        values: gtsam.Values,
+        initial: gtsam.Values,
+        scale: float,
+    ) -> tuple[gtsam.Values | None, int]:
+        """The fast path of :meth:`_classify_sequential`: when no loop dropped so far (of
+        ``so_far``: the candidates seen, those kept) is beyond the family-wise bound at
+        ``values``, perhaps nothing is to drop — the direct path's one-LM check
+        (:meth:`_all_fit`, cheap on a clean graph: no fill-in). Returns its values when every
+        loop fits (None otherwise) and its iterations."""
+        seen, kept = so_far
+        kept_set = set(kept)
+        dropped = [c for c in seen if c not in kept_set]
+        family = float(chi2.ppf(float(self.config.robust_family_probability) ** (1.0 / len(undecided)), 3))
+        if float(self._loop_residuals2(dropped, values).max(initial=0.0)) > family * scale:
+            return None, 0
+        fits, v_all, it, bound, _ = self._all_fit(accepted, undecided, initial)
+        if fits and v_all is not None:
+            self._bound = bound
+            return v_all, it
+        return None, it
 
     def _classify_chunk(
         self,
