@@ -115,9 +115,10 @@ def best_cpu(fn: Callable[[], Any], repeat: int) -> tuple[float, Any]:
 
 
 def profile(fn: Callable[[], Any], top: int = 20) -> tuple[str, float]:
-    """cProfile of one call: the top ``top`` lines by cumulative time, and the seconds spent
-    inside GTSAM's optimizers and smoothers (their ``optimize`` and ``update`` calls)."""
-    prof = cProfile.Profile()
+    """cProfile of one call (CPU time): the top ``top`` lines by cumulative time, and the
+    seconds spent inside GTSAM's optimizers and smoothers (their ``optimize`` and ``update``
+    calls)."""
+    prof = cProfile.Profile(time.process_time)  # CPU time: the machine may be busy
     prof.enable()
     fn()
     prof.disable()
