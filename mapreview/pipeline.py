@@ -41,6 +41,7 @@ from mapreview.frontend import run_frontend
 from mapreview.jsonable import jsonable
 from mapreview.lazy import lazy_module
 from mapreview.logs import open_flight
+from mapreview.memory import return_large_frees
 from mapreview.maps import MapLayers, build_layers, export_maps
 from mapreview.maps.export import loop_rows_from_graph, writable_dir
 from mapreview.maps.project import scan_points_body
@@ -294,6 +295,7 @@ def run(
     """Read the log and run every stage; each stage's result comes from the cache when the log
     and the settings it depends on are unchanged."""
     config = config or Config()
+    return_large_frees()  # the stages' large arrays back to the system when freed
     path_list = [Path(paths)] if isinstance(paths, (str, Path)) else [Path(p) for p in paths]
     report = progress or (lambda stage, fraction: None)
 
