@@ -41,11 +41,11 @@ from mapreview.frontend import run_frontend
 from mapreview.jsonable import jsonable
 from mapreview.lazy import lazy_module
 from mapreview.logs import open_flight
-from mapreview.memory import return_large_frees
 from mapreview.maps import MapLayers, build_layers, export_maps
 from mapreview.maps.export import loop_rows_from_graph, writable_dir
 from mapreview.maps.project import scan_points_body
 from mapreview.maps.trust import TrustVerdict, assess, pull_candidates, warning_record
+from mapreview.memory import return_large_frees
 from mapreview.review.session import ReviewSession, suspicion
 from mapreview.review.store import ReviewStore
 from mapreview.types import Flight, FrontEnd, PoseGraph, Solution

@@ -39,7 +39,7 @@ DEFERS_OWN_MODULES = ("mapreview/cli.py",)
 
 #: Layers, lowest first: a module may import its own folder's modules and any lower layer's.
 LAYERS: list[set[str]] = [
-    {"errors", "atomicio", "jsonable", "assets", "geometry", "lazy", "__init__"},
+    {"errors", "atomicio", "jsonable", "assets", "geometry", "lazy", "memory", "__init__"},
     {"config", "types"},
     {"logs"},
     {"sim", "frontend"},
