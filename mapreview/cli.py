@@ -1,7 +1,9 @@
 """``mapreview simulate|info|process|serve|export`` — the only place errors become exit codes.
 
 Each command is a parser plus a ``_cmd_*`` function that unpacks options into a
-:class:`~mapreview.config.Config` and calls the stage; the stages never print or exit.
+:class:`~mapreview.config.Config` and calls the stage; the stages never print or exit. The
+modules a command calls are named at the top and loaded when that command runs
+(:func:`mapreview.lazy.lazy_module`): ``--help`` loads the parser alone, ``info`` the log readers.
 """
 
 from __future__ import annotations
@@ -12,10 +14,28 @@ import logging
 import os
 import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from mapreview.config import Config
 from mapreview.errors import MapReviewError
+from mapreview.lazy import lazy_module
+
+# The commands' modules, loaded when their command runs: `mapreview --help` and `mapreview
+# info` (and a typo's error) start without the pipeline, the simulator, Dask or the app.
+if TYPE_CHECKING:
+    import tqdm
+
+    from mapreview import batch, logs, pipeline, sim
+    from mapreview.logs import report as log_report
+    from mapreview.web import app
+else:
+    tqdm = lazy_module("tqdm")
+    batch = lazy_module("mapreview.batch")
+    logs = lazy_module("mapreview.logs")
+    log_report = lazy_module("mapreview.logs.report")
+    pipeline = lazy_module("mapreview.pipeline")
+    sim = lazy_module("mapreview.sim")
+    app = lazy_module("mapreview.web.app")
 
 log = logging.getLogger("mapreview")
 
@@ -52,23 +72,17 @@ def _positive_int(text: str) -> int:
 
 
 def _cmd_info(args: argparse.Namespace) -> int:
-    from mapreview.logs import open_flight
-    from mapreview.logs.report import format_info, info_dict
-
     config = _load_config(args)
     # info describes a log whatever it holds: a role with several candidates is reported, not refused
-    flight = open_flight(args.logs, config.logs, progress=not args.json and sys.stderr.isatty(), lenient=True)
+    flight = logs.open_flight(args.logs, config.logs, progress=not args.json and sys.stderr.isatty(), lenient=True)
     if args.json:
-        print(json.dumps(info_dict(flight), indent=2))
+        print(json.dumps(log_report.info_dict(flight), indent=2))
     else:
-        print(format_info(flight))
+        print(log_report.format_info(flight))
     return 0
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
-    from mapreview.pipeline import log_estimator
-    from mapreview.sim import simulate
-
     config = _load_config(args)
     # The output's suffix chooses the container unless --format says otherwise.
     fmt = args.format or {".bag": "bag", ".mcap": "mcap"}.get(Path(args.out).suffix)
@@ -82,17 +96,15 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     }
     config = config.with_overrides("sim", **overrides)
     # The simulator records; the front-end that feeds its controller comes from the pipeline.
-    estimator = log_estimator() if config.sim.controller_feedback == "frontend" else None
-    result = simulate(config.sim, args.out, report_dir=args.report, estimator=estimator)
+    estimator = pipeline.log_estimator() if config.sim.controller_feedback == "frontend" else None
+    result = sim.simulate(config.sim, args.out, report_dir=args.report, estimator=estimator)
     print(result.summary())
     return 0
 
 
 def _cmd_process(args: argparse.Namespace) -> int:
-    from mapreview.pipeline import process
-
     config = _load_config(args)
-    result = process(args.logs, config, out_dir=args.out, progress=True, use_cache=not args.no_cache)
+    result = pipeline.process(args.logs, config, out_dir=args.out, progress=True, use_cache=not args.no_cache)
     print(result.summary())
     return 0
 
@@ -102,10 +114,6 @@ EXIT_FAILED_FLIGHTS = 3
 
 
 def _cmd_batch(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
-
-    from mapreview.batch import run_batch
-
     config = _load_config(args)
     if not args.verbose:  # Dask's own start/stop chatter; the bar and the summary say what matters
         for handler in logging.getLogger().handlers:
@@ -115,14 +123,14 @@ def _cmd_batch(args: argparse.Namespace) -> int:
     def progress(row: dict[str, Any], done: int, failed: int, total: int) -> None:
         nonlocal bar
         if bar is None:
-            bar = tqdm(total=total, unit="flight", desc="campaign", dynamic_ncols=True)
+            bar = tqdm.tqdm(total=total, unit="flight", desc="campaign", dynamic_ncols=True)
         bar.update(1)
         bar.set_postfix_str(f"done {done}, failed {failed}")
         if row["status"] == "failed" and not row.get("reused"):
             bar.write(f"FAILED {row['flight']}: {row['error']} — {row['remedy']}", file=sys.stderr)
 
     try:
-        result = run_batch(
+        result = batch.run_batch(
             args.logs, args.out, config, scheduler=args.scheduler, workers=args.workers,
             use_cache=not args.no_cache, retry_failed=args.retry_failed, progress=progress,
             announce=lambda text: print(text, file=sys.stderr, flush=True),
@@ -135,8 +143,6 @@ def _cmd_batch(args: argparse.Namespace) -> int:
 
 
 def _cmd_serve(args: argparse.Namespace) -> int:
-    from mapreview.web.app import serve
-
     config = _load_config(args)
     config = config.with_overrides(
         "web", host=args.host, port=args.port, token=args.token,
@@ -144,14 +150,12 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     )
     if args.review_db:
         config = config.with_overrides("review", db_path=str(args.review_db))
-    serve(args.logs, config, out_dir=args.out, announce=lambda text: print(text, file=sys.stderr, flush=True))
+    app.serve(args.logs, config, out_dir=args.out, announce=lambda text: print(text, file=sys.stderr, flush=True))
     return 0
 
 
 def _cmd_export(args: argparse.Namespace) -> int:
-    from mapreview.maps.export import export_review
-
-    written = export_review(args.review, formats=args.format, out_dir=args.out, trajectory=args.trajectory)
+    written = pipeline.export_review(args.review, formats=args.format, out_dir=args.out, trajectory=args.trajectory)
     for path in written:
         print(path)
     return 0

@@ -38,12 +38,15 @@ if TYPE_CHECKING:
 
 from mapreview.atomicio import atomic_path
 from mapreview.atomicio import write_text as _write_text
+from mapreview.backend.g2o import write_g2o
 from mapreview.config import Config, MapsConfig
 from mapreview.errors import ExportError
 from mapreview.geometry import quat_from_yaw
 from mapreview.maps.build import MapLayers, build_layers
 from mapreview.maps.geo import local_to_wgs84
+from mapreview.maps.mcap_export import write_mcap
 from mapreview.maps.occupancy import OccupancyGrid
+from mapreview.maps.report import render_report
 from mapreview.types import Flight, FrontEnd, MapCloud, PoseGraph, Solution, TreeInventory
 
 log = logging.getLogger(__name__)
@@ -111,9 +114,10 @@ def _stamp_s(cloud: MapCloud) -> np.ndarray:
 def _tensor_cloud(cloud: MapCloud) -> o3d.t.geometry.PointCloud:
     import open3d as o3d
 
-    pcd = o3d.t.geometry.PointCloud(o3d.core.Tensor(np.ascontiguousarray(cloud.xyz_m, np.float32)))
-    pcd.point["stamp_s"] = o3d.core.Tensor(_stamp_s(cloud).reshape(-1, 1))
-    pcd.point["keyframe"] = o3d.core.Tensor(cloud.keyframe.astype(np.int32).reshape(-1, 1))
+    cpu = o3d.core.Device("CPU:0")
+    pcd = o3d.t.geometry.PointCloud(o3d.core.Tensor(np.ascontiguousarray(cloud.xyz_m, np.float32), o3d.core.float32, cpu))
+    pcd.point["stamp_s"] = o3d.core.Tensor(_stamp_s(cloud).reshape(-1, 1), o3d.core.float64, cpu)
+    pcd.point["keyframe"] = o3d.core.Tensor(cloud.keyframe.astype(np.int32).reshape(-1, 1), o3d.core.int32, cpu)
     return pcd
 
 
@@ -125,7 +129,7 @@ def write_point_cloud(cloud: MapCloud, path: str | Path) -> Path:
     if len(cloud) == 0:
         raise ExportError(f"{path}: the map has no points — the scans have no valid returns")
     with atomic_path(path) as tmp:
-        if not o3d.t.io.write_point_cloud(str(tmp), _tensor_cloud(cloud)):
+        if not o3d.t.io.write_point_cloud(tmp, _tensor_cloud(cloud)):
             raise ExportError(f"{path}: Open3D could not write the point cloud")
     return path
 
@@ -181,8 +185,8 @@ def write_occupancy(grid: OccupancyGrid, pgm_path: str | Path) -> tuple[Path, Pa
 TREE_COLUMNS = ["id", "x", "y", "radius", "n_obs", "diameter_m", "radius_std_m", "x_std_m", "y_std_m", "contour_spread_m", "landmarks"]
 
 
-def _tree_rows(inventory: TreeInventory) -> list[list[object]]:
-    rows = []
+def _tree_rows(inventory: TreeInventory) -> list[list[float | str]]:
+    rows: list[list[float | str]] = []
     for i in range(len(inventory)):
         cov = inventory.xy_cov[i]
         # the graph's landmarks merged into this stem, space-separated (one stem, two passes)
@@ -233,9 +237,12 @@ def write_trees_geojson(
     coords = local_to_wgs84(inventory.xy_m, config.geo_origin_lat_lon, config.geo_heading_deg) if geo and len(inventory) else inventory.xy_m
     features = []
     for i, row in enumerate(_tree_rows(inventory)):
-        props = {k: (None if isinstance(v, float) and not np.isfinite(v) else (float(v) if isinstance(v, (float, np.floating)) else int(v))) for k, v in zip(TREE_COLUMNS[:-1], row[:-1], strict=True)}
-        props["landmarks"] = [int(v) for v in row[-1].split()]
-        props["diameter_cm"] = None if props["diameter_m"] is None else round(100 * props["diameter_m"], 1)
+        values = {k: (None if isinstance(v, float) and not np.isfinite(v) else (float(v) if isinstance(v, (float, np.floating)) else int(v))) for k, v in zip(TREE_COLUMNS[:-1], row[:-1], strict=True)}
+        diameter = values["diameter_m"]
+        props: dict[str, float | list[int] | None] = {
+            **values, "landmarks": [int(v) for v in str(row[-1]).split()],
+            "diameter_cm": None if diameter is None else round(100 * diameter, 1),
+        }
         if geo:
             props["x_local_m"], props["y_local_m"] = float(inventory.xy_m[i, 0]), float(inventory.xy_m[i, 1])
         features.append({
@@ -244,7 +251,7 @@ def write_trees_geojson(
             "properties": props,
         })
     doc: dict[str, Any] = {"type": "FeatureCollection", "features": features}
-    if geo:
+    if config.geo_origin_lat_lon is not None:
         doc["properties"] = {
             "coordinates": "WGS84 longitude, latitude (degrees)",
             "geo_origin_lat_lon": [float(v) for v in config.geo_origin_lat_lon],
@@ -287,8 +294,6 @@ def write_kitti(path: str | Path, poses: np.ndarray, z_m: np.ndarray) -> Path:
 
 
 def _write_g2o(path: Path, graph: PoseGraph, solution: Solution) -> Path:
-    from mapreview.backend.g2o import write_g2o
-
     with atomic_path(path) as tmp:
         write_g2o(tmp, graph, solution)
     return path
@@ -367,8 +372,6 @@ def export_maps(
         elif fmt == "g2o":
             written.append(_write_g2o(out / "graph.g2o", graph, sol))
         elif fmt == "mcap":
-            from mapreview.maps.mcap_export import write_mcap
-
             lay = layer(trajectory)
             trajs = {k: (graph.stamp_ns, s.poses, graph.z_m) for k, s in solutions.items()}
             height = float(np.median(graph.z_m)) if len(graph.z_m) else 0.0
@@ -376,8 +379,6 @@ def export_maps(
                 write_mcap(tmp, trajectories=trajs, cloud=lay.cloud, inventory=lay.inventory, start_ns=flight.start_ns, flight_height_m=height)
             written.append(out / "maps.mcap")
         elif fmt == "html":
-            from mapreview.maps.report import render_report
-
             maps = {k: (layer(k).raw, s.poses, layer(k).inventory) for k, s in solutions.items()}
             text = render_report(
                 flight=flight, maps=maps,
@@ -389,62 +390,3 @@ def export_maps(
             written.append(_write_text(out / "report.html", text))
     log.info("exported %d file(s) to %s", len(written), out)
     return written
-
-
-def export_review(
-    review: str | Path,
-    *,
-    formats: Sequence[str] | str,
-    out_dir: str | Path | None = None,
-    trajectory: str = "reviewed",
-) -> list[Path]:
-    """``mapreview export``: the maps of a processed (and possibly reviewed) flight.
-
-    ``review`` is the output folder of ``mapreview process``/``serve`` (it holds
-    ``report.json``, ``config.yaml`` and the pipeline cache) or its ``review.sqlite``. The
-    pipeline is re-run from its cache; the reviewer's stored decisions are replayed onto the
-    global solve to give the ``"reviewed"`` trajectory (the global one when there is no review
-    database). Writes into ``out_dir`` (default: the review's folder).
-    """
-    from mapreview.pipeline import loop_rows, run
-    from mapreview.review.session import ReviewSession
-    from mapreview.review.store import ReviewStore
-
-    review = Path(review)
-    folder = review.parent if review.suffix == ".sqlite" else review
-    report_path = folder / "report.json"
-    if not report_path.is_file():
-        raise ExportError(
-            f"{folder}: no report.json here — pass the output folder of `mapreview process` "
-            "(or of the app's export) or the review.sqlite inside it"
-        )
-    try:
-        logs = json.loads(report_path.read_text())["logs"]
-    except (ValueError, KeyError) as exc:
-        raise ExportError(f"{report_path}: not a mapreview report (no 'logs' entry) — re-run `mapreview process`") from exc
-    config = Config.load(folder / "config.yaml") if (folder / "config.yaml").is_file() else Config()
-    out = writable_dir(out_dir if out_dir is not None else folder)  # before the pipeline runs
-    result = run([Path(p) for p in logs], config, cache_dir=folder / ".cache")
-    solutions = dict(result.solutions)
-    decisions: dict[int, Any] = {}
-    db = review if review.suffix == ".sqlite" else Path(config.review.db_path or folder / "review.sqlite")
-    if db.is_file():
-        store = ReviewStore(db, log_names=[Path(p).name for p in logs])
-        try:
-            session = ReviewSession(result.graph, result.solver, store, solution=result.solutions["global"], background=False)
-            decisions = dict(session.decisions)
-            solutions["reviewed"] = session.solution or result.solutions["global"]
-            session.close()
-        finally:
-            store.close()
-    else:
-        log.warning("%s: no review database; the reviewed trajectory is the global one", db)
-        solutions["reviewed"] = result.solutions["global"]
-    if trajectory not in solutions:
-        raise ExportError(f"no {trajectory!r} trajectory; choose one of {', '.join(solutions)}")
-    return export_maps(
-        out,
-        flight=result.flight, frontend=result.frontend, graph=result.graph, solutions=solutions,
-        formats=formats, config=config, loop_rows=loop_rows(result.graph, solutions[trajectory], decisions),
-        trajectory=trajectory,
-    )

@@ -22,13 +22,18 @@ import functools
 import logging
 import threading
 from collections.abc import Callable, Mapping, Sequence
-from typing import Any, Concatenate, ParamSpec, TypeVar
+from typing import TYPE_CHECKING, Any, Concatenate, ParamSpec, TypeVar
 
 import numpy as np
-import viser
 
 from mapreview.geometry import compose, inverse, quat_from_yaw, transform_points, wrap_angle
+from mapreview.lazy import lazy_module
 from mapreview.web.plots import STATUS_COLOURS, TRAJ_COLOURS
+
+if TYPE_CHECKING:
+    import viser
+else:
+    viser = lazy_module("viser")
 
 log = logging.getLogger(__name__)
 
@@ -367,6 +372,7 @@ class MapScene:
         self._handles: dict[str, Any] = {}  # scene nodes by layer key (a scan layer: its LayerCloud)
         self._drawn: dict[str, tuple[Any, ...]] = {}  # what each node was drawn from (nothing is sent again for the same)
         self._tree_click: Callable[[int], None] | None = None
+        self._tree_pick: Callable[[int, Any], None] | None = None
         self._tree_handles: list[viser.SceneNodeHandle] = []
         self._lock = threading.RLock()
 
@@ -581,6 +587,7 @@ class MapScene:
         radius_m: np.ndarray,
         on_click: Callable[[int], None] | None = None,
         rejected: np.ndarray | None = None,
+        on_pick: Callable[[int, Any], None] | None = None,
     ) -> None:
         """Tree landmarks as discs at their fitted radius, one batched mesh (one draw call for
         hundreds of trees); ``rejected`` ``(N,)`` bool marks trees left out of the solve, drawn
@@ -591,10 +598,10 @@ class MapScene:
         idx = np.flatnonzero(ok)
         self._tree_ids = idx
         self._tree_xy = np.asarray(xy_m, float)[idx]
-        self._tree_click = on_click
+        self._tree_click, self._tree_pick = on_click, on_pick
         out = np.zeros(len(idx), bool) if rejected is None else np.asarray(rejected, bool)[idx]
-        if self._unchanged("trees", self._tree_xy, np.asarray(radius_m, float)[idx], idx, out, on_click is None, z0):
-            return  # the same discs: a click still reaches the newest on_click
+        if self._unchanged("trees", self._tree_xy, np.asarray(radius_m, float)[idx], idx, out, on_click is None, on_pick is None, z0):
+            return  # the same discs: a click still reaches the newest on_click / on_pick
         for h in self._tree_handles:
             remove_node(h)
         self._tree_handles = []
@@ -614,6 +621,8 @@ class MapScene:
         h.visible = self.visible.get("trees", True)
         if on_click is not None:
             h.on_click(lambda event: self._tree_clicked(event, z0, self._tree_click or on_click))
+        if on_pick is not None:  # the click's tree and the browser that clicked (the newest on_pick)
+            h.on_click(lambda event: self._tree_clicked(event, z0, lambda k: (self._tree_pick or on_pick)(k, event.client)))
         self._tree_handles.append(h)
 
     def _tree_clicked(self, event: viser.SceneNodePointerEvent[Any], z0: float, on_click: Callable[[int], None]) -> None:
