@@ -313,7 +313,7 @@ def test_serve_on_a_campaign_folder_picks_flights_in_triage_order(campaign):
         assert all(app.result.cached.values())  # the batch's cache, not a new run
         labels = app.flight_labels()
         assert [label.split(" — ")[0] for label in labels] == [f"{r['rank']}. {r['flight']}" for r in rows]
-        assert list(app._gui["flight"].options) == labels and app._gui["flight"].value == labels[rows.index(first)]
+        assert list(app.ui.flight.options) == labels and app.ui.flight.value == labels[rows.index(first)]
         failed = next(k for k, r in enumerate(rows) if r["status"] == "failed")
         app.open_flight(failed)  # a failed flight cannot be reviewed: nothing changes
         assert app.state == "ready" and app.out_dir == out / first["flight"]

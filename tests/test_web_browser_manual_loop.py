@@ -43,8 +43,8 @@ def test_add_a_missed_loop_in_the_browser(sample_logs, tmp_path):
         # a revisit whose trees match (found on the server; the browser then does it by hand)
         pair = next(((i, j) for i, j, _ in app.revisits()[:10] if app.align_pair(i, j).ok), None)
         assert pair is not None, "the figure-eight passes a place twice with matching trees"
-        app._pending = None
-        app._gui["add_loop"].disabled = True
+        app.edit.pending = None
+        app.edit.add_loop.disabled = True
         i, j = pair
         with sync_api.sync_playwright() as p:
             browser = p.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS, headless=True, timeout=60_000)
@@ -57,7 +57,7 @@ def test_add_a_missed_loop_in_the_browser(sample_logs, tmp_path):
                 page.get_by_role("tab", name="Edit graph").click()
                 page.get_by_label("From keyframe").fill(str(j))  # the app sorts the pair
                 page.get_by_label("To keyframe").fill(str(i))
-                until(lambda: (int(app._gui["add_from"].value), int(app._gui["add_to"].value)) == (j, i))
+                until(lambda: (int(app.edit.add_from.value), int(app.edit.add_to.value)) == (j, i))
                 page.get_by_role("button", name="Align").click()
                 page.locator("p:visible", has_text=f"Keyframes {i} ↔ {j}").first.wait_for()
                 add = page.get_by_role("button", name="Add loop")

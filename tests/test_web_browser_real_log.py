@@ -83,7 +83,7 @@ def test_reject_an_odometry_edge_and_a_landmark_on_a_real_log(real_data, browser
         plot.wait_for()
         until(lambda: (b := plot.bounding_box()) is not None and 0.8 < b["height"] / b["width"] < 0.9, 60.0)  # the panel's aspect, 0.85
         before = s.solution.poses.copy()
-        _pick(page, "Odometry edge", app._odom_label(edge))
+        _pick(page, "Odometry edge", app.edit.odom_label(edge))
         page.get_by_role("button", name="Reject edge").click()
         _reoptimized(page, f"odometry edge {edge}")
         assert s.wait_idle(300) and s.odometry_decision(edge) is Decision.REJECTED

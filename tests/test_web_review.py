@@ -26,19 +26,19 @@ def test_repeated_decision_is_a_noop(app):
     app.decide(loop_id, Decision.REJECTED)
     assert s.wait_idle(300)
     n_events, version, solution = len(s.history()), s.decision_version, s.solution
-    assert "Saved: loop #" in app._gui["saved"].content
+    assert "Saved: loop #" in app.ui.saved.content
     app.decide(loop_id, Decision.REJECTED)  # the same again
     assert len(s.history()) == n_events and s.decision_version == version
     assert s.up_to_date and s.solution is solution  # no re-optimization
-    assert "already **rejected**" in app._gui["saved"].content
+    assert "already **rejected**" in app.ui.saved.content
     # a repeated decision with a comment is a note worth keeping; a different one is saved
     app.decide(loop_id, Decision.REJECTED, comment="trees do not line up")
     assert len(s.history()) == n_events + 1
     app.decide(loop_id, Decision.ACCEPTED)
     assert len(s.history()) == n_events + 2 and s.decision(loop_id) is Decision.ACCEPTED
     assert s.wait_idle(300)
-    until(lambda: "Re-optimized in" in app._gui["saved"].content)  # the listener draws after the solve
-    saved = app._gui["saved"].content
+    until(lambda: "Re-optimized in" in app.ui.saved.content)  # the listener draws after the solve
+    saved = app.ui.saved.content
     assert f"Saved: loop #{loop_id} → **accepted**" in saved and f"(event {s.history()[-1].seq})" in saved
 
 

@@ -66,8 +66,8 @@ def test_add_a_missed_loop_reject_an_odometry_edge_and_restart(flight):
         k = s.index(added)
         print(f"added loop #{added} ({a.summary()}): ATE to truth {before:.3f} -> {after:.3f} m, residual {s.solution.loop_residual[k]:.2f}")
         assert s.solution.loop_status[k] == "accepted" and after < before
-        assert "added and **accepted**" in app._gui["add_info"].content
-        until(lambda: "(added)" in app._gui["history"].content)
+        assert "added and **accepted**" in app.edit.add_info.content
+        until(lambda: "(added)" in app.ui.history.content)
 
         # the added loop is exported like the detected ones
         zpath = app.export([])
@@ -80,13 +80,13 @@ def test_add_a_missed_loop_reject_an_odometry_edge_and_restart(flight):
         worst = app.worst_odometry()
         res = s.solution.odom_residual
         assert worst[0] == int(np.argmax(res)) and all(res[a] >= res[b] for a, b in zip(worst, worst[1:], strict=False))
-        until(lambda: app._gui["odom_edge"].options[0].startswith(f"edge {worst[0]}:"))  # the listener redraws after the solve
+        until(lambda: app.edit.odom_edge.options[0].startswith(f"edge {worst[0]}:"))  # the listener redraws after the solve
         poses = s.solution.poses.copy()
         app.decide_odometry(worst[0], Decision.REJECTED, client="A")
         assert s.wait_idle(300)
         assert s.odometry_decision(worst[0]) is Decision.REJECTED
         assert float(np.max(np.abs(s.solution.poses - poses))) > 1e-6  # the solve changed
-        until(lambda: "(rejected)" in " ".join(app._gui["odom_edge"].options))
+        until(lambda: "(rejected)" in " ".join(app.edit.odom_edge.options))
         ate_edited = _ate(app)
     finally:
         app.stop()
@@ -132,14 +132,14 @@ def test_each_browser_has_its_own_selection_and_tree_numbers_match_trees_csv(sam
             sel_b = app._views[b.client_id].selected
             assert sel_b not in (None, sel_a)
             assert app._views[a.client_id].selected == sel_a  # B's Next ▶ left A alone
-            assert app._views[a.client_id].g["loop"].value.startswith(f"#{sel_a} ")
-            assert app._views[b.client_id].g["loop"].value.startswith(f"#{sel_b} ")
+            assert app._views[a.client_id].g.loop.value.startswith(f"#{sel_a} ")
+            assert app._views[b.client_id].g.loop.value.startswith(f"#{sel_b} ")
             # B decides its loop: shared decision, A's selection stays
             app.decide_selected(Decision.REJECTED, client=b)
             assert s.decision(sel_b) is Decision.REJECTED
             assert app._views[a.client_id].selected == sel_a
             assert s.wait_idle(300)
-            until(lambda: "Decision: **rejected**" in app._views[b.client_id].g["evidence"].content or app._views[b.client_id].selected != sel_b)
+            until(lambda: "Decision: **rejected**" in app._views[b.client_id].g.evidence.content or app._views[b.client_id].selected != sel_b)
             assert app._views[a.client_id].selected == sel_a
             s.decide(sel_b, Decision.UNDECIDED)
             assert s.wait_idle(300)

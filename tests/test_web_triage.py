@@ -25,7 +25,7 @@ def _clear(app) -> None:
 
 def _listed(view) -> list[int]:
     """The loop ids in a view's dropdown (after the placeholder)."""
-    return [int(o[1:].split()[0]) for o in view.g["loop"].options if o.startswith("#")]
+    return [int(o[1:].split()[0]) for o in view.g.loop.options if o.startswith("#")]
 
 
 def _visits(app, client, step: int, n: int) -> list[int]:
@@ -52,21 +52,21 @@ def test_loop_filter_sets_the_list_and_next(app):
         until(lambda: a.client_id in app._views and b.client_id in app._views)
         va, vb = app._views[a.client_id], app._views[b.client_id]
         until(lambda: set(_listed(va)) == undecided, what="the default filter (undecided)")
-        assert va.loop_filter == "undecided" and va.g["filter"].value == "undecided"
+        assert va.loop_filter == "undecided" and va.g.filter.value == "undecided"
         # each entry shows the solver status and the suspicion score
         score = {x.loop_id: x.score for x in s.suspicion()}
         status = dict(zip([lp.id for lp in s.loops], app._loop_statuses(), strict=True))
-        for o in va.g["loop"].options[1:]:
+        for o in va.g.loop.options[1:]:
             i = int(o[1:].split()[0])
             assert status[i].startswith("undecided") and o.endswith(f" · {status[i]} · score {score[i]:.2f}")
         assert set(_visits(app, a, 1, 2 * len(order))) == undecided
 
         # A picks "rejected" in its dropdown, as its browser would send it
-        browsers.send(0, _messages.GuiUpdateMessage(va.g["filter"]._impl.uuid, {"value": "rejected"}))
+        browsers.send(0, _messages.GuiUpdateMessage(va.g.filter._impl.uuid, {"value": "rejected"}))
         until(lambda: va.loop_filter == "rejected", what="the filter update")
         app.select_loop(None, client=a)
         assert _listed(va) == [i for i in app._suspicion_order if i in rejected]  # most suspicious first
-        labels = [o for o in va.g["loop"].options if o.startswith("#")]
+        labels = [o for o in va.g.loop.options if o.startswith("#")]
         assert all("· rejected · score " in o for o in labels)
         for o in labels:
             i = int(o[1:].split()[0])
@@ -104,7 +104,7 @@ def test_loop_filter_sets_the_list_and_next(app):
         until(lambda: _listed(vb) == [] or _listed(vb) == [vb.selected])
         app.select_loop(None, client=b)
         assert _listed(vb) == [] and _visits(app, b, 1, 1) == [None]
-        assert "(no accepted loop closures)" in vb.g["loop"].options
+        assert "(no accepted loop closures)" in vb.g.loop.options
     for lp in s.loops:
         s.decide(lp.id, Decision.REJECTED)
     assert s.wait_idle(300)
@@ -127,25 +127,25 @@ def test_measure_two_clicks_on_the_ground(app):
         a, b = browsers.client(0), browsers.client(1)
         until(lambda: a.client_id in app._views and b.client_id in app._views)
         va, vb = app._views[a.client_id], app._views[b.client_id]
-        browsers.send(0, _messages.GuiUpdateMessage(va.g["measure"]._impl.uuid, {"value": True}))  # A ticks "Measure"
+        browsers.send(0, _messages.GuiUpdateMessage(va.g.measure._impl.uuid, {"value": True}))  # A ticks "Measure"
         until(lambda: va.measuring, what="the Measure toggle")
-        assert not vb.measuring and "first point" in va.g["measure_info"].content
+        assert not vb.measuring and "first point" in va.g.measure_info.content
         # A clicks straight down on (10, -4), then obliquely from a camera 30 m up onto (13, 0)
         _click(browsers, 0, (10.0, -4.0, z0 + 40.0), (10.0, -4.0, z0))
         until(lambda: len(va.measure_pts) == 1, what="the first point")
         np.testing.assert_allclose(va.measure_pts[0][:2], (10.0, -4.0), atol=1e-6)
         assert "a" in va.measure_nodes and "line" not in va.measure_nodes
         _click(browsers, 0, (-5.0, 20.0, z0 + 30.0), (13.0, 0.0, z0))
-        until(lambda: "Distance" in va.g["measure_info"].content, what="the distance")
-        assert "**Distance: 5.00 m**" in va.g["measure_info"].content  # |(3, 4)|
+        until(lambda: "Distance" in va.g.measure_info.content, what="the distance")
+        assert "**Distance: 5.00 m**" in va.g.measure_info.content  # |(3, 4)|
         line = va.measure_nodes["line"]
         np.testing.assert_allclose(np.asarray(line.points)[0, :, :2], [(10.0, -4.0), (13.0, 0.0)], atol=1e-4)
         # B's clicks measure nothing (its tool is off), and B has no marks
         _click(browsers, 1, (0.0, 0.0, z0 + 30.0), (1.0, 1.0, z0))
         # a ray that misses the plane is refused; a third click starts a new measurement
         _click(browsers, 0, (0.0, 0.0, z0 + 30.0), (1.0, 0.0, z0 + 31.0))
-        until(lambda: "does not meet" in va.g["measure_info"].content, what="the refused click")
-        assert vb.measure_pts == [] and vb.measure_nodes == {} and vb.g["measure_info"].content == ""
+        until(lambda: "does not meet" in va.g.measure_info.content, what="the refused click")
+        assert vb.measure_pts == [] and vb.measure_nodes == {} and vb.g.measure_info.content == ""
         assert len(va.measure_pts) == 2
         _click(browsers, 0, (2.0, 2.0, z0 + 30.0), (2.0, 2.0, z0))
         until(lambda: len(va.measure_pts) == 1, what="a new measurement")
@@ -153,5 +153,5 @@ def test_measure_two_clicks_on_the_ground(app):
         assert app.measure_click((2.0, 2.0, z0 + 10.0), (0.6, 0.8, -1.0), client=a) == pytest.approx(10.0)  # (6, 8) m further
         # off: the marks go and clicks do nothing
         app.set_measuring(False, client=a)
-        assert va.measure_nodes == {} and va.measure_pts == [] and not va.g["measure"].value
+        assert va.measure_nodes == {} and va.measure_pts == [] and not va.g.measure.value
         assert app.measure_click((0.0, 0.0, z0 + 10.0), (0.0, 0.0, -1.0), client=a) is None and va.measure_pts == []

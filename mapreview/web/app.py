@@ -20,22 +20,35 @@ import html
 import io
 import logging
 import re
+import socket
 import threading
 import time
 import zipfile
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import replace
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+import plotly.graph_objects as go
 import viser
 
+from mapreview.atomicio import atomic_path
+from mapreview.campaign import load_campaign
 from mapreview.config import Config
 from mapreview.errors import MapReviewError, ServerError
 from mapreview.geometry import compose, inverse, relative, transform_points
+from mapreview.maps import export_maps, tree_inventory
+from mapreview.maps.metrics import truth_at
+from mapreview.maps.project import project_scans, scan_points_body
+from mapreview.pipeline import PipelineResult, run, solutions_with, trust_report, write_outputs
+from mapreview.review.manual import Alignment
 from mapreview.review.session import ReviewSession
-from mapreview.review.store import ReviewStore
-from mapreview.types import Decision, LoopStatus, Solution
+from mapreview.review.store import ReviewEvent, ReviewStore
+from mapreview.types import Decision, LoopStatus, MapCloud, Solution, TreeInventory
 from mapreview.web import plots
+from mapreview.web.access import AccessPolicy, is_loopback, new_token, start_guarded
+from mapreview.web.edit import EditPanel
 from mapreview.web.page import PageAdditions
 from mapreview.web.scene import (
     DEFAULT_POINT_SIZE,
@@ -45,8 +58,13 @@ from mapreview.web.scene import (
     fly_to,
     ground_hit,
     layer_groups,
+    legend_html,
     remove_node,
 )
+from mapreview.web.widgets import client_name, set_figure, set_value
+
+if TYPE_CHECKING:
+    from viser._gui_handles import GuiProgressBarHandle  # (not exported by viser)
 
 log = logging.getLogger(__name__)
 
@@ -89,15 +107,8 @@ def path_html(path: str | Path, max_chars: int = 44) -> str:
     return f"<code class='mapreview-path' title='{html.escape(full, quote=True)}' style='{style}'>{html.escape(shown)}</code>"
 
 
-def _set_figure(handle, fig, *, show: bool = True) -> None:
-    """Give a plot its figure (and show it), with the panel's aspect in the figure's
-    ``layout.meta``: the page script (mapreview.web.page) re-lays out a plot whose height does
-    not match it — viser drew a figure that arrived while its tab was hidden at Plotly's
-    default 450 px height until the tab was opened again."""
-    fig.update_layout(meta={"aspect": float(handle.aspect)})
-    handle.figure = fig
-    if show:
-        handle.visible = True
+#: (the Trees tab's name of :func:`mapreview.web.widgets.set_figure`)
+_set_figure = set_figure
 
 
 def default_out_dir(paths: Sequence[Path]) -> Path:
@@ -110,11 +121,9 @@ def _default_logs_root(paths: Sequence[Path]) -> Path:
     return Path(paths[0]).resolve().parent if paths else Path.cwd().resolve()
 
 
-def _campaign_of(paths: Sequence[Path]) -> tuple[Path | None, list[dict] | None]:
+def _campaign_of(paths: Sequence[Path]) -> tuple[Path | None, list[dict[str, Any]] | None]:
     """``(folder, rows in triage order)`` when ``paths`` is one campaign folder of
     ``mapreview batch`` (it holds ``campaign.json``), else ``(None, None)``."""
-    from mapreview.campaign import load_campaign
-
     if len(paths) != 1 or not Path(paths[0]).is_dir() or (Path(paths[0]) / "metadata.yaml").is_file():
         return None, None
     rows = load_campaign(paths[0])
@@ -130,8 +139,6 @@ def _claim_port(host: str, port: int) -> int:
 
     viser would silently move to the next free port; the reviewers' bookmarks and the printed
     address would then point at nothing, so a taken port is an error that names the flag."""
-    import socket
-
     try:
         family = socket.getaddrinfo(host or None, port, type=socket.SOCK_STREAM)[0][0]
     except socket.gaierror as exc:
@@ -160,6 +167,73 @@ def start_banner(app: ReviewApp) -> str:
     return "\n".join(lines)
 
 
+class _Gui:
+    """The shared panel's widgets (every browser sees the same ones), made by
+    :meth:`ReviewApp._build_gui`; the Trees tab's live in ``ReviewApp._gui``, the Edit graph
+    tab's in :class:`~mapreview.web.edit.EditPanel`."""
+
+    status: viser.GuiMarkdownHandle
+    progress: GuiProgressBarHandle
+    legend: viser.GuiHtmlHandle
+    saved: viser.GuiMarkdownHandle
+    trust: viser.GuiMarkdownHandle
+    trust_check: viser.GuiButtonHandle
+    summary: viser.GuiMarkdownHandle
+    view_box: viser.GuiFolderHandle
+    undoredo: viser.GuiButtonGroupHandle
+    history: viser.GuiMarkdownHandle
+    layers_box: viser.GuiFolderHandle
+    top_view: viser.GuiButtonHandle
+    time: viser.GuiSliderHandle[int]
+    time_info: viser.GuiMarkdownHandle
+    plot_diff: viser.GuiPlotlyHandle
+    plot_loops: viser.GuiPlotlyHandle
+    plot_odom: viser.GuiPlotlyHandle
+    validation: viser.GuiMarkdownHandle
+    export_traj: viser.GuiDropdownHandle[str]
+    export: viser.GuiButtonHandle
+    export_info: viser.GuiMarkdownHandle
+    log_path: viser.GuiTextHandle
+    open: viser.GuiButtonHandle
+    log_info: viser.GuiMarkdownHandle
+    flights_info: viser.GuiMarkdownHandle  # (the Flights tab: a campaign only)
+    flight: viser.GuiDropdownHandle[str]
+    open_flight: viser.GuiButtonHandle
+
+    def __init__(self) -> None:
+        self.built = False
+        self.formats: dict[str, viser.GuiCheckboxHandle] = {}  # the Export tab's extra formats
+
+    def buttons(self) -> tuple[viser.GuiButtonHandle, ...]:
+        """The buttons that act on a loaded review (disabled while none is)."""
+        return (self.export, self.trust_check) if self.built else ()
+
+
+class _ViewGui:
+    """One browser's own widgets (:meth:`ReviewApp._add_view`): its loop closure panel in the
+    Review tab, its layers and measuring tool in the Layers tab."""
+
+    filter: viser.GuiDropdownHandle[str]
+    loop: viser.GuiDropdownHandle[str]
+    nav: viser.GuiButtonGroupHandle
+    accept: viser.GuiButtonHandle
+    reject: viser.GuiButtonHandle
+    reset: viser.GuiButtonHandle
+    comment: viser.GuiTextHandle
+    evidence: viser.GuiMarkdownHandle
+    evidence_plot: viser.GuiPlotlyHandle
+    measure: viser.GuiCheckboxHandle
+    measure_info: viser.GuiMarkdownHandle
+    colour_by: viser.GuiDropdownHandle[str]
+    point_size: viser.GuiSliderHandle[float]
+
+    def __init__(self) -> None:
+        self.show: dict[str, viser.GuiCheckboxHandle] = {}  # its layer toggles (LAYERS)
+
+    def decision_buttons(self) -> tuple[viser.GuiButtonHandle, ...]:
+        return (self.accept, self.reject, self.reset)
+
+
 class ReviewApp:
     """The review app for one flight (``paths``: its log files).
 
@@ -176,25 +250,38 @@ class ReviewApp:
         self.use_cache = use_cache
         self.state = "idle"  # "processing", "ready" or "error"
         self.error: str | None = None
-        self.result = None
+        self.result: PipelineResult | None = None
         self.session: ReviewSession | None = None
         self.store: ReviewStore | None = None
         self._views: dict[int | None, _View] = {None: _View(None)}  # per browser (None: the API's)
         self._active: int | None = None  # the view that selected last
         self.selected_tree: int | None = None
-        self.server = None
+        self.server: viser.ViserServer | None = None
         self.scene: MapScene | None = None
         self._ready = threading.Event()
         self._thread: threading.Thread | None = None
-        self._gui: dict[str, object] = {}
+        self.ui = _Gui()  # the shared panel's widgets
+        self._gui: dict[str, Any] = {}  # the Trees tab's widgets
+        self.edit = EditPanel(self)  # the Edit graph tab
         self._lock = threading.RLock()
         self._suspicion_order: list[int] = []
         self._syncing = False
         self._last_saved = ""
         self._moved_text = ""  # how far the last re-optimization moved the trajectory
-        self._clouds: dict = {}  # full-resolution MapClouds: frontend, window, reviewed
+        self._clouds: dict[str, MapCloud] = {}  # full-resolution clouds: frontend, window, reviewed
+        # of the loaded log (see _load_scene): keyframe times, scans in the body frame, truth
+        self.t_s = np.zeros(0)
+        self.scans_body = np.zeros((0, 0, 2))
+        self._truth: np.ndarray | None = None
+        self._T_map_truth = np.zeros(3)
+        self._row_of = np.zeros(0, dtype=np.int64)  # tree row (of trees.csv) of each landmark
+        self._inventory: TreeInventory | None = None
+        self._trust_md = ""
+        self._db_path = Path()
+        #: seconds of the last redraw after a solve: the 3D view, the review panel, the rest
+        self.last_redraw_s: dict[str, float] = {}
         self.last_export: Path | None = None
-        self.access = None  # AccessPolicy once started
+        self.access: AccessPolicy | None = None  # once started
         self.page: PageAdditions | None = None  # the page's script and alive answer once started
         self._view_lock = threading.RLock()  # one scene/panel redraw at a time (GUI callbacks run concurrently)
         self.campaign_dir, self.campaign = _campaign_of(self.paths)
@@ -224,15 +311,30 @@ class ReviewApp:
     @property
     def status_text(self) -> str:
         """The status line the page shows (markdown)."""
-        return str(self._gui["status"].content) if "status" in self._gui else ""
+        return str(self.ui.status.content) if self.ui.built else ""
+
+    @property
+    def last_saved(self) -> str:
+        """The acknowledgement of the last decision (the line under the legend)."""
+        return self._last_saved
+
+    def loaded(self) -> tuple[PipelineResult, ReviewSession, Solution]:
+        """The loaded review's pipeline result, session and current solution;
+        :class:`~mapreview.errors.MapReviewError` while none is loaded."""
+        r, s = self.result, self.session
+        sol = s.solution if s is not None else None
+        if r is None or s is None or sol is None:
+            raise MapReviewError("no review is loaded yet")
+        return r, s, sol
+
+    def _server(self) -> viser.ViserServer:
+        if self.server is None:
+            raise ServerError("the review server is not running")
+        return self.server
 
     def start(self) -> ReviewApp:
         """Bind the server (:class:`~mapreview.errors.ServerError` when the port is taken),
         build the page and start processing."""
-        import viser
-
-        from mapreview.web.access import AccessPolicy, is_loopback, new_token, start_guarded
-
         web = self.config.web
         host = web.host
         port = _claim_port(host, int(web.port))
@@ -240,12 +342,13 @@ class ReviewApp:
         token = web.token or (None if is_loopback(host) else new_token())
         self.access = AccessPolicy(host, port, token, web.allowed_origins or ())
         self.page = PageAdditions()  # the connection banner and keys (mapreview.web.page)
-        self.server = start_guarded(lambda: viser.ViserServer(host=host, port=port, label="mapreview", verbose=False), self.access, stop=lambda srv: srv.stop(), page=self.page)
-        if int(self.server.get_port()) != port:  # taken between the check and viser's bind
-            self.server.stop()
+        server = start_guarded(lambda: viser.ViserServer(host=host, port=port, label="mapreview", verbose=False), self.access, stop=lambda srv: srv.stop(), page=self.page)
+        self.server = server
+        if int(server.get_port()) != port:  # taken between the check and viser's bind
+            server.stop()
             self.server = None
             raise _port_taken(host, port)
-        self.server.scene.set_up_direction("+z")
+        server.scene.set_up_direction("+z")
         self._build_gui()
         self.open(self.paths)
         return self
@@ -286,7 +389,7 @@ class ReviewApp:
         each log's review lives in its own folder."""
         first_paths, first_out, first_db = self._initial
         flight = self._campaign_flight(paths)
-        if flight is not None:  # a campaign's flight reviews in its own batch folder, with its cache
+        if flight is not None and self.campaign_dir is not None:  # a campaign's flight reviews in its own batch folder, with its cache
             out = self.campaign_dir / flight["flight"]
             return out, Path(first_db) if first_db and out == first_out else out / "review.sqlite"
         if [Path(p).resolve() for p in paths] == [p.resolve() for p in first_paths]:
@@ -299,13 +402,11 @@ class ReviewApp:
         order = list(STAGE_LABELS)
         k = order.index(stage) if stage in order else 0
         total = (k + min(max(fraction, 0.0), 1.0)) / len(order)
-        self._gui["progress"].value = 100.0 * total
-        self._gui["progress"].visible = True
-        self._gui["status"].content = f"**Processing** {', '.join(p.name for p in self.paths)}: step {k + 1}/{len(order)}, {STAGE_LABELS.get(stage, stage)}…"
+        set_value(self.ui.progress, 100.0 * total)
+        self.ui.progress.visible = True
+        self.ui.status.content = f"**Processing** {', '.join(p.name for p in self.paths)}: step {k + 1}/{len(order)}, {STAGE_LABELS.get(stage, stage)}…"
 
     def _process(self) -> None:
-        from mapreview.pipeline import run
-
         t0 = time.perf_counter()
         try:
             self._teardown_review()
@@ -321,8 +422,8 @@ class ReviewApp:
                 self._load_scene()
             session.on_change(self._on_session_change)
             self.state = "ready"
-            self._gui["progress"].visible = False
-            self._gui["status"].content = f"**Reviewing** {', '.join(p.name for p in self.paths)} — {len(result.frontend)} keyframes, {result.flight.duration_s:.0f} s; decisions are saved to {path_html(db_path)}."
+            self.ui.progress.visible = False
+            self.ui.status.content = f"**Reviewing** {', '.join(p.name for p in self.paths)} — {len(result.frontend)} keyframes, {result.flight.duration_s:.0f} s; decisions are saved to {path_html(db_path)}."
             restored = len(session.decisions)
             msg = f"{len(result.graph.loops)} loop closures, {restored} decision(s) restored from {db_path.name}" + (f", {len(session.unmatched)} stored decisions match no loop closure of this run" if session.unmatched else "")
             self._notify("Review ready", f"{msg} ({time.perf_counter() - t0:.1f} s).", color="green")
@@ -346,25 +447,27 @@ class ReviewApp:
         message = self._public(message)
         self.state = "error"
         self.error = message
-        self._gui["progress"].visible = False
+        self.ui.progress.visible = False
         # a zero-width space after each / lets a long path wrap inside the panel
         wrapped = message.replace("/", "/\u200b")
-        self._gui["status"].content = f"**Cannot review this log.**\n\n{wrapped}\n\nOpen another log below (Log tab); the server keeps running."
+        self.ui.status.content = f"**Cannot review this log.**\n\n{wrapped}\n\nOpen another log below (Log tab); the server keeps running."
         self._disable_actions()
         self._notify("Cannot review this log", message, color="red")
 
-    #: buttons that act on a loaded review (disabled while none is)
-    ACTIONS = ("tree_restore", "tree_reject", "tree_reset", "add_align", "add_loop", "odom_reject", "odom_reset", "export", "trust_check")
+    #: the Trees tab's buttons that act on a loaded review (disabled while none is)
+    ACTIONS = ("tree_restore", "tree_reject", "tree_reset")
 
     def _disable_actions(self) -> None:
+        for button in self.ui.buttons() + self.edit.buttons():
+            button.disabled = True
         for key in self.ACTIONS:
             if key in self._gui:
                 self._gui[key].disabled = True
         for view in list(self._views.values()):
             view.plotted = None
-            for key in ("accept", "reject", "reset"):
-                if key in view.g:
-                    view.g[key].disabled = True
+            if view.g is not None:
+                for button in view.g.decision_buttons():
+                    button.disabled = True
 
     def _teardown_review(self) -> None:
         self._disable_actions()
@@ -382,7 +485,7 @@ class ReviewApp:
                     remove_node(h)
                 view.clouds = {}
 
-    def _notify(self, title: str, body: str, *, color: str = "blue") -> None:
+    def _notify(self, title: str, body: str, *, color: Any = "blue") -> None:
         if self.server is None:
             return
         for client in self.server.get_clients().values():
@@ -390,28 +493,23 @@ class ReviewApp:
 
     # ---------------------------------------------------------------------------- GUI
     def _build_gui(self) -> None:
-        gui = self.server.gui
-        g = self._gui
+        server = self._server()
+        gui = server.gui
+        g, ui = self._gui, self.ui
         gui.configure_theme(control_width="large", dark_mode=False)
-        g["status"] = gui.add_markdown("**Starting…**")
-        g["progress"] = gui.add_progress_bar(0.0, animated=True)
-        g["legend"] = gui.add_html("")  # the 3D view's colours, always in sight
-        g["saved"] = gui.add_markdown("")  # the last decision and the solve after it, seen from every tab
+        ui.status = gui.add_markdown("**Starting…**")
+        ui.progress = gui.add_progress_bar(0.0, animated=True)
+        ui.legend = gui.add_html("")  # the 3D view's colours, always in sight
+        ui.saved = gui.add_markdown("")  # the last decision and the solve after it, seen from every tab
         tabs = gui.add_tab_group()
         with tabs.add_tab("Review"):
-            g["trust"] = gui.add_markdown("")
-            g["trust_check"] = gui.add_button("Check the reviewed map against the front-end", color="gray", hint="the never-worse rule on the truth-free map figures")
-            g["summary"] = gui.add_markdown("")
-            # each browser's own selection, decision buttons and evidence (see _add_view)
-            g["view_box"] = gui.add_folder("Your loop closure", expand_by_default=True)
-            g["undoredo"] = gui.add_button_group("History", ["Undo", "Redo"])
-            g["history"] = gui.add_markdown("")
+            self._build_review_tab(gui)
         with tabs.add_tab("Edit graph"):
-            self._build_edit_tab(gui)
+            self.edit.build(gui)
         with tabs.add_tab("Layers"):
             gui.add_markdown("What **this browser** shows (each reviewer chooses their own):")
-            g["layers_box"] = gui.add_folder("Your layers", expand_by_default=True)  # see _add_view
-            g["top_view"] = gui.add_button("Top view")
+            ui.layers_box = gui.add_folder("Your layers", expand_by_default=True)  # see _add_view
+            ui.top_view = gui.add_button("Top view")
             gui.add_markdown("Edges: teal accepted, magenta rejected, orange kept by the solver, grey dropped; yellow: selected.")
         with tabs.add_tab("Trees"):
             g["tree_sort"] = gui.add_dropdown("Sort trees by", list(TREE_SORTS), initial_value="id")
@@ -423,92 +521,122 @@ class ReviewApp:
             g["tree_plot"] = gui.add_plotly(plots.go.Figure(), aspect=1.0, visible=False)
             g["landmarks"] = gui.add_markdown("")
         with tabs.add_tab("Timeline"):
-            g["time"] = gui.add_slider("Keyframe", min=0, max=1, step=1, initial_value=0)
-            g["time_info"] = gui.add_markdown("")
+            ui.time = gui.add_slider("Keyframe", min=0, max=1, step=1, initial_value=0)
+            ui.time_info = gui.add_markdown("")
         with tabs.add_tab("Plots"):
-            g["plot_diff"] = gui.add_plotly(plots.go.Figure(), aspect=0.7, visible=False)
-            g["plot_loops"] = gui.add_plotly(plots.go.Figure(), aspect=1.4, visible=False)
-            g["plot_odom"] = gui.add_plotly(plots.go.Figure(), aspect=1.6, visible=False)
-            g["validation"] = gui.add_markdown("")
+            ui.plot_diff = gui.add_plotly(go.Figure(), aspect=0.7, visible=False)
+            ui.plot_loops = gui.add_plotly(go.Figure(), aspect=1.4, visible=False)
+            ui.plot_odom = gui.add_plotly(go.Figure(), aspect=1.6, visible=False)
+            ui.validation = gui.add_markdown("")
         with tabs.add_tab("Export"):
-            gui.add_markdown("The map of the **current reviewed state**: PLY point cloud, PGM+YAML occupancy grid, trees CSV, TUM trajectories, loop_closures.csv, g2o graph, report.json, plus:")
-            for fmt in EXTRA_FORMATS:
-                g[f"fmt/{fmt}"] = gui.add_checkbox(fmt.upper() if fmt != "geojson" else "trees GeoJSON", fmt in ("pcd", "geojson"))
-            g["export_traj"] = gui.add_dropdown("Trajectory of the map", ["reviewed", "front-end"], initial_value="reviewed", hint="front-end: fall back to the front-end trajectory (e.g. when the reviewed map is worse)")
-            g["export"] = gui.add_button("Download reviewed map (.zip)", icon=None)
-            g["export_info"] = gui.add_markdown("")
+            self._build_export_tab(gui)
         with tabs.add_tab("Log"):
-            g["log_path"] = gui.add_text("Log file(s)", self._shown_paths(self.paths), hint="comma-separated, relative to the logs folder")
-            g["open"] = gui.add_button("Open log")
-            g["log_info"] = gui.add_markdown(f"Logs are opened from the server's logs folder `{self.logs_root.name}/` (`mapreview serve --logs-root DIR`); give paths relative to it.")
+            ui.log_path = gui.add_text("Log file(s)", self._shown_paths(self.paths), hint="comma-separated, relative to the logs folder")
+            ui.open = gui.add_button("Open log")
+            ui.log_info = gui.add_markdown(f"Logs are opened from the server's logs folder `{self.logs_root.name}/` (`mapreview serve --logs-root DIR`); give paths relative to it.")
         if self.campaign is not None:
-            self._build_flights_tab(tabs)
-
-        g["undoredo"].on_click(lambda ev: self.undo(client=str(ev.client.client_id)) if ev.target.value == "Undo" else self.redo(client=str(ev.client.client_id)))
-        g["top_view"].on_click(lambda ev: self._top_view(ev.client))
+            self._build_flights_tab(gui, tabs)
+        ui.built = True
+        ui.top_view.on_click(lambda ev: self._top_view(ev.client))
         g["tree"].on_update(lambda ev: self._on_tree_dropdown(ev))
         g["tree_sort"].on_update(lambda ev: self._update_tree_list())
         g["tree_restore"].on_click(lambda ev: self._landmark_clicked(Decision.ACCEPTED, ev))
         g["tree_reject"].on_click(lambda ev: self._landmark_clicked(Decision.REJECTED, ev))
         g["tree_reset"].on_click(lambda ev: self._landmark_clicked(Decision.UNDECIDED, ev))
-        g["trust_check"].on_click(lambda ev: threading.Thread(target=self.check_trust, daemon=True).start())
-        g["time"].on_update(lambda ev: self.show_time(int(ev.target.value)))
-        g["export"].on_click(lambda ev: threading.Thread(target=self._export_clicked, args=(ev.client,), daemon=True).start())
-        g["open"].on_click(lambda ev: self._open_clicked(str(g["log_path"].value), ev.client))
-        self.server.on_client_connect(self._on_connect)
-        self.server.on_client_disconnect(lambda client: self._views.pop(client.client_id, None))
+        ui.time.on_update(lambda ev: self.show_time(int(ev.target.value)))
+        ui.open.on_click(lambda ev: self._open_clicked(str(ui.log_path.value), ev.client))
+        server.on_client_connect(self._on_connect)
+        server.on_client_disconnect(lambda client: None if self._views.pop(client.client_id, None) else None)
+
+    def _build_review_tab(self, gui: viser.GuiApi) -> None:
+        ui = self.ui
+        ui.trust = gui.add_markdown("")
+        ui.trust_check = gui.add_button("Check the reviewed map against the front-end", color="gray", hint="the never-worse rule on the truth-free map figures")
+        ui.summary = gui.add_markdown("")
+        # each browser's own selection, decision buttons and evidence (see _add_view)
+        ui.view_box = gui.add_folder("Your loop closure", expand_by_default=True)
+        ui.undoredo = gui.add_button_group("History", ["Undo", "Redo"])
+        ui.history = gui.add_markdown("")
+        ui.undoredo.on_click(lambda ev: self.undo(client=client_name(ev.client)) if ev.target.value == "Undo" else self.redo(client=client_name(ev.client)))
+        ui.trust_check.on_click(lambda ev: threading.Thread(target=self.check_trust, daemon=True).start())
+
+    def _build_export_tab(self, gui: viser.GuiApi) -> None:
+        ui = self.ui
+        gui.add_markdown("The map of the **current reviewed state**: PLY point cloud, PGM+YAML occupancy grid, trees CSV, TUM trajectories, loop_closures.csv, g2o graph, report.json, plus:")
+        for fmt in EXTRA_FORMATS:
+            ui.formats[fmt] = gui.add_checkbox(fmt.upper() if fmt != "geojson" else "trees GeoJSON", fmt in ("pcd", "geojson"))
+        ui.export_traj = gui.add_dropdown("Trajectory of the map", ["reviewed", "front-end"], initial_value="reviewed", hint="front-end: fall back to the front-end trajectory (e.g. when the reviewed map is worse)")
+        ui.export = gui.add_button("Download reviewed map (.zip)", icon=None)
+        ui.export_info = gui.add_markdown("")
+        ui.export.on_click(lambda ev: threading.Thread(target=self._export_clicked, args=(ev.client,), daemon=True).start())
 
     # ---------------------------------------------------------------------------- per-browser view
-    def _add_view(self, client) -> _View:
+    def _add_view(self, client: viser.ClientHandle) -> _View:
         """A browser's own selection panel, in the shared Review tab: viser nests client
         elements in a server folder, so each browser sees its loop, its buttons and its
         evidence while the decisions and the map stay shared."""
         view = _View(client)
         gui = client.gui
-        with self._view_lock, self._gui["view_box"]:
-            v = view.g
-            v["filter"] = gui.add_dropdown("Show loops", list(LOOP_FILTERS), initial_value=view.loop_filter, hint="which loops the list and Next ▶ / ◀ Previous go over; undecided: all of them once every loop is decided")
-            v["loop"] = gui.add_dropdown("Loop closure", ["(none)"], hint="sorted most suspicious first: solver status and suspicion score")
-            v["nav"] = gui.add_button_group("Go to", ["◀ Previous", "Next ▶"])
-            v["accept"] = gui.add_button("Accept", color="teal", hint="keep this loop closure in the graph")
-            v["reject"] = gui.add_button("Reject", color="grape", hint="remove this loop closure from the graph")
-            v["reset"] = gui.add_button("Reset", color="gray", hint="leave the decision to the robust solver")
-            v["comment"] = gui.add_text("Comment", "")
-            v["evidence"] = gui.add_markdown("")
-            v["evidence_plot"] = gui.add_plotly(plots.go.Figure(), aspect=0.85, visible=False)  # height / width: two square panels, title and legend
-        v["loop"].on_update(lambda ev: self._on_loop_dropdown(ev))
-        v["filter"].on_update(lambda ev: None if self._syncing else self.set_loop_filter(str(ev.target.value), client=ev.client))
-        v["nav"].on_click(lambda ev: self.step_selection(-1 if "Previous" in ev.target.value else 1, client=ev.client))
-        v["accept"].on_click(lambda ev: self._decide_clicked(Decision.ACCEPTED, ev))
-        v["reject"].on_click(lambda ev: self._decide_clicked(Decision.REJECTED, ev))
-        v["reset"].on_click(lambda ev: self._decide_clicked(Decision.UNDECIDED, ev))
-        with self._view_lock, self._gui["layers_box"]:
-            v["measure"] = gui.add_checkbox("Measure", False, hint="click two points on the ground plane of the 3D view: their distance")
-            v["measure_info"] = gui.add_markdown("")
-            for key, label in LAYERS.items():
-                v[f"show/{key}"] = gui.add_checkbox(label, view.visible[key])
-            v["colour_by"] = gui.add_dropdown("Colour points by", ["trajectory", "time", "height"], initial_value=view.colour_by)
-            v["point_size"] = gui.add_slider("Point size (m)", min=0.01, max=0.3, step=0.01, initial_value=view.point_size)
+        v = view.g = _ViewGui()
+        with self._view_lock, self.ui.view_box:
+            v.filter = gui.add_dropdown("Show loops", list(LOOP_FILTERS), initial_value=view.loop_filter, hint="which loops the list and Next ▶ / ◀ Previous go over; undecided: all of them once every loop is decided")
+            v.loop = gui.add_dropdown("Loop closure", ["(none)"], hint="sorted most suspicious first: solver status and suspicion score")
+            v.nav = gui.add_button_group("Go to", ["◀ Previous", "Next ▶"])
+            v.accept = gui.add_button("Accept", color="teal", hint="keep this loop closure in the graph")
+            v.reject = gui.add_button("Reject", color="grape", hint="remove this loop closure from the graph")
+            v.reset = gui.add_button("Reset", color="gray", hint="leave the decision to the robust solver")
+            v.comment = gui.add_text("Comment", "")
+            v.evidence = gui.add_markdown("")
+            v.evidence_plot = gui.add_plotly(go.Figure(), aspect=0.85, visible=False)  # height / width: two square panels, title and legend
+        v.loop.on_update(self._on_loop_dropdown)
+        v.filter.on_update(lambda ev: None if self._syncing else self.set_loop_filter(str(ev.target.value), client=ev.client))
+        v.nav.on_click(lambda ev: self.step_selection(-1 if "Previous" in ev.target.value else 1, client=ev.client))
+        v.accept.on_click(lambda ev: self._decide_clicked(Decision.ACCEPTED, ev))
+        v.reject.on_click(lambda ev: self._decide_clicked(Decision.REJECTED, ev))
+        v.reset.on_click(lambda ev: self._decide_clicked(Decision.UNDECIDED, ev))
+        with self._view_lock, self.ui.layers_box:
+            self._add_layer_widgets(view, gui)
             view.layers = layer_groups(client, view.visible)
-        for key in LAYERS:
-            v[f"show/{key}"].on_update(lambda ev, key=key: self.set_layer(key, bool(ev.target.value), client=ev.client))
-        v["colour_by"].on_update(lambda ev: self.style_points(colour_by=str(ev.target.value), client=ev.client))
-        v["point_size"].on_update(lambda ev: self.style_points(point_size=float(ev.target.value), client=ev.client))
-        v["measure"].on_update(lambda ev: self.set_measuring(bool(ev.target.value), client=ev.client))
         self._views[client.client_id] = view
         with self._view_lock:
             self._render_view(view)
         return view
 
-    def _view(self, client) -> _View:
-        """The view of ``client`` (a ClientHandle; None: the programmatic one)."""
-        key = getattr(client, "client_id", None)
+    def _add_layer_widgets(self, view: _View, gui: viser.GuiApi) -> None:
+        """A browser's measuring tool and layer toggles (in the Layers tab's folder)."""
+        assert view.g is not None
+        v = view.g
+        v.measure = gui.add_checkbox("Measure", False, hint="click two points on the ground plane of the 3D view: their distance")
+        v.measure_info = gui.add_markdown("")
+        for key, label in LAYERS.items():
+            v.show[key] = gui.add_checkbox(label, view.visible[key])
+        v.colour_by = gui.add_dropdown("Colour points by", ["trajectory", "time", "height"], initial_value=view.colour_by)
+        v.point_size = gui.add_slider("Point size (m)", min=0.01, max=0.3, step=0.01, initial_value=view.point_size)
+        for key, box in v.show.items():
+            box.on_update(self._layer_toggled(key))
+        v.colour_by.on_update(lambda ev: self.style_points(colour_by=str(ev.target.value), client=ev.client))
+        v.point_size.on_update(lambda ev: self.style_points(point_size=float(ev.target.value), client=ev.client))
+        v.measure.on_update(lambda ev: self.set_measuring(bool(ev.target.value), client=ev.client))
+
+    def _layer_toggled(self, key: str) -> Callable[[viser.GuiEvent[viser.GuiCheckboxHandle]], None]:
+        def toggled(ev: viser.GuiEvent[viser.GuiCheckboxHandle]) -> None:
+            self.set_layer(key, bool(ev.target.value), client=ev.client)
+
+        return toggled
+
+    def _view(self, client: viser.ClientHandle | None) -> _View:
+        """The view of ``client`` (None: the programmatic one)."""
+        key = client.client_id if client is not None else None
         view = self._views.get(key)
         if view is None:
             view = _View(client) if client is None or self.server is None else self._add_view(client)
             self._views[key] = view
         self._active = key
         return view
+
+    def _view_of(self, client: viser.ClientHandle | None) -> _View | None:
+        """The view of ``client`` if it has one (a browser that went away has none)."""
+        return self._views.get(client.client_id if client is not None else None)
 
     @property
     def selected(self) -> int | None:
@@ -522,10 +650,10 @@ class ReviewApp:
             view.selected = loop_id
 
     # ---------------------------------------------------------------------------- per-browser layers
-    def set_layer(self, key: str, visible: bool, *, client) -> None:
+    def set_layer(self, key: str, visible: bool, *, client: viser.ClientHandle | None) -> None:
         """Show or hide map layer ``key`` (:data:`~mapreview.web.scene.LAYERS`) in ``client``'s
         browser only."""
-        view = self._views.get(getattr(client, "client_id", None))
+        view = self._view_of(client)
         if view is None or key not in LAYERS:
             return
         with self._view_lock:
@@ -533,10 +661,10 @@ class ReviewApp:
             if key in view.layers:
                 view.layers[key].visible = bool(visible)
 
-    def style_points(self, *, colour_by: str | None = None, point_size: float | None = None, client) -> None:
+    def style_points(self, *, colour_by: str | None = None, point_size: float | None = None, client: viser.ClientHandle | None) -> None:
         """Colour the scans by trajectory, time or height, and their point size, in ``client``'s
         browser only."""
-        view = self._views.get(getattr(client, "client_id", None))
+        view = self._view_of(client)
         if view is None:
             return
         with self._view_lock:
@@ -568,14 +696,14 @@ class ReviewApp:
                         raise
 
     # ---------------------------------------------------------------------------- measuring
-    def set_measuring(self, on: bool, *, client: object) -> None:
+    def set_measuring(self, on: bool, *, client: viser.ClientHandle | None) -> None:
         """Turn ``client``'s measuring tool on or off: while on, each two clicks on the map's
         ground plane (:attr:`MapScene.ground_z`) draw a segment in that browser's scene and show
         its length in its Layers panel; off removes the marks."""
-        view = self._views.get(getattr(client, "client_id", None))
-        if view is None or view.client is None:
+        view = self._view_of(client)
+        if view is None or view.client is None or view.g is None:
             return
-        scene_api = view.client.scene
+        scene_api, v = view.client.scene, view.g
         with self._view_lock:
             if bool(on) == view.measuring:
                 return
@@ -586,25 +714,25 @@ class ReviewApp:
                     self.measure_click(event.ray_origin, event.ray_direction, client=event.client)
 
                 view.measure_cb = scene_api.on_click()(clicked)
-                view.g["measure_info"].content = "Click the first point on the ground."
+                v.measure_info.content = "Click the first point on the ground."
             else:
                 if view.measure_cb is not None:
                     scene_api.remove_click_callback(view.measure_cb)
                 view.measure_cb = None
-                view.g["measure_info"].content = ""
-            if "measure" in view.g and view.g["measure"].value != view.measuring:
-                view.g["measure"].value = view.measuring
+                v.measure_info.content = ""
+            if v.measure.value != view.measuring:
+                set_value(v.measure, view.measuring)
 
-    def measure_click(self, ray_origin: Sequence[float], ray_direction: Sequence[float], *, client: object) -> float | None:
+    def measure_click(self, ray_origin: Sequence[float], ray_direction: Sequence[float], *, client: viser.ClientHandle | None) -> float | None:
         """A click of ``client``'s measuring tool (viser's click ray): the first point of a
         measurement, or the second, which returns the distance between the two (m) on the
         ground plane. A third click starts a new measurement."""
-        view = self._views.get(getattr(client, "client_id", None))
-        if view is None or view.client is None or not view.measuring or self.scene is None:
+        view = self._view_of(client)
+        if view is None or view.client is None or view.g is None or not view.measuring or self.scene is None:
             return None
         z0 = self.scene.ground_z
         hit = ground_hit(ray_origin, ray_direction, z0)
-        info = view.g["measure_info"]
+        info = view.g.measure_info
         scene_api = view.client.scene
         with self._view_lock:
             if hit is None:
@@ -614,13 +742,13 @@ class ReviewApp:
             if len(view.measure_pts) != 1:
                 self._clear_measure(view)
                 view.measure_pts = [p]
-                view.measure_nodes["a"] = scene_api.add_icosphere("/measure/a", radius=0.3, color=MEASURE_COLOUR, position=tuple(p), subdivisions=2)
+                view.measure_nodes["a"] = scene_api.add_icosphere("/measure/a", radius=0.3, color=MEASURE_COLOUR, position=(float(p[0]), float(p[1]), float(p[2])), subdivisions=2)
                 info.content = f"First point ({p[0]:.2f}, {p[1]:.2f}) m; click the second."
                 return None
             a = view.measure_pts[0]
             view.measure_pts.append(p)
             d = float(np.hypot(*(p[:2] - a[:2])))
-            view.measure_nodes["b"] = scene_api.add_icosphere("/measure/b", radius=0.3, color=MEASURE_COLOUR, position=tuple(p), subdivisions=2)
+            view.measure_nodes["b"] = scene_api.add_icosphere("/measure/b", radius=0.3, color=MEASURE_COLOUR, position=(float(p[0]), float(p[1]), float(p[2])), subdivisions=2)
             view.measure_nodes["line"] = scene_api.add_line_segments(
                 "/measure/line", np.array([[a, p]], np.float32), MEASURE_COLOUR, thickness=5.0, thickness_units="screen")
             info.content = (
@@ -633,200 +761,57 @@ class ReviewApp:
             remove_node(h)
         view.measure_nodes, view.measure_pts = {}, []
 
-    def _comment(self, client) -> str:
+    def take_comment(self, client: viser.ClientHandle | None) -> str:
         """The comment typed in ``client``'s panel, cleared once read."""
-        view = self._views.get(getattr(client, "client_id", None))
-        if view is None or "comment" not in view.g:
+        view = self._view_of(client)
+        if view is None or view.g is None:
             return ""
-        text = str(view.g["comment"].value)
-        view.g["comment"].value = ""
+        text = str(view.g.comment.value)
+        set_value(view.g.comment, "")
         return text
 
+    #: (the Trees tab's name of :meth:`take_comment`)
+    _comment = take_comment
+
     # ---------------------------------------------------------------------------- Edit tab
-    def _build_edit_tab(self, gui) -> None:
-        """Add a loop closure the detector missed; reject a bad odometry edge."""
-        g = self._gui
-        gui.add_markdown("**Add a missed loop closure**: pick two keyframes of one place passed twice (move the Timeline to each and press *From* / *To*, or type them, or pick a revisit), *Align*, look at the evidence, *Add loop*.")
-        g["revisit"] = gui.add_dropdown("Revisits without a loop", ["(none)"], hint="places passed twice (within 3 m, 20 s apart) that no loop closure ties")
-        g["add_from"] = gui.add_number("From keyframe", 0, min=0, step=1)
-        g["add_to"] = gui.add_number("To keyframe", 0, min=0, step=1)
-        g["add_pick"] = gui.add_button_group("Timeline pose as", ["From", "To"])
-        g["add_align"] = gui.add_button("Align", color="blue", hint="match the trees of the two keyframes (ICP when they do not match), from the current solution as guess", disabled=True)
-        g["add_loop"] = gui.add_button("Add loop", color="teal", hint="add the aligned pair as an accepted loop closure (undoable)", disabled=True)
-        g["add_info"] = gui.add_markdown("")
-        g["add_plot"] = gui.add_plotly(plots.go.Figure(), aspect=0.85, visible=False)  # height / width: two square panels, title and legend
-        gui.add_markdown("**Odometry edges**, largest residual first: reject a bad one and the solve replaces it by a constant-velocity prediction with a wide covariance.")
-        g["odom_edge"] = gui.add_dropdown("Odometry edge", ["(none)"])
-        g["odom_reject"] = gui.add_button("Reject edge", color="grape", disabled=True)
-        g["odom_reset"] = gui.add_button("Restore edge", color="gray", disabled=True)
-        g["odom_info"] = gui.add_markdown("")
-        self._pending = None  # the last Alignment shown
-        g["revisit"].on_update(lambda ev: self._on_revisit(str(ev.target.value)))
-        g["add_pick"].on_click(lambda ev: self._pick_timeline(ev.target.value))
-        g["add_align"].on_click(lambda ev: self.align_pair(int(g["add_from"].value), int(g["add_to"].value)))
-        g["add_loop"].on_click(lambda ev: self._add_loop_clicked(ev))
-        g["odom_reject"].on_click(lambda ev: self._odom_clicked(Decision.REJECTED, ev))
-        g["odom_reset"].on_click(lambda ev: self._odom_clicked(Decision.UNDECIDED, ev))
-
-    def _update_edit_tab(self) -> None:
-        self._update_odometry_panel()
-        g = self._gui
-        self._syncing = True
-        try:
-            g["revisit"].options = ["(pick a revisit)"] + [f"kf {i} ↔ kf {j}: {d:.1f} m apart, t {self._t_s[i]:.0f} s ↔ {self._t_s[j]:.0f} s" for i, j, d in self.revisits()]
-        finally:
-            self._syncing = False
-
-    def _pick_timeline(self, which: str) -> None:
-        self._gui["add_from" if which == "From" else "add_to"].value = int(self._gui["time"].value)
-
-    def _on_revisit(self, value: str) -> None:
-        if self._syncing or not value.startswith("kf "):
-            return
-        a, b = (int(x) for x in re.findall(r"kf (\d+)", value)[:2])
-        self._gui["add_from"].value, self._gui["add_to"].value = a, b
-        self.align_pair(a, b)
-
     def revisits(self, radius_m: float = 3.0, min_gap_s: float = 20.0, limit: int = 30) -> list[tuple[int, int, float]]:
-        """Places passed twice on the reviewed trajectory that no loop closure ties:
-        ``(i, j, distance)``, one per pass (the closest pair), nearest first."""
-        from scipy.spatial import cKDTree
+        """Places passed twice that no loop closure ties (:meth:`EditPanel.revisits`)."""
+        return self.edit.revisits(radius_m, min_gap_s, limit)
 
-        s = self.session
-        if s is None:
-            return []
-        p = s.solution.poses[:, :2]
-        t = self._t_s
-        tied = np.array([[lp.i, lp.j] for lp in s.loops if s.decision(lp.id) is not Decision.REJECTED], int).reshape(-1, 2)
-        out = []
-        for i, j in sorted(cKDTree(p).query_pairs(radius_m)):
-            if t[j] - t[i] < min_gap_s:
-                continue
-            if len(tied) and np.any((np.abs(t[tied[:, 0]] - t[i]) < min_gap_s / 2) & (np.abs(t[tied[:, 1]] - t[j]) < min_gap_s / 2)):
-                continue
-            d = float(np.hypot(*(p[i] - p[j])))
-            same = next((k for k, (a, b, _) in enumerate(out) if abs(t[a] - t[i]) < min_gap_s / 2 and abs(t[b] - t[j]) < min_gap_s / 2), None)
-            if same is None:
-                out.append((int(i), int(j), d))
-            elif d < out[same][2]:
-                out[same] = (int(i), int(j), d)
-        return sorted(out, key=lambda x: x[2])[:limit]
-
-    def align_pair(self, i: int, j: int, guess=None):
-        """Align keyframes ``i`` and ``j`` (trees, then ICP) from ``guess`` (pose of j in i;
-        default: the current solution's) and show the evidence; returns the Alignment."""
-        from mapreview.review.manual import align_keyframes
-
-        s, r = self.session, self.result
-        if s is None or r is None:
-            raise MapReviewError("no review is loaded yet")
-        n = len(r.frontend)
-        i, j = sorted((int(np.clip(i, 0, n - 1)), int(np.clip(j, 0, n - 1))))
-        g = self._gui
-        if i == j:
-            g["add_info"].content = "From and To are the same keyframe: pick two passes over one place."
-            g["add_loop"].disabled = True
-            return None
-        self._syncing = True
-        try:
-            g["add_from"].value, g["add_to"].value = i, j
-        finally:
-            self._syncing = False
-        poses = s.solution.poses
-        guess = relative(poses[i], poses[j]) if guess is None else np.asarray(guess, float)
-        fe = r.frontend
-        a = align_keyframes(i, j, guess, fe.features[i], fe.features[j], self._scans_body[i], self._scans_body[j], self.config.backend, self.config.frontend)
-        self._pending = a if a.ok else None
-        from mapreview.types import LoopCandidate
-
-        shown = LoopCandidate(-1, i, j, int(fe.stamp_ns[i]), int(fe.stamp_ns[j]), a.match.rel_pose, a.match.cov,
-                              a.match.matches if a.method == "features" else np.zeros((0, 2), int), a.match.inliers, a.match.rmse_m, np.zeros(3))
-        g["add_info"].content = (
-            f"**Keyframes {i} ↔ {j}** (t {self._t_s[i]:.1f} s ↔ {self._t_s[j]:.1f} s, {float(np.hypot(*guess[:2])):.2f} m apart now): "
-            + a.summary() + (". *Add loop* makes it an accepted loop closure." if a.ok else ". Try another pair, or move the timeline to a pose nearer the first pass.")
-        )
-        _set_figure(g["add_plot"], plots.loop_evidence(shown, self._scans_body[i], self._scans_body[j], guess, fe.features[i], fe.features[j], before="before: current solution", after=f"after: {a.method or 'no'} alignment"))
-        g["add_plot"].visible = True
-        g["add_loop"].disabled = not a.ok
-        return a
+    def align_pair(self, i: int, j: int, guess: np.ndarray | None = None) -> Alignment | None:
+        """Align keyframes ``i`` and ``j`` and show the evidence (:meth:`EditPanel.align_pair`)."""
+        return self.edit.align_pair(i, j, guess)
 
     def add_manual_loop(self, *, comment: str = "", client: str = "") -> int | None:
-        """Add the last successful alignment as an accepted loop closure (committed when
-        this returns; re-optimization follows). Returns its loop id."""
-        a, s = self._pending, self.session
-        if a is None or s is None:
-            return None
-        loop_id, ev = s.add_loop(a.i, a.j, a.match.rel_pose, a.match.cov, inliers=a.match.inliers, rmse_m=a.match.rmse_m, method=a.method, comment=comment, client=client)
-        with self._view_lock:
-            self._suspicion_order = [x.loop_id for x in s.suspicion()]
-        self._last_saved = (f"Saved: loop #{loop_id} (keyframes {a.i} ↔ {a.j}, {a.method}) added and **accepted** (event {ev.seq})" if ev is not None
-                            else f"Loop #{loop_id} was added and is accepted already: nothing to save.")
-        self._gui["add_loop"].disabled = True
-        self._gui["add_info"].content += f"\n\n{self._last_saved}"
-        self._show_saved()
-        return loop_id
-
-    def _add_loop_clicked(self, ev) -> None:
-        try:
-            self.add_manual_loop(comment=self._comment(ev.client), client=str(ev.client.client_id))
-        except MapReviewError as exc:
-            self._gui["add_info"].content = f"**Cannot add this loop:** {exc}"
+        """Add the last alignment as an accepted loop (:meth:`EditPanel.add_manual_loop`)."""
+        return self.edit.add_manual_loop(comment=comment, client=client)
 
     def worst_odometry(self, limit: int = 15) -> list[int]:
-        """Odometry edges by whitened residual in the current solution, largest first."""
-        s = self.session
-        if s is None or not len(s.solution.odom_residual):
-            return []
-        res = np.nan_to_num(np.asarray(s.solution.odom_residual, float), nan=0.0)
-        return [int(e) for e in np.argsort(-res, kind="stable")[:limit]]
-
-    def _odom_label(self, e: int) -> str:
-        s, r = self.session, self.result
-        res = float(s.solution.odom_residual[e])
-        k = int(r.graph.odom_to[e])
-        fe = r.frontend
-        return f"edge {e}: kf {int(r.graph.odom_from[e])}→{k}, t {self._t_s[k]:.1f} s, residual {res:.1f}, {fe.matcher[k]}" + (" (rejected)" if s.odometry_decision(e) is Decision.REJECTED else "")
-
-    def _update_odometry_panel(self) -> None:
-        s, g = self.session, self._gui
-        if s is None or "odom_edge" not in g:
-            return
-        worst = self.worst_odometry()
-        rejected = [e for e, d in s.odometry_decisions.items() if d is Decision.REJECTED]
-        shown = list(dict.fromkeys(worst + sorted(rejected)))
-        self._syncing = True
-        try:
-            g["odom_edge"].options = [self._odom_label(e) for e in shown] or ["(none)"]
-            sel = getattr(self, "_odom_selected", None)
-            if sel in shown:
-                g["odom_edge"].value = self._odom_label(sel)
-        finally:
-            self._syncing = False
-        fe = self.result.frontend
-        rows = [f"| {e} | {float(s.solution.odom_residual[e]):.1f} | {fe.matcher[int(self.result.graph.odom_to[e])]} | {int(fe.inliers[int(self.result.graph.odom_to[e])])} | {s.odometry_decision(e).value} |" for e in shown[:8]]
-        g["odom_info"].content = "| edge | residual | matcher | inliers | decision |\n| ---: | ---: | --- | ---: | --- |\n" + "\n".join(rows) if rows else "No odometry edges."
-        for key in ("odom_reject", "odom_reset"):
-            g[key].disabled = s is None  # (set while loading too: the state turns "ready" after the first draw)
-
-    def _odom_clicked(self, decision: Decision, ev) -> None:
-        value = str(self._gui["odom_edge"].value)
-        if not value.startswith("edge "):
-            return
-        self.decide_odometry(int(value.split()[1].rstrip(":")), decision, client=str(ev.client.client_id))
+        """Odometry edges, largest whitened residual first (:meth:`EditPanel.worst_odometry`)."""
+        return self.edit.worst_odometry(limit)
 
     def decide_odometry(self, edge: int, decision: Decision | str, *, comment: str = "", client: str = "") -> None:
-        """Reject (or restore) odometry edge ``edge``; committed when this returns."""
-        if self.session is None:
-            raise MapReviewError("no review is loaded yet")
-        self._odom_selected = int(edge)
-        ev = self.session.decide_odometry(edge, decision, comment=comment, client=client)
-        self._last_saved = (f"Odometry edge {edge} is already **{Decision(decision).value}**: nothing to save." if ev is None
-                            else f"Saved: odometry edge {edge} → **{ev.decision.value}** (event {ev.seq})")
-        self._gui["odom_info"].content = self._last_saved
+        """Reject or restore an odometry edge (:meth:`EditPanel.decide_odometry`)."""
+        self.edit.decide_odometry(edge, decision, comment=comment, client=client)
+
+    def acknowledge(self, text: str) -> None:
+        """Say ``text`` on the acknowledgement line (with where the solve stands)."""
+        self._last_saved = text
         self._show_saved()
 
+    def refresh_suspicion(self) -> None:
+        """Re-rank the loop closures (after one was added)."""
+        s = self.session
+        if s is not None:
+            with self._view_lock:
+                self._suspicion_order = [x.loop_id for x in s.suspicion()]
+
+    def timeline_keyframe(self, client: viser.ClientHandle | None) -> int:
+        """The keyframe of the timeline."""
+        return int(self.ui.time.value)
+
     # ---------------------------------------------------------------------------- Flights tab
-    def _campaign_flight(self, paths: Sequence[Path]) -> dict | None:
+    def _campaign_flight(self, paths: Sequence[Path]) -> dict[str, Any] | None:
         """The campaign row of the flight whose logs are ``paths`` (None outside a campaign)."""
         wanted = [Path(p).resolve() for p in paths]
         for row in self.campaign or ():
@@ -845,21 +830,22 @@ class ReviewApp:
             out.append(f"{r['rank']}. {r['flight']} — {what}")
         return out
 
-    def _build_flights_tab(self, tabs) -> None:
-        gui, g = self.server.gui, self._gui
+    def _build_flights_tab(self, gui: viser.GuiApi, tabs: viser.GuiTabGroupHandle) -> None:
+        ui, campaign = self.ui, self.campaign or []
         labels = self.flight_labels()
         current = self._campaign_flight(self.paths)
+        folder = self.campaign_dir.name if self.campaign_dir is not None else ""
         with tabs.add_tab("Flights"):
-            g["flights_info"] = gui.add_markdown(
-                f"Campaign `{self.campaign_dir.name}/`: {len(labels)} flight(s), those that need a person first "
+            ui.flights_info = gui.add_markdown(
+                f"Campaign `{folder}/`: {len(labels)} flight(s), those that need a person first "
                 "(failed, then back-end warnings, then the most suspicious loop closures), as in its `index.html`.")
-            g["flight"] = gui.add_dropdown("Flight", labels, initial_value=labels[self.campaign.index(current)] if current else labels[0])
-            g["open_flight"] = gui.add_button("Open flight")
-        g["open_flight"].on_click(lambda ev: self.open_flight(labels.index(str(g["flight"].value)), client=ev.client))
+            ui.flight = gui.add_dropdown("Flight", labels, initial_value=labels[campaign.index(current)] if current else labels[0])
+            ui.open_flight = gui.add_button("Open flight")
+        ui.open_flight.on_click(lambda ev: self.open_flight(labels.index(str(ui.flight.value)), client=ev.client))
 
-    def open_flight(self, index: int, *, client=None) -> None:
+    def open_flight(self, index: int, *, client: viser.ClientHandle | None = None) -> None:
         """Review the campaign's flight at ``index`` (triage order); a failed one shows its error."""
-        row = self.campaign[index]
+        row = (self.campaign or [])[index]
         if row["status"] != "done":
             if client is not None:
                 client.add_notification(f"{row['flight']} failed", self._public(f"{row.get('error')} — {row.get('remedy')}"), color="red", auto_close_seconds=10.0)
@@ -897,15 +883,16 @@ class ReviewApp:
             paths.append(p)
         return paths
 
-    def _open_clicked(self, text: str, client) -> None:
+    def _open_clicked(self, text: str, client: viser.ClientHandle | None) -> None:
         try:
             paths = self.resolve_log_paths(text)
         except ServerError as exc:  # only the reviewer who asked sees why
-            client.add_notification("Cannot open this log", str(exc), color="red", auto_close_seconds=10.0)
+            if client is not None:
+                client.add_notification("Cannot open this log", str(exc), color="red", auto_close_seconds=10.0)
             return
         self.open(paths)
 
-    def _on_connect(self, client) -> None:
+    def _on_connect(self, client: viser.ClientHandle) -> None:
         self._view(client)
         if self.state == "ready" and self.result is not None:
             self._top_view(client)
@@ -914,13 +901,11 @@ class ReviewApp:
 
     # ---------------------------------------------------------------------------- scene
     def _load_scene(self) -> None:
-        from mapreview.maps.metrics import truth_at
-        from mapreview.maps.project import project_scans, scan_points_body
-
-        r = self.result
+        r, session, _ = self.loaded()
+        server = self._server()
         fe = r.frontend
-        self._t_s = (np.asarray(fe.stamp_ns) - int(fe.stamp_ns[0])) * 1e-9
-        self._scans_body, _ = scan_points_body(r.flight, fe)
+        self.t_s = (np.asarray(fe.stamp_ns) - int(fe.stamp_ns[0])) * 1e-9
+        self.scans_body, _ = scan_points_body(r.flight, fe)
         self._truth = truth_at(r.flight, fe.stamp_ns)
         self._T_map_truth = np.zeros(3)
         if self._truth is not None and len(self._truth):
@@ -929,9 +914,9 @@ class ReviewApp:
             self._T_map_truth = compose(fe.poses[0], inverse(self._truth[0]))
             self._truth = compose(self._T_map_truth, self._truth)
         if self.scene is None:
-            self.scene = MapScene(self.server, fe.stamp_ns, fe.z_m)
+            self.scene = MapScene(server, fe.stamp_ns, fe.z_m)
         sc = self.scene
-        with self.server.atomic():
+        with server.atomic():
             for name in ("frontend", "window"):
                 poses = r.solutions[name].poses
                 sc.trajectory(name, poses)
@@ -942,40 +927,34 @@ class ReviewApp:
                 sc.trajectory("truth", self._truth)
             self._draw_all_client_points(["frontend", "window"])
         n = len(fe)
-        g = self._gui
-        g["time"].max = max(n - 1, 1)
+        self.ui.time.max = max(n - 1, 1)
         self._syncing = True  # setting options resets the value, which fires on_update
         try:
-            g["tree"].options = ["(none)"]
+            self._gui["tree"].options = ["(none)"]
         finally:
             self._syncing = False
-        g["validation"].content = plots.validation_table(r.flight.report) + "\n\n" + self._report_md()
-        self._suspicion_order = [s.loop_id for s in self.session.suspicion()]
+        self.ui.validation.content = plots.validation_table(r.flight.report) + "\n\n" + self._report_md(r)
+        self._suspicion_order = [s.loop_id for s in session.suspicion()]
         self._trust_md = trust_markdown(r.trust.get("warnings", []), r.trust.get("fallback"), "pipeline")
         self._draw_solution()
         self._update_review_panel()
-        g["add_from"].max = g["add_to"].max = max(n - 1, 0)
-        for key in ("add_align", "export", "trust_check"):
-            g[key].disabled = False
-        self._update_edit_tab()
-        for client in self.server.get_clients().values():
+        for button in self.ui.buttons():
+            button.disabled = False
+        self.edit.loaded(n)
+        for client in server.get_clients().values():
             self._top_view(client)
 
-    def _report_md(self) -> str:
-        r = self.result
+    def _report_md(self, r: PipelineResult) -> str:
         rows = [f"| {k} | {v:.2f} s |" for k, v in r.timings_s.items()]
         return "**Processing**\n\n| stage | time |\n| --- | --- |\n" + "\n".join(rows)
 
     def _draw_solution(self, *, panels: bool = True) -> None:
         """Redraw every layer that depends on the reviewed solution (``panels``: and the
         plots and lists, see :meth:`_draw_panels`)."""
-        from mapreview.maps import tree_inventory
-        from mapreview.maps.project import project_scans
-
         session, r, sc = self.session, self.result, self.scene
-        if session is None or sc is None:
+        sol = session.solution if session is not None else None
+        if session is None or sc is None or r is None or sol is None or self.server is None:
             return
-        sol = session.solution
         cloud = project_scans(r.flight, r.frontend, sol.poses, trajectory="global", config=self.config.maps)
         self._clouds["reviewed"] = cloud
         # the rows of trees.csv (the stems: groups of landmarks, by the smallest index); the
@@ -1003,29 +982,26 @@ class ReviewApp:
             sc.trees(inv.xy_m, inv.radius_m, on_click=lambda row: self.select_tree(int(ids[row][0])), rejected=rejected)
             sc.loops(sol.poses, pairs, status, sel)
         self._draw_legend(inv, rejected, status)
-        self.show_time(int(self._gui["time"].value))
+        self.show_time(int(self.ui.time.value))
         if panels:
             self._draw_panels()
 
     def _draw_panels(self) -> None:
         """What the solution changes outside the 3D view: plots, lists, the selected tree
         (drawn after the acknowledgement, so a decision shows as done first)."""
-        session = self.session
-        if session is None or self.scene is None:
+        session, r = self.session, self.result
+        sol = session.solution if session is not None else None
+        if session is None or self.scene is None or r is None or sol is None:
             return
-        from mapreview.maps import tree_inventory
-
-        self._draw_plots()
+        self._draw_plots(r, session, sol)
         # with the cloud, as the exported trees.csv: the same rows, radii and spreads
-        self._inventory = tree_inventory(self.result.graph, session.solution, self._clouds["reviewed"], config=self.config.maps)
+        self._inventory = tree_inventory(r.graph, sol, self._clouds["reviewed"], config=self.config.maps)
         self._update_tree_list()
-        self._gui["landmarks"].content = landmarks_markdown(session.solution, session.landmark_decisions)
+        self._gui["landmarks"].content = landmarks_markdown(sol, session.landmark_decisions)
         if self.selected_tree is not None:
             self.select_tree(self.selected_tree)
 
-    def _draw_legend(self, inv, rejected, status) -> None:
-        from mapreview.web.scene import legend_html
-
+    def _draw_legend(self, inv: TreeInventory, rejected: np.ndarray | None, status: Sequence[str]) -> None:
         counts: dict[str, int | str] = {f"traj/{k}": "" for k in ("frontend", "window", "global")}
         if self._truth is not None:
             counts["traj/truth"] = ""
@@ -1036,35 +1012,36 @@ class ReviewApp:
         counts["trees"], counts["trees_out"] = len(inv) - n_out, n_out
         for st in plots.STATUS_COLOURS:
             counts[f"loops/{st}"] = sum(1 for v in status if v == st)
-        self._gui["legend"].content = legend_html(counts)
+        self.ui.legend.content = legend_html(counts)
 
-    def _draw_plots(self) -> None:
-        r, sol = self.result, self.session.solution
+    def _draw_plots(self, r: PipelineResult, session: ReviewSession, sol: Solution) -> None:
         trajs = {"frontend": r.solutions["frontend"].poses, "window": r.solutions["window"].poses, "reviewed": sol.poses}
         if self._truth is not None:
-            fig = plots.trajectory_differences(self._t_s, trajs, self._truth, "ground truth")
+            fig = plots.trajectory_differences(self.t_s, trajs, self._truth, "ground truth")
         else:
-            fig = plots.trajectory_differences(self._t_s, {k: v for k, v in trajs.items() if k != "reviewed"}, sol.poses, "reviewed trajectory")
-        g = self._gui
-        _set_figure(g["plot_diff"], fig)
-        ids = np.array([lp.id for lp in self.session.loops], int)
+            fig = plots.trajectory_differences(self.t_s, {k: v for k, v in trajs.items() if k != "reviewed"}, sol.poses, "reviewed trajectory")
+        ui = self.ui
+        set_figure(ui.plot_diff, fig)
+        ids = np.array([lp.id for lp in session.loops], int)
         if len(ids):
             n = min(len(ids), len(sol.loop_residual))
-            _set_figure(g["plot_loops"], plots.loop_residuals(ids[:n], sol.loop_residual[:n], sol.loop_weight[:n], self._loop_statuses()[:n]))
+            set_figure(ui.plot_loops, plots.loop_residuals(ids[:n], sol.loop_residual[:n], sol.loop_weight[:n], self._loop_statuses()[:n]))
         if len(sol.odom_residual):
-            t_edge = self._t_s[np.asarray(r.graph.odom_to, int)]
-            _set_figure(g["plot_odom"], plots.odometry_residuals(t_edge, sol.odom_residual))
+            t_edge = self.t_s[np.asarray(r.graph.odom_to, int)]
+            set_figure(ui.plot_odom, plots.odometry_residuals(t_edge, sol.odom_residual))
 
-    def _top_view(self, client) -> None:
-        if self.result is None or self.session is None:
+    def _top_view(self, client: viser.ClientHandle | None) -> None:
+        r, s, server = self.result, self.session, self.server
+        sol = s.solution if s is not None else None
+        if r is None or sol is None or server is None:
             return
-        p = self.session.solution.poses
+        p = sol.poses
         lo, hi = p[:, :2].min(0), p[:, :2].max(0)
         span = float(max(hi - lo)) if len(p) else 10.0
-        centre, z, dist = (lo + hi) / 2, float(np.nanmedian(self.result.frontend.z_m)), max(1.3 * span, 10.0)
+        centre, z, dist = (lo + hi) / 2, float(np.nanmedian(r.frontend.z_m)), max(1.3 * span, 10.0)
         # Browsers that connect later start from the same view.
-        self.server.initial_camera.position = (float(centre[0]), float(centre[1] - 0.35 * dist), z + dist)
-        self.server.initial_camera.look_at = (float(centre[0]), float(centre[1]), z)
+        server.initial_camera.position = (float(centre[0]), float(centre[1] - 0.35 * dist), z + dist)
+        server.initial_camera.look_at = (float(centre[0]), float(centre[1]), z)
         if client is not None:
             fly_to({0: client}, centre, z, distance_m=dist)
 
@@ -1073,14 +1050,17 @@ class ReviewApp:
         """The solver status of each of the session's loops; a loop added since the last
         solve shows its decision until the re-optimization lands."""
         s = self.session
-        st = list(s.solution.loop_status) if s is not None else []
-        return [str(getattr(st[k], "value", st[k])) if k < len(st) else s.decision(lp.id).value for k, lp in enumerate(s.loops)] if s is not None else []
+        if s is None:
+            return []
+        st = list(s.solution.loop_status) if s.solution is not None else []
+        return [str(getattr(st[k], "value", st[k])) if k < len(st) else s.decision(lp.id).value for k, lp in enumerate(s.loops)]
 
     def _loop_label(self, loop_id: int, status: str | None = None, score: float | None = None) -> str:
         """A loop's entry in the list: id, times, and its solver status and suspicion score
         when given."""
-        lp = self.session.loop(loop_id)
-        label = f"#{lp.id}  t {self._t_s[lp.i]:.0f}s ↔ {self._t_s[lp.j]:.0f}s"
+        _, s, _ = self.loaded()
+        lp = s.loop(loop_id)
+        label = f"#{lp.id}  t {self.t_s[lp.i]:.0f}s ↔ {self.t_s[lp.j]:.0f}s"
         if status is not None:
             label += f" · {status}"
         if score is not None:
@@ -1100,7 +1080,7 @@ class ReviewApp:
         kept = [i for i in order if s.decision(i) in keep]
         return kept or (order if loop_filter == "undecided" else [])
 
-    def set_loop_filter(self, loop_filter: str, *, client: object = None) -> None:
+    def set_loop_filter(self, loop_filter: str, *, client: viser.ClientHandle | None = None) -> None:
         """Filter ``client``'s loop list and its Next ▶ / ◀ Previous (None: the programmatic
         view). The selection stays (listed even when the filter leaves it out)."""
         if loop_filter not in LOOP_FILTERS:
@@ -1114,30 +1094,32 @@ class ReviewApp:
         s = self.session
         if s is None:
             return
-        g = self._gui
+        ui = self.ui
         ids = self._suspicion_order
         status = dict(zip([lp.id for lp in s.loops], self._loop_statuses(), strict=True))
         counts = {st: sum(v == st for v in status.values()) for st in plots.STATUS_COLOURS}
         state = "up to date" if s.up_to_date else "re-optimizing…"
         err = f"\n\n**Re-optimization failed:** {s.last_error}" if s.last_error else ""
-        g["trust"].content = getattr(self, "_trust_md", "")
-        g["summary"].content = (
+        ui.trust.content = self._trust_md
+        ui.summary.content = (
             f"**{len(ids)} loop closures** — accepted {counts['accepted']}, rejected {counts['rejected']}, "
             f"kept {counts['undecided-kept']}, dropped {counts['undecided-dropped']}. Graph: {state}"
             + (f" (last solve {s.last_solve_s:.2f} s)" if np.isfinite(s.last_solve_s) else "") + err
         )
         for view in list(self._views.values()):
             self._render_view(view)
-        hist = s.history(limit=8)
+        ui.history.content = "**History** (newest first)\n\n" + self._history_md(s)
+
+    def _history_md(self, s: ReviewSession) -> str:
         lines = []
-        for ev in reversed(hist):
+        for ev in reversed(s.history(limit=8)):
             lid = s.loop_of_event(ev)
             what = {"decide": "", "undo": "undo → ", "redo": "redo → "}[ev.kind]
             item = self._event_item(ev) if lid is not None or s.landmark_of_event(ev) is not None or s.odometry_of_event(ev) is not None else "loop #?"
             if lid is not None and s.is_manual(lid):
                 item += " (added)"
             lines.append(f"- {time.strftime('%H:%M:%S', time.localtime(ev.time_s))} {item}: {what}{ev.decision.value}" + (f" — {ev.comment}" if ev.comment else ""))
-        g["history"].content = "**History** (newest first)\n\n" + ("\n".join(lines) if lines else "no decisions yet")
+        return "\n".join(lines) if lines else "no decisions yet"
 
     def _render_view(self, view: _View) -> None:
         """One browser's panel: its loop in the list, its buttons, its evidence."""
@@ -1152,7 +1134,7 @@ class ReviewApp:
 
     def _render_view_of(self, view: _View) -> None:
         s, v = self.session, view.g
-        if not v:
+        if v is None:
             return
         if view.selected is not None and (s is None or view.selected not in self._suspicion_order):
             view.selected = None
@@ -1165,37 +1147,40 @@ class ReviewApp:
         placeholder = f"(select one of {len(listed)} loop closures)" if listed else f"(no {view.loop_filter} loop closures)"
         self._syncing = True
         try:
-            if "filter" in v and v["filter"].value != view.loop_filter:
-                v["filter"].value = view.loop_filter
-            v["loop"].options = [placeholder] + [labels[i] for i in listed]
-            v["loop"].value = labels[view.selected] if view.selected is not None else placeholder
+            if v.filter.value != view.loop_filter:
+                set_value(v.filter, view.loop_filter)
+            v.loop.options = [placeholder] + [labels[i] for i in listed]
+            set_value(v.loop, labels[view.selected] if view.selected is not None else placeholder)
         finally:
             self._syncing = False
-        for key in ("accept", "reject", "reset"):
-            v[key].disabled = view.selected is None or s is None
+        for button in v.decision_buttons():
+            button.disabled = view.selected is None or s is None
         self._update_evidence(view)
         self._highlight(view)
 
     def _highlight(self, view: _View) -> None:
         """The selected loop's edge in yellow, in this browser only."""
-        s, client = self.session, view.client
-        if client is None or self.result is None or s is None:
+        s, client, r = self.session, view.client, self.result
+        sol = s.solution if s is not None else None
+        if client is None or r is None or s is None or sol is None:
             return
         if view.selected is None:
             if view.highlight is not None:
                 view.highlight.remove()
                 view.highlight = None
             return
-        lp, sol, z = s.loop(view.selected), s.solution, self.result.frontend.z_m
+        lp, z = s.loop(view.selected), r.frontend.z_m
         seg = np.array([[[*sol.poses[lp.i, :2], z[lp.i] + 0.1], [*sol.poses[lp.j, :2], z[lp.j] + 0.1]]], np.float32)
         view.highlight = client.scene.add_line_segments("/map/loops/selected_here", seg, (255, 220, 0), thickness=8.0, thickness_units="screen")
 
     def _update_evidence(self, view: _View) -> None:
-        s, g = self.session, view.g
-        if view.selected is None or s is None:
-            g["evidence"].content = ("Select a loop closure (Next ▶ starts with the most suspicious)." if s is not None and s.loops else
-                                     "No loop closures were found. Add one the detector missed in the *Edit graph* tab, or look at the odometry edges there." if s is not None else "")
-            g["evidence_plot"].visible = False
+        s, g, r = self.session, view.g, self.result
+        if g is None:
+            return
+        if view.selected is None or s is None or r is None:
+            g.evidence.content = ("Select a loop closure (Next ▶ starts with the most suspicious)." if s is not None and s.loops else
+                                  "No loop closures were found. Add one the detector missed in the *Edit graph* tab, or look at the odometry edges there." if s is not None else "")
+            g.evidence_plot.visible = False
             return
         lp = s.loop(view.selected)
         k = s.index(view.selected)
@@ -1203,8 +1188,8 @@ class ReviewApp:
         status = self._loop_statuses()[k]
         dis = np.asarray(lp.odom_disagreement, float)
         made = f" · added by the reviewer ({s.manual[lp.id].method})" if s.is_manual(lp.id) else ""
-        g["evidence"].content = (
-            f"**Loop #{lp.id}**: keyframes {lp.i} ↔ {lp.j} (t {self._t_s[lp.i]:.1f} s ↔ {self._t_s[lp.j]:.1f} s){made}\n\n"
+        g.evidence.content = (
+            f"**Loop #{lp.id}**: keyframes {lp.i} ↔ {lp.j} (t {self.t_s[lp.i]:.1f} s ↔ {self.t_s[lp.j]:.1f} s){made}\n\n"
             f"Decision: **{s.decision(lp.id).value}** · solver status: **{status}**\n\n"
             f"| evidence | value |\n| --- | --- |\n"
             f"| matched trees (inliers) | {lp.inliers} |\n| alignment RMSE | {lp.rmse_m:.3f} m |\n"
@@ -1213,23 +1198,23 @@ class ReviewApp:
             f"| suspicion score | {sus.score:.2f} |"
         )
         if view.plotted != lp.id:  # the scans of a loop do not change: draw its figure once
-            r = self.result
             fe = r.frontend
-            fig = plots.loop_evidence(lp, self._scans_body[lp.i], self._scans_body[lp.j], relative(fe.poses[lp.i], fe.poses[lp.j]), fe.features[lp.i], fe.features[lp.j])
-            _set_figure(g["evidence_plot"], fig, show=False)
+            fig = plots.loop_evidence(lp, self.scans_body[lp.i], self.scans_body[lp.j], relative(fe.poses[lp.i], fe.poses[lp.j]), fe.features[lp.i], fe.features[lp.j])
+            set_figure(g.evidence_plot, fig, show=False)
             view.plotted = lp.id
-        g["evidence_plot"].visible = True
+        g.evidence_plot.visible = True
 
     # ---------------------------------------------------------------------------- actions
-    def select_loop(self, loop_id: int | None, *, client=None) -> None:
+    def select_loop(self, loop_id: int | None, *, client: viser.ClientHandle | None = None) -> None:
         """Select a loop closure: highlight it, show its evidence, fly the camera to it
         (``client``'s camera, or every client's when None)."""
         with self._view_lock:
             self._select_loop(loop_id, client)
 
-    def _select_loop(self, loop_id: int | None, client) -> None:
-        s = self.session
-        if s is None or self.scene is None:
+    def _select_loop(self, loop_id: int | None, client: viser.ClientHandle | None) -> None:
+        s, r, server = self.session, self.result, self.server
+        sol = s.solution if s is not None else None
+        if s is None or self.scene is None or r is None or sol is None or server is None:
             return
         views = [self._view(client)] if client is not None else list(self._views.values())
         for view in views:
@@ -1241,7 +1226,6 @@ class ReviewApp:
                 self._render_view(view)
             return
         lp = s.loop(loop_id)
-        sol = s.solution
         if client is None:  # the shared highlight is the programmatic selection's
             pairs = np.array([[x.i, x.j] for x in s.loops], int).reshape(-1, 2)
             self.scene.loops(sol.poses, pairs, self._loop_statuses(), s.index(loop_id))
@@ -1249,12 +1233,12 @@ class ReviewApp:
             self._render_view(view)
         mid = (sol.poses[lp.i, :2] + sol.poses[lp.j, :2]) / 2
         span = float(np.hypot(*(sol.poses[lp.i, :2] - sol.poses[lp.j, :2])))
-        clients = {0: client} if client is not None else self.server.get_clients()
-        fly_to(clients, mid, float(self.result.frontend.z_m[lp.i]), distance_m=max(12.0, 1.5 * span))
+        clients = {0: client} if client is not None else server.get_clients()
+        fly_to(clients, mid, float(r.frontend.z_m[lp.i]), distance_m=max(12.0, 1.5 * span))
         if client is None:
-            self._gui["time"].value = int(lp.j)
+            set_value(self.ui.time, int(lp.j))
 
-    def step_selection(self, step: int, *, client=None) -> None:
+    def step_selection(self, step: int, *, client: viser.ClientHandle | None = None) -> None:
         """Select the next (``step`` > 0) or previous loop closure of the view's filter
         (:meth:`set_loop_filter`; by default the undecided ones, every loop when all are
         decided) in suspicion order from the selected one."""
@@ -1270,12 +1254,13 @@ class ReviewApp:
 
     def _select_one_api(self, loop_id: int) -> None:
         """Select for the programmatic view only (tests, notebooks): the shared highlight."""
-        s = self.session
+        _, s, sol = self.loaded()
         view = self._views[None]
         view.selected = loop_id
         self._active = None
         pairs = np.array([[x.i, x.j] for x in s.loops], int).reshape(-1, 2)
-        self.scene.loops(s.solution.poses, pairs, self._loop_statuses(), s.index(loop_id))
+        if self.scene is not None:
+            self.scene.loops(sol.poses, pairs, self._loop_statuses(), s.index(loop_id))
 
     def _next_loop(self, step: int, selected: int | None, loop_filter: str = "undecided") -> int | None:
         s, order = self.session, list(self._suspicion_order)
@@ -1291,24 +1276,24 @@ class ReviewApp:
             ring = order[k + 1:] + order[:k] if step > 0 else order[:k][::-1] + order[k + 1:][::-1]
         return next((i for i in ring if i in pool), selected if selected in pool else None)
 
-    def _on_loop_dropdown(self, ev) -> None:
+    def _on_loop_dropdown(self, ev: viser.GuiEvent[viser.GuiDropdownHandle[str]]) -> None:
         if self._syncing or self.session is None:
             return
         value = str(ev.target.value)
         if value.startswith("#"):
             self.select_loop(int(value[1:].split()[0]), client=ev.client)
 
-    def _decide_clicked(self, decision: Decision, ev) -> None:
-        self.decide_selected(decision, comment=self._comment(ev.client), client=ev.client)
+    def _decide_clicked(self, decision: Decision, ev: viser.GuiEvent[viser.GuiButtonHandle]) -> None:
+        self.decide_selected(decision, comment=self.take_comment(ev.client), client=ev.client)
 
-    def decide_selected(self, decision: Decision, *, comment: str = "", client=None) -> int | None:
+    def decide_selected(self, decision: Decision, *, comment: str = "", client: viser.ClientHandle | None = None) -> int | None:
         """Decide the selected loop closure (the Accept/Reject/Reset buttons), then, after an
         accept or reject, select the next undecided one. Returns the loop decided."""
         view = self._view(client)
         loop_id = view.selected
         if loop_id is None or self.session is None:
             return None
-        self.decide(loop_id, decision, comment=comment, client=str(client.client_id) if client is not None else "")
+        self.decide(loop_id, decision, comment=comment, client=client_name(client))
         if decision is not Decision.UNDECIDED and view.selected == loop_id:
             self.step_selection(1, client=client)
         return loop_id
@@ -1322,7 +1307,7 @@ class ReviewApp:
         ev = self.session.decide(loop_id, decision, comment=comment, client=client)
         if ev is None:
             self._last_saved = f"Loop #{loop_id} is already **{Decision(decision).value}**: nothing to save."
-            self._gui["saved"].content = self._last_saved
+            self.ui.saved.content = self._last_saved
         else:
             self._last_saved = f"Saved: loop #{loop_id} → **{ev.decision.value}** at {time.strftime('%H:%M:%S', time.localtime(ev.time_s))} (event {ev.seq})"
             self._show_saved()
@@ -1331,10 +1316,10 @@ class ReviewApp:
         """The acknowledgement line: the newest saved event and where the solve stands. Drawn
         from the current state, so the listener and :meth:`decide` may call it in any order."""
         s = self.session
-        if s is None or "saved" not in self._gui:
+        if s is None or not self.ui.built:
             return
         tail = f"Re-optimized in {s.last_solve_s:.2f} s; the reviewed trajectory moved by up to {self._moved_text}." if s.up_to_date and self._moved_text else "Re-optimizing…" if not s.up_to_date else ""
-        self._gui["saved"].content = f"{self._last_saved}\n\n{tail}" if tail else self._last_saved
+        self.ui.saved.content = f"{self._last_saved}\n\n{tail}" if tail else self._last_saved
 
     def undo(self, *, client: str = "") -> None:
         ev = self.session.undo(client=client) if self.session else None
@@ -1346,10 +1331,13 @@ class ReviewApp:
         self._last_saved = f"Redone: {self._event_item(ev)} → **{ev.decision.value}** (event {ev.seq})" if ev else "Nothing to redo."
         self._show_saved()
 
-    def _event_item(self, ev) -> str:
-        lm = self.session.landmark_of_event(ev)
-        od = self.session.odometry_of_event(ev)
-        return f"landmark {lm}" if lm is not None else f"odometry edge {od}" if od is not None else f"loop #{self.session.loop_of_event(ev)}"
+    def _event_item(self, ev: ReviewEvent) -> str:
+        s = self.session
+        if s is None:
+            return "?"
+        lm = s.landmark_of_event(ev)
+        od = s.odometry_of_event(ev)
+        return f"landmark {lm}" if lm is not None else f"odometry edge {od}" if od is not None else f"loop #{s.loop_of_event(ev)}"
 
     def _landmark_clicked(self, decision: Decision, ev) -> None:
         if self.selected_tree is None:
@@ -1368,34 +1356,31 @@ class ReviewApp:
             self._last_saved = f"Saved: landmark {landmark} → **{ev.decision.value}** at {time.strftime('%H:%M:%S', time.localtime(ev.time_s))} (event {ev.seq})"
         self._show_saved()
 
-    def check_trust(self) -> dict:
+    def check_trust(self) -> dict[str, Any]:
         """The never-worse rule on the reviewed map against the front-end map; the verdict
         and its evidence go to the Review tab. Returns the report's ``trust`` part."""
-        from mapreview.pipeline import trust_report
-
-        s, r = self.session, self.result
-        if s is None or r is None:
-            raise MapReviewError("no review is loaded yet")
-        self._gui["trust"].content = "Checking the reviewed map…"
+        r, s, _ = self.loaded()
+        self.ui.trust.content = "Checking the reviewed map…"
         s.wait_idle(60.0)
+        _, _, sol = self.loaded()
         sols = dict(r.solutions)
-        sols["global"] = s.solution
-        layers = r.layers(sols)
-        out = trust_report(r, s.solution, layers)
+        sols["global"] = sol
+        out = trust_report(r, sol, r.layers(sols))
         self._trust_md = trust_markdown(out["warnings"], None, "reviewed", verdict=out["trust"]["verdicts"][0])
-        self._gui["trust"].content = self._trust_md
+        self.ui.trust.content = self._trust_md
         return out
 
     def _on_session_change(self, kind: str) -> None:
         """Session listener (any thread): redraw for every browser."""
         with self._view_lock:
-            if self.server is None or self.session is None or self.state != "ready":
+            s = self.session
+            if self.server is None or s is None or s.solution is None or self.state != "ready":
                 return
+            t0 = t1 = time.perf_counter()
             if kind == "solution":
-                self._suspicion_order = [s.loop_id for s in self.session.suspicion()]
-                prev, sol = self.session.previous_solution, self.session.solution
+                self._suspicion_order = [x.loop_id for x in s.suspicion()]
+                prev, sol = s.previous_solution, s.solution
                 moved = float(np.max(np.hypot(*(sol.poses[:, :2] - prev.poses[:, :2]).T))) if prev is not None and prev.poses.shape == sol.poses.shape and len(sol.poses) else 0.0
-                t0 = time.perf_counter()
                 self._draw_solution(panels=False)
                 t1 = time.perf_counter()
                 self._moved_text = f"{moved * 1000:.1f} mm" if moved < 0.01 else f"{moved:.3f} m"
@@ -1404,8 +1389,7 @@ class ReviewApp:
             if kind == "solution":
                 t2 = time.perf_counter()
                 self._draw_panels()
-                self._update_edit_tab()
-                #: seconds of the last redraw: the 3D view, the acknowledgement and review panel, the rest
+                self.edit.update()
                 self.last_redraw_s = {"scene": t1 - t0, "review": t2 - t1, "panels": time.perf_counter() - t2}
                 log.info("redraw after a solve: %s", ", ".join(f"{k} {v:.2f} s" for k, v in self.last_redraw_s.items()))
 
@@ -1510,16 +1494,17 @@ class ReviewApp:
 
     def _show_time(self, k: int) -> None:
         r, s = self.result, self.session
-        if r is None or s is None or self.scene is None:
+        sol = s.solution if s is not None else None
+        if r is None or sol is None or self.scene is None:
             return
         fe = r.frontend
         k = int(np.clip(k, 0, len(fe) - 1))
-        pose = s.solution.poses[k]
-        self.scene.current(pose, float(fe.z_m[k]), self._scans_body[k])
+        pose = sol.poses[k]
+        self.scene.current(pose, float(fe.z_m[k]), self.scans_body[k])
         j = int(np.clip(np.searchsorted(fe.state_stamp_ns, fe.stamp_ns[k]), 0, max(len(fe.state_stamp_ns) - 1, 0)))
         st = fe.state[j] if len(fe.state) else np.full(6, np.nan)
-        self._gui["time_info"].content = (
-            f"**t = {self._t_s[k]:.2f} s**, keyframe {k}/{len(fe) - 1}\n\n"
+        self.ui.time_info.content = (
+            f"**t = {self.t_s[k]:.2f} s**, keyframe {k}/{len(fe) - 1}\n\n"
             f"| | value |\n| --- | --- |\n| reviewed pose | ({pose[0]:.2f}, {pose[1]:.2f}) m, {np.degrees(pose[2]):.1f}° |\n"
             f"| front-end pose | ({fe.poses[k, 0]:.2f}, {fe.poses[k, 1]:.2f}) m |\n| height | {fe.z_m[k]:.2f} m |\n"
             f"| KF position | ({st[0]:.2f}, {st[1]:.2f}, {st[2]:.2f}) m |\n| KF velocity | ({st[3]:.2f}, {st[4]:.2f}, {st[5]:.2f}) m/s |\n"
@@ -1540,8 +1525,6 @@ class ReviewApp:
         the front-end trajectory instead (the fall-back when the reviewed map is worse).
         ``progress`` is told each step (the Export tab shows it). The maps of the reviewed
         trajectory are built once and serve the contract and the extra formats."""
-        from mapreview.pipeline import solutions_with, write_outputs
-
         step = progress or (lambda text: None)
         s, r = self.session, self.result
         if s is None or r is None:
@@ -1549,17 +1532,13 @@ class ReviewApp:
         step("waiting for the solver")
         s.wait_idle(60.0)
         out = self.out_dir / "reviewed"
-        solution = s.solution
+        _, _, solution = self.loaded()
         if trajectory == "front-end":  # the reviewer falls back to the front-end trajectory
-            from dataclasses import replace
-
             solution = replace(r.solutions["frontend"], kind="global")
-        from dataclasses import replace as _replace
-
         # the session's graph: with the loops the reviewer added (exported like the others)
-        r = _replace(r, graph=s.graph) if s.graph is not r.graph else r
+        r = replace(r, graph=s.graph) if s.graph is not r.graph else r
         if len(solution.loop_weight) != len(s.graph.loops):  # the front-end fall-back has none
-            solution = _replace(solution, loop_weight=np.zeros(len(s.graph.loops)), loop_residual=np.zeros(len(s.graph.loops)),
+            solution = replace(solution, loop_weight=np.zeros(len(s.graph.loops)), loop_residual=np.zeros(len(s.graph.loops)),
                                 loop_status=np.array([LoopStatus.DROPPED] * len(s.graph.loops), dtype=object))
         sols = solutions_with(r, solution)
         step("building the maps")
@@ -1568,8 +1547,6 @@ class ReviewApp:
         step("writing the output contract")
         files = write_outputs(r, out, solution=solution, decisions=s.decisions)
         if formats:
-            from mapreview.maps import export_maps
-
             step("writing " + ", ".join(formats))
             files += export_maps(out, flight=r.flight, frontend=r.frontend, graph=r.graph, solutions=sols, formats=list(formats), config=self.config.maps, trajectory="global", layers=layers)
         step("zipping")
@@ -1579,25 +1556,25 @@ class ReviewApp:
                 if Path(f).is_file():
                     zf.write(f, Path(f).relative_to(out))
         zpath = self.out_dir / "reviewed.zip"
-        from mapreview.atomicio import atomic_path
-
         with atomic_path(zpath) as tmp:
             tmp.write_bytes(buf.getvalue())
         self.last_export = zpath
         return zpath
 
-    def _export_progress(self, client) -> tuple[Callable[[str], None], Callable[[], None]]:
+    def _export_progress(self, client: viser.ClientHandle | None) -> tuple[Callable[[str], None], Callable[[], None]]:
         """The export's progress: ``(step, close)``. ``step(text)`` shows the step and the
         seconds so far in the Export tab and in a notification on the browser that asked;
         ``close()`` removes the notification when the export ends (done or failed)."""
         t0 = time.perf_counter()
+        note: viser.NotificationHandle | None = None
         try:
-            note = client.add_notification("Exporting the reviewed map", "starting…", loading=True, with_close_button=False)
+            if client is not None:
+                note = client.add_notification("Exporting the reviewed map", "starting…", loading=True, with_close_button=False)
         except Exception:  # the browser went away: the Export tab's text still shows it
             note = None
 
         def step(text: str) -> None:
-            self._gui["export_info"].content = f"Writing the reviewed map… {text} ({time.perf_counter() - t0:.1f} s)"
+            self.ui.export_info.content = f"Writing the reviewed map… {text} ({time.perf_counter() - t0:.1f} s)"
             if note is not None:
                 note.body = f"{text} ({time.perf_counter() - t0:.1f} s)"
 
@@ -1607,48 +1584,49 @@ class ReviewApp:
 
         return step, close
 
-    def _export_clicked(self, client) -> None:
-        g = self._gui
-        g["export"].disabled = True
-        g["export_info"].content = "Writing the reviewed map…"
+    def _export_clicked(self, client: viser.ClientHandle | None) -> None:
+        ui = self.ui
+        ui.export.disabled = True
+        ui.export_info.content = "Writing the reviewed map…"
         step, close = self._export_progress(client)
         try:
-            fmts = [f for f in EXTRA_FORMATS if g[f"fmt/{f}"].value]
-            zpath = self.export(fmts, trajectory=str(g["export_traj"].value), progress=step)
-            client.send_file_download(f"{self.out_dir.name}_reviewed.zip", zpath.read_bytes(), save_immediately=True)
-            g["export_info"].content = f"Written to {path_html(zpath.parent / 'reviewed')} and sent as {zpath.name} ({zpath.stat().st_size / 1e6:.1f} MB)."
+            fmts = [f for f in EXTRA_FORMATS if ui.formats[f].value]
+            zpath = self.export(fmts, trajectory=str(ui.export_traj.value), progress=step)
+            if client is not None:
+                client.send_file_download(f"{self.out_dir.name}_reviewed.zip", zpath.read_bytes(), save_immediately=True)
+            ui.export_info.content = f"Written to {path_html(zpath.parent / 'reviewed')} and sent as {zpath.name} ({zpath.stat().st_size / 1e6:.1f} MB)."
         except MapReviewError as exc:
-            g["export_info"].content = f"**Export failed:** {exc}"
+            ui.export_info.content = f"**Export failed:** {exc}"
         except Exception as exc:  # keep serving
             log.exception("export failed")
-            g["export_info"].content = f"**Export failed:** {type(exc).__name__}: {exc}"
+            ui.export_info.content = f"**Export failed:** {type(exc).__name__}: {exc}"
         finally:
             close()
-            g["export"].disabled = False
+            ui.export.disabled = False
 
 
 class _View:
     """One browser's view of the shared review: its selected loop, its panel's widgets, the
     highlight of its selection and which loop its evidence plot shows."""
 
-    def __init__(self, client) -> None:
+    def __init__(self, client: viser.ClientHandle | None) -> None:
         self.client = client
         self.selected: int | None = None
         self.loop_filter = "undecided"  # which loops its list and Next ▶ / ◀ Previous go over (LOOP_FILTERS)
-        self.g: dict[str, object] = {}
-        self.highlight = None
+        self.g: _ViewGui | None = None  # its widgets (None: the programmatic view has none)
+        self.highlight: viser.SceneNodeHandle | None = None
         self.plotted: int | None = None
         self.visible: dict[str, bool] = dict(DEFAULT_VISIBLE)  # its layers (LAYERS) shown or hidden
-        self.layers: dict[str, object] = {}  # its groups of the layers (scene.layer_groups)
+        self.layers: dict[str, viser.SceneNodeHandle] = {}  # its groups of the layers (scene.layer_groups)
         self.colour_by, self.point_size = "trajectory", DEFAULT_POINT_SIZE
-        self.clouds: dict[str, object] = {}  # its own point clouds when its style is not the shared one
+        self.clouds: dict[str, viser.SceneNodeHandle] = {}  # its own point clouds when its style is not the shared one
         self.measuring = False  # its measuring tool (ReviewApp.set_measuring)
         self.measure_pts: list[np.ndarray] = []  # the points clicked so far (0, 1 or 2)
-        self.measure_nodes: dict[str, object] = {}  # their marks in its scene
-        self.measure_cb: object = None  # its scene click callback while measuring
+        self.measure_nodes: dict[str, viser.SceneNodeHandle] = {}  # their marks in its scene
+        self.measure_cb: Callable[[viser.SceneClickEvent], None] | None = None  # its scene click callback while measuring
 
 
-def trust_markdown(warnings: Sequence[dict], fallback: str | None, what: str, *, verdict: dict | None = None) -> str:
+def trust_markdown(warnings: Sequence[Mapping[str, Any]], fallback: str | None, what: str, *, verdict: Mapping[str, Any] | None = None) -> str:
     """The Review tab's never-worse panel: each warning with its figures and evidence."""
     if not warnings:
         if verdict is None:
@@ -1673,7 +1651,7 @@ def trust_markdown(warnings: Sequence[dict], fallback: str | None, what: str, *,
     return "\n\n".join(lines)
 
 
-def _fig(v) -> str:
+def _fig(v: float | None) -> str:
     return "–" if v is None else f"{float(v):.4g}"
 
 
@@ -1700,7 +1678,7 @@ def landmarks_markdown(solution: Solution, decisions: dict) -> str:
     return head + ("\n\n" + "\n".join(rows) if rows else "")
 
 
-def serve(paths: Sequence[str | Path], config: Config | None = None, out_dir: str | Path | None = None, *, announce=None) -> None:
+def serve(paths: Sequence[str | Path], config: Config | None = None, out_dir: str | Path | None = None, *, announce: Callable[[str], None] | None = None) -> None:
     """Run the review app until Ctrl-C; every decision is already saved when it stops.
 
     ``announce(text)`` receives the lines a reviewer needs (the address, with its token);

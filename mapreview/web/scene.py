@@ -189,7 +189,7 @@ class MapScene:
             point_size=float(point_size), point_shape="circle", precision="float32", point_shading="flat")
 
     @_locked
-    def client_points(self, client: Any, colour_by: str, point_size: float, names: Sequence[str] | None = None) -> dict[str, object]:
+    def client_points(self, client: Any, colour_by: str, point_size: float, names: Sequence[str] | None = None) -> dict[str, viser.SceneNodeHandle]:
         """The scan layers ``names`` (default: all drawn) in one browser's own style, in its
         scope (shown there instead of the shared clouds); ``{name: handle}``."""
         return {name: self._point_cloud(client.scene, name, colour_by, point_size) for name in (names or list(self._clouds)) if name in self._clouds}
@@ -310,7 +310,7 @@ class MapScene:
             point_size=max(self.point_size * 1.5, 0.08), point_shape="circle", precision="float32", point_shading="flat")
 
 
-def layer_groups(client: Any, visible: Mapping[str, bool] | None = None) -> dict[str, object]:
+def layer_groups(client: Any, visible: Mapping[str, bool] | None = None) -> dict[str, viser.SceneNodeHandle]:
     """One browser's groups of the map layers (:data:`LAYERS`), in its own scope, shown or
     hidden as ``visible`` says (default :data:`DEFAULT_VISIBLE`); ``{layer: frame handle}``."""
     shown = {**DEFAULT_VISIBLE, **(visible or {})}
