@@ -48,3 +48,29 @@ def test_layers_and_point_style_are_per_browser_decisions_shared(app):  # noqa: 
         assert va.clouds == {}
         s.decide(order[0], Decision.UNDECIDED)
         assert s.wait_idle(300)
+
+
+def test_timeline_is_per_browser(app):  # noqa: F811
+    """A scrubs its timeline (its slider's new value, as its browser sends it); B's stays:
+    B's pose marker, live scan and panel still show keyframe 0."""
+    from viser import _messages
+
+    with Browsers(app, 2) as browsers:
+        a, b = browsers.client(0), browsers.client(1)
+        until(lambda: a.client_id in app._views and b.client_id in app._views)
+        va, vb = app._views[a.client_id], app._views[b.client_id]
+        until(lambda: "keyframe 0/" in va.g.time_info.content and "keyframe 0/" in vb.g.time_info.content, what="both timelines")
+        k = len(app.result.frontend) // 2
+        browsers.send(0, _messages.GuiUpdateMessage(va.g.time._impl.uuid, {"value": k}))  # A drags its slider
+        until(lambda: va.keyframe == k and f"keyframe {k}/" in va.g.time_info.content, what="A's timeline")
+        poses = app.session.solution.poses
+        np.testing.assert_allclose(va.timeline["timeline/pose"].position[:2], poses[k, :2], atol=1e-4)
+        assert vb.keyframe == 0 and int(vb.g.time.value) == 0 and "keyframe 0/" in vb.g.time_info.content
+        np.testing.assert_allclose(vb.timeline["timeline/pose"].position[:2], poses[0, :2], atol=1e-4)
+        assert not np.allclose(poses[k, :2], poses[0, :2])
+        # A's live scan is A's keyframe's; the Edit tab's "Timeline pose as From / To" reads the pressing browser's
+        assert not np.array_equal(va.timeline["timeline/scan"].points, vb.timeline["timeline/scan"].points)
+        assert app.timeline_keyframe(a) == k and app.timeline_keyframe(b) == 0
+        # the programmatic view moves neither
+        app.show_time(3)
+        assert va.keyframe == k and vb.keyframe == 0 and app._views[None].keyframe == 3

@@ -184,8 +184,7 @@ class _Gui:
     history: viser.GuiMarkdownHandle
     layers_box: viser.GuiFolderHandle
     top_view: viser.GuiButtonHandle
-    time: viser.GuiSliderHandle[int]
-    time_info: viser.GuiMarkdownHandle
+    time_box: viser.GuiFolderHandle
     plot_diff: viser.GuiPlotlyHandle
     plot_loops: viser.GuiPlotlyHandle
     plot_odom: viser.GuiPlotlyHandle
@@ -226,6 +225,8 @@ class _ViewGui:
     measure_info: viser.GuiMarkdownHandle
     colour_by: viser.GuiDropdownHandle[str]
     point_size: viser.GuiSliderHandle[float]
+    time: viser.GuiSliderHandle[int]
+    time_info: viser.GuiMarkdownHandle
 
     def __init__(self) -> None:
         self.show: dict[str, viser.GuiCheckboxHandle] = {}  # its layer toggles (LAYERS)
@@ -480,10 +481,10 @@ class ReviewApp:
             self.selected = None
             if self.scene is not None:
                 self.scene.clear()
-            for view in list(self._views.values()):  # a browser's own clouds are of this log
-                for h in view.clouds.values():
+            for view in list(self._views.values()):  # a browser's own clouds and timeline are of this log
+                for h in [*view.clouds.values(), *view.timeline.values()]:
                     remove_node(h)
-                view.clouds = {}
+                view.clouds, view.timeline, view.keyframe = {}, {}, 0
 
     def _notify(self, title: str, body: str, *, color: Any = "blue") -> None:
         if self.server is None:
@@ -521,8 +522,8 @@ class ReviewApp:
             g["tree_plot"] = gui.add_plotly(plots.go.Figure(), aspect=1.0, visible=False)
             g["landmarks"] = gui.add_markdown("")
         with tabs.add_tab("Timeline"):
-            ui.time = gui.add_slider("Keyframe", min=0, max=1, step=1, initial_value=0)
-            ui.time_info = gui.add_markdown("")
+            gui.add_markdown("The pose, live scan and filter state of one keyframe, in **this browser** (each reviewer scrubs their own):")
+            ui.time_box = gui.add_folder("Your timeline", expand_by_default=True)  # see _add_view
         with tabs.add_tab("Plots"):
             ui.plot_diff = gui.add_plotly(go.Figure(), aspect=0.7, visible=False)
             ui.plot_loops = gui.add_plotly(go.Figure(), aspect=1.4, visible=False)
@@ -543,7 +544,6 @@ class ReviewApp:
         g["tree_restore"].on_click(lambda ev: self._landmark_clicked(Decision.ACCEPTED, ev))
         g["tree_reject"].on_click(lambda ev: self._landmark_clicked(Decision.REJECTED, ev))
         g["tree_reset"].on_click(lambda ev: self._landmark_clicked(Decision.UNDECIDED, ev))
-        ui.time.on_update(lambda ev: self.show_time(int(ev.target.value)))
         ui.open.on_click(lambda ev: self._open_clicked(str(ui.log_path.value), ev.client))
         server.on_client_connect(self._on_connect)
         server.on_client_disconnect(lambda client: None if self._views.pop(client.client_id, None) else None)
@@ -597,9 +597,15 @@ class ReviewApp:
         with self._view_lock, self.ui.layers_box:
             self._add_layer_widgets(view, gui)
             view.layers = layer_groups(client, view.visible)
+        with self._view_lock, self.ui.time_box:
+            n = len(self.result.frontend) if self.result is not None else 2
+            v.time = gui.add_slider("Keyframe", min=0, max=max(n - 1, 1), step=1, initial_value=0)
+            v.time_info = gui.add_markdown("")
+        v.time.on_update(lambda ev: None if self._syncing else self.show_time(int(ev.target.value), client=ev.client))
         self._views[client.client_id] = view
         with self._view_lock:
             self._render_view(view)
+            self._show_time(view, view.keyframe)
         return view
 
     def _add_layer_widgets(self, view: _View, gui: viser.GuiApi) -> None:
@@ -807,8 +813,9 @@ class ReviewApp:
                 self._suspicion_order = [x.loop_id for x in s.suspicion()]
 
     def timeline_keyframe(self, client: viser.ClientHandle | None) -> int:
-        """The keyframe of the timeline."""
-        return int(self.ui.time.value)
+        """The keyframe of ``client``'s timeline (None: the programmatic view's)."""
+        view = self._view_of(client)
+        return view.keyframe if view is not None else 0
 
     # ---------------------------------------------------------------------------- Flights tab
     def _campaign_flight(self, paths: Sequence[Path]) -> dict[str, Any] | None:
@@ -927,7 +934,10 @@ class ReviewApp:
                 sc.trajectory("truth", self._truth)
             self._draw_all_client_points(["frontend", "window"])
         n = len(fe)
-        self.ui.time.max = max(n - 1, 1)
+        for view in list(self._views.values()):  # each browser's timeline: this log's keyframes
+            view.keyframe = min(view.keyframe, n - 1)
+            if view.g is not None:
+                view.g.time.max = max(n - 1, 1)
         self._syncing = True  # setting options resets the value, which fires on_update
         try:
             self._gui["tree"].options = ["(none)"]
@@ -982,7 +992,8 @@ class ReviewApp:
             sc.trees(inv.xy_m, inv.radius_m, on_click=lambda row: self.select_tree(int(ids[row][0])), rejected=rejected)
             sc.loops(sol.poses, pairs, status, sel)
         self._draw_legend(inv, rejected, status)
-        self.show_time(int(self.ui.time.value))
+        for view in list(self._views.values()):  # every browser's timeline pose, on the new solution
+            self._show_time(view, view.keyframe)
         if panels:
             self._draw_panels()
 
@@ -1236,7 +1247,7 @@ class ReviewApp:
         clients = {0: client} if client is not None else server.get_clients()
         fly_to(clients, mid, float(r.frontend.z_m[lp.i]), distance_m=max(12.0, 1.5 * span))
         if client is None:
-            set_value(self.ui.time, int(lp.j))
+            self._show_time(self._views[None], int(lp.j))
 
     def step_selection(self, step: int, *, client: viser.ClientHandle | None = None) -> None:
         """Select the next (``step`` > 0) or previous loop closure of the view's filter
@@ -1487,23 +1498,46 @@ class ReviewApp:
         finally:
             self._syncing = False
 
-    def show_time(self, k: int) -> None:
-        """Move the timeline to keyframe ``k``: pose, live scan, KF state."""
+    def show_time(self, k: int, *, client: viser.ClientHandle | None = None) -> None:
+        """Move ``client``'s timeline to keyframe ``k``: its pose, live scan and KF state, in
+        that browser only (None: the programmatic view's, drawn in the shared scene, which a
+        browser shows until it draws its own)."""
         with self._view_lock:
-            self._show_time(k)
+            view = self._view_of(client) or self._view(client)
+            self._show_time(view, k)
 
-    def _show_time(self, k: int) -> None:
+    def _show_time(self, view: _View, k: int) -> None:
         r, s = self.result, self.session
         sol = s.solution if s is not None else None
         if r is None or sol is None or self.scene is None:
             return
         fe = r.frontend
-        k = int(np.clip(k, 0, len(fe) - 1))
+        k = view.keyframe = int(np.clip(k, 0, len(fe) - 1))
         pose = sol.poses[k]
-        self.scene.current(pose, float(fe.z_m[k]), self.scans_body[k])
+        try:
+            if view.client is None:
+                self.scene.current(pose, float(fe.z_m[k]), self.scans_body[k])
+            else:
+                view.timeline = self.scene.current(pose, float(fe.z_m[k]), self.scans_body[k], scene_api=view.client.scene)
+            if view.g is None:
+                return
+            if int(view.g.time.value) != k:
+                self._syncing = True
+                try:
+                    set_value(view.g.time, k)
+                finally:
+                    self._syncing = False
+            view.g.time_info.content = self._time_md(r, k, pose)
+        except RuntimeError:  # viser: a browser that went away meanwhile
+            if self._connected(view):
+                raise
+
+    def _time_md(self, r: PipelineResult, k: int, pose: np.ndarray) -> str:
+        """The Timeline panel of keyframe ``k``: poses, height, the filter's state, the matcher."""
+        fe = r.frontend
         j = int(np.clip(np.searchsorted(fe.state_stamp_ns, fe.stamp_ns[k]), 0, max(len(fe.state_stamp_ns) - 1, 0)))
         st = fe.state[j] if len(fe.state) else np.full(6, np.nan)
-        self.ui.time_info.content = (
+        return (
             f"**t = {self.t_s[k]:.2f} s**, keyframe {k}/{len(fe) - 1}\n\n"
             f"| | value |\n| --- | --- |\n| reviewed pose | ({pose[0]:.2f}, {pose[1]:.2f}) m, {np.degrees(pose[2]):.1f}° |\n"
             f"| front-end pose | ({fe.poses[k, 0]:.2f}, {fe.poses[k, 1]:.2f}) m |\n| height | {fe.z_m[k]:.2f} m |\n"
@@ -1624,6 +1658,8 @@ class _View:
         self.measure_pts: list[np.ndarray] = []  # the points clicked so far (0, 1 or 2)
         self.measure_nodes: dict[str, viser.SceneNodeHandle] = {}  # their marks in its scene
         self.measure_cb: Callable[[viser.SceneClickEvent], None] | None = None  # its scene click callback while measuring
+        self.keyframe = 0  # its timeline's keyframe (ReviewApp.show_time)
+        self.timeline: dict[str, viser.SceneNodeHandle] = {}  # its timeline's pose and scan in its scene
 
 
 def trust_markdown(warnings: Sequence[Mapping[str, Any]], fallback: str | None, what: str, *, verdict: Mapping[str, Any] | None = None) -> str:

@@ -294,20 +294,27 @@ class MapScene:
 
     # ---------------------------------------------------------------------------- timeline
     @_locked
-    def current(self, pose: np.ndarray, z: float, scan_body: np.ndarray) -> None:
-        """The pose of the timeline's keyframe and its live scan ``(B, 2)`` body frame."""
+    def current(self, pose: np.ndarray, z: float, scan_body: np.ndarray, scene_api: viser.SceneApi | None = None) -> dict[str, viser.SceneNodeHandle]:
+        """The pose of the timeline's keyframe and its live scan ``(B, 2)`` body frame, in
+        ``scene_api`` (a browser's own scene: shown there instead of the shared nodes of the
+        same names; default: the shared scene). Returns the nodes."""
+        api = self.server.scene if scene_api is None else scene_api
         pos = (float(pose[0]), float(pose[1]), float(z))
-        self._handles["timeline/pose"] = self.server.scene.add_frame(
+        nodes: dict[str, viser.SceneNodeHandle] = {}
+        nodes["timeline/pose"] = api.add_frame(
             "/timeline/pose", axes_length=2.5, axes_radius=0.12, position=pos, wxyz=_quat_wxyz(float(pose[2])))
         # a disc around the pose, large enough to find in the overview
-        self._handles["timeline/marker"] = self.server.scene.add_icosphere(
+        nodes["timeline/marker"] = api.add_icosphere(
             "/timeline/marker", radius=1.2, color=POSE_COLOUR, position=(pos[0], pos[1], pos[2] + 0.4), subdivisions=2)
         pts = scan_body[np.isfinite(scan_body).all(1)]
         world = transform_points(pose, pts) if len(pts) else np.zeros((0, 2))
         xyz = np.column_stack([world, np.full(len(world), z)]).astype(np.float32)
-        self._handles["timeline/scan"] = self.server.scene.add_point_cloud(
+        nodes["timeline/scan"] = api.add_point_cloud(
             "/timeline/scan", xyz if len(xyz) else np.zeros((1, 3), np.float32), (255, 200, 0),
             point_size=max(self.point_size * 1.5, 0.08), point_shape="circle", precision="float32", point_shading="flat")
+        if scene_api is None:
+            self._handles.update(nodes)
+        return nodes
 
 
 def layer_groups(client: Any, visible: Mapping[str, bool] | None = None) -> dict[str, viser.SceneNodeHandle]:
