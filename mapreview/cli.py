@@ -145,7 +145,12 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     if args.review_db:
         config = config.with_overrides("review", db_path=str(args.review_db))
     serve(args.logs, config, out_dir=args.out, announce=lambda text: print(text, file=sys.stderr, flush=True))
-    return 0
+    # Stopped by Ctrl-C with every decision saved: end the process here. The interpreter's
+    # teardown of the loaded logs' objects (and of a log still processing) took seconds.
+    sys.stdout.flush()
+    sys.stderr.flush()
+    logging.shutdown()
+    os._exit(0)
 
 
 def _cmd_export(args: argparse.Namespace) -> int:

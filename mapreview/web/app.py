@@ -356,11 +356,16 @@ class ReviewApp:
 
     def stop(self) -> None:
         # The server first, so no GUI callback reaches a closed session; under the view lock,
-        # so a redraw in progress finishes first and later ones see no server.
-        with self._view_lock:
+        # so a redraw in progress finishes first and later ones see no server — but a log
+        # being drawn holds it for seconds (projecting its scans): then stop without it.
+        locked = self._view_lock.acquire(timeout=2.0)
+        try:
             if self.server is not None:
                 self.server.stop()
                 self.server = None
+        finally:
+            if locked:
+                self._view_lock.release()
         if self.session is not None:
             self.session.close()
         if self.store is not None:
@@ -920,9 +925,13 @@ class ReviewApp:
             # at the first keyframe, as the estimates are, so drift shows as divergence.
             self._T_map_truth = compose(fe.poses[0], inverse(self._truth[0]))
             self._truth = compose(self._T_map_truth, self._truth)
-        if self.scene is None:
-            self.scene = MapScene(server, fe.stamp_ns, fe.z_m)
-        sc = self.scene
+        # a scene of this log's keyframes (heights, stamps): a log opened from the Log tab used to
+        # be drawn with the first log's, which failed when their keyframe counts differ
+        old, sc = self.scene, MapScene(server, fe.stamp_ns, fe.z_m)
+        if old is not None:
+            old.clear()
+            sc.visible, sc.colour_by, sc.point_size = dict(old.visible), old.colour_by, old.point_size
+        self.scene = sc
         with server.atomic():
             for name in ("frontend", "window"):
                 poses = r.solutions[name].poses
