@@ -155,3 +155,47 @@ def test_measure_two_clicks_on_the_ground(app):
         app.set_measuring(False, client=a)
         assert va.measure_nodes == {} and va.measure_pts == [] and not va.g.measure.value
         assert app.measure_click((0.0, 0.0, z0 + 10.0), (0.0, 0.0, -1.0), client=a) is None and va.measure_pts == []
+
+
+def test_plot_click_picks_for_the_browser_that_clicked(app):
+    """A click on a plot's point, as the page script sends it (the point's x and the clicking
+    browser's view token to /__mapreview/plot-click): a loop's bar selects that loop, a point
+    of the Δ plots moves the timeline, one of the odometry residuals selects that edge — in the
+    browser that clicked only."""
+    import urllib.parse
+    import urllib.request
+
+    from mapreview.web.page import CLICK_PATH
+
+    s = app.session
+    with Browsers(app, 2) as browsers:
+        a, b = browsers.client(0), browsers.client(1)
+        until(lambda: a.client_id in app._views and b.client_id in app._views)
+        va, vb = app._views[a.client_id], app._views[b.client_id]
+        # every figure names what its points are (the page script reads it)
+        assert [h.figure.layout.meta["click"] for h in (app.ui.plot_diff, app.ui.plot_loops, app.ui.plot_odom)] == ["time", "loop", "odom"]
+        loop_id = app._suspicion_order[-1]
+
+        def click(view, plot: str, x: str) -> None:
+            q = urllib.parse.urlencode({"view": view.token, "plot": plot, "x": x})
+            with urllib.request.urlopen(f"http://127.0.0.1:{app.port}{CLICK_PATH}?{q}", timeout=60) as r:
+                assert r.status == 204
+
+        click(va, "loop", f"#{loop_id}")
+        until(lambda: va.selected == loop_id, what="A's loop picked from the plot")
+        assert va.g.loop.value.startswith(f"#{loop_id} ") and vb.selected != loop_id
+        until(lambda: f"loop closure #{loop_id}" in va.g.plot_info.content, what="A's pick shown")
+        t = float(app.t_s[len(app.t_s) // 3])
+        click(va, "time", f"{t + 0.01:.3f}")
+        k = len(app.t_s) // 3
+        until(lambda: va.keyframe == k, what="A's timeline moved from the Δ plot")
+        assert vb.keyframe == 0
+        edge = int(np.argmax(np.nan_to_num(s.solution.odom_residual)))
+        to = int(app.result.graph.odom_to[edge])
+        click(vb, "odom", f"{app.t_s[to]:.4f}")
+        until(lambda: app.edit.odom_selected == edge and vb.keyframe == to, what="B's odometry edge picked")
+        assert app.edit.odom_edge.value.startswith(f"edge {edge}:") and va.keyframe == k
+        # a click with no browser's token picks nothing
+        q = urllib.parse.urlencode({"view": "nobody", "plot": "loop", "x": f"#{app._suspicion_order[0]}"})
+        urllib.request.urlopen(f"http://127.0.0.1:{app.port}{CLICK_PATH}?{q}", timeout=60).close()
+        assert va.selected == loop_id

@@ -175,7 +175,7 @@ class AccessPolicy:
     def wrap(self, inner: Callable[..., Any] | None, page: Any = None) -> Callable[..., Any]:
         """A ``process_request`` for ``websockets`` that applies :meth:`refusal` before ``inner``
         (viser's page server) and hands the token to the page as a cookie. ``page``
-        (:class:`mapreview.web.page.PageAdditions`) answers its alive requests and adds its
+        (:class:`mapreview.web.page.PageAdditions`) answers its alive and plot-click requests and adds its
         script to the page, behind the same checks."""
         from websockets.datastructures import Headers
         from websockets.http11 import Response
@@ -189,7 +189,7 @@ class AccessPolicy:
                 body = f"{status} {http.HTTPStatus(status).phrase}: {reason}\n".encode()
                 return Response(status, http.HTTPStatus(status).phrase, Headers({"Content-Type": "text/plain; charset=utf-8", "Content-Length": str(len(body))}), body)
             if page is not None and page.answers(request):
-                return page.alive_response()
+                return page.respond(request)
             response = inner(connection, request) if inner is not None else None
             if inspect.isawaitable(response):
                 response = await response

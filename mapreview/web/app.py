@@ -20,6 +20,7 @@ import html
 import io
 import logging
 import re
+import secrets
 import socket
 import threading
 import time
@@ -185,6 +186,7 @@ class _Gui:
     layers_box: viser.GuiFolderHandle
     top_view: viser.GuiButtonHandle
     time_box: viser.GuiFolderHandle
+    plots_box: viser.GuiFolderHandle
     plot_diff: viser.GuiPlotlyHandle
     plot_loops: viser.GuiPlotlyHandle
     plot_odom: viser.GuiPlotlyHandle
@@ -227,6 +229,8 @@ class _ViewGui:
     point_size: viser.GuiSliderHandle[float]
     time: viser.GuiSliderHandle[int]
     time_info: viser.GuiMarkdownHandle
+    plot_mark: viser.GuiHtmlHandle
+    plot_info: viser.GuiMarkdownHandle
 
     def __init__(self) -> None:
         self.show: dict[str, viser.GuiCheckboxHandle] = {}  # its layer toggles (LAYERS)
@@ -342,7 +346,8 @@ class ReviewApp:
         # Off loopback a token is always required; on loopback only when one is given.
         token = web.token or (None if is_loopback(host) else new_token())
         self.access = AccessPolicy(host, port, token, web.allowed_origins or ())
-        self.page = PageAdditions()  # the connection banner and keys (mapreview.web.page)
+        self.page = PageAdditions()  # the connection banner, keys and plot clicks (mapreview.web.page)
+        self.page.on_plot_click = self._plot_click_request
         server = start_guarded(lambda: viser.ViserServer(host=host, port=port, label="mapreview", verbose=False), self.access, stop=lambda srv: srv.stop(), page=self.page)
         self.server = server
         if int(server.get_port()) != port:  # taken between the check and viser's bind
@@ -530,6 +535,8 @@ class ReviewApp:
             gui.add_markdown("The pose, live scan and filter state of one keyframe, in **this browser** (each reviewer scrubs their own):")
             ui.time_box = gui.add_folder("Your timeline", expand_by_default=True)  # see _add_view
         with tabs.add_tab("Plots"):
+            gui.add_markdown("Click a point: in the Δ plots it moves **your** timeline there, a loop's bar selects that loop closure, a point of the odometry residuals that edge (Edit graph tab) and your timeline to it.")
+            ui.plots_box = gui.add_folder("Your pick", expand_by_default=True)  # see _add_view
             ui.plot_diff = gui.add_plotly(go.Figure(), aspect=0.7, visible=False)
             ui.plot_loops = gui.add_plotly(go.Figure(), aspect=1.4, visible=False)
             ui.plot_odom = gui.add_plotly(go.Figure(), aspect=1.6, visible=False)
@@ -607,6 +614,10 @@ class ReviewApp:
             v.time = gui.add_slider("Keyframe", min=0, max=max(n - 1, 1), step=1, initial_value=0)
             v.time_info = gui.add_markdown("")
         v.time.on_update(lambda ev: None if self._syncing else self.show_time(int(ev.target.value), client=ev.client))
+        with self._view_lock, self.ui.plots_box:
+            # the page script sends a plot click with this browser's token (mapreview.web.page)
+            v.plot_mark = gui.add_html(f"<span data-mapreview-view='{view.token}'></span>")
+            v.plot_info = gui.add_markdown("")
         self._views[client.client_id] = view
         with self._view_lock:
             self._render_view(view)
@@ -1041,14 +1052,16 @@ class ReviewApp:
         else:
             fig = plots.trajectory_differences(self.t_s, {k: v for k, v in trajs.items() if k != "reviewed"}, sol.poses, "reviewed trajectory")
         ui = self.ui
-        set_figure(ui.plot_diff, fig)
+        # each figure says what its points are: a click selects it (plot_clicked)
+        set_figure(ui.plot_diff, fig.update_layout(meta={"click": "time"}))
         ids = np.array([lp.id for lp in session.loops], int)
         if len(ids):
             n = min(len(ids), len(sol.loop_residual))
-            set_figure(ui.plot_loops, plots.loop_residuals(ids[:n], sol.loop_residual[:n], sol.loop_weight[:n], self._loop_statuses()[:n]))
+            fig = plots.loop_residuals(ids[:n], sol.loop_residual[:n], sol.loop_weight[:n], self._loop_statuses()[:n])
+            set_figure(ui.plot_loops, fig.update_layout(meta={"click": "loop"}))
         if len(sol.odom_residual):
             t_edge = self.t_s[np.asarray(r.graph.odom_to, int)]
-            set_figure(ui.plot_odom, plots.odometry_residuals(t_edge, sol.odom_residual))
+            set_figure(ui.plot_odom, plots.odometry_residuals(t_edge, sol.odom_residual).update_layout(meta={"click": "odom"}))
 
     def _top_view(self, client: viser.ClientHandle | None) -> None:
         r, s, server = self.result, self.session, self.server
@@ -1064,6 +1077,50 @@ class ReviewApp:
         server.initial_camera.look_at = (float(centre[0]), float(centre[1]), z)
         if client is not None:
             fly_to({0: client}, centre, z, distance_m=dist)
+
+    # ---------------------------------------------------------------------------- plot clicks
+    def plot_clicked(self, plot: str, x: str | float, *, client: viser.ClientHandle | None = None) -> str:
+        """A click on a point of a plot (its figure's ``layout.meta.click``, its x) in
+        ``client``'s browser: ``time`` (the Δ-to-truth plots) moves that browser's timeline to
+        the keyframe nearest x (s); ``loop`` (x ``#id``) selects that loop closure; ``odom``
+        (x in s) selects the odometry edge ending nearest that time in the Edit graph tab and
+        moves the browser's timeline to it. Returns what was picked (also shown in its panel)."""
+        r, s, _ = self.loaded()
+        if plot == "loop":
+            loop_id = int(str(x).lstrip("#").split()[0])
+            s.loop(loop_id)  # (a loop of this review)
+            self.select_loop(loop_id, client=client)
+            picked = f"loop closure #{loop_id}"
+        elif plot in ("time", "odom"):
+            t = float(x)
+            if plot == "odom":
+                to = np.asarray(r.graph.odom_to, int)
+                e = int(np.argmin(np.abs(self.t_s[to] - t)))
+                self.edit.select_edge(e)
+                k = int(to[e])
+                picked = f"odometry edge {e} (keyframe {k}, t {self.t_s[k]:.1f} s), selected in the Edit graph tab"
+            else:
+                k = int(np.argmin(np.abs(self.t_s - t)))
+                picked = f"keyframe {k} (t {self.t_s[k]:.1f} s)"
+            self.show_time(k, client=client)
+        else:
+            raise MapReviewError(f"unknown plot {plot!r} (one of time, loop, odom)")
+        view = self._view_of(client)
+        if view is not None and view.g is not None:
+            view.g.plot_info.content = f"Picked from the plot: {picked}."
+        return picked
+
+    def _plot_click_request(self, token: str, plot: str, x: str) -> None:
+        """A plot click from the page script (:mod:`mapreview.web.page`): the browser whose
+        view token it carries picks it."""
+        view = next((v for v in list(self._views.values()) if v.token == token and v.client is not None), None)
+        if view is None:
+            log.warning("a plot click from no connected browser (plot %s)", plot)
+            return
+        try:
+            self.plot_clicked(plot, x, client=view.client)
+        except (MapReviewError, ValueError, KeyError) as exc:
+            log.warning("plot click %s %s not picked: %s", plot, x, exc)
 
     # ---------------------------------------------------------------------------- review panel
     def _loop_statuses(self) -> list[str]:
@@ -1668,6 +1725,7 @@ class _View:
         self.measure_nodes: dict[str, viser.SceneNodeHandle] = {}  # their marks in its scene
         self.measure_cb: Callable[[viser.SceneClickEvent], None] | None = None  # its scene click callback while measuring
         self.keyframe = 0  # its timeline's keyframe (ReviewApp.show_time)
+        self.token = secrets.token_hex(8)  # names this browser in its page's plot clicks
         self.timeline: dict[str, viser.SceneNodeHandle] = {}  # its timeline's pose and scan in its scene
 
 

@@ -207,10 +207,17 @@ class EditPanel:
         rejected = " (rejected)" if s.odometry_decision(e) is Decision.REJECTED else ""
         return f"edge {e}: kf {int(r.graph.odom_from[e])}→{k}, t {self.app.t_s[k]:.1f} s, residual {float(sol.odom_residual[e]):.1f}, {r.frontend.matcher[k]}{rejected}"
 
+    def select_edge(self, edge: int) -> None:
+        """Select odometry edge ``edge`` in the list (listed if it was not: a click on the
+        odometry plot picks any edge), ready for Reject / Restore."""
+        self.odom_selected = int(edge)
+        self._update_odometry()
+
     def _update_odometry(self) -> None:
         r, s, sol = self.app.loaded()
         rejected = [e for e, d in s.odometry_decisions.items() if d is Decision.REJECTED]
-        shown = list(dict.fromkeys(self.worst_odometry() + sorted(rejected)))
+        picked = [self.odom_selected] if self.odom_selected is not None and self.odom_selected < len(sol.odom_residual) else []
+        shown = list(dict.fromkeys(self.worst_odometry() + sorted(rejected) + picked))
         self._syncing = True
         try:
             self.odom_edge.options = [self.odom_label(e) for e in shown] or ["(none)"]

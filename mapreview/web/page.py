@@ -19,7 +19,13 @@ of :mod:`mapreview.web.access` to every page it serves):
   at its panel's aspect (the app puts it in the figure's ``layout.meta``);
 - keys (outside text fields): ``a`` accept, ``r`` reject, ``n`` / ``p`` next / previous loop,
   ``u`` undo, ``y`` redo — they press the page's own buttons, so a key does exactly what the
-  click does, for the browser that pressed it.
+  click does, for the browser that pressed it;
+- plot clicks: viser (1.1.1) forwards no Plotly event, so the script listens to
+  ``plotly_click`` on every plot whose figure names what its points are (``layout.meta.click``:
+  ``time``, ``loop``, ``odom``) and asks the server's ``/__mapreview/plot-click``
+  (:data:`CLICK_PATH`) with the point's x and the clicking browser's view token, which the app
+  puts in that browser's own part of the Plots tab (an element ``data-mapreview-view``); the
+  server hands it to :attr:`PageAdditions.on_plot_click` (:meth:`ReviewApp.plot_clicked`).
 """
 
 from __future__ import annotations
@@ -27,15 +33,19 @@ from __future__ import annotations
 import dataclasses
 import gzip
 import secrets
+import threading
+from collections.abc import Callable
 from typing import Any
-from urllib.parse import urlsplit
+from urllib.parse import parse_qs, urlsplit
 
 #: the path the page script polls; answered by the access guard with the server's start id
 ALIVE_PATH = "/__mapreview/alive"
+#: the path of a click on a plot's point: ``?view=<token>&plot=<kind>&x=<the point's x>``
+CLICK_PATH = "/__mapreview/plot-click"
 
 PAGE_SCRIPT = r"""
 (() => {
-  const ALIVE = "__ALIVE__";
+  const ALIVE = "__ALIVE__", CLICK = "__CLICK__";
   const RELOAD_AFTER_MS = 2500;  // viser's own reconnect gets this long before the page reloads
   let boot = null, lost = false, viserUp = false, backSince = 0, busy = false;
   const banner = document.createElement("div");
@@ -124,6 +134,22 @@ PAGE_SCRIPT = r"""
       if (w > 0 && Math.abs(fl.height - want) > 2) window.Plotly.relayout(el, { width: w, height: want });
     });
   }, 1000);
+  // plot clicks: a point of a plot whose figure says what its points are (layout.meta.click)
+  // is sent to the server with this browser's view token, which selects it in this browser
+  function plotClicked(el, ev) {
+    const fl = el._fullLayout, kind = fl && fl.meta && fl.meta.click;
+    const mark = document.querySelector("[data-mapreview-view]");
+    if (!kind || !mark || !ev || !ev.points || !ev.points.length) return;
+    const q = new URLSearchParams({ view: mark.getAttribute("data-mapreview-view"), plot: kind, x: String(ev.points[0].x) });
+    fetch(CLICK + "?" + q.toString(), { cache: "no-store", credentials: "same-origin" }).catch(() => {});
+  }
+  setInterval(() => {
+    document.querySelectorAll(".js-plotly-plot").forEach((el) => {
+      if (!el.on || !el._ev) return;  // not drawn yet
+      if (!el.__mapreviewClick) el.__mapreviewClick = (ev) => plotClicked(el, ev);
+      if (!el._ev.listeners("plotly_click").includes(el.__mapreviewClick)) el.on("plotly_click", el.__mapreviewClick);
+    });
+  }, 500);
   // keyboard keys: press the page's own buttons (the browser's own panel)
   const KEYS = { a: ["Accept"], r: ["Reject"], n: ["Next ▶"], p: ["◀ Previous"], u: ["Undo"], y: ["Redo"] };
   document.addEventListener("keydown", (e) => {
@@ -144,16 +170,27 @@ class PageAdditions:
 
     def __init__(self) -> None:
         self.boot_id = secrets.token_hex(8)
-        self._script = ("<script>" + PAGE_SCRIPT.replace("__ALIVE__", ALIVE_PATH) + "</script>").encode()
+        self._script = ("<script>" + PAGE_SCRIPT.replace("__ALIVE__", ALIVE_PATH).replace("__CLICK__", CLICK_PATH) + "</script>").encode()
         self._pages: dict[tuple[bytes, bool], bytes] = {}  # (viser's page, gzipped) -> ours
+        #: ``(view token, plot kind, x)`` of a click on a plot's point, called on a thread of its own
+        self.on_plot_click: Callable[[str, str, str], None] | None = None
 
     def answers(self, request: Any) -> bool:
-        return urlsplit(request.path).path == ALIVE_PATH
+        return urlsplit(request.path).path in (ALIVE_PATH, CLICK_PATH)
 
-    def alive_response(self) -> Any:
+    def respond(self, request: Any) -> Any:
+        """The answer to one of the script's requests (:meth:`answers`): the start id, or a
+        plot click handed to :attr:`on_plot_click` (204, at once: the app redraws after)."""
         from websockets.datastructures import Headers
         from websockets.http11 import Response
 
+        url = urlsplit(request.path)
+        if url.path == CLICK_PATH:
+            q = {k: v[0] for k, v in parse_qs(url.query).items()}
+            callback = self.on_plot_click
+            if callback is not None and {"view", "plot", "x"} <= set(q):
+                threading.Thread(target=callback, args=(q["view"], q["plot"], q["x"]), name="plot-click", daemon=True).start()
+            return Response(204, "No Content", Headers({"Content-Length": "0", "Cache-Control": "no-store"}), b"")
         body = self.boot_id.encode()
         return Response(200, "OK", Headers({"Content-Type": "text/plain; charset=utf-8", "Content-Length": str(len(body)), "Cache-Control": "no-store"}), body)
 
