@@ -46,7 +46,7 @@ def test_warning_evidence_and_landmark_decisions_in_the_browser(real_data, brows
         assert app.session.wait_idle(60)
         # the Trees tab's list says why (server side first, then in the page, the tab shown
         # again: a page that reconnected under load opens on its first tab)
-        until(lambda: f"landmark {worst}: reviewer" in app._gui["landmarks"].content, 300.0)
+        until(lambda: f"landmark {worst}: reviewer" in app.trees.landmarks.content, 300.0)
         page.get_by_role("tab", name="Trees").click()
         until(lambda: f"landmark {worst}: reviewer" in page.inner_text("body"), 300.0)
         assert app.session.solution.landmark_reason[worst] == "reviewer"
