@@ -182,8 +182,8 @@ def test_plot_click_picks_for_the_browser_that_clicked(app):
                 assert r.status == 204
 
         click(va, "loop", f"#{loop_id}")
-        until(lambda: va.selected == loop_id, what="A's loop picked from the plot")
-        assert va.g.loop.value.startswith(f"#{loop_id} ") and vb.selected != loop_id
+        until(lambda: va.selected == loop_id and va.g.loop.value.startswith(f"#{loop_id} "), what="A's loop picked from the plot")
+        assert vb.selected != loop_id
         until(lambda: f"loop closure #{loop_id}" in va.g.plot_info.content, what="A's pick shown")
         t = float(app.t_s[len(app.t_s) // 3])
         click(va, "time", f"{t + 0.01:.3f}")
