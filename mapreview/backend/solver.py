@@ -21,12 +21,18 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from typing import (
+    TYPE_CHECKING,
+    SupportsFloat,
+    SupportsIndex,
+    SupportsInt,
+    TypeAlias,
+    TypeVar,
+    cast,
+)
 
-import gtsam
 import numpy as np
-from gtsam.symbol_shorthand import L, X
-from scipy.stats import chi2
 
 from mapreview.backend.graph import landmark_groups, stem_labels
 from mapreview.backend.landmarks import (
@@ -43,7 +49,27 @@ from mapreview.backend.landmarks import (
 from mapreview.backend.pcm import pcm_consistent_set
 from mapreview.config import BackendConfig
 from mapreview.errors import ConfigError, SolverError
+from mapreview.lazy import lazy_module
 from mapreview.types import Decision, LoopCandidate, LoopStatus, PoseGraph, Solution
+
+if TYPE_CHECKING:
+    import gtsam
+    from gtsam import symbol_shorthand as shorthand
+    from scipy import stats
+else:
+    gtsam = lazy_module("gtsam")
+    shorthand = lazy_module("gtsam.symbol_shorthand")
+    stats = lazy_module("scipy.stats")
+
+
+def X(k: int) -> int:  # noqa: N802 (GTSAM's shorthand)
+    """The key of keyframe ``k``'s pose."""
+    return int(shorthand.X(k))
+
+
+def L(k: int) -> int:  # noqa: N802 (GTSAM's shorthand)
+    """The key of landmark ``k``'s position."""
+    return int(shorthand.L(k))
 
 log = logging.getLogger(__name__)
 
@@ -79,22 +105,49 @@ def _between(
     return gtsam.BetweenFactorPose2(X(int(i)), X(int(j)), _pose(rel), noise)
 
 
-def _bearing_range(
-    key_pose: int, key_lm: int, xy: np.ndarray, cov: np.ndarray, huber_k: float = 0.0
-):
-    """A tree observed at ``xy`` (body frame) with covariance ``cov`` ``(2, 2)`` as a
-    bearing–range factor; the covariance is propagated with the Jacobian of (bearing, range)."""
-    x, y = float(xy[0]), float(xy[1])
-    r = float(np.hypot(x, y))
-    if r < MIN_RANGE_M:
-        return None
-    jac = np.array([[-y / r**2, x / r**2], [x / r, y / r]])
-    noise = _gaussian(jac @ np.asarray(cov, dtype=float) @ jac.T)
-    if huber_k > 0:
-        noise = gtsam.noiseModel.Robust.Create(
-            gtsam.noiseModel.mEstimator.Huber.Create(huber_k), noise
-        )
-    return gtsam.BearingRangeFactor2D(key_pose, key_lm, gtsam.Rot2(np.arctan2(y, x)), r, noise)
+def _keys(char: str, index: np.ndarray) -> list[int]:
+    """GTSAM's symbol keys ``char`` + ``index`` (``gtsam.symbol``: the character in the top
+    byte), for many indices at once."""
+    return (np.asarray(index, dtype=np.uint64) | np.uint64(ord(char) << 56)).tolist()
+
+
+def _landmark_points(values: gtsam.Values) -> tuple[np.ndarray, np.ndarray]:
+    """The landmarks ``L(i)`` in ``values``: their indices ``i`` and ``(n, 2)`` positions (the
+    only 2-D points of the global solve's values; GTSAM keeps keys sorted, so
+    ``extractPoint2`` returns them in index order)."""
+    keys = np.asarray(values.keys(), dtype=np.uint64)
+    index = (keys[(keys >> np.uint64(56)) == np.uint64(ord("l"))] & np.uint64((1 << 56) - 1)).astype(np.int64)
+    if index.size == 0:
+        return index, np.zeros((0, 2))
+    return index, np.asarray(gtsam.utilities.extractPoint2(values), dtype=float).reshape(-1, 2)
+
+
+def _huber(k: float) -> gtsam.noiseModel.mEstimator.Huber | None:
+    return gtsam.noiseModel.mEstimator.Huber.Create(k) if k > 0 else None
+
+
+def _bearing_range_noises(
+    xy: np.ndarray, cov: np.ndarray, huber_k: float = 0.0
+) -> tuple[np.ndarray, np.ndarray, list[gtsam.noiseModel.Base | None]]:
+    """Trees observed at ``xy`` ``(O, 2)`` (body frame) with covariances ``cov`` ``(O, 2, 2)``
+    as bearing–range measurements: bearings, ranges, and the noise models, the covariance
+    propagated with the Jacobian of (bearing, range) (None where the range is below
+    ``MIN_RANGE_M``: no defined bearing)."""
+    xy = np.asarray(xy, dtype=float).reshape(-1, 2)
+    x, y = xy[:, 0], xy[:, 1]
+    r = np.hypot(x, y)
+    ok = r >= MIN_RANGE_M
+    rs = np.where(ok, r, 1.0)
+    jac = np.empty((len(xy), 2, 2))
+    jac[:, 0, 0], jac[:, 0, 1] = -y / rs**2, x / rs**2
+    jac[:, 1, 0], jac[:, 1, 1] = x / rs, y / rs
+    c = jac @ np.asarray(cov, dtype=float).reshape(-1, 2, 2) @ jac.transpose(0, 2, 1)
+    huber = _huber(huber_k)
+    noises: list[gtsam.noiseModel.Base | None] = [None] * len(xy)
+    for n in np.flatnonzero(ok).tolist():
+        noise = gtsam.noiseModel.Gaussian.Covariance(c[n])
+        noises[n] = noise if huber is None else gtsam.noiseModel.Robust.Create(huber, noise)
+    return np.arctan2(y, x), r, noises
 
 
 class _Factors:
@@ -125,7 +178,8 @@ class _Factors:
         self.n_odom_factors = 1 + len(self.odom)  # prior and odometry come first in base
         self._use_landmarks = bool(use_landmarks)
         self._landmark_huber_k = float(landmark_huber_k)
-        self._all_landmarks: list = []  # per observation: its factor at noise_scale, or None
+        # per observation: its factor at noise_scale, or None
+        self._all_landmarks: list[gtsam.BearingRangeFactor2D | None] = []
         self.noise_scale = float("nan")
         self.landmark_mask = np.zeros(len(graph.landmark_xy), dtype=bool)
         self.set_landmarks(landmark_mask, landmark_noise_scale)
@@ -144,7 +198,7 @@ class _Factors:
                 if a != b and 0 <= min(a, b) and max(a, b) < len(has_obs):
                     if has_obs[a] and has_obs[b]:
                         by_ij.setdefault((i, j), []).append((min(a, b), max(a, b)))
-            noise = gtsam.noiseModel.Isotropic.Sigma(2, float(tie_sigma_m))
+            noise: gtsam.noiseModel.Base = gtsam.noiseModel.Isotropic.Sigma(2, float(tie_sigma_m))
             if landmark_huber_k > 0:
                 noise = gtsam.noiseModel.Robust.Create(
                     gtsam.noiseModel.mEstimator.Huber.Create(landmark_huber_k), noise
@@ -155,15 +209,14 @@ class _Factors:
                 for a, b in pairs:
                     if (a, b) not in self.tie_factors:
                         self.tie_factors[(a, b)] = gtsam.BetweenFactorPoint2(
-                            L(a), L(b), gtsam.Point2(0.0, 0.0), noise
+                            L(a), L(b), np.zeros(2), noise
                         )
-
         # the reviewer's merges and splits of landmarks (GlobalSolver.set_landmark_links): a
         # merge is a zero-offset tie like a loop's, always in the solve; a split takes out the
         # loop ties that would join its two landmarks' stems
         self.links: dict[tuple[int, int], Decision] = {}
         self.link_factors: dict[tuple[int, int], gtsam.NonlinearFactor] = {}
-        link_noise = gtsam.noiseModel.Isotropic.Sigma(2, float(link_sigma_m))
+        link_noise: gtsam.noiseModel.Base = gtsam.noiseModel.Isotropic.Sigma(2, float(link_sigma_m))
         if landmark_huber_k > 0:
             link_noise = gtsam.noiseModel.Robust.Create(
                 gtsam.noiseModel.mEstimator.Huber.Create(landmark_huber_k), link_noise
@@ -179,9 +232,7 @@ class _Factors:
         self.links = links
         for a, b in links:
             if (a, b) not in self.link_factors:
-                self.link_factors[(a, b)] = gtsam.BetweenFactorPoint2(
-                    L(a), L(b), gtsam.Point2(0.0, 0.0), self._link_noise
-                )
+                self.link_factors[(a, b)] = gtsam.BetweenFactorPoint2(L(a), L(b), np.zeros(2), self._link_noise)
         return True
 
     def merge_ties(self) -> list[tuple[int, int]]:
@@ -202,35 +253,50 @@ class _Factors:
         if scale == self.noise_scale and np.array_equal(mask, self.landmark_mask):
             return False
         if scale != self.noise_scale:
-            self._all_landmarks = (
-                [
-                    _bearing_range(X(int(k)), L(int(lm)), xy, cov * scale**2, self._landmark_huber_k)
-                    for k, lm, xy, cov in zip(g.obs_pose, g.obs_landmark, g.obs_xy, g.obs_cov, strict=True)
-                ]
-                if self._use_landmarks
-                else []
-            )
+            self._build_landmarks(scale)
         self.noise_scale = scale
         self.landmark_mask = mask
-        self.landmarks = []
-        self.landmark_obs = []  # observation index of each landmark factor
+        lm_of = np.asarray(g.obs_landmark, dtype=np.int64)
+        sel = np.flatnonzero(self._obs_valid & mask[lm_of]) if self._use_landmarks else np.zeros(0, np.int64)
+        self.landmark_obs = sel.tolist()  # observation index of each landmark factor
+        every = self._all_landmarks
+        self.landmarks = [f for n in self.landmark_obs if (f := every[n]) is not None]
         observed = np.zeros(n_lm, dtype=bool)
-        for n, f in enumerate(self._all_landmarks):
-            lm = int(g.obs_landmark[n])
-            if f is not None and mask[lm]:
-                self.landmarks.append(f)
-                self.landmark_obs.append(n)
-                observed[lm] = True
+        observed[lm_of[sel]] = True
         self.observed = observed
         self._build_base()
         return True
 
+    def _build_landmarks(self, scale: float) -> None:
+        """Every observation's bearing–range factor (None without a bearing) with its
+        standard deviations times ``scale``; their measurements and noise models are kept for
+        the window's factors (the same on other keys)."""
+        g = self.graph
+        if not self._use_landmarks or len(g.obs_pose) == 0:
+            self._all_landmarks, self.obs_rot, self.obs_range, self.obs_noise = [], [], np.zeros(0), []
+            self.obs_range_list: list[float] = []
+            self._obs_valid = np.zeros(len(g.obs_pose), dtype=bool)
+            return
+        bearing, rng, noises = _bearing_range_noises(
+            g.obs_xy, np.asarray(g.obs_cov, dtype=float) * scale**2, self._landmark_huber_k
+        )
+        pose_keys = _keys("x", np.asarray(g.obs_pose, dtype=np.int64))
+        lm_keys = _keys("l", np.asarray(g.obs_landmark, dtype=np.int64))
+        rot: list[gtsam.Rot2 | None] = [None] * len(noises)
+        every: list[gtsam.BearingRangeFactor2D | None] = [None] * len(noises)
+        ranges = rng.tolist()
+        for n, (b, noise) in enumerate(zip(bearing.tolist(), noises, strict=True)):
+            if noise is not None:
+                rot[n] = bearing_n = gtsam.Rot2(b)
+                every[n] = gtsam.BearingRangeFactor2D(pose_keys[n], lm_keys[n], bearing_n, ranges[n], noise)
+        self._all_landmarks, self.obs_rot, self.obs_range, self.obs_noise = every, rot, rng, noises
+        self.obs_range_list = ranges
+        self._obs_valid = np.array([f is not None for f in every], dtype=bool)
+
     def _build_base(self) -> None:
+        self.base_factors: list[gtsam.NoiseModelFactor] = [self.prior, *self.odom, *self.landmarks]
         self.base = gtsam.NonlinearFactorGraph()
-        self.base.add(self.prior)
-        for f in self.odom:
-            self.base.add(f)
-        for f in self.landmarks:
+        for f in self.base_factors:
             self.base.add(f)
 
     def override_odometry(self, overrides: Mapping[int, tuple[np.ndarray, np.ndarray]]) -> bool:
@@ -257,9 +323,8 @@ class _Factors:
         """Like :meth:`arrays`, for values of any earlier landmark set."""
         poses = np.asarray(gtsam.utilities.extractPose2(values), dtype=float).reshape(-1, 3)
         lm = np.array(self.graph.landmark_xy, dtype=float, copy=True)
-        for i in range(len(lm)):
-            if values.exists(L(i)):
-                lm[i] = values.atPoint2(L(i))
+        index, xy = _landmark_points(values)
+        lm[index] = xy
         return poses, lm
 
     def landmark_chi2(self, values: gtsam.Values) -> np.ndarray:
@@ -298,7 +363,7 @@ class _Factors:
         out[obs] = np.einsum("ni,nij,nj->n", e, info[obs], e) / self.noise_scale**2
         return out
 
-    def ties_of(self, loops) -> list[tuple[int, int]]:
+    def ties_of(self, loops: Iterable[int]) -> list[tuple[int, int]]:
         """The landmark pairs tied by any of ``loops`` (sorted, each once), both in the solve,
         without those a reviewer's split keeps apart (:func:`stem_labels`)."""
         obs = self.observed
@@ -309,7 +374,7 @@ class _Factors:
         return [t for t in ties if stem[t[0]] == stem[t[1]]]
 
     def with_loops(
-        self, loops: list[int], untied: list[int] = (), base: gtsam.NonlinearFactorGraph | None = None
+        self, loops: Sequence[int], untied: Sequence[int] = (), base: gtsam.NonlinearFactorGraph | None = None
     ) -> gtsam.NonlinearFactorGraph:
         """Base factors, then the loops with their landmark ties, then ``untied`` loops alone
         (the robust classifier's candidates, whose ties wait for its verdict)."""
@@ -333,23 +398,29 @@ class _Factors:
         every true loop was dropped). The odometry keeps GNC's Gaussian: freezing it at an
         optimum bent by an accepted wrong loop would keep that bend."""
         g = gtsam.NonlinearFactorGraph()
-        for n in range(self.base.size()):
-            f = self.base.at(n)
+        for n, f in enumerate(self.base_factors):
             model = f.noiseModel()
             if n >= self.n_odom_factors and isinstance(model, gtsam.noiseModel.Robust):
-                gauss = model.noise()
+                # the models built here: a Gaussian under a Huber kernel (the stubs type
+                # both parts as their base classes, which lack covariance() and weight())
+                gauss = cast(gtsam.noiseModel.Gaussian, model.noise())
                 r = float(np.linalg.norm(gauss.whiten(f.unwhitenedError(values))))
-                w = max(float(model.robust().weight(r)), 1e-6)  # Huber: min(1, k / r)
-                f = f.cloneWithNewNoiseModel(gtsam.noiseModel.Gaussian.Covariance(gauss.covariance() / w))
-            g.add(f)
+                huber = cast(gtsam.noiseModel.mEstimator.Huber, model.robust())
+                w = max(float(huber.weight(r)), 1e-6)  # Huber: min(1, k / r)
+                g.add(f.cloneWithNewNoiseModel(gtsam.noiseModel.Gaussian.Covariance(gauss.covariance() / w)))
+            else:
+                g.add(f)
         return g
 
     def values(self, poses: np.ndarray, landmark_xy: np.ndarray) -> gtsam.Values:
         v = gtsam.Values()
-        for k, p in enumerate(poses):
-            v.insert(X(k), _pose(p))
-        for lm in np.flatnonzero(self.observed):
-            v.insert(L(int(lm)), gtsam.Point2(*map(float, landmark_xy[lm])))
+        p = np.asarray(poses, dtype=float).reshape(-1, 3)
+        for key, (x, y, t) in zip(_keys("x", np.arange(len(p))), p.tolist(), strict=True):
+            v.insert(key, gtsam.Pose2(x, y, t))
+        lms = np.flatnonzero(self.observed)
+        xy = np.asarray(landmark_xy, dtype=float)[lms].tolist()
+        for key, (x, y) in zip(_keys("l", lms), xy, strict=True):
+            v.insert(key, np.array([x, y]))
         return v
 
     def arrays(
@@ -360,11 +431,12 @@ class _Factors:
         poses = gtsam.utilities.extractPose2(values)
         # extractPose2 returns poses in key order, which is index order for X(k)
         lm = np.array(landmark_fallback, dtype=float, copy=True)
-        for i in np.flatnonzero(self.observed):
-            lm[i] = values.atPoint2(L(int(i)))
+        index, xy = _landmark_points(values)
+        keep = self.observed[index]
+        lm[index[keep]] = xy[keep]
         return np.asarray(poses, dtype=float).reshape(-1, 3), lm
 
-    def odom_r2(self, values: gtsam.Values, edges=None) -> np.ndarray:
+    def odom_r2(self, values: gtsam.Values, edges: Sequence[int] | np.ndarray | None = None) -> np.ndarray:
         """Squared whitened residual of every odometry edge, or of ``edges`` (indices): the
         front-end's, with its Gaussian covariance."""
         idx = np.arange(len(self.odom)) if edges is None else np.asarray(edges, dtype=np.int64)
@@ -396,11 +468,14 @@ BIG_STACK_BYTES = 1 << 30
 BIG_PROBLEM_KEYS = 20_000
 
 
-def _run(fn, n_keys: int):
+_T = TypeVar("_T")
+
+
+def _run(fn: Callable[[], _T], n_keys: int) -> _T:
     """``fn()`` — in a thread with a 1 GiB stack when the problem has many variables."""
     if n_keys < BIG_PROBLEM_KEYS:
         return fn()
-    box: dict = {}
+    box: dict[str, object] = {}
 
     def target() -> None:
         try:
@@ -416,9 +491,10 @@ def _run(fn, n_keys: int):
     finally:
         threading.stack_size(old)
     worker.join()
-    if "error" in box:
-        raise box["error"]
-    return box["value"]
+    error = box.get("error")
+    if isinstance(error, BaseException):
+        raise error
+    return cast(_T, box["value"])
 
 
 def _optimize_lm(
@@ -426,13 +502,67 @@ def _optimize_lm(
     initial: gtsam.Values,
     config: BackendConfig,
     params: gtsam.LevenbergMarquardtParams | None = None,
-):
+) -> tuple[gtsam.Values, int]:
     opt = gtsam.LevenbergMarquardtOptimizer(graph, initial, params or _lm_params(config))
     try:
         values = _run(opt.optimize, initial.size())
     except RuntimeError as exc:  # gtsam raises IndeterminantLinearSystem etc. as RuntimeError
         raise SolverError(f"Levenberg–Marquardt failed: {exc}") from exc
     return values, int(opt.iterations())
+
+
+def _optimize_gnc(
+    graph: gtsam.NonlinearFactorGraph,
+    initial: gtsam.Values,
+    params: gtsam.GncLMParams,
+    inlier_probability: float,
+) -> gtsam.Values:
+    opt = gtsam.GncLMOptimizer(graph, initial, params)
+    opt.setInlierCostThresholdsAtProbability(inlier_probability)
+    try:
+        return _run(opt.optimize, initial.size())
+    except RuntimeError as exc:
+        raise SolverError(f"GNC failed: {exc}") from exc
+
+
+def _with_dcs(
+    graph: gtsam.NonlinearFactorGraph, loops: list[gtsam.BetweenFactorPose2], phi: float
+) -> gtsam.NonlinearFactorGraph:
+    """``graph`` and ``loops`` under dynamic covariance scaling of ``phi``."""
+    out = gtsam.NonlinearFactorGraph()
+    out.push_back(graph)
+    kernel = gtsam.noiseModel.mEstimator.DCS.Create(float(phi))
+    for f in loops:
+        out.add(f.cloneWithNewNoiseModel(gtsam.noiseModel.Robust.Create(kernel, f.noiseModel())))
+    return out
+
+
+def _extend_chain(
+    g: PoseGraph,
+    f: _Factors,
+    graph: gtsam.NonlinearFactorGraph,
+    values: gtsam.Values,
+    initial: gtsam.Values,
+    keyframes: range,
+    odom_by_to: dict[int, int],
+) -> list[int]:
+    """Poses ``keyframes`` into ``values``, each from the optimized previous one by its
+    odometry (added to ``graph``; the first from ``initial``; without odometry into it, the
+    initial relative placement). Returns the odometry edges added."""
+    added: list[int] = []
+    for k in keyframes:
+        e = odom_by_to.get(k)
+        if k == 0:
+            pose = initial.atPose2(X(0))
+        elif e is not None:
+            pose = values.atPose2(X(int(g.odom_from[e]))).compose(_pose(g.odom_rel[e]))
+            graph.add(f.odom[e])
+            added.append(e)
+        else:  # no odometry into k: keep the initial relative placement
+            rel = initial.atPose2(X(k - 1)).between(initial.atPose2(X(k)))
+            pose = values.atPose2(X(k - 1)).compose(rel)
+        values.insert(X(k), pose)
+    return added
 
 
 def _statuses(weights: np.ndarray, decided: dict[int, Decision]) -> np.ndarray:
@@ -476,13 +606,38 @@ def frontend_solution(graph: PoseGraph) -> Solution:
     )
 
 
-def _estimate_or(read, key: int, fallback: np.ndarray) -> np.ndarray:
+def _estimate_or(read: Callable[[int], gtsam.Pose2 | np.ndarray], key: int, fallback: np.ndarray) -> np.ndarray:
     """The smoother's estimate of ``key``, or ``fallback`` when it was marginalized already."""
     try:
         est = read(key)
     except (IndexError, RuntimeError):
         return np.asarray(fallback, dtype=float).copy()
     return _pose_array(est) if isinstance(est, gtsam.Pose2) else np.asarray(est, dtype=float)
+
+
+# GTSAM's fixed-lag smoothers (their common base class lacks calculateEstimatePose2 in the stubs)
+_Smoother: TypeAlias = "gtsam.IncrementalFixedLagSmoother | gtsam.BatchFixedLagSmoother"
+# keyframe and landmark keys -> timestamps (s), with the key type the stubs give update()
+_Stamps: TypeAlias = dict[SupportsInt | SupportsIndex, SupportsFloat | SupportsIndex]
+
+
+def _window_smoother(config: BackendConfig) -> _Smoother:
+    """GTSAM's fixed-lag smoother of ``config.window_smoother`` over ``config.window_s``."""
+    lag = float(config.window_s)
+    if config.window_smoother == "incremental":
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(0.01)
+        # relinearize as often per keyframe as with one update per keyframe (GTSAM's default
+        # is every 10th update)
+        params.relinearizeSkip = max(1, 10 // max(int(config.window_batch), 1))
+        # reuse the slots of marginalized factors: the smoother's graph stays the window's size
+        params.findUnusedFactorSlots = True
+        return gtsam.IncrementalFixedLagSmoother(lag, params)
+    if config.window_smoother == "batch":
+        return gtsam.BatchFixedLagSmoother(lag, _lm_params(config))
+    raise ConfigError(
+        f"backend.window_smoother: unknown value {config.window_smoother!r}; use 'incremental' or 'batch'"
+    )
 
 
 def solve_window(graph: PoseGraph, config: BackendConfig | None = None) -> Solution:
@@ -502,23 +657,7 @@ def solve_window(graph: PoseGraph, config: BackendConfig | None = None) -> Solut
     """
     config = config or BackendConfig()
     t_start = time.perf_counter()
-    k_all = graph.n_poses
-    lag = float(config.window_s)
-    if config.window_smoother == "incremental":
-        params = gtsam.ISAM2Params()
-        params.setRelinearizeThreshold(0.01)
-        # relinearize as often per keyframe as with one update per keyframe (GTSAM's default
-        # is every 10th update)
-        params.relinearizeSkip = max(1, 10 // max(int(config.window_batch), 1))
-        # reuse the slots of marginalized factors: the smoother's graph stays the window's size
-        params.findUnusedFactorSlots = True
-        smoother = gtsam.IncrementalFixedLagSmoother(lag, params)
-    elif config.window_smoother == "batch":
-        smoother = gtsam.BatchFixedLagSmoother(lag, _lm_params(config))
-    else:
-        raise ConfigError(
-            f"backend.window_smoother: unknown value {config.window_smoother!r}; use 'incremental' or 'batch'"
-        )
+    smoother = _window_smoother(config)
     screen = (
         screen_landmarks(graph, config) if config.landmark_gating and config.use_landmarks else None
     )
@@ -529,108 +668,156 @@ def solve_window(graph: PoseGraph, config: BackendConfig | None = None) -> Solut
         landmark_huber_k=float(config.landmark_huber_k),
         landmark_mask=screen.kept if screen is not None else None,
     )
-    t_s = (np.asarray(graph.stamp_ns, dtype=np.int64) - int(graph.stamp_ns[0])) * 1e-9
-    obs_by_pose: dict[int, list[int]] = {}
-    if config.use_landmarks:
-        for n, k in enumerate(graph.obs_pose):
-            obs_by_pose.setdefault(int(k), []).append(n)
-    odom_by_to = {int(j): e for e, j in enumerate(graph.odom_to)}
-    loops_by_j: dict[int, list[int]] = {}
-    for c, lp in enumerate(graph.loops):
-        loops_by_j.setdefault(lp.j, []).append(c)
-    factor_of_obs = {n: m for m, n in enumerate(factors.landmark_obs)}
-    bearings = [f.measured().bearing() for f in factors.landmarks]
-    ranges = [f.measured().range() for f in factors.landmarks]
-    noises = [f.noiseModel() for f in factors.landmarks]
+    replay = _WindowReplay(graph, config, factors, smoother)
+    for k in range(graph.n_poses):
+        replay.add_keyframe(k)
+        if replay.due(k):
+            replay.update(k)
+    return _window_solution(graph, factors, screen, replay, time.perf_counter() - t_start)
 
-    out_poses = np.array(graph.initial, dtype=float, copy=True)
-    out_lm = np.array(graph.landmark_xy, dtype=float, copy=True)
-    lm_key: dict[int, int] = {}  # graph landmark -> current smoother key
-    lm_last_t: dict[int, float] = {}
-    lm_generation = 0
-    current = np.array(graph.initial, dtype=float, copy=True)  # latest estimates
-    next_to_leave = 0
-    first_pending = 0  # the oldest keyframe not yet given to the smoother
-    used_loops: set[int] = set()
-    batch = max(int(config.window_batch), 1)
-    new_f = gtsam.NonlinearFactorGraph()
-    new_v = gtsam.Values()
-    stamps: dict[int, float] = {}
-    for k in range(k_all):
-        stamps[X(k)] = float(t_s[k])
+
+class _WindowReplay:
+    """The state of :func:`solve_window`'s replay: the factors and values waiting for the next
+    smoother update, the latest estimates, and the estimates taken as variables leave."""
+
+    def __init__(
+        self, graph: PoseGraph, config: BackendConfig, factors: _Factors, smoother: _Smoother
+    ) -> None:
+        self.graph, self.factors, self.smoother = graph, factors, smoother
+        self.lag = float(config.window_s)
+        self.batch = max(int(config.window_batch), 1)
+        self.t_s = (np.asarray(graph.stamp_ns, dtype=np.int64) - int(graph.stamp_ns[0])) * 1e-9
+        self.times = self.t_s.tolist()
+        # the observations in the solve by keyframe, in observation order (a landmark left
+        # out, or an observation with no bearing, is not)
+        obs = np.asarray(factors.landmark_obs, dtype=np.int64)
+        pose_of = np.asarray(graph.obs_pose, dtype=np.int64)[obs]
+        bounds = np.searchsorted(pose_of, np.arange(graph.n_poses + 1)) if np.all(np.diff(pose_of) >= 0) else None
+        if bounds is None:  # observations not in keyframe order
+            order = np.argsort(pose_of, kind="stable")
+            obs, pose_of = obs[order], pose_of[order]
+            bounds = np.searchsorted(pose_of, np.arange(graph.n_poses + 1))
+        obs_list, b = obs.tolist(), bounds.tolist()
+        self.obs_by_pose = [obs_list[b[k] : b[k + 1]] for k in range(graph.n_poses)]
+        self.obs_landmark = np.asarray(graph.obs_landmark, dtype=np.int64).tolist()
+        self.odom_by_to = {int(j): e for e, j in enumerate(graph.odom_to)}
+        self.loops_by_j: dict[int, list[int]] = {}
+        for c, lp in enumerate(graph.loops):
+            self.loops_by_j.setdefault(lp.j, []).append(c)
+        self.out_poses = np.array(graph.initial, dtype=float, copy=True)
+        self.out_lm = np.array(graph.landmark_xy, dtype=float, copy=True)
+        self.current = np.array(graph.initial, dtype=float, copy=True)  # latest estimates
+        self.lm_key: dict[int, int] = {}  # graph landmark -> current smoother key
+        self.lm_last_t: dict[int, float] = {}
+        self.lm_generation = 0
+        self.next_to_leave = 0
+        self.first_pending = 0  # the oldest keyframe not yet given to the smoother
+        self.used_loops: set[int] = set()
+        self._pending()
+
+    def _pending(self) -> None:
+        self.new_f = gtsam.NonlinearFactorGraph()
+        self.new_v = gtsam.Values()
+        self.stamps: _Stamps = {}
+
+    def add_keyframe(self, k: int) -> None:
+        """Keyframe ``k``'s pose (seeded by its odometry from the latest estimates), odometry
+        edge, tree observations and loops into the pending update."""
+        g, t = self.graph, self.times[k]
+        self.stamps[X(k)] = t
         if k == 0:
-            new_f.add(factors.prior)
-            guess = graph.initial[0]
+            self.new_f.add(self.factors.prior)
+            guess = np.asarray(g.initial[0], dtype=float)
         else:
-            e = odom_by_to.get(k)
+            e = self.odom_by_to.get(k)
             if e is None:
                 raise SolverError(
                     f"pose {k} has no odometry edge from pose {k - 1}: the window replay needs a chain"
                 )
-            new_f.add(factors.odom[e])
-            prev = int(graph.odom_from[e])
-            guess = _compose(current[prev], graph.odom_rel[e])
-        current[k] = guess
-        new_v.insert(X(k), _pose(guess))
-        for n in obs_by_pose.get(k, []):
-            if n not in factor_of_obs:
-                continue  # a landmark left out (or an observation with no bearing)
-            lm = int(graph.obs_landmark[n])
-            if lm in lm_key and lm_last_t[lm] < t_s[k] - lag:
+            self.new_f.add(self.factors.odom[e])
+            guess = _compose(self.current[int(g.odom_from[e])], g.odom_rel[e])
+        self.current[k] = guess
+        self.new_v.insert(X(k), _pose(guess))
+        if self.obs_by_pose[k]:
+            self._add_observations(k, guess)
+        for c in self.loops_by_j.get(k, []):
+            if g.loops[c].i >= self.next_to_leave:  # its older end is still inside the window
+                self.new_f.add(self.factors.loops[c])
+                self.used_loops.add(c)
+
+    def _add_observations(self, k: int, guess: np.ndarray) -> None:
+        """Keyframe ``k``'s tree observations: the global factor's measurement and noise on
+        the window's landmark key (a new one when the landmark left the window)."""
+        f, t = self.factors, self.times[k]
+        lm_key, lm_last_t = self.lm_key, self.lm_last_t
+        xk = X(k)
+        for n in self.obs_by_pose[k]:
+            lm = self.obs_landmark[n]
+            if lm in lm_key and lm_last_t[lm] < t - self.lag:
                 del lm_key[lm]  # it left the window: start a new variable
-            if lm not in lm_key:
-                lm_key[lm] = gtsam.symbol("m", lm_generation)
-                lm_generation += 1
-                seed = _transform(guess, graph.obs_xy[n]) if lm not in lm_last_t else out_lm[lm]
-                new_v.insert(lm_key[lm], gtsam.Point2(*map(float, seed)))
-            m = factor_of_obs.get(n)
-            if m is not None:  # the global factor's measurement and noise, on the window's key
-                new_f.add(
-                    gtsam.BearingRangeFactor2D(
-                        X(k), lm_key[lm], bearings[m], float(ranges[m]), noises[m]
-                    )
-                )
-            lm_last_t[lm] = float(t_s[k])
-            stamps[lm_key[lm]] = float(t_s[k])
-        for c in loops_by_j.get(k, []):
-            lp = graph.loops[c]
-            if lp.i >= next_to_leave:  # its older end is still inside the window
-                new_f.add(factors.loops[c])
-                used_loops.add(c)
-        if (k + 1) % batch and k + 1 < k_all and t_s[k + 1] - lag < t_s[first_pending]:
-            continue  # the batch goes to the smoother at its last keyframe, or earlier when
-            # the next keyframe would push its first pose out of the window (a gap in the log,
-            # keyframes farther apart than window_s / window_batch): the smoother would
-            # marginalize that pose in the very update that adds it, before its estimate is taken
-        first_pending = k + 1
+            key = lm_key.get(lm)
+            if key is None:
+                key = lm_key[lm] = gtsam.symbol("m", self.lm_generation)
+                self.lm_generation += 1
+                seed = _transform(guess, self.graph.obs_xy[n]) if lm not in lm_last_t else self.out_lm[lm]
+                self.new_v.insert(key, np.asarray(seed, dtype=float).copy())
+            self.new_f.add(gtsam.BearingRangeFactor2D(xk, key, f.obs_rot[n], f.obs_range_list[n], f.obs_noise[n]))
+            lm_last_t[lm] = t
+            self.stamps[key] = t
+
+    def due(self, k: int) -> bool:
+        """Whether the pending batch goes to the smoother after keyframe ``k``: at its last
+        keyframe, or earlier when the next keyframe would push its first pose out of the
+        window (a gap in the log, keyframes farther apart than window_s / window_batch): the
+        smoother would marginalize that pose in the very update that adds it, before its
+        estimate is taken."""
+        n = self.graph.n_poses
+        if not (k + 1) % self.batch or k + 1 >= n:
+            return True
+        return bool(self.times[k + 1] - self.lag >= self.times[self.first_pending])
+
+    def update(self, k: int) -> None:
+        """The pending batch into the smoother, then the estimates of what the next update
+        will marginalize."""
+        self.first_pending = k + 1
         try:
-            smoother.update(new_f, new_v, stamps)
+            self.smoother.update(self.new_f, self.new_v, self.stamps)
         except RuntimeError as exc:
             raise SolverError(f"fixed-lag smoother failed at keyframe {k}: {exc}") from exc
-        new_f = gtsam.NonlinearFactorGraph()
-        new_v = gtsam.Values()
-        stamps = {}
-        # record the poses that the next update (at the end of the next batch) will
-        # marginalize out
-        t_next = t_s[min(k + batch, k_all - 1)] if k + 1 < k_all else np.inf
-        while next_to_leave <= k and t_s[next_to_leave] < t_next - lag:
+        self._pending()
+        self._take_estimates(k)
+
+    def _take_estimates(self, k: int) -> None:
+        """After the update at keyframe ``k``: the estimates of the poses and landmarks that the
+        next update (at the end of the next batch) will marginalize, and the latest pose."""
+        n, lag, t_s, sm = self.graph.n_poses, self.lag, self.times, self.smoother
+        last = k + 1 == n
+        t_next = t_s[min(k + self.batch, n - 1)] if not last else np.inf
+        while self.next_to_leave <= k and t_s[self.next_to_leave] < t_next - lag:
             # a pose that came in with this batch after a time gap longer than the window
             # already left with this update: its estimate is the odometry's
-            out_poses[next_to_leave] = _estimate_or(
-                smoother.calculateEstimatePose2, X(next_to_leave), current[next_to_leave]
-            )
-            next_to_leave += 1
-        if k + 1 < k_all:
-            current[k] = _pose_array(smoother.calculateEstimatePose2(X(k)))
-        for lm, key in list(lm_key.items()):
-            if lm_last_t[lm] < t_next - lag or k + 1 == k_all:
-                out_lm[lm] = _estimate_or(smoother.calculateEstimatePoint2, key, out_lm[lm])
-                if k + 1 < k_all:
-                    del lm_key[lm]
+            i = self.next_to_leave
+            self.out_poses[i] = _estimate_or(sm.calculateEstimatePose2, X(i), self.current[i])
+            self.next_to_leave += 1
+        if not last:
+            self.current[k] = _pose_array(sm.calculateEstimatePose2(X(k)))
+        for lm, key in list(self.lm_key.items()):
+            if self.lm_last_t[lm] < t_next - lag or last:
+                self.out_lm[lm] = _estimate_or(sm.calculateEstimatePoint2, key, self.out_lm[lm])
+                if not last:
+                    del self.lm_key[lm]
+
+
+def _window_solution(
+    graph: PoseGraph, factors: _Factors, screen: LandmarkScreen | None, replay: _WindowReplay, time_s: float
+) -> Solution:
+    """The window's estimates as a Solution, with the residuals and errors of the global
+    factors there."""
+    out_poses, out_lm = replay.out_poses, replay.out_lm
     values = factors.values(out_poses, out_lm)
     loop_res, odom_res = factors.residuals(values)
     n = len(graph.loops)
-    weights = np.array([1.0 if c in used_loops else 0.0 for c in range(n)])
+    weights = np.array([1.0 if c in replay.used_loops else 0.0 for c in range(n)])
     return Solution(
         landmark_status=np.where(factors.landmark_mask, KEPT, REJECTED).astype(object),
         landmark_reason=screen.reason.copy() if screen is not None else np.full(len(out_lm), "", dtype=object),
@@ -643,8 +830,8 @@ def solve_window(graph: PoseGraph, config: BackendConfig | None = None) -> Solut
         odom_residual=odom_res,
         initial_error=float(factors.base.error(factors.values(graph.initial, graph.landmark_xy))),
         final_error=float(factors.base.error(values)),
-        iterations=k_all,
-        time_s=time.perf_counter() - t_start,
+        iterations=graph.n_poses,
+        time_s=time_s,
     )
 
 
@@ -666,7 +853,7 @@ def _compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def _transform(pose: np.ndarray, xy: np.ndarray) -> np.ndarray:
     return np.asarray(
-        _pose(pose).transformFrom(gtsam.Point2(float(xy[0]), float(xy[1]))), dtype=float
+        _pose(pose).transformFrom(np.array([float(xy[0]), float(xy[1])])), dtype=float
     )
 
 
@@ -706,14 +893,6 @@ class GlobalSolver:
             )
         if graph.n_poses == 0:
             raise SolverError("the pose graph has no poses")
-        self.factors = _Factors(
-            graph,
-            use_landmarks=self.config.use_landmarks,
-            odom_huber_k=float(self.config.odom_huber_k),
-            landmark_huber_k=float(self.config.landmark_huber_k),
-            tie_sigma_m=float(self.config.loop_tie_sigma_m) if self.config.loop_landmark_ties else 0.0,
-            link_sigma_m=float(self.config.loop_tie_sigma_m),
-        )
         self._index = {lp.id: c for c, lp in enumerate(graph.loops)}
         self._values: gtsam.Values | None = None
         self._kept: np.ndarray | None = None  # per loop: kept by the robust classifier
@@ -721,9 +900,11 @@ class GlobalSolver:
         self._initial_values: gtsam.Values | None = None
         self._last_graph: gtsam.NonlinearFactorGraph | None = None
         self._marginals: gtsam.Marginals | None = None
-        self._threshold = float(chi2.ppf(self.config.gnc_inlier_probability, 3))
+        self._threshold = float(stats.chi2.ppf(self.config.gnc_inlier_probability, 3))
         # the DCS classifier's bound on a kept loop's squared residual (its last verdict's)
         self._bound: float | None = None
+        # the values at which the nothing-to-reject check's LM converged (see _all_fit)
+        self._optimum: gtsam.Values | None = None
         self.last_solution: Solution | None = None
         # landmark gating (see _gate_landmarks): the front-end screen once, the post-solve
         # rejections and the calibrated noise scale of the current solve
@@ -737,8 +918,16 @@ class GlobalSolver:
         self.landmarks_off = False
         self._landmark_reason = np.full(n_lm, "", dtype=object)
         if self.screen is not None:
-            self.factors.set_landmarks(self.screen.kept, 1.0)
             self._landmark_reason = self.screen.reason.copy()
+        self.factors = _Factors(
+            graph,
+            use_landmarks=self.config.use_landmarks,
+            odom_huber_k=float(self.config.odom_huber_k),
+            landmark_huber_k=float(self.config.landmark_huber_k),
+            tie_sigma_m=float(self.config.loop_tie_sigma_m) if self.config.loop_landmark_ties else 0.0,
+            landmark_mask=self.screen.kept if self.screen is not None else None,
+            link_sigma_m=float(self.config.loop_tie_sigma_m),
+        )
 
     # ----------------------------------------------------------------------------------------
     def solve(
@@ -812,7 +1001,7 @@ class GlobalSolver:
         return per_obs, cost, count
 
     def _gate_landmarks(
-        self, sol: Solution, decisions, lm_decided: dict[int, Decision]
+        self, sol: Solution, decisions: Mapping[int, Decision] | None, lm_decided: dict[int, Decision]
     ) -> Solution:
         """Landmarks earn their place after the solve. First the observation noise is
         calibrated: the robust scale of the whitened residuals
@@ -831,7 +1020,7 @@ class GlobalSolver:
             self._apply_landmarks(lm_decided)
             sol = self._solve_loops(decisions)
         if self.config.landmark_calibrate_noise and self.factors.landmarks:
-            per_obs, _, _ = self._landmark_cost(self._values)
+            per_obs, _, _ = self._landmark_cost(self._solved()[0])
             scale = max(self._noise_scale * residual_scale(per_obs), 1.0)
             if abs(scale - self._noise_scale) > 0.1 * self._noise_scale:
                 log.info("landmark observation noise calibrated: std x %.2f", scale)
@@ -839,9 +1028,9 @@ class GlobalSolver:
                 self._apply_landmarks(lm_decided)
                 sol = self._solve_loops(decisions)
         for _ in range(max(int(self.config.landmark_gate_rounds), 0)):
-            _, cost, count = self._landmark_cost(self._values)
+            _, cost, count = self._landmark_cost(self._solved()[0])
             dof = np.maximum(2 * count - 2, 1)
-            ratio = np.where(count >= 2, cost / chi2.ppf(threshold_p, dof), 0.0)
+            ratio = np.where(count >= 2, cost / stats.chi2.ppf(threshold_p, dof), 0.0)
             for lm, d in lm_decided.items():
                 if d is Decision.ACCEPTED:
                     ratio[lm] = 0.0
@@ -855,13 +1044,11 @@ class GlobalSolver:
             sol = self._solve_loops(decisions)
         return sol
 
-    def landmark_pull(self, landmarks) -> dict[int, float]:
+    def landmark_pull(self, landmarks: Iterable[int]) -> dict[int, float]:
         """How much each of ``landmarks`` (indices in the last solve) pulls the trajectory: the
         RMS shift (m) of the poses when it alone is left out, from the last solution, with the
         same loops. The solver's state is unchanged afterwards."""
-        if self._values is None or self._last_graph is None:
-            self.solve()
-        base_values, base_graph = self._values, self._last_graph
+        base_values, base_graph = self._solved()
         mask0, scale = self.factors.landmark_mask.copy(), self.factors.noise_scale
         poses0 = self.factors.arrays(base_values, self.graph.landmark_xy)[0]
         # the loops in the last solve: the factors of the last graph past the base ones
@@ -894,7 +1081,7 @@ class GlobalSolver:
             return bool(self.factors.observed[int(sym.index())])
         return True
 
-    def _readmit(self, poses: np.ndarray, threshold_p: float, lm_decided) -> set[int]:
+    def _readmit(self, poses: np.ndarray, threshold_p: float, lm_decided: Mapping[int, Decision]) -> set[int]:
         """The landmarks left out by an earlier post-solve test that pass it at ``poses``: the
         chi-square of their observations (bearing–range, as in the solve) at the weighted mean
         of their world positions, at the current noise scale — never below the optimum's, so
@@ -915,16 +1102,16 @@ class GlobalSolver:
             xy = np.array(g.landmark_xy, dtype=float, copy=True)
             xy[lm] = (w[:, None] * world[idx]).sum(0) / w.sum()
             chi = float(np.nansum(self.factors.landmark_chi2_at(poses, xy, idx)))
-            if chi <= chi2.ppf(threshold_p, 2 * idx.size - 2):
+            if chi <= stats.chi2.ppf(threshold_p, 2 * idx.size - 2):
                 out.add(int(lm))
         return out
 
-    def _with_landmarks(self, sol: Solution, lm_decided, time_s: float) -> Solution:
+    def _with_landmarks(self, sol: Solution, lm_decided: Mapping[int, Decision], time_s: float) -> Solution:
         from dataclasses import replace
 
         reason = self._landmark_reason.copy()
         status = np.where(self.factors.landmark_mask, KEPT, REJECTED).astype(object)
-        _, cost, count = self._landmark_cost(self._values)
+        _, cost, count = self._landmark_cost(self._solved()[0])
         cost = np.where(count > 0, cost, np.nan)
         # a landmark left out is drawn where its observations put it on the solved poses
         out = ~self.factors.landmark_mask
@@ -954,6 +1141,7 @@ class GlobalSolver:
         """One optimization under the loop ``decisions`` with the current landmark set."""
         t0 = time.perf_counter()
         decided = self._decided(decisions or {})
+        self._optimum = None
         n = len(self.graph.loops)
         accepted = [c for c in range(n) if decided.get(c) is Decision.ACCEPTED]
         undecided = [c for c in range(n) if c not in decided]
@@ -993,8 +1181,11 @@ class GlobalSolver:
             kept, initial, iterations = self._classify(accepted, undecided, initial)
         if values is None:
             graph = self.factors.with_loops(accepted + kept)
-            values, it = _optimize_lm(graph, initial, self.config)
-            iterations += it
+            if self._is_optimum(initial) and len(kept) == len(undecided):
+                values = initial  # the nothing-to-reject check's LM converged on this graph
+            else:
+                values, it = _optimize_lm(graph, initial, self.config)
+                iterations += it
             if self.config.robust != "none":
                 kept, values, graph, it = self._settle(accepted, undecided, kept, values, graph)
                 iterations += it
@@ -1026,6 +1217,10 @@ class GlobalSolver:
         )
         self.last_solution = sol
         return sol
+
+    def _is_optimum(self, values: gtsam.Values) -> bool:
+        """Whether ``values`` are where this solve's nothing-to-reject check converged."""
+        return values is self._optimum
 
     def add_loop(self, loop: LoopCandidate) -> None:
         """Add a loop candidate (one the reviewer found): a later ``solve`` takes it as any
@@ -1071,19 +1266,25 @@ class GlobalSolver:
     def marginal_covariance(self, index: int) -> np.ndarray:
         """``(3, 3)`` marginal covariance of pose ``index`` (x, y, yaw; GTSAM's tangent
         convention: translation in the pose's own frame) at the last solution."""
-        if self._values is None or self._last_graph is None:
-            self.solve()
+        values, graph = self._solved()
         if not 0 <= index < self.graph.n_poses:
             raise SolverError(f"pose index {index} out of range 0..{self.graph.n_poses - 1}")
-        if self._marginals is None:
+        marginals = self._marginals
+        if marginals is None:
             try:
-                self._marginals = _run(
-                    lambda: gtsam.Marginals(self._last_graph, self._values), self._values.size()
-                )
+                marginals = self._marginals = _run(lambda: gtsam.Marginals(graph, values), values.size())
             except RuntimeError as exc:
                 raise SolverError(f"marginal covariances failed: {exc}") from exc
-        cov = _run(lambda: self._marginals.marginalCovariance(X(int(index))), self._values.size())
+        cov = _run(lambda: marginals.marginalCovariance(X(int(index))), values.size())
         return np.asarray(cov, dtype=float)
+
+    def _solved(self) -> tuple[gtsam.Values, gtsam.NonlinearFactorGraph]:
+        """The last solve's values and graph (solving first when there was none)."""
+        if self._values is None or self._last_graph is None:
+            self.solve()
+        if self._values is None or self._last_graph is None:
+            raise SolverError("the global solve left no solution")
+        return self._values, self._last_graph
 
     # ----------------------------------------------------------------------------------------
     def _decided(self, decisions: Mapping[int, Decision]) -> dict[int, Decision]:
@@ -1096,7 +1297,14 @@ class GlobalSolver:
                 out[self._index[loop_id]] = d
         return out
 
-    def _settle(self, accepted, undecided, kept, values, graph):
+    def _settle(
+        self,
+        accepted: list[int],
+        undecided: list[int],
+        kept: list[int],
+        values: gtsam.Values,
+        graph: gtsam.NonlinearFactorGraph,
+    ) -> tuple[list[int], gtsam.Values, gtsam.NonlinearFactorGraph, int]:
         """Check the classifier's verdict once at the optimum it leads to: kept loops beyond
         the chi-square threshold are dropped and the rest optimized again. (Taking dropped loops
         back when they fit is done only by the DCS verdict on many candidates,
@@ -1126,13 +1334,13 @@ class GlobalSolver:
             return self._bound
         return self._threshold
 
-    def _classify(self, accepted: list[int], undecided: list[int], initial: gtsam.Values):
+    def _classify(self, accepted: list[int], undecided: list[int], initial: gtsam.Values) -> tuple[list[int], gtsam.Values, int]:
         """Robust classification of the undecided loops: returns (kept, values, iterations)."""
         if self.config.robust == "pcm":
-            kept = pcm_consistent_set(
+            consistent = pcm_consistent_set(
                 self.graph, undecided, self._reference_poses(accepted, initial), self.config
             )
-            return sorted(kept), initial, 0
+            return sorted(consistent), initial, 0
         if self.config.robust == "dcs":
             if len(undecided) >= int(self.config.robust_sequential_min_loops) and not self.factors.landmarks:
                 return self._classify_sequential(accepted, undecided, initial)
@@ -1179,12 +1387,7 @@ class GlobalSolver:
             )
         params.setLossType(loss)
         params.setKnownInliers(known)
-        opt = gtsam.GncLMOptimizer(graph, initial, params)
-        opt.setInlierCostThresholdsAtProbability(float(self.config.gnc_inlier_probability))
-        try:
-            values = _run(opt.optimize, initial.size())
-        except RuntimeError as exc:
-            raise SolverError(f"GNC failed: {exc}") from exc
+        values = _optimize_gnc(graph, initial, params, float(self.config.gnc_inlier_probability))
         # GM's weights are soft (a loop at the threshold keeps only a quarter of its weight),
         # so the verdict is the chi-square test at the robust estimate, not weight > 0.5
         kept = [
@@ -1196,7 +1399,7 @@ class GlobalSolver:
         """Squared whitened residuals of ``loops`` at ``values``."""
         return np.array([2.0 * self.factors.loops[c].error(values) for c in loops], dtype=float)
 
-    def _variance_factor(self, loops: list[int], values: gtsam.Values, n_odom: int | None = None, n_poses: int | None = None) -> float:
+    def _variance_factor(self, loops: list[int], values: gtsam.Values, size: tuple[int, int] | None = None) -> float:
         """The loops' noise scale at the optimum ``values`` of a solve with ``loops``: the
         median squared whitened residual of ``loops`` over chi-square's median (3 dof), divided
         by the mean redundancy of the solve (its measurement dimensions minus its variable
@@ -1206,25 +1409,27 @@ class GlobalSolver:
         world: 0.31 without, 1.16 with; its loops' noise is right) and ~1.7 % of its true loops
         dropped. The median keeps it robust to the wrong loops that a loose first test lets
         in. Near 1 when the covariances are right, below when they are too loose (GTSAM's w100
-        and w10000, identities: about 0.002). ``n_odom`` and ``n_poses``: the size of a
-        partial graph (all of it by default; the tree observations count only then)."""
+        and w10000, identities: about 0.002). ``size``: (odometry edges, poses) of a partial
+        graph (all of it by default; the tree observations count only then)."""
         f = self.factors
         if not loops:
             return 1.0
-        if n_odom is None:
+        if size is None:
             n_odom, n_poses = len(f.odom), self.graph.n_poses
             obs_dims = 2 * len(f.landmarks)
             lm_dims = 2 * int(f.observed.sum())
         else:
-            obs_dims = lm_dims = 0
+            (n_odom, n_poses), obs_dims, lm_dims = size, 0, 0
         dims = 3 * (len(loops) + int(n_odom) + 1) + obs_dims  # the prior's too
         dof = dims - 3 * int(n_poses) - lm_dims
         if dof <= 0:
             return 1.0
         r2 = self._loop_residuals2(list(loops), values)
-        return min(1.0, float(np.median(r2)) / float(chi2.median(3)) * dims / dof)
+        return min(1.0, float(np.median(r2)) / float(stats.chi2.median(3)) * dims / dof)
 
-    def _all_fit(self, accepted: list[int], undecided: list[int], initial: gtsam.Values):
+    def _all_fit(
+        self, accepted: list[int], undecided: list[int], initial: gtsam.Values
+    ) -> tuple[bool, gtsam.Values | None, int, float, np.ndarray | None]:
         """Nothing to reject? One LM with every undecided loop in (a bounded number of
         iterations: a graph with outliers converges slowly, and its wrong loops are far beyond
         their bound anyway); the answer is yes when every loop's squared residual is within the
@@ -1242,29 +1447,30 @@ class GlobalSolver:
             )
         except SolverError:
             return False, None, 0, 0.0, None
-        loop_bound = float(chi2.ppf(p ** (1.0 / max(n, 1)), 3))
+        # converged within the bounded iterations: the optimum of the graph with every loop,
+        # which the solve of a verdict keeping them all need not polish again
+        self._optimum = values if it < int(self.config.robust_fit_iterations) else None
+        loop_bound = float(stats.chi2.ppf(p ** (1.0 / max(n, 1)), 3))
         r2 = self._loop_residuals2(undecided, values)
         # not yet converged is no reason to reject: the LM on the kept set continues from here
         # and _settle checks the optimum
         fits = float(r2.max()) <= loop_bound
         if fits and self.factors.odom:
             _, odom = self.factors.residuals(values)
-            odom_bound = float(chi2.ppf(p ** (1.0 / len(odom)), 3))
+            odom_bound = float(stats.chi2.ppf(p ** (1.0 / len(odom)), 3))
             fits = float(np.max(odom) ** 2) <= odom_bound
         return fits, values, it, loop_bound, r2
 
-    def _dcs_solve(self, accepted, undecided, initial, phi):
+    def _dcs_solve(
+        self, accepted: list[int], undecided: list[int], initial: gtsam.Values, phi: float
+    ) -> tuple[gtsam.Values, int]:
         """LM with the undecided loops under dynamic covariance scaling (Agarwal et al. 2013:
         a loop of squared residual ``r2 > phi`` is scaled by ``(2 phi / (phi + r2))^2``); the
         accepted loops and their ties stay Gaussian."""
-        graph = self.factors.with_loops(accepted)
-        kernel = gtsam.noiseModel.mEstimator.DCS.Create(float(phi))
-        for c in undecided:
-            f = self.factors.loops[c]
-            graph.add(f.cloneWithNewNoiseModel(gtsam.noiseModel.Robust.Create(kernel, f.noiseModel())))
+        graph = _with_dcs(self.factors.with_loops(accepted), [self.factors.loops[c] for c in undecided], phi)
         return _optimize_lm(graph, initial, self.config)
 
-    def _classify_dcs(self, accepted: list[int], undecided: list[int], initial: gtsam.Values):
+    def _classify_dcs(self, accepted: list[int], undecided: list[int], initial: gtsam.Values) -> tuple[list[int], gtsam.Values, int]:
         """DCS classification (see ``BackendConfig.robust``): returns (kept, values, iterations).
 
         1. Nothing to reject (:meth:`_all_fit`): every loop is kept, at the cost of one LM.
@@ -1290,13 +1496,13 @@ class GlobalSolver:
         trigger = float(self.config.robust_scale_trigger)
         if self.config.robust_fast_path:
             fits, values, iterations, bound, r2 = self._all_fit(accepted, undecided, initial)
-            if fits:
+            if fits and values is not None:
                 self._bound = bound
                 return list(undecided), values, iterations
             if enough and r2 is not None:
                 # a first scale from the residuals with every loop in (an upper bound: the
                 # wrong loops inflate them), so that the first DCS solve is near the right phi
-                est = min(1.0, float(np.median(r2)) / float(chi2.median(3)))
+                est = min(1.0, float(np.median(r2)) / float(stats.chi2.median(3)))
                 scale = est if est < trigger else 1.0
         phi_factor = float(self.config.dcs_phi_factor)
         thr = self._threshold * scale
@@ -1341,7 +1547,7 @@ class GlobalSolver:
             iterations += it
         return kept, values, iterations
 
-    def _classify_sequential(self, accepted: list[int], undecided: list[int], initial: gtsam.Values):
+    def _classify_sequential(self, accepted: list[int], undecided: list[int], initial: gtsam.Values) -> tuple[list[int], gtsam.Values, int]:
         """DCS classification in time order, for graphs with many candidates (at least
         ``robust_sequential_min_loops``; pose graphs without tree observations): returns (kept,
         values, iterations).
@@ -1370,8 +1576,6 @@ class GlobalSolver:
         g, f, cfg = self.graph, self.factors, self.config
         chunk = max(int(cfg.robust_sequential_chunk), 1)
         trigger = float(cfg.robust_scale_trigger)
-        phi_factor = float(cfg.dcs_phi_factor)
-        min_loops = int(cfg.robust_scale_min_loops)
         odom_by_to = {int(j): e for e, j in enumerate(g.odom_to)}
         acc_by: dict[int, list[int]] = {}
         cand_by: dict[int, list[int]] = {}
@@ -1392,41 +1596,15 @@ class GlobalSolver:
         probe = bool(cfg.robust_fast_path)
         probe_share = float(cfg.robust_sequential_probe)
         for b, start in enumerate(range(0, g.n_poses, chunk)):
-            for k in range(start, min(start + chunk, g.n_poses)):
-                e = odom_by_to.get(k)
-                if k == 0:
-                    pose = initial.atPose2(X(0))
-                elif e is not None:
-                    pose = values.atPose2(X(int(g.odom_from[e]))).compose(_pose(g.odom_rel[e]))
-                    graph.add(f.odom[e])
-                    odom_in.append(e)
-                else:  # no odometry into k: keep the initial relative placement
-                    rel = initial.atPose2(X(k - 1)).between(initial.atPose2(X(k)))
-                    pose = values.atPose2(X(k - 1)).compose(rel)
-                values.insert(X(k), pose)
+            n_poses = min(start + chunk, g.n_poses)
+            odom_in += _extend_chain(g, f, graph, values, initial, range(start, n_poses), odom_by_to)
             for c in acc_by.get(b, []):
                 graph.add(f.loops[c])
             cand = cand_by.get(b, [])
-            n_poses = min(start + chunk, g.n_poses)
-            for _ in range(int(cfg.robust_scale_rounds) + 1):
-                thr = self._threshold * scale
-                trial = gtsam.NonlinearFactorGraph()
-                trial.push_back(graph)
-                kernel = gtsam.noiseModel.mEstimator.DCS.Create(float(phi_factor * thr))
-                for c in cand:
-                    lf = f.loops[c]
-                    trial.add(lf.cloneWithNewNoiseModel(gtsam.noiseModel.Robust.Create(kernel, lf.noiseModel())))
-                v, it = _optimize_lm(trial, values, cfg, params)
-                iterations += it
-                ok = [c for c, r in zip(cand, self._loop_residuals2(cand, v), strict=True) if r <= thr]
-                if settled or len(kept) + len(ok) < min_loops:
-                    break
-                new = self._variance_factor(accepted + kept + ok, v, len(odom_in), n_poses)
-                new = new if new < trigger else 1.0
-                if SCALE_SETTLED * scale <= new < scale / trigger:
-                    settled = True
-                    break
-                scale = new
+            ok, v, scale, settled, it = self._classify_chunk(
+                (accepted, kept), cand, graph, values, params, scale, settled, (len(odom_in), n_poses)
+            )
+            iterations += it
             values = v
             kept += ok
             for c in ok:
@@ -1434,26 +1612,83 @@ class GlobalSolver:
             seen.extend(cand)
             if probe and len(seen) >= probe_share * len(undecided):
                 probe = False
-                kept_set = set(kept)
-                dropped = [c for c in seen if c not in kept_set]
-                family = float(chi2.ppf(float(cfg.robust_family_probability) ** (1.0 / len(undecided)), 3))
-                if float(self._loop_residuals2(dropped, values).max(initial=0.0)) <= family * scale:
-                    # nothing beyond the family-wise bound so far: perhaps nothing to drop — the
-                    # one-LM check of the direct path (cheap on a clean graph: no fill-in)
-                    fits, v_all, it, bound, _ = self._all_fit(accepted, undecided, initial)
-                    iterations += it
-                    if fits:
-                        self._bound = bound
-                        return list(undecided), v_all, iterations
+                v_all, it = self._probe_clean(accepted, undecided, (seen, kept), values, initial, scale)
+                iterations += it
+                if v_all is not None:
+                    return list(undecided), v_all, iterations
             if settled and ok:
-                new = self._variance_factor(accepted + kept, values, len(odom_in), n_poses)
+                new = self._variance_factor(accepted + kept, values, (len(odom_in), n_poses))
                 scale = new if new < trigger else 1.0
         values, it = _optimize_lm(graph, values, cfg)
         iterations += it
         kept, values, it = self._take_back(accepted, undecided, kept, values, scale)
         return kept, values, iterations + it
 
-    def _take_back(self, accepted, undecided, kept, values, scale):
+    def _probe_clean(
+        self,
+        accepted: list[int],
+        undecided: list[int],
+        so_far: tuple[list[int], list[int]],
+        values: gtsam.Values,
+        initial: gtsam.Values,
+        scale: float,
+    ) -> tuple[gtsam.Values | None, int]:
+        """The fast path of :meth:`_classify_sequential`: when no loop dropped so far (of
+        ``so_far``: the candidates seen, those kept) is beyond the family-wise bound at
+        ``values``, perhaps nothing is to drop — the direct path's one-LM check
+        (:meth:`_all_fit`, cheap on a clean graph: no fill-in). Returns its values when every
+        loop fits (None otherwise) and its iterations."""
+        seen, kept = so_far
+        kept_set = set(kept)
+        dropped = [c for c in seen if c not in kept_set]
+        family = float(stats.chi2.ppf(float(self.config.robust_family_probability) ** (1.0 / len(undecided)), 3))
+        if float(self._loop_residuals2(dropped, values).max(initial=0.0)) > family * scale:
+            return None, 0
+        fits, v_all, it, bound, _ = self._all_fit(accepted, undecided, initial)
+        if fits and v_all is not None:
+            self._bound = bound
+            return v_all, it
+        return None, it
+
+    def _classify_chunk(
+        self,
+        loops: tuple[list[int], list[int]],
+        cand: list[int],
+        graph: gtsam.NonlinearFactorGraph,
+        values: gtsam.Values,
+        params: gtsam.LevenbergMarquardtParams,
+        scale: float,
+        settled: bool,
+        size: tuple[int, int],
+    ) -> tuple[list[int], gtsam.Values, float, bool, int]:
+        """One chunk of :meth:`_classify_sequential`: its candidates ``cand`` under DCS on
+        ``graph`` (with ``loops``: the accepted ones and those kept so far) from ``values``,
+        kept when within the chi-square threshold at the noise ``scale``; until the scale has
+        ``settled``, classified again at the kept graph's variance factor (``size``: its
+        odometry edges and poses). Returns (kept candidates, values, scale, settled,
+        iterations)."""
+        cfg = self.config
+        accepted, kept = loops
+        trigger, iterations = float(cfg.robust_scale_trigger), 0
+        for _ in range(int(cfg.robust_scale_rounds) + 1):
+            thr = self._threshold * scale
+            trial = _with_dcs(graph, [self.factors.loops[c] for c in cand], float(cfg.dcs_phi_factor) * thr)
+            v, it = _optimize_lm(trial, values, cfg, params)
+            iterations += it
+            ok = [c for c, r in zip(cand, self._loop_residuals2(cand, v), strict=True) if r <= thr]
+            if settled or len(kept) + len(ok) < int(cfg.robust_scale_min_loops):
+                break
+            new = self._variance_factor(accepted + kept + ok, v, size)
+            new = new if new < trigger else 1.0
+            if SCALE_SETTLED * scale <= new < scale / trigger:
+                settled = True
+                break
+            scale = new
+        return ok, v, scale, settled, iterations
+
+    def _take_back(
+        self, accepted: list[int], undecided: list[int], kept: list[int], values: gtsam.Values, scale: float
+    ) -> tuple[list[int], gtsam.Values, int]:
         """The last step of a DCS verdict on many candidates: the dropped loops whose squared
         residual at the kept set's optimum ``values`` is within the family-wise bound
         (``robust_family_probability`` over all candidates, Šidák, at the noise ``scale``) are
@@ -1463,7 +1698,7 @@ class GlobalSolver:
         bound is then the verdict's (:meth:`_settle`, :meth:`_classes_hold`). Returns (kept,
         values, iterations)."""
         p = float(self.config.robust_family_probability)
-        self._bound = float(chi2.ppf(p ** (1.0 / max(len(undecided), 1)), 3)) * scale
+        self._bound = float(stats.chi2.ppf(p ** (1.0 / max(len(undecided), 1)), 3)) * scale
         kept_set = set(kept)
         dropped = [c for c in undecided if c not in kept_set]
         r2 = self._loop_residuals2(dropped, values)
@@ -1514,7 +1749,7 @@ class GlobalSolver:
                     if not values.exists(key):
                         xy = g.obs_xy[n]
                         values.insert(
-                            key, pose.transformFrom(gtsam.Point2(float(xy[0]), float(xy[1])))
+                            key, pose.transformFrom(np.array([float(xy[0]), float(xy[1])]))
                         )
                     graph.add(f.landmarks[m])
                 for c in loops_by_j.get(k, []):

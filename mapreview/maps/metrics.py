@@ -20,24 +20,53 @@ reviewed maps of one flight can be compared side by side (lower is better for al
 from __future__ import annotations
 
 import logging
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
-from scipy.spatial import cKDTree
 
 from mapreview.config import MapsConfig
 from mapreview.geometry import align_se2, interpolate_poses, trajectory_errors, transform_points
+from mapreview.lazy import lazy_module
 from mapreview.maps.occupancy import OccupancyGrid
 from mapreview.types import Flight, FrontEnd, MapCloud, PoseGraph, Solution, TreeInventory
+
+if TYPE_CHECKING:
+    from scipy import optimize, spatial
+else:
+    optimize = lazy_module("scipy.optimize")
+    spatial = lazy_module("scipy.spatial")
 
 log = logging.getLogger(__name__)
 
 _NN_SAMPLES = 20_000
 _NN_K = 48
+_NN_K_FIRST = 8  # most samples find a point of another pass among their 8 nearest
 
 
-def contour_spreads(cloud: MapCloud, inventory: TreeInventory, *, gate_m: float, kdtree: cKDTree | None = None) -> np.ndarray:
+def map_kdtree(cloud: MapCloud) -> spatial.cKDTree | None:
+    """The ``cKDTree`` of the cloud's x-y that the tree refits and the figures share (None for
+    an empty cloud). Built unbalanced and without shrinking the nodes to their points, which
+    halves the build on a map's ~10^6 points; the queries answer the same (exact searches)."""
+    if len(cloud) == 0:
+        return None
+    return spatial.cKDTree(cloud.xyz_m[:, :2].astype(np.float64), balanced_tree=False, compact_nodes=False)
+
+
+def _first_other(
+    tree: spatial.cKDTree, xy: np.ndarray, stamp_ns: np.ndarray, q: np.ndarray, k: int, gap_ns: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Distance to the nearest of the ``k`` nearest neighbours of each ``xy[q]`` whose stamp is
+    at least ``gap_ns`` away (NaN when none is), and whether there was one."""
+    dist_q, nbr = tree.query(xy[q], k=k)
+    dist = np.asarray(dist_q).reshape(q.size, k)  # scipy-stubs: scalar-or-array
+    nbr = np.asarray(nbr).reshape(q.size, k)
+    other = np.abs(stamp_ns[nbr] - stamp_ns[q][:, None]) >= gap_ns
+    first = np.argmax(other, axis=1)
+    has = other.any(axis=1)
+    return np.where(has, dist[np.arange(q.size), first], np.nan), has
+
+
+def contour_spreads(cloud: MapCloud, inventory: TreeInventory, *, gate_m: float, kdtree: spatial.cKDTree | None = None) -> np.ndarray:
     """``(L,)`` RMS distance (m) of the cloud's points within ``gate_m`` of each tree's circle to
     that circle (NaN for a tree with fewer than 3 such points). All keyframes count.
     ``kdtree`` may pass the ``cKDTree`` of the cloud's x-y already built."""
@@ -46,7 +75,7 @@ def contour_spreads(cloud: MapCloud, inventory: TreeInventory, *, gate_m: float,
     if n == 0 or len(cloud) == 0:
         return out
     xy = cloud.xyz_m[:, :2].astype(np.float64)
-    near = (kdtree if kdtree is not None else cKDTree(xy)).query_ball_point(inventory.xy_m, r=inventory.radius_m + gate_m)
+    near = (kdtree if kdtree is not None else spatial.cKDTree(xy)).query_ball_point(inventory.xy_m, r=inventory.radius_m + gate_m)
     for i, idx in enumerate(near):
         if len(idx) < 3:
             continue
@@ -65,7 +94,7 @@ def duplicate_pairs(inventory: TreeInventory, *, gap_m: float) -> tuple[np.ndarr
     if n < 2:
         return np.zeros((0, 2), int), np.zeros((0, 2), int)
     r = inventory.radius_m
-    pairs = cKDTree(inventory.xy_m).query_pairs(r=2 * float(np.max(r)) + gap_m, output_type="ndarray")
+    pairs = spatial.cKDTree(inventory.xy_m).query_pairs(r=2 * float(np.max(r)) + gap_m, output_type="ndarray")
     if pairs.size == 0:
         return np.zeros((0, 2), int), np.zeros((0, 2), int)
     i, j = pairs[:, 0], pairs[:, 1]
@@ -77,7 +106,7 @@ def duplicate_pairs(inventory: TreeInventory, *, gap_m: float) -> tuple[np.ndarr
 
 def revisit_nn(
     cloud: MapCloud, *, min_gap_s: float = 10.0, samples: int = _NN_SAMPLES, seed: int = 0,
-    kdtree: cKDTree | None = None,
+    kdtree: spatial.cKDTree | None = None,
 ) -> float:
     """Mean distance (m, in the x-y plane) from a sample of points to the nearest point of a
     scan taken at least ``min_gap_s`` earlier or later (points with none among their
@@ -92,15 +121,24 @@ def revisit_nn(
     rng = np.random.default_rng(seed)
     q = rng.choice(len(cloud), size=min(samples, len(cloud)), replace=False)
     k = min(_NN_K, len(cloud))
-    dist_q, nbr = (kdtree if kdtree is not None else cKDTree(xy)).query(xy[q], k=k)
-    dist = np.asarray(dist_q)  # scipy-stubs: scalar-or-array; a (Q, 2) query with k > 1 gives (Q, k)
-    gap_ns = np.abs(cloud.stamp_ns[nbr] - cloud.stamp_ns[q][:, None])
-    other = gap_ns >= int(min_gap_s * 1e9)
-    first = np.argmax(other, axis=1)
-    has = other.any(axis=1)
+    gap_ns = int(min_gap_s * 1e9)
+    dist = np.full(q.size, np.nan)
+    has = np.zeros(q.size, bool)
+    # a sample closer than the gap to both ends of the flight has no point of another pass at
+    # all (every sample of a flight shorter than the gap): it is not queried
+    t = cloud.stamp_ns[q]
+    ask = np.flatnonzero((t - cloud.stamp_ns.min() >= gap_ns) | (cloud.stamp_ns.max() - t >= gap_ns))
+    if ask.size:
+        tree = kdtree if kdtree is not None else spatial.cKDTree(xy)
+        # the same answer as one query of k neighbours: the nearest point of another pass among
+        # the first few is the nearest among the k; only the samples without one ask for all k
+        dist[ask], has[ask] = _first_other(tree, xy, cloud.stamp_ns, q[ask], min(_NN_K_FIRST, k), gap_ns)
+        rest = ask[~has[ask]]
+        if k > _NN_K_FIRST and rest.size:
+            dist[rest], has[rest] = _first_other(tree, xy, cloud.stamp_ns, q[rest], k, gap_ns)
     if not has.any():
         return float("nan")
-    return float(np.mean(dist[np.arange(q.size), first][has]))
+    return float(np.mean(dist[has]))
 
 
 def point_entropy(cloud: MapCloud, cell_m: float) -> float:
@@ -122,7 +160,7 @@ def map_quality(
     grid: OccupancyGrid | None = None,
     config: MapsConfig | None = None,
     hit_cells: int | None = None,
-    kdtree: cKDTree | None = None,
+    kdtree: spatial.cKDTree | None = None,
 ) -> dict[str, Any]:
     """The figures of the module docstring for one map (a JSON-ready dict; lower is better).
 
@@ -209,7 +247,7 @@ def truth_errors(
     ok = d <= np.maximum(trees.radius_m[nearest], gate_m)
     d, which = d[ok], nearest[ok]
     dr = radius[ok] - trees.radius_m[which]
-    rows, cols = linear_sum_assignment(cost)
+    rows, cols = optimize.linear_sum_assignment(cost)
     one = cost[rows, cols]
     one = one[one <= np.maximum(trees.radius_m[cols], gate_m)]
     out["trees"] = {

@@ -32,13 +32,13 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import plotly.graph_objects as go
-import viser
 
 from mapreview.atomicio import atomic_path
 from mapreview.campaign import load_campaign
 from mapreview.config import Config
 from mapreview.errors import MapReviewError, ServerError
 from mapreview.geometry import compose, inverse, relative
+from mapreview.lazy import lazy_module
 from mapreview.maps import export_maps, tree_inventory
 from mapreview.maps.metrics import truth_at
 from mapreview.maps.project import project_scans, scan_points_body
@@ -66,7 +66,10 @@ from mapreview.web.trees import TreesPanel
 from mapreview.web.widgets import client_name, set_figure, set_value
 
 if TYPE_CHECKING:
+    import viser
     from viser._gui_handles import GuiProgressBarHandle  # (not exported by viser)
+else:
+    viser = lazy_module("viser")
 
 log = logging.getLogger(__name__)
 

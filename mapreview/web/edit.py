@@ -15,18 +15,22 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 import plotly.graph_objects as go
-import viser
-from scipy.spatial import cKDTree
 
 from mapreview.errors import MapReviewError
 from mapreview.geometry import relative
+from mapreview.lazy import lazy_module
 from mapreview.review.manual import Alignment, align_keyframes
 from mapreview.types import Decision, LoopCandidate
 from mapreview.web import plots
 from mapreview.web.widgets import client_name, set_figure, set_value
 
 if TYPE_CHECKING:
+    import viser
+    from scipy import spatial
+
     from mapreview.web.app import ReviewApp
+else:
+    spatial = lazy_module("scipy.spatial")
 
 
 class EditPanel:
@@ -124,7 +128,7 @@ class EditPanel:
         t = self.app.t_s
         tied = np.array([[lp.i, lp.j] for lp in s.loops if s.decision(lp.id) is not Decision.REJECTED], int).reshape(-1, 2)
         out: list[tuple[int, int, float]] = []
-        for i, j in sorted(cKDTree(p).query_pairs(radius_m)):
+        for i, j in sorted(spatial.cKDTree(p).query_pairs(radius_m)):
             if t[j] - t[i] < min_gap_s:
                 continue
             if len(tied) and np.any((np.abs(t[tied[:, 0]] - t[i]) < min_gap_s / 2) & (np.abs(t[tied[:, 1]] - t[j]) < min_gap_s / 2)):

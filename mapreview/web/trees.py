@@ -18,22 +18,57 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Any
+from contextlib import AbstractContextManager
+from typing import TYPE_CHECKING, Any, Protocol, cast
 
 import numpy as np
 import plotly.graph_objects as go
-import viser
 
 from mapreview.errors import MapReviewError
 from mapreview.geometry import transform_points
+from mapreview.lazy import lazy_module
+from mapreview.maps import tree_inventory
+from mapreview.maps.trees import fit_circle
 from mapreview.review.store import ReviewEvent
 from mapreview.types import Decision, Solution, TreeInventory
 from mapreview.web import plots
 
 if TYPE_CHECKING:
+    import viser
+
+    from mapreview.config import Config
     from mapreview.pipeline import PipelineResult
     from mapreview.review.session import ReviewSession
-    from mapreview.web.app import ReviewApp
+else:
+    viser = lazy_module("viser")
+
+class TreesHost(Protocol):
+    """What the Trees panel needs of the app that holds it (:class:`mapreview.web.app.ReviewApp`):
+    its result and session, the full-resolution clouds, the lock of its redraws, the truth's
+    alignment and the acknowledgement line it shows."""
+
+    _last_saved: str
+
+    @property
+    def config(self) -> Config: ...
+
+    @property
+    def result(self) -> Any: ...
+
+    @property
+    def session(self) -> ReviewSession | None: ...
+
+    @property
+    def _clouds(self) -> dict[str, Any]: ...
+
+    @property
+    def _view_lock(self) -> AbstractContextManager[Any]: ...
+
+    @property
+    def _T_map_truth(self) -> np.ndarray: ...
+
+    def _show_saved(self) -> None: ...
+
 
 #: the Trees tab's orders: name -> sort key of an inventory row
 TREE_SORTS: dict[str, Callable[[TreeInventory, int], float]] = {
@@ -75,7 +110,7 @@ class TreeView:
 class TreesPanel:
     """The Trees tab of a :class:`~mapreview.web.app.ReviewApp` (see the module)."""
 
-    def __init__(self, app: ReviewApp) -> None:
+    def __init__(self, app: TreesHost) -> None:
         self.app = app
         self.inventory: TreeInventory | None = None
         self.row_of = np.zeros(0, dtype=np.int64)  # graph landmark -> inventory row
@@ -87,7 +122,7 @@ class TreesPanel:
 
     @property
     def result(self) -> PipelineResult | None:
-        return self.app.result
+        return cast("PipelineResult | None", self.app.result)
 
     @property
     def session(self) -> ReviewSession | None:
@@ -171,8 +206,6 @@ class TreesPanel:
     def redraw(self) -> None:
         """After a solve: the exported inventory (with the reviewed cloud), every browser's
         list and selected tree, the landmark list."""
-        from mapreview.maps import tree_inventory
-
         app, s, r = self.app, self.session, self.result
         if s is None or r is None or s.solution is None:
             return
@@ -407,8 +440,6 @@ class TreesPanel:
     def _fit(self, lm: int) -> tuple[np.ndarray, float, dict[str, np.ndarray], str]:
         """The landmark's centre and radius (refit to its reviewed contour when it pins them),
         its contour points per trajectory and the refit's words."""
-        from mapreview.maps.trees import fit_circle
-
         r, s = self.result, self.session
         assert r is not None and s is not None and s.solution is not None
         centre = np.asarray(s.solution.landmark_xy[lm], float)

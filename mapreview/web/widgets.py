@@ -6,9 +6,10 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, TypeVar
 
 import plotly.graph_objects as go
-import viser
 
 if TYPE_CHECKING:
+    import viser
+
     # the base of every input (buttons and progress bars too); viser exports no name for it
     from viser._gui_handles import _GuiInputHandle
 
