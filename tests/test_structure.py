@@ -31,7 +31,7 @@ SAMPLE_LOG = ROOT / "sample_logs" / "forest_loop.mcap"
 
 #: Folders whose function-level imports of the package's own modules are not moved yet.
 #: Empty this list when they are; the test says so once a folder listed has none left.
-FUNCTION_LEVEL_IMPORTS_NOT_YET_MOVED: list[str] = ["mapreview/web/"]
+FUNCTION_LEVEL_IMPORTS_NOT_YET_MOVED: list[str] = []
 
 #: The one module that may bind the package's own modules lazily (``lazy_module("mapreview…")``):
 #: the command line, whose commands' modules load when their command runs.

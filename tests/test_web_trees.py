@@ -111,7 +111,7 @@ def test_merge_and_split_trees_per_browser_export_and_restart(sample_logs, tmp_p
             assert err_m <= max(err_a, err_b) + 0.01
             # shared decision, own views: B's panel stays on B's tree; the history says who
             assert vb.selected in app.tree_landmarks(app.trees.row(vb.selected)) and va.selected in lms_a
-            until(lambda: f"trees: landmark {lms_a[0]}" in app._gui["history"].content or f"trees: landmark {lms_b[0]}" in app._gui["history"].content)
+            until(lambda: f"trees: landmark {lms_a[0]}" in app.ui.history.content or f"trees: landmark {lms_b[0]}" in app.ui.history.content)
             assert s.history()[-1].client == str(a.client_id)
 
             # the tab lists what is exported

@@ -533,12 +533,12 @@ class MapScene:
             own.drawn[c] = (ch.version, own.colour_by, own.point_size)
 
     @_locked
-    def client_points(self, client: Any, colour_by: str, point_size: float, names: Sequence[str] | None = None) -> dict[str, object]:
+    def client_points(self, client: Any, colour_by: str, point_size: float, names: Sequence[str] | None = None) -> dict[str, LayerCloud]:
         """The scan layers ``names`` (default: all drawn) in one browser's own style, in its
         scope (shown there instead of the shared clouds, in the shared chunks' frames, so they
         move with them); ``{name: handle}`` (:class:`LayerCloud`; ``remove()`` takes them away).
         Chunks this browser already has in this style are not sent again."""
-        out: dict[str, object] = {}
+        out: dict[str, LayerCloud] = {}
         connected = set(self.server.get_clients())
         for key in [k for k in self._own if k[0] not in connected and k[0] != client.client_id]:
             del self._own[key]  # a browser that went away
@@ -674,25 +674,30 @@ class MapScene:
 
     # ---------------------------------------------------------------------------- timeline
     @_locked
-    def current(self, pose: np.ndarray, z: float, scan_body: np.ndarray) -> None:
-        """The pose of the timeline's keyframe and its live scan ``(B, 2)`` body frame."""
+    def current(self, pose: np.ndarray, z: float, scan_body: np.ndarray, scene_api: viser.SceneApi | None = None) -> dict[str, viser.SceneNodeHandle]:
+        """The pose of the timeline's keyframe and its live scan ``(B, 2)`` body frame, in
+        ``scene_api`` (a browser's own scene: shown there instead of the shared nodes of the
+        same names; default: the shared scene). Returns the nodes."""
+        api = self.server.scene if scene_api is None else scene_api
         pos = (float(pose[0]), float(pose[1]), float(z))
-        if self._unchanged("timeline/pose", np.asarray(pose, float) * (1.0, 1.0, 30.0), float(z), scan_body, self.point_size):  # yaw: 30 m along
-            return
-        self._handles["timeline/pose"] = self.server.scene.add_frame(
+        nodes: dict[str, viser.SceneNodeHandle] = {}
+        nodes["timeline/pose"] = api.add_frame(
             "/timeline/pose", axes_length=2.5, axes_radius=0.12, position=pos, wxyz=_quat_wxyz(float(pose[2])))
         # a disc around the pose, large enough to find in the overview
-        self._handles["timeline/marker"] = self.server.scene.add_icosphere(
+        nodes["timeline/marker"] = api.add_icosphere(
             "/timeline/marker", radius=1.2, color=POSE_COLOUR, position=(pos[0], pos[1], pos[2] + 0.4), subdivisions=2)
         pts = scan_body[np.isfinite(scan_body).all(1)]
         world = transform_points(pose, pts) if len(pts) else np.zeros((0, 2))
         xyz = np.column_stack([world, np.full(len(world), z)]).astype(np.float32)
-        self._handles["timeline/scan"] = self.server.scene.add_point_cloud(
+        nodes["timeline/scan"] = api.add_point_cloud(
             "/timeline/scan", xyz if len(xyz) else np.zeros((1, 3), np.float32), (255, 200, 0),
             point_size=max(self.point_size * 1.5, 0.08), point_shape="circle", precision="float32", point_shading="flat")
+        if scene_api is None:
+            self._handles.update(nodes)
+        return nodes
 
 
-def layer_groups(client: Any, visible: Mapping[str, bool] | None = None) -> dict[str, object]:
+def layer_groups(client: Any, visible: Mapping[str, bool] | None = None) -> dict[str, viser.SceneNodeHandle]:
     """One browser's groups of the map layers (:data:`LAYERS`), in its own scope, shown or
     hidden as ``visible`` says (default :data:`DEFAULT_VISIBLE`); ``{layer: frame handle}``."""
     shown = {**DEFAULT_VISIBLE, **(visible or {})}
@@ -719,7 +724,7 @@ def legend_html(counts: Mapping[str, int | str]) -> str:
     return "<div style='font-size:11px;line-height:1.7'>" + " ".join(parts) + "</div>"
 
 
-def remove_node(handle: viser.SceneNodeHandle | None) -> None:
+def remove_node(handle: viser.SceneNodeHandle | LayerCloud | None) -> None:
     """Remove a scene node; one already gone (with its parent, or replaced) is no error."""
     if handle is None:
         return
