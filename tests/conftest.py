@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import socket
 from pathlib import Path
 
 import pytest
@@ -63,3 +64,15 @@ def app(sample_logs: Path, tmp_path_factory: pytest.TempPathFactory):
         yield a
     finally:
         a.stop()
+
+
+@pytest.fixture
+def server():
+    """A viser server on a free loopback port (no browser), stopped after the test."""
+    viser = pytest.importorskip("viser")
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    srv = viser.ViserServer(host="127.0.0.1", port=port, verbose=False)
+    yield srv
+    srv.stop()

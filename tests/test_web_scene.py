@@ -2,24 +2,12 @@
 
 from __future__ import annotations
 
-import socket
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
 from mapreview.web.scene import MapScene, _disc_mesh
-
-
-@pytest.fixture
-def server():
-    viser = pytest.importorskip("viser")
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    srv = viser.ViserServer(host="127.0.0.1", port=port, verbose=False)
-    yield srv
-    srv.stop()
 
 
 def test_disc_mesh_is_closed():

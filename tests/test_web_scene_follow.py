@@ -9,8 +9,6 @@ more than CHUNK_TOLERANCE_M."""
 
 from __future__ import annotations
 
-import socket
-
 import numpy as np
 import pytest
 
@@ -28,17 +26,6 @@ def _drawn_on(poses: np.ndarray, scans_body: np.ndarray, z_m: np.ndarray) -> np.
     kf, beam = kf[::step], beam[::step]
     xy = np.vstack([transform_points(poses[k], scans_body[k, b][None]) for k, b in zip(kf, beam, strict=True)]) if len(kf) else np.zeros((0, 2))
     return np.column_stack([xy, z_m[kf]])
-
-
-@pytest.fixture
-def server():
-    viser = pytest.importorskip("viser")
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    srv = viser.ViserServer(host="127.0.0.1", port=port, verbose=False)
-    yield srv
-    srv.stop()
 
 
 def test_chunks_follow_new_poses_and_only_reshaped_ones_are_sent_again(server, monkeypatch):
