@@ -741,8 +741,9 @@ class ReviewApp:
             p = np.array([hit[0], hit[1], z0 + 0.2])
             if len(view.measure_pts) != 1:
                 self._clear_measure(view)
-                view.measure_pts = [p]
+                # the mark first, then the point: whoever sees the point sees its mark
                 view.measure_nodes["a"] = scene_api.add_icosphere("/measure/a", radius=0.3, color=MEASURE_COLOUR, position=(float(p[0]), float(p[1]), float(p[2])), subdivisions=2)
+                view.measure_pts = [p]
                 info.content = f"First point ({p[0]:.2f}, {p[1]:.2f}) m; click the second."
                 return None
             a = view.measure_pts[0]
