@@ -18,6 +18,7 @@ import numpy as np
 
 from mapreview.geometry import compose, relative, wrap_angle
 from mapreview.types import LoopCandidate, PoseGraph
+from tests.synthetic.graphs import injected_loop
 
 
 def gtsam_data_file(name: str) -> Path | None:
@@ -133,20 +134,8 @@ def vertigo_false_loops(graph: PoseGraph, n: int, rng: np.random.Generator) -> t
             [rng.uniform(-10, 10), rng.uniform(-10, 10), rng.uniform(-np.pi, np.pi)]
         )
         out.append(
-            LoopCandidate(
-                id=start + len(out),
-                i=i,
-                j=j,
-                stamp_i_ns=int(graph.stamp_ns[i]),
-                stamp_j_ns=int(graph.stamp_ns[j]),
-                rel_pose=rel,
-                cov=cov,
-                matches=np.zeros((0, 2), dtype=np.int64),
-                inliers=0,
-                rmse_m=float("nan"),
-                odom_disagreement=rel - relative(graph.initial[i], graph.initial[j]),
-                injected=True,
-            )
+            injected_loop(graph, start + len(out), i, j, rel, cov, inliers=0, rmse_m=float("nan"),
+                          disagreement=rel - relative(graph.initial[i], graph.initial[j]))
         )
     return tuple(out)
 

@@ -198,22 +198,39 @@ def false_loops(
         )
         rel[2] = wrap_angle(rel[2])
         out.append(
-            LoopCandidate(
-                id=start + len(out),
-                i=i,
-                j=j,
-                stamp_i_ns=int(graph.stamp_ns[i]),
-                stamp_j_ns=int(graph.stamp_ns[j]),
-                rel_pose=rel,
-                cov=cov,
-                matches=np.zeros((0, 2), dtype=np.int64),
-                inliers=6,
-                rmse_m=0.05,
-                odom_disagreement=odom_disagreement(rel, odom),
-                injected=True,
-            )
+            injected_loop(graph, start + len(out), i, j, rel, cov, inliers=6, rmse_m=0.05, disagreement=odom_disagreement(rel, odom))
         )
     return tuple(out)
+
+
+def injected_loop(
+    graph: PoseGraph,
+    loop_id: int,
+    i: int,
+    j: int,
+    rel: np.ndarray,
+    cov: np.ndarray,
+    *,
+    inliers: int,
+    rmse_m: float,
+    disagreement: np.ndarray,
+) -> LoopCandidate:
+    """A false loop candidate ``loop_id`` between keyframes ``i`` and ``j`` of ``graph``
+    claiming ``rel`` with covariance ``cov``, without matched trees, marked ``injected``."""
+    return LoopCandidate(
+        id=loop_id,
+        i=i,
+        j=j,
+        stamp_i_ns=int(graph.stamp_ns[i]),
+        stamp_j_ns=int(graph.stamp_ns[j]),
+        rel_pose=rel,
+        cov=cov,
+        matches=np.zeros((0, 2), dtype=np.int64),
+        inliers=inliers,
+        rmse_m=rmse_m,
+        odom_disagreement=disagreement,
+        injected=True,
+    )
 
 
 def synthetic_pose_graph(
