@@ -27,7 +27,7 @@ def _canvas(page) -> np.ndarray:
     box = None
     while box is None:  # the canvas may be re-created while the scene loads: take its area of the page
         box = page.locator("canvas").first.bounding_box()
-    png = page.screenshot(clip=box)
+    png = page.screenshot(clip=box, timeout=300_000)  # a frame of two software-WebGL pages can take minutes on a loaded machine
     return np.asarray(Image.open(io.BytesIO(png)).convert("RGB"), dtype=np.int16)
 
 
