@@ -6,6 +6,7 @@ and both decisions are in review.sqlite and back in the page after a restart."""
 
 from __future__ import annotations
 
+import json
 import re
 import sqlite3
 
@@ -14,7 +15,7 @@ import pytest
 from webtools import CHROMIUM, dismiss_notifications, open_page, until
 
 from mapreview.config import Config
-from mapreview.review.store import is_landmark_key, odometry_key
+from mapreview.review.store import link_key, odometry_key
 from mapreview.types import Decision
 
 pytestmark = [
@@ -114,8 +115,9 @@ def test_reject_an_odometry_edge_and_a_landmark_on_a_real_log(real_data, browser
     e_from, e_to = int(r.graph.odom_from[edge]), int(r.graph.odom_to[edge])
     with sqlite3.connect(f"file:{out / 'review.sqlite'}?mode=ro", uri=True) as db:
         rows = {(int(a), int(b)): d for a, b, d in db.execute("SELECT stamp_i_ns, stamp_j_ns, decision FROM decisions")}
+        single = {link_key(int(i)) for i, m in db.execute("SELECT id, members FROM landmark_links") if len(json.loads(m)) == 1}
     assert rows.get(odometry_key(int(fe.stamp_ns[e_from]), int(fe.stamp_ns[e_to]))) == "rejected", rows
-    assert [d for k, d in rows.items() if is_landmark_key(k)] == ["rejected"], rows
+    assert [d for k, d in rows.items() if k in single] == ["rejected"], rows
 
     app = _start(log, out)  # restart: restored, re-applied, shown
     try:

@@ -30,6 +30,7 @@ from mapreview.review.store import (
     ReviewStore,
     StampKey,
     StampSpan,
+    StoredDecision,
     is_landmark_key,
     is_link_key,
     is_loop_key,
@@ -43,7 +44,7 @@ from mapreview.types import Decision, LoopCandidate, PoseGraph, Solution
 log = logging.getLogger(__name__)
 
 Listener = Callable[[str], None]
-#: how far (m) a landmark of a re-run may lie from where a stored merge or split saw it
+#: how far (m) a landmark of a re-run may lie from where a stored decision, merge or split saw it
 LINK_GATE_M = 2.0
 
 
@@ -213,17 +214,25 @@ class ReviewSession:
 
     def decide_landmark(self, landmark: int, decision: Decision | str, *, comment: str = "", client: str = "") -> ReviewEvent | None:
         """Record a decision on tree landmark ``landmark``: accepted (restore it), rejected
-        (leave it out) or undecided (back to the tests); committed when this returns.
-        Repeating the current decision without a comment is a no-op (``None``), as for loops."""
+        (leave it out) or undecided (back to the tests); committed when this returns. Stored
+        by the landmark's stamps and initial position, so a restart or a re-run applies it to
+        this landmark even when another has the same first and last stamps. Repeating the
+        current decision without a comment is a no-op (``None``), as for loops."""
         decision = Decision(decision)
         landmark = int(landmark)
         if not 0 <= landmark < len(self._spans):
             raise ReviewError(f"no tree landmark {landmark}; the graph has {len(self._spans)}")
-        def key() -> tuple[int, int]:
-            span = self._spans[landmark]
-            return self._landmark_key_of.get(landmark, (span.stamp_i_ns, span.stamp_j_ns))
-
-        return self._record(key, decision, comment, client)
+        with self._lock:
+            key = self._landmark_key_of.get(landmark)
+            if key is not None:  # the row it matched (by stamps and position, or of schema 1)
+                event = self.store.decide(key, decision, comment=comment, client=client, skip_same=not comment)
+            else:
+                event = self.store.decide_landmark(self._landmark_ref(landmark), decision, comment=comment, client=client, skip_same=not comment)
+            if event is None:
+                return None
+            self._refresh()
+        self._announce()
+        return event
 
     def restore_landmark(self, landmark: int, **kw: str) -> ReviewEvent | None:
         return self.decide_landmark(landmark, Decision.ACCEPTED, **kw)
@@ -257,14 +266,17 @@ class ReviewSession:
 
     def _landmark_ref(self, landmark: int) -> LandmarkRef:
         span = self._spans[landmark]
-        key = self._landmark_key_of.get(landmark, (span.stamp_i_ns, span.stamp_j_ns))
+        key = self._landmark_key_of.get(landmark)
+        if key is None or not is_landmark_key(key):  # a row of schema 1 gives its stamps
+            key = (span.stamp_i_ns, span.stamp_j_ns)
         x, y = (float(v) for v in np.asarray(self.graph.landmark_xy, dtype=float)[landmark])
         return (key[0], key[1], x, y)
 
-    def _match_link(self, members: Sequence[LandmarkRef]) -> tuple[int, ...] | None:
-        """This run's landmarks of a stored link: per member the landmark whose first and last
-        observations are within the tolerance of its stamps and whose initial position is
-        nearest its own (within :data:`LINK_GATE_M`); None unless every member has one."""
+    def _match_refs(self, members: Sequence[LandmarkRef]) -> tuple[int, ...] | None:
+        """This run's landmarks of a stored row of landmarks (a link, or one landmark's
+        decision): per member the landmark whose first and last observations are within the
+        tolerance of its stamps and whose initial position is nearest its own (within
+        :data:`LINK_GATE_M`); None unless every member has one."""
         out: list[int] = []
         xy = np.asarray(self.graph.landmark_xy, dtype=float).reshape(-1, 2)
         for ki, kj, x, y in members:
@@ -552,13 +564,15 @@ class ReviewSession:
         # another run keeps writing the same rows.
         matched = match_keys(stored, self.loops, tolerance_ns=self._tolerance_ns)
         decisions = {lid: stored[k].decision for k, lid in matched.items() if stored[k].decision is not Decision.UNDECIDED}
-        lm_matched = match_keys(lm_stored, self._spans, tolerance_ns=self._tolerance_ns)
-        lm_decisions = {i: lm_stored[k].decision for k, i in lm_matched.items() if lm_stored[k].decision is not Decision.UNDECIDED}
+        lm_refs = self.store.landmark_refs()
+        lm_matched = self._match_landmarks(lm_refs, lm_stored)
+        lm_key_of = {i: k for k, i in sorted(lm_matched.items(), key=lambda ki: every[ki[0]].seq if ki[0] in every else -1)}
+        lm_decisions = {i: every[k].decision for i, k in lm_key_of.items() if k in every and every[k].decision is not Decision.UNDECIDED}
         # merges and splits: a row applies when all its landmarks are of this run
         link_rows: dict[StampKey, tuple[int, ...]] = {}
         link_unmatched: list[StampKey] = []
         for k, refs in self.store.landmark_links().items():
-            found = self._match_link(refs)
+            found = self._match_refs(refs)
             if found is not None:
                 link_rows[k] = found
             elif k in every:
@@ -580,7 +594,7 @@ class ReviewSession:
             for sp in self._odom_spans:
                 self._odom_of.setdefault((sp.stamp_i_ns, sp.stamp_j_ns), sp.id)
             self._landmark_decisions = lm_decisions
-            self._landmark_key_of = {i: k for k, i in lm_matched.items()}
+            self._landmark_key_of = lm_key_of
             self._landmark_of = dict(lm_matched)
             for lm_sp in self._spans:
                 self._landmark_of.setdefault((lm_sp.stamp_i_ns, lm_sp.stamp_j_ns), lm_sp.id)
@@ -588,9 +602,21 @@ class ReviewSession:
             self._loop_of = dict(matched)
             for loop in self.loops:
                 self._loop_of.setdefault((int(loop.stamp_i_ns), int(loop.stamp_j_ns)), loop.id)
-            self.unmatched = [k for k in stored if k not in matched] + [k for k in lm_stored if k not in lm_matched] + [k for k in od_stored if k not in od_matched] + link_unmatched
+            self.unmatched = [k for k in stored if k not in matched] + [k for k in [*lm_stored, *lm_refs] if k in every and k not in lm_matched] + [k for k in od_stored if k not in od_matched] + link_unmatched
             if changed:
                 self._decision_version += 1
+
+    def _match_landmarks(self, refs: Mapping[StampKey, LandmarkRef], old: Mapping[StampKey, StoredDecision]) -> dict[StampKey, int]:
+        """``{store key: landmark}`` of the stored landmark decisions: the rows of one
+        landmark by stamps and position (``refs``, matched by :meth:`_match_refs`), then the
+        rows of schema 1 (``old``, by stamps only) among the landmarks no such row decides."""
+        out: dict[StampKey, int] = {}
+        for k, ref in refs.items():
+            found = self._match_refs((ref,))
+            if found is not None:
+                out[k] = found[0]
+        taken = set(out.values())
+        return out | match_keys(old, [sp for sp in self._spans if sp.id not in taken], tolerance_ns=self._tolerance_ns)
 
     # ---------------------------------------------------------------------------- optimization
     def _request(self) -> None:

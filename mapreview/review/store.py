@@ -11,18 +11,21 @@ One file (``<out_dir>/review.sqlite`` by default) holds the history of a review:
 
 Loop closures are keyed by their keyframes' stamps ``(stamp_i_ns, stamp_j_ns)``, not by the
 candidate's index, so a review can be re-applied to a re-run of the pipeline with other
-settings (see :func:`match_decisions`). Tree landmarks (restored or rejected by the reviewer)
-share the tables and the history: a landmark is keyed by the stamps of its first and last
-observation, stored negated (:func:`landmark_key`; log stamps are never negative), so that
-undo/redo cover both kinds of decision in one order. An odometry edge is keyed by its two
-keyframes' stamps, the second negated (:func:`odometry_key`). A loop closure the reviewer
-added by hand keeps its alignment in ``manual_loops`` (same stamp key); its decisions are
-those of any loop closure (accepted when added; undo takes it out of the graph). A merge or a
-split of tree landmarks (:meth:`ReviewStore.link_landmarks`) is a row of ``landmark_links``:
-its landmarks by their landmark keys and initial positions (:data:`LandmarkRef`: several
-landmarks of one flight can share their first and last stamps) — the one merged or split off
-first, then the other side —, and its decisions (accepted = merged, rejected = split) are keyed by the row's id
-(:func:`link_key`: first negative, second not), in the same history.
+settings (see :func:`match_decisions`). An odometry edge is keyed by its two keyframes'
+stamps, the second negated (:func:`odometry_key`). A loop closure the reviewer added by hand
+keeps its alignment in ``manual_loops`` (same stamp key); its decisions are those of any loop
+closure (accepted when added; undo takes it out of the graph). Tree landmarks share the tables
+and the history, so that undo/redo cover every kind of decision in one order. A tree landmark
+is named by the stamps of its first and last observation, stored negated
+(:func:`landmark_key`; log stamps are never negative), and its initial position
+(:data:`LandmarkRef`: several landmarks of one flight can share their first and last stamps).
+A decision on one landmark (:meth:`ReviewStore.decide_landmark`: accepted = restored,
+rejected = left out) and a merge or a split of landmarks (:meth:`ReviewStore.link_landmarks`:
+accepted = one tree, rejected = apart) are a row of ``landmark_links`` — its landmarks: the
+one decided, or the one merged or split off first, then the other side — whose decisions are
+keyed by the row's id (:func:`link_key`: first negative, second not). Schema 1 keyed a
+landmark's own decisions by its landmark key alone; such rows are still read and written
+(matched by stamps, so ambiguous between landmarks with the same stamps).
 
 Durability: WAL journal with ``synchronous=FULL`` and one ``BEGIN IMMEDIATE`` transaction per
 event, so SQLite has fsync'd an event before :meth:`ReviewStore.decide` returns — a decision
@@ -48,10 +51,10 @@ from mapreview.types import Decision, LoopCandidate
 
 log = logging.getLogger(__name__)
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 StampKey = tuple[int, int]
-#: a tree landmark as a link stores it: its landmark key (:func:`landmark_key`) and its
-#: initial position (x, y in metres, the front-end's frame)
+#: a tree landmark as ``landmark_links`` stores it: its landmark key (:func:`landmark_key`)
+#: and its initial position (x, y in metres, the front-end's frame)
 LandmarkRef = tuple[int, int, float, float]
 
 _SCHEMA = """
@@ -94,7 +97,8 @@ CREATE TABLE IF NOT EXISTS manual_loops (
 );
 CREATE TABLE IF NOT EXISTS landmark_links (
     id INTEGER PRIMARY KEY AUTOINCREMENT,
-    -- JSON [[i, j, x, y], ...]: landmark keys and initial positions (mm), the one merged or split off first
+    -- JSON [[i, j, x, y], ...]: landmark keys and initial positions (mm): the one landmark
+    -- decided, or the one merged or split off first
     members TEXT NOT NULL UNIQUE,
     time_s REAL NOT NULL,
     client TEXT NOT NULL DEFAULT ''
@@ -185,9 +189,14 @@ class ReviewStore:
                 db.execute("INSERT INTO meta VALUES ('schema', ?)", (str(SCHEMA_VERSION),))
                 db.execute("INSERT INTO meta VALUES ('created_s', ?)", (repr(time.time()),))
                 db.execute("INSERT INTO meta VALUES ('logs', ?)", ("\n".join(log_names),))
-            elif int(version[0]) != SCHEMA_VERSION:
-                raise ReviewError(f"{self.path}: review database schema {version[0]}, this version reads {SCHEMA_VERSION} — use a new --review-db")
             else:
+                if int(version[0]) == 1:
+                    # schema 2 has the same tables; it adds rows a version reading 1 would
+                    # misread (landmark decisions with positions, see :meth:`decide_landmark`)
+                    db.execute("UPDATE meta SET value=? WHERE key='schema'", (str(SCHEMA_VERSION),))
+                    log.info("%s: review database migrated from schema 1 to %d", self.path, SCHEMA_VERSION)
+                elif int(version[0]) != SCHEMA_VERSION:
+                    raise ReviewError(f"{self.path}: review database schema {version[0]}, this version reads {SCHEMA_VERSION} — use a new --review-db")
                 stored = db.execute("SELECT value FROM meta WHERE key='logs'").fetchone()
                 if log_names and stored and stored[0] and stored[0].split("\n") != list(log_names):
                     log.warning("%s was recorded for %s, now opened for %s; decisions are matched by stamps", self.path, stored[0].replace("\n", ", "), ", ".join(log_names))
@@ -300,20 +309,41 @@ class ReviewStore:
         split off first, then those of the other side): accepted = one tree, rejected =
         apart. The row is made once (the same members reuse it) and the decision is one event
         of the history, in one transaction."""
-        decision = Decision(decision)
-        if len(members) < 2 or not all(is_landmark_key((m[0], m[1])) for m in members):
+        if len(members) < 2:
             raise ReviewError(f"a landmark link needs two or more landmarks, got {list(members)}")
+        return self._decide_row(members, Decision(decision), comment, client, skip_same)
+
+    def decide_landmark(self, landmark: LandmarkRef, decision: Decision | str, *, comment: str = "", client: str = "", skip_same: bool = False) -> ReviewEvent | None:
+        """Record a decision on one tree landmark (accepted = restored, rejected = left out)
+        by its landmark key and initial position: a row of ``landmark_links`` with that one
+        member, so that landmarks with the same first and last stamps keep their own."""
+        return self._decide_row([landmark], Decision(decision), comment, client, skip_same)
+
+    def _decide_row(self, members: Sequence[LandmarkRef], decision: Decision, comment: str, client: str, skip_same: bool) -> ReviewEvent | None:
+        if not all(is_landmark_key((m[0], m[1])) for m in members):
+            raise ReviewError(f"not landmark keys: {list(members)}")
         text = json.dumps([[int(m[0]), int(m[1]), round(float(m[2]) * 1000), round(float(m[3]) * 1000)] for m in members])
         with self._transaction() as db:
-            db.execute("INSERT OR IGNORE INTO landmark_links (members, time_s, client) VALUES (?, ?, ?)", (text, time.time(), client))
             row = db.execute("SELECT id FROM landmark_links WHERE members=?", (text,)).fetchone()
+            if row is None:
+                if skip_same and decision is Decision.UNDECIDED:
+                    return None  # nothing to reset: no row either
+                row = (db.execute("INSERT INTO landmark_links (members, time_s, client) VALUES (?, ?, ?)", (text, time.time(), client)).lastrowid,)
             return self._decide(db, link_key(int(row[0])), decision, comment, client, skip_same)
+
+    def _landmark_rows(self) -> dict[StampKey, tuple[LandmarkRef, ...]]:
+        rows = self._connect().execute("SELECT id, members FROM landmark_links ORDER BY id").fetchall()
+        return {link_key(int(r[0])): tuple((int(a), int(b), x / 1000, y / 1000) for a, b, x, y in json.loads(r[1])) for r in rows}
 
     def landmark_links(self) -> dict[StampKey, tuple[LandmarkRef, ...]]:
         """``{event key: members}`` of every landmark link ever recorded (see
         :meth:`link_landmarks`; its current decision is in :meth:`decisions`)."""
-        rows = self._connect().execute("SELECT id, members FROM landmark_links ORDER BY id").fetchall()
-        return {link_key(int(r[0])): tuple((int(a), int(b), x / 1000, y / 1000) for a, b, x, y in json.loads(r[1])) for r in rows}
+        return {k: m for k, m in self._landmark_rows().items() if len(m) > 1}
+
+    def landmark_refs(self) -> dict[StampKey, LandmarkRef]:
+        """``{event key: landmark}`` of every landmark decided by :meth:`decide_landmark`
+        (its current decision is in :meth:`decisions`)."""
+        return {k: m[0] for k, m in self._landmark_rows().items() if len(m) == 1}
 
     def undo(self, *, client: str = "") -> ReviewEvent | None:
         """Revert the latest decision that is not undone; ``None`` when there is none."""
