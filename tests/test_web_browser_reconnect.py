@@ -80,3 +80,47 @@ def test_a_tab_survives_a_server_restart(forest_log, browser, tmp_path):  # noqa
     finally:
         page.close()
         app.stop()
+
+
+def test_a_busy_server_is_not_a_lost_one(forest_log, browser, tmp_path):  # noqa: F811
+    """The alive ask goes unanswered while viser's socket stays open (a server too busy to
+    answer in time, as on a loaded machine): one miss changes nothing, a run of them shows the
+    banner, and when the same server answers again the banner goes and the page is not reloaded
+    (a reload sent the whole scene again to a server already slow, over and over)."""
+    from websockets.datastructures import Headers
+    from websockets.http11 import Response
+
+    app = _start(forest_log, tmp_path / "out")
+    page = open_page(browser, app)
+    answer, failures = app.page.respond, {"left": 0, "given": 0}
+
+    def respond(request):  # the server's alive answer, failing the next ``left`` asks
+        if failures["left"] > 0 and ALIVE_PATH in request.path:
+            failures["left"] -= 1
+            failures["given"] += 1
+            return Response(503, "Service Unavailable", Headers({"Content-Length": "0"}), b"")
+        return answer(request)
+
+    def state() -> dict:
+        return page.evaluate("() => window.__mapreviewConnection()")
+
+    try:
+        page.get_by_text("Reviewing").first.wait_for(timeout=180_000)
+        until(lambda: state()["viserUp"] and state()["boot"] is not None, 120.0, "the page's first answer")
+        app.page.respond = respond
+        page.evaluate("() => { window.__sameDocument = true; }")
+        failures["left"] = 1
+        until(lambda: failures["given"] == 1 and state()["misses"] == 0, 120.0, "one failed ask, then an answer")
+        assert _banner(page) == "", state()  # one miss, the socket open: no loss shown
+        failures["left"] = 10**6
+        until(lambda: "Connection to the review server lost" in _banner(page), 120.0, "the banner after a run of misses")
+        failures["left"] = 0
+        until(lambda: "lost" not in _banner(page), 120.0, "the banner to go once the server answers")
+        page.wait_for_timeout(4000)  # longer than the page's reload delay (2.5 s)
+        assert page.evaluate("() => window.__sameDocument === true"), "the page was reloaded"
+        assert not state()["lost"]
+        page.get_by_role("button", name="Next ▶").click()
+        until(lambda: app.selected is not None, 120.0)
+    finally:
+        page.close()
+        app.stop()

@@ -5,12 +5,13 @@ layer in A changes A's picture and leaves B's as it was."""
 
 from __future__ import annotations
 
+import contextlib
 import io
 
 import numpy as np
 import pytest
 from PIL import Image
-from webtools import CHROMIUM, RESULTS, dismiss_notifications, open_page, until
+from webtools import CHROMIUM, CHROMIUM_ARGS, RESULTS, dismiss_notifications, open_page, until
 
 from mapreview.config import Config
 from mapreview.types import Decision
@@ -52,9 +53,15 @@ def test_two_reviewers_own_layers_and_selection_shared_decisions(forest_log, bro
     from mapreview.web.app import ReviewApp
 
     app = ReviewApp([forest_log], Config().with_overrides("web", port=0), out_dir=tmp_path / "out").start()
-    try:
+    with contextlib.ExitStack() as stack:
+        stack.callback(app.stop)
         assert app.wait_ready(900), app.error
-        pa, pb = open_page(browser, app), open_page(browser, app)
+        # each reviewer in a browser of their own (as two people are): two pages of one headless
+        # Chromium share its one software-GPU process, where one page's frames starved the
+        # other's for minutes on a loaded machine; small windows, since every frame is drawn on the CPU
+        second = browser.browser_type.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS, headless=True, timeout=60_000)
+        stack.callback(second.close)
+        pa, pb = open_page(browser, app, small=True), open_page(second, app, small=True)
         for p in (pa, pb):
             p.get_by_text("Reviewing").first.wait_for(timeout=180_000)
             dismiss_notifications(p)
@@ -113,5 +120,3 @@ def test_two_reviewers_own_layers_and_selection_shared_decisions(forest_log, bro
         assert va.selected != mine or app.session.decision(mine) is Decision.REJECTED
         pa.keyboard.press("u")
         until(lambda: app.session.decision(mine) is Decision.UNDECIDED)
-    finally:
-        app.stop()

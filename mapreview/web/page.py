@@ -11,10 +11,12 @@ of :mod:`mapreview.web.access` to every page it serves):
   "Connection lost — reconnecting…";
 - it asks the server's ``/__mapreview/alive`` (:data:`ALIVE_PATH`) every few seconds, which answers the
   server's start id (:attr:`PageAdditions.boot_id`): a failed request also shows the banner
-  (a connection that died without a close), and once the server answers again the page
-  reloads unless viser has reconnected by itself (a restarted server's page state is the new
-  server's either way); a 401/403 says the restarted server wants another address (a new
-  access token);
+  (a connection that died without a close; while viser's socket is open, only three
+  unanswered asks in a row do: a busy server can be slow to answer), and once the server
+  answers again the page reloads unless viser has reconnected by itself (a restarted server's
+  page state is the new server's either way) or its socket never closed and the server is
+  the same one (it was busy: the banner goes, the page stays); a 401/403 says the restarted
+  server wants another address (a new access token);
 - a plot drawn at the wrong height (a figure that reached a hidden tab) is laid out again
   at its panel's aspect (the app puts it in the figure's ``layout.meta``);
 - keys (outside text fields): ``a`` accept, ``r`` reject, ``n`` / ``p`` next / previous loop,
@@ -47,6 +49,7 @@ PAGE_SCRIPT = r"""
 (() => {
   const ALIVE = "__ALIVE__", CLICK = "__CLICK__";
   const RELOAD_AFTER_MS = 2500;  // viser's own reconnect gets this long before the page reloads
+  const MISSES_LOST = 3;  // unanswered asks in a row that make an open socket a lost connection
   let boot = null, lost = false, viserUp = false, backSince = 0, busy = false;
   const banner = document.createElement("div");
   banner.id = "mapreview-connection";
@@ -95,12 +98,18 @@ PAGE_SCRIPT = r"""
     } catch (e) { return null; } finally { clearTimeout(timer); }
   }
   let quietUntil = 0;  // after a refusal: ask every 10 s, not every second (each refusal is logged)
+  let misses = 0;  // unanswered asks in a row: on a busy server one can take longer than its 4 s
   async function tick() {
     if (busy || Date.now() < quietUntil) return;
     busy = true;
     try {
       const res = await alive();
-      if (res === null) { onLost(); return; }
+      if (res === null) {
+        // viser's socket says when it closes; while it is open, only a run of misses is a loss
+        if (!viserUp || ++misses >= MISSES_LOST) onLost();
+        return;
+      }
+      misses = 0;
       if (res.refused) {
         lost = true;
         quietUntil = Date.now() + 10000;
@@ -110,6 +119,14 @@ PAGE_SCRIPT = r"""
       if (boot === null) boot = res.boot;
       const restarted = res.boot !== boot;
       if (!lost && !restarted) return;
+      if (!restarted && viserUp) {
+        // the same server answers and its socket never closed: it was busy, not gone (a reload
+        // here would re-send the whole scene to a server that is already slow)
+        lost = false;
+        show("Reconnected to the review server.", "#2b8a3e");
+        setTimeout(() => { if (!lost) hide(); }, 3000);
+        return;
+      }
       // the server answers again: viser reconnects by itself when the tab has the focus; else reload
       if (!backSince) backSince = Date.now();
       if (viserUp && !lost) { boot = res.boot; return; }
@@ -123,6 +140,8 @@ PAGE_SCRIPT = r"""
   }
   setInterval(() => tick(), 1000);
   tick();
+  // what the script believes of the connection (read by the tests)
+  window.__mapreviewConnection = () => ({ viserUp, lost, misses, boot });
   // a plot whose height is not its panel's aspect (layout.meta.aspect, set by the app): viser drew
   // a figure that arrived while its tab was hidden at Plotly's default height; lay it out again
   setInterval(() => {
