@@ -6,7 +6,8 @@ into one row, so an inventory lists each tree once.
 
 A landmark's supporting contour points are the projected scan points that (a) come from a
 keyframe that observed the landmark and (b) lie within ``tree_gate_m`` of its circle. The circle
-``|p - c| = r`` is refitted to them by geometric least squares (SciPy); the covariance of
+``|p - c| = r`` is refitted to them by robust geometric least squares (SciPy's ``least_squares``,
+compiled: :mod:`mapreview.maps.kernels`, all stems of a map in one call); the covariance of
 ``(cx, cy, r)`` is ``s² (JᵀJ)⁻¹`` with ``s²`` the residual variance (see :func:`fit_circle`
 for the robust loss). The diameter at flight
 height (the forester's DBH proxy) is ``2 r``.
@@ -14,10 +15,8 @@ height (the forester's DBH proxy) is ``2 r``.
 
 from __future__ import annotations
 
-import importlib
 import logging
-from collections.abc import Callable
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -25,6 +24,7 @@ from mapreview.backend.graph import landmark_groups
 from mapreview.config import MapsConfig
 from mapreview.geometry import rot2
 from mapreview.lazy import lazy_module
+from mapreview.maps import kernels
 from mapreview.types import MapCloud, PoseGraph, Solution, TreeInventory
 
 if TYPE_CHECKING:
@@ -34,20 +34,6 @@ else:
     spatial = lazy_module("scipy.spatial")
 
 log = logging.getLogger(__name__)
-
-# SciPy's trust-region loop itself and its loss (see _trf_cauchy); private, so looked up
-# defensively at the first fit (SciPy's optimize loads then, not with this module): without
-# them (None) the public least_squares runs
-_UNSET: Any = object()
-_construct_loss: Any = _UNSET
-_trf_no_bounds: Any = _UNSET
-
-
-def _private(module: str, name: str) -> Any:
-    try:
-        return getattr(importlib.import_module(module), name)
-    except (ImportError, AttributeError):  # pragma: no cover - another SciPy layout
-        return None
 
 
 def observations_world(graph: PoseGraph, solution: Solution) -> np.ndarray:
@@ -93,47 +79,61 @@ def support_points(
     return out
 
 
-def _trf_cauchy(
-    residual: Callable[[np.ndarray], np.ndarray],
-    jacobian: Callable[[np.ndarray], np.ndarray],
-    start: np.ndarray,
-    scale_m: float,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``least_squares(residual, start, jac=jacobian, loss="cauchy", f_scale=scale_m,
-    method="trf")``: the same trust-region iterations (SciPy's own ``trf_no_bounds`` and loss,
-    with its defaults), without the argument checks and function wrappers around them, which
-    cost a stem's refit about as much as the iterations. Returns ``x``, ``fun`` and ``jac``."""
-    global _construct_loss, _trf_no_bounds
-    if _construct_loss is _UNSET:
-        _construct_loss = _private("scipy.optimize._lsq.least_squares", "construct_loss_function")
-    if _trf_no_bounds is _UNSET:
-        _trf_no_bounds = _private("scipy.optimize._lsq.trf", "trf_no_bounds")
-    if _trf_no_bounds is not None and _construct_loss is not None:
-        f0 = residual(start)
-        try:
-            sol = _trf_no_bounds(
-                residual, jacobian, start.astype(float), f0, jacobian(start), 1e-8, 1e-8, 1e-8, None,
-                np.ones(start.size), _construct_loss(f0.size, "cauchy", scale_m), "exact", {}, 0,
-            )
-            return np.asarray(sol.x), np.asarray(sol.fun), np.asarray(sol.jac)
-        except TypeError:  # another SciPy whose private signature differs: the public call from now on
-            log.debug("SciPy's trf_no_bounds has another signature; using least_squares", exc_info=True)
-            _trf_no_bounds = None
-    sol = optimize.least_squares(residual, start, jac=jacobian, loss="cauchy", f_scale=scale_m, method="trf")
-    return np.asarray(sol.x), np.asarray(sol.fun), np.asarray(sol.jac)
-
-
 def fit_circle(
-    xy: np.ndarray, centre0: np.ndarray, radius0: float, *, scale_m: float = 0.02, reference: bool = False
+    xy: np.ndarray, centre0: np.ndarray, radius0: float, *, scale_m: float = 0.02
 ) -> tuple[np.ndarray, np.ndarray, float]:
     """Robust geometric circle through points ``(N, 2)``: Cauchy loss of scale ``scale_m`` on
     the distances to the circle (branches, mixed pixels and a neighbour's returns inside the
     gate must not pull it), then the covariance from the points within 3 robust sigmas.
 
     Returns ``(cx, cy, r)``, its ``(3, 3)`` covariance and the RMS residual of those points (m).
-    ``reference`` fits with SciPy's public ``least_squares`` (what :func:`_trf_cauchy` is
-    tested against).
+    The fit is SciPy's ``least_squares(method="trf", loss="cauchy")`` compiled
+    (:func:`mapreview.maps.kernels.trf_circle`); :func:`fit_circle_reference` is SciPy's call.
     """
+    xy = np.asarray(xy, float).reshape(-1, 2)
+    centre = np.asarray(centre0, float)[None, :2]
+    x, cov, rms = fit_circles(xy, np.array([0, xy.shape[0]]), centre, np.array([radius0], float), scale_m=scale_m)
+    return x[0], cov[0], float(rms[0])
+
+
+def fit_circles(
+    xy: np.ndarray, bounds: np.ndarray, centres0: np.ndarray, radii0: np.ndarray, *, scale_m: float = 0.02
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`fit_circle` of many circles in one compiled call: circle ``k`` through the points
+    ``xy[bounds[k]:bounds[k + 1]]``, from ``centres0[k]``, ``radii0[k]``. Returns ``(K, 3)``
+    circles, ``(K, 3, 3)`` covariances and ``(K,)`` RMS residuals."""
+    start = np.column_stack([np.asarray(centres0, float).reshape(-1, 2), np.maximum(np.asarray(radii0, float), 1e-3)])
+    bounds = np.ascontiguousarray(bounds, np.int64)
+    if bounds.shape != (start.shape[0] + 1,) or np.any(np.diff(bounds) < 1):
+        raise ValueError("fit_circles needs one point or more per circle, bounds[k]:bounds[k + 1]")
+    x, res, jac, _ = kernels.fit_circles(np.ascontiguousarray(xy, np.float64), bounds, start, float(scale_m))
+    inl, s2, rms = kernels.circle_inliers(res, bounds)
+    jtj = np.empty((start.shape[0], 3, 3))
+    for k in range(start.shape[0]):
+        J = jac[bounds[k] : bounds[k + 1]][inl[bounds[k] : bounds[k + 1]]]
+        jtj[k] = J.T @ J
+    return x, s2[:, None, None] * _inverse(jtj), rms
+
+
+def _inverse(a: np.ndarray) -> np.ndarray:
+    """``(K, 3, 3)`` inverses of ``a``, NaN for the singular ones."""
+    try:
+        return np.linalg.inv(a)
+    except np.linalg.LinAlgError:
+        out = np.full(a.shape, np.nan)
+        for k in range(a.shape[0]):
+            try:
+                out[k] = np.linalg.inv(a[k])
+            except np.linalg.LinAlgError:
+                pass
+        return out
+
+
+def fit_circle_reference(
+    xy: np.ndarray, centre0: np.ndarray, radius0: float, *, scale_m: float = 0.02
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """:func:`fit_circle` with SciPy's public ``least_squares`` (what the compiled fit is
+    tested against)."""
     xy = np.asarray(xy, float)
     px, py = np.ascontiguousarray(xy[:, 0]), np.ascontiguousarray(xy[:, 1])
 
@@ -150,12 +150,26 @@ def fit_circle(
         return J
 
     start = np.array([centre0[0], centre0[1], max(radius0, 1e-3)])
-    if reference:
-        sol = optimize.least_squares(residual, start, jac=jacobian, loss="cauchy", f_scale=scale_m, method="trf")
-        # scipy-stubs type jac as dense, sparse or a LinearOperator; a dense jac callable gives dense
-        x, res, jac = sol.x, sol.fun, np.asarray(sol.jac)
-    else:
-        x, res, jac = _trf_cauchy(residual, jacobian, start, scale_m)
+    sol = optimize.least_squares(residual, start, jac=jacobian, loss="cauchy", f_scale=scale_m, method="trf")
+    # scipy-stubs type jac as dense, sparse or a LinearOperator; a dense jac callable gives dense
+    cov, rms = _circle_covariance(sol.fun, np.asarray(sol.jac))
+    return sol.x, cov, rms
+
+
+def fit_circles_reference(
+    xy: np.ndarray, bounds: np.ndarray, centres0: np.ndarray, radii0: np.ndarray, *, scale_m: float = 0.02
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`fit_circles` with :func:`fit_circle_reference`, one circle after the other."""
+    n = np.asarray(radii0).shape[0]
+    fits = [fit_circle_reference(xy[bounds[k] : bounds[k + 1]], centres0[k], float(radii0[k]), scale_m=scale_m) for k in range(n)]
+    if not fits:
+        return np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros(0)
+    return np.array([f[0] for f in fits]), np.array([f[1] for f in fits]), np.array([f[2] for f in fits])
+
+
+def _circle_covariance(res: np.ndarray, jac: np.ndarray) -> tuple[np.ndarray, float]:
+    """``s² (JᵀJ)⁻¹`` and the RMS residual of the points within 3 robust sigmas of a robust fit
+    with residuals ``res`` and (loss-scaled) Jacobian ``jac``."""
     sigma = max(1.4826 * float(np.median(np.abs(res - np.median(res)))), 1e-3)
     inl = np.abs(res) <= 3 * sigma
     J, r_in = jac[inl], res[inl]
@@ -165,7 +179,7 @@ def fit_circle(
         cov = s2 * np.linalg.inv(J.T @ J)
     except np.linalg.LinAlgError:
         cov = np.full((3, 3), np.nan)
-    return x, cov, float(np.sqrt(np.mean(r_in * r_in))) if r_in.size else float("nan")
+    return cov, float(np.sqrt(np.mean(r_in * r_in))) if r_in.size else float("nan")
 
 
 def stem_groups(graph: PoseGraph, solution: Solution) -> np.ndarray:
@@ -226,24 +240,12 @@ def tree_inventory(
     xy_cov = _observation_cov(graph, solution, m, row_of)
 
     if cloud is not None and len(cloud):
-        support = support_points(cloud, graph, centres, radii, gate_m=config.tree_gate_m, kdtree=kdtree)
-        pts_all = cloud.xyz_m[:, :2].astype(np.float64)
-        refitted = 0
-        for k, lms in enumerate(members):
-            idx = np.unique(np.concatenate([support[lm] for lm in lms]))
-            if idx.size < config.tree_min_points:
-                continue
-            p, cov, rms = fit_circle(pts_all[idx], start_xy[k], start_r[k])
-            moved = np.hypot(*(p[:2] - start_xy[k]))
-            limit = float(np.max(radii[lms])) + config.tree_gate_m
-            if not (0 < p[2] <= limit and moved <= limit):
-                continue  # the arc is too short to pin the circle down: keep the graph's
-            xy[k], radius[k] = p[:2], p[2]
-            xy_cov[k] = cov[:2, :2]
-            radius_std[k] = np.sqrt(max(cov[2, 2], 0.0))
-            spread[k] = rms
-            refitted += 1
-        log.debug("refitted %d of %d tree circles (%d landmarks) to the %s map", refitted, m, n, cloud.trajectory)
+        rows, p, cov, rms = _refit_stems(cloud, graph, centres, radii, members, start_xy, start_r, config, kdtree)
+        xy[rows], radius[rows] = p[:, :2], p[:, 2]
+        xy_cov[rows] = cov[:, :2, :2]
+        radius_std[rows] = np.sqrt(np.maximum(cov[:, 2, 2], 0.0))
+        spread[rows] = rms
+        log.debug("refitted %d of %d tree circles (%d landmarks) to the %s map", rows.size, m, n, cloud.trajectory)
 
     return TreeInventory(
         xy_m=xy,
@@ -254,6 +256,35 @@ def tree_inventory(
         contour_spread_m=spread,
         landmark_ids=tuple(members),
     )
+
+
+def _refit_stems(
+    cloud: MapCloud,
+    graph: PoseGraph,
+    centres: np.ndarray,
+    radii: np.ndarray,
+    members: list[np.ndarray],
+    start_xy: np.ndarray,
+    start_r: np.ndarray,
+    config: MapsConfig,
+    kdtree: spatial.cKDTree | None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The stems' circles refitted to their pooled support (:func:`tree_inventory`), all in one
+    :func:`fit_circles` call, gated around the landmarks' ``centres`` and graph ``radii``:
+    ``(rows, circles, covariances, RMS residuals)`` of the stems whose refit is kept."""
+    support = support_points(cloud, graph, centres, radii, gate_m=config.tree_gate_m, kdtree=kdtree)
+    # one landmark's support is sorted and unique already
+    pooled = [support[lms[0]] if lms.size == 1 else np.unique(np.concatenate([support[lm] for lm in lms])) for lms in members]
+    fit = np.flatnonzero([idx.size >= config.tree_min_points for idx in pooled]).astype(np.int64)
+    bounds = np.concatenate([[0], np.cumsum([pooled[k].size for k in fit])]).astype(np.int64)
+    pts_all = cloud.xyz_m[:, :2].astype(np.float64)
+    pts = pts_all[np.concatenate([pooled[k] for k in fit])] if fit.size else np.zeros((0, 2))
+    p, cov, rms = fit_circles(pts, bounds, start_xy[fit], start_r[fit])
+    moved = np.hypot(*(p[:, :2] - start_xy[fit]).T)
+    limit = np.array([np.max(radii[members[k]]) for k in fit]) + config.tree_gate_m
+    # an arc too short to pin the circle down leaves the gate: the stem keeps the graph's
+    keep = (p[:, 2] > 0) & (p[:, 2] <= limit) & (moved <= limit)
+    return fit[keep], p[keep], cov[keep], rms[keep]
 
 
 def _observation_cov(graph: PoseGraph, solution: Solution, n: int, row_of: np.ndarray) -> np.ndarray:
