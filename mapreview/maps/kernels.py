@@ -1,4 +1,5 @@
-"""Compiled inner loop of the occupancy grid (numba, ``cache=True``).
+"""Compiled inner loops of the maps (numba, ``cache=True``): the occupancy grid's ray casting and
+the stems' robust circle refit.
 
 :func:`cast_rays` does what the OpenCV reference in :mod:`mapreview.maps.occupancy` does with
 one ``cv2.polylines`` call and one mask per scan (and NumPy's ``unique`` for the hits), in one
@@ -6,7 +7,15 @@ pass over all scans: the same 8-connected
 lines (OpenCV's ``LineIterator``: drawn from the left end point, the same error term and the same
 clipping to the grid as ``clipLine``), each scan counted at most once per cell and not in the
 cells it hits. Without a mask per scan and the Python loop around it, the cost is the cells the
-rays cross. Compiled at the first call (numba imported then: :func:`mapreview.lazy.lazy_njit`).
+rays cross.
+
+:func:`fit_circles` runs SciPy's ``least_squares(method="trf", loss="cauchy")`` (its
+``trf_no_bounds`` loop, :func:`trf_circle`) over all stems of a map in one call, operation for
+operation: NumPy's pairwise sums, the BLAS ``ddot``/``dgemv`` and LAPACK ``gesdd`` calls NumPy and
+SciPy make (numba binds SciPy's), so most fits agree with SciPy's to the last bit; only NumPy's
+vectorized ``log1p`` and ``pow``, which differ from the C library's in the last bit for a few
+per cent of arguments, are not reproduced. Compiled at the first call (numba imported then:
+:func:`mapreview.lazy.lazy_njit`).
 """
 
 from __future__ import annotations
