@@ -3,7 +3,8 @@
 The products the quality figures need (the raw cloud, the tree inventory, the cells hit) are
 computed at once; the cleaned cloud and the ray-cast occupancy grid only when first asked for
 (the exported trajectory's map, the app's drawing), and then kept, so each product is made at
-most once per trajectory. One KD-tree of the raw cloud serves the tree refits and the figures.
+most once per trajectory. The tree gates and contour spreads find their points on a grid of
+buckets (:mod:`mapreview.maps.neighbours`), the revisit distance on a KD-tree of the raw cloud.
 """
 
 from __future__ import annotations
@@ -147,7 +148,7 @@ def build_layers(
     kind = trajectory or solution.kind
     raw = project_scans(flight, frontend, solution.poses, trajectory=kind, config=config)
     tree = map_kdtree(raw)
-    inventory = tree_inventory(graph, solution, raw, config=config, kdtree=tree)
+    inventory = tree_inventory(graph, solution, raw, config=config)
     hits = hit_cell_count(flight, frontend, solution.poses, config) if with_grid else None
     return MapLayers(
         trajectory=kind,

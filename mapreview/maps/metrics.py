@@ -27,6 +27,7 @@ import numpy as np
 from mapreview.config import MapsConfig
 from mapreview.geometry import align_se2, interpolate_poses, trajectory_errors, transform_points
 from mapreview.lazy import lazy_module
+from mapreview.maps.neighbours import points_in_balls
 from mapreview.maps.occupancy import OccupancyGrid
 from mapreview.types import Flight, FrontEnd, MapCloud, PoseGraph, Solution, TreeInventory
 
@@ -66,23 +67,25 @@ def _first_other(
     return np.where(has, dist[np.arange(q.size), first], np.nan), has
 
 
-def contour_spreads(cloud: MapCloud, inventory: TreeInventory, *, gate_m: float, kdtree: spatial.cKDTree | None = None) -> np.ndarray:
+def contour_spreads(cloud: MapCloud, inventory: TreeInventory, *, gate_m: float) -> np.ndarray:
     """``(L,)`` RMS distance (m) of the cloud's points within ``gate_m`` of each tree's circle to
-    that circle (NaN for a tree with fewer than 3 such points). All keyframes count.
-    ``kdtree`` may pass the ``cKDTree`` of the cloud's x-y already built."""
+    that circle (NaN for a tree with fewer than 3 such points). All keyframes count. The points
+    come from :func:`~mapreview.maps.neighbours.points_in_balls` (ascending, as SciPy's
+    ``query_ball_point`` lists them, so each mean adds them in the same order)."""
     n = len(inventory)
     out = np.full(n, np.nan)
     if n == 0 or len(cloud) == 0:
         return out
     xy = cloud.xyz_m[:, :2].astype(np.float64)
-    near = (kdtree if kdtree is not None else spatial.cKDTree(xy)).query_ball_point(inventory.xy_m, r=inventory.radius_m + gate_m)
-    for i, idx in enumerate(near):
-        if len(idx) < 3:
-            continue
-        d = np.hypot(*(xy[idx] - inventory.xy_m[i]).T) - inventory.radius_m[i]
-        d = d[np.abs(d) <= gate_m]
-        if d.size >= 3:
-            out[i] = float(np.sqrt(np.mean(d * d)))
+    indptr, idx = points_in_balls(xy, inventory.xy_m, inventory.radius_m + gate_m)
+    tree_of = np.repeat(np.arange(n), np.diff(indptr))
+    d = np.hypot(*(xy[idx] - inventory.xy_m[tree_of]).T) - inventory.radius_m[tree_of]
+    keep = np.abs(d) <= gate_m
+    d, tree_of = d[keep], tree_of[keep]
+    bounds = np.searchsorted(tree_of, np.arange(n + 1))
+    for i in np.flatnonzero(np.diff(bounds) >= 3):
+        di = d[bounds[i] : bounds[i + 1]]
+        out[i] = float(np.sqrt(np.mean(di * di)))
     return out
 
 
@@ -147,7 +150,8 @@ def point_entropy(cloud: MapCloud, cell_m: float) -> float:
         return float("nan")
     cells = np.floor(cloud.xyz_m[:, :2].astype(np.float64) / cell_m).astype(np.int64)
     # one integer per cell, ordered as the (x, y) rows are: the counts come in the same order
-    cells -= cells.min(axis=0)
+    cells[:, 0] -= cells[:, 0].min()  # column by column: the same as cells.min(axis=0), faster
+    cells[:, 1] -= cells[:, 1].min()
     _, counts = np.unique(cells[:, 0] * (int(cells[:, 1].max()) + 1) + cells[:, 1], return_counts=True)
     p = counts / counts.sum()
     return float(-(p * np.log2(p)).sum())
@@ -171,7 +175,7 @@ def map_quality(
     config = config or MapsConfig()
     if len(cloud) == 0:
         kdtree = None
-    spread = contour_spreads(cloud, inventory, gate_m=config.tree_gate_m, kdtree=kdtree)
+    spread = contour_spreads(cloud, inventory, gate_m=config.tree_gate_m)
     dup, same = duplicate_pairs(inventory, gap_m=config.duplicate_gap_m)
     finite = spread[np.isfinite(spread)]
     out = {

@@ -20,6 +20,7 @@ from mapreview.errors import ExportError
 from mapreview.geometry import compose
 from mapreview.lazy import lazy_module
 from mapreview.maps.kernels import cast_rays
+from mapreview.maps.neighbours import column_bounds
 from mapreview.maps.project import _check_poses, laser_in_body
 from mapreview.types import Flight, FrontEnd
 
@@ -126,9 +127,10 @@ def _beams(flight: Flight, frontend: FrontEnd, poses: np.ndarray, config: MapsCo
     hit_xy *= ranges[k_idx, b_idx][:, None]
     hit_xy += laser_pose[k_idx, :2]
     del b_idx
-    lo, hi = laser_pose[:, :2].min(0), laser_pose[:, :2].max(0)
+    lo, hi = column_bounds(laser_pose[:, :2])
     if hit_xy.size:
-        lo, hi = np.minimum(lo, hit_xy.min(0)), np.maximum(hi, hit_xy.max(0))
+        hit_lo, hit_hi = column_bounds(hit_xy)
+        lo, hi = np.minimum(lo, hit_lo), np.maximum(hi, hit_hi)
     lo = lo - config.grid_margin_m
     hi = hi + config.grid_margin_m
     w, h = (np.ceil((hi - lo) / res).astype(int) + 1).tolist()

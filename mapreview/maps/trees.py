@@ -25,13 +25,13 @@ from mapreview.backend.graph import landmark_groups
 from mapreview.config import MapsConfig
 from mapreview.geometry import rot2
 from mapreview.lazy import lazy_module
+from mapreview.maps.neighbours import points_in_balls
 from mapreview.types import MapCloud, PoseGraph, Solution, TreeInventory
 
 if TYPE_CHECKING:
-    from scipy import optimize, spatial
+    from scipy import optimize
 else:
     optimize = lazy_module("scipy.optimize")
-    spatial = lazy_module("scipy.spatial")
 
 log = logging.getLogger(__name__)
 
@@ -65,32 +65,37 @@ def support_points(
     radii_m: np.ndarray,
     *,
     gate_m: float,
-    kdtree: spatial.cKDTree | None = None,
 ) -> list[np.ndarray]:
-    """Per landmark, the indices into ``cloud`` of its supporting contour points (see module).
+    """Per landmark, the indices into ``cloud`` of its supporting contour points (see module),
+    ascending.
 
-    ``centres_xy`` ``(L, 2)`` and ``radii_m`` ``(L,)`` are the circles to gate around;
-    ``kdtree`` may pass the ``cKDTree`` of the cloud's x-y already built.
+    ``centres_xy`` ``(L, 2)`` and ``radii_m`` ``(L,)`` are the circles to gate around. The
+    points within ``r + gate_m`` of a centre come from :func:`~mapreview.maps.neighbours.points_in_balls`
+    (what SciPy's ``query_ball_point`` lists); then those of the landmark's observing keyframes
+    within ``gate_m`` of its circle are kept, for all landmarks at once.
     """
+    centres_xy = np.asarray(centres_xy, float).reshape(-1, 2)
+    radii_m = np.asarray(radii_m, float).reshape(-1)
     n = centres_xy.shape[0]
     if len(cloud) == 0 or n == 0:
         return [np.zeros(0, np.int64) for _ in range(n)]
     xy = cloud.xyz_m[:, :2].astype(np.float64)
-    tree = kdtree if kdtree is not None else spatial.cKDTree(xy)
-    near = tree.query_ball_point(centres_xy, r=radii_m + gate_m)
-    order = np.argsort(graph.obs_landmark, kind="stable")
-    bounds = np.searchsorted(graph.obs_landmark[order], np.arange(n + 1))
-    out = []
-    for lm in range(n):
-        idx = np.asarray(near[lm], np.int64)
-        observers = np.asarray(graph.obs_pose, np.int64)[order[bounds[lm] : bounds[lm + 1]]]
-        if idx.size:
-            idx = idx[np.isin(cloud.keyframe[idx], observers)]
-        if idx.size:
-            d = np.hypot(*(xy[idx] - centres_xy[lm]).T)
-            idx = np.sort(idx[np.abs(d - radii_m[lm]) <= gate_m])
-        out.append(idx)
-    return out
+    indptr, idx = points_in_balls(xy, centres_xy, radii_m + gate_m)
+    lm = np.repeat(np.arange(n, dtype=np.int64), np.diff(indptr))
+    # observed by the point's keyframe: its (landmark, keyframe) pair among the observations'
+    kf = cloud.keyframe[idx].astype(np.int64)
+    obs_lm, obs_kf = np.asarray(graph.obs_landmark, np.int64), np.asarray(graph.obs_pose, np.int64)
+    stride = int(max(kf.max(initial=0), obs_kf.max(initial=0))) + 1
+    pairs = np.unique(obs_lm * stride + obs_kf)
+    key = lm * stride + kf
+    at = np.minimum(np.searchsorted(pairs, key), max(pairs.size - 1, 0))
+    keep = pairs[at] == key if pairs.size else np.zeros(key.size, bool)
+    idx, lm = idx[keep], lm[keep]
+    d = np.hypot(*(xy[idx] - centres_xy[lm]).T)
+    keep = np.abs(d - radii_m[lm]) <= gate_m
+    idx, lm = idx[keep], lm[keep]
+    bounds = np.searchsorted(lm, np.arange(n + 1))
+    return [idx[bounds[i] : bounds[i + 1]] for i in range(n)]
 
 
 def _trf_cauchy(
@@ -190,7 +195,6 @@ def tree_inventory(
     cloud: MapCloud | None = None,
     *,
     config: MapsConfig | None = None,
-    kdtree: spatial.cKDTree | None = None,
 ) -> TreeInventory:
     """One row per stem, in the world frame of ``solution``; ``landmark_ids`` maps each row to
     the graph's landmarks it merges (landmarks tied by a loop the solution keeps, see
@@ -226,7 +230,7 @@ def tree_inventory(
     xy_cov = _observation_cov(graph, solution, m, row_of)
 
     if cloud is not None and len(cloud):
-        support = support_points(cloud, graph, centres, radii, gate_m=config.tree_gate_m, kdtree=kdtree)
+        support = support_points(cloud, graph, centres, radii, gate_m=config.tree_gate_m)
         pts_all = cloud.xyz_m[:, :2].astype(np.float64)
         refitted = 0
         for k, lms in enumerate(members):
