@@ -46,11 +46,12 @@ _NN_K_FIRST = 8  # most samples find a point of another pass among their 8 neare
 
 def map_kdtree(cloud: MapCloud) -> spatial.cKDTree | None:
     """The ``cKDTree`` of the cloud's x-y that the tree refits and the figures share (None for
-    an empty cloud). Built unbalanced and without shrinking the nodes to their points, which
-    halves the build on a map's ~10^6 points; the queries answer the same (exact searches)."""
+    an empty cloud). Built unbalanced, without shrinking the nodes to their points and with 32
+    points a leaf (SciPy's default 16), which takes a third of the default build on a map's
+    ~10^6 points; the queries answer the same (exact searches)."""
     if len(cloud) == 0:
         return None
-    return spatial.cKDTree(cloud.xyz_m[:, :2].astype(np.float64), balanced_tree=False, compact_nodes=False)
+    return spatial.cKDTree(cloud.xyz_m[:, :2].astype(np.float64), leafsize=32, balanced_tree=False, compact_nodes=False)
 
 
 def _first_other(
@@ -132,6 +133,10 @@ def revisit_nn(
     t = cloud.stamp_ns[q]
     ask = np.flatnonzero((t - cloud.stamp_ns.min() >= gap_ns) | (cloud.stamp_ns.max() - t >= gap_ns))
     if ask.size:
+        # asked in the order of half-metre cells: neighbouring queries walk the same branches
+        # of the tree (each answer is the same in any order; half the query time)
+        cell = np.floor(xy[q[ask]] / 0.5).astype(np.int64)
+        ask = ask[np.lexsort((cell[:, 0], cell[:, 1]))]
         tree = kdtree if kdtree is not None else spatial.cKDTree(xy)
         # the same answer as one query of k neighbours: the nearest point of another pass among
         # the first few is the nearest among the k; only the samples without one ask for all k
