@@ -29,6 +29,7 @@ from mapreview.geometry import align_se2, interpolate_poses, trajectory_errors, 
 from mapreview.lazy import lazy_module
 from mapreview.maps.neighbours import points_in_balls
 from mapreview.maps.occupancy import OccupancyGrid
+from mapreview.maps.project import spatial_order
 from mapreview.types import Flight, FrontEnd, MapCloud, PoseGraph, Solution, TreeInventory
 
 if TYPE_CHECKING:
@@ -135,8 +136,7 @@ def revisit_nn(
     if ask.size:
         # asked in the order of half-metre cells: neighbouring queries walk the same branches
         # of the tree (each answer is the same in any order; half the query time)
-        cell = np.floor(xy[q[ask]] / 0.5).astype(np.int64)
-        ask = ask[np.lexsort((cell[:, 0], cell[:, 1]))]
+        ask = ask[spatial_order(xy[q[ask]], 0.5)]
         tree = kdtree if kdtree is not None else spatial.cKDTree(xy)
         # the same answer as one query of k neighbours: the nearest point of another pass among
         # the first few is the nearest among the k; only the samples without one ask for all k

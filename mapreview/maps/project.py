@@ -132,6 +132,13 @@ def project_scans(
     return MapCloud(trajectory=trajectory, xyz_m=xyz, stamp_ns=stamp, keyframe=kf.astype(np.int32))
 
 
+def spatial_order(xyz: np.ndarray, cell_m: float) -> np.ndarray:
+    """The indices of points ``(N, 2+)`` sorted by the ``cell_m`` cell of their x-y (row by row
+    of cells, in index order within a cell): an order in which nearby points come together."""
+    cell = np.floor(np.asarray(xyz)[:, :2].astype(np.float64) / cell_m).astype(np.int64)
+    return np.lexsort((cell[:, 0], cell[:, 1]))
+
+
 def _subset(cloud: MapCloud, index: np.ndarray) -> MapCloud:
     index = np.asarray(index, dtype=np.int64)
     return MapCloud(
@@ -185,14 +192,19 @@ def remove_outliers(
     within ``radius_m``), or ``"none"``."""
     if method == "none" or len(cloud) <= neighbors:
         return cloud
-    pcd = _o3d_cloud(cloud)
+    # Open3D searches each point's neighbours in the order of the points: sorted by metre
+    # cells, neighbouring searches walk the same branches of its KD-tree (the downsampled
+    # points come in hash order; ~2.5 times faster). The neighbours, so each point's mean
+    # distance, are the same; the kept points are taken back to their own order.
+    order = spatial_order(cloud.xyz_m, 1.0)
+    pcd = _o3d_cloud(_subset(cloud, order))
     if method == "statistical":
         _, keep = pcd.remove_statistical_outlier(nb_neighbors=int(neighbors), std_ratio=float(std_ratio))
     elif method == "radius":
         _, keep = pcd.remove_radius_outlier(nb_points=int(neighbors), radius=float(radius_m))
     else:
         raise ExportError(f"unknown outlier method {method!r}; use 'statistical', 'radius' or 'none'")
-    return _subset(cloud, np.sort(np.asarray(keep, dtype=np.int64)))
+    return _subset(cloud, np.sort(order[np.asarray(keep, dtype=np.int64)]))
 
 
 def clean_cloud(cloud: MapCloud, config: MapsConfig) -> MapCloud:
