@@ -71,12 +71,14 @@ def cast_rays(
     hits = np.zeros((h, w), np.int32)
     n_scans, n_beams = reaches.shape
     if n_scans < 32767:  # half the memory traffic
-        p16 = np.zeros((h, w), np.int16)
-        _cast(origin, ends, reaches, hit_cells, hit_bounds, w, h, hits, p16, np.full((h, w), -1, np.int16))
-        return hits, p16.astype(np.int32)
-    passes = np.zeros((h, w), np.int32)
-    _cast(origin, ends, reaches, hit_cells, hit_bounds, w, h, hits, passes, np.full((h, w), -1, np.int32))
-    return hits, passes
+        s16 = np.zeros((h, w, 2), np.int16)
+        s16[:, :, 0] = -1
+        _cast(origin, ends, reaches, hit_cells, hit_bounds, w, h, hits, s16)
+        return hits, s16[:, :, 1].astype(np.int32)
+    s32 = np.zeros((h, w, 2), np.int32)
+    s32[:, :, 0] = -1
+    _cast(origin, ends, reaches, hit_cells, hit_bounds, w, h, hits, s32)
+    return hits, np.ascontiguousarray(s32[:, :, 1])
 
 
 @lazy_njit(cache=True, error_model="numpy")
@@ -89,17 +91,17 @@ def _cast(
     w: int,
     h: int,
     hits: np.ndarray,
-    passes: np.ndarray,
-    seen: np.ndarray,
+    state: np.ndarray,
 ) -> None:
-    """:func:`cast_rays` into ``hits``, ``passes`` and ``seen`` (the last scan that crossed or
-    hit each cell, -1 at first), whose integer type holds the number of scans."""
+    """:func:`cast_rays` into ``hits`` and ``state`` ``(h, w, 2)``: per cell the last scan that
+    crossed or hit it (-1 at first) and the number of scans whose rays crossed it, side by side
+    (one memory access a cell), in an integer type that holds the number of scans."""
     n_scans, n_beams = reaches.shape
     for k in range(n_scans):
         for i in range(hit_bounds[k], hit_bounds[k + 1]):
             c, r = hit_cells[i, 0], hit_cells[i, 1]
-            if 0 <= c < w and 0 <= r < h and seen[r, c] != k:
-                seen[r, c] = k
+            if 0 <= c < w and 0 <= r < h and state[r, c, 0] != k:
+                state[r, c, 0] = k
                 hits[r, c] += 1
         for b in range(n_beams):
             if not reaches[k, b]:
@@ -128,9 +130,9 @@ def _cast(
             x, y = x1, y1
             if vert:  # one step in y per cell, in x where the error term says
                 for _ in range(dx + 1):
-                    if seen[y, x] != k:
-                        seen[y, x] = k
-                        passes[y, x] += 1
+                    if state[y, x, 0] != k:
+                        state[y, x, 0] = k
+                        state[y, x, 1] += 1
                     if err < 0:
                         err += plus
                         x += 1
@@ -138,9 +140,9 @@ def _cast(
                     y += sy
             else:
                 for _ in range(dx + 1):
-                    if seen[y, x] != k:
-                        seen[y, x] = k
-                        passes[y, x] += 1
+                    if state[y, x, 0] != k:
+                        state[y, x, 0] = k
+                        state[y, x, 1] += 1
                     if err < 0:
                         err += plus
                         y += sy
