@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import functools
 import importlib
+import sys
 import threading
 import types
 from collections.abc import Callable
@@ -95,3 +96,61 @@ def lazy_njit(**options: Any) -> Callable[[F], F]:
         return cast(F, LazyKernel(func, options))
 
     return wrap
+
+
+# Open3D's package imports its Jupyter viewer (``open3d.visualization.draw_plotly``), which loads
+# Plotly and Dash: about half of ``import open3d``'s CPU time, for a viewer this package never
+# uses. :func:`import_open3d` puts a stand-in for that module in first; its three functions
+# load the real module when one of them is called.
+_O3D_PLOTLY = "open3d.visualization.draw_plotly"
+_O3D_PLOTLY_NAMES = ("get_plotly_fig", "draw_plotly", "draw_plotly_server")
+_O3D_LOCK = threading.Lock()
+
+
+def _real_plotly_viewer() -> Any:
+    """Open3D's own ``draw_plotly`` module, loaded in place of the stand-in."""
+    with _O3D_LOCK:
+        stub = sys.modules.get(_O3D_PLOTLY)
+        if getattr(stub, "__mapreview_stub__", False):
+            del sys.modules[_O3D_PLOTLY]
+            try:
+                real = importlib.import_module(_O3D_PLOTLY)
+            except BaseException:
+                sys.modules[_O3D_PLOTLY] = stub  # type: ignore[assignment]
+                raise
+            viz = importlib.import_module("open3d.visualization")
+            for name in _O3D_PLOTLY_NAMES:  # the package's names, as its own import binds them
+                setattr(viz, name, getattr(real, name))
+        return sys.modules[_O3D_PLOTLY]
+
+
+def _plotly_stand_in() -> types.ModuleType:
+    stub = types.ModuleType(_O3D_PLOTLY, "stand-in for Open3D's Plotly viewer (mapreview.lazy.import_open3d)")
+    stub.__dict__["__mapreview_stub__"] = True
+    for name in _O3D_PLOTLY_NAMES:
+
+        def forward(*args: Any, _name: str = name, **kwargs: Any) -> Any:
+            return getattr(_real_plotly_viewer(), _name)(*args, **kwargs)
+
+        forward.__name__ = name
+        setattr(stub, name, forward)
+    return stub
+
+
+def import_open3d() -> Any:
+    """``import open3d``, without its Plotly/Dash viewer loaded until one of its functions is
+    called (the rest of Open3D as imported). An Open3D whose viewer module has other names is
+    imported as it is."""
+    module = sys.modules.get("open3d")
+    if module is not None:
+        return module
+    with _O3D_LOCK:
+        if "open3d" not in sys.modules and _O3D_PLOTLY not in sys.modules:
+            sys.modules[_O3D_PLOTLY] = _plotly_stand_in()
+    try:
+        return importlib.import_module("open3d")
+    except ImportError:
+        with _O3D_LOCK:
+            if getattr(sys.modules.get(_O3D_PLOTLY), "__mapreview_stub__", False):
+                del sys.modules[_O3D_PLOTLY]
+        return importlib.import_module("open3d")

@@ -287,3 +287,22 @@ out = [before, "numba" in sys.modules, compiled, pose.tolist(), reference.tolist
     assert n_corr == 41
     assert pose == pytest.approx(reference, abs=1e-12)
     assert pose == pytest.approx([-0.04, 0.03, 0.0], abs=1e-9)  # the shift undone: x_t = x_s + t
+
+
+def test_open3d_is_imported_without_its_plotly_viewer_until_that_is_used(tmp_path: Path) -> None:
+    """``lazy.import_open3d`` leaves Plotly and Dash unloaded (half of Open3D's import); the
+    viewer's functions still work, with Open3D's own module loaded at their first call."""
+    body = """
+import numpy as np
+from mapreview.lazy import import_open3d
+o3d = import_open3d()
+pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.random.default_rng(0).random((50, 3))))
+down = len(pcd.voxel_down_sample(0.2).points)
+before = [m in sys.modules for m in ("plotly", "dash")]
+fig = o3d.visualization.get_plotly_fig([pcd])
+viewer = sys.modules["open3d.visualization.draw_plotly"]
+out = [before, [m in sys.modules for m in ("plotly", "dash")], type(fig).__name__, 0 < down <= 50,
+       o3d.visualization.get_plotly_fig is viewer.get_plotly_fig, import_open3d() is o3d]
+"""
+    got = _loaded_after(CHECK.format(body=body, heavy=()), tmp_path)
+    assert got["out"] == [[False, False], [True, True], "Figure", True, True, True]

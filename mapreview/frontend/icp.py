@@ -28,6 +28,7 @@ import numpy as np
 
 from mapreview.frontend import kernels
 from mapreview.frontend.matching import MatchResult
+from mapreview.lazy import import_open3d
 
 if TYPE_CHECKING:
     import open3d as o3d
@@ -66,7 +67,7 @@ def scan_points(ranges_m: np.ndarray, angles_rad: np.ndarray, laser_pose: np.nda
 def make_cloud(xy: np.ndarray, *, voxel_m: float) -> ScanCloud:
     """An Open3D cloud of ordered scan points ``(N, 2)`` with normals from the neighbouring
     beams (the perpendicular of the local tangent)."""
-    import open3d as o3d
+    o3d = import_open3d()
 
     xy = np.asarray(xy, float)
     if len(xy) >= 3:
@@ -88,7 +89,7 @@ def make_cloud(xy: np.ndarray, *, voxel_m: float) -> ScanCloud:
 
 def merge_clouds(clouds: list[ScanCloud], poses: list[np.ndarray], *, voxel_m: float) -> ScanCloud:
     """One cloud of several scans, each moved by its pose ``(3,)`` (points and normals)."""
-    import open3d as o3d
+    o3d = import_open3d()
 
     pts, nrm = [], []
     for c, p in zip(clouds, poses, strict=True):
@@ -168,7 +169,7 @@ def _register_open3d(
     target: ScanCloud, source: ScanCloud, prior: np.ndarray, max_distance_m: float, iterations: int
 ) -> tuple[np.ndarray, np.ndarray, float, np.ndarray]:
     """Open3D's point-to-point ICP: pose, correspondences, RMSE and information (x, y, yaw)."""
-    import open3d as o3d
+    o3d = import_open3d()
 
     reg = o3d.pipelines.registration
     est = reg.TransformationEstimationPointToPoint()
@@ -262,7 +263,7 @@ def register_search(
     :func:`register` at ``distances_m[-1]`` (its covariance, inliers and RMSE). When the
     translation's variance along one direction exceeds ``degenerate_ratio`` times the other's (a
     corridor), the translation along it is ``priors[0]``'s (0 disables)."""
-    import open3d as o3d
+    o3d = import_open3d()
 
     reg = o3d.pipelines.registration
     fail = MatchResult(np.asarray(priors[0], float).copy(), np.diag([1e6, 1e6, 1e3]), np.zeros((0, 2), int), 0, np.nan, False)

@@ -32,7 +32,7 @@ import numpy as np
 
 from mapreview.frontend import icp
 from mapreview.frontend.matching import MatchResult
-from mapreview.lazy import lazy_module
+from mapreview.lazy import import_open3d, lazy_module
 
 if TYPE_CHECKING:
     from scipy import spatial
@@ -177,7 +177,7 @@ def register_submap(
     :func:`line_covariance`. When the translation's variance along one direction exceeds
     ``degenerate_ratio`` times the other's (a corridor), the translation along it is
     ``priors[0]``'s (0 disables); the covariance keeps that direction's large variance."""
-    import open3d as o3d
+    o3d = import_open3d()
 
     reg = o3d.pipelines.registration
     p0 = np.asarray(priors[0], float)

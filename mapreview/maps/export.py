@@ -42,6 +42,7 @@ from mapreview.backend.g2o import write_g2o
 from mapreview.config import Config, MapsConfig
 from mapreview.errors import ExportError
 from mapreview.geometry import quat_from_yaw
+from mapreview.lazy import import_open3d
 from mapreview.maps.build import MapLayers, build_layers
 from mapreview.maps.geo import local_to_wgs84
 from mapreview.maps.mcap_export import write_mcap
@@ -112,7 +113,7 @@ def _stamp_s(cloud: MapCloud) -> np.ndarray:
 # --------------------------------------------------------------------------------------------
 # point clouds
 def _tensor_cloud(cloud: MapCloud) -> o3d.t.geometry.PointCloud:
-    import open3d as o3d
+    o3d = import_open3d()
 
     cpu = o3d.core.Device("CPU:0")
     pcd = o3d.t.geometry.PointCloud(o3d.core.Tensor(np.ascontiguousarray(cloud.xyz_m, np.float32), o3d.core.float32, cpu))
@@ -123,7 +124,7 @@ def _tensor_cloud(cloud: MapCloud) -> o3d.t.geometry.PointCloud:
 
 def write_point_cloud(cloud: MapCloud, path: str | Path) -> Path:
     """PLY or PCD (by suffix, binary) with Open3D, with ``stamp_s`` and ``keyframe`` fields."""
-    import open3d as o3d
+    o3d = import_open3d()
 
     path = _prepare(path)
     if len(cloud) == 0:

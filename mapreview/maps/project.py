@@ -19,6 +19,7 @@ if TYPE_CHECKING:
 from mapreview.config import MapsConfig
 from mapreview.errors import ExportError
 from mapreview.geometry import rot2, yaw_from_quat
+from mapreview.lazy import import_open3d
 from mapreview.types import Flight, FrontEnd, MapCloud
 
 log = logging.getLogger(__name__)
@@ -150,7 +151,7 @@ def _subset(cloud: MapCloud, index: np.ndarray) -> MapCloud:
 
 
 def _o3d_cloud(cloud: MapCloud) -> o3d.geometry.PointCloud:
-    import open3d as o3d
+    o3d = import_open3d()
 
     return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud.xyz_m.astype(np.float64)))
 
