@@ -67,6 +67,7 @@ def progress(stage, fraction):
     if stage == "global" and fraction >= 1.0:
         marks["global"]["maps"] = dict(in_maps)
 maps.build_layers = timed_build
+pipeline.build_layers = timed_build  # the name the global stage calls (imported from maps)
 config = Config().checked()
 out.mkdir(parents=True, exist_ok=True)
 result = pipeline.run(log, config, progress=progress, use_cache=False, cache_dir=out / ".cache")
