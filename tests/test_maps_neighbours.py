@@ -50,6 +50,9 @@ def test_points_exactly_on_a_ball_count_as_the_kd_tree_counts_them() -> None:
     assert _same_as_kdtree(xy, centres[:1], radii[:1]) == 81  # x² + y² <= 25 cells: 12 of them on the circle
     empty = points_in_balls(np.zeros((0, 2)), centres, radii)
     assert empty[0].tolist() == [0] * 5 and empty[1].size == 0
+    # as SciPy: a NaN radius holds nothing, an infinite one everything, a negative one squared
+    assert _same_as_kdtree(xy, centres, np.array([np.nan, np.inf, -1.25, 0.75])) > len(xy)
+    assert _same_as_kdtree(xy, centres[:2], np.array([np.nan, np.inf])) == len(xy)
 
 
 def test_column_bounds_are_numpys_axis_reduction() -> None:

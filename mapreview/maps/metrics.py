@@ -46,7 +46,7 @@ _NN_K_FIRST = 8  # most samples find a point of another pass among their 8 neare
 
 
 def map_kdtree(cloud: MapCloud) -> spatial.cKDTree | None:
-    """The ``cKDTree`` of the cloud's x-y that the tree refits and the figures share (None for
+    """The ``cKDTree`` of the cloud's x-y that the revisit distance asks (None for
     an empty cloud). Built unbalanced, without shrinking the nodes to their points and with 32
     points a leaf (SciPy's default 16), which takes a third of the default build on a map's
     ~10^6 points; the queries answer the same (exact searches)."""

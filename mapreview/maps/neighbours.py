@@ -94,13 +94,26 @@ def points_in_balls(xy: np.ndarray, centres: np.ndarray, radii: np.ndarray, *, c
     """The points of ``xy`` ``(N, 2)`` within ``radii`` ``(L,)`` of ``centres`` ``(L, 2)``
     (``dx² + dy² <= r²``): ``indptr`` ``(L+1,)`` and ``indices``, ball ``b``'s ascending at
     ``indices[indptr[b]:indptr[b + 1]]`` — what ``cKDTree(xy).query_ball_point(centres,
-    r=radii)`` lists. ``cell_m`` the size of the cells the balls are sorted into (default the
-    median radius; larger when the balls spread over more than 4 × 10^6 such cells)."""
+    r=radii)`` lists (a NaN radius holds no point, an infinite one all; centres must be finite).
+    ``cell_m`` the size of the cells the balls are sorted into (default the median radius;
+    larger when the balls spread over more than 4 × 10^6 such cells)."""
     xy = np.ascontiguousarray(xy, dtype=np.float64)
     centres = np.ascontiguousarray(np.asarray(centres, np.float64).reshape(-1, 2))
-    radii = np.ascontiguousarray(np.broadcast_to(np.asarray(radii, np.float64), (centres.shape[0],)))
-    if len(xy) == 0 or centres.shape[0] == 0:
-        return np.zeros(centres.shape[0] + 1, np.int64), np.zeros(0, np.int64)
+    radii = np.abs(np.broadcast_to(np.asarray(radii, np.float64), (centres.shape[0],)))  # SciPy squares r
+    if not np.isfinite(centres).all():
+        raise ValueError("points_in_balls: the centres must be finite")
+    finite = np.isfinite(radii)
+    if len(xy) == 0 or not finite.any():
+        counts = np.where(radii == np.inf, len(xy), 0)
+        indptr = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+        return indptr, np.tile(np.arange(len(xy), dtype=np.int64), int(np.count_nonzero(counts)))
+    if not finite.all():  # the finite balls searched, the others filled in
+        sub_ptr, sub_idx = points_in_balls(xy, centres[finite], radii[finite], cell_m=cell_m)
+        parts = [np.arange(len(xy), dtype=np.int64) if r == np.inf else np.zeros(0, np.int64) for r in radii]
+        for j, b in enumerate(np.flatnonzero(finite)):
+            parts[b] = sub_idx[sub_ptr[j] : sub_ptr[j + 1]]
+        return np.concatenate([[0], np.cumsum([p.size for p in parts])]).astype(np.int64), np.concatenate(parts)
+    radii = np.ascontiguousarray(radii)
     lo, hi = column_bounds(centres - radii[:, None])[0], column_bounds(centres + radii[:, None])[1]
     span = np.maximum(hi - lo, 0.0) + 2 * _MARGIN_M
     cell = max(float(cell_m) if cell_m is not None else float(np.median(radii)), float(np.sqrt(span[0] * span[1] / 4e6)), 1e-3)
