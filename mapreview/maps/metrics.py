@@ -27,7 +27,9 @@ import numpy as np
 from mapreview.config import MapsConfig
 from mapreview.geometry import align_se2, interpolate_poses, trajectory_errors, transform_points
 from mapreview.lazy import lazy_module
+from mapreview.maps.neighbours import points_in_balls
 from mapreview.maps.occupancy import OccupancyGrid
+from mapreview.maps.project import spatial_order
 from mapreview.types import Flight, FrontEnd, MapCloud, PoseGraph, Solution, TreeInventory
 
 if TYPE_CHECKING:
@@ -44,12 +46,13 @@ _NN_K_FIRST = 8  # most samples find a point of another pass among their 8 neare
 
 
 def map_kdtree(cloud: MapCloud) -> spatial.cKDTree | None:
-    """The ``cKDTree`` of the cloud's x-y that the tree refits and the figures share (None for
-    an empty cloud). Built unbalanced and without shrinking the nodes to their points, which
-    halves the build on a map's ~10^6 points; the queries answer the same (exact searches)."""
+    """The ``cKDTree`` of the cloud's x-y that the revisit distance asks (None for
+    an empty cloud). Built unbalanced, without shrinking the nodes to their points and with 32
+    points a leaf (SciPy's default 16), which takes a third of the default build on a map's
+    ~10^6 points; the queries answer the same (exact searches)."""
     if len(cloud) == 0:
         return None
-    return spatial.cKDTree(cloud.xyz_m[:, :2].astype(np.float64), balanced_tree=False, compact_nodes=False)
+    return spatial.cKDTree(cloud.xyz_m[:, :2].astype(np.float64), leafsize=32, balanced_tree=False, compact_nodes=False)
 
 
 def _first_other(
@@ -66,23 +69,25 @@ def _first_other(
     return np.where(has, dist[np.arange(q.size), first], np.nan), has
 
 
-def contour_spreads(cloud: MapCloud, inventory: TreeInventory, *, gate_m: float, kdtree: spatial.cKDTree | None = None) -> np.ndarray:
+def contour_spreads(cloud: MapCloud, inventory: TreeInventory, *, gate_m: float) -> np.ndarray:
     """``(L,)`` RMS distance (m) of the cloud's points within ``gate_m`` of each tree's circle to
-    that circle (NaN for a tree with fewer than 3 such points). All keyframes count.
-    ``kdtree`` may pass the ``cKDTree`` of the cloud's x-y already built."""
+    that circle (NaN for a tree with fewer than 3 such points). All keyframes count. The points
+    come from :func:`~mapreview.maps.neighbours.points_in_balls` (ascending, as SciPy's
+    ``query_ball_point`` lists them, so each mean adds them in the same order)."""
     n = len(inventory)
     out = np.full(n, np.nan)
     if n == 0 or len(cloud) == 0:
         return out
     xy = cloud.xyz_m[:, :2].astype(np.float64)
-    near = (kdtree if kdtree is not None else spatial.cKDTree(xy)).query_ball_point(inventory.xy_m, r=inventory.radius_m + gate_m)
-    for i, idx in enumerate(near):
-        if len(idx) < 3:
-            continue
-        d = np.hypot(*(xy[idx] - inventory.xy_m[i]).T) - inventory.radius_m[i]
-        d = d[np.abs(d) <= gate_m]
-        if d.size >= 3:
-            out[i] = float(np.sqrt(np.mean(d * d)))
+    indptr, idx = points_in_balls(xy, inventory.xy_m, inventory.radius_m + gate_m)
+    tree_of = np.repeat(np.arange(n), np.diff(indptr))
+    d = np.hypot(*(xy[idx] - inventory.xy_m[tree_of]).T) - inventory.radius_m[tree_of]
+    keep = np.abs(d) <= gate_m
+    d, tree_of = d[keep], tree_of[keep]
+    bounds = np.searchsorted(tree_of, np.arange(n + 1))
+    for i in np.flatnonzero(np.diff(bounds) >= 3):
+        di = d[bounds[i] : bounds[i + 1]]
+        out[i] = float(np.sqrt(np.mean(di * di)))
     return out
 
 
@@ -129,6 +134,9 @@ def revisit_nn(
     t = cloud.stamp_ns[q]
     ask = np.flatnonzero((t - cloud.stamp_ns.min() >= gap_ns) | (cloud.stamp_ns.max() - t >= gap_ns))
     if ask.size:
+        # asked in the order of half-metre cells: neighbouring queries walk the same branches
+        # of the tree (each answer is the same in any order; half the query time)
+        ask = ask[spatial_order(xy[q[ask]], 0.5)]
         tree = kdtree if kdtree is not None else spatial.cKDTree(xy)
         # the same answer as one query of k neighbours: the nearest point of another pass among
         # the first few is the nearest among the k; only the samples without one ask for all k
@@ -147,7 +155,8 @@ def point_entropy(cloud: MapCloud, cell_m: float) -> float:
         return float("nan")
     cells = np.floor(cloud.xyz_m[:, :2].astype(np.float64) / cell_m).astype(np.int64)
     # one integer per cell, ordered as the (x, y) rows are: the counts come in the same order
-    cells -= cells.min(axis=0)
+    cells[:, 0] -= cells[:, 0].min()  # column by column: the same as cells.min(axis=0), faster
+    cells[:, 1] -= cells[:, 1].min()
     _, counts = np.unique(cells[:, 0] * (int(cells[:, 1].max()) + 1) + cells[:, 1], return_counts=True)
     p = counts / counts.sum()
     return float(-(p * np.log2(p)).sum())
@@ -171,7 +180,7 @@ def map_quality(
     config = config or MapsConfig()
     if len(cloud) == 0:
         kdtree = None
-    spread = contour_spreads(cloud, inventory, gate_m=config.tree_gate_m, kdtree=kdtree)
+    spread = contour_spreads(cloud, inventory, gate_m=config.tree_gate_m)
     dup, same = duplicate_pairs(inventory, gap_m=config.duplicate_gap_m)
     finite = spread[np.isfinite(spread)]
     out = {
