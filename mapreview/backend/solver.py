@@ -54,22 +54,26 @@ from mapreview.types import Decision, LoopCandidate, LoopStatus, PoseGraph, Solu
 
 if TYPE_CHECKING:
     import gtsam
-    from gtsam import symbol_shorthand as shorthand
     from scipy import stats
 else:
     gtsam = lazy_module("gtsam")
-    shorthand = lazy_module("gtsam.symbol_shorthand")
     stats = lazy_module("scipy.stats")
 
 
+# GTSAM's symbol keys: the character in the top byte, the index below (``gtsam.symbol``)
+_X_KEY = ord("x") << 56
+_L_KEY = ord("l") << 56
+_M_KEY = ord("m") << 56  # the window's landmark variables (a new one per visit)
+
+
 def X(k: int) -> int:  # noqa: N802 (GTSAM's shorthand)
-    """The key of keyframe ``k``'s pose."""
-    return int(shorthand.X(k))
+    """The key of keyframe ``k``'s pose (``gtsam.symbol_shorthand.X(k)``, without the call)."""
+    return _X_KEY | int(k)
 
 
 def L(k: int) -> int:  # noqa: N802 (GTSAM's shorthand)
-    """The key of landmark ``k``'s position."""
-    return int(shorthand.L(k))
+    """The key of landmark ``k``'s position (``gtsam.symbol_shorthand.L(k)``)."""
+    return _L_KEY | int(k)
 
 log = logging.getLogger(__name__)
 
@@ -97,18 +101,52 @@ def _gaussian(cov: np.ndarray) -> gtsam.noiseModel.Base:
 def _between(
     i: int, j: int, rel: np.ndarray, cov: np.ndarray, huber_k: float = 0.0
 ) -> gtsam.BetweenFactorPose2:
-    noise = _gaussian(cov)
-    if huber_k > 0:
-        noise = gtsam.noiseModel.Robust.Create(
-            gtsam.noiseModel.mEstimator.Huber.Create(huber_k), noise
-        )
-    return gtsam.BetweenFactorPose2(X(int(i)), X(int(j)), _pose(rel), noise)
+    return _betweens([i], [j], np.reshape(rel, (1, 3)), np.reshape(cov, (1, 3, 3)), huber_k)[0]
+
+
+def _betweens(
+    i: Sequence[int] | np.ndarray,
+    j: Sequence[int] | np.ndarray,
+    rel: np.ndarray,
+    cov: np.ndarray,
+    huber_k: float = 0.0,
+) -> list[gtsam.BetweenFactorPose2]:
+    """``BetweenFactorPose2`` from ``X(i)`` to ``X(j)`` of ``rel`` ``(n, 3)`` and covariance
+    ``cov`` ``(n, 3, 3)`` (under one shared Huber kernel of ``huber_k`` when > 0), for many
+    edges at once: the keys, poses and covariances converted in NumPy, one GTSAM call each
+    for the noise model, the pose and the factor."""
+    covs = np.asarray(cov, dtype=float).reshape(-1, 3, 3)
+    huber = _huber(huber_k)
+    robust = gtsam.noiseModel.Robust.Create
+    gaussian = gtsam.noiseModel.Gaussian.Covariance
+    pose, factor = gtsam.Pose2, gtsam.BetweenFactorPose2
+    out: list[gtsam.BetweenFactorPose2] = []
+    for a, b, (x, y, t), c in zip(
+        _keys("x", np.asarray(i, dtype=np.int64)),
+        _keys("x", np.asarray(j, dtype=np.int64)),
+        np.asarray(rel, dtype=float).reshape(-1, 3).tolist(),
+        covs,
+        strict=True,
+    ):
+        noise = gaussian(c) if huber is None else robust(huber, gaussian(c))
+        out.append(factor(a, b, pose(x, y, t), noise))
+    return out
 
 
 def _keys(char: str, index: np.ndarray) -> list[int]:
     """GTSAM's symbol keys ``char`` + ``index`` (``gtsam.symbol``: the character in the top
     byte), for many indices at once."""
     return (np.asarray(index, dtype=np.uint64) | np.uint64(ord(char) << 56)).tolist()
+
+
+def _pose_values(poses: np.ndarray) -> gtsam.Values:
+    """``poses`` ``(K, 3)`` as ``X(0)``, ..., ``X(K - 1)``."""
+    v = gtsam.Values()
+    p = np.asarray(poses, dtype=float).reshape(-1, 3)
+    pose = gtsam.Pose2
+    for key, (x, y, t) in zip(_keys("x", np.arange(len(p))), p.tolist(), strict=True):
+        v.insert(key, pose(x, y, t))
+    return v
 
 
 def _landmark_points(values: gtsam.Values) -> tuple[np.ndarray, np.ndarray]:
@@ -168,25 +206,29 @@ class _Factors:
         self.prior = gtsam.PriorFactorPose2(
             X(0), _pose(graph.initial[0]), gtsam.noiseModel.Diagonal.Sigmas(PRIOR_SIGMAS)
         )
-        self.odom = [
-            _between(i, j, r, c, odom_huber_k)
-            for i, j, r, c in zip(
-                graph.odom_from, graph.odom_to, graph.odom_rel, graph.odom_cov, strict=True
-            )
-        ]
+        self.odom = _betweens(graph.odom_from, graph.odom_to, graph.odom_rel, graph.odom_cov, odom_huber_k)
         self.odom_measured = list(self.odom)  # the front-end's edges, for the residuals
         self.n_odom_factors = 1 + len(self.odom)  # prior and odometry come first in base
         self._use_landmarks = bool(use_landmarks)
         self._landmark_huber_k = float(landmark_huber_k)
-        # per observation: its factor at noise_scale, or None
-        self._all_landmarks: list[gtsam.BearingRangeFactor2D | None] = []
+        # per observation: its factor at noise_scale, or None (built on first use: the window
+        # replay makes its own on other keys); the landmark factors in the solve and the base
+        # graph, built on first use after a change
+        self._every: list[gtsam.BearingRangeFactor2D | None] | None = None
+        self._landmarks: list[gtsam.BearingRangeFactor2D] | None = None
+        self._base: tuple[list[gtsam.NoiseModelFactor], gtsam.NonlinearFactorGraph] | None = None
         self.noise_scale = float("nan")
         self.landmark_mask = np.zeros(len(graph.landmark_xy), dtype=bool)
         self.set_landmarks(landmark_mask, landmark_noise_scale)
         has_obs = np.zeros(len(graph.landmark_xy), dtype=bool)
         if use_landmarks:
             has_obs[np.asarray(graph.obs_landmark, dtype=np.int64)] = True
-        self.loops = [_between(c.i, c.j, c.rel_pose, c.cov) for c in graph.loops]
+        self.loops = _betweens(
+            [c.i for c in graph.loops],
+            [c.j for c in graph.loops],
+            np.array([c.rel_pose for c in graph.loops], dtype=float).reshape(-1, 3),
+            np.array([c.cov for c in graph.loops], dtype=float).reshape(-1, 3, 3),
+        )
         # landmark ties of each loop: (a, b) pairs with a < b, one factor per pair however many
         # loops matched it (in the solve when any of them is and both landmarks are)
         self.tie_factors: dict[tuple[int, int], gtsam.NonlinearFactor] = {}
@@ -259,45 +301,71 @@ class _Factors:
         lm_of = np.asarray(g.obs_landmark, dtype=np.int64)
         sel = np.flatnonzero(self._obs_valid & mask[lm_of]) if self._use_landmarks else np.zeros(0, np.int64)
         self.landmark_obs = sel.tolist()  # observation index of each landmark factor
-        every = self._all_landmarks
-        self.landmarks = [f for n in self.landmark_obs if (f := every[n]) is not None]
+        self._landmarks, self._base = None, None
         observed = np.zeros(n_lm, dtype=bool)
         observed[lm_of[sel]] = True
         self.observed = observed
-        self._build_base()
         return True
 
+    @property
+    def landmarks(self) -> list[gtsam.BearingRangeFactor2D]:
+        """The bearing–range factors of the observations in the solve (``landmark_obs``)."""
+        if self._landmarks is None:
+            every = self.all_landmarks()
+            self._landmarks = [f for n in self.landmark_obs if (f := every[n]) is not None]
+        return self._landmarks
+
+    @property
+    def base_factors(self) -> list[gtsam.NoiseModelFactor]:
+        """Prior, odometry and the landmark factors in the solve, in this order."""
+        return self._built_base()[0]
+
+    @property
+    def base(self) -> gtsam.NonlinearFactorGraph:
+        """:attr:`base_factors` as a factor graph."""
+        return self._built_base()[1]
+
+    def _built_base(self) -> tuple[list[gtsam.NoiseModelFactor], gtsam.NonlinearFactorGraph]:
+        if self._base is None:
+            factors: list[gtsam.NoiseModelFactor] = [self.prior, *self.odom, *self.landmarks]
+            graph = gtsam.NonlinearFactorGraph()
+            for f in factors:
+                graph.add(f)
+            self._base = factors, graph
+        return self._base
+
+    def all_landmarks(self) -> list[gtsam.BearingRangeFactor2D | None]:
+        """Every observation's bearing–range factor at the current noise scale (None
+        without a bearing)."""
+        if self._every is None:
+            g = self.graph
+            pose_keys = _keys("x", np.asarray(g.obs_pose, dtype=np.int64))
+            lm_keys = _keys("l", np.asarray(g.obs_landmark, dtype=np.int64))
+            factor = gtsam.BearingRangeFactor2D
+            self._every = [
+                None if noise is None else factor(a, b, rot, r, noise)
+                for a, b, rot, r, noise in zip(pose_keys, lm_keys, self.obs_rot, self.obs_range_list, self.obs_noise, strict=True)
+            ]
+        return self._every
+
     def _build_landmarks(self, scale: float) -> None:
-        """Every observation's bearing–range factor (None without a bearing) with its
-        standard deviations times ``scale``; their measurements and noise models are kept for
-        the window's factors (the same on other keys)."""
+        """Every observation's bearing–range measurement and noise model (None without a
+        bearing) with its standard deviations times ``scale``, for the global factors
+        (:meth:`all_landmarks`) and the window's (the same on other keys)."""
         g = self.graph
+        self._every = None
         if not self._use_landmarks or len(g.obs_pose) == 0:
-            self._all_landmarks, self.obs_rot, self.obs_range, self.obs_noise = [], [], np.zeros(0), []
+            self.obs_rot, self.obs_range, self.obs_noise = [], np.zeros(0), []
             self.obs_range_list: list[float] = []
             self._obs_valid = np.zeros(len(g.obs_pose), dtype=bool)
             return
         bearing, rng, noises = _bearing_range_noises(
             g.obs_xy, np.asarray(g.obs_cov, dtype=float) * scale**2, self._landmark_huber_k
         )
-        pose_keys = _keys("x", np.asarray(g.obs_pose, dtype=np.int64))
-        lm_keys = _keys("l", np.asarray(g.obs_landmark, dtype=np.int64))
-        rot: list[gtsam.Rot2 | None] = [None] * len(noises)
-        every: list[gtsam.BearingRangeFactor2D | None] = [None] * len(noises)
-        ranges = rng.tolist()
-        for n, (b, noise) in enumerate(zip(bearing.tolist(), noises, strict=True)):
-            if noise is not None:
-                rot[n] = bearing_n = gtsam.Rot2(b)
-                every[n] = gtsam.BearingRangeFactor2D(pose_keys[n], lm_keys[n], bearing_n, ranges[n], noise)
-        self._all_landmarks, self.obs_rot, self.obs_range, self.obs_noise = every, rot, rng, noises
-        self.obs_range_list = ranges
-        self._obs_valid = np.array([f is not None for f in every], dtype=bool)
-
-    def _build_base(self) -> None:
-        self.base_factors: list[gtsam.NoiseModelFactor] = [self.prior, *self.odom, *self.landmarks]
-        self.base = gtsam.NonlinearFactorGraph()
-        for f in self.base_factors:
-            self.base.add(f)
+        rot2 = gtsam.Rot2
+        self.obs_rot = [None if noise is None else rot2(b) for b, noise in zip(bearing.tolist(), noises, strict=True)]
+        self.obs_range, self.obs_noise, self.obs_range_list = rng, noises, rng.tolist()
+        self._obs_valid = np.array([noise is not None for noise in noises], dtype=bool)
 
     def override_odometry(self, overrides: Mapping[int, tuple[np.ndarray, np.ndarray]]) -> bool:
         """Replace odometry edges ``{edge index: (rel, cov)}`` (the others back to the
@@ -310,7 +378,7 @@ class _Factors:
         for e, (rel, cov) in overrides.items():
             self.odom[int(e)] = _between(g.odom_from[int(e)], g.odom_to[int(e)], rel, cov)
         self._odom_overrides = key
-        self._build_base()
+        self._base = None
         return True
 
     def reseed(self, values: gtsam.Values) -> gtsam.Values:
@@ -413,10 +481,9 @@ class _Factors:
         return g
 
     def values(self, poses: np.ndarray, landmark_xy: np.ndarray) -> gtsam.Values:
-        v = gtsam.Values()
-        p = np.asarray(poses, dtype=float).reshape(-1, 3)
-        for key, (x, y, t) in zip(_keys("x", np.arange(len(p))), p.tolist(), strict=True):
-            v.insert(key, gtsam.Pose2(x, y, t))
+        """``poses`` ``(K, 3)`` as ``X(k)`` and the landmarks in the solve of ``landmark_xy``
+        as ``L(i)``."""
+        v = _pose_values(poses)
         lms = np.flatnonzero(self.observed)
         xy = np.asarray(landmark_xy, dtype=float)[lms].tolist()
         for key, (x, y) in zip(_keys("l", lms), xy, strict=True):
@@ -746,10 +813,13 @@ class _WindowReplay:
                 self.used_loops.add(c)
 
     def _add_observations(self, k: int, guess: np.ndarray) -> None:
-        """Keyframe ``k``'s tree observations: the global factor's measurement and noise on
-        the window's landmark key (a new one when the landmark left the window)."""
+        """Keyframe ``k``'s tree observations. On a landmark's first visit to the window its
+        variable is the global one, ``L(i)``, and the observations are the global factors;
+        when it left the window and is seen again it is a new variable (``m`` keys) with new
+        factors of the same measurement and noise."""
         f, t = self.factors, self.times[k]
         lm_key, lm_last_t = self.lm_key, self.lm_last_t
+        every = f.all_landmarks()
         xk = X(k)
         for n in self.obs_by_pose[k]:
             lm = self.obs_landmark[n]
@@ -757,11 +827,18 @@ class _WindowReplay:
                 del lm_key[lm]  # it left the window: start a new variable
             key = lm_key.get(lm)
             if key is None:
-                key = lm_key[lm] = gtsam.symbol("m", self.lm_generation)
-                self.lm_generation += 1
-                seed = _transform(guess, self.graph.obs_xy[n]) if lm not in lm_last_t else self.out_lm[lm]
+                if lm not in lm_last_t:
+                    key = lm_key[lm] = L(lm)
+                    seed = _transform(guess, self.graph.obs_xy[n])
+                else:
+                    key = lm_key[lm] = _M_KEY | self.lm_generation
+                    self.lm_generation += 1
+                    seed = self.out_lm[lm]
                 self.new_v.insert(key, np.asarray(seed, dtype=float).copy())
-            self.new_f.add(gtsam.BearingRangeFactor2D(xk, key, f.obs_rot[n], f.obs_range_list[n], f.obs_noise[n]))
+            if key >> 56 == ord("l"):
+                self.new_f.add(every[n])
+            else:
+                self.new_f.add(gtsam.BearingRangeFactor2D(xk, key, f.obs_rot[n], f.obs_range_list[n], f.obs_noise[n]))
             lm_last_t[lm] = t
             self.stamps[key] = t
 
@@ -816,6 +893,8 @@ def _window_solution(
     out_poses, out_lm = replay.out_poses, replay.out_lm
     values = factors.values(out_poses, out_lm)
     loop_res, odom_res = factors.residuals(values)
+    initial_error = float(factors.base.error(factors.values(graph.initial, graph.landmark_xy)))
+    final_error = float(factors.base.error(values))
     n = len(graph.loops)
     weights = np.array([1.0 if c in replay.used_loops else 0.0 for c in range(n)])
     return Solution(
@@ -828,8 +907,8 @@ def _window_solution(
         loop_status=_statuses(weights, {}),
         loop_residual=loop_res,
         odom_residual=odom_res,
-        initial_error=float(factors.base.error(factors.values(graph.initial, graph.landmark_xy))),
-        final_error=float(factors.base.error(values)),
+        initial_error=initial_error,
+        final_error=final_error,
         iterations=graph.n_poses,
         time_s=time_s,
     )
