@@ -774,6 +774,11 @@ class _WindowReplay:
         self.out_poses = np.array(graph.initial, dtype=float, copy=True)
         self.out_lm = np.array(graph.landmark_xy, dtype=float, copy=True)
         self.current = np.array(graph.initial, dtype=float, copy=True)  # latest estimates
+        # the latest estimates of the poses given to the smoother as GTSAM poses (made of the
+        # numbers in current), the odometry steps as GTSAM poses
+        self.current_pose: list[gtsam.Pose2 | None] = [None] * graph.n_poses
+        self.odom_pose = [gtsam.Pose2(x, y, t) for x, y, t in np.asarray(graph.odom_rel, dtype=float).reshape(-1, 3).tolist()]
+        self.odom_from = np.asarray(graph.odom_from, dtype=np.int64).tolist()
         self.lm_key: dict[int, int] = {}  # graph landmark -> current smoother key
         self.lm_last_t: dict[int, float] = {}
         self.lm_generation = 0
@@ -794,7 +799,7 @@ class _WindowReplay:
         self.stamps[X(k)] = t
         if k == 0:
             self.new_f.add(self.factors.prior)
-            guess = np.asarray(g.initial[0], dtype=float)
+            pose = _pose(g.initial[0])
         else:
             e = self.odom_by_to.get(k)
             if e is None:
@@ -802,17 +807,20 @@ class _WindowReplay:
                     f"pose {k} has no odometry edge from pose {k - 1}: the window replay needs a chain"
                 )
             self.new_f.add(self.factors.odom[e])
-            guess = _compose(self.current[int(g.odom_from[e])], g.odom_rel[e])
-        self.current[k] = guess
-        self.new_v.insert(X(k), _pose(guess))
+            i = self.odom_from[e]
+            moved = (self.current_pose[i] or _pose(self.current[i])).compose(self.odom_pose[e])
+            self.current[k] = xyt = (moved.x(), moved.y(), moved.theta())
+            pose = gtsam.Pose2(*xyt)
+        self.current_pose[k] = pose
+        self.new_v.insert(X(k), pose)
         if self.obs_by_pose[k]:
-            self._add_observations(k, guess)
+            self._add_observations(k, pose)
         for c in self.loops_by_j.get(k, []):
             if g.loops[c].i >= self.next_to_leave:  # its older end is still inside the window
                 self.new_f.add(self.factors.loops[c])
                 self.used_loops.add(c)
 
-    def _add_observations(self, k: int, guess: np.ndarray) -> None:
+    def _add_observations(self, k: int, pose: gtsam.Pose2) -> None:
         """Keyframe ``k``'s tree observations. On a landmark's first visit to the window its
         variable is the global one, ``L(i)``, and the observations are the global factors;
         when it left the window and is seen again it is a new variable (``m`` keys) with new
@@ -829,7 +837,8 @@ class _WindowReplay:
             if key is None:
                 if lm not in lm_last_t:
                     key = lm_key[lm] = L(lm)
-                    seed = _transform(guess, self.graph.obs_xy[n])
+                    xy = self.graph.obs_xy[n]
+                    seed = pose.transformFrom(np.array([float(xy[0]), float(xy[1])]))
                 else:
                     key = lm_key[lm] = _M_KEY | self.lm_generation
                     self.lm_generation += 1
@@ -877,7 +886,9 @@ class _WindowReplay:
             self.out_poses[i] = _estimate_or(sm.calculateEstimatePose2, X(i), self.current[i])
             self.next_to_leave += 1
         if not last:
-            self.current[k] = _pose_array(sm.calculateEstimatePose2(X(k)))
+            est = sm.calculateEstimatePose2(X(k))
+            self.current[k] = xyt = (est.x(), est.y(), est.theta())
+            self.current_pose[k] = gtsam.Pose2(*xyt)
         for lm, key in list(self.lm_key.items()):
             if self.lm_last_t[lm] < t_next - lag or last:
                 self.out_lm[lm] = _estimate_or(sm.calculateEstimatePoint2, key, self.out_lm[lm])
@@ -924,16 +935,6 @@ def _observed_world(graph: PoseGraph, poses: np.ndarray) -> np.ndarray:
 
 def _pose_array(p: gtsam.Pose2) -> np.ndarray:
     return np.array([p.x(), p.y(), p.theta()])
-
-
-def _compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return _pose_array(_pose(a).compose(_pose(b)))
-
-
-def _transform(pose: np.ndarray, xy: np.ndarray) -> np.ndarray:
-    return np.asarray(
-        _pose(pose).transformFrom(np.array([float(xy[0]), float(xy[1])])), dtype=float
-    )
 
 
 # --------------------------------------------------------------------------------------------
