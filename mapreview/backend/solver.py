@@ -43,6 +43,7 @@ from mapreview.backend.landmarks import (
     RESTORED,
     REVIEWER,
     LandmarkScreen,
+    chi2_ppf,
     residual_scale,
     screen_landmarks,
 )
@@ -54,10 +55,8 @@ from mapreview.types import Decision, LoopCandidate, LoopStatus, PoseGraph, Solu
 
 if TYPE_CHECKING:
     import gtsam
-    from scipy import stats
 else:
     gtsam = lazy_module("gtsam")
-    stats = lazy_module("scipy.stats")
 
 
 # GTSAM's symbol keys: the character in the top byte, the index below (``gtsam.symbol``)
@@ -980,7 +979,7 @@ class GlobalSolver:
         self._initial_values: gtsam.Values | None = None
         self._last_graph: gtsam.NonlinearFactorGraph | None = None
         self._marginals: gtsam.Marginals | None = None
-        self._threshold = float(stats.chi2.ppf(self.config.gnc_inlier_probability, 3))
+        self._threshold = float(chi2_ppf(self.config.gnc_inlier_probability, 3))
         # the DCS classifier's bound on a kept loop's squared residual (its last verdict's)
         self._bound: float | None = None
         # the values at which the nothing-to-reject check's LM converged (see _all_fit)
@@ -1065,9 +1064,10 @@ class GlobalSolver:
             reason[lm] = RESTORED if d is Decision.ACCEPTED else REVIEWER
         self._landmark_reason = reason
         mask = (reason == "") | (reason == RESTORED)
-        if self.factors.set_landmarks(mask, self._noise_scale) and self._values is not None:
-            self._values = self.factors.reseed(self._values)
+        if self.factors.set_landmarks(mask, self._noise_scale):
             self._initial_values = None
+            if self._values is not None:
+                self._values = self.factors.reseed(self._values)
 
     def _landmark_cost(self, values: gtsam.Values) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Per observation its chi-square, per landmark ``(L,)`` the summed chi-square and the
@@ -1110,7 +1110,7 @@ class GlobalSolver:
         for _ in range(max(int(self.config.landmark_gate_rounds), 0)):
             _, cost, count = self._landmark_cost(self._solved()[0])
             dof = np.maximum(2 * count - 2, 1)
-            ratio = np.where(count >= 2, cost / stats.chi2.ppf(threshold_p, dof), 0.0)
+            ratio = np.where(count >= 2, cost / chi2_ppf(threshold_p, dof), 0.0)
             for lm, d in lm_decided.items():
                 if d is Decision.ACCEPTED:
                     ratio[lm] = 0.0
@@ -1182,7 +1182,7 @@ class GlobalSolver:
             xy = np.array(g.landmark_xy, dtype=float, copy=True)
             xy[lm] = (w[:, None] * world[idx]).sum(0) / w.sum()
             chi = float(np.nansum(self.factors.landmark_chi2_at(poses, xy, idx)))
-            if chi <= stats.chi2.ppf(threshold_p, 2 * idx.size - 2):
+            if chi <= chi2_ppf(threshold_p, 2 * idx.size - 2):
                 out.add(int(lm))
         return out
 
@@ -1231,7 +1231,7 @@ class GlobalSolver:
         elif self.config.global_init == "sequential":
             initial, iterations = self._sequential_values(accepted)
         elif self.config.global_init == "frontend":
-            initial = self.factors.values(self.graph.initial, self.graph.landmark_xy)
+            initial = self._frontend_values()
         else:
             raise ConfigError(
                 f"backend.global_init: unknown value {self.config.global_init!r}; "
@@ -1279,9 +1279,7 @@ class GlobalSolver:
         self._marginals = None
         poses, lm = self.factors.arrays(values, self.graph.landmark_xy)
         loop_res, odom_res = self.factors.residuals(values)
-        if self._initial_values is None:
-            self._initial_values = self.factors.values(self.graph.initial, self.graph.landmark_xy)
-        init_vals = self._initial_values
+        init_vals = self._frontend_values()
         sol = Solution(
             kind="global",
             poses=poses,
@@ -1297,6 +1295,14 @@ class GlobalSolver:
         )
         self.last_solution = sol
         return sol
+
+    def _frontend_values(self) -> gtsam.Values:
+        """The front-end's poses and landmarks on the current variables, built once until
+        they change (the start of a cold solve and the reference of its initial error; GTSAM's
+        optimizers copy their initial values, nothing here changes them)."""
+        if self._initial_values is None:
+            self._initial_values = self.factors.values(self.graph.initial, self.graph.landmark_xy)
+        return self._initial_values
 
     def _is_optimum(self, values: gtsam.Values) -> bool:
         """Whether ``values`` are where this solve's nothing-to-reject check converged."""
@@ -1505,7 +1511,7 @@ class GlobalSolver:
         if dof <= 0:
             return 1.0
         r2 = self._loop_residuals2(list(loops), values)
-        return min(1.0, float(np.median(r2)) / float(stats.chi2.median(3)) * dims / dof)
+        return min(1.0, float(np.median(r2)) / float(chi2_ppf(0.5, 3)) * dims / dof)
 
     def _all_fit(
         self, accepted: list[int], undecided: list[int], initial: gtsam.Values
@@ -1530,14 +1536,14 @@ class GlobalSolver:
         # converged within the bounded iterations: the optimum of the graph with every loop,
         # which the solve of a verdict keeping them all need not polish again
         self._optimum = values if it < int(self.config.robust_fit_iterations) else None
-        loop_bound = float(stats.chi2.ppf(p ** (1.0 / max(n, 1)), 3))
+        loop_bound = float(chi2_ppf(p ** (1.0 / max(n, 1)), 3))
         r2 = self._loop_residuals2(undecided, values)
         # not yet converged is no reason to reject: the LM on the kept set continues from here
         # and _settle checks the optimum
         fits = float(r2.max()) <= loop_bound
         if fits and self.factors.odom:
             _, odom = self.factors.residuals(values)
-            odom_bound = float(stats.chi2.ppf(p ** (1.0 / len(odom)), 3))
+            odom_bound = float(chi2_ppf(p ** (1.0 / len(odom)), 3))
             fits = float(np.max(odom) ** 2) <= odom_bound
         return fits, values, it, loop_bound, r2
 
@@ -1582,7 +1588,7 @@ class GlobalSolver:
             if enough and r2 is not None:
                 # a first scale from the residuals with every loop in (an upper bound: the
                 # wrong loops inflate them), so that the first DCS solve is near the right phi
-                est = min(1.0, float(np.median(r2)) / float(stats.chi2.median(3)))
+                est = min(1.0, float(np.median(r2)) / float(chi2_ppf(0.5, 3)))
                 scale = est if est < trigger else 1.0
         phi_factor = float(self.config.dcs_phi_factor)
         thr = self._threshold * scale
@@ -1721,7 +1727,7 @@ class GlobalSolver:
         seen, kept = so_far
         kept_set = set(kept)
         dropped = [c for c in seen if c not in kept_set]
-        family = float(stats.chi2.ppf(float(self.config.robust_family_probability) ** (1.0 / len(undecided)), 3))
+        family = float(chi2_ppf(float(self.config.robust_family_probability) ** (1.0 / len(undecided)), 3))
         if float(self._loop_residuals2(dropped, values).max(initial=0.0)) > family * scale:
             return None, 0
         fits, v_all, it, bound, _ = self._all_fit(accepted, undecided, initial)
@@ -1778,7 +1784,7 @@ class GlobalSolver:
         bound is then the verdict's (:meth:`_settle`, :meth:`_classes_hold`). Returns (kept,
         values, iterations)."""
         p = float(self.config.robust_family_probability)
-        self._bound = float(stats.chi2.ppf(p ** (1.0 / max(len(undecided), 1)), 3)) * scale
+        self._bound = float(chi2_ppf(p ** (1.0 / max(len(undecided), 1)), 3)) * scale
         kept_set = set(kept)
         dropped = [c for c in undecided if c not in kept_set]
         r2 = self._loop_residuals2(dropped, values)
