@@ -342,7 +342,7 @@ class _Factors:
             lm_keys = _keys("l", np.asarray(g.obs_landmark, dtype=np.int64))
             factor = gtsam.BearingRangeFactor2D
             self._every = [
-                None if noise is None else factor(a, b, rot, r, noise)
+                None if noise is None or rot is None else factor(a, b, rot, r, noise)
                 for a, b, rot, r, noise in zip(pose_keys, lm_keys, self.obs_rot, self.obs_range_list, self.obs_noise, strict=True)
             ]
         return self._every
@@ -825,17 +825,18 @@ class _WindowReplay:
         when it left the window and is seen again it is a new variable (``m`` keys) with new
         factors of the same measurement and noise."""
         f, t = self.factors, self.times[k]
-        lm_key, lm_last_t = self.lm_key, self.lm_last_t
-        every = f.all_landmarks()
-        xk = X(k)
+        lm_key, lm_last_t, stamps = self.lm_key, self.lm_last_t, self.stamps
+        every, add, obs_landmark = f.all_landmarks(), self.new_f.add, self.obs_landmark
+        left = t - self.lag  # a landmark last seen before this left the window
         for n in self.obs_by_pose[k]:
-            lm = self.obs_landmark[n]
-            if lm in lm_key and lm_last_t[lm] < t - self.lag:
-                del lm_key[lm]  # it left the window: start a new variable
+            lm = obs_landmark[n]
             key = lm_key.get(lm)
+            if key is not None and lm_last_t[lm] < left:
+                del lm_key[lm]  # it left the window: start a new variable
+                key = None
             if key is None:
                 if lm not in lm_last_t:
-                    key = lm_key[lm] = L(lm)
+                    key = lm_key[lm] = _L_KEY | lm
                     xy = self.graph.obs_xy[n]
                     seed = pose.transformFrom(np.array([float(xy[0]), float(xy[1])]))
                 else:
@@ -843,12 +844,12 @@ class _WindowReplay:
                     self.lm_generation += 1
                     seed = self.out_lm[lm]
                 self.new_v.insert(key, np.asarray(seed, dtype=float).copy())
-            if key >> 56 == ord("l"):
-                self.new_f.add(every[n])
+            if key >= _M_KEY:  # an m key (L keys are below): new factors
+                add(gtsam.BearingRangeFactor2D(X(k), key, f.obs_rot[n], f.obs_range_list[n], f.obs_noise[n]))
             else:
-                self.new_f.add(gtsam.BearingRangeFactor2D(xk, key, f.obs_rot[n], f.obs_range_list[n], f.obs_noise[n]))
+                add(every[n])
             lm_last_t[lm] = t
-            self.stamps[key] = t
+            stamps[key] = t
 
     def due(self, k: int) -> bool:
         """Whether the pending batch goes to the smoother after keyframe ``k``: at its last
