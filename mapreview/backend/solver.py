@@ -354,6 +354,7 @@ class _Factors:
         g = self.graph
         self._every = None
         if not self._use_landmarks or len(g.obs_pose) == 0:
+            self._every = []
             self.obs_rot, self.obs_range, self.obs_noise = [], np.zeros(0), []
             self.obs_range_list: list[float] = []
             self._obs_valid = np.zeros(len(g.obs_pose), dtype=bool)
