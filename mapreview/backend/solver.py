@@ -43,6 +43,7 @@ from mapreview.backend.landmarks import (
     RESTORED,
     REVIEWER,
     LandmarkScreen,
+    chi2_ppf,
     residual_scale,
     screen_landmarks,
 )
@@ -54,22 +55,24 @@ from mapreview.types import Decision, LoopCandidate, LoopStatus, PoseGraph, Solu
 
 if TYPE_CHECKING:
     import gtsam
-    from gtsam import symbol_shorthand as shorthand
-    from scipy import stats
 else:
     gtsam = lazy_module("gtsam")
-    shorthand = lazy_module("gtsam.symbol_shorthand")
-    stats = lazy_module("scipy.stats")
+
+
+# GTSAM's symbol keys: the character in the top byte, the index below (``gtsam.symbol``)
+_X_KEY = ord("x") << 56
+_L_KEY = ord("l") << 56
+_M_KEY = ord("m") << 56  # the window's landmark variables (a new one per visit)
 
 
 def X(k: int) -> int:  # noqa: N802 (GTSAM's shorthand)
-    """The key of keyframe ``k``'s pose."""
-    return int(shorthand.X(k))
+    """The key of keyframe ``k``'s pose (``gtsam.symbol_shorthand.X(k)``, without the call)."""
+    return _X_KEY | int(k)
 
 
 def L(k: int) -> int:  # noqa: N802 (GTSAM's shorthand)
-    """The key of landmark ``k``'s position."""
-    return int(shorthand.L(k))
+    """The key of landmark ``k``'s position (``gtsam.symbol_shorthand.L(k)``)."""
+    return _L_KEY | int(k)
 
 log = logging.getLogger(__name__)
 
@@ -97,18 +100,52 @@ def _gaussian(cov: np.ndarray) -> gtsam.noiseModel.Base:
 def _between(
     i: int, j: int, rel: np.ndarray, cov: np.ndarray, huber_k: float = 0.0
 ) -> gtsam.BetweenFactorPose2:
-    noise = _gaussian(cov)
-    if huber_k > 0:
-        noise = gtsam.noiseModel.Robust.Create(
-            gtsam.noiseModel.mEstimator.Huber.Create(huber_k), noise
-        )
-    return gtsam.BetweenFactorPose2(X(int(i)), X(int(j)), _pose(rel), noise)
+    return _betweens([i], [j], np.reshape(rel, (1, 3)), np.reshape(cov, (1, 3, 3)), huber_k)[0]
+
+
+def _betweens(
+    i: Sequence[int] | np.ndarray,
+    j: Sequence[int] | np.ndarray,
+    rel: np.ndarray,
+    cov: np.ndarray,
+    huber_k: float = 0.0,
+) -> list[gtsam.BetweenFactorPose2]:
+    """``BetweenFactorPose2`` from ``X(i)`` to ``X(j)`` of ``rel`` ``(n, 3)`` and covariance
+    ``cov`` ``(n, 3, 3)`` (under one shared Huber kernel of ``huber_k`` when > 0), for many
+    edges at once: the keys, poses and covariances converted in NumPy, one GTSAM call each
+    for the noise model, the pose and the factor."""
+    covs = np.asarray(cov, dtype=float).reshape(-1, 3, 3)
+    huber = _huber(huber_k)
+    robust = gtsam.noiseModel.Robust.Create
+    gaussian = gtsam.noiseModel.Gaussian.Covariance
+    pose, factor = gtsam.Pose2, gtsam.BetweenFactorPose2
+    out: list[gtsam.BetweenFactorPose2] = []
+    for a, b, (x, y, t), c in zip(
+        _keys("x", np.asarray(i, dtype=np.int64)),
+        _keys("x", np.asarray(j, dtype=np.int64)),
+        np.asarray(rel, dtype=float).reshape(-1, 3).tolist(),
+        covs,
+        strict=True,
+    ):
+        noise = gaussian(c) if huber is None else robust(huber, gaussian(c))
+        out.append(factor(a, b, pose(x, y, t), noise))
+    return out
 
 
 def _keys(char: str, index: np.ndarray) -> list[int]:
     """GTSAM's symbol keys ``char`` + ``index`` (``gtsam.symbol``: the character in the top
     byte), for many indices at once."""
     return (np.asarray(index, dtype=np.uint64) | np.uint64(ord(char) << 56)).tolist()
+
+
+def _pose_values(poses: np.ndarray) -> gtsam.Values:
+    """``poses`` ``(K, 3)`` as ``X(0)``, ..., ``X(K - 1)``."""
+    v = gtsam.Values()
+    p = np.asarray(poses, dtype=float).reshape(-1, 3)
+    pose = gtsam.Pose2
+    for key, (x, y, t) in zip(_keys("x", np.arange(len(p))), p.tolist(), strict=True):
+        v.insert(key, pose(x, y, t))
+    return v
 
 
 def _landmark_points(values: gtsam.Values) -> tuple[np.ndarray, np.ndarray]:
@@ -168,25 +205,29 @@ class _Factors:
         self.prior = gtsam.PriorFactorPose2(
             X(0), _pose(graph.initial[0]), gtsam.noiseModel.Diagonal.Sigmas(PRIOR_SIGMAS)
         )
-        self.odom = [
-            _between(i, j, r, c, odom_huber_k)
-            for i, j, r, c in zip(
-                graph.odom_from, graph.odom_to, graph.odom_rel, graph.odom_cov, strict=True
-            )
-        ]
+        self.odom = _betweens(graph.odom_from, graph.odom_to, graph.odom_rel, graph.odom_cov, odom_huber_k)
         self.odom_measured = list(self.odom)  # the front-end's edges, for the residuals
         self.n_odom_factors = 1 + len(self.odom)  # prior and odometry come first in base
         self._use_landmarks = bool(use_landmarks)
         self._landmark_huber_k = float(landmark_huber_k)
-        # per observation: its factor at noise_scale, or None
-        self._all_landmarks: list[gtsam.BearingRangeFactor2D | None] = []
+        # per observation: its factor at noise_scale, or None (built on first use: the window
+        # replay makes its own on other keys); the landmark factors in the solve and the base
+        # graph, built on first use after a change
+        self._every: list[gtsam.BearingRangeFactor2D | None] | None = None
+        self._landmarks: list[gtsam.BearingRangeFactor2D] | None = None
+        self._base: tuple[list[gtsam.NoiseModelFactor], gtsam.NonlinearFactorGraph] | None = None
         self.noise_scale = float("nan")
         self.landmark_mask = np.zeros(len(graph.landmark_xy), dtype=bool)
         self.set_landmarks(landmark_mask, landmark_noise_scale)
         has_obs = np.zeros(len(graph.landmark_xy), dtype=bool)
         if use_landmarks:
             has_obs[np.asarray(graph.obs_landmark, dtype=np.int64)] = True
-        self.loops = [_between(c.i, c.j, c.rel_pose, c.cov) for c in graph.loops]
+        self.loops = _betweens(
+            [c.i for c in graph.loops],
+            [c.j for c in graph.loops],
+            np.array([c.rel_pose for c in graph.loops], dtype=float).reshape(-1, 3),
+            np.array([c.cov for c in graph.loops], dtype=float).reshape(-1, 3, 3),
+        )
         # landmark ties of each loop: (a, b) pairs with a < b, one factor per pair however many
         # loops matched it (in the solve when any of them is and both landmarks are)
         self.tie_factors: dict[tuple[int, int], gtsam.NonlinearFactor] = {}
@@ -259,45 +300,72 @@ class _Factors:
         lm_of = np.asarray(g.obs_landmark, dtype=np.int64)
         sel = np.flatnonzero(self._obs_valid & mask[lm_of]) if self._use_landmarks else np.zeros(0, np.int64)
         self.landmark_obs = sel.tolist()  # observation index of each landmark factor
-        every = self._all_landmarks
-        self.landmarks = [f for n in self.landmark_obs if (f := every[n]) is not None]
+        self._landmarks, self._base = None, None
         observed = np.zeros(n_lm, dtype=bool)
         observed[lm_of[sel]] = True
         self.observed = observed
-        self._build_base()
         return True
 
+    @property
+    def landmarks(self) -> list[gtsam.BearingRangeFactor2D]:
+        """The bearing–range factors of the observations in the solve (``landmark_obs``)."""
+        if self._landmarks is None:
+            every = self.all_landmarks()
+            self._landmarks = [f for n in self.landmark_obs if (f := every[n]) is not None]
+        return self._landmarks
+
+    @property
+    def base_factors(self) -> list[gtsam.NoiseModelFactor]:
+        """Prior, odometry and the landmark factors in the solve, in this order."""
+        return self._built_base()[0]
+
+    @property
+    def base(self) -> gtsam.NonlinearFactorGraph:
+        """:attr:`base_factors` as a factor graph."""
+        return self._built_base()[1]
+
+    def _built_base(self) -> tuple[list[gtsam.NoiseModelFactor], gtsam.NonlinearFactorGraph]:
+        if self._base is None:
+            factors: list[gtsam.NoiseModelFactor] = [self.prior, *self.odom, *self.landmarks]
+            graph = gtsam.NonlinearFactorGraph()
+            for f in factors:
+                graph.add(f)
+            self._base = factors, graph
+        return self._base
+
+    def all_landmarks(self) -> list[gtsam.BearingRangeFactor2D | None]:
+        """Every observation's bearing–range factor at the current noise scale (None
+        without a bearing)."""
+        if self._every is None:
+            g = self.graph
+            pose_keys = _keys("x", np.asarray(g.obs_pose, dtype=np.int64))
+            lm_keys = _keys("l", np.asarray(g.obs_landmark, dtype=np.int64))
+            factor = gtsam.BearingRangeFactor2D
+            self._every = [
+                None if noise is None or rot is None else factor(a, b, rot, r, noise)
+                for a, b, rot, r, noise in zip(pose_keys, lm_keys, self.obs_rot, self.obs_range_list, self.obs_noise, strict=True)
+            ]
+        return self._every
+
     def _build_landmarks(self, scale: float) -> None:
-        """Every observation's bearing–range factor (None without a bearing) with its
-        standard deviations times ``scale``; their measurements and noise models are kept for
-        the window's factors (the same on other keys)."""
+        """Every observation's bearing–range measurement and noise model (None without a
+        bearing) with its standard deviations times ``scale``, for the global factors
+        (:meth:`all_landmarks`) and the window's (the same on other keys)."""
         g = self.graph
+        self._every = None
         if not self._use_landmarks or len(g.obs_pose) == 0:
-            self._all_landmarks, self.obs_rot, self.obs_range, self.obs_noise = [], [], np.zeros(0), []
+            self._every = []
+            self.obs_rot, self.obs_range, self.obs_noise = [], np.zeros(0), []
             self.obs_range_list: list[float] = []
             self._obs_valid = np.zeros(len(g.obs_pose), dtype=bool)
             return
         bearing, rng, noises = _bearing_range_noises(
             g.obs_xy, np.asarray(g.obs_cov, dtype=float) * scale**2, self._landmark_huber_k
         )
-        pose_keys = _keys("x", np.asarray(g.obs_pose, dtype=np.int64))
-        lm_keys = _keys("l", np.asarray(g.obs_landmark, dtype=np.int64))
-        rot: list[gtsam.Rot2 | None] = [None] * len(noises)
-        every: list[gtsam.BearingRangeFactor2D | None] = [None] * len(noises)
-        ranges = rng.tolist()
-        for n, (b, noise) in enumerate(zip(bearing.tolist(), noises, strict=True)):
-            if noise is not None:
-                rot[n] = bearing_n = gtsam.Rot2(b)
-                every[n] = gtsam.BearingRangeFactor2D(pose_keys[n], lm_keys[n], bearing_n, ranges[n], noise)
-        self._all_landmarks, self.obs_rot, self.obs_range, self.obs_noise = every, rot, rng, noises
-        self.obs_range_list = ranges
-        self._obs_valid = np.array([f is not None for f in every], dtype=bool)
-
-    def _build_base(self) -> None:
-        self.base_factors: list[gtsam.NoiseModelFactor] = [self.prior, *self.odom, *self.landmarks]
-        self.base = gtsam.NonlinearFactorGraph()
-        for f in self.base_factors:
-            self.base.add(f)
+        rot2 = gtsam.Rot2
+        self.obs_rot = [None if noise is None else rot2(b) for b, noise in zip(bearing.tolist(), noises, strict=True)]
+        self.obs_range, self.obs_noise, self.obs_range_list = rng, noises, rng.tolist()
+        self._obs_valid = np.array([noise is not None for noise in noises], dtype=bool)
 
     def override_odometry(self, overrides: Mapping[int, tuple[np.ndarray, np.ndarray]]) -> bool:
         """Replace odometry edges ``{edge index: (rel, cov)}`` (the others back to the
@@ -310,7 +378,7 @@ class _Factors:
         for e, (rel, cov) in overrides.items():
             self.odom[int(e)] = _between(g.odom_from[int(e)], g.odom_to[int(e)], rel, cov)
         self._odom_overrides = key
-        self._build_base()
+        self._base = None
         return True
 
     def reseed(self, values: gtsam.Values) -> gtsam.Values:
@@ -413,10 +481,9 @@ class _Factors:
         return g
 
     def values(self, poses: np.ndarray, landmark_xy: np.ndarray) -> gtsam.Values:
-        v = gtsam.Values()
-        p = np.asarray(poses, dtype=float).reshape(-1, 3)
-        for key, (x, y, t) in zip(_keys("x", np.arange(len(p))), p.tolist(), strict=True):
-            v.insert(key, gtsam.Pose2(x, y, t))
+        """``poses`` ``(K, 3)`` as ``X(k)`` and the landmarks in the solve of ``landmark_xy``
+        as ``L(i)``."""
+        v = _pose_values(poses)
         lms = np.flatnonzero(self.observed)
         xy = np.asarray(landmark_xy, dtype=float)[lms].tolist()
         for key, (x, y) in zip(_keys("l", lms), xy, strict=True):
@@ -707,6 +774,11 @@ class _WindowReplay:
         self.out_poses = np.array(graph.initial, dtype=float, copy=True)
         self.out_lm = np.array(graph.landmark_xy, dtype=float, copy=True)
         self.current = np.array(graph.initial, dtype=float, copy=True)  # latest estimates
+        # the latest estimates of the poses given to the smoother as GTSAM poses (made of the
+        # numbers in current), the odometry steps as GTSAM poses
+        self.current_pose: list[gtsam.Pose2 | None] = [None] * graph.n_poses
+        self.odom_pose = [gtsam.Pose2(x, y, t) for x, y, t in np.asarray(graph.odom_rel, dtype=float).reshape(-1, 3).tolist()]
+        self.odom_from = np.asarray(graph.odom_from, dtype=np.int64).tolist()
         self.lm_key: dict[int, int] = {}  # graph landmark -> current smoother key
         self.lm_last_t: dict[int, float] = {}
         self.lm_generation = 0
@@ -727,7 +799,7 @@ class _WindowReplay:
         self.stamps[X(k)] = t
         if k == 0:
             self.new_f.add(self.factors.prior)
-            guess = np.asarray(g.initial[0], dtype=float)
+            pose = _pose(g.initial[0])
         else:
             e = self.odom_by_to.get(k)
             if e is None:
@@ -735,35 +807,50 @@ class _WindowReplay:
                     f"pose {k} has no odometry edge from pose {k - 1}: the window replay needs a chain"
                 )
             self.new_f.add(self.factors.odom[e])
-            guess = _compose(self.current[int(g.odom_from[e])], g.odom_rel[e])
-        self.current[k] = guess
-        self.new_v.insert(X(k), _pose(guess))
+            i = self.odom_from[e]
+            moved = (self.current_pose[i] or _pose(self.current[i])).compose(self.odom_pose[e])
+            self.current[k] = xyt = (moved.x(), moved.y(), moved.theta())
+            pose = gtsam.Pose2(*xyt)
+        self.current_pose[k] = pose
+        self.new_v.insert(X(k), pose)
         if self.obs_by_pose[k]:
-            self._add_observations(k, guess)
+            self._add_observations(k, pose)
         for c in self.loops_by_j.get(k, []):
             if g.loops[c].i >= self.next_to_leave:  # its older end is still inside the window
                 self.new_f.add(self.factors.loops[c])
                 self.used_loops.add(c)
 
-    def _add_observations(self, k: int, guess: np.ndarray) -> None:
-        """Keyframe ``k``'s tree observations: the global factor's measurement and noise on
-        the window's landmark key (a new one when the landmark left the window)."""
+    def _add_observations(self, k: int, pose: gtsam.Pose2) -> None:
+        """Keyframe ``k``'s tree observations. On a landmark's first visit to the window its
+        variable is the global one, ``L(i)``, and the observations are the global factors;
+        when it left the window and is seen again it is a new variable (``m`` keys) with new
+        factors of the same measurement and noise."""
         f, t = self.factors, self.times[k]
-        lm_key, lm_last_t = self.lm_key, self.lm_last_t
-        xk = X(k)
+        lm_key, lm_last_t, stamps = self.lm_key, self.lm_last_t, self.stamps
+        every, add, obs_landmark = f.all_landmarks(), self.new_f.add, self.obs_landmark
+        left = t - self.lag  # a landmark last seen before this left the window
         for n in self.obs_by_pose[k]:
-            lm = self.obs_landmark[n]
-            if lm in lm_key and lm_last_t[lm] < t - self.lag:
-                del lm_key[lm]  # it left the window: start a new variable
+            lm = obs_landmark[n]
             key = lm_key.get(lm)
+            if key is not None and lm_last_t[lm] < left:
+                del lm_key[lm]  # it left the window: start a new variable
+                key = None
             if key is None:
-                key = lm_key[lm] = gtsam.symbol("m", self.lm_generation)
-                self.lm_generation += 1
-                seed = _transform(guess, self.graph.obs_xy[n]) if lm not in lm_last_t else self.out_lm[lm]
+                if lm not in lm_last_t:
+                    key = lm_key[lm] = _L_KEY | lm
+                    xy = self.graph.obs_xy[n]
+                    seed = pose.transformFrom(np.array([float(xy[0]), float(xy[1])]))
+                else:
+                    key = lm_key[lm] = _M_KEY | self.lm_generation
+                    self.lm_generation += 1
+                    seed = self.out_lm[lm]
                 self.new_v.insert(key, np.asarray(seed, dtype=float).copy())
-            self.new_f.add(gtsam.BearingRangeFactor2D(xk, key, f.obs_rot[n], f.obs_range_list[n], f.obs_noise[n]))
+            if key >= _M_KEY:  # an m key (L keys are below): new factors
+                add(gtsam.BearingRangeFactor2D(X(k), key, f.obs_rot[n], f.obs_range_list[n], f.obs_noise[n]))
+            else:
+                add(every[n])
             lm_last_t[lm] = t
-            self.stamps[key] = t
+            stamps[key] = t
 
     def due(self, k: int) -> bool:
         """Whether the pending batch goes to the smoother after keyframe ``k``: at its last
@@ -800,7 +887,9 @@ class _WindowReplay:
             self.out_poses[i] = _estimate_or(sm.calculateEstimatePose2, X(i), self.current[i])
             self.next_to_leave += 1
         if not last:
-            self.current[k] = _pose_array(sm.calculateEstimatePose2(X(k)))
+            est = sm.calculateEstimatePose2(X(k))
+            self.current[k] = xyt = (est.x(), est.y(), est.theta())
+            self.current_pose[k] = gtsam.Pose2(*xyt)
         for lm, key in list(self.lm_key.items()):
             if self.lm_last_t[lm] < t_next - lag or last:
                 self.out_lm[lm] = _estimate_or(sm.calculateEstimatePoint2, key, self.out_lm[lm])
@@ -816,6 +905,8 @@ def _window_solution(
     out_poses, out_lm = replay.out_poses, replay.out_lm
     values = factors.values(out_poses, out_lm)
     loop_res, odom_res = factors.residuals(values)
+    initial_error = float(factors.base.error(factors.values(graph.initial, graph.landmark_xy)))
+    final_error = float(factors.base.error(values))
     n = len(graph.loops)
     weights = np.array([1.0 if c in replay.used_loops else 0.0 for c in range(n)])
     return Solution(
@@ -828,8 +919,8 @@ def _window_solution(
         loop_status=_statuses(weights, {}),
         loop_residual=loop_res,
         odom_residual=odom_res,
-        initial_error=float(factors.base.error(factors.values(graph.initial, graph.landmark_xy))),
-        final_error=float(factors.base.error(values)),
+        initial_error=initial_error,
+        final_error=final_error,
         iterations=graph.n_poses,
         time_s=time_s,
     )
@@ -845,16 +936,6 @@ def _observed_world(graph: PoseGraph, poses: np.ndarray) -> np.ndarray:
 
 def _pose_array(p: gtsam.Pose2) -> np.ndarray:
     return np.array([p.x(), p.y(), p.theta()])
-
-
-def _compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return _pose_array(_pose(a).compose(_pose(b)))
-
-
-def _transform(pose: np.ndarray, xy: np.ndarray) -> np.ndarray:
-    return np.asarray(
-        _pose(pose).transformFrom(np.array([float(xy[0]), float(xy[1])])), dtype=float
-    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -900,7 +981,7 @@ class GlobalSolver:
         self._initial_values: gtsam.Values | None = None
         self._last_graph: gtsam.NonlinearFactorGraph | None = None
         self._marginals: gtsam.Marginals | None = None
-        self._threshold = float(stats.chi2.ppf(self.config.gnc_inlier_probability, 3))
+        self._threshold = float(chi2_ppf(self.config.gnc_inlier_probability, 3))
         # the DCS classifier's bound on a kept loop's squared residual (its last verdict's)
         self._bound: float | None = None
         # the values at which the nothing-to-reject check's LM converged (see _all_fit)
@@ -985,9 +1066,10 @@ class GlobalSolver:
             reason[lm] = RESTORED if d is Decision.ACCEPTED else REVIEWER
         self._landmark_reason = reason
         mask = (reason == "") | (reason == RESTORED)
-        if self.factors.set_landmarks(mask, self._noise_scale) and self._values is not None:
-            self._values = self.factors.reseed(self._values)
+        if self.factors.set_landmarks(mask, self._noise_scale):
             self._initial_values = None
+            if self._values is not None:
+                self._values = self.factors.reseed(self._values)
 
     def _landmark_cost(self, values: gtsam.Values) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Per observation its chi-square, per landmark ``(L,)`` the summed chi-square and the
@@ -1030,7 +1112,7 @@ class GlobalSolver:
         for _ in range(max(int(self.config.landmark_gate_rounds), 0)):
             _, cost, count = self._landmark_cost(self._solved()[0])
             dof = np.maximum(2 * count - 2, 1)
-            ratio = np.where(count >= 2, cost / stats.chi2.ppf(threshold_p, dof), 0.0)
+            ratio = np.where(count >= 2, cost / chi2_ppf(threshold_p, dof), 0.0)
             for lm, d in lm_decided.items():
                 if d is Decision.ACCEPTED:
                     ratio[lm] = 0.0
@@ -1102,7 +1184,7 @@ class GlobalSolver:
             xy = np.array(g.landmark_xy, dtype=float, copy=True)
             xy[lm] = (w[:, None] * world[idx]).sum(0) / w.sum()
             chi = float(np.nansum(self.factors.landmark_chi2_at(poses, xy, idx)))
-            if chi <= stats.chi2.ppf(threshold_p, 2 * idx.size - 2):
+            if chi <= chi2_ppf(threshold_p, 2 * idx.size - 2):
                 out.add(int(lm))
         return out
 
@@ -1151,7 +1233,7 @@ class GlobalSolver:
         elif self.config.global_init == "sequential":
             initial, iterations = self._sequential_values(accepted)
         elif self.config.global_init == "frontend":
-            initial = self.factors.values(self.graph.initial, self.graph.landmark_xy)
+            initial = self._frontend_values()
         else:
             raise ConfigError(
                 f"backend.global_init: unknown value {self.config.global_init!r}; "
@@ -1199,9 +1281,7 @@ class GlobalSolver:
         self._marginals = None
         poses, lm = self.factors.arrays(values, self.graph.landmark_xy)
         loop_res, odom_res = self.factors.residuals(values)
-        if self._initial_values is None:
-            self._initial_values = self.factors.values(self.graph.initial, self.graph.landmark_xy)
-        init_vals = self._initial_values
+        init_vals = self._frontend_values()
         sol = Solution(
             kind="global",
             poses=poses,
@@ -1217,6 +1297,14 @@ class GlobalSolver:
         )
         self.last_solution = sol
         return sol
+
+    def _frontend_values(self) -> gtsam.Values:
+        """The front-end's poses and landmarks on the current variables, built once until
+        they change (the start of a cold solve and the reference of its initial error; GTSAM's
+        optimizers copy their initial values, nothing here changes them)."""
+        if self._initial_values is None:
+            self._initial_values = self.factors.values(self.graph.initial, self.graph.landmark_xy)
+        return self._initial_values
 
     def _is_optimum(self, values: gtsam.Values) -> bool:
         """Whether ``values`` are where this solve's nothing-to-reject check converged."""
@@ -1425,7 +1513,7 @@ class GlobalSolver:
         if dof <= 0:
             return 1.0
         r2 = self._loop_residuals2(list(loops), values)
-        return min(1.0, float(np.median(r2)) / float(stats.chi2.median(3)) * dims / dof)
+        return min(1.0, float(np.median(r2)) / float(chi2_ppf(0.5, 3)) * dims / dof)
 
     def _all_fit(
         self, accepted: list[int], undecided: list[int], initial: gtsam.Values
@@ -1450,14 +1538,14 @@ class GlobalSolver:
         # converged within the bounded iterations: the optimum of the graph with every loop,
         # which the solve of a verdict keeping them all need not polish again
         self._optimum = values if it < int(self.config.robust_fit_iterations) else None
-        loop_bound = float(stats.chi2.ppf(p ** (1.0 / max(n, 1)), 3))
+        loop_bound = float(chi2_ppf(p ** (1.0 / max(n, 1)), 3))
         r2 = self._loop_residuals2(undecided, values)
         # not yet converged is no reason to reject: the LM on the kept set continues from here
         # and _settle checks the optimum
         fits = float(r2.max()) <= loop_bound
         if fits and self.factors.odom:
             _, odom = self.factors.residuals(values)
-            odom_bound = float(stats.chi2.ppf(p ** (1.0 / len(odom)), 3))
+            odom_bound = float(chi2_ppf(p ** (1.0 / len(odom)), 3))
             fits = float(np.max(odom) ** 2) <= odom_bound
         return fits, values, it, loop_bound, r2
 
@@ -1502,7 +1590,7 @@ class GlobalSolver:
             if enough and r2 is not None:
                 # a first scale from the residuals with every loop in (an upper bound: the
                 # wrong loops inflate them), so that the first DCS solve is near the right phi
-                est = min(1.0, float(np.median(r2)) / float(stats.chi2.median(3)))
+                est = min(1.0, float(np.median(r2)) / float(chi2_ppf(0.5, 3)))
                 scale = est if est < trigger else 1.0
         phi_factor = float(self.config.dcs_phi_factor)
         thr = self._threshold * scale
@@ -1641,7 +1729,7 @@ class GlobalSolver:
         seen, kept = so_far
         kept_set = set(kept)
         dropped = [c for c in seen if c not in kept_set]
-        family = float(stats.chi2.ppf(float(self.config.robust_family_probability) ** (1.0 / len(undecided)), 3))
+        family = float(chi2_ppf(float(self.config.robust_family_probability) ** (1.0 / len(undecided)), 3))
         if float(self._loop_residuals2(dropped, values).max(initial=0.0)) > family * scale:
             return None, 0
         fits, v_all, it, bound, _ = self._all_fit(accepted, undecided, initial)
@@ -1698,7 +1786,7 @@ class GlobalSolver:
         bound is then the verdict's (:meth:`_settle`, :meth:`_classes_hold`). Returns (kept,
         values, iterations)."""
         p = float(self.config.robust_family_probability)
-        self._bound = float(stats.chi2.ppf(p ** (1.0 / max(len(undecided), 1)), 3)) * scale
+        self._bound = float(chi2_ppf(p ** (1.0 / max(len(undecided), 1)), 3)) * scale
         kept_set = set(kept)
         dropped = [c for c in undecided if c not in kept_set]
         r2 = self._loop_residuals2(dropped, values)
