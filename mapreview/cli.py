@@ -9,6 +9,7 @@ modules a command calls are named at the top and loaded when that command runs
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import logging
 import os
@@ -244,5 +245,18 @@ def main(argv: list[str] | None = None) -> int:
         return 0
 
 
+def console() -> None:
+    """The ``mapreview`` program (the console script, ``python -m mapreview.cli``): :func:`main`,
+    then exit without the interpreter's last garbage collections. After a command every object
+    is still alive (numba's and LLVM's compiled code, Open3D, SciPy, the stages' results); the
+    collections at exit walk them all and run their finalizers, about 0.5 s of CPU on a short
+    log, a fifth of its whole ``process``. Frozen (:func:`gc.freeze`), they are left to the
+    operating system; exit handlers still run, and the output files are complete and closed
+    before :func:`main` returns."""
+    code = main()
+    gc.freeze()
+    sys.exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    console()

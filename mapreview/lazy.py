@@ -19,12 +19,16 @@ Python 3.12.3 a second thread reading an attribute while the module loads can fi
 (CPython gh-114763), and the review app and Dask's workers use threads. A :class:`LazyModule`
 never stands in ``sys.modules``; its first read runs a plain :func:`importlib.import_module`,
 which the import system's per-module lock keeps safe across threads.
+
+:func:`defer_open3d_plotly` keeps ``import open3d`` from loading Open3D's Plotly viewer (and
+Dash, Plotly and Werkzeug with it) until that viewer is used.
 """
 
 from __future__ import annotations
 
 import functools
 import importlib
+import sys
 import threading
 import types
 from collections.abc import Callable
@@ -95,3 +99,57 @@ def lazy_njit(**options: Any) -> Callable[[F], F]:
         return cast(F, LazyKernel(func, options))
 
     return wrap
+
+
+#: Open3D's Plotly viewer: ``open3d.visualization`` imports it at its own import for these three
+#: functions, and with it Dash, Plotly and Werkzeug — about 0.2 s of CPU, 40 % of ``import
+#: open3d``, for a viewer the package never opens.
+_O3D_PLOTLY = "open3d.visualization.draw_plotly"
+_O3D_PLOTLY_NAMES = ("get_plotly_fig", "draw_plotly", "draw_plotly_server")
+_O3D_PLOTLY_LOCK = threading.Lock()
+
+
+class _DeferredPlotlyViewer(types.ModuleType):
+    """Stands in ``sys.modules`` for Open3D's Plotly viewer until it is used: its three functions
+    load the real module and call it; any other public name read loads it too."""
+
+    def __getattr__(self, attr: str) -> Any:
+        if attr.startswith("__"):  # the import system's probes (``__path__``…) load nothing
+            raise AttributeError(attr)
+        return getattr(_open3d_plotly(), attr)
+
+
+def _open3d_plotly() -> types.ModuleType:
+    """The real Open3D Plotly viewer, imported in place of the stand-in, its functions bound
+    again on ``open3d.visualization`` (a submodule import binds the module over the function
+    ``draw_plotly`` of the same name)."""
+    with _O3D_PLOTLY_LOCK:
+        if isinstance(sys.modules.get(_O3D_PLOTLY), _DeferredPlotlyViewer):
+            del sys.modules[_O3D_PLOTLY]
+        real = importlib.import_module(_O3D_PLOTLY)
+        visualization = sys.modules.get("open3d.visualization")
+        if visualization is not None:
+            for name in _O3D_PLOTLY_NAMES:
+                setattr(visualization, name, getattr(real, name))
+        return real
+
+
+def _plotly_function(name: str) -> Callable[..., Any]:
+    def call(*args: Any, **kwargs: Any) -> Any:
+        return getattr(_open3d_plotly(), name)(*args, **kwargs)
+
+    call.__name__ = call.__qualname__ = name
+    return call
+
+
+def defer_open3d_plotly() -> None:
+    """Let a later ``import open3d`` skip its Plotly viewer: a stand-in for
+    ``open3d.visualization.draw_plotly`` whose functions import the real one at their first
+    call (nothing is done once Open3D or the viewer is imported)."""
+    with _O3D_PLOTLY_LOCK:
+        if "open3d" in sys.modules or _O3D_PLOTLY in sys.modules:
+            return
+        stand_in = _DeferredPlotlyViewer(_O3D_PLOTLY, "Open3D's Plotly viewer, imported at first use")
+        for name in _O3D_PLOTLY_NAMES:
+            setattr(stand_in, name, _plotly_function(name))
+        sys.modules[_O3D_PLOTLY] = stand_in

@@ -39,7 +39,7 @@ from mapreview.config import BackendConfig, Config
 from mapreview.errors import ExportError
 from mapreview.frontend import run_frontend
 from mapreview.jsonable import jsonable
-from mapreview.lazy import lazy_module
+from mapreview.lazy import defer_open3d_plotly, lazy_module
 from mapreview.logs import open_flight
 from mapreview.maps import MapLayers, build_layers, export_maps
 from mapreview.maps.export import loop_rows_from_graph, writable_dir
@@ -296,6 +296,7 @@ def run(
     and the settings it depends on are unchanged."""
     config = config or Config()
     return_large_frees()  # the stages' large arrays back to the system when freed
+    defer_open3d_plotly()  # Open3D (ICP, map clean-up, PLY) without its Plotly viewer's Dash
     path_list = [Path(paths)] if isinstance(paths, (str, Path)) else [Path(p) for p in paths]
     report = progress or (lambda stage, fraction: None)
 

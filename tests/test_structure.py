@@ -287,3 +287,23 @@ out = [before, "numba" in sys.modules, compiled, pose.tolist(), reference.tolist
     assert n_corr == 41
     assert pose == pytest.approx(reference, abs=1e-12)
     assert pose == pytest.approx([-0.04, 0.03, 0.0], abs=1e-9)  # the shift undone: x_t = x_s + t
+
+
+def test_open3d_loads_its_plotly_viewer_at_first_use(tmp_path: Path) -> None:
+    """After ``defer_open3d_plotly`` (the pipeline's first step), ``import open3d`` loads no Dash;
+    the viewer's functions still work, and are the real ones once used."""
+    body = """
+from mapreview.lazy import defer_open3d_plotly
+defer_open3d_plotly()
+import numpy as np
+import open3d as o3d
+before = "dash" in sys.modules
+pcd = o3d.geometry.PointCloud()
+pcd.points = o3d.utility.Vector3dVector(np.random.default_rng(0).random((10, 3)))
+fig = o3d.visualization.get_plotly_fig([pcd])
+import open3d.visualization.draw_plotly as real
+out = [before, "dash" in sys.modules, type(fig).__name__, o3d.visualization.get_plotly_fig is real.__globals__["get_plotly_fig"],
+       o3d.visualization.draw_plotly.__module__]
+"""
+    got = _loaded_after(CHECK.format(body=body, heavy=()), tmp_path)
+    assert got["out"] == [False, True, "Figure", True, "open3d.visualization.draw_plotly"]

@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from mapreview.backend import chi2
 from mapreview.backend.covariance import sanitize_covariance
 from mapreview.config import BackendConfig
 from mapreview.geometry import rot2, transform_points
@@ -22,10 +23,9 @@ from mapreview.lazy import lazy_module
 from mapreview.types import FrontEnd, PoseGraph
 
 if TYPE_CHECKING:
-    from scipy import optimize, stats
+    from scipy import optimize
 else:
     optimize = lazy_module("scipy.optimize")
-    stats = lazy_module("scipy.stats")
 
 
 @dataclass(frozen=True)
@@ -214,11 +214,11 @@ def screen_landmarks(graph: PoseGraph, config: BackendConfig) -> LandmarkScreen:
     rng_m = np.hypot(*np.asarray(graph.obs_xy, float).T)
     t_s = (np.asarray(graph.stamp_ns, np.int64) - int(graph.stamp_ns[0])) * 1e-9
     p_test = float(config.landmark_screen_probability)
-    lr_limit = float(stats.chi2.ppf(p_test, 2))
+    lr_limit = float(chi2.ppf(p_test, 2))
     order = np.argsort(graph.obs_landmark, kind="stable")
     bounds = np.searchsorted(np.asarray(graph.obs_landmark)[order], np.arange(n_lm + 1))
     # the static test's quantile for every landmark's 2(m - 1) dof, in one call
-    quantile = stats.chi2.ppf(p_test, 2 * np.maximum(np.diff(bounds) - 1, 1))
+    quantile = chi2.ppf(p_test, 2 * np.maximum(np.diff(bounds) - 1, 1))
     for lm in range(n_lm):
         idx = order[bounds[lm] : bounds[lm + 1]]
         m = idx.size

@@ -11,19 +11,12 @@ segments' accumulated heading variance times their squared length (the lever arm
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import numpy as np
 
+from mapreview.backend import chi2
 from mapreview.config import BackendConfig
 from mapreview.geometry import compose, inverse, relative, wrap_angle
-from mapreview.lazy import lazy_module
 from mapreview.types import PoseGraph
-
-if TYPE_CHECKING:
-    from scipy import stats
-else:
-    stats = lazy_module("scipy.stats")
 
 
 def pcm_consistent_set(
@@ -35,7 +28,7 @@ def pcm_consistent_set(
         # a single loop cannot be checked against another; keep it unless it contradicts the
         # reference alone
         return {c for c in candidates if _self_consistent(graph, c, reference, config)}
-    thr = float(stats.chi2.ppf(config.pcm_probability, 3))
+    thr = float(chi2.ppf(config.pcm_probability, 3))
     # cumulative odometry covariance along the chain (diagonal bound)
     odom_var = np.zeros((graph.n_poses, 3))
     order = np.argsort(graph.odom_to)
@@ -90,4 +83,4 @@ def _self_consistent(
     # without a second loop the only test is against the reference's drift: loose bound
     step_var = np.diag(graph.odom_cov.mean(axis=0)) if len(graph.odom_cov) else np.zeros(3)
     var = np.diag(lp.cov) + step_var * (lp.j - lp.i)
-    return float(np.sum(e * e / var)) <= float(stats.chi2.ppf(config.pcm_probability, 3))
+    return float(np.sum(e * e / var)) <= float(chi2.ppf(config.pcm_probability, 3))

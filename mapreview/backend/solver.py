@@ -34,6 +34,7 @@ from typing import (
 
 import numpy as np
 
+from mapreview.backend import chi2
 from mapreview.backend.graph import landmark_groups, stem_labels
 from mapreview.backend.landmarks import (
     FALLBACK,
@@ -55,11 +56,9 @@ from mapreview.types import Decision, LoopCandidate, LoopStatus, PoseGraph, Solu
 if TYPE_CHECKING:
     import gtsam
     from gtsam import symbol_shorthand as shorthand
-    from scipy import stats
 else:
     gtsam = lazy_module("gtsam")
     shorthand = lazy_module("gtsam.symbol_shorthand")
-    stats = lazy_module("scipy.stats")
 
 
 def X(k: int) -> int:  # noqa: N802 (GTSAM's shorthand)
@@ -900,7 +899,7 @@ class GlobalSolver:
         self._initial_values: gtsam.Values | None = None
         self._last_graph: gtsam.NonlinearFactorGraph | None = None
         self._marginals: gtsam.Marginals | None = None
-        self._threshold = float(stats.chi2.ppf(self.config.gnc_inlier_probability, 3))
+        self._threshold = float(chi2.ppf(self.config.gnc_inlier_probability, 3))
         # the DCS classifier's bound on a kept loop's squared residual (its last verdict's)
         self._bound: float | None = None
         # the values at which the nothing-to-reject check's LM converged (see _all_fit)
@@ -1030,7 +1029,7 @@ class GlobalSolver:
         for _ in range(max(int(self.config.landmark_gate_rounds), 0)):
             _, cost, count = self._landmark_cost(self._solved()[0])
             dof = np.maximum(2 * count - 2, 1)
-            ratio = np.where(count >= 2, cost / stats.chi2.ppf(threshold_p, dof), 0.0)
+            ratio = np.where(count >= 2, cost / chi2.ppf(threshold_p, dof), 0.0)
             for lm, d in lm_decided.items():
                 if d is Decision.ACCEPTED:
                     ratio[lm] = 0.0
@@ -1102,7 +1101,7 @@ class GlobalSolver:
             xy = np.array(g.landmark_xy, dtype=float, copy=True)
             xy[lm] = (w[:, None] * world[idx]).sum(0) / w.sum()
             chi = float(np.nansum(self.factors.landmark_chi2_at(poses, xy, idx)))
-            if chi <= stats.chi2.ppf(threshold_p, 2 * idx.size - 2):
+            if chi <= chi2.ppf(threshold_p, 2 * idx.size - 2):
                 out.add(int(lm))
         return out
 
@@ -1425,7 +1424,7 @@ class GlobalSolver:
         if dof <= 0:
             return 1.0
         r2 = self._loop_residuals2(list(loops), values)
-        return min(1.0, float(np.median(r2)) / float(stats.chi2.median(3)) * dims / dof)
+        return min(1.0, float(np.median(r2)) / float(chi2.median(3)) * dims / dof)
 
     def _all_fit(
         self, accepted: list[int], undecided: list[int], initial: gtsam.Values
@@ -1450,14 +1449,14 @@ class GlobalSolver:
         # converged within the bounded iterations: the optimum of the graph with every loop,
         # which the solve of a verdict keeping them all need not polish again
         self._optimum = values if it < int(self.config.robust_fit_iterations) else None
-        loop_bound = float(stats.chi2.ppf(p ** (1.0 / max(n, 1)), 3))
+        loop_bound = float(chi2.ppf(p ** (1.0 / max(n, 1)), 3))
         r2 = self._loop_residuals2(undecided, values)
         # not yet converged is no reason to reject: the LM on the kept set continues from here
         # and _settle checks the optimum
         fits = float(r2.max()) <= loop_bound
         if fits and self.factors.odom:
             _, odom = self.factors.residuals(values)
-            odom_bound = float(stats.chi2.ppf(p ** (1.0 / len(odom)), 3))
+            odom_bound = float(chi2.ppf(p ** (1.0 / len(odom)), 3))
             fits = float(np.max(odom) ** 2) <= odom_bound
         return fits, values, it, loop_bound, r2
 
@@ -1502,7 +1501,7 @@ class GlobalSolver:
             if enough and r2 is not None:
                 # a first scale from the residuals with every loop in (an upper bound: the
                 # wrong loops inflate them), so that the first DCS solve is near the right phi
-                est = min(1.0, float(np.median(r2)) / float(stats.chi2.median(3)))
+                est = min(1.0, float(np.median(r2)) / float(chi2.median(3)))
                 scale = est if est < trigger else 1.0
         phi_factor = float(self.config.dcs_phi_factor)
         thr = self._threshold * scale
@@ -1641,7 +1640,7 @@ class GlobalSolver:
         seen, kept = so_far
         kept_set = set(kept)
         dropped = [c for c in seen if c not in kept_set]
-        family = float(stats.chi2.ppf(float(self.config.robust_family_probability) ** (1.0 / len(undecided)), 3))
+        family = float(chi2.ppf(float(self.config.robust_family_probability) ** (1.0 / len(undecided)), 3))
         if float(self._loop_residuals2(dropped, values).max(initial=0.0)) > family * scale:
             return None, 0
         fits, v_all, it, bound, _ = self._all_fit(accepted, undecided, initial)
@@ -1698,7 +1697,7 @@ class GlobalSolver:
         bound is then the verdict's (:meth:`_settle`, :meth:`_classes_hold`). Returns (kept,
         values, iterations)."""
         p = float(self.config.robust_family_probability)
-        self._bound = float(stats.chi2.ppf(p ** (1.0 / max(len(undecided), 1)), 3)) * scale
+        self._bound = float(chi2.ppf(p ** (1.0 / max(len(undecided), 1)), 3)) * scale
         kept_set = set(kept)
         dropped = [c for c in undecided if c not in kept_set]
         r2 = self._loop_residuals2(dropped, values)
