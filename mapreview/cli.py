@@ -9,11 +9,13 @@ modules a command calls are named at the top and loaded when that command runs
 from __future__ import annotations
 
 import argparse
+import contextlib
 import gc
 import json
 import logging
 import os
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -103,9 +105,25 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+@contextlib.contextmanager
+def _rare_full_collections() -> Iterator[None]:
+    """Python's full garbage collections ten times rarer (the third threshold at least 100)
+    while a command runs. In ``process`` they are walks over the objects that the libraries'
+    imports create (numba's, SciPy's, Open3D's, a million or so, all alive to the end): 3–4
+    of them, 0.2–0.3 s of CPU, finding some tens to hundreds of objects to free; the peak RSS
+    is the same without them (the sample log, ``datmo_parallel.bag``)."""
+    g0, g1, g2 = gc.get_threshold()
+    gc.set_threshold(g0, g1, max(g2, 100))
+    try:
+        yield
+    finally:
+        gc.set_threshold(g0, g1, g2)
+
+
 def _cmd_process(args: argparse.Namespace) -> int:
     config = _load_config(args)
-    result = pipeline.process(args.logs, config, out_dir=args.out, progress=True, use_cache=not args.no_cache)
+    with _rare_full_collections():
+        result = pipeline.process(args.logs, config, out_dir=args.out, progress=True, use_cache=not args.no_cache)
     print(result.summary())
     return 0
 
