@@ -15,7 +15,8 @@ The child runs the command itself (``mapreview.cli.console``'s ``main`` and exit
 and its × real time measure (the child's CPU time from ``os.wait4``; the goal is on it). The
 package's bytecode is compiled first (``compileall``), as an installed copy has it: with
 ``PYTHONDONTWRITEBYTECODE`` set, every run would otherwise compile the package's ~80 modules
-again (about 0.5 s). Per stage it records the wall time and the CPU time of the process (the
+again (about 0.5 s); numba's cache is taken as warm (after an edit of a kernels file, run the
+bench once first: the first process compiles every kernel). Per stage it records the wall time and the CPU time of the process (the
 CPU time is what the one-core figure means on a busy machine; both are printed); their sum is
 "stages". The maps time is the map building inside the global stage (the never-worse check
 builds the front-end and global maps) plus the write stage; the baseline it is compared with is
