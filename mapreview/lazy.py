@@ -152,4 +152,4 @@ def defer_open3d_plotly() -> None:
         stand_in = _DeferredPlotlyViewer(_O3D_PLOTLY, "Open3D's Plotly viewer, imported at first use")
         for name in _O3D_PLOTLY_NAMES:
             setattr(stand_in, name, _plotly_function(name))
-        sys.modules[_O3D_PLOTLY] = stand_in
+        sys.modules.setdefault(_O3D_PLOTLY, stand_in)  # a thread importing Open3D meanwhile keeps its own
