@@ -19,6 +19,9 @@ Python 3.12.3 a second thread reading an attribute while the module loads can fi
 (CPython gh-114763), and the review app and Dask's workers use threads. A :class:`LazyModule`
 never stands in ``sys.modules``; its first read runs a plain :func:`importlib.import_module`,
 which the import system's per-module lock keeps safe across threads.
+
+:func:`import_open3d` imports Open3D without its Plotly viewer (and Dash, Plotly and Werkzeug
+with it) until that viewer is used.
 """
 
 from __future__ import annotations
