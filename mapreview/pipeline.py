@@ -88,8 +88,9 @@ class PipelineResult:
     """Everything the pipeline produced for one flight.
 
     ``solutions`` maps "frontend", "window" and "global" to their :class:`Solution`;
-    ``solver`` is the warm :class:`~mapreview.backend.solver.GlobalSolver` that re-optimizes
-    after review decisions.
+    ``solver`` is the :class:`~mapreview.backend.solver.GlobalSolver` that re-optimizes after
+    review decisions: a fresh one, whether or not the global stage came from the cache, so that
+    a review re-solves to the same bits either way (it warm-starts from its own solves).
     """
 
     paths: tuple[Path, ...]
@@ -328,6 +329,10 @@ def run(
     global_, trust = stage(
         "global", lambda: trusted_global(flight, frontend, graph, solver, config, fe_solution, fresh)
     )
+    if not cached["global"]:
+        # the review's re-solves start from a fresh solver whether or not the global stage came
+        # from the cache: one warm from the solves above would end a re-solve ~1e-6 m elsewhere
+        solver = GlobalSolver(graph, solver_config(frontend, config))
     if trust.get("fallback"):
         solver.landmarks_off = True  # the review goes on from the fall-back's landmark set
     for kind, (_sol, layers) in fresh.items():

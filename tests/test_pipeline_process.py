@@ -15,6 +15,7 @@ from contract import CONTRACT
 from mapreview import cli
 from mapreview.config import Config
 from mapreview.pipeline import process, run
+from mapreview.types import Decision
 
 REAL_LOGS = ["datmo_parallel.bag", "scan_tools_demo.bag", "cartographer_backpack_2d_tiny.bag"]
 
@@ -66,6 +67,20 @@ def test_second_run_comes_from_the_cache(real_data, tmp_path):
     other = Config().with_overrides("backend", window_s=3.0)
     third = run(real_data / "datmo_parallel.bag", other, cache_dir=cache)
     assert third.cached["read"] and third.cached["frontend"] and not third.cached["graph"]
+
+
+def test_a_review_resolves_the_same_whether_or_not_the_cache_existed(sample_logs, tmp_path):
+    """The solver a review re-optimizes with is the same after a cold run as after a cached
+    one: a re-solve (the reviewed trajectory and tree map of `serve` and `export`) gives the
+    same bits. It once stayed warm from the cold run's global solve, ~1e-6 m off the other."""
+    log, cache = sample_logs / "forest_loop.mcap", tmp_path / "cache"
+    cold = run(log, Config(), use_cache=False, cache_dir=cache)
+    warm = run(log, Config(), cache_dir=cache)
+    assert all(warm.cached.values())
+    loop = cold.graph.loops[0].id
+    for decisions in ({}, {loop: Decision.REJECTED}):
+        a, b = cold.solver.solve(decisions), warm.solver.solve(decisions)
+        assert np.array_equal(a.poses, b.poses) and np.array_equal(a.landmark_xy, b.landmark_xy)
 
 
 def test_damaged_cache_entries_are_recomputed(real_data, tmp_path):
