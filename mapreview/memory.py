@@ -8,18 +8,24 @@ stacks on what earlier stages left behind. Fixing the threshold keeps every larg
 own mapping (``mallopt(M_MMAP_THRESHOLD)``, the same as ``MALLOC_MMAP_THRESHOLD_`` in the
 environment). Measured with ``mapreview process`` on the 300 s simulated flight: peak RSS
 965 → 912 MB, on the sample forest log 710 → 674 MB, CPU time unchanged.
+
+Smaller blocks (Python objects, Open3D's and SciPy's C++ nodes) stay in malloc's heaps when
+freed, the thread arenas included; :func:`trim` hands their free pages back between stages, so
+that the next stage's peak does not stack on them (glibc's ``malloc_trim``).
 """
 
 from __future__ import annotations
 
 import ctypes
 import sys
+from collections.abc import Callable
 
 # glibc's mallopt parameter number of M_MMAP_THRESHOLD (malloc.h)
 M_MMAP_THRESHOLD = -3
 MMAP_THRESHOLD_BYTES = 1 << 20
 
 _applied: bool | None = None
+_trim: Callable[[int], int] | None | bool = None
 
 
 def return_large_frees() -> bool:
@@ -38,3 +44,21 @@ def return_large_frees() -> bool:
             mallopt.restype = ctypes.c_int
             _applied = bool(mallopt(M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES))
     return _applied
+
+
+def trim() -> None:
+    """Return the free pages of every malloc arena to the system (glibc only; elsewhere
+    nothing happens). A few milliseconds."""
+    global _trim
+    if _trim is None:
+        _trim = False
+        if sys.platform.startswith("linux"):
+            try:
+                fn = ctypes.CDLL(None).malloc_trim
+            except (OSError, AttributeError):
+                return
+            fn.argtypes = [ctypes.c_size_t]
+            fn.restype = ctypes.c_int
+            _trim = fn
+    if callable(_trim):
+        _trim(0)

@@ -45,7 +45,7 @@ from mapreview.maps import MapLayers, build_layers, export_maps
 from mapreview.maps.export import loop_rows_from_graph, writable_dir
 from mapreview.maps.project import scan_points_body
 from mapreview.maps.trust import TrustVerdict, assess, pull_candidates, warning_record
-from mapreview.memory import return_large_frees
+from mapreview.memory import return_large_frees, trim
 from mapreview.review.session import ReviewSession, suspicion
 from mapreview.review.store import ReviewStore
 from mapreview.types import Flight, FrontEnd, PoseGraph, Solution
@@ -313,6 +313,7 @@ def run(
         if value is None:
             value = compute()
             cache.save(name, value)
+        trim()  # what the stage freed goes back before the next one's peak
         timings[name] = time.perf_counter() - t0
         report(name, 1.0)
         log.info("%s: %.2f s%s", name, timings[name], " (cached)" if cached[name] else "")
@@ -403,7 +404,9 @@ def trusted_global(
     layers_out = {} if layers_out is None else layers_out
 
     def layers_of(kind: str, sol: Solution) -> MapLayers:
-        return build_layers(flight, frontend, graph, sol, config.maps, trajectory=kind)
+        layers = build_layers(flight, frontend, graph, sol, config.maps, trajectory=kind)
+        trim()
+        return layers
 
     fe_layers = layers_of("frontend", fe_solution)
     layers_out["frontend"] = (fe_solution, fe_layers)
@@ -603,6 +606,7 @@ def write_outputs(
     atomicio.remove_leftovers(out)
     sols = solutions_with(result, solution)
     layers = result.layers(sols)
+    trim()  # the map building's freed blocks, before the exports' clean-up and grid
     rows = loop_rows(result.graph, sols["global"], decisions)
     files = export_maps(
         out,

@@ -10,8 +10,16 @@ from synthetic.maps import World, make_world
 
 from mapreview.config import MapsConfig
 from mapreview.errors import ExportError
-from mapreview.maps import downsample, occupancy_grid, project_scans, remove_outliers
-from mapreview.maps.occupancy import FREE, OCCUPIED, UNKNOWN
+from mapreview.maps import (
+    downsample,
+    occupancy,
+    occupancy_grid,
+    project,
+    project_scans,
+    remove_outliers,
+)
+from mapreview.maps.occupancy import FREE, OCCUPIED, UNKNOWN, hit_cell_count
+from mapreview.maps.project import downsample_reference
 from mapreview.types import MapCloud
 
 
@@ -101,3 +109,32 @@ def test_outlier_removal_drops_isolated_points(world: World, method: str) -> Non
     assert len(kept) > 0.85 * len(cloud)
     with pytest.raises(ExportError, match="outlier method"):
         remove_outliers(noisy, method="median")
+
+
+def test_downsample_is_open3ds_voxel_trace_point_for_point(world: World) -> None:
+    """The NumPy sums with Open3D's voxel order give what ``voxel_down_sample_and_trace`` gives:
+    the same centroids to the bit, in the same order, with the same source points."""
+    cloud = project_scans(world.flight, world.frontend, world.truth_poses, trajectory="truth")
+    for voxel in (0.05, 0.13, 0.5):
+        got, ref = downsample(cloud, voxel), downsample_reference(cloud, voxel)
+        assert len(got) == len(ref) > 0
+        for name in ("xyz_m", "stamp_ns", "keyframe"):
+            a, b = getattr(got, name), getattr(ref, name)
+            assert a.dtype == b.dtype and a.tobytes() == b.tobytes(), (voxel, name)
+
+
+def test_blocks_of_keyframes_give_the_one_pass_products(world: World, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The projection and the grid, made block by block of keyframes, are those of one block."""
+    config = MapsConfig(grid_resolution_m=0.1)
+    args = (world.flight, world.frontend, world.truth_poses)
+    products = []
+    for block in (7, 100_000):
+        monkeypatch.setattr(occupancy, "GRID_BLOCK", block)
+        monkeypatch.setattr(project, "PROJECT_BLOCK", block)
+        cloud = project_scans(*args, trajectory="truth")
+        grid = occupancy_grid(*args, config)
+        products.append([cloud.xyz_m, cloud.stamp_ns, cloud.keyframe, grid.image, grid.log_odds, grid.hits, grid.passes])
+        products[-1].append(np.array([hit_cell_count(*args, config)]))
+    assert len(world.frontend) > 7
+    for a, b in zip(*products, strict=True):
+        assert a.dtype == b.dtype and a.tobytes() == b.tobytes()

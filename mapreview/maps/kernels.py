@@ -72,15 +72,15 @@ def cast_rays(
     n_scans, n_beams = reaches.shape
     if n_scans < 32767:  # half the memory traffic
         p16 = np.zeros((h, w), np.int16)
-        _cast(origin, ends, reaches, hit_cells, hit_bounds, w, h, hits, p16, np.full((h, w), -1, np.int16))
+        cast_into(origin, ends, reaches, hit_cells, hit_bounds, w, h, hits, p16, np.full((h, w), -1, np.int16))
         return hits, p16.astype(np.int32)
     passes = np.zeros((h, w), np.int32)
-    _cast(origin, ends, reaches, hit_cells, hit_bounds, w, h, hits, passes, np.full((h, w), -1, np.int32))
+    cast_into(origin, ends, reaches, hit_cells, hit_bounds, w, h, hits, passes, np.full((h, w), -1, np.int32))
     return hits, passes
 
 
 @lazy_njit(cache=True, error_model="numpy")
-def _cast(
+def cast_into(
     origin: np.ndarray,
     ends: np.ndarray,
     reaches: np.ndarray,
@@ -93,7 +93,8 @@ def _cast(
     seen: np.ndarray,
 ) -> None:
     """:func:`cast_rays` into ``hits``, ``passes`` and ``seen`` (the last scan that crossed or
-    hit each cell, -1 at first), whose integer type holds the number of scans."""
+    hit each cell, -1 at first), whose integer type holds the number of scans: the counts are
+    added to, so the scans can be cast in blocks (``seen`` filled with -1 before each block)."""
     n_scans, n_beams = reaches.shape
     for k in range(n_scans):
         for i in range(hit_bounds[k], hit_bounds[k + 1]):

@@ -19,7 +19,7 @@ from mapreview.config import MapsConfig
 from mapreview.errors import ExportError
 from mapreview.geometry import compose
 from mapreview.lazy import lazy_module
-from mapreview.maps.kernels import cast_rays
+from mapreview.maps.kernels import cast_into
 from mapreview.maps.project import _check_poses, laser_in_body
 from mapreview.types import Flight, FrontEnd
 
@@ -95,40 +95,30 @@ class OccupancyGrid:
         }
 
 
-def _beams(flight: Flight, frontend: FrontEnd, poses: np.ndarray, config: MapsConfig) -> dict[str, Any]:
-    """The beams of the keyframes on ``poses`` and the grid's frame (see :func:`occupancy_grid`)."""
+# keyframes per block of the grid's beams: the (k, B) and (k, B, 2) temporaries stay a few MB
+GRID_BLOCK = 256
+
+
+def _frame(flight: Flight, frontend: FrontEnd, poses: np.ndarray, config: MapsConfig) -> dict[str, Any]:
+    """The grid's frame: the laser poses and the cells covering them and every return plus the
+    margin (``lo`` the lower-left corner, ``w`` × ``h`` cells), the returns taken block by block."""
     poses = _check_poses(frontend, poses)
     res = float(config.grid_resolution_m)
     if res <= 0:
         raise ExportError(f"maps.grid_resolution_m must be positive, got {res}")
     geo = flight.scan.geometry
-    free_range = float(config.grid_free_range_m or geo.range_max_m)
-
-    # the keyframes' scans, then float64 (one copy of the keyframes' ranges, not of all scans)
-    ranges = np.asarray(flight.scan.ranges_m)[np.asarray(frontend.scan_index, np.int64)].astype(np.float64, copy=False)
-    with np.errstate(invalid="ignore"):
-        hit = np.isfinite(ranges) & (ranges >= geo.range_min_m) & (ranges < geo.range_max_m)
-        no_return = (ranges == np.inf) | (np.isfinite(ranges) & (ranges >= geo.range_max_m))
-    # Free-space extent of each beam: to one cell short of the return (a ray grazing the
-    # surface cell must not clear it), to the free range, or nothing.
-    reach = np.where(hit, np.maximum(ranges - res, 0.0), np.where(no_return, free_range, 0.0))
-
     T_bl, _ = laser_in_body(flight)
-    laser_pose = compose(poses, T_bl)  # (K, 3) laser in world
-    # the returns, beam by beam as the full (K, B) arrays below would give them
-    k_idx, b_idx = np.nonzero(hit)
-    ang_hit = geo.angles_rad[b_idx] + laser_pose[k_idx, 2]
-    # laser_pose[k_idx, :2] + r_hit[:, None] * (cos, sin)(ang_hit), in one buffer
-    hit_xy = np.empty((len(k_idx), 2))
-    np.cos(ang_hit, out=hit_xy[:, 0])
-    np.sin(ang_hit, out=hit_xy[:, 1])
-    del ang_hit
-    hit_xy *= ranges[k_idx, b_idx][:, None]
-    hit_xy += laser_pose[k_idx, :2]
-    del b_idx
+    frame: dict[str, Any] = {
+        "poses": poses, "res": res, "free_range": float(config.grid_free_range_m or geo.range_max_m),
+        "laser_pose": compose(poses, T_bl),  # (K, 3) laser in world
+        "angles": geo.angles_rad, "index": np.asarray(frontend.scan_index, np.int64),
+    }
+    laser_pose = frame["laser_pose"]
     lo, hi = laser_pose[:, :2].min(0), laser_pose[:, :2].max(0)
-    if hit_xy.size:
-        lo, hi = np.minimum(lo, hit_xy.min(0)), np.maximum(hi, hit_xy.max(0))
+    for k0 in range(0, len(poses), GRID_BLOCK):
+        _, _, hit_xy = _block_beams(flight, frame, k0)
+        if hit_xy.size:
+            lo, hi = np.minimum(lo, hit_xy.min(0)), np.maximum(hi, hit_xy.max(0))
     lo = lo - config.grid_margin_m
     hi = hi + config.grid_margin_m
     w, h = (np.ceil((hi - lo) / res).astype(int) + 1).tolist()
@@ -137,15 +127,61 @@ def _beams(flight: Flight, frontend: FrontEnd, poses: np.ndarray, config: MapsCo
             f"occupancy grid of {w}x{h} cells is too large; raise maps.grid_resolution_m "
             f"(now {res} m)"
         )
-    lo = np.floor(lo / res) * res  # cells aligned on multiples of the resolution
+    frame.update(lo=np.floor(lo / res) * res, w=w, h=h)  # cells aligned on multiples of the resolution
+    return frame
+
+
+def _block_beams(flight: Flight, frame: dict[str, Any], k0: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The beams of keyframes ``k0 : k0 + GRID_BLOCK``: ``hit`` ``(k, B)`` (a valid return),
+    ``reach`` ``(k, B)`` each beam's free extent and ``hit_xy`` ``(n, 2)`` the returns in
+    the world, in the order of ``np.nonzero(hit)``."""
+    geo = flight.scan.geometry
+    res, laser_pose = frame["res"], frame["laser_pose"][k0 : k0 + GRID_BLOCK]
+    # this block's scans, then float64 (a copy of these keyframes' ranges only)
+    ranges = np.asarray(flight.scan.ranges_m)[frame["index"][k0 : k0 + GRID_BLOCK]].astype(np.float64, copy=False)
+    with np.errstate(invalid="ignore"):
+        hit = np.isfinite(ranges) & (ranges >= geo.range_min_m) & (ranges < geo.range_max_m)
+        no_return = (ranges == np.inf) | (np.isfinite(ranges) & (ranges >= geo.range_max_m))
+    # Free-space extent of each beam: to one cell short of the return (a ray grazing the
+    # surface cell must not clear it), to the free range, or nothing.
+    reach = np.where(hit, np.maximum(ranges - res, 0.0), np.where(no_return, frame["free_range"], 0.0))
+    k_idx, b_idx = np.nonzero(hit)
+    ang_hit = frame["angles"][b_idx] + laser_pose[k_idx, 2]
+    # laser_pose[k_idx, :2] + r_hit[:, None] * (cos, sin)(ang_hit), in one buffer
+    hit_xy = np.empty((len(k_idx), 2))
+    np.cos(ang_hit, out=hit_xy[:, 0])
+    np.sin(ang_hit, out=hit_xy[:, 1])
+    del ang_hit
+    hit_xy *= ranges[k_idx, b_idx][:, None]
+    hit_xy += laser_pose[k_idx, :2]
+    return hit, reach, hit_xy
+
+
+def _hit_cells(hit_xy: np.ndarray, lo: np.ndarray, res: float) -> np.ndarray:
+    """``(n, 2)`` int64 col,row (y-up) of the returns ``hit_xy`` (overwritten)."""
     hit_xy -= lo
     hit_xy /= res
-    hc = np.floor(hit_xy, out=hit_xy).astype(np.int64)  # (N, 2) col,row of the returns
-    del hit_xy
-    return {
-        "poses": poses, "res": res, "hit": hit, "reach": reach, "laser_pose": laser_pose,
-        "angles": geo.angles_rad, "hc": hc, "lo": lo, "w": w, "h": h,
-    }
+    return np.floor(hit_xy, out=hit_xy).astype(np.int64)
+
+
+def _beams(flight: Flight, frontend: FrontEnd, poses: np.ndarray, config: MapsConfig) -> dict[str, Any]:
+    """The grid's frame (:func:`_frame`) with the beams of all keyframes at once: ``hit`` and
+    ``reach`` ``(K, B)``, ``hc`` ``(N, 2)`` the returns' cells (what the grid is cast from, for
+    comparing with a reference; :func:`occupancy_grid` works block by block)."""
+    b = _frame(flight, frontend, poses, config)
+    hit, reach, hc = [], [], []
+    for k0 in range(0, len(b["poses"]), GRID_BLOCK):
+        hit_k, reach_k, hit_xy = _block_beams(flight, b, k0)
+        hit.append(hit_k)
+        reach.append(reach_k)
+        hc.append(_hit_cells(hit_xy, b["lo"], b["res"]))
+    n_beams = len(b["angles"])
+    b.update(
+        hit=np.concatenate(hit) if hit else np.zeros((0, n_beams), bool),
+        reach=np.concatenate(reach) if reach else np.zeros((0, n_beams)),
+        hc=np.concatenate(hc) if hc else np.zeros((0, 2), np.int64),
+    )
+    return b
 
 
 def _end_cells(laser_pose: np.ndarray, angles: np.ndarray, reach: np.ndarray, lo: np.ndarray, res: float) -> np.ndarray:
@@ -169,9 +205,11 @@ def _end_cells(laser_pose: np.ndarray, angles: np.ndarray, reach: np.ndarray, lo
 def hit_cell_count(flight: Flight, frontend: FrontEnd, poses: np.ndarray, config: MapsConfig | None = None) -> int:
     """Number of cells of :func:`occupancy_grid` that any scan hits (``count_nonzero(hits)``),
     without casting the rays."""
-    b = _beams(flight, frontend, poses, config or MapsConfig())
+    b = _frame(flight, frontend, poses, config or MapsConfig())
     hit = np.zeros(b["h"] * b["w"], bool)
-    hit[b["hc"][:, 1] * b["w"] + b["hc"][:, 0]] = True
+    for k0 in range(0, len(b["poses"]), GRID_BLOCK):
+        hc = _hit_cells(_block_beams(flight, b, k0)[2], b["lo"], b["res"])
+        hit[hc[:, 1] * b["w"] + hc[:, 0]] = True
     return int(np.count_nonzero(hit))
 
 
@@ -186,30 +224,49 @@ def occupancy_grid(
     """The occupancy grid of the keyframes' scans on ``poses`` ``(K, 3)``.
 
     The grid covers the laser origins and all returns plus ``config.grid_margin_m``, at
-    ``config.grid_resolution_m`` per cell.
+    ``config.grid_resolution_m`` per cell. The rays are cast block by block of keyframes
+    (each scan's own cells are counted within its block, so the counts are those of one pass).
     """
     config = config or MapsConfig()
-    b = _beams(flight, frontend, poses, config)
-    poses, res, hit, reach, laser_pose = b["poses"], b["res"], b["hit"], b["reach"], b["laser_pose"]
-    lo, w, h, hc = b["lo"], b["w"], b["h"], b["hc"]
-    cells_ends = _end_cells(laser_pose, b["angles"], reach, lo, res)
-    cells_origin = np.floor((laser_pose[:, :2] - lo) / res).astype(np.int64)
+    b = _frame(flight, frontend, poses, config)
+    res, lo, w, h, laser_pose = b["res"], b["lo"], b["w"], b["h"], b["laser_pose"]
+    n_scans = len(b["poses"])
+    hits = np.zeros((h, w), np.int32)
+    passes = np.zeros((h, w), np.int16 if n_scans < 32767 else np.int32)  # half the memory traffic
+    seen = np.empty((h, w), np.int16)  # the last scan of the block that crossed or hit a cell
+    for k0 in range(0, n_scans, GRID_BLOCK):
+        hit, reach, hit_xy = _block_beams(flight, b, k0)
+        pose_k = laser_pose[k0 : k0 + GRID_BLOCK]
+        cells_ends = _end_cells(pose_k, b["angles"], reach, lo, res)
+        cells_origin = np.floor((pose_k[:, :2] - lo) / res).astype(np.int64)
+        # each (scan, cell) pair counts once, as a hit or else as a pass
+        k_idx, _ = np.nonzero(hit)
+        hit_bounds = np.searchsorted(k_idx, np.arange(len(pose_k) + 1))  # k_idx is sorted
+        seen.fill(-1)
+        cast_into(cells_origin, cells_ends, reach > 0, _hit_cells(hit_xy, lo, res), hit_bounds, w, h, hits, passes, seen)
+    del seen
+    return _grid_of_counts(hits, passes.astype(np.int32, copy=False), lo, res, config, trajectory)
 
-    # each (scan, cell) pair counts once, as a hit or else as a pass
-    k_idx, _ = np.nonzero(hit)
-    hit_bounds = np.searchsorted(k_idx, np.arange(poses.shape[0] + 1))  # k_idx is sorted
-    hits, passes = cast_rays(cells_origin, cells_ends, reach > 0, hc, hit_bounds, w, h)
 
-    lodds = np.clip(
-        hits * config.grid_log_odds_hit + passes * config.grid_log_odds_free,
-        -config.grid_log_odds_clamp,
-        config.grid_log_odds_clamp,
-    ).astype(np.float32)
-    p = 1.0 / (1.0 + np.exp(-lodds.astype(np.float64)))
+def _grid_of_counts(
+    hits: np.ndarray, passes: np.ndarray, lo: np.ndarray, res: float, config: MapsConfig, trajectory: str
+) -> OccupancyGrid:
+    """The grid of the y-up ``hits`` and ``passes`` counts: log-odds, probability, image."""
+    # clip(hits * l_hit + passes * l_free) in one float64 buffer (the same values)
+    lodds64 = hits * config.grid_log_odds_hit
+    lodds64 += passes * config.grid_log_odds_free
+    np.clip(lodds64, -config.grid_log_odds_clamp, config.grid_log_odds_clamp, out=lodds64)
+    lodds = lodds64.astype(np.float32)
+    # p = 1 / (1 + exp(-lodds)) in float64, in the same buffer
+    p = np.negative(lodds, out=lodds64, dtype=np.float64)
+    np.exp(p, out=p)
+    p += 1.0
+    np.divide(1.0, p, out=p)
     observed = (hits + passes) > 0
-    image = np.full((h, w), UNKNOWN, np.uint8)
+    image = np.full(hits.shape, UNKNOWN, np.uint8)
     image[observed & (p > OCCUPIED_THRESH)] = OCCUPIED
     image[observed & (p < FREE_THRESH)] = FREE
+    del p, lodds64, observed
     return OccupancyGrid(
         image=np.ascontiguousarray(np.flipud(image)),
         resolution_m=res,

@@ -59,13 +59,25 @@ def _scan_index(flight: Flight, frontend: FrontEnd) -> np.ndarray:
     return idx
 
 
+def _ranges(flight: Flight, idx: np.ndarray) -> np.ndarray:
+    """The ranges of the scans ``idx``, float64 (a copy of these scans only, not of the whole log)."""
+    return np.asarray(flight.scan.ranges_m)[idx].astype(np.float64, copy=False)
+
+
+def _valid(flight: Flight, idx: np.ndarray, ranges: np.ndarray | None = None) -> np.ndarray:
+    """``(k, B)`` the beams of the scans ``idx`` with a return: finite and within
+    ``[range_min_m, range_max_m)``."""
+    geo = flight.scan.geometry
+    ranges = _ranges(flight, idx) if ranges is None else ranges
+    with np.errstate(invalid="ignore"):
+        return np.isfinite(ranges) & (ranges >= geo.range_min_m) & (ranges < geo.range_max_m)
+
+
 def _points_body(flight: Flight, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """:func:`scan_points_body` of the scans ``idx``."""
     geo = flight.scan.geometry
-    # the scans of idx, then float64 (a copy of these scans only, not of the whole log)
-    ranges = np.asarray(flight.scan.ranges_m)[idx].astype(np.float64, copy=False)
-    with np.errstate(invalid="ignore"):
-        valid = np.isfinite(ranges) & (ranges >= geo.range_min_m) & (ranges < geo.range_max_m)
+    ranges = _ranges(flight, idx)
+    valid = _valid(flight, idx, ranges)
     ang = geo.angles_rad
     r = np.where(valid, ranges, np.nan)
     pts_laser = np.stack([r * np.cos(ang), r * np.sin(ang)], axis=-1)  # (K, B, 2)
@@ -108,28 +120,37 @@ def project_scans(
     idx = _scan_index(flight, frontend)
     _, z_laser = laser_in_body(flight)
     # in blocks of keyframes: the (k, B, 2) temporaries stay small; every step works per
-    # keyframe (or per point), so the points are those of one pass over all keyframes
-    xy_parts, kf_parts = [np.zeros((0, 2))], [np.zeros(0, np.int64)]
-    for k0 in range(0, len(poses), PROJECT_BLOCK):
+    # keyframe (or per point), so the points are those of one pass over all keyframes. The
+    # outputs are filled in place (their size is the number of valid returns, counted first).
+    blocks = range(0, len(poses), PROJECT_BLOCK)
+    n_valid = [int(np.count_nonzero(_valid(flight, idx[k0 : k0 + PROJECT_BLOCK]))) for k0 in blocks]
+    n = sum(n_valid)
+    xyz = np.empty((n, 3), np.float32)
+    kf = np.empty(n, np.int32)
+    stamp = np.empty(n, np.int64)
+    z_m = np.asarray(frontend.z_m, dtype=np.float64)
+    stamp_kf = np.asarray(frontend.stamp_ns, dtype=np.int64)
+    at = 0
+    for k0, count in zip(blocks, n_valid, strict=True):
         k1 = min(k0 + PROJECT_BLOCK, len(poses))
         pts_body, valid = _points_body(flight, idx[k0:k1])
         kf_block, _ = np.nonzero(valid)
         # only the valid returns are placed (the same products and sums as one einsum over all beams)
         p = pts_body[valid]
+        del pts_body, valid
         R = rot2(poses[k0:k1, 2])[kf_block]  # (n, 2, 2)
-        at = poses[k0 + kf_block]
-        xy_parts.append(np.column_stack([
-            R[:, 0, 0] * p[:, 0] + R[:, 0, 1] * p[:, 1] + at[:, 0],
-            R[:, 1, 0] * p[:, 0] + R[:, 1, 1] * p[:, 1] + at[:, 1],
-        ]))
-        kf_parts.append(kf_block + k0)
-    xy = np.concatenate(xy_parts)
-    kf = np.concatenate(kf_parts)
-    z = np.asarray(frontend.z_m, dtype=np.float64)[kf] + z_laser
-    xyz = np.column_stack([xy, z]).astype(np.float32)
-    stamp = np.asarray(frontend.stamp_ns, dtype=np.int64)[kf]
+        pose = poses[k0 + kf_block]
+        out = xyz[at : at + count]
+        out[:, 0] = R[:, 0, 0] * p[:, 0] + R[:, 0, 1] * p[:, 1] + pose[:, 0]  # float64, then float32
+        out[:, 1] = R[:, 1, 0] * p[:, 0] + R[:, 1, 1] * p[:, 1] + pose[:, 1]
+        del R, p, pose
+        kf_block += k0
+        out[:, 2] = z_m[kf_block] + z_laser
+        kf[at : at + count] = kf_block
+        stamp[at : at + count] = stamp_kf[kf_block]
+        at += count
     log.debug("projected %d points from %d keyframes on %s", xyz.shape[0], len(frontend), trajectory)
-    return MapCloud(trajectory=trajectory, xyz_m=xyz, stamp_ns=stamp, keyframe=kf.astype(np.int32))
+    return MapCloud(trajectory=trajectory, xyz_m=xyz, stamp_ns=stamp, keyframe=kf)
 
 
 def _subset(cloud: MapCloud, index: np.ndarray) -> MapCloud:
@@ -149,18 +170,113 @@ def _o3d_cloud(cloud: MapCloud) -> o3d.geometry.PointCloud:
 
 
 def downsample(cloud: MapCloud, voxel_m: float) -> MapCloud:
-    """Open3D voxel-grid downsampling; one point per occupied voxel of edge ``voxel_m`` (m).
+    """Voxel-grid downsampling; one point per occupied voxel of edge ``voxel_m`` (m), the
+    voxels counted from the cloud's min bound.
 
-    The point is the voxel's centroid; its stamp and keyframe are those of one source point of
-    the voxel (from Open3D's trace), so the attributes stay real values.
+    The point is the voxel's centroid; its stamp and keyframe are those of the voxel's last
+    source point, so the attributes stay real values. The result is Open3D's
+    ``voxel_down_sample_and_trace`` on the cloud's bounds (:func:`downsample_reference`),
+    point for point and in its order, without the per-voxel Python lists of its trace (which
+    made a ~300 MB peak for a map of 10^6 points; this takes about half): the centroids are
+    NumPy's sums in the source order (Open3D's additions), and the order is that of Open3D's
+    voxel map, given by Open3D's ``voxel_down_sample`` of one point per voxel inserted in the
+    order of the voxels' first points (the same keys into the same map, in the same order).
     """
+    if voxel_m <= 0 or len(cloud) == 0:
+        return cloud
+    xyz = cloud.xyz_m
+    lo = xyz.min(0).astype(np.float64)  # Open3D's min bound of the float64 points
+    vid, n = _voxel_ids(xyz, lo, float(voxel_m))
+    if vid is None:  # more voxels than one int64 numbers
+        return downsample_reference(cloud, voxel_m)
+    uid, first, inv = np.unique(vid, return_index=True, return_inverse=True)
+    del vid
+    at = _open3d_voxel_order(uid, first, n, lo, float(voxel_m))
+    if at is None:
+        return downsample_reference(cloud, voxel_m)
+    del first
+    count = np.bincount(inv)
+    centroid = np.empty((len(uid), 3))
+    for c in range(3):  # the sums in the source order, in float64, as Open3D adds the points
+        centroid[:, c] = np.bincount(inv, weights=xyz[:, c].astype(np.float64), minlength=len(uid))
+    centroid /= count[:, None]
+    last = np.argsort(inv, kind="stable")[np.cumsum(count) - 1]  # the last source point of each voxel
+    del inv, count
+    return MapCloud(
+        trajectory=cloud.trajectory,
+        xyz_m=centroid[at].astype(np.float32),
+        stamp_ns=cloud.stamp_ns[last[at]],
+        keyframe=cloud.keyframe[last[at]],
+    )
+
+
+def _voxel_ids(
+    xyz: np.ndarray, lo: np.ndarray, voxel_m: float, n: list[int] | None = None
+) -> tuple[np.ndarray | None, list[int]]:
+    """One int64 per point numbering its voxel ``floor((p - lo) / voxel_m)`` (Open3D's voxel
+    index, in float64) as ``(ix · ny + iy) · nz + iz``, and ``n`` ``[nx, ny, nz]`` (by default
+    the keys' extent); None when the numbers would not fit."""
+    keys = []
+    for c in range(3):
+        ref = xyz[:, c].astype(np.float64)
+        ref -= lo[c]
+        ref /= voxel_m
+        keys.append(np.floor(ref, out=ref).astype(np.int64))
+        del ref
+    n = [int(k.max()) + 1 for k in keys] if n is None else n
+    if float(n[0]) * n[1] * n[2] >= 2.0**62:
+        return None, n
+    vid = keys[0]
+    vid *= n[1]
+    vid += keys[1]
+    vid *= n[2]
+    vid += keys[2]
+    return vid, n
+
+
+def _open3d_voxel_order(
+    uid: np.ndarray, first: np.ndarray, n: list[int], lo: np.ndarray, voxel_m: float
+) -> np.ndarray | None:
+    """Index into the sorted voxel numbers ``uid`` of each voxel in the order Open3D's voxel map
+    gives them: the voxels' centres, in the order of their first source points ``first``,
+    through Open3D's ``voxel_down_sample`` (whose grid starts half a voxel below the centres'
+    min bound, so its voxel keys are the same). None if Open3D gave other voxels back."""
+    import open3d as o3d
+
+    u = uid[np.argsort(first)]
+    centres = np.empty((len(u), 3))
+    centres[:, 2] = u % n[2]
+    u //= n[2]
+    centres[:, 1] = u % n[1]
+    u //= n[1]
+    centres[:, 0] = u
+    del u
+    centres += 0.5
+    centres *= voxel_m
+    centres += lo
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(centres))
+    del centres
+    out = np.asarray(pcd.voxel_down_sample(voxel_m).points)  # the centres, in the map's order
+    del pcd
+    vid, _ = _voxel_ids(out, lo, voxel_m, n)
+    if vid is None or len(vid) != len(uid):
+        return None
+    at = np.searchsorted(uid, vid)
+    if not np.array_equal(uid[np.minimum(at, len(uid) - 1)], vid):
+        return None
+    return at
+
+
+def downsample_reference(cloud: MapCloud, voxel_m: float) -> MapCloud:
+    """:func:`downsample` by Open3D's ``voxel_down_sample_and_trace`` (kept as the reference it
+    is tested against)."""
     if voxel_m <= 0 or len(cloud) == 0:
         return cloud
     pcd = _o3d_cloud(cloud)
     down, cubic_id, traces = pcd.voxel_down_sample_and_trace(
         float(voxel_m), pcd.get_min_bound(), pcd.get_max_bound(), False
     )
-    # cubic_id (M, 8) holds source indices of each voxel, -1 padded: any valid one will do
+    # cubic_id (M, 8) holds source indices of each voxel, -1 padded: the largest is its last point
     first = np.asarray(cubic_id).max(axis=1).astype(np.int64)
     for v in np.flatnonzero(first < 0):  # not expected; the full trace always has one
         first[v] = min(traces[v])
