@@ -14,9 +14,13 @@ one-core figure means on a busy machine; both are printed). The maps time is the
 inside the global stage (the never-worse check builds the front-end and global maps) plus the
 write stage; the baseline it is compared with is the SLAM part of the same run (read,
 front-end, graph, window and the global solve): ``maps / SLAM`` and ``maps / total``. Peak
-memory is the child's maximum RSS. Writes ``bench/results/pipeline.json``.
+memory is the child's maximum RSS. ``--rss`` also samples the child's RSS every 5 ms and
+prints, per stage, the RSS at its start and its peak (with the anonymous and file-backed
+parts at the peak: library code pages are file-backed); ``--imports`` prints the RSS after
+importing each library ``process`` loads, one by one, in a fresh process. Writes
+``bench/results/pipeline.json``.
 
-    OMP_NUM_THREADS=1 .venv/bin/python -m bench.bench_pipeline [--only forest] [--skip-sim]
+    OMP_NUM_THREADS=1 .venv/bin/python -m bench.bench_pipeline [--only forest] [--skip-sim] [--rss] [--imports]
 """
 
 from __future__ import annotations
@@ -40,8 +44,25 @@ ONE_CORE = {k: "1" for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM
 # The child: run the pipeline as `process` does, timing each stage (wall and CPU) from the
 # progress callback and the map building inside the global stage from a wrapper.
 CHILD = r"""
-import json, resource, sys, time
+import json, os, resource, sys, threading, time
 from pathlib import Path
+
+def rss_mb():
+    # resident, anonymous and file-backed pages (statm: resident, shared)
+    with open("/proc/self/statm") as f:
+        _, res, shared = (int(v) for v in f.read().split()[:3])
+    page = os.sysconf("SC_PAGE_SIZE") / 2**20
+    return res * page, (res - shared) * page
+now_stage, rss_stages = ["imports"], {}
+def sample():
+    while True:
+        r, anon = rss_mb()
+        st = rss_stages.setdefault(now_stage[0], {"start": r, "peak": r, "anon_at_peak": anon})
+        if r > st["peak"]:
+            st.update(peak=r, anon_at_peak=anon)
+        time.sleep(0.005)
+if os.environ.get("BENCH_RSS") == "1":
+    threading.Thread(target=sample, daemon=True).start()
 import mapreview.maps as maps
 from mapreview import pipeline
 from mapreview.config import Config
@@ -64,6 +85,7 @@ def progress(stage, fraction):
         m["end"] = clock()
     else:
         m.setdefault("start", clock())
+        now_stage[0] = stage
     if stage == "global" and fraction >= 1.0:
         marks["global"]["maps"] = dict(in_maps)
 maps.build_layers = timed_build
@@ -71,6 +93,7 @@ config = Config().checked()
 out.mkdir(parents=True, exist_ok=True)
 result = pipeline.run(log, config, progress=progress, use_cache=False, cache_dir=out / ".cache")
 marks["write"] = {"start": clock()}
+now_stage[0] = "write"
 pipeline.write_outputs(result, out)
 marks["write"]["end"] = clock()
 stages = {}
@@ -85,12 +108,28 @@ print(json.dumps({
     "stages": stages,
     "global_maps": marks.get("global", {}).get("maps", {"wall": 0.0, "cpu": 0.0}),
     "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+    "rss_stages_mb": dict(rss_stages),
 }))
 """
 
+# The import baseline: RSS after each library that `process` loads, imported one by one.
+IMPORTS = r"""
+import importlib, json, os
+page = os.sysconf("SC_PAGE_SIZE") / 2**20
+def rss():
+    with open("/proc/self/statm") as f:
+        _, res, shared = (int(v) for v in f.read().split()[:3])
+    return {"rss": res * page, "anon": (res - shared) * page}
+rows = [("python", rss())]
+for name in ("numpy", "scipy.spatial", "scipy.stats", "scipy.optimize", "numba", "gtsam", "open3d", "cv2", "mapreview.pipeline"):
+    importlib.import_module(name)
+    rows.append((name, rss()))
+print(json.dumps(rows))
+"""
 
-def run_one(name: str, log: Path, workdir: Path) -> dict:
-    env = {**os.environ, **ONE_CORE, "PYTHONPATH": str(ROOT)}
+
+def run_one(name: str, log: Path, workdir: Path, rss: bool = False) -> dict:
+    env = {**os.environ, **ONE_CORE, "PYTHONPATH": str(ROOT), "BENCH_RSS": "1" if rss else "0"}
     out = workdir / f"out_{name}"
     proc = subprocess.run(
         [sys.executable, "-c", CHILD, str(log), str(out)], env=env, capture_output=True, text=True, check=False
@@ -142,11 +181,35 @@ def table(records: dict[str, dict], clock: str, load: str) -> str:
     return "\n".join(rows)
 
 
+def import_baseline() -> list[tuple[str, dict[str, float]]]:
+    env = {**os.environ, **ONE_CORE, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.run([sys.executable, "-c", IMPORTS], env=env, capture_output=True, text=True, check=True)
+    return [(n, r) for n, r in json.loads(proc.stdout.strip().splitlines()[-1])]
+
+
+def rss_table(records: dict[str, dict]) -> str:
+    rows = ["| log | stage | RSS at start | peak (anonymous + file-backed) |", "| --- | --- | ---: | ---: |"]
+    for name, r in records.items():
+        for stage, st in r.get("rss_stages_mb", {}).items():
+            anon = st["anon_at_peak"]
+            rows.append(f"| {name} | {stage} | {st['start']:.0f} MB | {st['peak']:.0f} MB ({anon:.0f} + {st['peak'] - anon:.0f}) |")
+    return "\n".join(rows)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--only", nargs="*", help="names of the logs to run (forest, sim300, datmo, cartographer, scan_tools)")
     ap.add_argument("--skip-sim", action="store_true", help="skip the 300 s simulated flight")
+    ap.add_argument("--rss", action="store_true", help="sample the RSS per stage (every 5 ms)")
+    ap.add_argument("--imports", action="store_true", help="print the RSS after importing each library (and run only the --only logs)")
     args = ap.parse_args()
+    if args.imports:
+        prev = 0.0
+        for lib, r in import_baseline():
+            print(f"{lib:20s} RSS {r['rss']:6.0f} MB (+{r['rss'] - prev:4.0f}), anonymous {r['anon']:6.0f} MB")
+            prev = r["rss"]
+        if args.only is None:
+            return
     load = f"{os.getloadavg()[0]:.1f}"
     with tempfile.TemporaryDirectory(prefix="bench_pipeline_") as tmp:
         work = Path(tmp)
@@ -163,7 +226,7 @@ def main() -> None:
         for name, path in logs.items():
             if name not in want:
                 continue
-            records[name] = run_one(name, path, work)
+            records[name] = run_one(name, path, work, rss=args.rss)
             c = records[name]["cpu"]
             print(f"{name}: {c['total_s']:.1f} s CPU, {c['x_real_time']:.1f}× real time, maps {100 * c['maps_share']:.0f} %", flush=True)
     load_end = f"{os.getloadavg()[0]:.1f}"
@@ -172,6 +235,9 @@ def main() -> None:
     print(table(records, "cpu", loads))
     print()
     print(table(records, "wall", loads))
+    if args.rss:
+        print()
+        print(rss_table(records))
     print("\ngoals: ≥ 20× real time (sample log, 300 s flight), ≥ 10× (real logs); maps ≤ 10 % of the total")
     RESULTS.mkdir(parents=True, exist_ok=True)
     (RESULTS / "pipeline.json").write_text(json.dumps({"load": loads, "logs": records}, indent=2))
