@@ -82,16 +82,16 @@ def cast_rays(
     if n_scans < 32767:  # half the memory traffic
         s16 = np.zeros((h, w, 2), np.int16)
         s16[:, :, 0] = -1
-        _cast(origin, ends, reaches, hit_cells, hit_bounds, w, h, hits, s16)
+        cast_into(origin, ends, reaches, hit_cells, hit_bounds, w, h, hits, s16)
         return hits, s16[:, :, 1].astype(np.int32)
     s32 = np.zeros((h, w, 2), np.int32)
     s32[:, :, 0] = -1
-    _cast(origin, ends, reaches, hit_cells, hit_bounds, w, h, hits, s32)
+    cast_into(origin, ends, reaches, hit_cells, hit_bounds, w, h, hits, s32)
     return hits, np.ascontiguousarray(s32[:, :, 1])
 
 
 @lazy_njit(cache=True, error_model="numpy")
-def _cast(
+def cast_into(
     origin: np.ndarray,
     ends: np.ndarray,
     reaches: np.ndarray,
@@ -104,7 +104,8 @@ def _cast(
 ) -> None:
     """:func:`cast_rays` into ``hits`` and ``state`` ``(h, w, 2)``: per cell the last scan that
     crossed or hit it (-1 at first) and the number of scans whose rays crossed it, side by side
-    (one memory access a cell), in an integer type that holds the number of scans."""
+    (one memory access a cell), in an integer type that holds the number of scans. The counts
+    are added to, so the scans can be cast in blocks (``state[:, :, 0]`` set to -1 before each)."""
     n_scans, n_beams = reaches.shape
     for k in range(n_scans):
         for i in range(hit_bounds[k], hit_bounds[k + 1]):
