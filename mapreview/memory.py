@@ -28,21 +28,28 @@ _applied: bool | None = None
 _trim: Callable[[int], int] | None | bool = None
 
 
+def _glibc(name: str, argtypes: list[type]) -> Callable[..., int] | None:
+    """glibc's function ``name`` (returning an int), or None where there is none (not Linux,
+    or another C library: musl has neither ``mallopt`` nor ``malloc_trim``)."""
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        fn = getattr(ctypes.CDLL(None), name)
+    except (OSError, AttributeError):
+        return None
+    fn.argtypes = argtypes
+    fn.restype = ctypes.c_int
+    return fn
+
+
 def return_large_frees() -> bool:
     """Serve every allocation of ``MMAP_THRESHOLD_BYTES`` or more by its own mapping, for the
     rest of the process (once; glibc only — elsewhere nothing changes). Returns whether the
     setting is in effect."""
     global _applied
     if _applied is None:
-        _applied = False
-        if sys.platform.startswith("linux"):
-            try:
-                mallopt = ctypes.CDLL(None).mallopt
-            except (OSError, AttributeError):  # not glibc (e.g. musl has no mallopt)
-                return False
-            mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
-            mallopt.restype = ctypes.c_int
-            _applied = bool(mallopt(M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES))
+        mallopt = _glibc("mallopt", [ctypes.c_int, ctypes.c_int])
+        _applied = mallopt is not None and bool(mallopt(M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES))
     return _applied
 
 
@@ -51,14 +58,6 @@ def trim() -> None:
     nothing happens). A few milliseconds."""
     global _trim
     if _trim is None:
-        _trim = False
-        if sys.platform.startswith("linux"):
-            try:
-                fn = ctypes.CDLL(None).malloc_trim
-            except (OSError, AttributeError):
-                return
-            fn.argtypes = [ctypes.c_size_t]
-            fn.restype = ctypes.c_int
-            _trim = fn
+        _trim = _glibc("malloc_trim", [ctypes.c_size_t]) or False
     if callable(_trim):
         _trim(0)
