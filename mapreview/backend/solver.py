@@ -93,10 +93,6 @@ def _pose(p: np.ndarray) -> gtsam.Pose2:
     return gtsam.Pose2(float(p[0]), float(p[1]), float(p[2]))
 
 
-def _gaussian(cov: np.ndarray) -> gtsam.noiseModel.Base:
-    return gtsam.noiseModel.Gaussian.Covariance(np.asarray(cov, dtype=float))
-
-
 def _between(
     i: int, j: int, rel: np.ndarray, cov: np.ndarray, huber_k: float = 0.0
 ) -> gtsam.BetweenFactorPose2:
