@@ -222,17 +222,14 @@ class ReviewSession:
         landmark = int(landmark)
         if not 0 <= landmark < len(self._spans):
             raise ReviewError(f"no tree landmark {landmark}; the graph has {len(self._spans)}")
-        with self._lock:
+
+        def write() -> ReviewEvent | None:
             key = self._landmark_key_of.get(landmark)
             if key is not None:  # the row it matched (by stamps and position, or of schema 1)
-                event = self.store.decide(key, decision, comment=comment, client=client, skip_same=not comment)
-            else:
-                event = self.store.decide_landmark(self._landmark_ref(landmark), decision, comment=comment, client=client, skip_same=not comment)
-            if event is None:
-                return None
-            self._refresh()
-        self._announce()
-        return event
+                return self.store.decide(key, decision, comment=comment, client=client, skip_same=not comment)
+            return self.store.decide_landmark(self._landmark_ref(landmark), decision, comment=comment, client=client, skip_same=not comment)
+
+        return self._record(write)
 
     def restore_landmark(self, landmark: int, **kw: str) -> ReviewEvent | None:
         return self.decide_landmark(landmark, Decision.ACCEPTED, **kw)
@@ -302,17 +299,14 @@ class ReviewSession:
         if not rest or not all(0 <= i < n for i in [x, *rest]):
             raise ReviewError(f"a merge or split needs two or more different tree landmarks in 0..{n - 1}, got {x} and {list(others)}")
         members = (x, *rest)
-        with self._lock:
+
+        def write() -> ReviewEvent | None:
             key = next((k for k, m in self._link_rows.items() if m == members), None)
             if key is not None:
-                event = self.store.decide(key, decision, comment=comment, client=client, skip_same=not comment)
-            else:
-                event = self.store.link_landmarks([self._landmark_ref(i) for i in members], decision, comment=comment, client=client, skip_same=not comment)
-            if event is None:
-                return None
-            self._refresh()
-        self._announce()
-        return event
+                return self.store.decide(key, decision, comment=comment, client=client, skip_same=not comment)
+            return self.store.link_landmarks([self._landmark_ref(i) for i in members], decision, comment=comment, client=client, skip_same=not comment)
+
+        return self._record(write)
 
     def merge_landmarks(self, tree_a: Sequence[int], tree_b: Sequence[int], *, comment: str = "", client: str = "") -> ReviewEvent | None:
         """Merge two trees (their landmarks ``tree_a`` and ``tree_b``) into one. A split that
@@ -365,7 +359,7 @@ class ReviewSession:
             sp = self._odom_spans[edge]
             return self._odom_key_of.get(edge, (sp.stamp_i_ns, sp.stamp_j_ns))
 
-        return self._record(key, decision, comment, client)
+        return self._record_key(key, decision, comment, client)
 
     # ---------------------------------------------------------------------------- added loops
     def add_loop(self, i: int, j: int, rel_pose: np.ndarray, cov: np.ndarray, *, inliers: int = 0, rmse_m: float = float("nan"), method: str = "", comment: str = "", client: str = "") -> tuple[int, ReviewEvent | None]:
@@ -505,13 +499,17 @@ class ReviewSession:
                 k = (int(loop.stamp_i_ns), int(loop.stamp_j_ns))
             return k
 
-        return self._record(key, decision, comment, client)
+        return self._record_key(key, decision, comment, client)
 
-    def _record(self, key: Callable[[], tuple[int, int]], decision: Decision, comment: str, client: str) -> ReviewEvent | None:
-        """Commit one decision under the session lock (the store key is taken there), then
+    def _record_key(self, key: Callable[[], tuple[int, int]], decision: Decision, comment: str, client: str) -> ReviewEvent | None:
+        """:meth:`_record` of a decision on the store key ``key()`` (taken under the lock)."""
+        return self._record(lambda: self.store.decide(key(), decision, comment=comment, client=client, skip_same=not comment))
+
+    def _record(self, write: Callable[[], ReviewEvent | None]) -> ReviewEvent | None:
+        """Commit one decision (``write``, the store's call) under the session lock, then
         refresh the solution and tell the listeners; a repeat without a comment is ``None``."""
         with self._lock:
-            event = self.store.decide(key(), decision, comment=comment, client=client, skip_same=not comment)
+            event = write()
             if event is None:
                 return None
             self._refresh()
