@@ -12,9 +12,10 @@ from scipy.spatial import cKDTree
 from synthetic.maps import corrupt, make_world, with_poses
 
 from mapreview.config import MapsConfig
+from mapreview.geometry import column_bounds
 from mapreview.maps import project_scans, support_points, tree_inventory
 from mapreview.maps.metrics import contour_spreads
-from mapreview.maps.neighbours import column_bounds, points_in_balls
+from mapreview.maps.neighbours import points_in_balls
 from mapreview.maps.project import downsample, remove_outliers
 from mapreview.types import MapCloud, PoseGraph, TreeInventory
 

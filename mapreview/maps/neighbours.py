@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from mapreview.geometry import column_bounds
 from mapreview.lazy import lazy_njit
 
 _MARGIN_M = 1e-6  # slack on the cells of a ball (the cell of a point is a rounded division)
@@ -82,12 +83,6 @@ def _balls(
             fill[:] = indptr[:-1]
             indices = np.empty(indptr[-1], np.int64)
     return indptr, indices
-
-
-def column_bounds(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``xy.min(0), xy.max(0)`` of ``(N, 2)`` points, column by column: the same values (NumPy's
-    reduction along the first axis of a two-column array is ~30 times slower)."""
-    return np.array([xy[:, 0].min(), xy[:, 1].min()]), np.array([xy[:, 0].max(), xy[:, 1].max()])
 
 
 def points_in_balls(xy: np.ndarray, centres: np.ndarray, radii: np.ndarray, *, cell_m: float | None = None) -> tuple[np.ndarray, np.ndarray]:

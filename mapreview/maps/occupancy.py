@@ -17,10 +17,9 @@ import numpy as np
 
 from mapreview.config import MapsConfig
 from mapreview.errors import ExportError
-from mapreview.geometry import compose
+from mapreview.geometry import column_bounds, compose
 from mapreview.lazy import lazy_module
 from mapreview.maps.kernels import cast_into
-from mapreview.maps.neighbours import column_bounds
 from mapreview.maps.project import _check_poses, laser_in_body
 from mapreview.types import Flight, FrontEnd
 
